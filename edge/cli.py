@@ -1,0 +1,73 @@
+"""The `edge` command: the technician's door into the station.
+
+Each subsystem registers its commands in its own module (``edge/<pkg>/cli.py``) and is added here,
+so the CLI's top level stays a list of rooms.  Errors the station raises on purpose (`EdgeError`)
+are printed as one clear message with exit status 2; a traceback means a bug.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from edge import __version__
+from edge.errors import EdgeError
+
+app = typer.Typer(
+    name="edge",
+    help="Grain-bag dimensioning station: capture, measure, publish to the PLC and SCADA.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+config_app = typer.Typer(help="Inspect and validate configuration.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """Print an error for a person and return the Exit to raise."""
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code)
+
+
+@app.callback(invoke_without_command=True)
+def _root(
+    version: Annotated[bool, typer.Option("--version", help="Print the version and exit.")] = False,
+) -> None:
+    if version:
+        typer.echo(f"edge {__version__}")
+        raise typer.Exit(0)
+
+
+@config_app.command("check")
+def config_check(file: Annotated[Path, typer.Argument(help="TOML config file to validate.")]) -> None:
+    """Validate a config file; print every bad key with its value, unit and allowed range."""
+    from edge.config import load_config
+
+    try:
+        load_config(file)
+    except EdgeError as exc:
+        raise fail(str(exc)) from None
+    typer.echo(f"{file}: OK")
+
+
+def _register_subcommands() -> None:
+    # Imported here so `edge --help` stays fast and each room owns its own commands.
+    from edge.vision import cli as vision_cli
+
+    vision_cli.register(app)
+
+
+_register_subcommands()
+
+
+def main() -> None:
+    """Console-script entry point."""
+    try:
+        app()
+    except EdgeError as exc:  # a subsystem error that escaped its command: still no traceback
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(2)

@@ -1,0 +1,151 @@
+"""Station configuration: one TOML file, validated at load.
+
+Every numeric field carries its unit in ``json_schema_extra``; a validation error names the key path,
+the bad value, the unit and the allowed range.  Sections owned by a subsystem live in that subsystem's
+package and are collected here.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, Field, ValidationError, field_validator
+
+from edge.config_base import Section, unit
+from edge.errors import ConfigError
+from edge.vision.config import VisionSection
+
+
+class StationSection(Section):
+    name: str = Field("edge-station-1", min_length=1, max_length=64, description="Station name (OPC UA folder, logs)")
+    state_dir: str = Field("state", min_length=1, description="Directory for the journal, calibration, certificates")
+
+
+class RigSection(Section):
+    radius_m: float = Field(0.75, gt=0.2, le=3.0, json_schema_extra=unit("m"), description="Rail radius")
+    axis_height_m: float = Field(
+        0.0, ge=-0.5, le=2.0, json_schema_extra=unit("m"), description="Rotation axis height above the belt"
+    )
+    angles_deg: list[float] = Field(
+        default_factory=lambda: [-60.0, 0.0, 60.0], min_length=1, max_length=9, description="Capture angles"
+    )
+    angle_offsets_deg: dict[str, float] = Field(
+        default_factory=dict, description="Per-angle calibration offsets, keyed by the nominal angle"
+    )
+
+    @field_validator("angles_deg")
+    @classmethod
+    def _angles_in_range(cls, v: list[float]) -> list[float]:
+        for a in v:
+            if not (-90.0 <= a <= 90.0) or not math.isfinite(a):
+                raise ValueError(f"angle {a} deg is outside -90..90 deg")
+        if len(set(v)) != len(v):
+            raise ValueError("angles must be distinct")
+        return sorted(v)
+
+    def offset_for(self, angle_deg: float) -> float:
+        """The calibrated offset for a nominal angle (0 when uncalibrated)."""
+        for key, off in self.angle_offsets_deg.items():
+            if abs(float(key) - angle_deg) < 1e-6:
+                return off
+        return 0.0
+
+
+class LoggingSection(Section):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    format: Literal["auto", "json", "console"] = "auto"
+
+
+class StationConfig(Section):
+    """The whole station configuration."""
+
+    station: StationSection = Field(default_factory=StationSection)
+    rig: RigSection = Field(default_factory=RigSection)
+    logging: LoggingSection = Field(default_factory=LoggingSection)
+    vision: VisionSection = Field(default_factory=VisionSection)
+
+
+def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str | None, str | None]:
+    """(unit, allowed range) for the field at ``loc`` when it can be found."""
+    current: Any = model
+    info = None
+    for part in loc:
+        if not (isinstance(current, type) and issubclass(current, BaseModel)) or not isinstance(part, str):
+            break
+        info = current.model_fields.get(part)
+        if info is None:
+            return None, None
+        current = info.annotation
+    if info is None:
+        return None, None
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    u = extra.get("unit")
+    lo = hi = None
+    lo_open = hi_open = False
+    for m in info.metadata:
+        for attr, is_lo, open_ in (("ge", True, False), ("gt", True, True), ("le", False, False), ("lt", False, True)):
+            val = getattr(m, attr, None)
+            if val is not None:
+                if is_lo:
+                    lo, lo_open = val, open_
+                else:
+                    hi, hi_open = val, open_
+    rng = None
+    if lo is not None or hi is not None:
+        left = ("(" if lo_open else "[") + (str(lo) if lo is not None else "-inf")
+        right = (str(hi) if hi is not None else "inf") + (")" if hi_open else "]")
+        rng = f"{left}, {right}"
+    return (str(u) if u is not None else None), rng
+
+
+def format_validation_error(exc: ValidationError, source: str, model: type[BaseModel] = StationConfig) -> str:
+    """A readable multi-line message: one line per bad key, naming path, value, unit and range."""
+    lines = [f"{source}: invalid configuration"]
+    for err in exc.errors():
+        loc = tuple(err["loc"])
+        path = ".".join(str(p) for p in loc) or "(top level)"
+        u, rng = _field_meta(model, loc)
+        parts = [f"  {path}"]
+        if err["type"] == "extra_forbidden":
+            parts.append("is not a known key")
+        else:
+            if "input" in err and not isinstance(err["input"], dict):
+                parts.append(f"= {err['input']!r}")
+            parts.append(f": {err['msg']}")
+            if u:
+                parts.append(f"(unit: {u})")
+            if rng:
+                parts.append(f"(allowed: {rng})")
+        lines.append(" ".join(parts))
+    return "\n".join(lines)
+
+
+def load_config(path: str | Path | None) -> StationConfig:
+    """Load and validate a TOML config; ``None`` gives the defaults."""
+    if path is None:
+        return StationConfig()
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: config file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read config file ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: config file is not UTF-8 text") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+    return config_from_dict(data, source=str(p))
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<config>") -> StationConfig:
+    """Validate a parsed config mapping."""
+    try:
+        return StationConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, source)) from None

@@ -1,0 +1,221 @@
+"""The `edge-capture/1` format: a directory with `capture.json` and one 16-bit depth PNG per frame.
+
+Reader and writer live together so they cannot drift.  The reader checks everything a measurement
+relies on and raises `CaptureError` naming the file and what is wrong; see docs/capture-format.md.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from edge.errors import CaptureError
+from edge.vision.pose import Mat4, rigid_problem
+
+FORMAT = "edge-capture/1"
+MANIFEST = "capture.json"
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of the (rectified) depth stream."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+
+
+D435I_640x480 = Intrinsics(width=640, height=480, fx=384.0, fy=384.0, cx=319.5, cy=239.5)
+
+
+@dataclass
+class CaptureFrame:
+    """One depth view: camera Z in metres (0 = no data), the nominal rail angle and, if known, the pose."""
+
+    angle_deg: float
+    depth_m: NDArray[np.float32]
+    camera_to_world: Mat4 | None = None
+    timestamp: float | None = None
+    color: NDArray[np.uint8] | None = None
+    name: str = ""
+
+
+@dataclass
+class Capture:
+    """A multi-view capture of one bag."""
+
+    intrinsics: Intrinsics
+    frames: list[CaptureFrame]
+    depth_scale: float = 0.001
+    path: Path | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def capture_id(self) -> str:
+        return self.path.name if self.path is not None else "capture"
+
+
+def _num(value: Any, where: str, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise CaptureError(f"{where} must be a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise CaptureError(f"{where} must be positive, got {value!r}")
+    return float(value)
+
+
+def _parse_intrinsics(raw: Any, src: str) -> Intrinsics:
+    if not isinstance(raw, dict):
+        raise CaptureError(f"{src}: 'intrinsics' must be an object, got {type(raw).__name__}")
+    missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in raw]
+    if missing:
+        raise CaptureError(f"{src}: intrinsics is missing {', '.join(missing)}")
+    w, h = raw["width"], raw["height"]
+    for k, v in (("width", w), ("height", h)):
+        if isinstance(v, bool) or not isinstance(v, int) or not 16 <= v <= 4096:
+            raise CaptureError(f"{src}: intrinsics.{k} must be an integer 16..4096, got {v!r}")
+    return Intrinsics(
+        width=int(w),
+        height=int(h),
+        fx=_num(raw["fx"], f"{src}: intrinsics.fx", positive=True),
+        fy=_num(raw["fy"], f"{src}: intrinsics.fy", positive=True),
+        cx=_num(raw["cx"], f"{src}: intrinsics.cx"),
+        cy=_num(raw["cy"], f"{src}: intrinsics.cy"),
+    )
+
+
+def _read_depth_png(path: Path, intr: Intrinsics, depth_scale: float) -> NDArray[np.float32]:
+    if not path.is_file():
+        raise CaptureError(f"{path}: depth image not found")
+    data = np.fromfile(path, dtype=np.uint8)
+    if data.size == 0:
+        raise CaptureError(f"{path}: depth image is empty")
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise CaptureError(f"{path}: not a readable PNG (corrupt or another format)")
+    if img.ndim != 2:
+        raise CaptureError(f"{path}: depth must be single-channel, got {img.shape[2]} channels")
+    if img.dtype != np.uint16:
+        raise CaptureError(f"{path}: depth must be 16-bit, got {img.dtype.itemsize * 8}-bit")
+    if img.shape != (intr.height, intr.width):
+        raise CaptureError(
+            f"{path}: depth is {img.shape[1]}×{img.shape[0]}, intrinsics say {intr.width}×{intr.height}"
+        )
+    return (img.astype(np.float32) * np.float32(depth_scale)).astype(np.float32)
+
+
+def _parse_pose(raw: Any, where: str) -> Mat4:
+    try:
+        m = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CaptureError(f"{where}: camera_to_world must be a 4×4 array of numbers") from None
+    problem = rigid_problem(m)
+    if problem:
+        raise CaptureError(f"{where}: camera_to_world {problem}")
+    return m
+
+
+def read_capture(directory: str | Path) -> Capture:
+    """Read and validate a capture directory."""
+    d = Path(directory)
+    if not d.exists():
+        raise CaptureError(f"{d}: capture directory not found")
+    if not d.is_dir():
+        raise CaptureError(f"{d}: not a directory")
+    manifest = d / MANIFEST
+    if not manifest.is_file():
+        raise CaptureError(f"{manifest}: missing (an edge-capture/1 directory needs capture.json)")
+    try:
+        doc = json.loads(manifest.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise CaptureError(f"{manifest}: not UTF-8 text") from None
+    except json.JSONDecodeError as exc:
+        raise CaptureError(f"{manifest}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    if not isinstance(doc, dict):
+        raise CaptureError(f"{manifest}: top level must be an object")
+    fmt = doc.get("format")
+    if fmt != FORMAT:
+        raise CaptureError(f"{manifest}: unknown format {fmt!r} (this reader understands {FORMAT!r})")
+    intr = _parse_intrinsics(doc.get("intrinsics"), str(manifest))
+    depth_scale = _num(doc.get("depth_scale", 0.001), f"{manifest}: depth_scale", positive=True)
+    frames_raw = doc.get("frames")
+    if not isinstance(frames_raw, list) or not frames_raw:
+        raise CaptureError(f"{manifest}: 'frames' must be a non-empty list")
+    frames: list[CaptureFrame] = []
+    seen_angles: set[float] = set()
+    for i, fr in enumerate(frames_raw):
+        where = f"{manifest}: frames[{i}]"
+        if not isinstance(fr, dict):
+            raise CaptureError(f"{where} must be an object")
+        angle = _num(fr.get("angle_deg"), f"{where}.angle_deg")
+        if not -90.0 <= angle <= 90.0:
+            raise CaptureError(f"{where}.angle_deg {angle} is outside -90..90")
+        if angle in seen_angles:
+            raise CaptureError(f"{where}.angle_deg {angle} appears twice")
+        seen_angles.add(angle)
+        name = fr.get("depth")
+        if not isinstance(name, str) or not name or Path(name).is_absolute() or ".." in Path(name).parts:
+            raise CaptureError(f"{where}.depth must be a relative file name inside the capture, got {name!r}")
+        depth = _read_depth_png(d / name, intr, depth_scale)
+        pose = _parse_pose(fr["camera_to_world"], where) if fr.get("camera_to_world") is not None else None
+        ts = fr.get("timestamp")
+        timestamp = _num(ts, f"{where}.timestamp") if ts is not None else None
+        color = None
+        if isinstance(fr.get("color"), str):
+            cimg = cv2.imread(str(d / fr["color"]), cv2.IMREAD_COLOR)
+            if cimg is None:
+                raise CaptureError(f"{d / fr['color']}: colour image missing or unreadable")
+            color = np.ascontiguousarray(cimg[:, :, ::-1])
+        frames.append(CaptureFrame(angle, depth, pose, timestamp, color, name))
+    extra = {k: v for k, v in doc.items() if k not in ("format", "intrinsics", "depth_scale", "frames")}
+    return Capture(intrinsics=intr, frames=frames, depth_scale=depth_scale, path=d, extra=extra)
+
+
+def depth_to_png_units(depth_m: NDArray[np.floating], depth_scale: float) -> NDArray[np.uint16]:
+    """Quantise metres to the PNG's integer units (0 stays no-data; out-of-range saturates)."""
+    units = np.rint(np.nan_to_num(depth_m, nan=0.0) / depth_scale)
+    return np.clip(units, 0, 65535).astype(np.uint16)
+
+
+def write_capture(directory: str | Path, capture: Capture) -> Path:
+    """Write ``capture`` as an edge-capture/1 directory (created if needed); returns the directory."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    frames_doc: list[dict[str, Any]] = []
+    for fr in capture.frames:
+        name = fr.name or f"depth_{fr.angle_deg:+.0f}.png".replace("+", "")
+        if not cv2.imwrite(str(d / name), depth_to_png_units(fr.depth_m, capture.depth_scale)):
+            raise CaptureError(f"{d / name}: could not write depth image")
+        entry: dict[str, Any] = {"angle_deg": fr.angle_deg, "depth": name}
+        if fr.camera_to_world is not None:
+            entry["camera_to_world"] = np.asarray(fr.camera_to_world).round(9).tolist()
+        if fr.timestamp is not None:
+            entry["timestamp"] = fr.timestamp
+        if fr.color is not None:
+            cname = name.replace("depth", "color")
+            if cname == name:
+                cname = "color_" + name
+            cv2.imwrite(str(d / cname), np.ascontiguousarray(fr.color[:, :, ::-1]))
+            entry["color"] = cname
+        frames_doc.append(entry)
+    doc = {
+        "format": FORMAT,
+        "intrinsics": capture.intrinsics.as_dict(),
+        "depth_scale": capture.depth_scale,
+        "frames": frames_doc,
+        **capture.extra,
+    }
+    (d / MANIFEST).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    return d

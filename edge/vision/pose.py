@@ -1,0 +1,64 @@
+"""Pose math for the rig: where the camera is at a rail angle, and rigid-transform checks.
+
+World frame: origin on the belt surface directly below the rail's rotation axis, Z up, X along the
+rotation axis, right-handed.  Camera frame: OpenCV (X right, Y down, Z forward).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+Mat4 = NDArray[np.float64]
+
+
+def rig_camera_to_world(angle_deg: float, radius_m: float, axis_height_m: float) -> Mat4:
+    """Camera-to-world pose of a camera at ``angle_deg`` on the rail, looking at the rotation axis.
+
+    The camera sits at (0, R sin θ, h + R cos θ); its X is world X, its Z points at (0, 0, h).
+    """
+    t = math.radians(angle_deg)
+    s, c = math.sin(t), math.cos(t)
+    m = np.eye(4)
+    m[:3, 0] = (1.0, 0.0, 0.0)
+    m[:3, 1] = (0.0, -c, s)
+    m[:3, 2] = (0.0, -s, -c)
+    m[:3, 3] = (0.0, radius_m * s, axis_height_m + radius_m * c)
+    return m
+
+
+def rotation_about_axis(delta_deg: float, axis_height_m: float) -> Mat4:
+    """World-frame rotation by ``delta_deg`` about the rail axis (the line y = 0, z = h along X)."""
+    t = math.radians(delta_deg)
+    s, c = math.sin(t), math.cos(t)
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    pivot = np.array([0.0, 0.0, axis_height_m])
+    m = np.eye(4)
+    m[:3, :3] = rot
+    m[:3, 3] = pivot - rot @ pivot
+    return m
+
+
+def rigid_problem(m: NDArray[np.floating], tol: float = 1e-4) -> str | None:
+    """Why ``m`` is not a finite rigid 4×4 transform, or None when it is."""
+    a = np.asarray(m, dtype=np.float64)
+    if a.shape != (4, 4):
+        return f"must be 4×4, got shape {a.shape}"
+    if not np.all(np.isfinite(a)):
+        return "contains NaN or infinity"
+    if not np.allclose(a[3], (0.0, 0.0, 0.0, 1.0), atol=tol):
+        return f"last row must be [0, 0, 0, 1], got {a[3].tolist()}"
+    r = a[:3, :3]
+    if not np.allclose(r.T @ r, np.eye(3), atol=1e-3):
+        return "rotation part is not orthonormal (scaled or sheared)"
+    if np.linalg.det(r) < 0:
+        return "rotation part is a reflection (determinant −1)"
+    return None
+
+
+def transform_points(m: Mat4, pts: NDArray[np.floating]) -> NDArray[np.float64]:
+    """Apply a 4×4 transform to N×3 points."""
+    p = np.asarray(pts, dtype=np.float64)
+    return p @ m[:3, :3].T + m[:3, 3]

@@ -1,0 +1,21 @@
+"""Colour-render a depth image, as the paper did: the detector's input and the snapshot's picture."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+
+def colorize_depth(depth_m: NDArray[np.floating], near_m: float = 0.2, far_m: float = 1.2) -> NDArray[np.uint8]:
+    """Map depth to a JET-like RGB image (near = red, far = blue); no data is black.  Returns H×W×3 RGB."""
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth must be a 2-D array, got shape {depth_m.shape}")
+    if not far_m > near_m:
+        raise ValueError(f"far_m ({far_m}) must exceed near_m ({near_m})")
+    valid = depth_m > 0
+    scaled = np.clip((far_m - depth_m) / (far_m - near_m), 0.0, 1.0)
+    gray = (scaled * 255.0).astype(np.uint8)
+    bgr = cv2.applyColorMap(gray, cv2.COLORMAP_JET)
+    bgr[~valid] = 0
+    return np.ascontiguousarray(bgr[:, :, ::-1])
