@@ -1,0 +1,219 @@
+"""The detector's dataset on disk, in the YOLO txt layout labelling tools read and write.
+
+    root/
+      classes.txt            one class name a line (bag, bag_partial)
+      data.yaml              path, train, val, nc, names (the Ultralytics / LabelImg convention)
+      images/{train,val}/    colour-rendered depth images (PNG)
+      labels/{train,val}/    one ``<class> <cx> <cy> <w> <h>`` line per box, normalised to 0..1
+
+`render_sim_dataset` fills it from the simulated station; users may drop their own labelled
+renders (from `edge detect --snapshot` or `colorize_depth`) into the same folders and retrain.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from edge.errors import EdgeError
+from edge.log import get_logger
+from edge.vision.detector.spec import CLASSES
+from edge.vision.render import colorize_depth
+
+log = get_logger("vision.detector.dataset")
+
+SPLITS = ("train", "val")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+STANDARD_ANGLES_DEG = (-60.0, 0.0, 60.0)
+MAX_RANDOM_ANGLE_DEG = 80.0
+
+
+class DatasetError(EdgeError, ValueError):
+    """A dataset directory, image or label file is unusable."""
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One labelled image: boxes as (N, 5) rows of class id, x0, y0, x1, y1 in that image's pixels."""
+
+    image_path: Path
+    width_px: int
+    height_px: int
+    boxes: NDArray[np.float32]
+
+
+def boxes_to_yolo_lines(boxes: NDArray[np.floating], width_px: int, height_px: int) -> list[str]:
+    """YOLO label lines for (N, 5) class, x0, y0, x1, y1 pixel rows."""
+    lines = []
+    for cls, x0, y0, x1, y1 in np.asarray(boxes, dtype=np.float64):
+        cx, cy = (x0 + x1) / 2 / width_px, (y0 + y1) / 2 / height_px
+        w, h = (x1 - x0) / width_px, (y1 - y0) / height_px
+        lines.append(f"{int(cls)} {cx:.6f} {cy:.6f} {w:.6f} {h:.6f}")
+    return lines
+
+
+def parse_yolo_labels(
+    text: str, width_px: int, height_px: int, where: str, num_classes: int
+) -> NDArray[np.float32]:
+    """(N, 5) class, x0, y0, x1, y1 pixel rows from a YOLO label file's text; errors name file and line."""
+    rows: list[list[float]] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        if not line.strip():
+            continue
+        parts = line.split()
+        if len(parts) != 5:
+            raise DatasetError(
+                f"{where}:{lineno}: expected 5 fields '<class> <cx> <cy> <w> <h>', got {len(parts)}"
+            )
+        try:
+            cls = int(parts[0])
+            cx, cy, w, h = (float(p) for p in parts[1:])
+        except ValueError:
+            raise DatasetError(
+                f"{where}:{lineno}: fields must be an integer class and four numbers: {line!r}"
+            ) from None
+        if not 0 <= cls < num_classes:
+            raise DatasetError(f"{where}:{lineno}: class {cls} is outside 0..{num_classes - 1}")
+        values = np.array([cx, cy, w, h])
+        if not np.all(np.isfinite(values)) or np.any(values < 0) or np.any(values > 1) or w <= 0 or h <= 0:
+            raise DatasetError(
+                f"{where}:{lineno}: box {cx} {cy} {w} {h} must be normalised to 0..1 with w, h > 0"
+            )
+        rows.append(
+            [
+                cls,
+                (cx - w / 2) * width_px,
+                (cy - h / 2) * height_px,
+                (cx + w / 2) * width_px,
+                (cy + h / 2) * height_px,
+            ]
+        )
+    return np.asarray(rows, dtype=np.float32).reshape(-1, 5)
+
+
+def write_dataset_meta(root: Path, classes: Sequence[str] = CLASSES) -> None:
+    """classes.txt and data.yaml for a dataset root."""
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "classes.txt").write_text("".join(f"{c}\n" for c in classes))
+    names = ", ".join(classes)
+    (root / "data.yaml").write_text(
+        f"path: {root.resolve()}\ntrain: images/train\nval: images/val\n"
+        f"nc: {len(classes)}\nnames: [{names}]\n"
+    )
+
+
+def write_sample(
+    root: Path, split: str, name: str, rgb: NDArray[np.uint8], boxes: NDArray[np.floating]
+) -> Path:
+    """Write one rendered RGB image and its labels; returns the image path."""
+    if split not in SPLITS:
+        raise DatasetError(f"split must be one of {SPLITS}, got {split!r}")
+    img_dir, lbl_dir = root / "images" / split, root / "labels" / split
+    img_dir.mkdir(parents=True, exist_ok=True)
+    lbl_dir.mkdir(parents=True, exist_ok=True)
+    image_path = img_dir / f"{name}.png"
+    cv2.imwrite(str(image_path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    lines = boxes_to_yolo_lines(boxes, rgb.shape[1], rgb.shape[0])
+    (lbl_dir / f"{name}.txt").write_text("".join(f"{ln}\n" for ln in lines))
+    return image_path
+
+
+def read_classes(root: Path) -> tuple[str, ...]:
+    """The class names of a dataset root, checked against the detector's classes."""
+    path = root / "classes.txt"
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing; a dataset root needs classes.txt (one class a line)")
+    classes = tuple(line.strip() for line in path.read_text().splitlines() if line.strip())
+    if classes != CLASSES:
+        raise DatasetError(f"{path}: classes {list(classes)} differ from the detector's {list(CLASSES)}")
+    return classes
+
+
+def read_split(root: str | Path, split: str) -> list[Sample]:
+    """Every labelled image of one split; an image with no label file is a negative (no boxes)."""
+    root = Path(root)
+    classes = read_classes(root)
+    img_dir = root / "images" / split
+    if not img_dir.is_dir():
+        raise DatasetError(f"{img_dir}: missing; expected images/{split}/ under the dataset root")
+    samples = []
+    for image_path in sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+        image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise DatasetError(f"{image_path}: not a readable image")
+        h, w = image.shape[:2]
+        label_path = root / "labels" / split / f"{image_path.stem}.txt"
+        text = label_path.read_text() if label_path.is_file() else ""
+        boxes = parse_yolo_labels(text, w, h, str(label_path), len(classes))
+        samples.append(Sample(image_path=image_path, width_px=w, height_px=h, boxes=boxes))
+    if not samples:
+        raise DatasetError(f"{img_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    return samples
+
+
+def load_rgb(path: Path) -> NDArray[np.uint8]:
+    """An image file as H×W×3 RGB."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DatasetError(f"{path}: not a readable image")
+    return np.ascontiguousarray(image[:, :, ::-1])
+
+
+def label_boxes_to_array(boxes: Sequence[object]) -> NDArray[np.float32]:
+    """Simulator `LabelBox`es as (N, 5) class id, x0, y0, x1, y1 rows."""
+    rows = []
+    for b in boxes:
+        label = str(getattr(b, "label"))  # noqa: B009 - duck-typed to keep the simulator import lazy
+        if label not in CLASSES:
+            raise DatasetError(f"simulator label {label!r} is not one of {list(CLASSES)}")
+        rows.append([CLASSES.index(label), b.x0, b.y0, b.x1, b.y1])  # type: ignore[attr-defined]
+    return np.asarray(rows, dtype=np.float32).reshape(-1, 5)
+
+
+def scene_angles_deg(rng: np.random.Generator, cut: bool | None) -> list[float]:
+    """Two views per scene: a station angle (0° when the top view is forced cut) and one anywhere in ±80°."""
+    standard = 0.0 if cut else float(rng.choice(STANDARD_ANGLES_DEG))
+    other = float(np.round(rng.uniform(-MAX_RANDOM_ANGLE_DEG, MAX_RANDOM_ANGLE_DEG), 1))
+    return [standard, other]
+
+
+def render_sim_dataset(
+    root: str | Path, n_images: int, seed: int, split: str, cut_fraction: float = 0.3
+) -> list[Sample]:
+    """Render ``n_images`` labelled views of random simulated scenes into one split of ``root``.
+
+    A third of the scenes have the station bag forced cut by the top view's edge, so the
+    `bag_partial` class is well represented; the others leave the cut to chance.
+    """
+    from edge.vision.sim import random_scene, render_views  # type: ignore[import-untyped,unused-ignore]
+
+    if n_images < 1:
+        raise DatasetError(f"number of images must be at least 1, got {n_images}")
+    root = Path(root)
+    write_dataset_meta(root)
+    rng = np.random.default_rng(seed)
+    samples: list[Sample] = []
+    scene = 0
+    while len(samples) < n_images:
+        cut: bool | None = True if rng.random() < cut_fraction else None
+        spec = random_scene(rng, cut=cut)
+        views = render_views(spec, rng, angles_deg=scene_angles_deg(rng, cut))
+        for view in views:
+            if len(samples) >= n_images:
+                break
+            rgb = colorize_depth(view.depth_m)
+            boxes = label_boxes_to_array(view.boxes)
+            name = f"s{seed}_{scene:05d}_{view.angle_deg:+06.1f}"
+            path = write_sample(root, split, name, rgb, boxes)
+            samples.append(
+                Sample(image_path=path, width_px=rgb.shape[1], height_px=rgb.shape[0], boxes=boxes)
+            )
+        scene += 1
+        if scene % 200 == 0:
+            log.info("dataset_progress", split=split, images=len(samples), of=n_images)
+    return samples

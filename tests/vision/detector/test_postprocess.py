@@ -1,0 +1,131 @@
+"""Decoding, NMS and mapping back to the image, against hand-computed cases (numpy only)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from edge.vision.detector.infer import (
+    DetectorModelError,
+    ModelSpec,
+    box_iou,
+    decode_outputs,
+    nms,
+    postprocess,
+)
+
+ANCHORS = np.array([[[20, 30], [40, 40], [60, 50]], [[100, 80], [150, 120], [200, 160]]], np.float32)
+SPEC = ModelSpec(
+    classes=("bag", "bag_partial"),
+    input_size_px=352,
+    strides=(16, 32),
+    anchors_px=ANCHORS,
+    image_width_px=640,
+    image_height_px=480,
+)
+
+
+def empty_outputs() -> list[np.ndarray]:
+    """Activated maps with every objectness 0 and neutral box values."""
+    outs = []
+    for grid in (22, 11):
+        out = np.full((1, grid, grid, 17), 0.5, np.float32)
+        out[..., 12:15] = 0.0
+        outs.append(out)
+    return outs
+
+
+def test_decode_centre_and_size_follow_the_yolov5_formula() -> None:
+    outs = empty_outputs()
+    # Stride-32 map, cell (gy=5, gx=3), anchor 1 (150×120): tx=0.75, ty=0.25, tw=0.5, th=0.75.
+    outs[1][0, 5, 3, 4:8] = [0.75, 0.25, 0.5, 0.75]
+    outs[1][0, 5, 3, 13] = 0.9
+    outs[1][0, 5, 3, 15:17] = [0.2, 0.8]
+    boxes, scores, ids = decode_outputs(outs, SPEC)
+    k = int(np.argmax(scores))
+    cx = (0.75 * 2 - 0.5 + 3) * 32  # 128
+    cy = (0.25 * 2 - 0.5 + 5) * 32  # 160
+    w = (0.5 * 2) ** 2 * 150  # 150
+    h = (0.75 * 2) ** 2 * 120  # 270
+    np.testing.assert_allclose(boxes[k], [cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], rtol=1e-6)
+    assert scores[k] == pytest.approx(0.9 * 0.8)
+    assert ids[k] == 1
+    assert boxes.shape == ((22 * 22 + 11 * 11) * 3, 4)
+
+
+def test_outputs_are_matched_by_grid_size_not_order() -> None:
+    outs = empty_outputs()
+    outs[0][0, 10, 10, 12] = 0.7
+    a = decode_outputs(outs, SPEC)
+    b = decode_outputs(outs[::-1], SPEC)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_missing_level_is_a_model_error() -> None:
+    with pytest.raises(DetectorModelError, match="no output with a 11×11 grid for stride 32"):
+        decode_outputs(empty_outputs()[:1], SPEC)
+
+
+def test_box_iou_hand_cases() -> None:
+    box = np.array([0, 0, 10, 10], np.float32)
+    others = np.array([[0, 0, 10, 10], [5, 0, 15, 10], [20, 20, 30, 30], [0, 0, 0, 0]], np.float32)
+    np.testing.assert_allclose(box_iou(box, others), [1.0, 50 / 150, 0.0, 0.0])
+
+
+def test_nms_is_class_aware() -> None:
+    boxes = np.array([[0, 0, 10, 10], [1, 0, 11, 10], [0, 0, 10, 10], [50, 50, 60, 60]], np.float32)
+    scores = np.array([0.9, 0.8, 0.7, 0.6], np.float32)
+    ids = np.array([0, 0, 1, 0])
+    # Box 1 overlaps box 0 (IoU 0.82) in the same class: suppressed.  Box 2 is the other class: kept.
+    np.testing.assert_array_equal(nms(boxes, scores, ids, 0.5), [0, 2, 3])
+    np.testing.assert_array_equal(nms(boxes, scores, ids, 0.9), [0, 1, 2, 3])
+
+
+def test_postprocess_maps_the_square_input_back_to_640x480() -> None:
+    outs = empty_outputs()
+    # Stride-16 cell (gy=10, gx=10), anchor 0 (20×30), tw=th=0.5: centre (168, 168), size 20×30 input px.
+    outs[0][0, 10, 10, 0:4] = [0.5, 0.5, 0.5, 0.5]
+    outs[0][0, 10, 10, 12] = 0.95
+    outs[0][0, 10, 10, 15:17] = [0.9, 0.1]
+    dets = postprocess(outs, SPEC, (480, 640), score_threshold=0.3, nms_iou=0.45)
+    assert len(dets) == 1
+    d = dets[0]
+    assert d.label == "bag"
+    assert d.score == pytest.approx(0.95 * 0.9)
+    sx, sy = 640 / 352, 480 / 352
+    assert (d.x0, d.y0, d.x1, d.y1) == pytest.approx(
+        ((168 - 10) * sx, (168 - 15) * sy, (178) * sx, (183) * sy)
+    )
+
+
+def test_postprocess_clips_to_the_image_and_drops_low_scores() -> None:
+    outs = empty_outputs()
+    outs[1][0, 0, 0, 8:12] = [
+        0.5,
+        0.5,
+        1.0,
+        1.0,
+    ]  # anchor 2 (200×160) at cell 0: w = 4·200, reaches off-image
+    outs[1][0, 0, 0, 14] = 0.8
+    outs[1][0, 0, 0, 15:17] = [0.0, 1.0]
+    outs[0][0, 3, 3, 12] = 0.2  # below the threshold
+    dets = postprocess(outs, SPEC, (480, 640), score_threshold=0.3, nms_iou=0.45)
+    assert [d.label for d in dets] == ["bag_partial"]
+    assert dets[0].x0 == 0.0 and dets[0].y0 == 0.0
+    assert dets[0].x1 <= 640.0 and dets[0].y1 <= 480.0
+
+
+def test_no_candidates_gives_no_detections() -> None:
+    assert postprocess(empty_outputs(), SPEC, (480, 640), 0.3, 0.45) == []
+
+
+def test_model_spec_round_trips_through_json_and_rejects_bad_tables() -> None:
+    again = ModelSpec.from_json(SPEC.to_json(), "m.onnx")
+    np.testing.assert_allclose(again.anchors_px, SPEC.anchors_px)
+    assert again.classes == SPEC.classes and again.strides == SPEC.strides
+    with pytest.raises(DetectorModelError, match=r"m.onnx: metadata 'edge_detector' is malformed"):
+        ModelSpec.from_json("{not json", "m.onnx")
+    bad = SPEC.to_json().replace('"strides": [16, 32]', '"strides": [16]')
+    with pytest.raises(DetectorModelError, match="one \\(anchors, 2\\) table per stride"):
+        ModelSpec.from_json(bad, "m.onnx")
