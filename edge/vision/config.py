@@ -49,6 +49,9 @@ class VisionSection(Section):
     min_bag_points: int = Field(3000, ge=50, le=1_000_000, description="Fewer fused bag points is a rejection")
     edge_margin_px: int = Field(4, ge=0, le=100, json_schema_extra=unit("px"))
     shoulder_model: bool = Field(True, description="Extrapolate grazing-lost bag ends from the shoulder profile")
+    stereo_baseline_m: float = Field(
+        0.050, gt=0.01, le=0.2, json_schema_extra=unit("m"), description="Depth camera stereo baseline (D435: 50 mm)"
+    )
     alpha: float = Field(0.03, gt=0.001, le=1.0, json_schema_extra=unit("m"), description="Alpha-shape alpha")
     seed: int = Field(0, ge=0, description="Seed for RANSAC, so a capture always measures the same")
     limits: LimitsSection = Field(default_factory=LimitsSection)

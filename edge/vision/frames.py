@@ -1,0 +1,147 @@
+"""Per-view stages: validate a frame, find its region of interest, deproject it to points."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from edge.errors import CaptureError
+from edge.vision.capture import CaptureFrame, Intrinsics
+from edge.vision.pose import Mat4, transform_points
+
+
+@dataclass(frozen=True)
+class PixelBox:
+    """A region of interest in pixels, half-open: x0 <= u < x1, y0 <= v < y1."""
+
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+    label: str = "bag"
+    score: float = 1.0
+
+    @property
+    def area(self) -> int:
+        return max(0, self.x1 - self.x0) * max(0, self.y1 - self.y0)
+
+
+class RoiStage(Protocol):
+    """Finds where the bag is in one view.  Returns boxes (possibly none) and never raises on content."""
+
+    name: str
+
+    def boxes(self, depth_m: NDArray[np.float32], intr: Intrinsics, camera_to_world: Mat4) -> list[PixelBox]: ...
+
+
+@dataclass
+class ViewPoints:
+    """The valid points of one view inside its ROI: camera frame, world frame and their pixels."""
+
+    angle_deg: float
+    cam: NDArray[np.float64]
+    world: NDArray[np.float64]
+    u: NDArray[np.int32]
+    v: NDArray[np.int32]
+    left_limit: NDArray[np.int32]  # per image row, the first column with data (the D4xx left band)
+    roi: list[PixelBox]
+    camera_to_world: Mat4  # updated when the view is levelled
+
+
+def validate_frame(frame: CaptureFrame, intr: Intrinsics, min_valid_fraction: float = 0.05) -> None:
+    """Raise `CaptureError` naming the frame when its depth cannot be measured."""
+    d = frame.depth_m
+    where = frame.name or f"frame at {frame.angle_deg:g} deg"
+    if d.shape != (intr.height, intr.width):
+        raise CaptureError(f"{where}: depth is {d.shape[1]}×{d.shape[0]}, intrinsics say {intr.width}×{intr.height}")
+    if not np.all(np.isfinite(d)):
+        raise CaptureError(f"{where}: depth contains NaN or infinity")
+    if float(d.min()) < 0.0:
+        raise CaptureError(f"{where}: depth contains negative values")
+    frac = float(np.count_nonzero(d)) / d.size
+    if frac < min_valid_fraction:
+        raise CaptureError(f"{where}: only {100 * frac:.1f} % of pixels have depth (need {100 * min_valid_fraction:g} %)")
+
+
+def left_data_limit(depth_m: NDArray[np.float32]) -> NDArray[np.int32]:
+    """Per row, the first column that has data; the width when the row is empty."""
+    has = depth_m > 0
+    first = np.argmax(has, axis=1).astype(np.int32)
+    first[~has.any(axis=1)] = depth_m.shape[1]
+    return first
+
+
+def deproject(
+    frame: CaptureFrame,
+    intr: Intrinsics,
+    camera_to_world: Mat4,
+    roi: list[PixelBox],
+    min_range_m: float,
+    max_range_m: float,
+) -> ViewPoints:
+    """Pinhole back-projection of the ROI's valid pixels, with the pass-through range filter."""
+    d = frame.depth_m
+    mask = (d > min_range_m) & (d < max_range_m)
+    if roi:
+        inside = np.zeros_like(mask)
+        for b in roi:
+            inside[max(0, b.y0) : max(0, b.y1), max(0, b.x0) : max(0, b.x1)] = True
+        mask &= inside
+    else:
+        mask[:] = False
+    v, u = np.nonzero(mask)
+    z = d[v, u].astype(np.float64)
+    cam = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=1)
+    return ViewPoints(
+        angle_deg=frame.angle_deg,
+        cam=cam,
+        world=transform_points(camera_to_world, cam),
+        u=u.astype(np.int32),
+        v=v.astype(np.int32),
+        left_limit=left_data_limit(d),
+        roi=roi,
+        camera_to_world=camera_to_world.copy(),
+    )
+
+
+@dataclass
+class GeometricRoi:
+    """The station volume projected into the view: every pixel that could show the bag."""
+
+    half_length_m: float
+    half_width_m: float
+    max_height_m: float
+    name: str = "geometric"
+
+    def boxes(self, depth_m: NDArray[np.float32], intr: Intrinsics, camera_to_world: Mat4) -> list[PixelBox]:
+        hx, hy, hz = self.half_length_m, self.half_width_m, self.max_height_m
+        corners = np.array([[x, y, z] for x in (-hx, hx) for y in (-hy, hy) for z in (-0.02, hz)])
+        w2c = np.linalg.inv(camera_to_world)
+        cam = transform_points(w2c, corners)
+        if np.any(cam[:, 2] <= 0.05):
+            return [PixelBox(0, 0, intr.width, intr.height, "station")]
+        u = intr.fx * cam[:, 0] / cam[:, 2] + intr.cx
+        v = intr.fy * cam[:, 1] / cam[:, 2] + intr.cy
+        x0, x1 = int(np.clip(np.floor(u.min()), 0, intr.width)), int(np.clip(np.ceil(u.max()) + 1, 0, intr.width))
+        y0, y1 = int(np.clip(np.floor(v.min()), 0, intr.height)), int(np.clip(np.ceil(v.max()) + 1, 0, intr.height))
+        if x1 <= x0 or y1 <= y0:
+            return []
+        return [PixelBox(x0, y0, x1, y1, "station")]
+
+
+def drop_flying_pixels(depth_m: NDArray[np.float32], step_m: float = 0.02) -> NDArray[np.float32]:
+    """Clear pixels that sit between foreground and background at a depth edge.
+
+    A flying pixel differs from the median of its 3×3 neighbourhood by more than ``step_m``; a true
+    edge pixel equals the majority side and is kept.
+    """
+    import cv2
+
+    d = depth_m.astype(np.float32)
+    med = cv2.medianBlur(d, 3)
+    out = d.copy()
+    out[np.abs(d - med) > step_m] = 0.0
+    return out

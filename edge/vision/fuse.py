@@ -1,0 +1,82 @@
+"""Fusion: level each view against the belt (absorbing rail angle error), then stack the views."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from edge.errors import PipelineError
+from edge.vision.frames import ViewPoints
+from edge.vision.plane import ransac_plane
+from edge.vision.pose import rotation_about_axis, transform_points
+
+
+@dataclass(frozen=True)
+class ViewCorrection:
+    """How far one view was moved to sit on the belt: a roll about the rail axis and a lift."""
+
+    angle_deg: float
+    roll_deg: float
+    lift_mm: float
+    belt_points: int
+
+
+def level_view(
+    view: ViewPoints,
+    axis_height_m: float,
+    band_m: float,
+    tolerance_m: float,
+    max_roll_deg: float,
+    rng: np.random.Generator,
+) -> ViewCorrection:
+    """Rotate the view about the rail axis (and lift it) so its own belt is the plane z = 0.
+
+    The rail turns about one axis, so its angle error shows as a roll of the belt about X in that
+    view alone; each view is corrected independently, the top view included.
+    """
+    near = np.abs(view.world[:, 2]) < band_m
+    if int(near.sum()) < 200:
+        return ViewCorrection(view.angle_deg, 0.0, 0.0, int(near.sum()))
+    plane = ransac_plane(view.world[near], tolerance_m, rng)
+    roll = plane.tilt_about_x_deg
+    if abs(roll) > max_roll_deg:
+        raise PipelineError(
+            f"view at {view.angle_deg:g} deg: belt is rolled {roll:.2f} deg about the rail axis "
+            f"(more than the {max_roll_deg:g} deg a rail error can explain); check the pose or calibration"
+        )
+    fix = rotation_about_axis(roll, axis_height_m)
+    view.world = transform_points(fix, view.world)
+    view.camera_to_world = fix @ view.camera_to_world
+    # After the roll, the belt's remaining height error is a lift along Z.
+    near = np.abs(view.world[:, 2]) < band_m
+    lift = 0.0
+    if int(near.sum()) >= 200:
+        lift = -ransac_plane(view.world[near], tolerance_m, rng).height_m(np.zeros((1, 3)))[0]
+        lift = float(np.clip(lift, -band_m, band_m))
+        view.world[:, 2] += lift
+        view.camera_to_world[2, 3] += lift
+    return ViewCorrection(view.angle_deg, roll, lift * 1000.0, int(near.sum()))
+
+
+@dataclass
+class FusedCloud:
+    """All views' points in the world frame, with where each came from."""
+
+    points: NDArray[np.float64]
+    view_index: NDArray[np.int16]
+    u: NDArray[np.int32]
+    v: NDArray[np.int32]
+
+
+def fuse(views: list[ViewPoints]) -> FusedCloud:
+    """Stack the views' world points."""
+    if not views:
+        raise PipelineError("fusion: no views")
+    return FusedCloud(
+        points=np.concatenate([v.world for v in views]),
+        view_index=np.concatenate([np.full(v.world.shape[0], i, np.int16) for i, v in enumerate(views)]),
+        u=np.concatenate([v.u for v in views]),
+        v=np.concatenate([v.v for v in views]),
+    )

@@ -1,0 +1,213 @@
+"""The measurement pipeline: capture in, dimensions (or a reasoned rejection) out.
+
+Stages are plain functions in their own modules; this module only orders them, times them and turns
+their findings into a `Measurement`.  Every measurement's log lines carry its capture id.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import structlog
+
+from edge.config import RigSection, StationConfig
+from edge.errors import EdgeError
+from edge.results import ReasonCode
+from edge.vision.capture import Capture, CaptureFrame
+from edge.vision.dimensions import BagDimensions, FreeSpace, measure_dimensions
+from edge.vision.frames import GeometricRoi, RoiStage, ViewPoints, deproject, drop_flying_pixels, validate_frame
+from edge.vision.fuse import FusedCloud, ViewCorrection, fuse, level_view
+from edge.vision.plane import BeltPlane, ransac_plane
+from edge.vision.pose import Mat4, rig_camera_to_world
+from edge.vision.segment import Grid, segment_bag
+
+log = structlog.get_logger(component="vision.pipeline")
+
+Status = Literal["ok", "rejected", "error"]
+
+
+@dataclass
+class Measurement:
+    """One capture's outcome, as `edge measure --json` prints it."""
+
+    capture: str
+    status: Status
+    dims: BagDimensions | None = None
+    reason: ReasonCode = ReasonCode.NONE
+    message: str = ""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    corrections: list[ViewCorrection] = field(default_factory=list)
+    bag_points: int = 0
+    debug: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def as_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"capture": self.capture, "status": self.status}
+        if self.status == "ok" and self.dims is not None:
+            d = self.dims
+            out.update(
+                length_mm=round(d.length_mm, 2),
+                width_mm=round(d.width_mm, 2),
+                height_mm=round(d.height_mm, 2),
+                volume_l=round(d.volume_l, 3),
+                yaw_deg=round(d.yaw_deg, 2),
+            )
+        else:
+            out["reason"] = {"code": self.reason.slug, "message": self.message}
+        out["timings_ms"] = {k: round(v, 2) for k, v in self.timings_ms.items()}
+        if self.corrections:
+            out["view_roll_deg"] = {f"{c.angle_deg:g}": round(c.roll_deg, 3) for c in self.corrections}
+        return out
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[name] = self.ms.get(name, 0.0) + (time.perf_counter() - t0) * 1000.0
+
+
+def frame_pose(frame: CaptureFrame, rig: RigSection) -> Mat4:
+    """The frame's recorded pose, or the rig model's (with the calibrated angle offset) when absent."""
+    if frame.camera_to_world is not None:
+        return frame.camera_to_world
+    angle = frame.angle_deg + rig.offset_for(frame.angle_deg)
+    return rig_camera_to_world(angle, rig.radius_m, rig.axis_height_m)
+
+
+def _top_view_index(capture: Capture) -> int:
+    return int(np.argmin([abs(f.angle_deg) for f in capture.frames]))
+
+
+def _cut_by_image_edge(view: ViewPoints, bag_sel: np.ndarray, width: int, height: int, margin: int) -> bool:
+    u, v = view.u[bag_sel], view.v[bag_sel]
+    if u.size == 0:
+        return False
+    left = view.left_limit[v] + margin
+    return bool(np.any(u < np.maximum(left, margin)) | np.any(u >= width - margin)
+                | np.any(v < margin) | np.any(v >= height - margin))
+
+
+def measure_capture(capture: Capture, cfg: StationConfig, roi: RoiStage | None = None) -> Measurement:
+    """Measure one capture.  Never raises for bad content: that becomes an `error`/`rejected` result."""
+    cid = capture.capture_id
+    with structlog.contextvars.bound_contextvars(capture_id=cid):
+        try:
+            m = _measure(capture, cfg, roi)
+        except EdgeError as exc:
+            m = Measurement(cid, "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
+        if m.status == "ok" and m.dims is not None:
+            log.info("measured", length_mm=round(m.dims.length_mm, 1), width_mm=round(m.dims.width_mm, 1),
+                     height_mm=round(m.dims.height_mm, 1), total_ms=round(m.timings_ms.get("total", 0.0), 1))
+        else:
+            log.info("not measured", status=m.status, reason=m.reason.slug, message=m.message)
+        return m
+
+
+def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -> Measurement:
+    vc = cfg.vision
+    cid = capture.capture_id
+    timer = _Timer()
+    t_all = time.perf_counter()
+    rng = np.random.default_rng(vc.seed)
+    intr = capture.intrinsics
+    roi = roi_stage or GeometricRoi(vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000)
+    views: list[ViewPoints] = []
+    for fr in capture.frames:
+        with timer.stage("validate"):
+            validate_frame(fr, intr)
+            depth = drop_flying_pixels(fr.depth_m)
+        pose = frame_pose(fr, cfg.rig)
+        with timer.stage("roi"):
+            boxes = roi.boxes(depth, intr, pose)
+        if not boxes:
+            continue
+        with timer.stage("deproject"):
+            work = CaptureFrame(fr.angle_deg, depth, pose, name=fr.name)
+            views.append(deproject(work, intr, pose, boxes, vc.min_range_m, vc.max_range_m))
+    if not views:
+        return Measurement(cid, "rejected", reason=ReasonCode.NO_BAG, message="no view shows a bag",
+                           timings_ms=_total(timer, t_all))
+    corrections: list[ViewCorrection] = []
+    with timer.stage("refine"):
+        if vc.refine_views:
+            for view in views:
+                corrections.append(level_view(view, cfg.rig.axis_height_m, vc.belt_search_band_m,
+                                              vc.plane_tolerance_m, vc.max_refine_deg, rng))
+    with timer.stage("fuse"):
+        cloud: FusedCloud = fuse(views)
+    with timer.stage("plane"):
+        if vc.belt_plane == "calibrated" and vc.belt_plane_coeffs is not None:
+            plane = BeltPlane.from_coeffs(vc.belt_plane_coeffs)
+        else:
+            near = np.abs(cloud.points[:, 2]) < vc.belt_search_band_m
+            plane = ransac_plane(cloud.points[near], vc.plane_tolerance_m, rng)
+        height = plane.height_m(cloud.points)
+    grid = Grid(vc.station_half_length_m, vc.station_half_width_m, vc.grid_mm / 1000.0)
+    with timer.stage("segment"):
+        seg = segment_bag(cloud.points, height, grid, vc.min_object_height_m)
+    if seg.reason != ReasonCode.NONE or seg.bag_mask is None:
+        return Measurement(cid, "rejected", reason=seg.reason, message=seg.message, timings_ms=_total(timer, t_all),
+                           corrections=corrections)
+    bag = seg.bag_mask
+    n_bag = int(bag.sum())
+    if n_bag < vc.min_bag_points:
+        return Measurement(cid, "rejected", reason=ReasonCode.TOO_FEW_POINTS,
+                           message=f"{n_bag} points on the bag (need {vc.min_bag_points})",
+                           timings_ms=_total(timer, t_all), corrections=corrections, bag_points=n_bag)
+    top = _top_view_index(capture)
+    for i, view in enumerate(views):
+        if capture.frames[i].angle_deg != capture.frames[top].angle_deg:
+            continue
+        sel = bag[cloud.view_index == i]
+        if _cut_by_image_edge(view, sel, intr.width, intr.height, vc.edge_margin_px):
+            return Measurement(cid, "rejected", reason=ReasonCode.BAG_PARTIAL,
+                               message=f"the bag is cut off at the edge of the {view.angle_deg:g} deg view",
+                               timings_ms=_total(timer, t_all), corrections=corrections, bag_points=n_bag)
+    with timer.stage("dimensions"):
+        free = free_space(views, cloud, plane, vc.stereo_baseline_m)
+        dims = measure_dimensions(cloud.points[bag], height[bag], grid, vc.shoulder_model, free)
+    lim = vc.limits
+    for name, val, lo, hi in (("length", dims.length_mm, lim.min_length_mm, lim.max_length_mm),
+                              ("width", dims.width_mm, lim.min_width_mm, lim.max_width_mm),
+                              ("height", dims.height_mm, lim.min_height_mm, lim.max_height_mm)):
+        if not lo <= val <= hi:
+            return Measurement(cid, "rejected", dims=dims, reason=ReasonCode.SIZE_OUT_OF_LIMITS,
+                               message=f"{name} {val:.1f} mm is outside the configured {lo:g}..{hi:g} mm",
+                               timings_ms=_total(timer, t_all), corrections=corrections, bag_points=n_bag)
+    m = Measurement(cid, "ok", dims=dims, timings_ms=_total(timer, t_all), corrections=corrections,
+                    bag_points=n_bag)
+    m.debug = {"cloud": cloud, "bag": bag, "height": height, "views": views, "grid": grid, "plane": plane}
+    return m
+
+
+def free_space(views: list[ViewPoints], cloud: FusedCloud, plane: BeltPlane, baseline_m: float) -> list[FreeSpace]:
+    """Per view, the belt it saw and where its imagers were, for the free-space bound on the bag's ends."""
+    out = []
+    height = plane.height_m(cloud.points)
+    for i, view in enumerate(views):
+        sel = cloud.view_index == i
+        belt = np.abs(height[sel]) < 0.006
+        pose = view.camera_to_world
+        left = pose[:3, 3]
+        right = left + pose[:3, 0] * baseline_m
+        imagers = np.stack([left, right])
+        imagers[:, 2] = plane.height_m(imagers)
+        out.append(FreeSpace(cloud.points[sel][belt][:, :2], imagers))
+    return out
+
+
+def _total(timer: _Timer, t0: float) -> dict[str, float]:
+    out = dict(timer.ms)
+    out["total"] = (time.perf_counter() - t0) * 1000.0
+    return out

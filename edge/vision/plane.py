@@ -1,0 +1,86 @@
+"""Belt plane: seeded RANSAC with a least-squares polish, and per-view levelling against it."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from edge.errors import PipelineError
+
+
+@dataclass(frozen=True)
+class BeltPlane:
+    """Plane n·p + d = 0 with unit normal pointing up (n_z > 0)."""
+
+    normal: tuple[float, float, float]
+    d: float
+    inliers: int = 0
+    rms_m: float = 0.0
+
+    def height_m(self, pts: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Signed height of points above the plane."""
+        return pts @ np.asarray(self.normal) + self.d
+
+    @property
+    def tilt_about_x_deg(self) -> float:
+        """How far the plane is rolled about the world X axis (the rail axis)."""
+        _, ny, nz = self.normal
+        return math.degrees(math.atan2(ny, nz))
+
+    @staticmethod
+    def from_coeffs(coeffs: list[float]) -> BeltPlane:
+        a, b, c, d = (float(x) for x in coeffs)
+        n = math.sqrt(a * a + b * b + c * c)
+        if not math.isfinite(n) or n < 1e-9:
+            raise PipelineError(f"calibrated belt plane {coeffs} has no normal")
+        if c < 0:
+            a, b, c, d = -a, -b, -c, -d
+        return BeltPlane((a / n, b / n, c / n), d / n)
+
+
+def fit_plane_lsq(pts: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    c = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - c, full_matrices=False)
+    n = vt[2]
+    if n[2] < 0:
+        n = -n
+    return n, float(-n @ c)
+
+
+def ransac_plane(
+    pts: NDArray[np.float64],
+    tolerance_m: float,
+    rng: np.random.Generator,
+    iterations: int = 120,
+    max_sample: int = 6000,
+    max_tilt_deg: float = 20.0,
+) -> BeltPlane:
+    """The dominant near-horizontal plane in ``pts``."""
+    if pts.shape[0] < 50:
+        raise PipelineError(f"belt plane: only {pts.shape[0]} candidate points (need 50)")
+    sample = pts if pts.shape[0] <= max_sample else pts[rng.choice(pts.shape[0], max_sample, replace=False)]
+    idx = rng.integers(0, sample.shape[0], size=(iterations, 3))
+    a, b, c = sample[idx[:, 0]], sample[idx[:, 1]], sample[idx[:, 2]]
+    n = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n[ok] /= norm[ok, None]
+    n[n[:, 2] < 0] *= -1
+    ok &= n[:, 2] > math.cos(math.radians(max_tilt_deg))
+    if not ok.any():
+        raise PipelineError("belt plane: no near-horizontal plane among the candidate points")
+    n, a = n[ok], a[ok]
+    d = -np.sum(n * a, axis=1)
+    dist = np.abs(sample @ n.T + d)
+    counts = (dist < tolerance_m).sum(axis=0)
+    best = int(np.argmax(counts))
+    inl = pts[np.abs(pts @ n[best] + d[best]) < tolerance_m]
+    normal, off = fit_plane_lsq(inl)
+    inl = pts[np.abs(pts @ normal + off) < tolerance_m * 0.75]
+    if inl.shape[0] >= 3:
+        normal, off = fit_plane_lsq(inl)
+    rms = float(np.sqrt(np.mean((inl @ normal + off) ** 2))) if inl.shape[0] else 0.0
+    return BeltPlane((float(normal[0]), float(normal[1]), float(normal[2])), off, int(inl.shape[0]), rms)

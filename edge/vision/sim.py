@@ -1,0 +1,364 @@
+"""The simulated D435i at the station: ray-cast scenes with the camera's real faults.
+
+A product module: `edge sim-scene` writes its captures, the detector trains on its views and the
+simulated station uses it as its camera.  What it models, because the real camera does it:
+
+- noise σ(z) = z²·0.08 px/(fx·B), part white and part spatially correlated, larger on slanted surfaces;
+- 1 mm quantisation, a minimum range, no data past ~75° incidence, in stereo shadows (points the right
+  imager cannot see) and in the left band the right imager does not overlap, sparse dropouts and holes;
+- flying pixels at depth edges;
+- rail angle errors the recorded pose does not know (the paper's main error source).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+
+from edge.vision.capture import D435I_640x480, Capture, CaptureFrame, Intrinsics, write_capture
+from edge.vision.pose import Mat4, rig_camera_to_world
+from edge.vision.scene import BagShape, Surroundings, bag_mesh, bag_truth_mm, surroundings_meshes
+
+BASELINE_M = 0.050
+SUBPIXEL_RMS = 0.08
+MIN_RANGE_M = 0.2
+MAX_RANGE_M = 4.0
+GRAZING_LIMIT_DEG = 75.0
+
+__all__ = ["LabelBox", "SceneSpec", "SimView", "random_bag", "random_scene", "render_views", "simulate_capture"]
+
+
+@dataclass(frozen=True)
+class LabelBox:
+    """A labelled box in pixels: `bag` when the whole bag is in view, `bag_partial` when an edge cuts it."""
+
+    label: str
+    x0: float
+    y0: float
+    x1: float
+    y1: float
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """One scene: the bag under test, what surrounds it, and the rig as built (errors included)."""
+
+    bag: BagShape
+    surroundings: Surroundings = field(default_factory=Surroundings)
+    radius_m: float = 0.55
+    axis_height_m: float = 0.05
+    angles_deg: tuple[float, ...] = (-60.0, 0.0, 60.0)
+    angle_errors_deg: tuple[float, ...] = (0.0, 0.0, 0.0)  # true angle = nominal + error, unknown to the pose
+    intrinsics: Intrinsics = D435I_640x480
+
+
+@dataclass
+class SimView:
+    """One rendered view."""
+
+    angle_deg: float
+    depth_m: NDArray[np.float32]
+    intrinsics: Intrinsics
+    boxes: list[LabelBox]
+    camera_to_world: Mat4  # what the rig model believes (the recorded pose)
+    true_camera_to_world: Mat4
+
+
+def random_bag(rng: np.random.Generator, *, warehouse: bool | None = None) -> BagShape:
+    """A random bag: the paper's lab sizes or warehouse sizes, with a random soft shape."""
+    if warehouse is None:
+        warehouse = bool(rng.random() < 0.3)
+    if warehouse:
+        length = rng.uniform(320.0, 640.0)
+        width = rng.uniform(240.0, min(450.0, length * 0.85))
+        height = rng.uniform(110.0, 220.0)
+    else:
+        length = rng.uniform(150.0, 300.0)
+        width = rng.uniform(130.0, min(240.0, length * 0.95 + 5.0))
+        height = rng.uniform(70.0, 135.0)
+    return shape_for(length, width, height, rng)
+
+
+def shape_for(length_mm: float, width_mm: float, height_mm: float, rng: np.random.Generator) -> BagShape:
+    """Random soft-bag shape parameters for the given intended extents."""
+    bulge = rng.uniform(0.3, 0.5)
+    above = height_mm * (1.0 - bulge)
+    return BagShape(
+        length_mm=length_mm,
+        width_mm=width_mm,
+        height_mm=height_mm,
+        bulge_frac=bulge,
+        bottom_tuck=rng.uniform(0.86, 0.96),
+        shoulder_end_mm=min(rng.uniform(0.45, 0.95) * above, 0.3 * width_mm),
+        shoulder_side_mm=min(rng.uniform(0.4, 0.9) * above, 0.3 * width_mm),
+        shoulder_exp=rng.uniform(1.8, 2.8),
+        corner_exp=rng.uniform(3.0, 6.0),
+        top_sag_mm=rng.uniform(-4.0, 3.0),
+        wrinkle_mm=rng.uniform(0.3, 1.5),
+        wrinkle_phase=rng.uniform(0.0, 2.0 * math.pi),
+    )
+
+
+def radius_for(bag: BagShape) -> float:
+    """A rail radius that frames this bag the way an integrator would size the rig."""
+    return float(np.clip(0.42 + 0.75 * max(bag.length_mm, bag.width_mm * 1.3) / 1000.0, 0.5, 1.0))
+
+
+def _fov_half_extent_m(spec: SceneSpec, height_m: float) -> tuple[float, float]:
+    """Half extents (X, Y) of the top view's footprint at a height above the belt."""
+    z = spec.axis_height_m + spec.radius_m - height_m
+    intr = spec.intrinsics
+    return z * (intr.width / 2.0) / intr.fx, z * (intr.height / 2.0) / intr.fy
+
+
+def random_scene(
+    rng: np.random.Generator,
+    *,
+    cut: bool | None = None,
+    bag: BagShape | None = None,
+    angles_deg: tuple[float, ...] = (-60.0, 0.0, 60.0),
+    max_angle_error_deg: float = 1.5,
+) -> SceneSpec:
+    """A random, realistic station scene.  ``cut=True`` puts the bag partly out of the top view."""
+    if cut is None:
+        cut = bool(rng.random() < 0.15)
+    base = bag if bag is not None else random_bag(rng)
+    if bag is None:
+        base = replace(base, yaw_deg=float(rng.uniform(-90.0, 90.0)))
+    radius = radius_for(base) * float(rng.uniform(0.95, 1.08))
+    axis_h = float(rng.uniform(0.02, 0.12))
+    belt_w = float(np.clip(max(base.width_mm, base.length_mm) / 1000.0 + rng.uniform(0.15, 0.45), 0.5, 1.3))
+    spec0 = SceneSpec(bag=base, radius_m=radius, axis_height_m=axis_h, angles_deg=angles_deg)
+    fx, fy = _fov_half_extent_m(spec0, base.height_mm / 1000.0)
+    if bag is None:
+        # Off-centre, but (unless cut) fully inside the top view and between the guards.
+        yaw = math.radians(base.yaw_deg)
+        ex = 0.5 * (abs(math.cos(yaw)) * base.length_mm + abs(math.sin(yaw)) * base.width_mm) / 1000.0
+        ey = 0.5 * (abs(math.sin(yaw)) * base.length_mm + abs(math.cos(yaw)) * base.width_mm) / 1000.0
+        room_y = max(0.0, min(fy - ey - 0.03, belt_w / 2.0 - ey - 0.03))
+        room_x = max(0.0, fx - ex - 0.05)
+        if cut:
+            if rng.random() < 0.7:
+                off_x = float(rng.choice([-1.0, 1.0])) * (fx - ex + rng.uniform(0.12, 0.4) * 2.0 * ex)
+                off_y = float(rng.uniform(-room_y, room_y)) * 0.5
+            else:
+                off_x = float(rng.uniform(-room_x, room_x)) * 0.5
+                off_y = float(rng.choice([-1.0, 1.0])) * (fy - ey + rng.uniform(0.15, 0.4) * 2.0 * ey)
+                belt_w = max(belt_w, 2.0 * (abs(off_y) + ey) + 0.1)
+        else:
+            off_x = float(rng.uniform(-1.0, 1.0)) * min(room_x, 0.08)
+            off_y = float(rng.uniform(-1.0, 1.0)) * min(room_y, 0.06)
+        base = replace(base, offset_x_mm=off_x * 1000.0, offset_y_mm=off_y * 1000.0)
+    neighbours: list[BagShape] = []
+    for side in (-1.0, 1.0):
+        if rng.random() < 0.45:
+            nb = random_bag(rng, warehouse=base.length_mm > 320.0)
+            nb = replace(nb, yaw_deg=float(rng.uniform(-15.0, 15.0)) + float(rng.choice([0.0, 90.0])))
+            gap = rng.uniform(0.04, 0.25)
+            yaw = math.radians(nb.yaw_deg)
+            n_ex = 0.5 * (abs(math.cos(yaw)) * nb.length_mm + abs(math.sin(yaw)) * nb.width_mm) / 1000.0
+            yb = math.radians(base.yaw_deg)
+            b_ex = 0.5 * (abs(math.cos(yb)) * base.length_mm + abs(math.sin(yb)) * base.width_mm) / 1000.0
+            x = base.offset_x_mm / 1000.0 + side * (b_ex + gap + n_ex)
+            y = float(rng.uniform(-0.05, 0.05))
+            neighbours.append(replace(nb, offset_x_mm=x * 1000.0, offset_y_mm=y * 1000.0))
+    surroundings = Surroundings(
+        belt_width_m=belt_w,
+        guard_height_m=float(rng.uniform(0.04, 0.16)),
+        floor_z_m=-float(rng.uniform(0.6, 0.9)),
+        frame_post_x_m=float(rng.uniform(0.6, 1.0)) * max(1.0, radius / 0.6),
+        neighbours=tuple(neighbours),
+    )
+    errors = tuple(float(rng.uniform(-max_angle_error_deg, max_angle_error_deg)) for _ in angles_deg)
+    return replace(spec0, bag=base, surroundings=surroundings, angle_errors_deg=errors)
+
+
+class _Scene:
+    """The ray-casting scene of a spec, with the geometry id of each bag."""
+
+    def __init__(self, spec: SceneSpec) -> None:
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.bag_ids: list[int] = []
+        self.bag_vertices: list[NDArray[np.float64]] = []
+        self.bag_mesh = bag_mesh(spec.bag)
+        for i, shape in enumerate((spec.bag, *spec.surroundings.neighbours)):
+            mesh = self.bag_mesh if i == 0 else bag_mesh(shape, n_around=96, n_side=24, n_top=8)
+            self.bag_ids.append(self.scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh)))
+            self.bag_vertices.append(np.asarray(mesh.vertices))
+        for m in surroundings_meshes(spec.surroundings):
+            self.scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+
+
+def _pixel_rays(intr: Intrinsics) -> NDArray[np.float64]:
+    u, v = np.meshgrid(np.arange(intr.width, dtype=np.float64), np.arange(intr.height, dtype=np.float64))
+    return np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], axis=-1)
+
+
+def _correlated_noise(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> NDArray[np.float32]:
+    """Unit-variance Gaussian noise, low-pass filtered to a correlation length of ``sigma_px``."""
+    small = (max(8, shape[1] // 4), max(8, shape[0] // 4))
+    field_ = rng.standard_normal((small[1], small[0])).astype(np.float32)
+    field_ = cv2.GaussianBlur(field_, (0, 0), sigma_px / 4.0)
+    field_ /= max(float(field_.std()), 1e-6)
+    return cv2.resize(field_, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+
+
+def _render_one(
+    sc: _Scene, spec: SceneSpec, angle_deg: float, error_deg: float, rng: np.random.Generator
+) -> SimView:
+    intr = spec.intrinsics
+    true_pose = rig_camera_to_world(angle_deg + error_deg, spec.radius_m, spec.axis_height_m)
+    recorded = rig_camera_to_world(angle_deg, spec.radius_m, spec.axis_height_m)
+    dirs_cam = _pixel_rays(intr)
+    norm = np.linalg.norm(dirs_cam, axis=-1, keepdims=True)
+    unit_cam = dirs_cam / norm
+    rot, origin = true_pose[:3, :3], true_pose[:3, 3]
+    dirs_w = unit_cam @ rot.T
+    rays = np.concatenate([np.broadcast_to(origin, dirs_w.shape), dirs_w], axis=-1).astype(np.float32)
+    hit = sc.scene.cast_rays(o3d.core.Tensor(rays))
+    t = hit["t_hit"].numpy().astype(np.float64)
+    gid = hit["geometry_ids"].numpy().astype(np.int64)
+    normals = hit["primitive_normals"].numpy().astype(np.float64)
+    finite = np.isfinite(t)
+    t = np.where(finite, t, 0.0)
+    z = t * unit_cam[..., 2]
+    valid = finite & (z > MIN_RANGE_M) & (z < MAX_RANGE_M)
+
+    # Incidence: no data near grazing, a soft fall-off before the hard limit.
+    cos_inc = np.abs(np.sum(normals * dirs_w, axis=-1))
+    inc_deg = np.degrees(np.arccos(np.clip(cos_inc, 0.0, 1.0)))
+    p_lost = np.clip((inc_deg - (GRAZING_LIMIT_DEG - 8.0)) / 8.0, 0.0, 1.0)
+    valid &= rng.random(z.shape) >= p_lost
+
+    # Stereo: the right imager sits B along camera +X; it must see the point too.
+    pts_w = origin + dirs_w * t[..., None]
+    right = origin + rot[:, 0] * BASELINE_M
+    to_pt = pts_w - right
+    dist = np.linalg.norm(to_pt, axis=-1)
+    sel = valid.reshape(-1)
+    rr = np.concatenate([np.broadcast_to(right, to_pt.shape), to_pt / np.maximum(dist, 1e-9)[..., None]], axis=-1)
+    rr_flat = rr.reshape(-1, 6)[sel].astype(np.float32)
+    shadow = np.zeros(sel.shape, dtype=bool)
+    if rr_flat.shape[0]:
+        t_r = sc.scene.cast_rays(o3d.core.Tensor(rr_flat))["t_hit"].numpy()
+        shadow[sel] = t_r < dist.reshape(-1)[sel] - 0.004
+    valid &= ~shadow.reshape(z.shape)
+    u_right = np.arange(intr.width)[None, :] - intr.fx * BASELINE_M / np.maximum(z, 1e-6)
+    valid &= u_right >= 0.0  # the left band the right imager does not overlap
+
+    # Noise in disparity, mapped to depth: white + spatially correlated, worse on slanted surfaces.
+    sigma = z**2 * SUBPIXEL_RMS / (intr.fx * BASELINE_M) / np.sqrt(np.clip(cos_inc, 0.25, 1.0))
+    noise = 0.75 * rng.standard_normal(z.shape) + 0.66 * _correlated_noise(rng, z.shape, 6.0)
+    depth = z + sigma * noise
+
+    # Flying pixels: at depth steps, some pixels land between foreground and background.
+    zf = np.where(valid, z, 0.0).astype(np.float32)
+    zmax = cv2.dilate(zf, np.ones((3, 3), np.uint8))
+    zmin = cv2.erode(np.where(valid, zf, 99.0).astype(np.float32), np.ones((3, 3), np.uint8))
+    step = valid & ((zmax - zmin) > 0.03)
+    fly = step & (rng.random(z.shape) < 0.35)
+    mix = rng.random(z.shape)
+    depth = np.where(fly, zmin + mix * (zmax - zmin), depth)
+
+    # Dropouts: sparse pixels and a few small holes.
+    valid &= rng.random(z.shape) >= 0.004
+    holes = np.zeros(z.shape, np.uint8)
+    for _ in range(int(rng.integers(2, 9))):
+        cx, cy = int(rng.integers(0, intr.width)), int(rng.integers(0, intr.height))
+        cv2.circle(holes, (cx, cy), int(rng.integers(2, 9)), 1, -1)
+    valid &= holes == 0
+
+    depth_m = np.where(valid, np.round(depth * 1000.0) / 1000.0, 0.0).astype(np.float32)
+    boxes = _label_boxes(sc, gid, finite, true_pose, intr)
+    return SimView(angle_deg, depth_m, intr, boxes, recorded, true_pose)
+
+
+def _label_boxes(
+    sc: _Scene, gid: NDArray[np.int64], finite: NDArray[np.bool_], pose: Mat4, intr: Intrinsics
+) -> list[LabelBox]:
+    """Boxes of every bag seen in the view, from the rendered geometry ids."""
+    boxes: list[LabelBox] = []
+    world_to_cam = np.linalg.inv(pose)
+    for bag_id, verts in zip(sc.bag_ids, sc.bag_vertices, strict=True):
+        mask = finite & (gid == bag_id)
+        if int(mask.sum()) < 150:
+            continue
+        ys, xs = np.nonzero(mask)
+        x0, x1, y0, y1 = float(xs.min()), float(xs.max() + 1), float(ys.min()), float(ys.max() + 1)
+        if (x1 - x0) < 8 or (y1 - y0) < 8:
+            continue
+        cam = verts @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+        front = cam[:, 2] > 0.05
+        u = intr.fx * cam[front, 0] / cam[front, 2] + intr.cx
+        v = intr.fy * cam[front, 1] / cam[front, 2] + intr.cy
+        outside = (u < -0.5) | (u > intr.width - 0.5) | (v < -0.5) | (v > intr.height - 0.5)
+        touches = x0 <= 1 or y0 <= 1 or x1 >= intr.width - 1 or y1 >= intr.height - 1
+        label = "bag_partial" if (bool(outside.any()) and touches) or not front.all() else "bag"
+        boxes.append(LabelBox(label, x0, y0, x1, y1))
+    return boxes
+
+
+def render_views(
+    spec: SceneSpec, rng: np.random.Generator, angles_deg: tuple[float, ...] | list[float] | None = None
+) -> list[SimView]:
+    """Render the scene at each angle (the spec's by default) with the rig's angle errors applied."""
+    sc = _Scene(spec)
+    angles = tuple(spec.angles_deg if angles_deg is None else angles_deg)
+    out = []
+    for i, a in enumerate(angles):
+        if not -90.0 <= a <= 90.0:
+            raise ValueError(f"angle {a} deg is outside the rail's -90..90 deg")
+        err = spec.angle_errors_deg[i] if i < len(spec.angle_errors_deg) else float(rng.uniform(-1.5, 1.5))
+        out.append(_render_one(sc, spec, float(a), err, rng))
+    return out
+
+
+def scene_truth(spec: SceneSpec) -> dict[str, Any]:
+    """Ground truth for the bag under test: its own extents, plus how the scene was built."""
+    truth: dict[str, Any] = bag_truth_mm(spec.bag, bag_mesh(spec.bag))
+    truth.update(
+        {
+            "offset_x_mm": spec.bag.offset_x_mm,
+            "offset_y_mm": spec.bag.offset_y_mm,
+            "radius_m": spec.radius_m,
+            "axis_height_m": spec.axis_height_m,
+            "angle_errors_deg": list(spec.angle_errors_deg),
+            "neighbours": len(spec.surroundings.neighbours),
+        }
+    )
+    return truth
+
+
+def simulate_capture(spec: SceneSpec, rng: np.random.Generator, *, with_pose: bool = True) -> Capture:
+    """A capture of the scene, as the station would record it (recorded poses, not the true ones)."""
+    views = render_views(spec, rng)
+    frames = [
+        CaptureFrame(
+            angle_deg=v.angle_deg,
+            depth_m=v.depth_m,
+            camera_to_world=v.camera_to_world if with_pose else None,
+            timestamp=float(i) * 1.5,
+            name=f"depth_{v.angle_deg:+.0f}.png".replace("+", ""),
+        )
+        for i, v in enumerate(views)
+    ]
+    return Capture(intrinsics=spec.intrinsics, frames=frames)
+
+
+def write_scene(out_dir: str | Path, spec: SceneSpec, seed: int) -> Path:
+    """Render ``spec`` and write it as an edge-capture/1 directory with `truth.json` beside it."""
+    import json
+
+    rng = np.random.default_rng(seed)
+    d = write_capture(out_dir, simulate_capture(spec, rng))
+    truth = scene_truth(spec)
+    truth["seed"] = seed
+    (Path(d) / "truth.json").write_text(json.dumps(truth, indent=1) + "\n", encoding="utf-8")
+    return Path(d)
