@@ -57,8 +57,10 @@ def config_check(file: Annotated[Path, typer.Argument(help="TOML config file to 
 def _register_subcommands() -> None:
     # Imported here so `edge --help` stays fast and each room owns its own commands.
     from edge.vision import cli as vision_cli
+    from edge.vision.detector import cli as detector_cli
 
     vision_cli.register(app)
+    detector_cli.register(app)
 
 
 _register_subcommands()

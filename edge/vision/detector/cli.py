@@ -35,8 +35,8 @@ def train_detector_cmd(
         Path, typer.Option("--out", help="Directory for the dataset, checkpoint, ONNX and model card.")
     ] = Path("out/detector"),
     images: Annotated[int, typer.Option("--images", help="Training images to render.")] = 3200,
-    val_images: Annotated[int, typer.Option("--val-images", help="Validation images to render.")] = 400,
-    epochs: Annotated[int, typer.Option("--epochs", help="Passes over the training images.")] = 14,
+    val_images: Annotated[int, typer.Option("--val-images", help="Validation images to render.")] = 300,
+    epochs: Annotated[int, typer.Option("--epochs", help="Passes over the training images.")] = 16,
     seed: Annotated[int, typer.Option("--seed", help="Seed for scenes, weights and batches.")] = 0,
     dataset: Annotated[
         Path | None,

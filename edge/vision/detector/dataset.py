@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -31,10 +32,26 @@ SPLITS = ("train", "val")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 STANDARD_ANGLES_DEG = (-60.0, 0.0, 60.0)
 MAX_RANDOM_ANGLE_DEG = 80.0
+MIN_BOX_PX = 2.0
 
 
 class DatasetError(EdgeError, ValueError):
     """A dataset directory, image or label file is unusable."""
+
+
+class LabelBoxLike(Protocol):
+    """The simulator's label box, typed structurally so this module need not import the simulator."""
+
+    @property
+    def label(self) -> str: ...
+    @property
+    def x0(self) -> float: ...
+    @property
+    def y0(self) -> float: ...
+    @property
+    def x1(self) -> float: ...
+    @property
+    def y1(self) -> float: ...
 
 
 @dataclass(frozen=True)
@@ -164,14 +181,15 @@ def load_rgb(path: Path) -> NDArray[np.uint8]:
     return np.ascontiguousarray(image[:, :, ::-1])
 
 
-def label_boxes_to_array(boxes: Sequence[object]) -> NDArray[np.float32]:
-    """Simulator `LabelBox`es as (N, 5) class id, x0, y0, x1, y1 rows."""
+def label_boxes_to_array(boxes: Sequence[LabelBoxLike]) -> NDArray[np.float32]:
+    """Simulator `LabelBox`es as (N, 5) class id, x0, y0, x1, y1 rows; slivers under 2 px are dropped."""
     rows = []
     for b in boxes:
-        label = str(getattr(b, "label"))  # noqa: B009 - duck-typed to keep the simulator import lazy
-        if label not in CLASSES:
-            raise DatasetError(f"simulator label {label!r} is not one of {list(CLASSES)}")
-        rows.append([CLASSES.index(label), b.x0, b.y0, b.x1, b.y1])  # type: ignore[attr-defined]
+        if b.label not in CLASSES:
+            raise DatasetError(f"simulator label {b.label!r} is not one of {list(CLASSES)}")
+        if b.x1 - b.x0 < MIN_BOX_PX or b.y1 - b.y0 < MIN_BOX_PX:
+            continue  # a bag showing a pixel or two at an edge: nothing a detector could learn from
+        rows.append([CLASSES.index(b.label), b.x0, b.y0, b.x1, b.y1])
     return np.asarray(rows, dtype=np.float32).reshape(-1, 5)
 
 

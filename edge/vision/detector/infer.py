@@ -209,6 +209,7 @@ def postprocess(
     score_threshold: float,
     nms_iou: float,
     max_detections: int = 20,
+    max_candidates: int = 300,
 ) -> list[Detection]:
     """Decode, threshold, NMS, and map boxes from the square input back to the (H, W) image."""
     boxes, scores, ids = decode_outputs(outputs, spec)
@@ -216,6 +217,9 @@ def postprocess(
     boxes, scores, ids = boxes[mask], scores[mask], ids[mask]
     if scores.size == 0:
         return []
+    if scores.size > max_candidates:  # bounds NMS time when a low threshold lets most anchors through
+        top = np.argsort(-scores, kind="stable")[:max_candidates]
+        boxes, scores, ids = boxes[top], scores[top], ids[top]
     h, w = image_shape
     scale = np.array([w, h, w, h], dtype=np.float32) / np.float32(spec.input_size_px)
     boxes = boxes * scale

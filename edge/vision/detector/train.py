@@ -54,8 +54,8 @@ class TrainConfig:
 
     out_dir: str = "out/detector"
     images: int = 3200
-    val_images: int = 400
-    epochs: int = 14
+    val_images: int = 300
+    epochs: int = 16
     seed: int = 0
     batch_size: int = 32
     lr: float = 3e-3
@@ -420,7 +420,7 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
         epochs_run=epochs_run,
         train_seconds=train_seconds,
         params=count_parameters(best),
-        anchors_px=np.round(anchors_px, 2).tolist(),
+        anchors_px=np.round(anchors_px.astype(np.float64), 1).tolist(),
         history=history,
     )
     write_model_card(
