@@ -19,7 +19,10 @@ from numpy.typing import NDArray
 
 from edge.errors import EdgeError
 from edge.log import get_logger
+from edge.vision.capture import Intrinsics
 from edge.vision.detector.spec import depth_to_input, rgb_to_input
+from edge.vision.frames import PixelBox
+from edge.vision.pose import Mat4
 
 log = get_logger("vision.detector")
 
@@ -272,7 +275,13 @@ def default_model_path() -> Path:
 
 
 class DetectorROI:
-    """The neural region-of-interest stage: depth image in, bag boxes in image pixels out."""
+    """The neural region-of-interest stage: depth image in, bag boxes in image pixels out.
+
+    Also satisfies `edge.vision.frames.RoiStage` (``name`` and ``boxes``), so the pipeline can use it
+    in place of the geometric ROI.
+    """
+
+    name = "detector"
 
     def __init__(
         self,
@@ -369,6 +378,28 @@ class DetectorROI:
         return postprocess(
             outputs, self.spec, (rgb.shape[0], rgb.shape[1]), self.score_threshold, self.nms_iou
         )
+
+    def boxes(self, depth_m: NDArray[np.float32], intr: Intrinsics, camera_to_world: Mat4) -> list[PixelBox]:
+        """The `RoiStage` view of `detect`: every detection as an integer pixel box, rounded outward.
+
+        Both classes are returned (``label`` says which); deciding that a `bag_partial` or a missing
+        bag rejects the capture is the pipeline's policy, not the detector's.
+        """
+        if depth_m.shape != (intr.height, intr.width):
+            raise DetectorInputError(
+                f"depth image has shape {depth_m.shape}, the intrinsics say {(intr.height, intr.width)}"
+            )
+        return [
+            PixelBox(
+                int(np.floor(d.x0)),
+                int(np.floor(d.y0)),
+                int(np.ceil(d.x1)),
+                int(np.ceil(d.y1)),
+                label=d.label,
+                score=d.score,
+            )
+            for d in self.detect(depth_m)
+        ]
 
 
 def load_default_detector(threads: int = 1) -> DetectorROI:

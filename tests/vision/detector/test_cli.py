@@ -1,0 +1,76 @@
+"""`edge detect` and `edge bench detector` end to end on simulated captures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from edge.cli import app
+from edge.vision.capture import write_capture
+from edge.vision.sim import random_scene, simulate_capture
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def capture_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    rng = np.random.default_rng(7)
+    capture = simulate_capture(random_scene(rng, cut=False), rng)
+    return write_capture(tmp_path_factory.mktemp("cap") / "bag-0001", capture)
+
+
+def test_detect_prints_boxes_per_frame(capture_dir: Path) -> None:
+    result = runner.invoke(app, ["detect", str(capture_dir)])
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.strip().splitlines()
+    assert len(lines) == 3
+    assert all(" bag " in line for line in lines)
+    assert lines[0].startswith(f"{capture_dir} depth_-60.png -60.0°: bag 0.")
+
+
+def test_detect_json_and_snapshot(capture_dir: Path, tmp_path: Path) -> None:
+    snap = tmp_path / "snap.png"
+    result = runner.invoke(app, ["detect", "--json", "--snapshot", str(snap), str(capture_dir)])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    frames = doc["captures"][0]["frames"]
+    assert [f["angle_deg"] for f in frames] == [-60.0, 0.0, 60.0]
+    assert all(any(d["label"] == "bag" for d in f["detections"]) for f in frames)
+    image = cv2.imread(str(snap))
+    assert image is not None and image.shape == (480, 3 * 640, 3)
+
+
+def test_a_bad_capture_is_reported_and_the_others_still_run(capture_dir: Path, tmp_path: Path) -> None:
+    missing = tmp_path / "missing"
+    result = runner.invoke(app, ["detect", str(missing), str(capture_dir)])
+    assert result.exit_code == 2
+    assert f"error: {missing}: {missing}: capture directory not found" in result.stderr
+    assert len(result.stdout.strip().splitlines()) == 3
+
+
+def test_detect_with_a_missing_model_is_one_clear_error(capture_dir: Path, tmp_path: Path) -> None:
+    result = runner.invoke(app, ["detect", "--model", str(tmp_path / "x.onnx"), str(capture_dir)])
+    assert result.exit_code == 2
+    assert result.stderr.strip() == f"error: {tmp_path / 'x.onnx'}: detector model file not found"
+
+
+def test_bench_detector_json_keys() -> None:
+    result = runner.invoke(
+        app, ["bench", "detector", "--json", "--images", "6", "--runs", "5", "--threads", "1"]
+    )
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert 0.0 <= doc["map50"] <= 1.0
+    assert doc["heldout_images"] == 6
+    assert doc["ort_ms_median"] > 0
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        assert "torch_ms_median" not in doc
+    else:
+        assert doc["torch_ms_median"] > 0

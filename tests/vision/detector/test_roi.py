@@ -1,0 +1,192 @@
+"""The shipped detector through ONNX Runtime: loading, finding bags in simulated views, bad input."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge.vision.config import DetectorSection
+from edge.vision.detector.infer import (
+    DetectorInputError,
+    DetectorModelError,
+    DetectorROI,
+    box_iou,
+    default_model_path,
+    detector_from_config,
+    load_default_detector,
+)
+from edge.vision.detector.spec import CLASSES
+from edge.vision.sim import random_scene, render_views
+
+
+@pytest.fixture(scope="module")
+def detector() -> DetectorROI:
+    return load_default_detector(threads=1)
+
+
+def test_shipped_model_is_package_data_with_its_card() -> None:
+    models = resources.files("edge.vision.detector").joinpath("models")
+    assert models.joinpath("bag_yolofastestv2.onnx").is_file()
+    assert models.joinpath("MODEL_CARD.md").is_file()
+    assert default_model_path().stat().st_size < 2 * 1024 * 1024
+
+
+def test_shipped_model_describes_itself(detector: DetectorROI) -> None:
+    assert detector.spec.classes == CLASSES
+    assert detector.spec.input_size_px == 352
+    assert detector.spec.strides == (16, 32)
+    assert detector.spec.anchors_px.shape == (2, 3, 2)
+
+
+def test_one_session_per_model_and_thread_count(detector: DetectorROI) -> None:
+    again = DetectorROI(None, threads=1, score_threshold=0.5)
+    assert again._session is detector._session
+
+
+def station_bag_box(boxes: list) -> np.ndarray:  # type: ignore[type-arg]
+    """The label box nearest the image centre: the bag on the station, not a neighbour."""
+    centres = [((b.x0 + b.x1) / 2 - 320) ** 2 + ((b.y0 + b.y1) / 2 - 240) ** 2 for b in boxes]
+    b = boxes[int(np.argmin(centres))]
+    return np.array([b.x0, b.y0, b.x1, b.y1]), b.label
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_finds_the_whole_bag_in_each_station_view(detector: DetectorROI, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    spec = random_scene(rng, cut=False)
+    for view in render_views(spec, rng):
+        truth, label = station_bag_box(view.boxes)
+        assert label == "bag"
+        dets = detector.detect(view.depth_m)
+        boxes = np.array([[d.x0, d.y0, d.x1, d.y1] for d in dets if d.label == "bag"]).reshape(-1, 4)
+        assert len(boxes), f"no bag found at {view.angle_deg}° (seed {seed})"
+        assert box_iou(truth, boxes).max() >= 0.7, f"bag box off at {view.angle_deg}° (seed {seed})"
+
+
+@pytest.mark.parametrize("seed", [21, 22])
+def test_a_bag_cut_by_the_top_view_is_bag_partial(detector: DetectorROI, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    spec = random_scene(rng, cut=True)
+    view = render_views(spec, rng, angles_deg=[0.0])[0]
+    partial = [np.array([b.x0, b.y0, b.x1, b.y1]) for b in view.boxes if b.label == "bag_partial"]
+    assert partial
+    dets = detector.detect(view.depth_m)
+    found = np.array([[d.x0, d.y0, d.x1, d.y1] for d in dets if d.label == "bag_partial"]).reshape(-1, 4)
+    assert len(found)
+    assert max(box_iou(p, found).max() for p in partial) >= 0.5
+
+
+def test_an_empty_belt_has_no_bag(detector: DetectorROI) -> None:
+    assert detector.detect(np.zeros((480, 640), np.float32)) == []
+
+
+@pytest.mark.parametrize(
+    ("depth", "message"),
+    [
+        (
+            np.zeros((240, 320), np.float32),
+            r"depth image has shape \(240, 320\), the detector expects \(480, 640\)",
+        ),
+        (np.zeros((480, 640, 3), np.float32), r"depth image has shape \(480, 640, 3\)"),
+        (np.zeros((480, 640), np.uint16), r"depth image has dtype uint16; the detector expects float metres"),
+        (
+            np.full((480, 640), np.nan, np.float32),
+            r"depth image contains NaN or infinite values; use 0 for no data",
+        ),
+        ([[0.0] * 640] * 480, r"depth image must be a numpy array, got list"),
+    ],
+)
+def test_bad_depth_is_refused(detector: DetectorROI, depth: object, message: str) -> None:
+    with pytest.raises(DetectorInputError, match=message):
+        detector.detect(depth)  # type: ignore[arg-type]
+
+
+def test_missing_model_file_is_named(tmp_path: Path) -> None:
+    path = tmp_path / "nope.onnx"
+    with pytest.raises(DetectorModelError, match=rf"{path}: detector model file not found"):
+        DetectorROI(path)
+
+
+def test_corrupt_model_file_is_named(tmp_path: Path) -> None:
+    path = tmp_path / "corrupt.onnx"
+    path.write_bytes(default_model_path().read_bytes()[:5000])
+    with pytest.raises(DetectorModelError, match=rf"{path}: not a loadable ONNX model"):
+        DetectorROI(path)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"threads": 0}, "detector threads must be 1..64, got 0"),
+        ({"score_threshold": 1.0}, r"detector score_threshold must be in \(0, 1\), got 1.0"),
+        ({"nms_iou": 0.0}, r"detector nms_iou must be in \(0, 1\], got 0.0"),
+    ],
+)
+def test_bad_settings_are_refused(kwargs: dict[str, float], message: str) -> None:
+    with pytest.raises(DetectorModelError, match=message):
+        DetectorROI(None, **kwargs)  # type: ignore[arg-type]
+
+
+def _tiny_onnx(path: Path, input_shape: list[int], metadata: str | None) -> Path:
+    onnx = pytest.importorskip("onnx", reason="building test models needs onnx")
+    from onnx import TensorProto, helper
+
+    graph = helper.make_graph(
+        [helper.make_node("Identity", ["images"], ["out"])],
+        "tiny",
+        [helper.make_tensor_value_info("images", TensorProto.FLOAT, input_shape)],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, input_shape)],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    if metadata is not None:
+        entry = model.metadata_props.add()
+        entry.key, entry.value = "edge_detector", metadata
+    onnx.save(model, str(path))
+    return path
+
+
+def test_model_without_metadata_is_refused(tmp_path: Path) -> None:
+    path = _tiny_onnx(tmp_path / "plain.onnx", [1, 3, 352, 352], None)
+    with pytest.raises(DetectorModelError, match=rf"{path}: no 'edge_detector' metadata"):
+        DetectorROI(path)
+
+
+def test_model_with_the_wrong_input_shape_is_refused(detector: DetectorROI, tmp_path: Path) -> None:
+    path = _tiny_onnx(tmp_path / "small.onnx", [1, 3, 224, 224], detector.spec.to_json())
+    with pytest.raises(
+        DetectorModelError, match=r"small.onnx: input 'images' has shape \[1, 3, 224, 224\], expected"
+    ):
+        DetectorROI(path)
+
+
+def test_model_with_the_wrong_outputs_is_refused(detector: DetectorROI, tmp_path: Path) -> None:
+    path = _tiny_onnx(tmp_path / "id.onnx", [1, 3, 352, 352], detector.spec.to_json())
+    with pytest.raises(
+        DetectorModelError, match=r"id.onnx: outputs \[\[1, 3, 352, 352\]\] do not match grids"
+    ):
+        DetectorROI(path)
+
+
+def test_detector_from_config_section(detector: DetectorROI) -> None:
+    roi = detector_from_config(DetectorSection(score_threshold=0.6, threads=1))
+    assert roi.score_threshold == 0.6 and roi.model_path == detector.model_path
+
+
+def test_roi_stage_boxes_round_outward_and_keep_labels(detector: DetectorROI) -> None:
+    from edge.vision.capture import D435I_640x480
+
+    rng = np.random.default_rng(31)
+    spec = random_scene(rng, cut=False)
+    view = render_views(spec, rng, angles_deg=[0.0])[0]
+    dets = detector.detect(view.depth_m)
+    boxes = detector.boxes(view.depth_m, D435I_640x480, np.eye(4))
+    assert detector.name == "detector"
+    assert [(b.label, b.score) for b in boxes] == [(d.label, d.score) for d in dets]
+    for b, d in zip(boxes, dets, strict=True):
+        assert b.x0 <= d.x0 and b.y0 <= d.y0 and b.x1 >= d.x1 and b.y1 >= d.y1
+    with pytest.raises(DetectorInputError, match=r"the intrinsics say \(480, 640\)"):
+        detector.boxes(np.zeros((480, 600), np.float32), D435I_640x480, np.eye(4))
