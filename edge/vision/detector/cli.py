@@ -12,6 +12,7 @@ import numpy as np
 import typer
 
 from edge.errors import EdgeError
+from edge.log import configure_logging
 from edge.vision.detector.infer import Detection, DetectorROI
 from edge.vision.render import colorize_depth
 
@@ -50,6 +51,7 @@ def train_detector_cmd(
     ] = None,
 ) -> None:
     """Train the bag detector on CPU (needs the `train` extra: torch, onnx)."""
+    configure_logging("info")  # progress per epoch, on stderr
     if importlib.util.find_spec("torch") is None or importlib.util.find_spec("onnx") is None:
         raise _fail("training needs torch and onnx: pip install 'edge-bagdim[train]'")
     from edge.vision.detector.train import TrainConfig, train_detector
@@ -106,6 +108,7 @@ def detect_cmd(
     score_threshold: Annotated[float, typer.Option("--score-threshold", help="Minimum box score.")] = 0.3,
 ) -> None:
     """Print the detector's boxes for every frame of each capture (maintenance view)."""
+    configure_logging("warning")  # stdout is the report
     from edge.vision.capture import read_capture
 
     detector = _load_detector(model, threads, score_threshold)
@@ -172,6 +175,7 @@ def bench_detector(
     ] = None,
 ) -> None:
     """Detector mAP@0.5 on held-out rendered views and median latency in ONNX Runtime vs torch eager."""
+    configure_logging("warning")  # stdout is the report
     from edge.vision.detector.bench import bench_detector as run_bench
 
     detector = _load_detector(model, threads)

@@ -242,7 +242,7 @@ def postprocess(
     ]
 
 
-_SESSIONS: dict[tuple[str, int], Any] = {}
+_SESSIONS: dict[tuple[str, int, int, int], Any] = {}
 _SESSIONS_LOCK = threading.Lock()
 
 
@@ -250,7 +250,8 @@ def _open_session(path: Path, threads: int) -> Any:
     """One ONNX Runtime session per model file and thread count in this process."""
     import onnxruntime as ort
 
-    key = (str(path.resolve()), threads)
+    st = path.stat()
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size, threads)  # a rewritten file gets a new session
     with _SESSIONS_LOCK:
         if key in _SESSIONS:
             return _SESSIONS[key]
