@@ -376,7 +376,7 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
             opt.step()
             ema.update(model)
             step += 1
-            sums["loss"] += float(loss)
+            sums["loss"] += float(loss.detach())
             for key, val in parts.items():
                 sums[key] += val
         epochs_run = epoch
