@@ -57,22 +57,23 @@ def side_edge_m(along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: f
     which follows the surface rather than the noise tail that the plain maximum would.
     """
     rel = h_m / top_m
-    best, low = -math.inf, 1.0
+    bands: list[tuple[float, float]] = []
     for lo in np.arange(0.05, 0.95, 0.075):
         m = (rel >= lo) & (rel < lo + 0.075)
         if int(m.sum()) < 20:
             continue
         a = along_m[m]
         outer = a[a > a.max() - 0.010]
-        if outer.size < 5:
-            continue
-        pos = float(np.percentile(outer, 75))
-        if pos > best:
-            best = pos
-        low = min(low, float(lo))
-    if not math.isfinite(best):
-        best = float(np.percentile(along_m, 99.5)) if along_m.size else 0.0
-    return best, low
+        if outer.size >= 5:
+            bands.append((float(lo), float(np.percentile(outer, 75)), int(m.sum())))
+    if not bands:
+        return (float(np.percentile(along_m, 99.5)) if along_m.size else 0.0), 1.0
+    best = max(p for _, p, _ in bands)
+    # The lowest well-populated band: below the bulge when the side itself was seen; a few stray
+    # grazing points low on the side do not count.
+    dense = max(60, int(0.15 * float(np.median([n for _, _, n in bands]))))
+    reached = [lo for lo, _, n in bands if n >= dense]
+    return best, (min(reached) if reached else 1.0)
 
 
 def shoulder_extension_mm(along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: float, edge_m: float,
@@ -83,7 +84,7 @@ def shoulder_extension_mm(along_m: NDArray[np.float64], h_m: NDArray[np.float64]
     shoulder is fitted with a circle; the side continues along it until it is vertical (the bulge).
     When the data already reach the lower half of the bag, the bulge was seen and nothing is added.
     """
-    if along_m.size < 50 or top_m <= 0 or low_rel < 0.5:
+    if along_m.size < 50 or top_m <= 0 or low_rel <= SEEN_BELOW_REL[0]:
         return 0.0
     # The top profile: highest surface point per 2 mm of outward position, over the shoulder.
     start = edge_m - 0.5 * top_m
@@ -123,7 +124,10 @@ class FreeSpace:
     imagers_m: NDArray[np.float64]  # 2×3: left (depth origin) and right imager centres, world frame
 
 
-BULGE_REL = 0.4  # where a filled bag is widest, as a fraction of its height (typical 0.3–0.5)
+BULGE_REL = 0.4
+# Dense data down to the first relative height: the side was seen past its bulge; stopping at the
+# second or higher: it was lost on the shoulder.  Between, partly.
+SEEN_BELOW_REL = (0.2, 0.45)  # where a filled bag is widest, as a fraction of its height (typical 0.3–0.5)
 
 
 def free_space_bound_m(
@@ -175,8 +179,8 @@ def measure_dimensions(
     rel = bag_xyz[:, :2] - centre
     pu, pv = rel @ ax, rel @ ay
     # Height: the top of the median height map, robust to noise and to flying pixels.
-    med = cv2.medianBlur(np.nan_to_num(hmap, nan=0.0).astype(np.float32), 5)
-    top_m = float(np.percentile(med[filled], 99.5))
+    med = cv2.medianBlur(cv2.medianBlur(np.nan_to_num(hmap, nan=0.0).astype(np.float32), 5), 5)
+    top_m = float(np.percentile(med[filled], 98.0))
     q_u = np.percentile(pu, [1.0, 99.0])
     q_v = np.percentile(pv, [1.0, 99.0])
     core_v = np.abs(pv - q_v.mean()) < 0.3 * (q_v[1] - q_v[0])
@@ -188,8 +192,6 @@ def measure_dimensions(
     if use_shoulder_model:
         dirs = ((-ax, ay, q_v), (ax, ay, q_v), (-ay, ax, q_u), (ay, ax, q_u))
         for i, ((e, low), (d_axis, d_across, q)) in enumerate(zip(edges, dirs, strict=True)):
-            if low < 0.45:
-                continue  # the side was seen down to its bulge
             bound = None
             if free:
                 mid_across = float(np.mean(q))
@@ -197,12 +199,17 @@ def measure_dimensions(
                 bound = free_space_bound_m(free, c_side, d_axis, d_across, e, 0.12 * float(q[1] - q[0]),
                                            BULGE_REL * top_m)
             # The seen shoulder, continued to vertical, is a lower bound; the free space an upper one.
+            # How much of the side the cameras missed: 0 when dense data reach below the bulge,
+            # 1 when they stop on the shoulder (a side facing along the rail axis).
+            missed = float(np.clip((low - SEEN_BELOW_REL[0]) / (SEEN_BELOW_REL[1] - SEEN_BELOW_REL[0]), 0.0, 1.0))
+            if missed == 0.0:
+                continue
             lower = shoulder_extension_mm(sides[i][0], sides[i][1], top_m, e, low)
             if bound is not None:
                 upper = float(np.clip(bound - e, 0.0, 0.3 * top_m)) * 1000.0
-                exts[i] = 0.5 * (lower + max(upper, lower))
+                exts[i] = missed * 0.5 * (lower + max(upper, lower))
             else:
-                exts[i] = lower
+                exts[i] = missed * lower
     lo_u, hi_u = -edges[0][0], edges[1][0]
     lo_v, hi_v = -edges[2][0], edges[3][0]
     length = (hi_u - lo_u) * 1000.0 + exts[0] + exts[1]
