@@ -1,0 +1,241 @@
+"""The seam between the station controller and the plant networks.
+
+The controller sees one `Fieldbus`: it publishes results, sets state and status, and reads one async
+stream of `FieldbusEvent`s (commands, acknowledgements, arrivals, heartbeats).  Behind it a
+`FieldbusHub` fans out to the endpoints (Modbus server or client, OPC UA, GPIO inputs), each of which
+implements `FieldbusEndpoint` and pushes what it hears into the hub's `EventSink`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import AsyncIterator, Callable, Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Protocol, runtime_checkable
+
+from edge.errors import EdgeError
+from edge.log import get_logger
+from edge.packml import Command, State, UnitMode
+from edge.results import ReasonCode, ResultStatus
+
+log = get_logger("fieldbus")
+
+SEQUENCE_MAX = 65535  # sequences live in one uint16 register; 0 means "no result yet"
+DIMENSION_MAX_MM = 6553.5  # the largest value the uint16 0.1 mm registers can carry
+
+
+class FieldbusError(EdgeError, ConnectionError):
+    """A fieldbus endpoint could not start, talk to its peer, or stop."""
+
+
+class FieldbusValueError(EdgeError, ValueError):
+    """A value handed to the fieldbus cannot be represented on the wire."""
+
+
+def next_sequence(previous: int) -> int:
+    """The sequence number after ``previous``: 1..65535, wrapping past 0 (which means no result)."""
+    return 1 if previous >= SEQUENCE_MAX else previous + 1
+
+
+@dataclass(frozen=True)
+class Result:
+    """One bag's measurement as the plant sees it."""
+
+    sequence: int
+    status: ResultStatus
+    reason: ReasonCode
+    length_mm: float
+    width_mm: float
+    height_mm: float
+    cycle_time_ms: int
+    timestamp: datetime = field(default_factory=lambda: datetime.now(UTC))
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.sequence <= SEQUENCE_MAX:
+            raise FieldbusValueError(f"result sequence {self.sequence} is outside 1..{SEQUENCE_MAX}")
+        for name in ("length_mm", "width_mm", "height_mm"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or not 0.0 <= v <= DIMENSION_MAX_MM:
+                raise FieldbusValueError(f"result {name} = {v!r} is outside 0..{DIMENSION_MAX_MM} mm")
+        if not 0 <= self.cycle_time_ms <= 0xFFFFFFFF:
+            raise FieldbusValueError(f"result cycle_time_ms = {self.cycle_time_ms} is outside 0..4294967295 ms")
+        if self.status is ResultStatus.OK and self.reason is not ReasonCode.NONE:
+            raise FieldbusValueError(f"an OK result carries no reason code, got {self.reason.slug}")
+        if self.timestamp.tzinfo is None:
+            raise FieldbusValueError("result timestamp must be timezone-aware (UTC)")
+
+    @property
+    def volume_l(self) -> float:
+        """Bounding-box volume in litres (dm³)."""
+        return self.length_mm * self.width_mm * self.height_mm / 1e6
+
+
+INTERLOCK_NAMES = ("estop", "guard", "motor_ready")
+
+
+@dataclass(frozen=True)
+class StationStatus:
+    """What the station says about itself on every bus."""
+
+    state: State = State.STOPPED
+    unit_mode: UnitMode = UnitMode.PRODUCTION
+    ready: bool = False
+    busy: bool = False
+    fault_code: int = 0
+    fault_text: str = ""
+    interlocks: Mapping[str, bool] = field(default_factory=lambda: dict.fromkeys(INTERLOCK_NAMES, False))
+    rig_homed: bool = False
+    rig_angle_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.fault_code <= 0xFFFF:
+            raise FieldbusValueError(f"fault_code {self.fault_code} is outside 0..65535")
+        unknown = set(self.interlocks) - set(INTERLOCK_NAMES)
+        if unknown:
+            raise FieldbusValueError(
+                f"unknown interlock(s) {', '.join(sorted(unknown))}; known: {', '.join(INTERLOCK_NAMES)}"
+            )
+        if not math.isfinite(self.rig_angle_deg):
+            raise FieldbusValueError(f"rig_angle_deg = {self.rig_angle_deg!r} is not a finite angle")
+
+    @property
+    def fault(self) -> bool:
+        return self.fault_code != 0
+
+    @property
+    def interlocks_healthy(self) -> bool:
+        """Every interlock made (a permissive for motion, never a safety function)."""
+        return all(self.interlocks.get(name, False) for name in INTERLOCK_NAMES)
+
+
+# --- events in --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CommandReceived:
+    """A PackML command from the PLC or SCADA."""
+
+    command: Command
+    source: str
+
+
+@dataclass(frozen=True)
+class ResultAcknowledged:
+    """The peer consumed the result with this sequence number."""
+
+    sequence: int
+    source: str
+
+
+@dataclass(frozen=True)
+class BagArrived:
+    """A bag is in the station (PLC trigger, photo-eye or SCADA Trigger method)."""
+
+    source: str
+
+
+@dataclass(frozen=True)
+class PeerHeartbeat:
+    """The peer's heartbeat counter changed."""
+
+    value: int
+    source: str
+
+
+@dataclass(frozen=True)
+class InputChanged:
+    """A digital input (e-stop aux, guard, home switch) changed level."""
+
+    name: str
+    active: bool
+    source: str
+
+
+FieldbusEvent = CommandReceived | ResultAcknowledged | BagArrived | PeerHeartbeat | InputChanged
+EventSink = Callable[[FieldbusEvent], None]
+
+
+@runtime_checkable
+class Fieldbus(Protocol):
+    """What the controller uses."""
+
+    async def publish_result(self, result: Result) -> None: ...
+
+    async def set_status(self, status: StationStatus) -> None: ...
+
+    def events(self) -> AsyncIterator[FieldbusEvent]: ...
+
+
+class FieldbusEndpoint(Protocol):
+    """One plant connection (Modbus server, Modbus client, OPC UA, GPIO) behind the hub."""
+
+    name: str
+
+    async def start(self, sink: EventSink) -> None: ...
+
+    async def show_result(self, result: Result) -> None: ...
+
+    async def show_status(self, status: StationStatus) -> None: ...
+
+    async def aclose(self) -> None: ...
+
+
+class FieldbusHub:
+    """The `Fieldbus` the controller holds: fans results and status out, merges events in."""
+
+    def __init__(self, endpoints: list[FieldbusEndpoint], max_events: int = 1024) -> None:
+        self._endpoints = list(endpoints)
+        self._events: asyncio.Queue[FieldbusEvent] = asyncio.Queue(maxsize=max_events)
+        self._started: list[FieldbusEndpoint] = []
+
+    def __repr__(self) -> str:
+        names = ", ".join(e.name for e in self._endpoints)
+        return f"<FieldbusHub [{names}] started={len(self._started)}>"
+
+    def _sink(self, event: FieldbusEvent) -> None:
+        try:
+            self._events.put_nowait(event)
+        except asyncio.QueueFull:
+            # A controller that stopped reading is a bug upstream; keep the newest picture of the plant.
+            dropped = self._events.get_nowait()
+            log.warning("fieldbus_event_dropped", dropped=repr(dropped))
+            self._events.put_nowait(event)
+
+    async def start(self) -> None:
+        """Start every endpoint; if one fails, the ones already started are closed again."""
+        for ep in self._endpoints:
+            try:
+                await ep.start(self._sink)
+            except BaseException:
+                await self.aclose()
+                raise
+            self._started.append(ep)
+
+    async def aclose(self) -> None:
+        while self._started:
+            ep = self._started.pop()
+            try:
+                await ep.aclose()
+            except Exception as exc:  # closing the rest matters more than this one's failure
+                log.error("fieldbus_endpoint_close_failed", endpoint=ep.name, error=str(exc))
+
+    async def __aenter__(self) -> FieldbusHub:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await asyncio.shield(self.aclose())
+
+    async def publish_result(self, result: Result) -> None:
+        for ep in self._started:
+            await ep.show_result(result)
+
+    async def set_status(self, status: StationStatus) -> None:
+        for ep in self._started:
+            await ep.show_status(status)
+
+    async def events(self) -> AsyncIterator[FieldbusEvent]:
+        while True:
+            yield await self._events.get()

@@ -1,0 +1,189 @@
+"""The `[modbus]`, `[opcua]` and `[gpio]` config sections: how the station talks to the plant."""
+
+from __future__ import annotations
+
+import ipaddress
+import re
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from edge.config_base import Section, unit
+
+WordOrder = Literal["ABCD", "CDAB"]
+
+
+def _ip_literal(value: str, what: str) -> str:
+    try:
+        ipaddress.ip_address(value)
+    except ValueError:
+        raise ValueError(f"{what} {value!r} is not an IP address (use e.g. 127.0.0.1)") from None
+    return value
+
+
+class ModbusClientSection(Section):
+    """Client mode: the edge writes its results into the PLC's own registers."""
+
+    plc_host: str = Field("127.0.0.1", min_length=1, description="PLC address")
+    plc_port: int = Field(502, ge=1, le=65535, description="PLC Modbus TCP port")
+    unit_id: int = Field(1, ge=0, le=255, description="PLC unit identifier")
+    result_address: int = Field(
+        0, ge=0, le=65535, description="First PLC holding register of the result block (0-based)"
+    )
+    command_address: int = Field(
+        100, ge=0, le=65535, description="First PLC holding register of the command block (0-based)"
+    )
+    poll_interval_s: float = Field(0.1, gt=0.0, le=10.0, json_schema_extra=unit("s"), description="Poll period")
+    timeout_s: float = Field(1.0, gt=0.0, le=30.0, json_schema_extra=unit("s"), description="Request timeout")
+    backoff_initial_s: float = Field(
+        0.5, gt=0.0, le=60.0, json_schema_extra=unit("s"), description="First reconnect delay"
+    )
+    backoff_max_s: float = Field(
+        30.0, gt=0.0, le=600.0, json_schema_extra=unit("s"), description="Longest reconnect delay"
+    )
+
+    @model_validator(mode="after")
+    def _blocks_fit(self) -> ModbusClientSection:
+        from edge.fieldbus.registers import COMMAND_BLOCK_COUNT, RESULT_BLOCK_COUNT
+
+        if self.result_address + RESULT_BLOCK_COUNT > 65536:
+            raise ValueError(f"result block ({RESULT_BLOCK_COUNT} registers) does not fit above result_address")
+        if self.command_address + COMMAND_BLOCK_COUNT > 65536:
+            raise ValueError(
+                f"command block ({COMMAND_BLOCK_COUNT} registers) does not fit above command_address"
+            )
+        lo_r, hi_r = self.result_address, self.result_address + RESULT_BLOCK_COUNT
+        lo_c, hi_c = self.command_address, self.command_address + COMMAND_BLOCK_COUNT
+        if lo_r < hi_c and lo_c < hi_r:
+            raise ValueError("result block and command block overlap in the PLC's registers")
+        if self.backoff_max_s < self.backoff_initial_s:
+            raise ValueError("backoff_max_s must not be smaller than backoff_initial_s")
+        return self
+
+
+class ModbusSection(Section):
+    """Modbus TCP to the warehouse PLC."""
+
+    mode: Literal["server", "client", "off"] = Field("server", description="server: the PLC polls the edge")
+    bind_host: str = Field("127.0.0.1", description="Address the server listens on (0.0.0.0 only on purpose)")
+    port: int = Field(502, ge=0, le=65535, description="Server port (0 picks a free port, for tests)")
+    allow_clients: list[str] = Field(
+        default_factory=lambda: ["127.0.0.1/32", "::1/128"],
+        description="Client networks allowed to connect (CIDR); anything else is dropped at accept",
+    )
+    max_connections: int = Field(4, ge=1, le=64, description="Concurrent client connections")
+    idle_timeout_s: float = Field(
+        60.0, gt=0.0, le=3600.0, json_schema_extra=unit("s"), description="Drop a client silent this long"
+    )
+    word_order: WordOrder = Field("ABCD", description="32-bit word order: ABCD (high word first) or CDAB")
+    heartbeat_period_s: float = Field(1.0, gt=0.0, le=60.0, json_schema_extra=unit("s"))
+    max_queued_results: int = Field(
+        16, ge=1, le=1024, description="Unacknowledged results held in order behind the one shown"
+    )
+    client: ModbusClientSection = Field(default_factory=ModbusClientSection)
+
+    @field_validator("bind_host")
+    @classmethod
+    def _bind_is_ip(cls, v: str) -> str:
+        return _ip_literal(v, "bind_host")
+
+    @field_validator("allow_clients")
+    @classmethod
+    def _networks(cls, v: list[str]) -> list[str]:
+        for net in v:
+            try:
+                ipaddress.ip_network(net, strict=False)
+            except ValueError:
+                raise ValueError(f"allow_clients entry {net!r} is not an address or CIDR network") from None
+        return v
+
+
+_SCRYPT_RE = re.compile(r"^scrypt\$\d+\$\d+\$\d+\$[A-Za-z0-9+/=]+\$[A-Za-z0-9+/=]+$")
+
+
+class OpcUaUser(Section):
+    name: str = Field(..., min_length=1, max_length=64, description="User name")
+    password_hash: str = Field(..., description="From `edge opcua hash-password` (scrypt$n$r$p$salt$hash)")
+    role: Literal["viewer", "operator", "admin"] = "viewer"
+
+    @field_validator("password_hash")
+    @classmethod
+    def _hash_format(cls, v: str) -> str:
+        if not _SCRYPT_RE.match(v):
+            raise ValueError("password_hash is not a scrypt hash; make one with `edge opcua hash-password`")
+        return v
+
+
+class OpcUaSection(Section):
+    """OPC UA server for SCADA."""
+
+    enabled: bool = True
+    bind_host: str = Field("127.0.0.1", description="Address the server listens on")
+    port: int = Field(4840, ge=0, le=65535, description="Server port (0 picks a free port, for tests)")
+    allow_none_policy: bool = Field(False, description="Offer the unencrypted None endpoint (sim on loopback)")
+    anonymous: Literal["none", "read"] = Field("none", description="Anonymous clients: refused, or browse+read")
+    users: list[OpcUaUser] = Field(default_factory=list)
+    trust_dir: str = Field("opcua/trusted", description="Trusted client certificates, under the state directory")
+    auto_trust_clients: bool = Field(False, description="Trust every client certificate (simulated station only)")
+    publish_interval_ms: float = Field(
+        20.0, ge=5.0, le=10000.0, json_schema_extra=unit("ms"), description="Fastest subscription interval"
+    )
+
+    @field_validator("bind_host")
+    @classmethod
+    def _bind_is_ip(cls, v: str) -> str:
+        return _ip_literal(v, "bind_host")
+
+    @field_validator("users")
+    @classmethod
+    def _unique(cls, v: list[OpcUaUser]) -> list[OpcUaUser]:
+        names = [u.name for u in v]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"duplicate user name(s): {', '.join(sorted(dup))}")
+        return v
+
+
+class GpioInputSection(Section):
+    pin: str = Field(..., min_length=1, description="Pin name as gpiozero takes it (e.g. GPIO17, BOARD11)")
+    pull: Literal["up", "down", "none"] = Field("up", description="Internal pull resistor")
+    active_high: bool | None = Field(
+        None, description="Only with pull none: whether a high level means active (a pull fixes it otherwise)"
+    )
+    debounce_s: float = Field(0.02, ge=0.0, le=1.0, json_schema_extra=unit("s"), description="Bounce time")
+
+    @model_validator(mode="after")
+    def _active_state(self) -> GpioInputSection:
+        if self.pull == "none" and self.active_high is None:
+            raise ValueError(f"pin {self.pin}: pull none needs active_high = true or false")
+        if self.pull != "none" and self.active_high is not None:
+            raise ValueError(
+                f"pin {self.pin}: active_high is implied by pull {self.pull} (up: active low, down: active high)"
+            )
+        return self
+
+
+class GpioSection(Section):
+    """Digital inputs wired straight to the Pi."""
+
+    pin_factory: Literal["lgpio", "rpigpio", "mock"] = Field("lgpio", description="gpiozero pin back-end")
+    arrival: GpioInputSection | None = Field(
+        default_factory=lambda: GpioInputSection(pin="GPIO17"), description="Bag-arrival photo-eye"
+    )
+    estop_aux: GpioInputSection | None = Field(
+        default_factory=lambda: GpioInputSection(pin="GPIO27"), description="E-stop relay auxiliary contact"
+    )
+    guard: GpioInputSection | None = Field(
+        default_factory=lambda: GpioInputSection(pin="GPIO22"), description="Guard door switch"
+    )
+    home: GpioInputSection | None = Field(
+        default_factory=lambda: GpioInputSection(pin="GPIO23"), description="Rail home switch"
+    )
+
+    @model_validator(mode="after")
+    def _distinct_pins(self) -> GpioSection:
+        pins = [s.pin for s in (self.arrival, self.estop_aux, self.guard, self.home) if s is not None]
+        dup = {p for p in pins if pins.count(p) > 1}
+        if dup:
+            raise ValueError(f"pin(s) used by more than one input: {', '.join(sorted(dup))}")
+        return self

@@ -1,0 +1,243 @@
+"""Modbus TCP server: the warehouse PLC polls the edge (the default mode).
+
+Why our own server and not pymodbus's: pymodbus 3.16's `ModbusTcpServer` accepts every peer and
+every connection count (its `ModbusProtocol` listener creates a handler per connection with no hook
+to refuse one by address or by number), has no idle timeout, and its framer resynchronises on bad
+bytes instead of letting us drop the one connection that sent them.  The issue asks for exactly
+those four controls, so the server side is this small asyncio shell around the pure
+`edge.fieldbus.modbus_pdu` (MBAP limits explicit, FC 1/2/3/4/5/6/15/16/23); pymodbus is the client
+in the tests and in client mode.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ipaddress
+from collections.abc import Awaitable, Callable
+
+from edge.fieldbus.base import (
+    BagArrived,
+    CommandReceived,
+    EventSink,
+    FieldbusError,
+    PeerHeartbeat,
+    Result,
+    ResultAcknowledged,
+    StationStatus,
+)
+from edge.fieldbus.config import ModbusSection
+from edge.fieldbus.handshake import Ack, Action, ClearValid, Handshake, Ignored, Publish, Show
+from edge.fieldbus.modbus_pdu import (
+    MBAP_HEADER_LEN,
+    MalformedFrame,
+    RegisterImage,
+    Write,
+    frame,
+    handle_pdu,
+    parse_mbap,
+)
+from edge.fieldbus.registers import BY_NAME, TRIGGER_COMMAND
+from edge.log import get_logger
+from edge.packml import Command
+
+log = get_logger("fieldbus.modbus_server")
+
+Sleep = Callable[[float], Awaitable[None]]
+
+
+class PlcLink:
+    """What server and client mode share: the register image, the handshake, and turning the
+    PLC's writes into events."""
+
+    def __init__(self, cfg: ModbusSection, source: str) -> None:
+        self.image = RegisterImage(cfg.word_order)
+        self.handshake = Handshake(cfg.max_queued_results)
+        self.status = StationStatus()
+        self.source = source
+        self._sink: EventSink | None = None
+        self._last_peer_heartbeat: int | None = None
+        self.image.show_status(self.status, result_valid=False)
+
+    def attach(self, sink: EventSink) -> None:
+        self._sink = sink
+
+    def _emit(self, event: CommandReceived | BagArrived | ResultAcknowledged | PeerHeartbeat) -> None:
+        if self._sink is not None:
+            self._sink(event)
+
+    def apply(self, action: Action) -> None:
+        if isinstance(action, Show):
+            self.image.show_result(action.result)
+            log.info("result_shown", sequence=action.result.sequence, queued=len(self.handshake.queued))
+        elif isinstance(action, ClearValid):
+            log.info("result_valid_cleared")
+        elif isinstance(action, Ignored):
+            log.debug("handshake_ignored", why=action.why)
+        self.image.show_status(self.status, self.handshake.result_valid)
+
+    def publish(self, result: Result) -> None:
+        self.apply(self.handshake.handle(Publish(result)))
+
+    def set_status(self, status: StationStatus) -> None:
+        self.status = status
+        self.image.show_status(status, self.handshake.result_valid)
+
+    def command(self, value: int) -> None:
+        if value == TRIGGER_COMMAND:
+            self._emit(BagArrived(self.source))
+        elif value:
+            self._emit(CommandReceived(Command(value), self.source))
+
+    def ack(self, sequence: int) -> None:
+        shown = self.handshake.shown
+        action = self.handshake.handle(Ack(sequence))
+        if not isinstance(action, Ignored) and shown is not None:
+            self._emit(ResultAcknowledged(shown.sequence, self.source))
+        self.apply(action)
+
+    def peer_heartbeat(self, value: int) -> None:
+        if value != self._last_peer_heartbeat:
+            self._last_peer_heartbeat = value
+            self._emit(PeerHeartbeat(value, self.source))
+
+    def take_writes(self, writes: list[Write]) -> None:
+        """React to what the peer wrote; trigger registers read back 0 once taken."""
+        for w in writes:
+            name = w.register.name
+            if name == "command":
+                self.image.holding[BY_NAME["command"].address] = 0
+                self.command(w.value)
+            elif name == "bag_arrived":
+                self.image.bits["coil"][BY_NAME["bag_arrived"].address] = False
+                if w.value:
+                    self._emit(BagArrived(self.source))
+            elif name == "ack_sequence":
+                self.ack(w.value)
+            elif name == "plc_heartbeat":
+                self.peer_heartbeat(w.value)
+
+
+class ModbusServer:
+    """A `FieldbusEndpoint` serving the register map to the PLC."""
+
+    name = "modbus-server"
+
+    def __init__(self, cfg: ModbusSection, *, sleep: Sleep = asyncio.sleep) -> None:
+        self.cfg = cfg
+        self._sleep = sleep
+        self.link = PlcLink(cfg, source="modbus")
+        self._networks = [ipaddress.ip_network(n, strict=False) for n in cfg.allow_clients]
+        self._server: asyncio.Server | None = None
+        self._connections: set[asyncio.Task[None]] = set()
+        self._heartbeat_task: asyncio.Task[None] | None = None
+        self.port: int = cfg.port
+
+    def __repr__(self) -> str:
+        state = "serving" if self._server else "stopped"
+        return f"<ModbusServer {self.cfg.bind_host}:{self.port} {state} connections={len(self._connections)}>"
+
+    @property
+    def image(self) -> RegisterImage:
+        return self.link.image
+
+    @property
+    def connection_count(self) -> int:
+        return len(self._connections)
+
+    async def start(self, sink: EventSink) -> None:
+        self.link.attach(sink)
+        try:
+            self._server = await asyncio.start_server(self._serve, self.cfg.bind_host, self.cfg.port)
+        except OSError as exc:
+            raise FieldbusError(
+                f"Modbus server cannot listen on {self.cfg.bind_host}:{self.cfg.port}: {exc.strerror}"
+            ) from exc
+        self.port = self._server.sockets[0].getsockname()[1]
+        self._heartbeat_task = asyncio.create_task(self._heartbeat(), name="modbus heartbeat")
+        log.info("modbus_server_listening", host=self.cfg.bind_host, port=self.port)
+
+    async def aclose(self) -> None:
+        if self._heartbeat_task is not None:
+            self._heartbeat_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._heartbeat_task
+            self._heartbeat_task = None
+        if self._server is not None:
+            self._server.close()
+            for task in list(self._connections):
+                task.cancel()
+            if self._connections:
+                await asyncio.gather(*self._connections, return_exceptions=True)
+            await self._server.wait_closed()
+            self._server = None
+            log.info("modbus_server_closed", port=self.port)
+
+    async def show_result(self, result: Result) -> None:
+        self.link.publish(result)
+
+    async def show_status(self, status: StationStatus) -> None:
+        self.link.set_status(status)
+
+    async def _heartbeat(self) -> None:
+        addr = BY_NAME["heartbeat"].address
+        while True:
+            await self._sleep(self.cfg.heartbeat_period_s)
+            self.image.holding[addr] = (self.image.holding[addr] + 1) & 0xFFFF
+
+    def _allowed(self, host: str) -> bool:
+        ip = ipaddress.ip_address(host.split("%")[0])
+        if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+            ip = ip.ipv4_mapped
+        return any(ip in net for net in self._networks)
+
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        peer = writer.get_extra_info("peername")
+        host = str(peer[0]) if peer else "?"
+        if not self._allowed(host):
+            log.warning("modbus_client_refused", peer=host, why="not in allow_clients")
+            writer.close()
+            return
+        if len(self._connections) >= self.cfg.max_connections:
+            log.warning("modbus_client_refused", peer=host, why=f"max_connections {self.cfg.max_connections}")
+            writer.close()
+            return
+        task = asyncio.current_task()
+        assert task is not None
+        self._connections.add(task)
+        log.info("modbus_client_connected", peer=host, connections=len(self._connections))
+        why = "closed by peer"
+        try:
+            why = await self._session(reader, writer)
+        except asyncio.CancelledError:
+            why = "server closing"
+            raise
+        except (ConnectionError, OSError) as exc:
+            why = f"connection error: {exc}"
+        finally:
+            self._connections.discard(task)
+            writer.close()
+            with contextlib.suppress(Exception, asyncio.CancelledError):
+                await writer.wait_closed()
+            log.info("modbus_client_disconnected", peer=host, why=why, connections=len(self._connections))
+
+    async def _session(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> str:
+        idle = self.cfg.idle_timeout_s
+        while True:
+            try:
+                header = await asyncio.wait_for(reader.readexactly(MBAP_HEADER_LEN), idle)
+                mbap = parse_mbap(header)
+                pdu = await asyncio.wait_for(reader.readexactly(mbap.pdu_len), idle)
+                response, writes, refused = handle_pdu(pdu, self.image)
+            except TimeoutError:
+                return f"idle for {idle} s"
+            except asyncio.IncompleteReadError as exc:
+                return "closed by peer" if not exc.partial else f"closed mid-frame after {len(exc.partial)} bytes"
+            except MalformedFrame as exc:
+                log.warning("modbus_frame_malformed", error=str(exc))
+                return f"malformed frame: {exc}"
+            if refused is not None:
+                log.debug("modbus_request_refused", function=pdu[0], exception=response[1], why=refused)
+            self.link.take_writes(writes)
+            writer.write(frame(mbap, response))
+            await writer.drain()
