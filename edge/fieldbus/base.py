@@ -60,7 +60,9 @@ class Result:
             if not math.isfinite(v) or not 0.0 <= v <= DIMENSION_MAX_MM:
                 raise FieldbusValueError(f"result {name} = {v!r} is outside 0..{DIMENSION_MAX_MM} mm")
         if not 0 <= self.cycle_time_ms <= 0xFFFFFFFF:
-            raise FieldbusValueError(f"result cycle_time_ms = {self.cycle_time_ms} is outside 0..4294967295 ms")
+            raise FieldbusValueError(
+                f"result cycle_time_ms = {self.cycle_time_ms} is outside 0..4294967295 ms"
+            )
         if self.status is ResultStatus.OK and self.reason is not ReasonCode.NONE:
             raise FieldbusValueError(f"an OK result carries no reason code, got {self.reason.slug}")
         if self.timestamp.tzinfo is None:

@@ -33,7 +33,9 @@ class ModbusClientSection(Section):
     command_address: int = Field(
         100, ge=0, le=65535, description="First PLC holding register of the command block (0-based)"
     )
-    poll_interval_s: float = Field(0.1, gt=0.0, le=10.0, json_schema_extra=unit("s"), description="Poll period")
+    poll_interval_s: float = Field(
+        0.1, gt=0.0, le=10.0, json_schema_extra=unit("s"), description="Poll period"
+    )
     timeout_s: float = Field(1.0, gt=0.0, le=30.0, json_schema_extra=unit("s"), description="Request timeout")
     backoff_initial_s: float = Field(
         0.5, gt=0.0, le=60.0, json_schema_extra=unit("s"), description="First reconnect delay"
@@ -47,7 +49,9 @@ class ModbusClientSection(Section):
         from edge.fieldbus.registers import COMMAND_BLOCK_COUNT, RESULT_BLOCK_COUNT
 
         if self.result_address + RESULT_BLOCK_COUNT > 65536:
-            raise ValueError(f"result block ({RESULT_BLOCK_COUNT} registers) does not fit above result_address")
+            raise ValueError(
+                f"result block ({RESULT_BLOCK_COUNT} registers) does not fit above result_address"
+            )
         if self.command_address + COMMAND_BLOCK_COUNT > 65536:
             raise ValueError(
                 f"command block ({COMMAND_BLOCK_COUNT} registers) does not fit above command_address"
@@ -80,7 +84,7 @@ class ModbusSection(Section):
     max_queued_results: int = Field(
         16, ge=1, le=1024, description="Unacknowledged results held in order behind the one shown"
     )
-    client: ModbusClientSection = Field(default_factory=ModbusClientSection)
+    client: ModbusClientSection = Field(default_factory=lambda: ModbusClientSection.model_validate({}))
 
     @field_validator("bind_host")
     @classmethod
@@ -120,11 +124,19 @@ class OpcUaSection(Section):
     enabled: bool = True
     bind_host: str = Field("127.0.0.1", description="Address the server listens on")
     port: int = Field(4840, ge=0, le=65535, description="Server port (0 picks a free port, for tests)")
-    allow_none_policy: bool = Field(False, description="Offer the unencrypted None endpoint (sim on loopback)")
-    anonymous: Literal["none", "read"] = Field("none", description="Anonymous clients: refused, or browse+read")
+    allow_none_policy: bool = Field(
+        False, description="Offer the unencrypted None endpoint (sim on loopback)"
+    )
+    anonymous: Literal["none", "read"] = Field(
+        "none", description="Anonymous clients: refused, or browse+read"
+    )
     users: list[OpcUaUser] = Field(default_factory=list)
-    trust_dir: str = Field("opcua/trusted", description="Trusted client certificates, under the state directory")
-    auto_trust_clients: bool = Field(False, description="Trust every client certificate (simulated station only)")
+    trust_dir: str = Field(
+        "opcua/trusted", description="Trusted client certificates, under the state directory"
+    )
+    auto_trust_clients: bool = Field(
+        False, description="Trust every client certificate (simulated station only)"
+    )
     publish_interval_ms: float = Field(
         20.0, ge=5.0, le=10000.0, json_schema_extra=unit("ms"), description="Fastest subscription interval"
     )
@@ -158,7 +170,8 @@ class GpioInputSection(Section):
             raise ValueError(f"pin {self.pin}: pull none needs active_high = true or false")
         if self.pull != "none" and self.active_high is not None:
             raise ValueError(
-                f"pin {self.pin}: active_high is implied by pull {self.pull} (up: active low, down: active high)"
+                f"pin {self.pin}: active_high is implied by pull {self.pull} "
+                "(up: active low, down: active high)"
             )
         return self
 
@@ -168,16 +181,20 @@ class GpioSection(Section):
 
     pin_factory: Literal["lgpio", "rpigpio", "mock"] = Field("lgpio", description="gpiozero pin back-end")
     arrival: GpioInputSection | None = Field(
-        default_factory=lambda: GpioInputSection(pin="GPIO17"), description="Bag-arrival photo-eye"
+        default_factory=lambda: GpioInputSection.model_validate({"pin": "GPIO17"}),
+        description="Bag-arrival photo-eye",
     )
     estop_aux: GpioInputSection | None = Field(
-        default_factory=lambda: GpioInputSection(pin="GPIO27"), description="E-stop relay auxiliary contact"
+        default_factory=lambda: GpioInputSection.model_validate({"pin": "GPIO27"}),
+        description="E-stop relay auxiliary contact",
     )
     guard: GpioInputSection | None = Field(
-        default_factory=lambda: GpioInputSection(pin="GPIO22"), description="Guard door switch"
+        default_factory=lambda: GpioInputSection.model_validate({"pin": "GPIO22"}),
+        description="Guard door switch",
     )
     home: GpioInputSection | None = Field(
-        default_factory=lambda: GpioInputSection(pin="GPIO23"), description="Rail home switch"
+        default_factory=lambda: GpioInputSection.model_validate({"pin": "GPIO23"}),
+        description="Rail home switch",
     )
 
     @model_validator(mode="after")

@@ -159,7 +159,9 @@ class RegisterImage:
             if reg is None:
                 raise ModbusRefusal(ExceptionCode.ILLEGAL_DATA_ADDRESS, f"{table} {a} is not in the map")
             if reg.access != "rw":
-                raise ModbusRefusal(ExceptionCode.ILLEGAL_DATA_ADDRESS, f"{reg.name} ({table} {a}) is read-only")
+                raise ModbusRefusal(
+                    ExceptionCode.ILLEGAL_DATA_ADDRESS, f"{reg.name} ({table} {a}) is read-only"
+                )
             regs.append(reg)
         return regs
 
@@ -240,7 +242,9 @@ def _dispatch(fc: int, pdu: bytes, image: RegisterImage) -> tuple[bytes, list[Wr
         _exact(pdu, 5, "FC5")
         address, raw = struct.unpack(">HH", pdu[1:5])
         if raw not in (0x0000, 0xFF00):
-            raise ModbusRefusal(ExceptionCode.ILLEGAL_DATA_VALUE, f"coil value 0x{raw:04X} is not 0x0000/0xFF00")
+            raise ModbusRefusal(
+                ExceptionCode.ILLEGAL_DATA_VALUE, f"coil value 0x{raw:04X} is not 0x0000/0xFF00"
+            )
         return pdu, image.write_bits(address, [raw == 0xFF00])
     if fc == 0x06:
         _exact(pdu, 5, "FC6")

@@ -210,8 +210,8 @@ class ModbusServer:
         try:
             why = await self._session(reader, writer)
         except asyncio.CancelledError:
+            # Only aclose() cancels handlers; asyncio's stream callback would log a re-raised cancel.
             why = "server closing"
-            raise
         except (ConnectionError, OSError) as exc:
             why = f"connection error: {exc}"
         finally:
@@ -232,12 +232,16 @@ class ModbusServer:
             except TimeoutError:
                 return f"idle for {idle} s"
             except asyncio.IncompleteReadError as exc:
-                return "closed by peer" if not exc.partial else f"closed mid-frame after {len(exc.partial)} bytes"
+                return (
+                    "closed by peer"
+                    if not exc.partial
+                    else f"closed mid-frame after {len(exc.partial)} bytes"
+                )
             except MalformedFrame as exc:
                 log.warning("modbus_frame_malformed", error=str(exc))
                 return f"malformed frame: {exc}"
             if refused is not None:
-                log.debug("modbus_request_refused", function=pdu[0], exception=response[1], why=refused)
+                log.debug("modbus_request_refused", function=pdu[0], exception_code=response[1], why=refused)
             self.link.take_writes(writes)
             writer.write(frame(mbap, response))
             await writer.drain()

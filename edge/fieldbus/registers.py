@@ -61,15 +61,15 @@ _COMMAND_LIST = ", ".join(f"{c.value} {c.name.title()}" for c in Command)
 REGISTERS: tuple[Register, ...] = (
     Register("heartbeat", "holding", 0, "uint16", 1, "", "r", "Counts up once a second, wraps 65535 → 0"),
     Register("packml_state", "holding", 1, "uint16", 1, "", "r", f"PackTags StateCurrent: {_STATE_LIST}"),
-    Register("unit_mode", "holding", 2, "uint16", 1, "", "r", "PackTags UnitMode: 1 Production, 2 Maintenance, 3 Manual"),
+    Register("unit_mode", "holding", 2, "uint16", 1, "", "r", "1 Production, 2 Maintenance, 3 Manual"),
     Register(
         "status_bits", "holding", 3, "uint16", 1, "", "r",
         "bit0 ready, bit1 busy, bit2 result valid, bit3 fault, bit4 interlocks healthy, bit5 rig homed",
     ),
     Register("fault_code", "holding", 4, "uint16", 1, "", "r", "0 = no fault"),
-    Register("sequence", "holding", 5, "uint16", 1, "", "r", "Sequence of the result shown, 1..65535 (0 = none yet)"),
+    Register("sequence", "holding", 5, "uint16", 1, "", "r", "Result shown, 1..65535 (0 = none yet)"),
     Register("result_status", "holding", 6, "uint16", 1, "", "r", "0 none, 1 OK, 2 rejected, 3 failed"),
-    Register("reason_code", "holding", 7, "uint16", 1, "", "r", "Why the result is not OK (0 = none); see edge.results"),
+    Register("reason_code", "holding", 7, "uint16", 1, "", "r", "Why not OK (0 none); see edge.results"),
     Register("length_01mm", "holding", 8, "uint16", 10, "mm", "r", "Length in 0.1 mm steps"),
     Register("width_01mm", "holding", 9, "uint16", 10, "mm", "r", "Width in 0.1 mm steps"),
     Register("height_01mm", "holding", 10, "uint16", 10, "mm", "r", "Height in 0.1 mm steps"),
@@ -90,7 +90,7 @@ REGISTERS: tuple[Register, ...] = (
     Register("fault", "discrete", 3, "bool", 1, "", "r", "Mirror of status bit 3"),
     Register("interlocks_healthy", "discrete", 4, "bool", 1, "", "r", "Mirror of status bit 4"),
     Register("rig_homed", "discrete", 5, "bool", 1, "", "r", "Mirror of status bit 5"),
-    Register("bag_arrived", "coil", 0, "bool", 1, "", "rw", "Write 1: a bag is in the station. Reads back 0 once taken"),
+    Register("bag_arrived", "coil", 0, "bool", 1, "", "rw", "Write 1: bag is here. Reads back 0 once taken"),
 )  # fmt: skip
 
 BY_NAME: dict[str, Register] = {r.name: r for r in REGISTERS}
@@ -143,10 +143,10 @@ def value_from_words(words: Sequence[int], reg_type: RegType, word_order: WordOr
     if reg_type == "uint16":
         return words[0]
     if reg_type == "int16":
-        return struct.unpack(">h", struct.pack(">H", words[0]))[0]  # type: ignore[no-any-return]
+        return struct.unpack(">h", struct.pack(">H", words[0]))[0]
     hi, lo = (words[0], words[1]) if word_order == "ABCD" else (words[1], words[0])
     fmt = {"uint32": ">I", "int32": ">i", "float32": ">f"}[reg_type]
-    return struct.unpack(fmt, struct.pack(">HH", hi, lo))[0]  # type: ignore[no-any-return]
+    return struct.unpack(fmt, struct.pack(">HH", hi, lo))[0]
 
 
 def status_word(status: StationStatus, result_valid: bool) -> int:
@@ -270,7 +270,8 @@ def render_doc() -> str:
     """docs/register-map.md, generated: `edge registers --doc > docs/register-map.md`."""
     return (
         "# Modbus register map\n\n"
-        "<!-- Generated from edge/fieldbus/registers.py by `edge registers --doc`; do not edit by hand. -->\n\n"
+        "<!-- Generated from edge/fieldbus/registers.py by `edge registers --doc`; "
+        "do not edit by hand. -->\n\n"
         "Addresses are 0-based (the number on the wire; add 1 for 1-based tools, 40001 for the classic "
         "holding-register notation).  32-bit values use ABCD word order unless `[modbus] word_order = "
         '"CDAB"` is configured; bytes within a word are always big-endian.  A value stored with scale *s* '
@@ -282,7 +283,10 @@ def render_doc() -> str:
         "- A `command` value that is not in the list, or a coil value other than 0/1: exception 03, "
         "illegal data value.\n"
         "- Function codes other than 1, 2, 3, 4, 5, 6, 15, 16, 23: exception 01, illegal function.\n"
-        "- A malformed frame (protocol id ≠ 0, MBAP length outside 2..254, truncated PDU): that connection is "
-        "closed; other clients carry on.\n"
-        "\n## Result handshake\n\n" + HANDSHAKE_DIAGRAM + "\n## Reading results with mbpoll\n\n" + MBPOLL_SNIPPET
+        "- A malformed frame (protocol id ≠ 0, MBAP length outside 2..254, truncated PDU): that "
+        "connection is closed; other clients carry on.\n"
+        "\n## Result handshake\n\n"
+        + HANDSHAKE_DIAGRAM
+        + "\n## Reading results with mbpoll\n\n"
+        + MBPOLL_SNIPPET
     )

@@ -67,7 +67,7 @@ def test_queue_full_is_refused_with_clear_message() -> None:
     hs = Handshake(max_queued=2)
     for seq in (1, 2, 3):
         hs.handle(Publish(result(seq)))
-    with pytest.raises(HandshakeError, match="result 4 refused: 2 results already wait .* sequence 1"):
+    with pytest.raises(HandshakeError, match=r"result 4 refused: 2 results already wait .* sequence 1"):
         hs.handle(Publish(result(4)))
     assert [r.sequence for r in hs.queued] == [2, 3]
 

@@ -1,0 +1,277 @@
+"""The Modbus server over real loopback sockets, with pymodbus as the PLC and raw sockets as the vandal."""
+
+from __future__ import annotations
+
+import asyncio
+import struct
+import time
+from collections.abc import AsyncIterator
+
+import pytest
+from pymodbus.client import AsyncModbusTcpClient
+
+from edge.fieldbus.base import (
+    BagArrived,
+    CommandReceived,
+    FieldbusEvent,
+    PeerHeartbeat,
+    ResultAcknowledged,
+    StationStatus,
+)
+from edge.fieldbus.config import ModbusSection
+from edge.fieldbus.modbus_server import ModbusServer
+from edge.fieldbus.registers import value_from_words
+from edge.packml import Command, State
+from tests.fieldbus.helpers import result
+
+pytestmark = [pytest.mark.anyio, pytest.mark.timeout(30)]
+
+
+class Never:
+    """An injected sleep that never returns: the heartbeat stays put unless a test ticks it."""
+
+    async def __call__(self, seconds: float) -> None:
+        await asyncio.Event().wait()
+
+
+async def _server(events: list[FieldbusEvent], **overrides: object) -> ModbusServer:
+    cfg = ModbusSection(port=0, **overrides)  # type: ignore[arg-type]
+    server = ModbusServer(cfg, sleep=Never())
+    await server.start(events.append)
+    return server
+
+
+async def _client(port: int) -> AsyncModbusTcpClient:
+    client = AsyncModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0, reconnect_delay=0)
+    assert await client.connect()
+    return client
+
+
+@pytest.fixture
+async def served() -> AsyncIterator[tuple[ModbusServer, list[FieldbusEvent]]]:
+    events: list[FieldbusEvent] = []
+    server = await _server(events)
+    yield server, events
+    await server.aclose()
+
+
+async def test_plc_reads_result_and_handshake_over_loopback(
+    served: tuple[ModbusServer, list[FieldbusEvent]],
+) -> None:
+    server, events = served
+    plc = await _client(server.port)
+    try:
+        await server.show_status(StationStatus(state=State.EXECUTE, busy=True))
+        await server.show_result(result(1, length_mm=612.3))
+        await server.show_result(result(2, length_mm=500.0))
+        rr = await plc.read_holding_registers(0, count=21)
+        assert not rr.isError()
+        regs = rr.registers
+        assert regs[1] == State.EXECUTE
+        assert regs[3] & 0b100, "result valid"
+        assert (regs[5], regs[8]) == (1, 6123)
+        assert value_from_words(regs[11:13], "float32", "ABCD") == pytest.approx(612.3, abs=1e-3)
+        # A wrong ack changes nothing; the right one shows the queued result.
+        assert not (await plc.write_register(101, 2)).isError()
+        assert (await plc.read_holding_registers(5, count=1)).registers == [1]
+        await plc.write_register(101, 1)
+        regs = (await plc.read_holding_registers(0, count=21)).registers
+        assert (regs[5], regs[8], regs[3] & 0b100) == (2, 5000, 0b100)
+        await plc.write_register(101, 2)
+        regs = (await plc.read_holding_registers(0, count=21)).registers
+        assert regs[3] & 0b100 == 0, "valid clears after the last ack"
+        assert regs[5] == 2, "values stay readable"
+        assert [e for e in events if isinstance(e, ResultAcknowledged)] == [
+            ResultAcknowledged(1, "modbus"),
+            ResultAcknowledged(2, "modbus"),
+        ]
+    finally:
+        plc.close()
+
+
+async def test_commands_trigger_and_plc_heartbeat_become_events(
+    served: tuple[ModbusServer, list[FieldbusEvent]],
+) -> None:
+    server, events = served
+    plc = await _client(server.port)
+    try:
+        await plc.write_register(100, int(Command.START))
+        assert (await plc.read_holding_registers(100, count=1)).registers == [0], "command reads back 0"
+        await plc.write_register(100, 100)
+        await plc.write_coil(0, True)
+        assert (await plc.read_coils(0, count=1)).bits[0] is False
+        await plc.write_register(102, 41)
+        await plc.write_register(102, 41)
+        await plc.write_register(102, 42)
+        rr = await plc.write_register(100, 77)
+        assert rr.isError() and rr.exception_code == 3
+    finally:
+        plc.close()
+    assert events == [
+        CommandReceived(Command.START, "modbus"),
+        BagArrived("modbus"),
+        BagArrived("modbus"),
+        PeerHeartbeat(41, "modbus"),
+        PeerHeartbeat(42, "modbus"),
+    ]
+
+
+async def test_write_to_read_only_is_exception_02_and_unknown_fc_is_01(
+    served: tuple[ModbusServer, list[FieldbusEvent]],
+) -> None:
+    server, _ = served
+    await server.show_result(result(4))
+    plc = await _client(server.port)
+    try:
+        before = (await plc.read_holding_registers(0, count=21)).registers
+        rr = await plc.write_registers(5, [9, 9])
+        assert rr.isError() and rr.exception_code == 2
+        rr = await plc.write_register(0, 1)
+        assert rr.isError() and rr.exception_code == 2
+        rr = await plc.read_holding_registers(0, count=21)
+        assert rr.registers == before
+        # FC 8 (diagnostics) is not supported: exception 01.
+        rr = await plc.diag_query_data(b"\x12\x34")
+        assert rr.isError() and rr.exception_code == 1
+    finally:
+        plc.close()
+
+
+async def _raw_exchange(port: int, payload: bytes) -> bytes:
+    """Send bytes on a fresh connection and return everything until the server closes it (a reset,
+    which the kernel sends when the server closes with our bytes unread, counts as closed)."""
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        writer.write(payload)
+        await writer.drain()
+        return await asyncio.wait_for(reader.read(), 5)
+    except ConnectionResetError:
+        return b""
+    finally:
+        writer.close()
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        struct.pack(">HHHB", 1, 7, 6, 1) + bytes([3, 0, 0, 0, 1]),  # protocol id 7
+        struct.pack(">HHHB", 1, 0, 1, 1),  # MBAP length too small
+        struct.pack(">HHHB", 1, 0, 2000, 1) + b"\x03" * 300,  # oversize
+        struct.pack(">HHHB", 1, 0, 3, 1) + bytes([3, 0]),  # truncated PDU inside a complete frame
+        b"GET / HTTP/1.1\r\nHost: plc\r\n\r\n",  # garbage
+    ],
+    ids=["protocol-id", "short-length", "oversize", "truncated-pdu", "garbage"],
+)
+async def test_malformed_frame_drops_only_that_connection(
+    served: tuple[ModbusServer, list[FieldbusEvent]], payload: bytes
+) -> None:
+    server, _ = served
+    await server.show_result(result(11))
+    plc = await _client(server.port)
+    try:
+        assert (await plc.read_holding_registers(5, count=1)).registers == [11]
+        assert await _raw_exchange(server.port, payload) == b"", "server closes without answering"
+        assert (await plc.read_holding_registers(5, count=1)).registers == [11], "other client carries on"
+    finally:
+        plc.close()
+
+
+async def test_valid_raw_frame_gets_echoed_transaction_id(
+    served: tuple[ModbusServer, list[FieldbusEvent]],
+) -> None:
+    server, _ = served
+    reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+    try:
+        writer.write(struct.pack(">HHHB", 0xBEEF, 0, 6, 17) + bytes([3, 0, 1, 0, 1]))
+        resp = await asyncio.wait_for(reader.readexactly(11), 5)
+        assert resp == struct.pack(">HHHB", 0xBEEF, 0, 5, 17) + bytes([3, 2, 0, int(State.STOPPED)])
+    finally:
+        writer.close()
+
+
+async def test_allow_list_refuses_other_addresses() -> None:
+    events: list[FieldbusEvent] = []
+    server = await _server(events, allow_clients=["10.0.0.0/8"])
+    try:
+        assert (
+            await _raw_exchange(server.port, struct.pack(">HHHB", 1, 0, 6, 1) + bytes([3, 0, 0, 0, 1])) == b""
+        )
+    finally:
+        await server.aclose()
+
+
+async def test_connection_limit_refuses_the_extra_client_only() -> None:
+    events: list[FieldbusEvent] = []
+    server = await _server(events, max_connections=2)
+    a, b = await _client(server.port), await _client(server.port)
+    try:
+        request = struct.pack(">HHHB", 1, 0, 6, 1) + bytes([3, 0, 0, 0, 1])
+        assert await _raw_exchange(server.port, request) == b""
+        assert not (await a.read_holding_registers(0, count=1)).isError()
+        assert not (await b.read_holding_registers(0, count=1)).isError()
+    finally:
+        a.close()
+        b.close()
+        await server.aclose()
+
+
+async def test_idle_client_is_dropped() -> None:
+    events: list[FieldbusEvent] = []
+    server = await _server(events, idle_timeout_s=0.2)
+    try:
+        reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+        t0 = time.monotonic()
+        assert await asyncio.wait_for(reader.read(), 5) == b""
+        assert 0.15 < time.monotonic() - t0 < 3
+        writer.close()
+        assert server.connection_count == 0
+    finally:
+        await server.aclose()
+
+
+async def test_heartbeat_counts_with_injected_sleep() -> None:
+    ticks: asyncio.Queue[None] = asyncio.Queue()
+    slept: list[float] = []
+
+    async def sleep(seconds: float) -> None:
+        slept.append(seconds)
+        await ticks.get()
+
+    server = ModbusServer(ModbusSection(port=0), sleep=sleep)
+    await server.start(lambda e: None)
+    try:
+        for _ in range(3):
+            ticks.put_nowait(None)
+        for _ in range(10):
+            await asyncio.sleep(0)
+        assert server.image.get("heartbeat") == 3
+        assert slept[:3] == [1.0, 1.0, 1.0]
+    finally:
+        await server.aclose()
+
+
+async def test_read_latency_p50_p99(served: tuple[ModbusServer, list[FieldbusEvent]]) -> None:
+    server, _ = served
+    plc = await _client(server.port)
+    samples: list[float] = []
+    try:
+        for _ in range(300):
+            t0 = time.perf_counter()
+            rr = await plc.read_holding_registers(0, count=21)
+            samples.append((time.perf_counter() - t0) * 1000)
+            assert not rr.isError()
+    finally:
+        plc.close()
+    samples.sort()
+    p50, p99 = samples[len(samples) // 2], samples[int(len(samples) * 0.99)]
+    print(f"\nmodbus FC3 x21 read over loopback: p50 {p50:.2f} ms, p99 {p99:.2f} ms")
+    assert p99 < 50.0
+
+
+async def test_bind_failure_is_a_fieldbus_error(served: tuple[ModbusServer, list[FieldbusEvent]]) -> None:
+    from edge.fieldbus.base import FieldbusError
+
+    server, _ = served
+    other = ModbusServer(ModbusSection(port=server.port), sleep=Never())
+    with pytest.raises(FieldbusError, match=rf"cannot listen on 127.0.0.1:{server.port}"):
+        await other.start(lambda e: None)
