@@ -137,9 +137,6 @@ class OpcUaSection(Section):
     auto_trust_clients: bool = Field(
         False, description="Trust every client certificate (simulated station only)"
     )
-    publish_interval_ms: float = Field(
-        20.0, ge=5.0, le=10000.0, json_schema_extra=unit("ms"), description="Fastest subscription interval"
-    )
 
     @field_validator("bind_host")
     @classmethod

@@ -1,0 +1,455 @@
+"""OPC UA server for SCADA (asyncua 2.1), with asyncua's permissive defaults replaced.
+
+asyncua out of the box offers a None endpoint, lets anyone in, and makes any user called "admin" an
+administrator.  Here: only the Basic256Sha256 (Sign, SignAndEncrypt) and Aes128_Sha256_RsaOaep
+endpoints unless the None policy is configured; users come from config with scrypt hashes and one of
+three roles; anonymous may browse and read or nothing at all; methods need an operator; no
+variable is writable by anybody; client certificates must be in the trust folder (auto-trust only on
+the simulated station).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import shutil
+import socket
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+from asyncua import Node, Server, ua
+from asyncua.common.utils import ServiceError
+from asyncua.crypto.cert_gen import setup_self_signed_certificate
+from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
+from asyncua.crypto.validator import CertificateValidator, CertificateValidatorOptions
+from asyncua.server.user_managers import UserManager
+from cryptography import x509
+from cryptography.hazmat.primitives.serialization import Encoding
+from cryptography.x509.oid import ExtendedKeyUsageOID
+
+from edge.fieldbus.base import (
+    INTERLOCK_NAMES,
+    BagArrived,
+    CommandReceived,
+    EventSink,
+    FieldbusError,
+    Result,
+    StationStatus,
+)
+from edge.fieldbus.config import OpcUaSection
+from edge.fieldbus.passwords import verify_password
+from edge.log import get_logger
+from edge.packml import Command, State
+from edge.results import ResultStatus
+
+log = get_logger("fieldbus.opcua")
+
+Role = Literal["viewer", "operator", "admin"]
+
+#: UNECE Rec. 20 common codes, encoded as OPC UA Part 8 prescribes (one byte per character).
+UNECE_NAMESPACE = "http://www.opcfoundation.org/UA/units/un/cefact"
+UNITS: dict[str, tuple[str, str, str]] = {
+    "mm": ("MMT", "mm", "millimetre"),
+    "L": ("LTR", "l", "litre"),
+    "ms": ("C26", "ms", "millisecond"),
+    "deg": ("DD", "°", "degree [unit of angle]"),
+}
+
+
+def _std(identifier: int) -> ua.NodeId:
+    """A node id in the standard namespace 0."""
+    return ua.NodeId(ua.Int32(identifier))
+
+
+def _auto_id(ns: int) -> ua.NodeId:
+    """A node id the server assigns, in namespace ``ns``."""
+    return ua.NodeId(ua.Int32(0), ua.Int16(ns))
+
+
+def unece_unit_id(code: str) -> int:
+    uid = 0
+    for ch in code:
+        uid = (uid << 8) | ord(ch)
+    return uid
+
+
+def eu_information(unit: str) -> ua.EUInformation:
+    code, display, description = UNITS[unit]
+    return ua.EUInformation(
+        NamespaceUri=UNECE_NAMESPACE,
+        UnitId=unece_unit_id(code),
+        DisplayName=ua.LocalizedText(display),
+        Description=ua.LocalizedText(description),
+    )
+
+
+# --- users and permissions --------------------------------------------------------------------------
+
+
+@dataclass
+class StationUser(User):
+    """An asyncua user carrying our role."""
+
+    station_role: Role = "viewer"
+
+
+class StationUserManager(UserManager):
+    """Users from config; anonymous only when configured; nobody is admin by name alone."""
+
+    def __init__(self, cfg: OpcUaSection) -> None:
+        self._users = {u.name: u for u in cfg.users}
+        self._anonymous = cfg.anonymous == "read"
+
+    def get_user(
+        self, iserver: Any, username: str | None = None, password: str | None = None, certificate: Any = None
+    ) -> User | None:
+        if username is None:
+            if self._anonymous:  # X509 identity tokens are not offered, so no user name means anonymous
+                return StationUser(role=UserRole.Anonymous, name=None, station_role="viewer")
+            log.warning("opcua_login_refused", user="(anonymous)", why="anonymous access is off")
+            return None
+        entry = self._users.get(username)
+        if entry is None or password is None or not verify_password(password, entry.password_hash):
+            log.warning("opcua_login_refused", user=username, why="unknown user or wrong password")
+            return None
+        log.info("opcua_login", user=username, role=entry.role)
+        # Never asyncua's Admin role: it skips the node access levels, so it could write measurements.
+        return StationUser(role=UserRole.User, name=username, station_role=entry.role)
+
+
+def _ids(*names: str) -> frozenset[ua.NodeId]:
+    return frozenset(_std(getattr(ua.ObjectIds, f"{n}Request_Encoding_DefaultBinary")) for n in names)
+
+
+_READ = _ids(
+    "CreateSession", "CloseSession", "ActivateSession", "Read", "Browse", "BrowseNext", "GetEndpoints",
+    "FindServers", "TranslateBrowsePathsToNodeIds", "CreateSubscription", "ModifySubscription",
+    "DeleteSubscriptions", "TransferSubscriptions", "CreateMonitoredItems", "ModifyMonitoredItems",
+    "DeleteMonitoredItems", "SetMonitoringMode", "SetPublishingMode", "Publish", "Republish",
+    "CloseSecureChannel", "RegisterNodes", "UnregisterNodes",
+)  # fmt: skip
+_CALL = _ids("Call")
+
+#: What each role may ask for.  Nobody writes attributes, adds or deletes nodes remotely: every value
+#: the server shows is the station's to set.  Admin has the operator's rights today; it exists so
+#: configuration methods can be added for it without re-issuing user lists.
+ROLE_SERVICES: dict[Role, frozenset[ua.NodeId]] = {
+    "viewer": _READ,
+    "operator": _READ | _CALL,
+    "admin": _READ | _CALL,
+}
+
+
+class RoleRuleset(SimpleRoleRuleset):
+    """Role-based permissions by our roles (replaces asyncua's admin/user/anonymous table)."""
+
+    def check_validity(self, user: User | None, action_type_id: ua.NodeId, body: Any) -> bool:
+        if not isinstance(user, StationUser):
+            return False
+        role = user.station_role
+        allowed = action_type_id in ROLE_SERVICES[role]
+        if not allowed:
+            log.warning("opcua_request_refused", user=user.name or "(anonymous)", role=role)
+        return allowed
+
+
+class TrustFolderValidator:
+    """Trust exactly the client certificates in a folder (DER or PEM), read afresh for every session so a
+    certificate copied in (or removed) takes effect without a restart; time, application URI and key
+    usage are checked as asyncua's validator does."""
+
+    def __init__(self, trust_dir: Path) -> None:
+        self.trust_dir = trust_dir
+        self._checks = CertificateValidator(
+            CertificateValidatorOptions.EXT_VALIDATION | CertificateValidatorOptions.PEER_CLIENT
+        )
+
+    def trusted(self) -> set[bytes]:
+        found: set[bytes] = set()
+        for path in sorted(self.trust_dir.glob("*")):
+            if path.suffix.lower() not in (".der", ".pem", ".crt"):
+                continue
+            data = path.read_bytes()
+            try:
+                cert = (
+                    x509.load_pem_x509_certificate(data)
+                    if data.lstrip().startswith(b"-----")
+                    else x509.load_der_x509_certificate(data)
+                )
+            except ValueError:
+                log.warning("opcua_trust_file_unreadable", file=str(path))
+                continue
+            found.add(cert.public_bytes(Encoding.DER))
+        return found
+
+    async def __call__(self, cert: x509.Certificate, app_description: ua.ApplicationDescription) -> None:
+        await self._checks.validate(cert, app_description)
+        if cert.public_bytes(Encoding.DER) not in self.trusted():
+            log.warning(
+                "opcua_client_untrusted", app=app_description.ApplicationUri, folder=str(self.trust_dir)
+            )
+            raise ServiceError(ua.StatusCodes.BadCertificateUntrusted)
+
+
+class AutoTrustValidator:
+    """Simulated station only: accept any client certificate and file it in the trust folder."""
+
+    def __init__(self, trust_dir: Path) -> None:
+        self.trust_dir = trust_dir
+
+    async def __call__(self, cert: x509.Certificate, app_description: ua.ApplicationDescription) -> None:
+        name = f"{cert.fingerprint(cert.signature_hash_algorithm or _sha256()).hex()[:16]}.der"
+        path = self.trust_dir / name
+        if not path.exists():
+            path.write_bytes(cert.public_bytes(Encoding.DER))
+            log.warning("opcua_client_auto_trusted", file=str(path), app=app_description.ApplicationUri)
+
+
+def _sha256() -> Any:
+    from cryptography.hazmat.primitives import hashes
+
+    return hashes.SHA256()
+
+
+# --- the server -------------------------------------------------------------------------------------
+
+
+class OpcUaServer:
+    """A `FieldbusEndpoint` publishing the station to SCADA."""
+
+    name = "opcua"
+
+    def __init__(self, cfg: OpcUaSection, station_name: str, state_dir: Path, *, sim: bool = False) -> None:
+        if cfg.auto_trust_clients and not sim:
+            raise FieldbusError("opcua.auto_trust_clients is allowed only on the simulated station (--sim)")
+        self.cfg = cfg
+        self.station_name = station_name
+        self.state_dir = Path(state_dir)
+        self.sim = sim
+        self.app_uri = f"urn:edge:{station_name}"
+        self.endpoint_url = f"opc.tcp://{cfg.bind_host}:{cfg.port}/edge/"
+        self._server: Server | None = None
+        self._sink: EventSink | None = None
+        self._nodes: dict[str, Node] = {}
+        self._counts = {"measured": 0, "rejected": 0, "failed": 0}
+
+    @property
+    def cert_path(self) -> Path:
+        return self.state_dir / "opcua" / "server_cert.der"
+
+    @property
+    def key_path(self) -> Path:
+        return self.state_dir / "opcua" / "server_key.pem"
+
+    @property
+    def trust_dir(self) -> Path:
+        return self.state_dir / self.cfg.trust_dir
+
+    def __repr__(self) -> str:
+        return f"<OpcUaServer {self.endpoint_url} {'running' if self._server else 'stopped'}>"
+
+    async def start(self, sink: EventSink) -> None:
+        self._sink = sink
+        try:
+            await self._start()
+        except FieldbusError:
+            raise
+        except (OSError, ua.UaError) as exc:
+            await self.aclose()
+            raise FieldbusError(f"OPC UA server cannot start on {self.endpoint_url}: {exc}") from exc
+
+    async def _start(self) -> None:
+        self.cert_path.parent.mkdir(parents=True, exist_ok=True)
+        self.trust_dir.mkdir(parents=True, exist_ok=True)
+        first = not self.cert_path.exists()
+        await setup_self_signed_certificate(
+            self.key_path,
+            self.cert_path,
+            self.app_uri,
+            socket.gethostname(),
+            [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH],
+            {"organizationName": "edge", "commonName": self.station_name},
+        )
+        if first:
+            log.info("opcua_certificate_generated", path=str(self.cert_path))
+
+        server = Server(user_manager=StationUserManager(self.cfg))
+        await server.init()
+        server.allow_remote_admin(False)
+        server.set_endpoint(self.endpoint_url)
+        server.set_server_name(f"edge {self.station_name}")
+        await server.set_application_uri(self.app_uri)
+        await server.load_certificate(str(self.cert_path))
+        await server.load_private_key(str(self.key_path))
+        policies = [
+            ua.SecurityPolicyType.Basic256Sha256_Sign,
+            ua.SecurityPolicyType.Basic256Sha256_SignAndEncrypt,
+            ua.SecurityPolicyType.Aes128Sha256RsaOaep_SignAndEncrypt,
+        ]
+        if self.cfg.allow_none_policy:
+            policies.insert(0, ua.SecurityPolicyType.NoSecurity)
+        server.set_security_policy(policies, permission_ruleset=RoleRuleset())
+        tokens: list[type] = [ua.UserNameIdentityToken]
+        if self.cfg.anonymous == "read":
+            tokens.append(ua.AnonymousIdentityToken)
+        server.set_identity_tokens(tokens)
+        if self.cfg.auto_trust_clients:
+            server.set_certificate_validator(AutoTrustValidator(self.trust_dir))
+        else:
+            server.set_certificate_validator(TrustFolderValidator(self.trust_dir))
+        await self._build_tree(server)
+        await server.start()
+        self._server = server
+        log.info("opcua_server_listening", url=self.endpoint_url, none_policy=self.cfg.allow_none_policy)
+
+    async def _build_tree(self, server: Server) -> None:
+        idx = await server.register_namespace(self.app_uri)
+        self.ns = idx
+        root = await server.nodes.objects.add_object(idx, self.station_name)
+        self._nodes["root"] = root
+        meas = await root.add_object(idx, "Measurement")
+        for name, unit in (("Length", "mm"), ("Width", "mm"), ("Height", "mm"), ("Volume", "L")):
+            node = await meas.add_variable(
+                idx, name, 0.0, varianttype=ua.VariantType.Double, datatype=ua.ObjectIds.Double
+            )
+            await node.add_property(
+                _auto_id(idx), ua.QualifiedName("EngineeringUnits", 0), eu_information(unit),
+                datatype=_std(ua.ObjectIds.EUInformation),
+            )  # fmt: skip
+            self._nodes[f"Measurement.{name}"] = node
+        await self._var(meas, "Measurement.Sequence", 0, ua.VariantType.UInt32)
+        await self._var(
+            meas, "Measurement.Timestamp", datetime(1970, 1, 1, tzinfo=UTC), ua.VariantType.DateTime
+        )
+        await self._var(meas, "Measurement.Status", int(ResultStatus.NONE), ua.VariantType.Int32)
+        await self._var(meas, "Measurement.ReasonCode", 0, ua.VariantType.Int32)
+        state = await root.add_object(idx, "State")
+        await self._var(state, "State.StateCurrent", int(State.STOPPED), ua.VariantType.Int32)
+        await self._var(state, "State.StateName", State.STOPPED.name.title(), ua.VariantType.String)
+        await self._var(state, "State.UnitMode", 1, ua.VariantType.Int32)
+        await self._var(state, "State.FaultCode", 0, ua.VariantType.UInt16)
+        await self._var(state, "State.FaultText", "", ua.VariantType.String)
+        interlocks = await state.add_object(idx, "Interlocks")
+        for name in INTERLOCK_NAMES:
+            await self._var(interlocks, f"State.Interlocks.{_camel(name)}", False, ua.VariantType.Boolean)
+        rig = await root.add_object(idx, "Rig")
+        angle = await self._var(rig, "Rig.Angle", 0.0, ua.VariantType.Double)
+        await angle.add_property(
+            _auto_id(idx), ua.QualifiedName("EngineeringUnits", 0), eu_information("deg"),
+            datatype=_std(ua.ObjectIds.EUInformation),
+        )  # fmt: skip
+        await self._var(rig, "Rig.Homed", False, ua.VariantType.Boolean)
+        stats = await root.add_object(idx, "Statistics")
+        await self._var(stats, "Statistics.BagsMeasured", 0, ua.VariantType.UInt32)
+        await self._var(stats, "Statistics.BagsRejected", 0, ua.VariantType.UInt32)
+        await self._var(stats, "Statistics.BagsFailed", 0, ua.VariantType.UInt32)
+        cycle = await self._var(stats, "Statistics.LastCycleTime", 0.0, ua.VariantType.Double)
+        await cycle.add_property(
+            _auto_id(idx), ua.QualifiedName("EngineeringUnits", 0), eu_information("ms"),
+            datatype=_std(ua.ObjectIds.EUInformation),
+        )  # fmt: skip
+        accepted = ua.Argument(
+            Name="Accepted",
+            DataType=_std(ua.ObjectIds.Boolean),
+            ValueRank=-1,
+            Description=ua.LocalizedText("True when the station took the command into its queue"),
+        )
+        for cmd in (Command.RESET, Command.START, Command.STOP, Command.ABORT, Command.CLEAR):
+            await root.add_method(idx, cmd.name.title(), self._command_method(cmd), [], [accepted])
+        source = ua.Argument(
+            Name="Source",
+            DataType=_std(ua.ObjectIds.String),
+            ValueRank=-1,
+            Description=ua.LocalizedText("Who reports the bag (free text for the log, e.g. 'scada-hmi')"),
+        )
+        await root.add_method(idx, "Trigger", self._trigger, [source], [accepted])
+
+    async def _var(self, parent: Node, key: str, value: Any, vtype: ua.VariantType) -> Node:
+        node = await parent.add_variable(self.ns, key.rsplit(".", 1)[1], value, varianttype=vtype)
+        # Read-only for everybody (the default access level; asserted by a test, said here for the reader).
+        self._nodes[key] = node
+        return node
+
+    def _emit(self, event: CommandReceived | BagArrived) -> None:
+        if self._sink is not None:
+            self._sink(event)
+
+    def _command_method(self, cmd: Command) -> Any:
+        async def call(parent: ua.NodeId) -> list[ua.Variant]:
+            self._emit(CommandReceived(cmd, "opcua"))
+            log.info("opcua_command", command=cmd.name)
+            return [ua.Variant(True, ua.VariantType.Boolean)]
+
+        return call
+
+    async def _trigger(self, parent: ua.NodeId, source: ua.Variant) -> list[ua.Variant] | ua.CallMethodResult:
+        text = source.Value
+        if not isinstance(text, str) or len(text) > 64:
+            # Per Part 4 Call: the call fails as a whole, and the argument says why.
+            log.warning("opcua_trigger_refused", why="Source must be a string of at most 64 characters")
+            return ua.CallMethodResult(
+                StatusCode=ua.StatusCode(ua.UInt32(ua.StatusCodes.BadInvalidArgument)),
+                InputArgumentResults=[ua.StatusCode(ua.UInt32(ua.StatusCodes.BadOutOfRange))],
+            )
+        self._emit(BagArrived(f"opcua:{text}" if text else "opcua"))
+        return [ua.Variant(True, ua.VariantType.Boolean)]
+
+    async def _write(self, key: str, value: Any, vtype: ua.VariantType) -> None:
+        await self._nodes[key].write_value(ua.DataValue(ua.Variant(value, vtype)))
+
+    async def show_result(self, result: Result) -> None:
+        if self._server is None:
+            return
+        d = ua.VariantType.Double
+        # Sequence last: a subscriber keyed on it sees a complete result.
+        await self._write("Measurement.Length", result.length_mm, d)
+        await self._write("Measurement.Width", result.width_mm, d)
+        await self._write("Measurement.Height", result.height_mm, d)
+        await self._write("Measurement.Volume", result.volume_l, d)
+        await self._write("Measurement.Status", int(result.status), ua.VariantType.Int32)
+        await self._write("Measurement.ReasonCode", int(result.reason), ua.VariantType.Int32)
+        await self._write("Measurement.Timestamp", result.timestamp, ua.VariantType.DateTime)
+        key = {ResultStatus.OK: "measured", ResultStatus.REJECTED: "rejected", ResultStatus.FAILED: "failed"}
+        if result.status in key:
+            self._counts[key[result.status]] += 1
+        await self._write("Statistics.BagsMeasured", self._counts["measured"], ua.VariantType.UInt32)
+        await self._write("Statistics.BagsRejected", self._counts["rejected"], ua.VariantType.UInt32)
+        await self._write("Statistics.BagsFailed", self._counts["failed"], ua.VariantType.UInt32)
+        await self._write("Statistics.LastCycleTime", float(result.cycle_time_ms), d)
+        await self._write("Measurement.Sequence", result.sequence, ua.VariantType.UInt32)
+
+    async def show_status(self, status: StationStatus) -> None:
+        if self._server is None:
+            return
+        await self._write("State.StateCurrent", int(status.state), ua.VariantType.Int32)
+        await self._write("State.StateName", status.state.name.title(), ua.VariantType.String)
+        await self._write("State.UnitMode", int(status.unit_mode), ua.VariantType.Int32)
+        await self._write("State.FaultCode", status.fault_code, ua.VariantType.UInt16)
+        await self._write("State.FaultText", status.fault_text, ua.VariantType.String)
+        for name in INTERLOCK_NAMES:
+            on = bool(status.interlocks.get(name, False))
+            await self._write(f"State.Interlocks.{_camel(name)}", on, ua.VariantType.Boolean)
+        await self._write("Rig.Angle", status.rig_angle_deg, ua.VariantType.Double)
+        await self._write("Rig.Homed", status.rig_homed, ua.VariantType.Boolean)
+
+    async def aclose(self) -> None:
+        server, self._server = self._server, None
+        if server is not None:
+            try:
+                await asyncio.shield(server.stop())
+            except Exception as exc:
+                raise FieldbusError(f"OPC UA server did not stop cleanly: {exc}") from exc
+            log.info("opcua_server_closed", url=self.endpoint_url)
+
+
+def _camel(name: str) -> str:
+    return "".join(part.title() for part in name.split("_"))
+
+
+def trust_client_certificate(cert_file: Path, trust_dir: Path) -> Path:
+    """Copy a client certificate into the trust folder (what `edge opcua trust` does)."""
+    trust_dir.mkdir(parents=True, exist_ok=True)
+    dest = trust_dir / cert_file.name
+    shutil.copyfile(cert_file, dest)
+    return dest

@@ -1,0 +1,255 @@
+"""The OPC UA server with a real asyncua Client over loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+from asyncua import Client, ua
+from asyncua.crypto.cert_gen import setup_self_signed_certificate
+from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+from cryptography.x509.oid import ExtendedKeyUsageOID
+
+from edge.fieldbus.base import BagArrived, CommandReceived, FieldbusError, FieldbusEvent, StationStatus
+from edge.fieldbus.config import OpcUaSection, OpcUaUser
+from edge.fieldbus.opcua_server import OpcUaServer, unece_unit_id
+from edge.fieldbus.passwords import hash_password
+from edge.packml import Command, State
+from tests.fieldbus.helpers import result
+
+pytestmark = [pytest.mark.anyio, pytest.mark.timeout(60)]
+
+STATION = "edge-test"
+CLIENT_URI = "urn:edge:test-client"
+# Cheap scrypt parameters keep the test fast; the format and the check are the production ones.
+USERS = [
+    OpcUaUser(name="viewer", password_hash=hash_password("view-pw", n=2**10), role="viewer"),
+    OpcUaUser(name="op", password_hash=hash_password("op-pw", n=2**10), role="operator"),
+    OpcUaUser(name="root", password_hash=hash_password("root-pw", n=2**10), role="admin"),
+]
+
+
+@pytest.fixture(scope="module")
+def anyio_backend() -> str:
+    return "asyncio"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Running:
+    def __init__(self, server: OpcUaServer, events: list[FieldbusEvent]) -> None:
+        self.server = server
+        self.events = events
+        self.url = server.endpoint_url
+
+
+@pytest.fixture(scope="module")
+async def running(tmp_path_factory: pytest.TempPathFactory) -> AsyncIterator[Running]:
+    cfg = OpcUaSection(port=_free_port(), allow_none_policy=True, anonymous="read", users=USERS)
+    events: list[FieldbusEvent] = []
+    server = OpcUaServer(cfg, STATION, tmp_path_factory.mktemp("state"))
+    await server.start(events.append)
+    yield Running(server, events)
+    await server.aclose()
+
+
+@pytest.fixture(scope="module")
+async def client_cert(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    d = tmp_path_factory.mktemp("client")
+    key, cert = d / "client_key.pem", d / "client_cert.der"
+    await setup_self_signed_certificate(
+        key, cert, CLIENT_URI, "localhost", [ExtendedKeyUsageOID.CLIENT_AUTH], {"commonName": "test-client"}
+    )
+    return key, cert
+
+
+def _client(url: str, user: str | None = None, password: str | None = None) -> Client:
+    c = Client(url, timeout=5)
+    if user:
+        c.set_user(user)
+        c.set_password(password or "")
+    return c
+
+
+async def _station(c: Client) -> tuple[int, ua.Node]:
+    ns = await c.get_namespace_index(f"urn:edge:{STATION}")
+    return ns, await c.nodes.objects.get_child([f"{ns}:{STATION}"])
+
+
+async def test_browse_tree_and_engineering_units(running: Running) -> None:
+    async with _client(running.url) as c:
+        ns, station = await _station(c)
+        names = {(await n.read_browse_name()).Name for n in await station.get_children()}
+        assert {"Measurement", "State", "Rig", "Statistics"} <= names
+        assert {"Reset", "Start", "Stop", "Abort", "Clear", "Trigger"} <= names
+        length = await station.get_child([f"{ns}:Measurement", f"{ns}:Length"])
+        assert await length.read_data_type_as_variant_type() == ua.VariantType.Double
+        eu = await (await length.get_child(["0:EngineeringUnits"])).read_value()
+        assert eu.UnitId == unece_unit_id("MMT") == 5066068
+        assert eu.NamespaceUri == "http://www.opcfoundation.org/UA/units/un/cefact"
+        interlocks = await station.get_child([f"{ns}:State", f"{ns}:Interlocks"])
+        assert {(await n.read_browse_name()).Name for n in await interlocks.get_children()} == {
+            "Estop",
+            "Guard",
+            "MotorReady",
+        }
+
+
+async def test_read_published_status_and_result(running: Running) -> None:
+    await running.server.show_status(
+        StationStatus(state=State.EXECUTE, fault_code=0, rig_homed=True, rig_angle_deg=-60.0)
+    )
+    await running.server.show_result(result(3, length_mm=612.5))
+    async with _client(running.url, "viewer", "view-pw") as c:
+        ns, station = await _station(c)
+        m = await station.get_child([f"{ns}:Measurement"])
+        assert await (await m.get_child([f"{ns}:Length"])).read_value() == 612.5
+        assert await (await m.get_child([f"{ns}:Sequence"])).read_value() == 3
+        state = await station.get_child([f"{ns}:State"])
+        assert await (await state.get_child([f"{ns}:StateCurrent"])).read_value() == 6
+        assert await (await state.get_child([f"{ns}:StateName"])).read_value() == "Execute"
+        rig = await station.get_child([f"{ns}:Rig"])
+        assert await (await rig.get_child([f"{ns}:Angle"])).read_value() == -60.0
+
+
+async def test_subscriber_sees_new_result_within_100_ms(running: Running) -> None:
+    received: asyncio.Queue[tuple[int, float]] = asyncio.Queue()
+
+    class Handler:
+        def datachange_notification(self, node: ua.Node, val: int, data: object) -> None:
+            received.put_nowait((val, time.perf_counter()))
+
+    async with _client(running.url, "viewer", "view-pw") as c:
+        ns, station = await _station(c)
+        seq = await station.get_child([f"{ns}:Measurement", f"{ns}:Sequence"])
+        sub = await c.create_subscription(10, Handler())
+        await sub.subscribe_data_change(seq)
+        await asyncio.wait_for(received.get(), 5)  # the initial value
+        latencies: list[float] = []
+        for n in range(100, 110):
+            t0 = time.perf_counter()
+            await running.server.show_result(result(n))
+            while True:
+                val, t1 = await asyncio.wait_for(received.get(), 5)
+                if val == n:
+                    break
+            latencies.append((t1 - t0) * 1000)
+        await sub.delete()
+    latencies.sort()
+    print(f"\nopcua publish→subscriber: median {latencies[5]:.1f} ms, max {latencies[-1]:.1f} ms")
+    assert latencies[-1] < 100.0
+
+
+async def test_methods_need_operator(running: Running) -> None:
+    async with _client(running.url) as c:  # anonymous: read-only
+        ns, station = await _station(c)
+        with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+            await station.call_method(f"{ns}:Start")
+    async with _client(running.url, "viewer", "view-pw") as c:
+        ns, station = await _station(c)
+        with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+            await station.call_method(f"{ns}:Reset")
+    running.events.clear()
+    async with _client(running.url, "op", "op-pw") as c:
+        ns, station = await _station(c)
+        assert await station.call_method(f"{ns}:Start") is True
+        assert await station.call_method(f"{ns}:Abort") is True
+        assert await station.call_method(f"{ns}:Trigger", ua.Variant("hmi-2", ua.VariantType.String)) is True
+        with pytest.raises(ua.uaerrors.BadInvalidArgument):
+            await station.call_method(f"{ns}:Trigger", ua.Variant("x" * 65, ua.VariantType.String))
+        with pytest.raises(ua.uaerrors.BadInvalidArgument):
+            await station.call_method(f"{ns}:Trigger", ua.Variant(7, ua.VariantType.Int32))
+    assert running.events == [
+        CommandReceived(Command.START, "opcua"),
+        CommandReceived(Command.ABORT, "opcua"),
+        BagArrived("opcua:hmi-2"),
+    ]
+
+
+async def test_nobody_writes_measurement_nodes(running: Running) -> None:
+    for user, pw in ((None, None), ("op", "op-pw"), ("root", "root-pw")):
+        async with _client(running.url, user, pw) as c:
+            ns, station = await _station(c)
+            length = await station.get_child([f"{ns}:Measurement", f"{ns}:Length"])
+            with pytest.raises((ua.uaerrors.BadUserAccessDenied, ua.uaerrors.BadNotWritable)):
+                await length.write_value(ua.DataValue(ua.Variant(1.0, ua.VariantType.Double)))
+
+
+async def test_wrong_password_and_admin_by_name_are_refused(running: Running) -> None:
+    for user, pw in (("op", "wrong"), ("admin", ""), ("Admin", "admin"), ("nobody", "x")):
+        with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+            async with _client(running.url, user, pw):
+                pass
+
+
+async def test_encrypted_session_with_trusted_client_certificate(
+    running: Running, client_cert: tuple[Path, Path]
+) -> None:
+    key, cert = client_cert
+
+    async def connect() -> float:
+        c = _client(running.url, "op", "op-pw")
+        c.application_uri = CLIENT_URI
+        await c.set_security(
+            SecurityPolicyBasic256Sha256, str(cert), str(key), mode=ua.MessageSecurityMode.SignAndEncrypt
+        )
+        async with c:
+            ns, station = await _station(c)
+            value: float = await (await station.get_child([f"{ns}:Measurement", f"{ns}:Length"])).read_value()
+            return value
+
+    with pytest.raises(ua.uaerrors.BadCertificateUntrusted):
+        await connect()
+    (running.server.trust_dir / cert.name).write_bytes(cert.read_bytes())
+    assert isinstance(await connect(), float)
+
+
+async def test_locked_down_server_offers_no_none_policy_and_no_anonymous(
+    tmp_path: Path, client_cert: tuple[Path, Path]
+) -> None:
+    cfg = OpcUaSection(port=_free_port(), users=USERS)
+    server = OpcUaServer(cfg, STATION, tmp_path)
+    await server.start(lambda e: None)
+    try:
+        assert server.cert_path.exists(), "certificate generated on first start"
+        async with Client(server.endpoint_url, timeout=5):
+            pass
+    except ua.UaError as exc:
+        refused: Exception | None = exc
+    else:
+        refused = None
+    try:
+        assert refused is not None, "an anonymous None-policy connection must be refused"
+        c = Client(server.endpoint_url, timeout=5)
+        endpoints = await c.connect_and_get_server_endpoints()
+        uris = {e.SecurityPolicyUri.rsplit("#", 1)[1] for e in endpoints}
+        assert uris == {"Basic256Sha256", "Aes128_Sha256_RsaOaep"}
+        modes = {(e.SecurityPolicyUri.rsplit("#", 1)[1], e.SecurityMode) for e in endpoints}
+        assert ("Basic256Sha256", ua.MessageSecurityMode.Sign) in modes
+        assert ("Basic256Sha256", ua.MessageSecurityMode.SignAndEncrypt) in modes
+        for e in endpoints:
+            assert {t.TokenType for t in e.UserIdentityTokens} == {ua.UserTokenType.UserName}
+        first_cert = server.cert_path.read_bytes()
+    finally:
+        await server.aclose()
+    again = OpcUaServer(cfg, STATION, tmp_path)
+    await again.start(lambda e: None)
+    try:
+        assert again.cert_path.read_bytes() == first_cert, "certificate kept across restarts"
+    finally:
+        await again.aclose()
+
+
+def test_auto_trust_only_in_sim(tmp_path: Path) -> None:
+    cfg = OpcUaSection(auto_trust_clients=True)
+    with pytest.raises(FieldbusError, match="auto_trust_clients is allowed only on the simulated station"):
+        OpcUaServer(cfg, STATION, tmp_path)
+    assert OpcUaServer(cfg, STATION, tmp_path, sim=True).sim
