@@ -56,9 +56,11 @@ def config_check(file: Annotated[Path, typer.Argument(help="TOML config file to 
 
 def _register_subcommands() -> None:
     # Imported here so `edge --help` stays fast and each room owns its own commands.
+    from edge.fieldbus import cli as fieldbus_cli
     from edge.vision import cli as vision_cli
 
     vision_cli.register(app)
+    fieldbus_cli.register(app)
 
 
 _register_subcommands()

@@ -16,6 +16,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from edge.config_base import Section, unit
 from edge.errors import ConfigError
+from edge.fieldbus.config import GpioSection, ModbusSection, OpcUaSection
 from edge.vision.config import VisionSection
 
 
@@ -66,6 +67,9 @@ class StationConfig(Section):
     rig: RigSection = Field(default_factory=RigSection)
     logging: LoggingSection = Field(default_factory=LoggingSection)
     vision: VisionSection = Field(default_factory=VisionSection)
+    modbus: ModbusSection = Field(default_factory=lambda: ModbusSection.model_validate({}))
+    opcua: OpcUaSection = Field(default_factory=lambda: OpcUaSection.model_validate({}))
+    gpio: GpioSection = Field(default_factory=lambda: GpioSection.model_validate({}))
 
 
 def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str | None, str | None]:

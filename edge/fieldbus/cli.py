@@ -1,0 +1,102 @@
+"""Fieldbus commands: `edge registers`, `edge opcua hash-password`, `edge opcua trust`."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Literal
+
+import typer
+
+from edge.errors import EdgeError
+
+opcua_app = typer.Typer(help="OPC UA users and client certificates.", no_args_is_help=True)
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(2)
+
+
+def registers(
+    as_json: Annotated[bool, typer.Option("--json", help="The map as JSON rows.")] = False,
+    doc: Annotated[bool, typer.Option("--doc", help="The whole docs/register-map.md.")] = False,
+    word_order: Annotated[
+        str | None, typer.Option("--word-order", help="ABCD or CDAB (default: from config, else ABCD).")
+    ] = None,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="Station TOML config.")] = None,
+) -> None:
+    """Print the Modbus register map (Markdown table unless --json or --doc)."""
+    from edge.config import load_config
+    from edge.fieldbus.registers import render_doc, render_json, render_markdown
+
+    if as_json and doc:
+        raise _fail("--json and --doc are alternatives; pick one")
+    try:
+        order = word_order or load_config(config).modbus.word_order
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    if order not in ("ABCD", "CDAB"):
+        raise _fail(f"--word-order {order!r} is not ABCD or CDAB")
+    wo: Literal["ABCD", "CDAB"] = "ABCD" if order == "ABCD" else "CDAB"
+    if doc:
+        if wo != "ABCD":
+            raise _fail("--doc documents the default ABCD word order; drop --word-order")
+        typer.echo(render_doc(), nl=False)
+    elif as_json:
+        typer.echo(render_json(wo), nl=False)
+    else:
+        typer.echo(render_markdown(wo), nl=False)
+
+
+@opcua_app.command("hash-password")
+def hash_password_cmd(
+    stdin: Annotated[bool, typer.Option("--stdin", help="Read the password from standard input.")] = False,
+) -> None:
+    """Print a salted scrypt hash for an `[[opcua.users]]` entry's password_hash."""
+    from edge.fieldbus.passwords import hash_password
+
+    if stdin:
+        password = sys.stdin.readline().rstrip("\n")
+    else:
+        password = typer.prompt("Password", hide_input=True, confirmation_prompt=True)
+    try:
+        typer.echo(hash_password(password))
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+
+
+@opcua_app.command("trust")
+def trust_cmd(
+    certificate: Annotated[Path, typer.Argument(help="Client certificate (DER or PEM) to trust.")],
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="Station TOML config.")] = None,
+) -> None:
+    """Copy a client certificate into the trust folder; the server reads it at the next session."""
+    from cryptography import x509
+
+    from edge.config import load_config
+    from edge.fieldbus.opcua_server import trust_client_certificate
+
+    try:
+        cfg = load_config(config)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    try:
+        data = certificate.read_bytes()
+    except OSError as exc:
+        raise _fail(f"{certificate}: cannot read certificate ({exc.strerror})") from None
+    try:
+        if data.lstrip().startswith(b"-----"):
+            x509.load_pem_x509_certificate(data)
+        else:
+            x509.load_der_x509_certificate(data)
+    except ValueError:
+        raise _fail(f"{certificate}: not an X.509 certificate in DER or PEM form") from None
+    dest = trust_client_certificate(certificate, Path(cfg.station.state_dir) / cfg.opcua.trust_dir)
+    typer.echo(f"trusted: {dest}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the fieldbus commands to the top-level app."""
+    app.command("registers")(registers)
+    app.add_typer(opcua_app, name="opcua")

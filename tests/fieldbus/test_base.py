@@ -1,0 +1,136 @@
+from __future__ import annotations
+
+from datetime import datetime
+
+import pytest
+
+from edge.config import config_from_dict
+from edge.errors import ConfigError
+from edge.fieldbus.base import (
+    BagArrived,
+    CommandReceived,
+    FieldbusHub,
+    FieldbusValueError,
+    Result,
+    ResultAcknowledged,
+    StationStatus,
+    next_sequence,
+)
+from edge.fieldbus.passwords import hash_password, verify_password
+from edge.fieldbus.sim import MemoryEndpoint, MemoryFieldbus
+from edge.packml import Command
+from edge.results import ReasonCode, ResultStatus
+from tests.fieldbus.helpers import result
+
+pytestmark = pytest.mark.anyio
+
+
+def test_sequence_wraps_past_zero() -> None:
+    assert next_sequence(0) == 1
+    assert next_sequence(41) == 42
+    assert next_sequence(65535) == 1
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"sequence": 0}, "result sequence 0 is outside 1..65535"),
+        ({"length_mm": -1.0}, "result length_mm = -1.0 is outside 0..6553.5 mm"),
+        ({"height_mm": float("nan")}, "result height_mm = nan is outside"),
+        ({"reason": ReasonCode.BAG_PARTIAL}, "an OK result carries no reason code, got bag_partial"),
+        ({"timestamp": datetime(2026, 1, 1)}, "timestamp must be timezone-aware"),
+        ({"cycle_time_ms": -5}, "cycle_time_ms = -5 is outside"),
+    ],
+)
+def test_result_rejects_unrepresentable_values(kwargs: dict[str, object], message: str) -> None:
+    base: dict[str, object] = {
+        "sequence": 1, "status": ResultStatus.OK, "reason": ReasonCode.NONE, "length_mm": 600.0,
+        "width_mm": 400.0, "height_mm": 150.0, "cycle_time_ms": 4000,
+    }  # fmt: skip
+    base.update(kwargs)
+    with pytest.raises(FieldbusValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        Result(**base)  # type: ignore[arg-type]
+
+
+def test_volume_is_litres() -> None:
+    assert result(1, 600.0, 400.0, 150.0).volume_l == pytest.approx(36.0)
+
+
+def test_status_rejects_unknown_interlock() -> None:
+    with pytest.raises(
+        FieldbusValueError, match="unknown interlock\\(s\\) door; known: estop, guard, motor_ready"
+    ):
+        StationStatus(interlocks={"door": True})
+    assert StationStatus(interlocks={"estop": True, "guard": True, "motor_ready": True}).interlocks_healthy
+    assert not StationStatus(
+        interlocks={"estop": True, "guard": False, "motor_ready": True}
+    ).interlocks_healthy
+
+
+async def test_hub_fans_out_and_merges_events() -> None:
+    a, b = MemoryEndpoint("a"), MemoryEndpoint("b")
+    async with FieldbusHub([a, b]) as hub:
+        await hub.publish_result(result(1))
+        await hub.set_status(StationStatus(ready=True))
+        a.emit(CommandReceived(Command.START, "a"))
+        b.emit(BagArrived("b"))
+        stream = hub.events()
+        assert await anext(stream) == CommandReceived(Command.START, "a")
+        assert await anext(stream) == BagArrived("b")
+        assert a.results == b.results == [result(1)]
+        assert a.statuses[0].ready and b.statuses[0].ready
+    assert a.closed and b.closed
+
+
+async def test_hub_closes_started_endpoints_when_one_fails_to_start() -> None:
+    class Broken(MemoryEndpoint):
+        async def start(self, sink: object) -> None:
+            raise ConnectionRefusedError("port busy")
+
+    good = MemoryEndpoint("good")
+    hub = FieldbusHub([good, Broken("broken")])
+    with pytest.raises(ConnectionRefusedError):
+        await hub.start()
+    assert good.closed
+
+
+async def test_memory_fieldbus_runs_the_same_handshake() -> None:
+    bus = MemoryFieldbus()
+    await bus.publish_result(result(1))
+    await bus.publish_result(result(2))
+    assert bus.handshake.shown == result(1)
+    bus.inject(ResultAcknowledged(1, "test"))
+    assert bus.handshake.shown == result(2)
+    assert await anext(bus.events()) == ResultAcknowledged(1, "test")
+
+
+def test_password_hash_round_trip_and_tamper() -> None:
+    h = hash_password("s3cret", n=2**10)
+    assert verify_password("s3cret", h)
+    assert not verify_password("s3cret!", h)
+    assert not verify_password("s3cret", h.replace("scrypt", "md5"))
+    assert not verify_password("s3cret", "scrypt$x$8$1$AAAA$AAAA")
+    with pytest.raises(ConfigError, match="password must not be empty"):
+        hash_password("")
+
+
+def test_station_config_carries_fieldbus_sections_with_clear_errors() -> None:
+    cfg = config_from_dict({})
+    assert cfg.modbus.bind_host == "127.0.0.1"
+    assert cfg.opcua.allow_none_policy is False
+    assert cfg.opcua.anonymous == "none"
+    with pytest.raises(
+        ConfigError, match=r"modbus\.bind_host = 'plc\.local' : Value error, bind_host 'plc\.local' is not"
+    ):
+        config_from_dict({"modbus": {"bind_host": "plc.local"}})
+    with pytest.raises(ConfigError, match=r"modbus.max_connections = 0 : .*\(allowed: \[1, 64\]\)"):
+        config_from_dict({"modbus": {"max_connections": 0}})
+    with pytest.raises(ConfigError, match="allow_clients entry 'everyone' is not an address or CIDR network"):
+        config_from_dict({"modbus": {"allow_clients": ["everyone"]}})
+    with pytest.raises(ConfigError, match="result block and command block overlap"):
+        config_from_dict({"modbus": {"client": {"result_address": 90, "command_address": 100}}})
+    with pytest.raises(ConfigError, match="password_hash is not a scrypt hash"):
+        config_from_dict({"opcua": {"users": [{"name": "op", "password_hash": "plain", "role": "operator"}]}})
+    with pytest.raises(ConfigError, match=r"opcua\.users\.0\.role"):
+        config_from_dict({"opcua": {"users": [{"name": "op", "password_hash": hash_password("x", n=2**10),
+                                               "role": "superuser"}]}})  # fmt: skip
