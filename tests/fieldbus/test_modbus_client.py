@@ -1,0 +1,188 @@
+"""Client mode: back-off on virtual time with a scripted PLC, then a real pymodbus PLC over loopback."""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+from collections.abc import AsyncIterator, Awaitable, Callable
+
+import pytest
+from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.server import ModbusTcpServer
+from pymodbus.simulator import DataType, SimData, SimDevice
+
+from edge.fieldbus.base import (
+    BagArrived,
+    CommandReceived,
+    FieldbusError,
+    FieldbusEvent,
+    PeerHeartbeat,
+    ResultAcknowledged,
+    StationStatus,
+)
+from edge.fieldbus.config import ModbusClientSection, ModbusSection
+from edge.fieldbus.modbus_client import ModbusClient
+from edge.packml import Command, State
+from tests.fieldbus.helpers import result
+
+pytestmark = [pytest.mark.anyio, pytest.mark.timeout(30)]
+
+
+class ScriptedPlc:
+    """An in-memory PLC: fails the first ``fail_connects`` connects, and drops after ``polls`` polls."""
+
+    def __init__(self, fail_connects: int, drop_after_reads: int | None = None) -> None:
+        self.fail_connects = fail_connects
+        self.drop_after_reads = drop_after_reads
+        self.memory = [0] * 300
+        self.reads = 0
+        self.connects = 0
+
+    def __call__(self, cfg: ModbusClientSection) -> ScriptedPlc:
+        return self
+
+    async def connect(self) -> None:
+        self.connects += 1
+        if self.connects <= self.fail_connects:
+            raise FieldbusError("PLC 127.0.0.1:502: cannot connect")
+
+    async def read_words(self, address: int, count: int) -> list[int]:
+        self.reads += 1
+        if self.drop_after_reads is not None and self.reads > self.drop_after_reads:
+            self.drop_after_reads = None
+            raise FieldbusError("PLC 127.0.0.1:502: reading holding failed: connection reset")
+        return self.memory[address : address + count]
+
+    async def write_words(self, address: int, values: list[int]) -> None:
+        self.memory[address : address + len(values)] = values
+
+    def close(self) -> None:
+        pass
+
+
+class VirtualSleep:
+    """Records every requested delay and returns at once (virtual time)."""
+
+    def __init__(self) -> None:
+        self.delays: list[float] = []
+
+    async def __call__(self, seconds: float) -> None:
+        self.delays.append(seconds)
+        await asyncio.sleep(0)
+
+
+async def _until(cond: Callable[[], bool | Awaitable[bool]], what: str, tries: int = 2000) -> None:
+    for _ in range(tries):
+        got = cond()
+        if isinstance(got, Awaitable):
+            got = await got
+        if got:
+            return
+        await asyncio.sleep(0.002)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _cfg(**client: object) -> ModbusSection:
+    return ModbusSection.model_validate(
+        {"mode": "client", "heartbeat_period_s": 7.0, "client": {"backoff_initial_s": 0.5, "backoff_max_s": 4.0,
+                                                                 "poll_interval_s": 0.1, **client}}
+    )  # fmt: skip
+
+
+async def test_backoff_doubles_to_the_cap_and_resets_after_success() -> None:
+    plc, sleep = ScriptedPlc(fail_connects=5, drop_after_reads=3), VirtualSleep()
+    client = ModbusClient(_cfg(), connect=plc, sleep=sleep)
+    await client.start(lambda e: None)
+    try:
+        await _until(lambda: plc.reads >= 6, "polls after the drop")
+    finally:
+        await client.aclose()
+    delays = [d for d in sleep.delays if d != 7.0]  # 7 s is the heartbeat's period
+    assert delays[:5] == [0.5, 1.0, 2.0, 4.0, 4.0], "doubling, capped at backoff_max_s"
+    assert delays[5:8] == [0.1, 0.1, 0.1], "polling once connected"
+    assert delays[8] == 0.5, "back-off restarts from the initial delay after a good connection"
+    assert plc.connects == 7
+
+
+async def test_scripted_plc_handshake_and_commands() -> None:
+    plc, sleep = ScriptedPlc(fail_connects=0), VirtualSleep()
+    events: list[FieldbusEvent] = []
+    client = ModbusClient(_cfg(result_address=10, command_address=200), connect=plc, sleep=sleep)
+    await client.start(events.append)
+    try:
+        await client.show_result(result(1, length_mm=600.0))
+        await _until(lambda: plc.memory[10 + 5] == 1, "result 1 in the PLC")
+        assert plc.memory[10 + 8] == 6000
+        plc.memory[200] = 42  # unknown command: taken and ignored
+        plc.memory[201] = 1  # ack
+        await _until(lambda: plc.memory[10 + 3] & 0b100 == 0, "valid cleared")
+        plc.memory[200] = int(Command.RESET)
+        await _until(lambda: plc.memory[200] == 0, "command taken")
+        plc.memory[200] = 100
+        await _until(lambda: plc.memory[200] == 0, "trigger taken")
+    finally:
+        await client.aclose()
+    assert [e for e in events if not isinstance(e, PeerHeartbeat)] == [
+        ResultAcknowledged(1, "modbus-client"),
+        CommandReceived(Command.RESET, "modbus-client"),
+        BagArrived("modbus-client"),
+    ]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def _plc_server(port: int) -> ModbusTcpServer:
+    dev = SimDevice(id=1, simdata=[SimData(0, count=300, values=0, datatype=DataType.REGISTERS)])
+    server = ModbusTcpServer(dev, address=("127.0.0.1", port))
+    await server.serve_forever(background=True)
+    return server
+
+
+@pytest.fixture
+async def plc_port() -> AsyncIterator[int]:
+    port = _free_port()
+    server = await _plc_server(port)
+    yield port
+    await server.shutdown()
+
+
+async def test_against_real_pymodbus_plc_over_loopback(plc_port: int) -> None:
+    events: list[FieldbusEvent] = []
+    cfg = ModbusSection.model_validate(
+        {"mode": "client", "word_order": "CDAB", "heartbeat_period_s": 60,
+         "client": {"plc_port": plc_port, "result_address": 20, "command_address": 120, "poll_interval_s": 0.01}}
+    )  # fmt: skip
+    client = ModbusClient(cfg)
+    program = AsyncModbusTcpClient("127.0.0.1", port=plc_port, retries=0, reconnect_delay=0, timeout=2)
+    assert await program.connect()
+
+    async def plc(address: int, count: int = 1) -> list[int]:
+        return list((await program.read_holding_registers(address, count=count)).registers)
+
+    async def seq_is(n: int) -> bool:
+        return (await plc(25))[0] == n
+
+    await client.start(events.append)
+    try:
+        await client.show_status(StationStatus(state=State.IDLE, ready=True))
+        await client.show_result(result(1, length_mm=612.5))
+        await client.show_result(result(2, length_mm=500.0))
+        await _until(lambda: seq_is(1), "result 1 in the PLC")
+        words = await plc(20, 21)
+        assert words[1] == State.IDLE and words[3] & 0b101 == 0b101
+        assert words[8] == 6125
+        assert [words[12], words[11]] == [0x4419, 0x2000], "612.5 as float32, CDAB: low word first"
+        await program.write_register(121, 1)  # the PLC acks 1
+        await _until(lambda: seq_is(2), "result 2 after the ack")
+        await program.write_register(120, int(Command.STOP))
+        await _until(lambda: any(isinstance(e, CommandReceived) for e in events), "the command")
+        assert (await plc(120))[0] == 0, "command taken"
+    finally:
+        await client.aclose()
+        program.close()
+    assert CommandReceived(Command.STOP, "modbus-client") in events
+    assert ResultAcknowledged(1, "modbus-client") in events
