@@ -79,7 +79,8 @@ class PymodbusConnection:
             raise FieldbusError(f"{self._where()}: reading holding {address}+{count} failed: {exc}") from exc
         if rr.isError():
             raise FieldbusError(
-                f"{self._where()}: reading holding {address}+{count} refused with exception {rr.exception_code}"
+                f"{self._where()}: reading holding {address}+{count} refused with "
+                f"exception {rr.exception_code}"
             )
         return list(rr.registers)
 

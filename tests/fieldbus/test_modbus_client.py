@@ -83,10 +83,8 @@ async def _until(cond: Callable[[], bool | Awaitable[bool]], what: str, tries: i
 
 
 def _cfg(**client: object) -> ModbusSection:
-    return ModbusSection.model_validate(
-        {"mode": "client", "heartbeat_period_s": 7.0, "client": {"backoff_initial_s": 0.5, "backoff_max_s": 4.0,
-                                                                 "poll_interval_s": 0.1, **client}}
-    )  # fmt: skip
+    client_cfg = {"backoff_initial_s": 0.5, "backoff_max_s": 4.0, "poll_interval_s": 0.1, **client}
+    return ModbusSection.model_validate({"mode": "client", "heartbeat_period_s": 7.0, "client": client_cfg})
 
 
 async def test_backoff_doubles_to_the_cap_and_resets_after_success() -> None:
@@ -152,10 +150,10 @@ async def plc_port() -> AsyncIterator[int]:
 
 async def test_against_real_pymodbus_plc_over_loopback(plc_port: int) -> None:
     events: list[FieldbusEvent] = []
+    client_cfg = {"plc_port": plc_port, "result_address": 20, "command_address": 120, "poll_interval_s": 0.01}
     cfg = ModbusSection.model_validate(
-        {"mode": "client", "word_order": "CDAB", "heartbeat_period_s": 60,
-         "client": {"plc_port": plc_port, "result_address": 20, "command_address": 120, "poll_interval_s": 0.01}}
-    )  # fmt: skip
+        {"mode": "client", "word_order": "CDAB", "heartbeat_period_s": 60, "client": client_cfg}
+    )
     client = ModbusClient(cfg)
     program = AsyncModbusTcpClient("127.0.0.1", port=plc_port, retries=0, reconnect_delay=0, timeout=2)
     assert await program.connect()
