@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import shutil
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -97,13 +98,21 @@ class StationUser(User):
 class StationUserManager(UserManager):
     """Users from config; anonymous only when configured; nobody is admin by name alone."""
 
-    def __init__(self, cfg: OpcUaSection) -> None:
+    def __init__(self, cfg: OpcUaSection, channel_trusted: Callable[[bytes], bool]) -> None:
         self._users = {u.name: u for u in cfg.users}
         self._anonymous = cfg.anonymous == "read"
+        self._channel_trusted = channel_trusted
 
     def get_user(
         self, iserver: Any, username: str | None = None, password: str | None = None, certificate: Any = None
     ) -> User | None:
+        # ``certificate`` is the secure channel's client certificate.  asyncua validates only the one a
+        # client volunteers in CreateSession, so the channel's is checked here too.
+        if certificate and not self._channel_trusted(bytes(certificate)):
+            log.warning(
+                "opcua_login_refused", user=username or "(anonymous)", why="channel certificate untrusted"
+            )
+            return None
         if username is None:
             if self._anonymous:  # X509 identity tokens are not offered, so no user name means anonymous
                 return StationUser(role=UserRole.Anonymous, name=None, station_role="viewer")
@@ -183,9 +192,12 @@ class TrustFolderValidator:
             found.add(cert.public_bytes(Encoding.DER))
         return found
 
+    def is_trusted(self, der: bytes) -> bool:
+        return der in self.trusted()
+
     async def __call__(self, cert: x509.Certificate, app_description: ua.ApplicationDescription) -> None:
         await self._checks.validate(cert, app_description)
-        if cert.public_bytes(Encoding.DER) not in self.trusted():
+        if not self.is_trusted(cert.public_bytes(Encoding.DER)):
             log.warning(
                 "opcua_client_untrusted", app=app_description.ApplicationUri, folder=str(self.trust_dir)
             )
@@ -197,6 +209,9 @@ class AutoTrustValidator:
 
     def __init__(self, trust_dir: Path) -> None:
         self.trust_dir = trust_dir
+
+    def is_trusted(self, der: bytes) -> bool:
+        return True
 
     async def __call__(self, cert: x509.Certificate, app_description: ua.ApplicationDescription) -> None:
         name = f"{cert.fingerprint(cert.signature_hash_algorithm or _sha256()).hex()[:16]}.der"
@@ -274,7 +289,12 @@ class OpcUaServer:
         if first:
             log.info("opcua_certificate_generated", path=str(self.cert_path))
 
-        server = Server(user_manager=StationUserManager(self.cfg))
+        validator: TrustFolderValidator | AutoTrustValidator = (
+            AutoTrustValidator(self.trust_dir)
+            if self.cfg.auto_trust_clients
+            else TrustFolderValidator(self.trust_dir)
+        )
+        server = Server(user_manager=StationUserManager(self.cfg, validator.is_trusted))
         await server.init()
         server.allow_remote_admin(False)
         server.set_endpoint(self.endpoint_url)
@@ -294,10 +314,7 @@ class OpcUaServer:
         if self.cfg.anonymous == "read":
             tokens.append(ua.AnonymousIdentityToken)
         server.set_identity_tokens(tokens)
-        if self.cfg.auto_trust_clients:
-            server.set_certificate_validator(AutoTrustValidator(self.trust_dir))
-        else:
-            server.set_certificate_validator(TrustFolderValidator(self.trust_dir))
+        server.set_certificate_validator(validator)
         await self._build_tree(server)
         await server.start()
         self._server = server

@@ -256,13 +256,17 @@ ack_sequence ..6................... 7 written by PLC ........................ 8 
 
 MBPOLL_SNIPPET = """\
 ```sh
-# Holding registers 0..20 (mbpoll counts from 1 by default; -0 makes it 0-based), unit 1, once:
-mbpoll -m tcp -a 1 -t 4 -0 -r 0 -c 21 -1 127.0.0.1 -p 502
-# Lengths as float32 (ABCD word order: -B for big-endian words), registers 11..18:
-mbpoll -m tcp -a 1 -t 4:float -B -0 -r 11 -c 4 -1 127.0.0.1 -p 502
-# Acknowledge sequence 7 (write holding register 101):
-mbpoll -m tcp -a 1 -t 4 -0 -r 101 127.0.0.1 -p 502 7
+# Holding registers 0..20, 0-based addresses (-0), unit 1, poll once (-1):
+mbpoll -m tcp -a 1 -t 4 -0 -r 0 -c 21 -1 -p 502 127.0.0.1
+# L, W, H and volume as float32 (ABCD = big-endian word order, -B), registers 11..18:
+mbpoll -m tcp -a 1 -t 4:float -B -0 -r 11 -c 4 -1 -p 502 127.0.0.1
+# Acknowledge sequence 7 (write holding register 101), then send Start (2) to the command word (100):
+mbpoll -m tcp -a 1 -t 4 -0 -r 101 -p 502 127.0.0.1 7
+mbpoll -m tcp -a 1 -t 4 -0 -r 100 -p 502 127.0.0.1 2
 ```
+
+For a CDAB-configured station drop `-B`.  The station listens on 127.0.0.1 unless `[modbus] bind_host`
+says otherwise, and only clients in `allow_clients` get an answer.
 """
 
 

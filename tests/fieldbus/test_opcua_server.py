@@ -253,3 +253,22 @@ def test_auto_trust_only_in_sim(tmp_path: Path) -> None:
     with pytest.raises(FieldbusError, match="auto_trust_clients is allowed only on the simulated station"):
         OpcUaServer(cfg, STATION, tmp_path)
     assert OpcUaServer(cfg, STATION, tmp_path, sim=True).sim
+
+
+def test_user_manager_checks_password_role_and_channel_certificate() -> None:
+    from asyncua.crypto.permission_rules import UserRole
+
+    from edge.fieldbus.opcua_server import StationUser, StationUserManager
+
+    trusted = {b"good-der"}
+    cfg = OpcUaSection(users=USERS, anonymous="none")
+    um = StationUserManager(cfg, lambda der: der in trusted)
+    user = um.get_user(None, "root", "root-pw", certificate=b"good-der")
+    assert isinstance(user, StationUser) and user.station_role == "admin"
+    assert user.role is UserRole.User, "never asyncua's Admin, which bypasses node access levels"
+    assert um.get_user(None, "root", "root-pw", certificate=b"other-der") is None
+    assert um.get_user(None, "root", "wrong") is None
+    assert um.get_user(None, None, None) is None, "anonymous off"
+    anon = StationUserManager(OpcUaSection(anonymous="read"), lambda der: False)
+    viewer = anon.get_user(None, None, None)
+    assert isinstance(viewer, StationUser) and viewer.station_role == "viewer"
