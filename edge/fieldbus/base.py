@@ -196,6 +196,10 @@ class FieldbusHub:
         names = ", ".join(e.name for e in self._endpoints)
         return f"<FieldbusHub [{names}] started={len(self._started)}>"
 
+    @property
+    def endpoints(self) -> tuple[FieldbusEndpoint, ...]:
+        return tuple(self._endpoints)
+
     def _sink(self, event: FieldbusEvent) -> None:
         try:
             self._events.put_nowait(event)

@@ -96,7 +96,70 @@ def trust_cmd(
     typer.echo(f"trusted: {dest}")
 
 
+fieldbus_app = typer.Typer(help="Run and inspect the plant connections.", no_args_is_help=True)
+
+
+@fieldbus_app.command("serve")
+def serve(
+    sim: Annotated[
+        bool, typer.Option("--sim", help="Simulated station: loopback, mock pins, auto-trust.")
+    ] = False,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="Station TOML config.")] = None,
+    modbus_port: Annotated[int | None, typer.Option(help="Override [modbus] port.")] = None,
+    opcua_port: Annotated[int | None, typer.Option(help="Override [opcua] port.")] = None,
+    seconds: Annotated[
+        float | None, typer.Option(help="Stop after this long (default: until Ctrl-C).")
+    ] = None,
+) -> None:
+    """Serve Modbus, OPC UA and GPIO as configured and print every event that comes in.
+
+    For commissioning: the PLC integrator checks addresses, commands, acks and heartbeats before the
+    controller is wired in.  Results appear once the station controller publishes them.
+    """
+    import asyncio
+    import contextlib
+
+    from edge.config import load_config
+    from edge.fieldbus.factory import build_hub, sim_config
+
+    try:
+        cfg = load_config(config)
+        if sim:
+            cfg = sim_config(cfg)
+        if modbus_port is not None:
+            cfg = cfg.model_copy(update={"modbus": cfg.modbus.model_copy(update={"port": modbus_port})})
+        if opcua_port is not None:
+            cfg = cfg.model_copy(update={"opcua": cfg.opcua.model_copy(update={"port": opcua_port})})
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+
+    from edge.log import configure_logging
+
+    configure_logging(cfg.logging.level, cfg.logging.format)
+
+    async def run() -> None:
+        hub = build_hub(cfg, sim=sim)
+        async with hub:
+            for ep in hub.endpoints:
+                typer.echo(f"started: {ep!r}")
+
+            async def pump() -> None:
+                async for event in hub.events():
+                    typer.echo(f"event: {event!r}")
+
+            with contextlib.suppress(TimeoutError):  # --seconds ran out
+                await asyncio.wait_for(pump(), seconds)
+
+    try:
+        asyncio.run(run())
+    except KeyboardInterrupt:
+        typer.echo("stopped")
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+
+
 def register(app: typer.Typer) -> None:
     """Add the fieldbus commands to the top-level app."""
     app.command("registers")(registers)
     app.add_typer(opcua_app, name="opcua")
+    app.add_typer(fieldbus_app, name="fieldbus")
