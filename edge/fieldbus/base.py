@@ -235,12 +235,23 @@ class FieldbusHub:
         await asyncio.shield(self.aclose())
 
     async def publish_result(self, result: Result) -> None:
-        for ep in self._started:
-            await ep.show_result(result)
+        """Show the result on every endpoint; one refusing it (e.g. a full handshake queue) does not
+        keep it from the others, and the first refusal is raised afterwards."""
+        await self._each("show_result", result)
 
     async def set_status(self, status: StationStatus) -> None:
+        await self._each("show_status", status)
+
+    async def _each(self, method: str, arg: Result | StationStatus) -> None:
+        first: Exception | None = None
         for ep in self._started:
-            await ep.show_status(status)
+            try:
+                await getattr(ep, method)(arg)
+            except Exception as exc:
+                log.error("fieldbus_endpoint_refused", endpoint=ep.name, call=method, error=str(exc))
+                first = first or exc
+        if first is not None:
+            raise first
 
     async def events(self) -> AsyncIterator[FieldbusEvent]:
         while True:

@@ -94,6 +94,20 @@ async def test_hub_closes_started_endpoints_when_one_fails_to_start() -> None:
     assert good.closed
 
 
+async def test_one_endpoint_refusing_a_result_does_not_starve_the_others() -> None:
+    from edge.fieldbus.handshake import HandshakeError
+
+    class Full(MemoryEndpoint):
+        async def show_result(self, result: Result) -> None:
+            raise HandshakeError(f"result {result.sequence} refused: queue full")
+
+    full, other = Full("full"), MemoryEndpoint("other")
+    async with FieldbusHub([full, other]) as hub:
+        with pytest.raises(HandshakeError, match="result 5 refused: queue full"):
+            await hub.publish_result(result(5))
+    assert other.results == [result(5)]
+
+
 async def test_memory_fieldbus_runs_the_same_handshake() -> None:
     bus = MemoryFieldbus()
     await bus.publish_result(result(1))

@@ -3,6 +3,8 @@ from __future__ import annotations
 import struct
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from edge.fieldbus.base import StationStatus
 from edge.fieldbus.modbus_pdu import MalformedFrame, RegisterImage, handle_pdu, parse_mbap
@@ -128,3 +130,28 @@ def test_structurally_broken_pdus_are_malformed(pdu: bytes) -> None:
 def test_bad_mbap_headers(header: bytes, message: str) -> None:
     with pytest.raises(MalformedFrame, match=message):
         parse_mbap(header)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.binary(min_size=0, max_size=260))
+def test_any_pdu_bytes_get_an_answer_or_a_clean_malformed_error(pdu: bytes) -> None:
+    img = RegisterImage()
+    img.show_result(result(1))
+    before = dict(img.holding)
+    try:
+        resp, writes, why = handle_pdu(pdu, img)
+    except MalformedFrame:
+        return
+    assert resp, "every well-framed request gets a response"
+    if resp[0] & 0x80:
+        assert resp[1] in (1, 2, 3) and why and writes == []
+        assert img.holding == before, "a refused request changes nothing"
+
+
+@given(st.binary(min_size=7, max_size=7))
+def test_any_mbap_header_parses_or_is_malformed(header: bytes) -> None:
+    try:
+        mbap = parse_mbap(header)
+    except MalformedFrame:
+        return
+    assert mbap.protocol_id == 0 and 1 <= mbap.pdu_len <= 253

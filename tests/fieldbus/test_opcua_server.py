@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from asyncua import Client, ua
 from asyncua.crypto.cert_gen import setup_self_signed_certificate
-from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
+from asyncua.crypto.security_policies import SecurityPolicyAes128Sha256RsaOaep, SecurityPolicyBasic256Sha256
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from edge.fieldbus.base import BagArrived, CommandReceived, FieldbusError, FieldbusEvent, StationStatus
@@ -190,17 +190,26 @@ async def test_wrong_password_and_admin_by_name_are_refused(running: Running) ->
                 pass
 
 
-async def test_encrypted_session_with_trusted_client_certificate(
-    running: Running, client_cert: tuple[Path, Path]
+@pytest.mark.parametrize(
+    ("policy", "mode"),
+    [
+        (SecurityPolicyBasic256Sha256, ua.MessageSecurityMode.SignAndEncrypt),
+        (SecurityPolicyBasic256Sha256, ua.MessageSecurityMode.Sign),
+        (SecurityPolicyAes128Sha256RsaOaep, ua.MessageSecurityMode.SignAndEncrypt),
+    ],
+    ids=["basic256sha256-encrypt", "basic256sha256-sign", "aes128-encrypt"],
+)
+async def test_secure_session_with_trusted_client_certificate(
+    running: Running, client_cert: tuple[Path, Path], policy: type, mode: ua.MessageSecurityMode
 ) -> None:
     key, cert = client_cert
+    trusted = running.server.trust_dir / cert.name
+    trusted.unlink(missing_ok=True)
 
     async def connect() -> float:
         c = _client(running.url, "op", "op-pw")
         c.application_uri = CLIENT_URI
-        await c.set_security(
-            SecurityPolicyBasic256Sha256, str(cert), str(key), mode=ua.MessageSecurityMode.SignAndEncrypt
-        )
+        await c.set_security(policy, str(cert), str(key), mode=mode)
         async with c:
             ns, station = await _station(c)
             value: float = await (await station.get_child([f"{ns}:Measurement", f"{ns}:Length"])).read_value()
@@ -208,7 +217,7 @@ async def test_encrypted_session_with_trusted_client_certificate(
 
     with pytest.raises(ua.uaerrors.BadCertificateUntrusted):
         await connect()
-    (running.server.trust_dir / cert.name).write_bytes(cert.read_bytes())
+    trusted.write_bytes(cert.read_bytes())
     assert isinstance(await connect(), float)
 
 
