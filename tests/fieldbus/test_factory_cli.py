@@ -65,3 +65,19 @@ def test_hash_password_and_trust_commands(tmp_path: Path) -> None:
     out = CliRunner().invoke(app, ["opcua", "trust", str(bogus)])
     assert out.exit_code == 2
     assert "not-a-cert.der: not an X.509 certificate in DER or PEM form" in out.output
+
+
+def test_fieldbus_doc_config_examples_validate() -> None:
+    import tomllib
+
+    from edge.fieldbus.passwords import hash_password
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "fieldbus.md").read_text(encoding="utf-8")
+    merged: dict[str, dict[str, object]] = {}
+    for block in doc.split("```toml")[1:]:
+        text = block.split("```")[0].replace("scrypt$16384$8$1$...", hash_password("x", n=2**10))
+        for section, values in tomllib.loads(text).items():
+            merged.setdefault(section, {}).update(values)
+    cfg = config_from_dict(merged)
+    assert cfg.modbus.client.plc_host == "10.20.0.15"
+    assert cfg.gpio.home is not None and cfg.gpio.home.active_high is True
