@@ -26,6 +26,7 @@ from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
 from asyncua.crypto.validator import CertificateValidator, CertificateValidatorOptions
 from asyncua.server.user_managers import UserManager
 from cryptography import x509
+from cryptography.hazmat.primitives import hashes
 from cryptography.hazmat.primitives.serialization import Encoding
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
@@ -214,17 +215,11 @@ class AutoTrustValidator:
         return True
 
     async def __call__(self, cert: x509.Certificate, app_description: ua.ApplicationDescription) -> None:
-        name = f"{cert.fingerprint(cert.signature_hash_algorithm or _sha256()).hex()[:16]}.der"
+        name = f"{cert.fingerprint(hashes.SHA256()).hex()[:16]}.der"
         path = self.trust_dir / name
         if not path.exists():
             path.write_bytes(cert.public_bytes(Encoding.DER))
             log.warning("opcua_client_auto_trusted", file=str(path), app=app_description.ApplicationUri)
-
-
-def _sha256() -> Any:
-    from cryptography.hazmat.primitives import hashes
-
-    return hashes.SHA256()
 
 
 # --- the server -------------------------------------------------------------------------------------
@@ -286,6 +281,7 @@ class OpcUaServer:
             [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH],
             {"organizationName": "edge", "commonName": self.station_name},
         )
+        self.key_path.chmod(0o600)  # asyncua writes it with the process umask
         if first:
             log.info("opcua_certificate_generated", path=str(self.cert_path))
 

@@ -229,6 +229,7 @@ async def test_locked_down_server_offers_no_none_policy_and_no_anonymous(
     await server.start(lambda e: None)
     try:
         assert server.cert_path.exists(), "certificate generated on first start"
+        assert server.key_path.stat().st_mode & 0o077 == 0, "private key readable by its owner only"
         async with Client(server.endpoint_url, timeout=5):
             pass
     except ua.UaError as exc:
