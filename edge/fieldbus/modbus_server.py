@@ -186,7 +186,10 @@ class ModbusServer:
             self.image.holding[addr] = (self.image.holding[addr] + 1) & 0xFFFF
 
     def _allowed(self, host: str) -> bool:
-        ip = ipaddress.ip_address(host.split("%")[0])
+        try:
+            ip = ipaddress.ip_address(host.split("%")[0])
+        except ValueError:  # no usable peer address: nothing to match the allow-list against
+            return False
         if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
             ip = ip.ipv4_mapped
         return any(ip in net for net in self._networks)

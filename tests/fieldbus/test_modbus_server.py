@@ -275,3 +275,12 @@ async def test_bind_failure_is_a_fieldbus_error(served: tuple[ModbusServer, list
     other = ModbusServer(ModbusSection(port=server.port), sleep=Never())
     with pytest.raises(FieldbusError, match=rf"cannot listen on 127.0.0.1:{server.port}"):
         await other.start(lambda e: None)
+
+
+def test_allow_list_matching() -> None:
+    server = ModbusServer(ModbusSection(allow_clients=["10.1.0.0/16", "::1/128"]), sleep=Never())
+    assert server._allowed("10.1.2.3")
+    assert server._allowed("::ffff:10.1.2.3"), "IPv4-mapped IPv6 peers match their IPv4 network"
+    assert server._allowed("::1")
+    assert not server._allowed("10.2.0.1")
+    assert not server._allowed("?"), "an unknown peer is refused"
