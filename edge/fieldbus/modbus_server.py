@@ -185,7 +185,8 @@ class ModbusServer:
             await self._sleep(self.cfg.heartbeat_period_s)
             self.image.holding[addr] = (self.image.holding[addr] + 1) & 0xFFFF
 
-    def _allowed(self, host: str) -> bool:
+    def allows(self, host: str) -> bool:
+        """Whether a peer address is in `allow_clients`."""
         try:
             ip = ipaddress.ip_address(host.split("%")[0])
         except ValueError:  # no usable peer address: nothing to match the allow-list against
@@ -197,7 +198,7 @@ class ModbusServer:
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = writer.get_extra_info("peername")
         host = str(peer[0]) if peer else "?"
-        if not self._allowed(host):
+        if not self.allows(host):
             log.warning("modbus_client_refused", peer=host, why="not in allow_clients")
             writer.close()
             return

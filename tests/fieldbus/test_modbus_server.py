@@ -279,8 +279,8 @@ async def test_bind_failure_is_a_fieldbus_error(served: tuple[ModbusServer, list
 
 def test_allow_list_matching() -> None:
     server = ModbusServer(ModbusSection(allow_clients=["10.1.0.0/16", "::1/128"]), sleep=Never())
-    assert server._allowed("10.1.2.3")
-    assert server._allowed("::ffff:10.1.2.3"), "IPv4-mapped IPv6 peers match their IPv4 network"
-    assert server._allowed("::1")
-    assert not server._allowed("10.2.0.1")
-    assert not server._allowed("?"), "an unknown peer is refused"
+    assert server.allows("10.1.2.3")
+    assert server.allows("::ffff:10.1.2.3"), "IPv4-mapped IPv6 peers match their IPv4 network"
+    assert server.allows("::1")
+    assert not server.allows("10.2.0.1")
+    assert not server.allows("?"), "an unknown peer is refused"
