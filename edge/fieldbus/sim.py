@@ -1,16 +1,37 @@
-"""In-memory fieldbus for tests and the simulated station, shipped as gpiozero ships MockFactory.
+"""Fakes for tests and the simulated station, shipped as gpiozero ships MockFactory.
 
 `MemoryFieldbus` is a complete `Fieldbus`: it records what the controller published and lets a test
-(or the simulated PLC) inject events.  `MemoryEndpoint` is the same thing seen from the hub's side.
+inject events.  `MemoryEndpoint` is the same thing seen from the hub's side.  `SimulatedPlc` is the
+warehouse PLC on the other end of the Modbus server.
 """
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
+import contextlib
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any
 
-from edge.fieldbus.base import EventSink, FieldbusEvent, Result, ResultAcknowledged, StationStatus
+from edge.fieldbus.base import (
+    EventSink,
+    FieldbusError,
+    FieldbusEvent,
+    Result,
+    ResultAcknowledged,
+    StationStatus,
+)
 from edge.fieldbus.handshake import Ack, Handshake, Publish
+from edge.fieldbus.registers import (
+    BY_NAME,
+    REGISTERS,
+    RESULT_BLOCK_COUNT,
+    RESULT_BLOCK_START,
+    TRIGGER_COMMAND,
+    StatusBit,
+    WordOrder,
+    value_from_words,
+)
+from edge.packml import Command
 
 
 class MemoryFieldbus:
@@ -75,3 +96,90 @@ class MemoryEndpoint:
 
     async def aclose(self) -> None:
         self.closed = True
+
+
+class SimulatedPlc:
+    """The warehouse PLC for the simulated station: polls the edge's Modbus server as a real PLC
+    program would, acknowledges every valid result, counts its own heartbeat, and can send commands.
+
+    Without it a simulated station's handshake queue would fill after a few bags, because nobody
+    would acknowledge.  It is a pymodbus client, so it also exercises the server end to end.
+    """
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        *,
+        word_order: WordOrder = "ABCD",
+        poll_interval_s: float = 0.1,
+        sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+    ) -> None:
+        self.host, self.port = host, port
+        self.word_order: WordOrder = word_order
+        self.poll_interval_s = poll_interval_s
+        self._sleep = sleep
+        self.received: list[dict[str, float]] = []
+        self.heartbeat = 0
+        self._client: Any = None
+        self._task: asyncio.Task[None] | None = None
+
+    def __repr__(self) -> str:
+        return f"<SimulatedPlc {self.host}:{self.port} received={len(self.received)}>"
+
+    async def start(self) -> None:
+        from pymodbus.client import AsyncModbusTcpClient
+
+        self._client = AsyncModbusTcpClient(
+            self.host, port=self.port, timeout=2, retries=0, reconnect_delay=0
+        )
+        if not await self._client.connect():
+            raise FieldbusError(f"simulated PLC cannot reach the edge at {self.host}:{self.port}")
+        self._task = asyncio.create_task(self._run(), name="simulated PLC")
+
+    async def aclose(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    async def _write(self, name: str, value: int) -> None:
+        rr = await self._client.write_register(BY_NAME[name].address, value)
+        if rr.isError():
+            raise FieldbusError(f"simulated PLC: writing {name} refused with exception {rr.exception_code}")
+
+    async def send_command(self, command: Command) -> None:
+        await self._write("command", int(command))
+
+    async def trigger(self) -> None:
+        """Report a bag at the station, as the PLC's conveyor logic would."""
+        await self._write("command", TRIGGER_COMMAND)
+
+    async def poll_once(self) -> None:
+        rr = await self._client.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT)
+        if rr.isError():
+            raise FieldbusError(f"simulated PLC: reading results refused with exception {rr.exception_code}")
+        words = list(rr.registers)
+        valid = bool(words[BY_NAME["status_bits"].address] >> StatusBit.RESULT_VALID & 1)
+        seq = words[BY_NAME["sequence"].address]
+        if valid and (not self.received or self.received[-1]["sequence"] != seq):
+            values: dict[str, float] = {}
+            for reg in REGISTERS:
+                if reg.table == "holding" and reg.access == "r":
+                    raw = value_from_words(
+                        words[reg.address : reg.address + reg.width], reg.type, self.word_order
+                    )
+                    values[reg.name] = raw / reg.scale if reg.scale != 1 else raw
+            self.received.append(values)
+            await self._write("ack_sequence", seq)
+        self.heartbeat = (self.heartbeat + 1) & 0xFFFF
+        await self._write("plc_heartbeat", self.heartbeat)
+
+    async def _run(self) -> None:
+        while True:
+            await self.poll_once()
+            await self._sleep(self.poll_interval_s)

@@ -1,0 +1,52 @@
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from edge.fieldbus.base import BagArrived, CommandReceived, FieldbusEvent, PeerHeartbeat, ResultAcknowledged
+from edge.fieldbus.config import ModbusSection
+from edge.fieldbus.modbus_server import ModbusServer
+from edge.fieldbus.sim import SimulatedPlc
+from edge.packml import Command
+from tests.fieldbus.helpers import result
+from tests.fieldbus.test_modbus_server import Never
+
+pytestmark = [pytest.mark.anyio, pytest.mark.timeout(30)]
+
+
+async def test_simulated_plc_drains_the_handshake_queue_in_order() -> None:
+    events: list[FieldbusEvent] = []
+    server = ModbusServer(ModbusSection(port=0, word_order="CDAB", max_queued_results=3), sleep=Never())
+    await server.start(events.append)
+    ticks: asyncio.Queue[None] = asyncio.Queue()
+
+    async def step(seconds: float) -> None:  # the test decides when the PLC scans
+        await ticks.get()
+
+    plc = SimulatedPlc("127.0.0.1", server.port, word_order="CDAB", sleep=step)
+    await plc.start()
+    try:
+        for batch in (range(1, 5), range(5, 9)):  # each batch fills shown + 3 queued: only acks make room
+            for seq in batch:
+                await server.show_result(result(seq, length_mm=600.0 + seq))
+            for _ in range(6):
+                ticks.put_nowait(None)
+            for _ in range(400):
+                if len(plc.received) == batch[-1]:
+                    break
+                await asyncio.sleep(0.005)
+        await plc.send_command(Command.RESET)
+        await plc.trigger()
+    finally:
+        await plc.aclose()
+        await server.aclose()
+    assert [r["sequence"] for r in plc.received] == list(range(1, 9))
+    assert plc.received[0]["length_01mm"] == pytest.approx(601.0)
+    assert plc.received[3]["length_mm"] == pytest.approx(604.0, abs=1e-3)
+    assert [e for e in events if isinstance(e, ResultAcknowledged)] == [
+        ResultAcknowledged(n, "modbus") for n in range(1, 9)
+    ]
+    assert CommandReceived(Command.RESET, "modbus") in events
+    assert BagArrived("modbus") in events
+    assert any(isinstance(e, PeerHeartbeat) for e in events)
