@@ -315,6 +315,8 @@ class OpcUaServer:
         await server.start()
         self._server = server
         log.info("opcua_server_listening", url=self.endpoint_url, none_policy=self.cfg.allow_none_policy)
+        if not self.cfg.users and self.cfg.anonymous == "none":
+            log.warning("opcua_nobody_can_log_in", why="no [[opcua.users]] and anonymous = none")
 
     async def _build_tree(self, server: Server) -> None:
         idx = await server.register_namespace(self.app_uri)

@@ -284,3 +284,22 @@ def test_allow_list_matching() -> None:
     assert server.allows("::1")
     assert not server.allows("10.2.0.1")
     assert not server.allows("?"), "an unknown peer is refused"
+
+
+async def test_random_garbage_never_hurts_other_clients() -> None:
+    import random
+
+    events: list[FieldbusEvent] = []
+    server = await _server(events, idle_timeout_s=0.3)
+    await server.show_result(result(21))
+    plc = await _client(server.port)
+    rng = random.Random(4)
+    try:
+        for _ in range(25):
+            payload = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300)))
+            await _raw_exchange(server.port, payload)  # answered, dropped or idled out: all fine
+            assert (await plc.read_holding_registers(5, count=1)).registers == [21]
+        assert server.connection_count == 1, "only the well-behaved client is left"
+    finally:
+        plc.close()
+        await server.aclose()
