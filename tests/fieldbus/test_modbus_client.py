@@ -184,3 +184,22 @@ async def test_against_real_pymodbus_plc_over_loopback(plc_port: int) -> None:
         program.close()
     assert CommandReceived(Command.STOP, "modbus-client") in events
     assert ResultAcknowledged(1, "modbus-client") in events
+
+
+async def test_pymodbus_connection_wraps_refusals_and_unreachable_plcs(plc_port: int) -> None:
+    from edge.fieldbus.modbus_client import PymodbusConnection
+
+    conn = PymodbusConnection(ModbusClientSection(plc_port=plc_port, timeout_s=1))
+    await conn.connect()
+    try:
+        assert await conn.read_words(0, 3) == [0, 0, 0]
+        with pytest.raises(FieldbusError, match=rf"PLC 127.0.0.1:{plc_port}: reading holding 299\+5 refused"):
+            await conn.read_words(299, 5)
+        with pytest.raises(FieldbusError, match=r"writing holding 298\+4 refused with exception"):
+            await conn.write_words(298, [1, 2, 3, 4])
+    finally:
+        conn.close()
+    dead = PymodbusConnection(ModbusClientSection(plc_port=_free_port(), timeout_s=0.5))
+    with pytest.raises(FieldbusError, match="cannot connect"):
+        await dead.connect()
+    dead.close()
