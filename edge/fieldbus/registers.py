@@ -236,21 +236,24 @@ def render_markdown(word_order: WordOrder = "ABCD") -> str:
 
 HANDSHAKE_DIAGRAM = """\
 ```
-             result 7 published     PLC acks 7        result 8 was queued      PLC acks 8
-                    |                   |             (published while 7         |
-                    v                   v              was still shown)          v
-sequence     ..6....|7777777777777777777|8888888888888888888888888888888888888888|8888....
-values       ..old..|values of 7........|values of 8.............................|........
-result_valid ___    |‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾|‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾|____....
-ack_sequence ..6................... 7 written by PLC ........................ 8 written by PLC
+                result 7            result 8             PLC acks 7:           PLC acks 8:
+                published           published            8 shown now           none waiting
+                                    (queued)
+                    |                   |                     |                     |
+sequence     ..6....|77777777777777777777777777777777777777777|888888888888888888888|88888888888
+values       ..old..|values of 7..............................|values of 8..........|values of 8 stay
+result_valid _______|‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾|‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾|___________
+ack_sequence ................................................7.....................8...........
 ```
 
-1. The edge writes all values and `sequence` first, then sets `result_valid` (status bit 2).
+1. The edge changes values, `sequence` and `result_valid` (status bit 2) together, between two
+   requests, so no read sees half a result.
 2. The PLC sees `result_valid` = 1, reads the values, and writes `sequence` into `ack_sequence`.
 3. Only an ack equal to the shown `sequence` counts; any other value is ignored and changes nothing.
-4. On the ack the edge shows the next queued result at once (valid stays 1 with a new sequence), or
-   clears `result_valid` when none is waiting.  A newer result never overwrites an unacknowledged one.
-5. Read `sequence` and the values in one request (FC3, 0..20) so they cannot tear.
+4. A result published while another is unacknowledged waits in order (result 8 above): nothing on
+   the wire changes until the ack.  On the ack the next queued result is shown at once (valid stays
+   1 with a new sequence), or `result_valid` clears when none is waiting; the last values stay.
+5. Read `sequence` and the values in one request (FC3, 0..20).
 """
 
 
