@@ -85,6 +85,31 @@ def frame_pose(frame: CaptureFrame, rig: RigSection) -> Mat4:
     return rig_camera_to_world(angle, rig.radius_m, rig.axis_height_m)
 
 
+def rail_axis_height_m(poses: list[Mat4], fallback_m: float) -> float:
+    """Height of the rail axis: where the cameras' optical axes meet in the rail's (Y, Z) plane.
+
+    Every rig pose looks at the axis, so with two or more distinct angles the axis follows from the
+    poses themselves; with one view (or parallel ones) the configured height stands.
+    """
+    a_rows, b_rows = [], []
+    for m in poses:
+        c, d = m[1:3, 3], m[1:3, 2]
+        n = np.array([-d[1], d[0]])
+        norm = float(np.linalg.norm(n))
+        if norm < 1e-6:
+            continue
+        n /= norm
+        a_rows.append(n)
+        b_rows.append(float(n @ c))
+    if len(a_rows) < 2:
+        return fallback_m
+    a, b = np.array(a_rows), np.array(b_rows)
+    if np.linalg.cond(a) > 1e3:
+        return fallback_m
+    (_, z), *_ = np.linalg.lstsq(a, b, rcond=None)
+    return float(z) if np.isfinite(z) else fallback_m
+
+
 def _top_view_index(capture: Capture) -> int:
     return int(np.argmin([abs(f.angle_deg) for f in capture.frames]))
 
@@ -123,11 +148,12 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
     intr = capture.intrinsics
     roi = roi_stage or GeometricRoi(vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000)
     views: list[ViewPoints] = []
-    for fr in capture.frames:
+    poses = [frame_pose(fr, cfg.rig) for fr in capture.frames]
+    axis_h = rail_axis_height_m(poses, cfg.rig.axis_height_m)
+    for fr, pose in zip(capture.frames, poses, strict=True):
         with timer.stage("validate"):
             validate_frame(fr, intr)
             depth = drop_flying_pixels(fr.depth_m)
-        pose = frame_pose(fr, cfg.rig)
         with timer.stage("roi"):
             boxes = roi.boxes(depth, intr, pose)
         if not boxes:
@@ -142,7 +168,7 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
     with timer.stage("refine"):
         if vc.refine_views:
             for view in views:
-                corrections.append(level_view(view, cfg.rig.axis_height_m, vc.belt_search_band_m,
+                corrections.append(level_view(view, axis_h, vc.belt_search_band_m,
                                               vc.plane_tolerance_m, vc.max_refine_deg, rng))
     with timer.stage("fuse"):
         cloud: FusedCloud = fuse(views)
