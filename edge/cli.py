@@ -25,6 +25,8 @@ app = typer.Typer(
 )
 config_app = typer.Typer(help="Inspect and validate configuration.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
+bench_app = typer.Typer(help="Benchmarks: accuracy, speed, detector.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
@@ -59,7 +61,7 @@ def _register_subcommands() -> None:
     from edge.fieldbus import cli as fieldbus_cli
     from edge.vision import cli as vision_cli
 
-    vision_cli.register(app)
+    vision_cli.register(app, bench_app)
     fieldbus_cli.register(app)
 
 

@@ -2,8 +2,244 @@
 
 from __future__ import annotations
 
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated, Any
+
 import typer
+from rich.console import Console
+from rich.progress import track
+from rich.table import Table
+
+from edge.errors import EdgeError
 
 
-def register(app: typer.Typer) -> None:
-    """Add the vision commands to the top-level app."""
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(2)
+
+
+def _parse_angles(text: str) -> tuple[float, ...]:
+    try:
+        angles = tuple(float(a) for a in text.split(",") if a.strip())
+    except ValueError:
+        raise _fail(f"--angles {text!r}: expected comma-separated degrees, e.g. -60,0,60") from None
+    if not angles or any(not -90.0 <= a <= 90.0 for a in angles) or len(set(angles)) != len(angles):
+        raise _fail(f"--angles {text!r}: need distinct angles within -90..90 deg")
+    return angles
+
+
+def sim_scene(
+    out: Annotated[Path, typer.Option("--out", help="Directory to write the capture into.")],
+    length: Annotated[float | None, typer.Option("--length", help="Bag length, mm.", min=50, max=2000)] = None,
+    width: Annotated[float | None, typer.Option("--width", help="Bag width, mm.", min=50, max=2000)] = None,
+    height: Annotated[float | None, typer.Option("--height", help="Bag height, mm.", min=20, max=1000)] = None,
+    yaw: Annotated[float | None, typer.Option("--yaw", help="Yaw of the length axis from X, deg.", min=-180, max=180)] = None,
+    offset_x: Annotated[float | None, typer.Option("--offset-x", help="Offset along X, mm.", min=-1000, max=1000)] = None,
+    offset_y: Annotated[float | None, typer.Option("--offset-y", help="Offset along Y, mm.", min=-1000, max=1000)] = None,
+    radius: Annotated[float | None, typer.Option("--radius", help="Rail radius, m.", min=0.25, max=3.0)] = None,
+    axis_height: Annotated[float | None, typer.Option("--axis-height", help="Rail axis height, m.", min=-0.5, max=2.0)] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Random seed (scene and sensor noise).")] = 0,
+    cut: Annotated[bool, typer.Option("--cut", help="Put the bag partly out of the top view.")] = False,
+) -> None:
+    """Render a realistic simulated capture (edge-capture/1) with its truth.json."""
+    import numpy as np
+
+    from edge.vision.sim import random_bag, random_scene, scene_truth, shape_for, write_scene
+
+    rng = np.random.default_rng(seed)
+    sizes = (length, width, height)
+    if any(s is not None for s in sizes) and not all(s is not None for s in sizes):
+        raise _fail("--length, --width and --height go together (or leave all three out for a random bag)")
+    bag = shape_for(length, width, height, rng) if length and width and height else random_bag(rng)
+    bag = replace(bag, yaw_deg=float(rng.uniform(-90, 90)) if yaw is None else yaw)
+    spec = random_scene(rng, cut=cut, bag=bag if not cut else None) if not cut else random_scene(rng, cut=True)
+    if cut and any(s is not None for s in sizes):
+        spec = random_scene(rng, cut=True, bag=None)
+    if not cut:
+        spec = replace(spec, bag=replace(spec.bag, offset_x_mm=float(rng.uniform(-50, 50)) if offset_x is None
+                                         else offset_x, offset_y_mm=float(rng.uniform(-30, 30)) if offset_y is None
+                                         else offset_y))
+    if radius is not None:
+        spec = replace(spec, radius_m=radius)
+    if axis_height is not None:
+        spec = replace(spec, axis_height_m=axis_height)
+    try:
+        d = write_scene(out, spec, seed)
+    except (OSError, EdgeError) as exc:
+        raise _fail(f"{out}: cannot write the capture ({exc})") from None
+    t = scene_truth(spec)
+    typer.echo(f"{d}: L {t['length_mm']:.1f} × W {t['width_mm']:.1f} × H {t['height_mm']:.1f} mm, "
+               f"yaw {t['yaw_deg']:+.1f} deg, rail R {spec.radius_m:.3f} m, axis {spec.axis_height_m:.3f} m")
+
+
+def measure(
+    captures: Annotated[list[Path], typer.Argument(help="Capture directories (edge-capture/1).")],
+    config: Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per capture per line.")] = False,
+    mesh: Annotated[Path | None, typer.Option("--mesh", help="Write the α-shape mesh (PLY) of the first ok capture.")] = None,
+    snapshot: Annotated[Path | None, typer.Option("--snapshot", help="Write a check-at-a-glance PNG (first capture).")] = None,
+) -> None:
+    """Measure captures: length, width, height, volume and yaw, or why not."""
+    from edge.config import load_config
+    from edge.log import configure_logging
+    from edge.vision.capture import read_capture
+    from edge.vision.pipeline import Measurement, measure_capture
+    from edge.vision.roi import make_roi
+    from edge.vision.snapshot import write_mesh, write_snapshot
+
+    try:
+        cfg = load_config(config)
+        roi = make_roi(cfg)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    configure_logging(cfg.logging.level if cfg.logging.level != "info" else "warning", "json")
+    rows: list[dict[str, Any]] = []
+    mesh_done = snap_done = False
+    for c in captures:
+        try:
+            cap = read_capture(c)
+        except EdgeError as exc:
+            m = Measurement(str(c), "error", message=str(exc))
+            from edge.results import ReasonCode
+
+            m.reason = ReasonCode.BAD_CAPTURE
+            cap = None
+        else:
+            m = measure_capture(cap, cfg, roi)
+        m.capture = str(c)
+        out = m.as_json()
+        try:
+            if snapshot is not None and not snap_done and cap is not None:
+                write_snapshot(snapshot, cap, m, roi, cfg.rig)
+                snap_done = True
+            if mesh is not None and not mesh_done and m.status == "ok":
+                out["mesh"] = write_mesh(mesh, m, cfg.vision.alpha)
+                mesh_done = True
+        except EdgeError as exc:
+            typer.echo(f"error: {exc}", err=True)
+        rows.append(out)
+        if as_json:
+            typer.echo(json.dumps(out))
+    if not as_json:
+        table = Table(title="edge measure")
+        for col in ("capture", "status", "L mm", "W mm", "H mm", "V l", "yaw°", "reason", "ms"):
+            table.add_column(col)
+        for r in rows:
+            ok = r["status"] == "ok"
+            table.add_row(r["capture"], r["status"],
+                          *([f"{r['length_mm']:.1f}", f"{r['width_mm']:.1f}", f"{r['height_mm']:.1f}",
+                             f"{r['volume_l']:.2f}", f"{r['yaw_deg']:+.1f}", ""] if ok else
+                            ["", "", "", "", "", f"{r['reason']['code']}: {r['reason']['message']}"]),
+                          f"{r['timings_ms'].get('total', 0):.0f}")
+        Console().print(table)
+
+
+def bench_accuracy_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    angles: Annotated[str, typer.Option("--angles", help="Shooting layout, comma-separated degrees.")] = "-60,0,60",
+    count: Annotated[int, typer.Option("--count", help="Random bags besides the paper's 21.", min=0, max=1000)] = 40,
+    cut: Annotated[int, typer.Option("--cut", help="Cut-off bags that must be rejected.", min=0, max=200)] = 8,
+    seed: Annotated[int, typer.Option("--seed")] = 2024,
+    config: Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")] = None,
+) -> None:
+    """Accuracy on simulated bags beside the paper's figures (Table 4), per orientation."""
+    from edge.config import load_config
+    from edge.log import configure_logging
+    from edge.vision.bench import PAPER, TARGET, bench_accuracy, format_accuracy
+
+    layout = _parse_angles(angles)
+    try:
+        cfg = load_config(config)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    configure_logging("error", "json")
+    summary = bench_accuracy(layout, count, cut, seed, cfg,
+                             progress=None if as_json else (lambda it: track(list(it), description="measuring")))
+    if as_json:
+        typer.echo(json.dumps(summary))
+        return
+    table = Table(title=f"accuracy, angles {','.join(f'{a:g}' for a in layout)}")
+    for col in ("group", "dim", "n", "acc %", "RMSE mm", "max mm", "bias mm", "R²", "paper acc %", "paper RMSE"):
+        table.add_column(col)
+    for row in format_accuracy(summary):
+        table.add_row(*row)
+    con = Console()
+    con.print(table)
+    con.print(f"measurable {summary['measured_ok']}/{summary['measurable']} measured; wrongly rejected: "
+              f"{summary['wrongly_rejected'] or 'none'}; cut-off rejected {summary['cut_off_rejected']}/"
+              f"{summary['cut_off']}; median {summary['median_ms_total']:.0f} ms per capture")
+    con.print(f"target: accuracy ≥ {TARGET['accuracy_pct']} %, RMSE ≤ {TARGET['rmse_mm']}, max ≤ "
+              f"{TARGET['max_residual_mm']} → {'MET' if summary['meets_target'] else 'NOT MET'}; paper max residual "
+              f"{PAPER['max_residual_mm']}")
+
+
+def bench_pipeline_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    runs: Annotated[int, typer.Option("--runs", min=1, max=1000)] = 15,
+    config: Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")] = None,
+) -> None:
+    """Median milliseconds per stage and in total for one three-view capture."""
+    from edge.config import load_config
+    from edge.log import configure_logging
+    from edge.vision.bench import bench_pipeline
+
+    try:
+        cfg = load_config(config)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    configure_logging("error", "json")
+    res = bench_pipeline(runs, cfg=cfg)
+    if as_json:
+        typer.echo(json.dumps(res))
+        return
+    table = Table(title=f"pipeline, {res['runs']} runs of a {res['frames']}-view capture")
+    table.add_column("stage")
+    table.add_column("median ms")
+    for k, v in res.items():
+        if k.startswith("median_ms_"):
+            table.add_row(k.removeprefix("median_ms_"), f"{v:.1f}")
+    Console().print(table)
+
+
+def demo(
+    bags: Annotated[int, typer.Option("--bags", min=1, max=200)] = 5,
+    seed: Annotated[int, typer.Option("--seed")] = 1,
+) -> None:
+    """Render a handful of simulated bags, measure them, print true vs measured."""
+    import numpy as np
+
+    from edge.config import StationConfig
+    from edge.log import configure_logging
+    from edge.vision.pipeline import measure_capture
+    from edge.vision.sim import random_scene, scene_truth, simulate_capture
+
+    configure_logging("error", "json")
+    cfg = StationConfig()
+    table = Table(title="simulated station: true vs measured (mm)")
+    for col in ("bag", "true L×W×H", "measured L×W×H", "error L/W/H", "status", "ms"):
+        table.add_column(col)
+    for i in track(range(bags), description="measuring", transient=True):
+        rng = np.random.default_rng(seed * 1000 + i)
+        spec = random_scene(rng, cut=False)
+        t = scene_truth(spec)
+        m = measure_capture(simulate_capture(spec, rng), cfg)
+        true_s = f"{t['length_mm']:.1f}×{t['width_mm']:.1f}×{t['height_mm']:.1f}"
+        if m.status == "ok" and m.dims is not None:
+            d = m.dims
+            table.add_row(str(i + 1), true_s, f"{d.length_mm:.1f}×{d.width_mm:.1f}×{d.height_mm:.1f}",
+                          f"{d.length_mm - t['length_mm']:+.1f}/{d.width_mm - t['width_mm']:+.1f}/"
+                          f"{d.height_mm - t['height_mm']:+.1f}", "ok", f"{m.timings_ms['total']:.0f}")
+        else:
+            table.add_row(str(i + 1), true_s, "", "", f"{m.status}: {m.reason.slug}", f"{m.timings_ms.get('total', 0):.0f}")
+    Console().print(table)
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    """Add the vision commands to the top-level app and its `bench` group."""
+    app.command("sim-scene")(sim_scene)
+    app.command("measure")(measure)
+    app.command("demo")(demo)
+    bench_app.command("accuracy")(bench_accuracy_cmd)
+    bench_app.command("pipeline")(bench_pipeline_cmd)

@@ -182,6 +182,23 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
     grid = Grid(vc.station_half_length_m, vc.station_half_width_m, vc.grid_mm / 1000.0)
     with timer.stage("segment"):
         seg = segment_bag(cloud.points, height, grid, vc.min_object_height_m)
+    top = _top_view_index(capture)
+    top_views = [i for i, v in enumerate(views) if v.angle_deg == capture.frames[top].angle_deg]
+    if seg.reason == ReasonCode.NO_BAG and seg.others:
+        # No bag covers the station centre, but one is cut by the edge of the top view: it is the
+        # bag under test, misplaced, rather than an empty station.
+        edge_band = 2.0 * grid.cell_m
+        for obj in seg.others:
+            xy = cloud.points[obj, :2]
+            off_region = bool(np.any(np.abs(xy[:, 0]) > grid.half_length_m - edge_band)
+                              | np.any(np.abs(xy[:, 1]) > grid.half_width_m - edge_band))
+            for i in top_views:
+                if off_region or _cut_by_image_edge(views[i], obj[cloud.view_index == i], intr.width, intr.height,
+                                                    vc.edge_margin_px):
+                    return Measurement(cid, "rejected", reason=ReasonCode.BAG_PARTIAL,
+                                       message=f"the bag is off the station centre and cut off at the edge of the "
+                                               f"{views[i].angle_deg:g} deg view",
+                                       timings_ms=_total(timer, t_all), corrections=corrections)
     if seg.reason != ReasonCode.NONE or seg.bag_mask is None:
         return Measurement(cid, "rejected", reason=seg.reason, message=seg.message, timings_ms=_total(timer, t_all),
                            corrections=corrections)
@@ -191,10 +208,8 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
         return Measurement(cid, "rejected", reason=ReasonCode.TOO_FEW_POINTS,
                            message=f"{n_bag} points on the bag (need {vc.min_bag_points})",
                            timings_ms=_total(timer, t_all), corrections=corrections, bag_points=n_bag)
-    top = _top_view_index(capture)
-    for i, view in enumerate(views):
-        if capture.frames[i].angle_deg != capture.frames[top].angle_deg:
-            continue
+    for i in top_views:
+        view = views[i]
         sel = bag[cloud.view_index == i]
         if _cut_by_image_edge(view, sel, intr.width, intr.height, vc.edge_margin_px):
             return Measurement(cid, "rejected", reason=ReasonCode.BAG_PARTIAL,

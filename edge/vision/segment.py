@@ -49,6 +49,7 @@ class Segmentation:
     objects: int  # objects found on the belt (fixtures excluded)
     reason: ReasonCode = ReasonCode.NONE
     message: str = ""
+    others: list[NDArray[np.bool_]] | None = None  # per object off the centre: its points
 
 
 def segment_bag(
@@ -88,7 +89,13 @@ def segment_bag(
         msg = "nothing stands on the belt at the station" if objects == 0 else (
             f"{objects} object(s) on the belt, none at the station centre"
         )
-        return Segmentation(None, None, objects, ReasonCode.NO_BAG, msg)
+        others = []
+        for lab in range(1, n):
+            if stats[lab][4] >= min_cells and stats[lab][2] < 0.95 * cols:
+                m = np.zeros(points.shape[0], bool)
+                m[sel] = labels[row[sel], col[sel]] == lab
+                others.append(m)
+        return Segmentation(None, None, objects, ReasonCode.NO_BAG, msg, others)
     if len(at_station) > 1:
         return Segmentation(
             None, None, objects, ReasonCode.MULTIPLE_OBJECTS, f"{len(at_station)} separate objects at the station"

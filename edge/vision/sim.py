@@ -158,7 +158,9 @@ def random_scene(
         base = replace(base, offset_x_mm=off_x * 1000.0, offset_y_mm=off_y * 1000.0)
     neighbours: list[BagShape] = []
     for side in (-1.0, 1.0):
-        if rng.random() < 0.45:
+        # A bag pushed off the station has its neighbour on the far side, not at the centre.
+        toward_centre = cut and side * base.offset_x_mm < 0
+        if rng.random() < 0.45 and not toward_centre:
             nb = random_bag(rng, warehouse=base.length_mm > 320.0)
             nb = replace(nb, yaw_deg=float(rng.uniform(-15.0, 15.0)) + float(rng.choice([0.0, 90.0])))
             gap = rng.uniform(0.04, 0.25)

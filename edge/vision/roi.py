@@ -1,0 +1,12 @@
+"""Choosing the region-of-interest stage from config."""
+
+from __future__ import annotations
+
+from edge.config import StationConfig
+from edge.vision.frames import GeometricRoi, RoiStage
+
+
+def make_roi(cfg: StationConfig) -> RoiStage:
+    """The configured ROI stage (the geometric one until the detector is selected)."""
+    vc = cfg.vision
+    return GeometricRoi(vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000.0)
