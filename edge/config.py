@@ -16,6 +16,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from edge.config_base import Section, unit
 from edge.errors import ConfigError
+from edge.motion.config import MotionSection
 from edge.vision.config import VisionSection
 
 
@@ -66,6 +67,7 @@ class StationConfig(Section):
     rig: RigSection = Field(default_factory=RigSection)
     logging: LoggingSection = Field(default_factory=LoggingSection)
     vision: VisionSection = Field(default_factory=VisionSection)
+    motion: MotionSection = Field(default_factory=lambda: MotionSection())
 
 
 def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str | None, str | None]:

@@ -1,0 +1,655 @@
+"""The axis interface, and the motion logic every driver shares.
+
+Two layers, gpiozero-style:
+
+* `AxisDriver` is what a back-end implements (``sim``, ``gpio-stepper``, ``plc-axis``): start a
+  move, halt, read the drive's status, energise and de-energise.  Drivers know nothing about soft
+  limits, timeouts, stalls, settling or interlocks.
+* `Axis` (with `RailAxis` for the rail angle and `LiftAxis` for the height) is what the station
+  controller uses, and holds every rule once: target validation and soft limits, the move timeout
+  from distance, speed and margin, stall detection, the settle time before a capture, the homing
+  sequence, fault latching, and asking the `MotionGate` (the interlocks, `edge.safety`) before and
+  throughout every motion.  Any fault de-energises the drive; `aclose()` always does.
+
+What the station controller calls::
+
+    rail = rig.rail                                   # from edge.motion.drivers.open_rig(...)
+    await rail.home()                                 # in Resetting; moves to the park angle after
+    await rail.move_to(-60.0)                         # returns when in position *and* settled
+    assert rail.ready_for_capture
+    await rail.stop()                                 # any time, from any task; move_to raises MotionStopped
+    rail.state, rail.position_deg, rail.fault         # for PackTags / OPC UA
+    rail.clear_fault()                                # part of the explicit reset; never moves
+    await rig.aclose()                                # de-energises every axis, even on error
+
+`move_to` raises `MoveRejected` (bad target: NaN, outside soft limits, not homed, axis busy),
+`MotionRefused` (an interlock is open), `MotionStopped` (stopped on request or by an interlock
+trip) or `AxisFault` (stall, timeout, lost home, limit switch, drive fault; latched until
+`clear_fault`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from enum import Enum
+from typing import NoReturn, ParamSpec, Protocol, TypeVar
+
+from edge.clock import Clock
+from edge.errors import EdgeError
+from edge.faults import FaultCode
+from edge.log import get_logger
+from edge.motion.profile import move_time_s
+from edge.packml import MoveKind
+
+log = get_logger("motion")
+
+_P = ParamSpec("_P")
+_T = TypeVar("_T")
+
+
+class AxisState(Enum):
+    """What the axis is doing, as the controller and SCADA see it."""
+
+    IDLE = "idle"  # at rest, not (yet) at a commanded target
+    MOVING = "moving"  # moving, homing or settling
+    IN_POSITION = "in_position"  # at the last target and settled: a capture may start
+    FAULT = "fault"  # a latched fault; de-energised until clear_fault()
+
+
+class MotionError(EdgeError, RuntimeError):
+    """Base of motion failures that happen at run time."""
+
+
+class AxisFault(MotionError):
+    """The axis failed (stall, timeout, lost home, limit switch, drive fault); latched."""
+
+    def __init__(self, axis: str, code: FaultCode, cause: str) -> None:
+        super().__init__(f"{axis} axis fault {int(code)} ({code.name}): {cause}")
+        self.axis = axis
+        self.code = code
+        self.cause = cause
+
+
+class MotionRefused(MotionError):
+    """The motion gate (the interlocks) refused or ended a motion."""
+
+    def __init__(self, message: str, code: FaultCode, cause: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.cause = cause
+
+
+class MotionStopped(MotionError):
+    """A move ended early: stop() was called or an interlock tripped."""
+
+
+class MoveRejected(EdgeError, ValueError):
+    """A motion command is invalid as given (bad number, outside the soft limits, not homed, busy)."""
+
+
+class DriveError(EdgeError, RuntimeError):
+    """A driver could not talk to its hardware; the axis turns this into an AXIS_COMMS fault."""
+
+
+@dataclass(frozen=True)
+class DriveStatus:
+    """One reading of a drive, in the axis's units."""
+
+    position: float
+    moving: bool  # the drive is still executing its last move
+    homed: bool  # the drive's position reference is valid
+    home_switch: bool | None = None  # None: the edge cannot read a home switch (the PLC homes)
+    limit_switch: bool = False  # a hardware end-of-travel switch is active
+    fault: str | None = None  # a fault the drive itself reports
+
+
+class AxisDriver(Protocol):
+    """What a motion back-end implements; positions and speeds in the axis's units."""
+
+    native_homing: bool
+    """True when the drive runs its own homing (`begin_home`); else the axis searches the switch."""
+
+    async def enable(self) -> None:
+        """Energise the motor."""
+        ...
+
+    async def disable(self) -> None:
+        """De-energise the motor; must not depend on anything else succeeding."""
+        ...
+
+    async def begin_move(self, target: float, speed: float, accel: float) -> None:
+        """Start a rest-to-rest move and return at once."""
+        ...
+
+    async def begin_home(self, speed: float) -> None:
+        """Start the drive's own homing sequence (only when ``native_homing``)."""
+        ...
+
+    async def halt(self) -> None:
+        """Brake to rest as fast as the drive allows."""
+        ...
+
+    async def set_position(self, position: float) -> None:
+        """Declare the current position (after the home switch was found) and mark the drive homed."""
+        ...
+
+    async def read_status(self) -> DriveStatus:
+        """Read position, motion and switch state."""
+        ...
+
+    async def aclose(self) -> None:
+        """De-energise the motor, then release the hardware; always de-energises."""
+        ...
+
+
+class MotionGate(Protocol):
+    """The interlocks as the axis sees them (implemented by `edge.safety.SafetySupervisor`)."""
+
+    def require_start(self, axis: str, kind: MoveKind) -> None:
+        """Raise `MotionRefused` unless this motion may start now."""
+        ...
+
+    def require_continue(self, axis: str, kind: MoveKind) -> None:
+        """Raise `MotionRefused` (and latch a fault) if a permissive dropped during this motion."""
+        ...
+
+
+@dataclass(frozen=True)
+class AxisTuning:
+    """An axis's motion parameters in its own units (degrees or millimetres); built from config."""
+
+    speed: float
+    accel: float
+    soft_min: float
+    soft_max: float
+    in_position_tol: float
+    settle_s: float
+    timeout_factor: float
+    timeout_margin_s: float
+    stall_window_s: float
+    stall_min_progress: float
+    poll_s: float
+    home_switch_at: float  # where the home switch is, in axis coordinates
+    home_direction: int  # -1 or +1: the way to travel to find the switch
+    homing_speed: float
+    homing_search: float  # the farthest the search may travel before homing fails
+    home_backoff: float
+    home_window: float  # the switch active farther than this past its edge means lost home
+    park_at: float  # where homing leaves the axis
+
+    def __post_init__(self) -> None:
+        if not self.soft_min < self.soft_max:
+            raise ValueError(f"soft limits {self.soft_min}..{self.soft_max} are empty")
+        if not self.soft_min <= self.park_at <= self.soft_max:
+            raise ValueError(f"park position {self.park_at} is outside the soft limits")
+        if self.home_direction not in (-1, 1):
+            raise ValueError(f"home direction must be -1 or +1, not {self.home_direction}")
+
+    def move_timeout_s(self, distance: float, speed: float | None = None) -> float:
+        """The time limit for a move: profile time × factor + margin."""
+        t = move_time_s(distance, speed or self.speed, self.accel)
+        return t * self.timeout_factor + self.timeout_margin_s
+
+
+class Axis:
+    """One axis with every shared motion rule; see the module docstring for the contract."""
+
+    unit = "units"
+
+    def __init__(
+        self, name: str, driver: AxisDriver, tuning: AxisTuning, *, clock: Clock, gate: MotionGate
+    ) -> None:
+        self.name = name
+        self._driver = driver
+        self.tuning = tuning
+        self._clock = clock
+        self._gate = gate
+        self._state = AxisState.IDLE
+        self._position = math.nan
+        self._target: float | None = None
+        self._homed = False
+        self._fault: AxisFault | None = None
+        self._stop_requested = False
+        self._stop_reason = ""
+        self._busy = False
+        self._log = log.bind(axis=name)
+
+    # -- what the controller reads --------------------------------------------------------------
+
+    @property
+    def state(self) -> AxisState:
+        return self._state
+
+    @property
+    def position(self) -> float:
+        """Last position read from the drive (NaN before the first reading)."""
+        return self._position
+
+    @property
+    def homed(self) -> bool:
+        return self._homed
+
+    @property
+    def fault(self) -> AxisFault | None:
+        """The latched fault, if any."""
+        return self._fault
+
+    @property
+    def moving(self) -> bool:
+        return self._state is AxisState.MOVING
+
+    @property
+    def ready_for_capture(self) -> bool:
+        """In position at the last target and settled for the settle time."""
+        return self._state is AxisState.IN_POSITION
+
+    # -- commands -------------------------------------------------------------------------------
+
+    def validate_target(self, target: float) -> float:
+        """The target as a float, or `MoveRejected` naming what is wrong with it."""
+        if isinstance(target, bool) or not isinstance(target, int | float):
+            raise MoveRejected(f"{self.name} target {target!r} is not a number")
+        t = float(target)
+        if not math.isfinite(t):
+            raise MoveRejected(f"{self.name} target {t} {self.unit} is not a finite number")
+        lo, hi = self.tuning.soft_min, self.tuning.soft_max
+        if not lo <= t <= hi:
+            raise MoveRejected(
+                f"{self.name} target {t:g} {self.unit} is outside the soft limits {lo:g}..{hi:g} {self.unit}"
+            )
+        return t
+
+    async def move_to(self, target: float, kind: MoveKind = MoveKind.CAPTURE) -> float:
+        """Move to ``target`` and wait until in position and settled; returns the settled position."""
+        t = self.validate_target(target)
+        if kind is MoveKind.HOME:
+            raise MoveRejected(f"{self.name}: use home() for the homing sequence, not move_to")
+        self._check_can_start()
+        if not self._homed:
+            raise MoveRejected(f"{self.name} axis is not homed; home it before moving to {t:g} {self.unit}")
+        self._gate.require_start(self.name, kind)
+        async with self._motion():
+            await self._move_and_settle(t, kind)
+        return self._position
+
+    async def home(self) -> float:
+        """Run the homing sequence, then move to the park position; returns the parked position."""
+        self._check_can_start()
+        self._gate.require_start(self.name, MoveKind.HOME)
+        async with self._motion():
+            self._homed = False
+            self._log.info("homing_started")
+            if self._driver.native_homing:
+                await self._home_native()
+            else:
+                await self._home_by_switch()
+            self._homed = True
+            self._log.info("homed", position=self._position)
+            await self._move_and_settle(self.tuning.park_at, MoveKind.HOME)
+        return self._position
+
+    async def stop(self) -> None:
+        """Brake to rest now; a running move_to/home raises `MotionStopped`.  Safe from any task."""
+        self._request_stop("stop requested")
+        try:
+            await self._driver.halt()
+        except DriveError as exc:
+            await self._latch(FaultCode.AXIS_COMMS, f"halt failed: {exc}")
+            return
+        if not self._busy and self._state is not AxisState.FAULT:
+            self._state = AxisState.IDLE
+        self._log.info("stop_requested", moving=self._busy)
+
+    async def trip(self, code: FaultCode, cause: str) -> None:
+        """Stop at once and de-energise because an interlock dropped (called by the supervisor)."""
+        self._request_stop(f"interlock {code.name}: {cause}")
+        self._log.warning("interlock_trip", code=code.name, cause=cause)
+        await self._halt_and_disable()
+        if self._state is not AxisState.FAULT:
+            self._state = AxisState.IDLE
+
+    def clear_fault(self) -> None:
+        """Clear a latched axis fault (part of the explicit reset).  Never moves the axis."""
+        if self._fault is not None:
+            self._log.info("fault_cleared", code=self._fault.code.name)
+        self._fault = None
+        if self._state is AxisState.FAULT:
+            self._state = AxisState.IDLE
+
+    async def read_position(self) -> float:
+        """Read the drive now and return the position."""
+        st = await self._read_status()
+        return st.position
+
+    async def aclose(self) -> None:
+        """Stop and de-energise; the drive is de-energised even if the graceful stop fails."""
+        self._request_stop("axis closing")
+        try:
+            await self._driver.halt()
+        except Exception as exc:  # the de-energise below must still happen
+            self._log.warning("halt_failed_on_close", error=str(exc))
+        finally:
+            await asyncio.shield(self._driver.aclose())
+            self._log.info("closed")
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(name={self.name!r}, state={self._state.value}, "
+            f"position={self._position:.3f} {self.unit}, homed={self._homed})"
+        )
+
+    # -- the shared logic -----------------------------------------------------------------------
+
+    def _request_stop(self, reason: str) -> None:
+        if self._busy:
+            self._stop_requested = True
+            self._stop_reason = reason
+
+    def _check_can_start(self) -> None:
+        if self._fault is not None:
+            raise MoveRejected(
+                f"{self.name} axis has a latched fault ({self._fault.code.name}); reset it first"
+            )
+        if self._busy:
+            raise MoveRejected(f"{self.name} axis is already moving; stop it first")
+
+    def _motion(self) -> _MotionScope:
+        return _MotionScope(self)
+
+    async def _wait_at_rest(self, kind: MoveKind) -> DriveStatus:
+        """Let a drive that is still braking (after a stop or fault) come to rest before a new move."""
+        st = await self._read_status()
+        if st.moving:
+            st = await self._watch(kind, self.tuning.move_timeout_s(0.0), "coming to rest")
+        return st
+
+    async def _move_and_settle(self, target: float, kind: MoveKind) -> None:
+        start = await self._wait_at_rest(kind)
+        distance = abs(target - start.position)
+        timeout_s = self.tuning.move_timeout_s(distance)
+        self._target = target
+        self._log.info("move_started", target=target, distance=distance, timeout_s=round(timeout_s, 3))
+        await self._call(self._driver.enable)
+        await self._call(self._driver.begin_move, target, self.tuning.speed, self.tuning.accel)
+        await self._watch(kind, timeout_s, f"move to {target:g} {self.unit}")
+        await self._settle(target, kind)
+        self._log.info("in_position", target=target, position=self._position)
+
+    async def _settle(self, target: float, kind: MoveKind) -> None:
+        """Wait until the position stays within tolerance for settle_s (bounded by the margin).
+
+        A drive that finished its profile but sits still outside the tolerance has stalled; one
+        that keeps moving around the target has failed to settle.
+        """
+        tun = self.tuning
+        tol, settle_s = tun.in_position_tol, tun.settle_s
+        deadline = self._clock.now() + settle_s + tun.timeout_margin_s
+        within_since: float | None = None
+        recent: list[tuple[float, float]] = []
+        while True:
+            now = self._clock.now()
+            inside = abs(self._position - target) <= tol
+            if not inside:
+                within_since = None
+            elif within_since is None:
+                within_since = now
+            if within_since is not None and now - within_since >= settle_s:
+                return
+            recent = [(t, p) for t, p in recent if now - t <= tun.stall_window_s] + [(now, self._position)]
+            if now > deadline:
+                spread = max(p for _, p in recent) - min(p for _, p in recent)
+                off = abs(self._position - target)
+                if spread < tun.stall_min_progress:
+                    await self._fail(
+                        FaultCode.AXIS_STALL,
+                        f"drive stopped at {self._position:.3f} {self.unit}, {off:.3f} {self.unit} short of "
+                        f"the target {target:g} {self.unit}",
+                    )
+                await self._fail(
+                    FaultCode.AXIS_MOVE_TIMEOUT,
+                    f"did not settle within ±{tol:g} {self.unit} of {target:g} {self.unit} "
+                    f"for {settle_s:g} s (last {self._position:.3f} {self.unit})",
+                )
+            await self._clock.sleep(tun.poll_s)
+            await self._poll_once(kind)
+
+    async def _watch(
+        self, kind: MoveKind, timeout_s: float, what: str, *, until_switch: bool = False
+    ) -> DriveStatus:
+        """Poll the drive until it stops (or the home switch closes); detect stalls and timeouts."""
+        t0 = self._clock.now()
+        progress_t, progress_pos = t0, self._position
+        while True:
+            await self._clock.sleep(self.tuning.poll_s)
+            st = await self._poll_once(kind)
+            if until_switch and st.home_switch:
+                return st
+            if not st.moving:
+                return st
+            now = self._clock.now()
+            if abs(st.position - progress_pos) >= self.tuning.stall_min_progress or math.isnan(progress_pos):
+                progress_t, progress_pos = now, st.position
+            elif now - progress_t > self.tuning.stall_window_s:
+                await self._fail(
+                    FaultCode.AXIS_STALL,
+                    f"{what}: position stuck at {st.position:.3f} {self.unit} for "
+                    f"{now - progress_t:.2f} s (less than {self.tuning.stall_min_progress:g} {self.unit})",
+                )
+            if now - t0 > timeout_s:
+                await self._fail(
+                    FaultCode.AXIS_MOVE_TIMEOUT,
+                    f"{what}: not done after {now - t0:.2f} s (limit {timeout_s:.2f} s), "
+                    f"at {st.position:.3f} {self.unit}",
+                )
+
+    async def _poll_once(self, kind: MoveKind) -> DriveStatus:
+        """One supervision step: stop request, interlocks, then the drive's own state."""
+        if self._stop_requested:
+            await self._halt_quietly()
+            raise MotionStopped(
+                f"{self.name} axis stopped at {self._position:.3f} {self.unit} ({self._stop_reason})"
+            )
+        try:
+            self._gate.require_continue(self.name, kind)
+        except MotionRefused as exc:
+            await self._halt_and_disable()
+            raise MotionStopped(f"{self.name} axis stopped by interlock: {exc}") from exc
+        st = await self._read_status()
+        if st.fault:
+            await self._fail(FaultCode.AXIS_DRIVE_FAULT, st.fault)
+        if st.limit_switch:
+            await self._fail(
+                FaultCode.AXIS_LIMIT_SWITCH, f"limit switch active at {st.position:.3f} {self.unit}"
+            )
+        if self._homed and not st.homed:
+            await self._fail(FaultCode.AXIS_LOST_HOME, "the drive reports its position reference lost")
+        # The home cam is active from its edge towards the homing end; seeing it on the other side of
+        # the edge means the position reference has slipped.
+        away = (st.position - self.tuning.home_switch_at) * -self.tuning.home_direction
+        if self._homed and st.home_switch and away > self.tuning.home_window:
+            await self._fail(
+                FaultCode.AXIS_LOST_HOME,
+                f"home switch active at {st.position:.3f} {self.unit}, {away:.3f} {self.unit} past its edge "
+                f"at {self.tuning.home_switch_at:g} {self.unit} (window {self.tuning.home_window:g})",
+            )
+        return st
+
+    async def _home_by_switch(self) -> None:
+        tun = self.tuning
+        d = tun.home_direction
+        st = await self._wait_at_rest(MoveKind.HOME)
+        await self._call(self._driver.enable)
+        if st.home_switch:  # already on the switch: get off it first so the edge is found cleanly
+            await self._call(
+                self._driver.begin_move, st.position - d * tun.home_backoff, tun.homing_speed, tun.accel
+            )
+            await self._watch(
+                MoveKind.HOME, tun.move_timeout_s(tun.home_backoff, tun.homing_speed), "home backoff"
+            )
+        for speed, search, what in (
+            (tun.homing_speed, tun.homing_search, "home search"),
+            (tun.homing_speed / 4, 3 * tun.home_backoff, "home approach"),
+        ):
+            start = self._position
+            await self._call(self._driver.begin_move, start + d * search, speed, tun.accel)
+            st = await self._watch(MoveKind.HOME, tun.move_timeout_s(search, speed), what, until_switch=True)
+            if not st.home_switch:
+                await self._fail(
+                    FaultCode.AXIS_HOMING_FAILED,
+                    f"{what}: no home switch within {search:g} {self.unit} of {start:.3f} {self.unit}",
+                )
+            found_at = st.position
+            await self._call(self._driver.halt)
+            st = await self._watch(MoveKind.HOME, tun.move_timeout_s(tun.home_backoff, speed), f"{what} stop")
+            if what == "home search":
+                await self._call(
+                    self._driver.begin_move, st.position - d * tun.home_backoff, speed, tun.accel
+                )
+                await self._watch(MoveKind.HOME, tun.move_timeout_s(tun.home_backoff, speed), "home backoff")
+        # The switch closed at found_at; the axis braked a little past it.
+        await self._call(self._driver.set_position, tun.home_switch_at + (st.position - found_at))
+        await self._read_status()
+
+    async def _home_native(self) -> None:
+        tun = self.tuning
+        await self._wait_at_rest(MoveKind.HOME)
+        await self._call(self._driver.enable)
+        await self._call(self._driver.begin_home, tun.homing_speed)
+        st = await self._watch(
+            MoveKind.HOME, tun.move_timeout_s(tun.homing_search, tun.homing_speed), "homing"
+        )
+        if not st.homed:
+            await self._fail(
+                FaultCode.AXIS_HOMING_FAILED, "the drive finished homing without a home reference"
+            )
+
+    # -- failure handling: every fault ends de-energised ----------------------------------------
+
+    async def _read_status(self) -> DriveStatus:
+        st: DriveStatus = await self._call(self._driver.read_status)
+        self._position = st.position
+        return st
+
+    async def _call(self, fn: Callable[_P, Awaitable[_T]], *args: _P.args, **kwargs: _P.kwargs) -> _T:
+        try:
+            return await fn(*args, **kwargs)
+        except DriveError as exc:
+            await self._fail(FaultCode.AXIS_COMMS, str(exc))
+
+    async def _fail(self, code: FaultCode, cause: str) -> NoReturn:
+        """Latch a fault, de-energise, raise it."""
+        fault = await self._latch(code, cause)
+        raise fault
+
+    async def _latch(self, code: FaultCode, cause: str) -> AxisFault:
+        fault = AxisFault(self.name, code, cause)
+        self._fault = fault
+        self._state = AxisState.FAULT
+        self._log.error("axis_fault", code=code.name, cause=cause)
+        await self._halt_and_disable()
+        if code is FaultCode.AXIS_LOST_HOME:
+            self._homed = False
+        return fault
+
+    async def _halt_quietly(self) -> None:
+        try:
+            await self._driver.halt()
+        except DriveError as exc:
+            self._log.warning("halt_failed", error=str(exc))
+
+    async def _halt_and_disable(self) -> None:
+        await self._halt_quietly()
+        try:
+            await asyncio.shield(self._driver.disable())
+        except DriveError as exc:
+            self._log.error("disable_failed", error=str(exc))
+        else:
+            self._log.info("de_energised")
+
+
+class _MotionScope:
+    """Marks the axis busy for one command; restores a coherent state however the command ends."""
+
+    def __init__(self, axis: Axis) -> None:
+        self._axis = axis
+
+    async def __aenter__(self) -> None:
+        a = self._axis
+        a._busy = True
+        a._stop_requested = False
+        a._state = AxisState.MOVING
+
+    async def __aexit__(self, exc_type: object, exc: BaseException | None, tb: object) -> None:
+        a = self._axis
+        a._busy = False
+        a._stop_requested = False
+        if a._fault is not None:
+            a._state = AxisState.FAULT
+        elif exc is None:
+            a._state = AxisState.IN_POSITION
+        else:
+            if isinstance(exc, asyncio.CancelledError):
+                await a._halt_quietly()
+            a._state = AxisState.IDLE
+            if exc_type is not None and not isinstance(exc, MotionError | MoveRejected):
+                # an unexpected error mid-motion: fail to motor off
+                await a._halt_and_disable()
+
+
+class RailAxis(Axis):
+    """The camera's angle on the circular rail, in degrees (0 = straight down at the belt)."""
+
+    unit = "deg"
+
+    @property
+    def position_deg(self) -> float:
+        return self.position
+
+
+class LiftAxis(Axis):
+    """The camera's height on the optional lift, in millimetres."""
+
+    unit = "mm"
+
+    @property
+    def position_mm(self) -> float:
+        return self.position
+
+
+class Rig:
+    """The camera rig: the rail axis and, when fitted, the lift; closing it de-energises both."""
+
+    def __init__(self, rail: RailAxis, lift: LiftAxis | None = None) -> None:
+        self.rail = rail
+        self.lift = lift
+
+    @property
+    def axes(self) -> tuple[Axis, ...]:
+        return (self.rail,) if self.lift is None else (self.rail, self.lift)
+
+    @property
+    def homed(self) -> bool:
+        return all(a.homed for a in self.axes)
+
+    @property
+    def moving(self) -> bool:
+        return any(a.moving for a in self.axes)
+
+    async def stop(self) -> None:
+        """Stop every axis (each one even if another's stop fails)."""
+        for a in self.axes:
+            await a.stop()
+
+    async def aclose(self) -> None:
+        """De-energise and release every axis; the rail is closed even if the lift's close fails."""
+        try:
+            if self.lift is not None:
+                await self.lift.aclose()
+        finally:
+            await self.rail.aclose()
+
+    def __repr__(self) -> str:
+        return f"Rig(rail={self.rail!r}, lift={self.lift!r})"
