@@ -17,6 +17,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator
 from edge.config_base import Section, unit
 from edge.errors import ConfigError
 from edge.motion.config import MotionSection
+from edge.safety.config import SafetySection
 from edge.vision.config import VisionSection
 
 
@@ -68,6 +69,7 @@ class StationConfig(Section):
     logging: LoggingSection = Field(default_factory=LoggingSection)
     vision: VisionSection = Field(default_factory=VisionSection)
     motion: MotionSection = Field(default_factory=lambda: MotionSection())
+    safety: SafetySection = Field(default_factory=lambda: SafetySection())
 
 
 def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str | None, str | None]:

@@ -38,11 +38,36 @@ from enum import Enum
 from typing import NoReturn, ParamSpec, Protocol, TypeVar
 
 from edge.clock import Clock
-from edge.errors import EdgeError
 from edge.faults import FaultCode
 from edge.log import get_logger
+from edge.motion.errors import (
+    AxisFault,
+    DriveError,
+    MotionError,
+    MotionRefused,
+    MotionStopped,
+    MoveRejected,
+)
 from edge.motion.profile import move_time_s
 from edge.packml import MoveKind
+
+__all__ = [
+    "Axis",
+    "AxisDriver",
+    "AxisFault",
+    "AxisState",
+    "AxisTuning",
+    "DriveError",
+    "DriveStatus",
+    "LiftAxis",
+    "MotionError",
+    "MotionGate",
+    "MotionRefused",
+    "MotionStopped",
+    "MoveRejected",
+    "RailAxis",
+    "Rig",
+]
 
 log = get_logger("motion")
 
@@ -57,41 +82,6 @@ class AxisState(Enum):
     MOVING = "moving"  # moving, homing or settling
     IN_POSITION = "in_position"  # at the last target and settled: a capture may start
     FAULT = "fault"  # a latched fault; de-energised until clear_fault()
-
-
-class MotionError(EdgeError, RuntimeError):
-    """Base of motion failures that happen at run time."""
-
-
-class AxisFault(MotionError):
-    """The axis failed (stall, timeout, lost home, limit switch, drive fault); latched."""
-
-    def __init__(self, axis: str, code: FaultCode, cause: str) -> None:
-        super().__init__(f"{axis} axis fault {int(code)} ({code.name}): {cause}")
-        self.axis = axis
-        self.code = code
-        self.cause = cause
-
-
-class MotionRefused(MotionError):
-    """The motion gate (the interlocks) refused or ended a motion."""
-
-    def __init__(self, message: str, code: FaultCode, cause: str) -> None:
-        super().__init__(message)
-        self.code = code
-        self.cause = cause
-
-
-class MotionStopped(MotionError):
-    """A move ended early: stop() was called or an interlock tripped."""
-
-
-class MoveRejected(EdgeError, ValueError):
-    """A motion command is invalid as given (bad number, outside the soft limits, not homed, busy)."""
-
-
-class DriveError(EdgeError, RuntimeError):
-    """A driver could not talk to its hardware; the axis turns this into an AXIS_COMMS fault."""
 
 
 @dataclass(frozen=True)
