@@ -180,6 +180,6 @@ def test_renderers_draw_every_transition(capsys: pytest.CaptureFixture[str]) -> 
     mermaid = packml.render_mermaid()
     assert dot.count(" -> ") == len(TRANSITIONS)
     assert mermaid.count(" --> ") == len(TRANSITIONS) + 1  # plus the initial-state arrow
-    assert "  IDLE -> STARTING [label=\"Start\"];" in dot
+    assert '  IDLE -> STARTING [label="Start"];' in dot
     assert packml.main(["--dot"]) == 0
     assert capsys.readouterr().out == dot

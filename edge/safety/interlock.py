@@ -15,7 +15,7 @@ Rules, all of them here and none elsewhere:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
 
@@ -174,5 +174,5 @@ class Interlock:
         return cleared
 
 
-def _describe(missing: list[tuple[Permissive, str]]) -> str:
+def _describe(missing: Sequence[tuple[Permissive, str]]) -> str:
     return "; ".join(f"{p.value} does not hold ({detail})" for p, detail in missing)

@@ -71,7 +71,8 @@ def test_a_drop_during_motion_latches_the_first_cause_and_raises() -> None:
         )
     assert info.value.code is FaultCode.GUARD_OPEN
     assert str(info.value) == (
-        "interlock tripped: fault 102 (GUARD_OPEN): guard_closed dropped during motion: signal io.guard_closed = False"
+        "interlock tripped: fault 102 (GUARD_OPEN): "
+        "guard_closed dropped during motion: signal io.guard_closed = False"
     )
     latched = il.latched
     assert latched is not None and latched.at_s == 2.0
