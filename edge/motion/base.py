@@ -19,7 +19,7 @@ What the station controller calls::
     assert rail.ready_for_capture
     await rail.stop()                                 # any time, from any task; move_to raises MotionStopped
     rail.state, rail.position_deg, rail.fault         # for PackTags / OPC UA
-    rail.clear_fault()                                # part of the explicit reset; never moves
+    await rail.clear_fault()                          # part of the explicit reset; never moves
     await rig.aclose()                                # de-energises every axis, even on error
 
 `move_to` raises `MoveRejected` (bad target: NaN, outside soft limits, not homed, axis busy),
@@ -124,6 +124,10 @@ class AxisDriver(Protocol):
 
     async def set_position(self, position: float) -> None:
         """Declare the current position (after the home switch was found) and mark the drive homed."""
+        ...
+
+    async def clear_fault(self) -> None:
+        """Clear the drive's own fault memory (part of the explicit reset); never moves."""
         ...
 
     async def read_status(self) -> DriveStatus:
@@ -258,6 +262,10 @@ class Axis:
         if kind is MoveKind.HOME:
             raise MoveRejected(f"{self.name}: use home() for the homing sequence, not move_to")
         self._check_can_start()
+        if self._homed and not (await self._read_status()).homed:
+            # e.g. a stepper that was de-energised by a fault: its step count is no longer true
+            self._homed = False
+            self._log.warning("home_reference_lost_at_rest")
         if not self._homed:
             raise MoveRejected(f"{self.name} axis is not homed; home it before moving to {t:g} {self.unit}")
         self._gate.require_start(self.name, kind)
@@ -301,8 +309,11 @@ class Axis:
         if self._state is not AxisState.FAULT:
             self._state = AxisState.IDLE
 
-    def clear_fault(self) -> None:
+    async def clear_fault(self) -> None:
         """Clear a latched axis fault (part of the explicit reset).  Never moves the axis."""
+        if self._busy:
+            raise MoveRejected(f"{self.name} axis is moving; a fault reset is only possible at rest")
+        await self._call(self._driver.clear_fault)
         if self._fault is not None:
             self._log.info("fault_cleared", code=self._fault.code.name)
         self._fault = None

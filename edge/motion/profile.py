@@ -71,6 +71,23 @@ class TrapezoidProfile:
         return self.start + sign * s, sign * vel
 
 
+class BrakeProfile:
+    """Braking from (position, velocity) to rest at constant deceleration."""
+
+    def __init__(self, position: float, velocity: float, decel: float) -> None:
+        if not decel > 0:
+            raise ValueError(f"brake deceleration {decel!r} must be > 0")
+        self.position, self.velocity, self.decel = position, velocity, decel
+        self.duration = abs(velocity) / decel
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(position, signed velocity) ``t`` seconds after braking began (clamped to rest)."""
+        t = min(max(t, 0.0), self.duration)
+        sign = 1.0 if self.velocity >= 0 else -1.0
+        v = self.velocity - sign * self.decel * t
+        return self.position + self.velocity * t - sign * 0.5 * self.decel * t * t, v
+
+
 def move_time_s(distance: float, max_speed: float, accel: float) -> float:
     """Time for a rest-to-rest move of ``distance`` (absolute) under the given limits."""
     return TrapezoidProfile(0.0, abs(distance), max_speed, accel).duration

@@ -27,7 +27,7 @@ from enum import Enum
 from edge.clock import Clock
 from edge.errors import ConfigError
 from edge.motion.base import DriveError, DriveStatus
-from edge.motion.profile import TrapezoidProfile
+from edge.motion.profile import BrakeProfile, TrapezoidProfile
 
 
 class SimFault(Enum):
@@ -42,20 +42,6 @@ class _Armed:
     after: float
     slow_factor: float
     slip: float
-
-
-class _Brake:
-    """Braking from (position, velocity) to rest at constant deceleration."""
-
-    def __init__(self, position: float, velocity: float, decel: float) -> None:
-        self.position, self.velocity, self.decel = position, velocity, decel
-        self.duration = abs(velocity) / decel
-
-    def at(self, t: float) -> tuple[float, float]:
-        t = min(max(t, 0.0), self.duration)
-        sign = 1.0 if self.velocity >= 0 else -1.0
-        v = self.velocity - sign * self.decel * t
-        return self.position + self.velocity * t - sign * 0.5 * self.decel * t * t, v
 
 
 class SimAxisDriver:
@@ -97,7 +83,7 @@ class SimAxisDriver:
         self._rng = random.Random(seed)
         self._true = start_position  # mechanism position when no segment runs
         self._offset = -start_position  # counter = true + offset: the counter reads 0 at power-on
-        self._segment: TrapezoidProfile | _Brake | None = None
+        self._segment: TrapezoidProfile | BrakeProfile | None = None
         self._seg_t0 = 0.0
         self._accel = 1.0
         self._ring_sign = 0.0
@@ -167,6 +153,9 @@ class SimAxisDriver:
         self._offset = position - self._mechanism(self._clock.now())[0]
         self._homed = True
 
+    async def clear_fault(self) -> None:
+        return None  # the simulated drive keeps no fault memory of its own; armed faults stay armed
+
     async def read_status(self) -> DriveStatus:
         now = self._clock.now()
         true_pos, _ = self._mechanism(now)
@@ -216,7 +205,7 @@ class SimAxisDriver:
     def _brake(self, now: float) -> None:
         pos, vel = self._mechanism(now)
         if abs(vel) > 1e-9:
-            self._segment = _Brake(pos, vel, self._accel)
+            self._segment = BrakeProfile(pos, vel, self._accel)
             self._seg_t0 = now
         else:
             self._true = pos if self._jam_at is not None or self._segment is None else self._resting(now)

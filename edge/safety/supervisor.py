@@ -150,7 +150,7 @@ class SafetySupervisor:
         cleared = self.interlock.reset(self.snapshot())
         if self._rig is not None:
             for a in self._rig.axes:
-                a.clear_fault()
+                await a.clear_fault()
         if cleared is not None:
             log.info("fault_reset", **_fault_fields(cleared))
         return cleared

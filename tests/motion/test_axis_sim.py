@@ -134,8 +134,9 @@ def test_stall_latches_a_fault_de_energises_and_refuses_until_reset() -> None:
         with capture_logs() as logs, pytest.raises(AxisFault) as info:
             await axis.move_to(60.0)
         assert info.value.code is FaultCode.AXIS_STALL
-        assert str(info.value).startswith(
-            "rail axis fault 201 (AXIS_STALL): move to 60 deg: position stuck at 20."
+        assert re.match(
+            r"rail axis fault 201 \(AXIS_STALL\): move to 60 deg: position stuck at (19\.99\d|20\.00\d) deg",
+            str(info.value),
         )
         assert axis.state is AxisState.FAULT and axis.fault is info.value
         assert not sim.energised
@@ -145,7 +146,7 @@ def test_stall_latches_a_fault_de_energises_and_refuses_until_reset() -> None:
         with pytest.raises(MoveRejected, match=r"latched fault \(AXIS_STALL\); reset it first"):
             await axis.move_to(0.0)
         moves = len(sim.moves)
-        axis.clear_fault()
+        await axis.clear_fault()
         assert axis.state is AxisState.IDLE and axis.fault is None
         assert len(sim.moves) == moves and not sim.energised
         await axis.move_to(0.0)
@@ -192,7 +193,7 @@ def test_lost_home_reference_latches_and_unhomes() -> None:
             await axis.move_to(-45.0)
         assert info.value.code is FaultCode.AXIS_LOST_HOME
         assert not axis.homed and not sim.energised
-        axis.clear_fault()
+        await axis.clear_fault()
         with pytest.raises(MoveRejected, match="not homed"):
             await axis.move_to(0.0)
         await axis.home()

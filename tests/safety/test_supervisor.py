@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import re
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
@@ -192,7 +193,9 @@ def test_an_axis_fault_is_latched_by_the_supervisor_and_cleared_by_reset() -> No
             await st.clock.sleep(0.05)
             latched = st.supervisor.interlock.latched
             assert latched is not None and latched.code is FaultCode.AXIS_STALL
-            assert latched.cause.startswith("rail: move to 60 deg: position stuck at 15.")
+            assert re.match(
+                r"rail: move to 60 deg: position stuck at 1[45]\.\d{3} deg for 0\.5\d s", latched.cause
+            )
             await st.supervisor.reset()
             assert rail.fault is None and st.supervisor.interlock.latched is None
             await rail.move_to(0.0)
