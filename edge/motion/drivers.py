@@ -69,6 +69,8 @@ async def open_rig(
     elif cfg.driver == "gpio-stepper":
         from edge.motion.gpio_stepper import GpioStepperDriver
 
+        if pin_factory is None:
+            pin_factory = _default_pin_factory()
         rail_driver = GpioStepperDriver(cfg.gpio_stepper, cfg.rail, clock=clock, pin_factory=pin_factory)
     elif cfg.driver == "plc-axis":
         from edge.motion.plc_axis import PlcAxisDriver, open_modbus_registers
@@ -76,17 +78,30 @@ async def open_rig(
         p = cfg.plc_axis
         owns = registers is None
         regs = await open_modbus_registers(p) if registers is None else registers
-        rail_driver = PlcAxisDriver(
-            "rail", regs, base_register=p.rail_base_register, counts_per_unit=p.rail_counts_per_deg, owns=owns
-        )
-        if cfg.lift.enabled:
-            lift_driver = PlcAxisDriver(
-                "lift",
+        try:
+            rail_driver = PlcAxisDriver(
+                "rail",
                 regs,
-                base_register=p.lift_base_register,
-                counts_per_unit=p.lift_counts_per_mm,
-                owns=False,
+                clock=clock,
+                base_register=p.rail_base_register,
+                counts_per_unit=p.rail_counts_per_deg,
+                span=(cfg.rail.soft_min_deg, cfg.rail.soft_max_deg),
+                owns=owns,
             )
+            if cfg.lift.enabled:
+                lift_driver = PlcAxisDriver(
+                    "lift",
+                    regs,
+                    clock=clock,
+                    base_register=p.lift_base_register,
+                    counts_per_unit=p.lift_counts_per_mm,
+                    span=(cfg.lift.soft_min_mm, cfg.lift.soft_max_mm),
+                    owns=False,
+                )
+        except ConfigError:
+            if owns:
+                await regs.aclose()
+            raise
     else:  # the config model already restricts the names; this guards direct callers
         raise ConfigError(f"motion.driver = {cfg.driver!r}: not one of sim, gpio-stepper, plc-axis")
     rail = RailAxis("rail", rail_driver, cfg.rail.tuning(), clock=clock, gate=gate)
@@ -96,3 +111,13 @@ async def open_rig(
         else LiftAxis("lift", lift_driver, cfg.lift.tuning(), clock=clock, gate=gate)
     )
     return Rig(rail, lift)
+
+
+def _default_pin_factory() -> Any:
+    """gpiozero's lgpio back-end, the one a Raspberry Pi 4/5 uses."""
+    try:
+        from gpiozero.pins.lgpio import LGPIOFactory
+
+        return LGPIOFactory()
+    except Exception as exc:  # ImportError without lgpio, or an lgpio error off a Pi
+        raise ConfigError(f'motion.driver = "gpio-stepper": cannot open the Pi\'s GPIO ({exc})') from exc
