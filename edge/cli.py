@@ -56,9 +56,13 @@ def config_check(file: Annotated[Path, typer.Argument(help="TOML config file to 
 
 def _register_subcommands() -> None:
     # Imported here so `edge --help` stays fast and each room owns its own commands.
+    from edge.motion import cli as motion_cli
+    from edge.safety import cli as safety_cli
     from edge.vision import cli as vision_cli
 
     vision_cli.register(app)
+    motion_cli.register(app)
+    safety_cli.register(app)
 
 
 _register_subcommands()

@@ -19,7 +19,6 @@ class FaultCode(IntEnum):
     CONVEYOR_RUNNING = 103
     RIG_NOT_HOMED = 104
     PLC_HEARTBEAT_STALE = 105
-    PERMISSIVE_UNREADABLE = 106
     AXIS_STALL = 201
     AXIS_MOVE_TIMEOUT = 202
     AXIS_LOST_HOME = 203
@@ -41,7 +40,6 @@ _TEXT: dict[FaultCode, str] = {
     FaultCode.CONVEYOR_RUNNING: "the conveyor is running",
     FaultCode.RIG_NOT_HOMED: "the rig is not homed",
     FaultCode.PLC_HEARTBEAT_STALE: "the PLC heartbeat is stale",
-    FaultCode.PERMISSIVE_UNREADABLE: "a permissive's input could not be read",
     FaultCode.AXIS_STALL: "the axis stalled: its position stopped progressing",
     FaultCode.AXIS_MOVE_TIMEOUT: "the move took longer than its time limit",
     FaultCode.AXIS_LOST_HOME: "the axis lost its home reference",

@@ -285,7 +285,7 @@ class Axis:
             else:
                 await self._home_by_switch()
             self._homed = True
-            self._log.info("homed", position=self._position)
+            self._log.info("homed", position=round(self._position, 3))
             await self._move_and_settle(self.tuning.park_at, MoveKind.HOME)
         return self._position
 
@@ -372,12 +372,14 @@ class Axis:
         distance = abs(target - start.position)
         timeout_s = self.tuning.move_timeout_s(distance)
         self._target = target
-        self._log.info("move_started", target=target, distance=distance, timeout_s=round(timeout_s, 3))
+        self._log.info(
+            "move_started", target=target, distance=round(distance, 3), timeout_s=round(timeout_s, 3)
+        )
         await self._call(self._driver.enable)
         await self._call(self._driver.begin_move, target, self.tuning.speed, self.tuning.accel)
         await self._watch(kind, timeout_s, f"move to {target:g} {self.unit}")
         await self._settle(target, kind)
-        self._log.info("in_position", target=target, position=self._position)
+        self._log.info("in_position", target=target, position=round(self._position, 3))
 
     async def _settle(self, target: float, kind: MoveKind) -> None:
         """Wait until the position stays within tolerance for settle_s (bounded by the margin).

@@ -40,7 +40,7 @@ class RailSection(Section):
     )
     home_switch_deg: float = Field(default=-92.0, ge=-180, le=180, json_schema_extra=unit("deg"))
     home_direction: Literal[-1, 1] = Field(default=-1, description="Travel direction to find the home switch")
-    homing_speed_deg_s: float = Field(default=5.0, gt=0, le=90, json_schema_extra=unit("deg/s"))
+    homing_speed_deg_s: float = Field(default=10.0, gt=0, le=90, json_schema_extra=unit("deg/s"))
     homing_search_deg: float = Field(default=200.0, gt=0, le=400, json_schema_extra=unit("deg"))
     home_backoff_deg: float = Field(default=2.0, gt=0, le=30, json_schema_extra=unit("deg"))
     home_window_deg: float = Field(default=1.0, gt=0, le=30, json_schema_extra=unit("deg"))

@@ -223,7 +223,7 @@ def test_homing_from_on_the_switch_backs_off_first() -> None:
         await axis.home()
         assert axis.homed
         assert sim.moves[0] == pytest.approx(
-            (2.0, 5.0, 60.0), abs=0.02
+            (2.0, 10.0, 60.0), abs=0.02
         )  # first: back off by home_backoff_deg (counter read 0)
         assert sim.true_position == pytest.approx(0.0, abs=0.05)
 

@@ -45,7 +45,7 @@ def test_home_and_move_follow_the_request_ack_handshake() -> None:
         plc = PlcAxisProgram(ack_after_scans=3)  # a slow PLC scan: ACK only on the third read
         axis, regs = scripted(clock, plc)
         await axis.home()
-        assert plc.requests[0] == ("home", 0, 500)  # 5 deg/s homing speed = 500 counts/s
+        assert plc.requests[0] == ("home", 0, 1000)  # 10 deg/s homing speed = 1000 counts/s
         assert axis.homed and axis.position_deg == pytest.approx(0.0)
         regs.writes.clear()
         await axis.move_to(-60.0)
