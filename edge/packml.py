@@ -237,6 +237,8 @@ class PackMLMachine:
     def command(self, cmd: Command | int) -> Transition:
         """Apply a PackTags command; raise `IllegalCommand` (state unchanged) if it is not legal."""
         try:
+            if isinstance(cmd, bool):
+                raise ValueError(cmd)
             command = Command(cmd)
         except ValueError:
             raise IllegalCommand(

@@ -125,6 +125,8 @@ def test_commands_accept_packtags_integers_and_reject_unknown_ones() -> None:
     with pytest.raises(IllegalCommand) as info:
         m.command(42)
     assert str(info.value).startswith("42 is not a PackML command (expected one of 1=RESET, 2=START")
+    with pytest.raises(IllegalCommand, match="True is not a PackML command"):
+        m.command(True)
     assert m.state is State.RESETTING
 
 

@@ -165,6 +165,8 @@ class Interlock:
         the one permissive a reset does not wait for.  Reset changes this object only: it never
         commands motion.
         """
+        if self._latched is None:
+            return None
         missing = self.missing(snapshot, MoveKind.HOME)
         blocking = [(p, d) for p, d in missing if p is not Permissive.NO_LATCHED_FAULT]
         if blocking:

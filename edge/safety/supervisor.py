@@ -129,10 +129,8 @@ class SafetySupervisor:
         snap = self.snapshot()
         now = self._clock.now()
         before = self.interlock.latched
+        self._latch_axis_faults()
         if rig is not None:
-            for a in rig.axes:
-                if a.fault is not None:
-                    self.interlock.latch(a.fault.code, f"{a.name}: {a.fault.cause}", now)
             for a in rig.axes:
                 if a.moving:
                     self.interlock.observe_motion(snap, self._kinds.get(a.name, MoveKind.CAPTURE), now)
@@ -147,6 +145,7 @@ class SafetySupervisor:
 
     async def reset(self) -> LatchedFault | None:
         """The explicit reset: clear the latch (if its cause is gone) and the axes' faults.  Never moves."""
+        self._latch_axis_faults()
         cleared = self.interlock.reset(self.snapshot())
         if self._rig is not None:
             for a in self._rig.axes:
@@ -154,6 +153,12 @@ class SafetySupervisor:
         if cleared is not None:
             log.info("fault_reset", **_fault_fields(cleared))
         return cleared
+
+    def _latch_axis_faults(self) -> None:
+        if self._rig is not None:
+            for a in self._rig.axes:
+                if a.fault is not None:
+                    self.interlock.latch(a.fault.code, f"{a.name}: {a.fault.cause}", self._clock.now())
 
     def close(self) -> None:
         """Release the input devices."""

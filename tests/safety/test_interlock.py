@@ -105,6 +105,7 @@ def test_reset_is_refused_while_the_cause_persists_and_clears_once_it_is_gone() 
     assert cleared is not None and cleared.code is FaultCode.ESTOP_CHAIN_OPEN
     assert il.latched is None
     assert il.reset(all_hold()) is None  # nothing to clear is not an error
+    assert il.reset(with_(Permissive.GUARD_CLOSED, "open")) is None  # nor while the guard is open
 
 
 def test_an_open_estop_latches_even_at_rest_but_a_guard_does_not() -> None:
