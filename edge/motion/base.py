@@ -48,7 +48,7 @@ from edge.motion.errors import (
     MotionStopped,
     MoveRejected,
 )
-from edge.motion.profile import move_time_s
+from edge.motion.profile import move_time_s, stopping_distance
 from edge.packml import MoveKind
 
 __all__ = [
@@ -227,6 +227,11 @@ class Axis:
         return self._homed
 
     @property
+    def target(self) -> float | None:
+        """The target of the last move started (None before the first)."""
+        return self._target
+
+    @property
     def fault(self) -> AxisFault | None:
         """The latched fault, if any."""
         return self._fault
@@ -262,13 +267,20 @@ class Axis:
         if kind is MoveKind.HOME:
             raise MoveRejected(f"{self.name}: use home() for the homing sequence, not move_to")
         self._check_can_start()
-        if self._homed and not (await self._read_status()).homed:
-            # e.g. a stepper that was de-energised by a fault: its step count is no longer true
-            self._homed = False
-            self._log.warning("home_reference_lost_at_rest")
-        if not self._homed:
-            raise MoveRejected(f"{self.name} axis is not homed; home it before moving to {t:g} {self.unit}")
-        self._gate.require_start(self.name, kind)
+        self._busy = True  # reserved: a concurrent command is rejected from here on
+        try:
+            if self._homed and not (await self._read_status()).homed:
+                # e.g. a stepper that was de-energised by a fault: its step count is no longer true
+                self._homed = False
+                self._log.warning("home_reference_lost_at_rest")
+            if not self._homed:
+                raise MoveRejected(
+                    f"{self.name} axis is not homed; home it before moving to {t:g} {self.unit}"
+                )
+            self._gate.require_start(self.name, kind)
+        except BaseException:
+            self._busy = False
+            raise
         async with self._motion():
             await self._move_and_settle(t, kind)
         return self._position
@@ -420,15 +432,15 @@ class Axis:
             await self._poll_once(kind)
 
     async def _watch(
-        self, kind: MoveKind, timeout_s: float, what: str, *, until_switch: bool = False
+        self, kind: MoveKind, timeout_s: float, what: str, *, until_switch: bool | None = None
     ) -> DriveStatus:
-        """Poll the drive until it stops (or the home switch closes); detect stalls and timeouts."""
+        """Poll until the drive stops (or the home switch reads ``until_switch``); catch stall, timeout."""
         t0 = self._clock.now()
         progress_t, progress_pos = t0, self._position
         while True:
             await self._clock.sleep(self.tuning.poll_s)
             st = await self._poll_once(kind)
-            if until_switch and st.home_switch:
+            if until_switch is not None and st.home_switch is until_switch:
                 return st
             if not st.moving:
                 return st
@@ -481,40 +493,54 @@ class Axis:
         return st
 
     async def _home_by_switch(self) -> None:
+        """Find the home switch's edge: leave the cam, search it, leave it again, approach it slowly.
+
+        Every pass stops on the switch changing, not on a distance, so braking overshoot and a
+        power-on position deep inside the cam cannot fool it.
+        """
         tun = self.tuning
         d = tun.home_direction
+        slow = tun.homing_speed / 4
         st = await self._wait_at_rest(MoveKind.HOME)
         await self._call(self._driver.enable)
-        if st.home_switch:  # already on the switch: get off it first so the edge is found cleanly
-            await self._call(
-                self._driver.begin_move, st.position - d * tun.home_backoff, tun.homing_speed, tun.accel
+        if st.home_switch:
+            await self._seek(
+                -d, tun.homing_speed, tun.homing_search, want_switch=False, what="leave home switch"
             )
-            await self._watch(
-                MoveKind.HOME, tun.move_timeout_s(tun.home_backoff, tun.homing_speed), "home backoff"
-            )
-        for speed, search, what in (
-            (tun.homing_speed, tun.homing_search, "home search"),
-            (tun.homing_speed / 4, 3 * tun.home_backoff, "home approach"),
-        ):
-            start = self._position
-            await self._call(self._driver.begin_move, start + d * search, speed, tun.accel)
-            st = await self._watch(MoveKind.HOME, tun.move_timeout_s(search, speed), what, until_switch=True)
-            if not st.home_switch:
-                await self._fail(
-                    FaultCode.AXIS_HOMING_FAILED,
-                    f"{what}: no home switch within {search:g} {self.unit} of {start:.3f} {self.unit}",
-                )
-            found_at = st.position
-            await self._call(self._driver.halt)
-            st = await self._watch(MoveKind.HOME, tun.move_timeout_s(tun.home_backoff, speed), f"{what} stop")
-            if what == "home search":
-                await self._call(
-                    self._driver.begin_move, st.position - d * tun.home_backoff, speed, tun.accel
-                )
-                await self._watch(MoveKind.HOME, tun.move_timeout_s(tun.home_backoff, speed), "home backoff")
+        await self._seek(d, tun.homing_speed, tun.homing_search, want_switch=True, what="home search")
+        await self._seek(-d, slow, tun.homing_search, want_switch=False, what="leave home switch")
+        await self._move_rest(self._position - d * tun.home_backoff, slow, "home backoff")
+        approach = 2 * tun.home_backoff + 2 * stopping_distance(tun.homing_speed, tun.accel)
+        found_at, st = await self._seek(d, slow, approach, want_switch=True, what="home approach")
         # The switch closed at found_at; the axis braked a little past it.
         await self._call(self._driver.set_position, tun.home_switch_at + (st.position - found_at))
         await self._read_status()
+
+    async def _seek(
+        self, direction: int, speed: float, distance: float, *, want_switch: bool, what: str
+    ) -> tuple[float, DriveStatus]:
+        """Move until the home switch reads ``want_switch``, then brake to rest: (position seen, status)."""
+        start = self._position
+        await self._call(self._driver.begin_move, start + direction * distance, speed, self.tuning.accel)
+        st = await self._watch(
+            MoveKind.HOME, self.tuning.move_timeout_s(distance, speed), what, until_switch=want_switch
+        )
+        if st.home_switch is not want_switch:
+            await self._fail(
+                FaultCode.AXIS_HOMING_FAILED,
+                f"{what}: home switch did not {'close' if want_switch else 'open'} within {distance:g} "
+                f"{self.unit} of {start:.3f} {self.unit}",
+            )
+        seen_at = st.position
+        await self._call(self._driver.halt)
+        st = await self._wait_at_rest(MoveKind.HOME)
+        return seen_at, st
+
+    async def _move_rest(self, target: float, speed: float, what: str) -> None:
+        await self._call(self._driver.begin_move, target, speed, self.tuning.accel)
+        await self._watch(
+            MoveKind.HOME, self.tuning.move_timeout_s(abs(target - self._position), speed), what
+        )
 
     async def _home_native(self) -> None:
         tun = self.tuning

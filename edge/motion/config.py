@@ -147,7 +147,7 @@ class SimSection(Section):
         default=1.0, ge=0, le=100, description="0 = as fast as possible (virtual time), 1 = real time"
     )
     start_deg: float = Field(
-        default=35.0, ge=-90, le=90, json_schema_extra=unit("deg"), description="Rail angle at power-on"
+        default=35.0, ge=-180, le=180, json_schema_extra=unit("deg"), description="Rail angle at power-on"
     )
     position_noise_deg: float = Field(default=0.005, ge=0, le=1, json_schema_extra=unit("deg"))
     overshoot_deg: float = Field(

@@ -209,23 +209,37 @@ def test_homing_fails_when_the_switch_is_out_of_reach() -> None:
         with pytest.raises(AxisFault) as info:
             await axis.home()
         assert info.value.code is FaultCode.AXIS_HOMING_FAILED
-        assert re.fullmatch(r"home search: no home switch within 20 deg of -?0\.0\d\d deg", info.value.cause)
+        assert re.fullmatch(
+            r"home search: home switch did not close within 20 deg of -?0\.0\d\d deg", info.value.cause
+        )
         assert not axis.homed and not sim.energised
 
     run(scenario)
 
 
-def test_homing_from_on_the_switch_backs_off_first() -> None:
-    async def scenario(clock: VirtualClock) -> None:
-        # at power-on the mechanism sits at -90, already past the switch edge at -89
+@pytest.mark.parametrize("start_deg", [-90.0, -96.0])
+def test_homing_from_on_the_switch_leaves_it_first(start_deg: float) -> None:
+    async def scenario() -> None:
+        clock = VirtualClock()
+        # at power-on the mechanism is already on the cam (active from -89 down to the end of travel)
         rail = RailSection(home_switch_deg=-89.0, soft_min_deg=-88.0)
-        axis, sim = sim_rail(clock, rail=rail, sim=SimSection(start_deg=-90.0))
+        axis, sim = sim_rail(clock, rail=rail, sim=SimSection(start_deg=start_deg))
         await axis.home()
         assert axis.homed
-        assert sim.moves[0] == pytest.approx(
-            (2.0, 10.0, 60.0), abs=0.02
-        )  # first: back off by home_backoff_deg (counter read 0)
+        assert sim.moves[0][0] > 0  # the first move goes away from the switch (the counter read 0)
         assert sim.true_position == pytest.approx(0.0, abs=0.05)
+
+    asyncio.run(scenario())
+
+
+def test_fast_homing_whose_braking_overshoots_the_backoff_still_finds_the_edge() -> None:
+    async def scenario(clock: VirtualClock) -> None:
+        # braking from 30 deg/s at 60 deg/s² takes 7.5 deg, far more than the 2 deg backoff
+        axis, sim = sim_rail(clock, rail=RailSection(homing_speed_deg_s=30.0))
+        await axis.home()
+        assert sim.true_position == pytest.approx(0.0, abs=0.05)
+        await axis.move_to(-88.0)  # close to the switch edge at -92: no false lost-home
+        assert sim.true_position == pytest.approx(-88.0, abs=0.2)
 
     run(scenario)
 
@@ -341,4 +355,6 @@ def test_axis_repr_shows_state() -> None:
         await axis.home()
         return repr(axis)
 
-    assert run(scenario).startswith("RailAxis(name='rail', state=in_position, position=0.")
+    assert re.fullmatch(
+        r"RailAxis\(name='rail', state=in_position, position=-?0\.0\d\d deg, homed=True\)", run(scenario)
+    )
