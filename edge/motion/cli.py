@@ -21,7 +21,10 @@ def register(app: typer.Typer) -> None:
         config: Annotated[Path | None, typer.Option("--config", "-c", help="TOML config file.")] = None,
         time_scale: Annotated[
             float,
-            typer.Option(help="Simulated time per real second: 0 = as fast as possible, 1 = real time."),
+            typer.Option(
+                help="Real seconds per simulated second: 0 = as fast as possible, 1 = real time "
+                "(the demo's own; the config's motion.sim.time_scale is for the station)."
+            ),
         ] = 0.0,
     ) -> None:
         """Home the simulated rig and visit every capture angle, with the interlocks in force."""

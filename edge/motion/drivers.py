@@ -9,12 +9,15 @@ real ones are opened here and closed with the rig.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from edge.clock import Clock, MonotonicClock, VirtualClock
 from edge.errors import ConfigError
 from edge.motion.base import AxisDriver, LiftAxis, MotionGate, RailAxis, Rig
 from edge.motion.config import MotionSection
+
+if TYPE_CHECKING:
+    from edge.motion.plc_axis import RegisterAccess
 
 
 def clock_for(cfg: MotionSection) -> Clock:
@@ -30,7 +33,7 @@ async def open_rig(
     clock: Clock,
     gate: MotionGate,
     pin_factory: Any = None,
-    registers: Any = None,
+    registers: RegisterAccess | None = None,
 ) -> Rig:
     """Open the configured driver(s) and wrap them in axes that enforce the motion rules."""
     rail_driver: AxisDriver
@@ -77,7 +80,7 @@ async def open_rig(
 
         p = cfg.plc_axis
         owns = registers is None
-        regs = await open_modbus_registers(p) if registers is None else registers
+        regs: RegisterAccess = await open_modbus_registers(p) if registers is None else registers
         try:
             rail_driver = PlcAxisDriver(
                 "rail",
