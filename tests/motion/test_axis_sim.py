@@ -13,6 +13,7 @@ import pytest
 from structlog.testing import capture_logs
 
 from edge.clock import VirtualClock
+from edge.errors import ConfigError
 from edge.faults import FaultCode
 from edge.motion.base import (
     AxisFault,
@@ -23,7 +24,7 @@ from edge.motion.base import (
     MoveRejected,
 )
 from edge.motion.config import RailSection, SimSection
-from edge.motion.sim import SimFault
+from edge.motion.sim import SimAxisDriver, SimFault
 from edge.packml import MoveKind
 from tests.motion.helpers import ScriptedGate, sim_rail
 
@@ -358,3 +359,38 @@ def test_axis_repr_shows_state() -> None:
     assert re.fullmatch(
         r"RailAxis\(name='rail', state=in_position, position=-?0\.0\d\d deg, homed=True\)", run(scenario)
     )
+
+
+def test_sim_refuses_bad_parameters() -> None:
+    clock = VirtualClock()
+    _, sim = sim_rail(clock)
+    with pytest.raises(ValueError, match=r"^sim rail: inject after = -1.0 must be >= 0$"):
+        sim.inject(SimFault.STALL, after=-1.0)
+    with pytest.raises(ValueError, match=r"^sim rail: slow_factor = 1.5 must be between 0 and 1$"):
+        sim.inject(SimFault.TIMEOUT, slow_factor=1.5)
+    with pytest.raises(
+        ConfigError, match=r"^sim rail: start position 120.0 is not between the limit switches"
+    ):
+        sim_rail(clock, sim=SimSection(start_deg=120.0))
+    with pytest.raises(ConfigError, match=r"^sim lift: position_noise = nan must be a finite number >= 0$"):
+        SimAxisDriver(
+            "lift",
+            clock=clock,
+            home_switch_at=-3.0,
+            home_direction=-1,
+            limit_min_at=-10.0,
+            limit_max_at=310.0,
+            position_noise=math.nan,
+        )
+
+
+def test_sim_runs_are_reproducible_for_a_seed() -> None:
+    async def trace(clock: VirtualClock) -> list[float]:
+        axis, _ = sim_rail(clock, sim=SimSection(seed=7, position_noise_deg=0.02))
+        await axis.home()
+        out = []
+        for target in (-60.0, 60.0):
+            out.append(await axis.move_to(target))
+        return out
+
+    assert run(trace) == run(trace)
