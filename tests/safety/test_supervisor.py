@@ -219,3 +219,25 @@ def test_supervisor_trips_every_moving_axis() -> None:
             assert st.supervisor.snapshot()[Permissive.ESTOP_HEALTHY].holds is False
 
     run(scenario)
+
+
+def test_a_station_starts_with_the_estop_fault_latched_until_its_input_is_read_and_reset() -> None:
+    async def scenario() -> None:
+        clock = VirtualClock()
+        signals = SignalTable()
+        cfg = config_from_dict({})
+        sup = build_supervisor(cfg.safety, clock=clock, signals=signals)
+        await sup.poll_once()  # nothing received from the PLC yet
+        latched = sup.interlock.latched
+        assert latched is not None and latched.code is FaultCode.ESTOP_CHAIN_OPEN
+        assert latched.cause == "estop_healthy dropped: signal io.estop_healthy has never been received"
+        with pytest.raises(ResetRefused, match="estop_healthy does not hold"):
+            await sup.reset()
+        signals.set("io.estop_healthy", True, clock.now())
+        signals.set("io.guard_closed", True, clock.now())
+        signals.set("plc.conveyor_running", False, clock.now())
+        signals.set("plc.heartbeat", 1, clock.now())
+        assert await sup.reset() is latched
+        assert sup.status().missing == ((Permissive.RIG_HOMED, "no source configured"),)
+
+    run(scenario)
