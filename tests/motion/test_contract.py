@@ -16,8 +16,8 @@ from edge.motion.gpio_stepper import GpioStepperDriver
 from edge.motion.plc_axis import PlcAxisDriver
 from edge.packml import MoveKind
 from tests.motion.helpers import ScriptedGate, sim_rail
+from tests.motion.mock_rail import CFG, RAIL, MockRail
 from tests.motion.plc_emulator import PlcAxisProgram, ScriptedRegisters
-from tests.motion.test_gpio_stepper import CFG, RAIL, MockRail
 
 
 @dataclass
