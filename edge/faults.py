@@ -1,8 +1,8 @@
 """Fault codes: why motion was stopped or refused, in words and in the number the PLC and SCADA read.
 
 Shared by the interlocks (`edge.safety`), the axes (`edge.motion`) and, later, the fieldbus that
-publishes the latched fault, so a code means the same thing everywhere.  1xx: a permissive dropped;
-2xx: the axis itself failed.
+publishes the latched fault, so a code means the same thing everywhere.  1xx: a permissive dropped
+(or the supervisor failed); 2xx: the axis itself failed.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ class FaultCode(IntEnum):
     CONVEYOR_RUNNING = 103
     RIG_NOT_HOMED = 104
     PLC_HEARTBEAT_STALE = 105
+    SUPERVISOR_FAILED = 106
     AXIS_STALL = 201
     AXIS_MOVE_TIMEOUT = 202
     AXIS_LOST_HOME = 203
@@ -40,6 +41,7 @@ _TEXT: dict[FaultCode, str] = {
     FaultCode.CONVEYOR_RUNNING: "the conveyor is running",
     FaultCode.RIG_NOT_HOMED: "the rig is not homed",
     FaultCode.PLC_HEARTBEAT_STALE: "the PLC heartbeat is stale",
+    FaultCode.SUPERVISOR_FAILED: "the interlock supervisor itself failed",
     FaultCode.AXIS_STALL: "the axis stalled: its position stopped progressing",
     FaultCode.AXIS_MOVE_TIMEOUT: "the move took longer than its time limit",
     FaultCode.AXIS_LOST_HOME: "the axis lost its home reference",

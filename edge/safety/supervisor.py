@@ -84,7 +84,13 @@ class SafetySupervisor:
         snap: dict[Permissive, Reading] = {}
         for p in INPUT_PERMISSIVES:
             src = self._sources.get(p)
-            snap[p] = Reading(False, "no source configured") if src is None else src.read(now)
+            if src is None:
+                snap[p] = Reading(False, "no source configured")
+                continue
+            try:
+                snap[p] = src.read(now)
+            except Exception as exc:  # a source with a bug reads as "does not hold", never as "holds"
+                snap[p] = Reading(False, f"source failed: {type(exc).__name__}: {exc}")
         self._log_edges(snap)
         return snap
 
@@ -118,7 +124,11 @@ class SafetySupervisor:
         log.info("supervisor_started", poll_s=self._poll_s)
         try:
             while True:
-                await self.poll_once()
+                try:
+                    await self.poll_once()
+                except Exception as exc:  # a broken supervisor must fail to motor off, then keep watching
+                    log.exception("supervisor_error")
+                    await self._fail_safe(f"the supervisor failed: {type(exc).__name__}: {exc}")
                 await self._clock.sleep(self._poll_s)
         finally:
             log.info("supervisor_stopped")
@@ -149,10 +159,18 @@ class SafetySupervisor:
         cleared = self.interlock.reset(self.snapshot())
         if self._rig is not None:
             for a in self._rig.axes:
-                await a.clear_fault()
+                if a.fault is not None:  # a faulted axis is at rest by construction
+                    await a.clear_fault()
         if cleared is not None:
             log.info("fault_reset", **_fault_fields(cleared))
         return cleared
+
+    async def _fail_safe(self, cause: str) -> None:
+        latched = self.interlock.latch(FaultCode.SUPERVISOR_FAILED, cause, self._clock.now())
+        if self._rig is not None:
+            for a in self._rig.axes:
+                if a.moving:
+                    await a.trip(latched.code, latched.cause)
 
     def _latch_axis_faults(self) -> None:
         if self._rig is not None:

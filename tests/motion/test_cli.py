@@ -46,4 +46,4 @@ def test_safety_codes_lists_every_code() -> None:
     result = runner.invoke(app, ["safety", "codes"])
     assert result.exit_code == 0
     assert " 102  GUARD_OPEN             the guard is open" in result.stdout.splitlines()
-    assert len(result.stdout.splitlines()) == 12
+    assert len(result.stdout.splitlines()) == 13

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import re
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,7 +20,7 @@ from edge.motion.drivers import open_rig
 from edge.motion.sim import SimAxisDriver, SimFault
 from edge.packml import MoveKind
 from edge.safety import build_supervisor
-from edge.safety.interlock import InterlockOpen, Permissive, ResetRefused
+from edge.safety.interlock import Interlock, InterlockOpen, LatchedFault, Permissive, Reading, ResetRefused
 from edge.safety.signals import SignalTable
 from edge.safety.supervisor import SafetySupervisor
 
@@ -239,5 +239,103 @@ def test_a_station_starts_with_the_estop_fault_latched_until_its_input_is_read_a
         signals.set("plc.heartbeat", 1, clock.now())
         assert await sup.reset() is latched
         assert sup.status().missing == ((Permissive.RIG_HOMED, "no source configured"),)
+
+    run(scenario)
+
+
+class _BrokenSource:
+    def read(self, now_s: float) -> Reading:
+        raise RuntimeError("driver bug")
+
+    def close(self) -> None:
+        return None
+
+
+def test_a_source_that_raises_reads_as_not_holding() -> None:
+    async def scenario() -> None:
+        async with station() as st:
+            await st.rig.rail.home()
+            move = asyncio.create_task(st.rig.rail.move_to(60.0))
+            await st.clock.sleep(0.3)
+            st.supervisor._sources[Permissive.GUARD_CLOSED] = _BrokenSource()
+            with pytest.raises(MotionStopped):
+                await move
+            latched = st.supervisor.interlock.latched
+            assert latched is not None and latched.code is FaultCode.GUARD_OPEN
+            assert (
+                latched.cause == "guard_closed dropped during motion: source failed: RuntimeError: driver bug"
+            )
+            assert not st.rail_sim.energised
+
+    run(scenario)
+
+
+class _FailingInterlock(Interlock):
+    """An interlock whose at-rest rule crashes once armed, standing in for a bug in the supervisor."""
+
+    armed = False
+
+    def observe_at_rest(self, snapshot: Mapping[Permissive, Reading], now_s: float) -> LatchedFault | None:
+        if self.armed:
+            raise KeyError("bug")
+        return super().observe_at_rest(snapshot, now_s)
+
+
+def test_a_failing_supervisor_latches_and_stops_the_rig() -> None:
+    async def scenario() -> None:
+        clock = VirtualClock()
+        signals = SignalTable()
+        for name, value in (
+            ("io.estop_healthy", True),
+            ("io.guard_closed", True),
+            ("plc.conveyor_running", False),
+        ):
+            signals.set(name, value, 0.0)
+        interlock = _FailingInterlock()
+        sources = {
+            p: src
+            for p, src in build_supervisor(
+                config_from_dict({}).safety, clock=clock, signals=signals
+            )._sources.items()
+            if p is not Permissive.PLC_HEARTBEAT_FRESH
+        }
+
+        class _Beat:
+            def read(self, now_s: float) -> Reading:
+                return Reading(True, "test heartbeat")
+
+            def close(self) -> None:
+                return None
+
+        sources[Permissive.PLC_HEARTBEAT_FRESH] = _Beat()
+        sup = SafetySupervisor(sources, clock=clock, interlock=interlock)
+        cfg = config_from_dict({}).motion
+        rig = await open_rig(cfg, clock=clock, gate=sup)
+        sup.attach(rig)
+
+        async def refresh() -> None:
+            while True:
+                for name in ("io.estop_healthy", "io.guard_closed", "plc.conveyor_running"):
+                    sig = signals.get(name)
+                    assert sig is not None
+                    signals.set(name, sig.value, clock.now())
+                await clock.sleep(0.1)
+
+        tasks = [asyncio.create_task(refresh()), asyncio.create_task(sup.run())]
+        await rig.rail.home()
+        move = asyncio.create_task(rig.rail.move_to(60.0))
+        await clock.sleep(0.3)
+        with capture_logs() as logs:
+            interlock.armed = True
+            with pytest.raises(MotionStopped):
+                await move
+        latched = sup.interlock.latched
+        assert latched is not None and latched.code is FaultCode.SUPERVISOR_FAILED
+        assert latched.cause == "the supervisor failed: KeyError: 'bug'"
+        assert "supervisor_error" in [e["event"] for e in logs]
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        await rig.aclose()
 
     run(scenario)
