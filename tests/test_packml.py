@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from edge import packml
 from edge.errors import EdgeError
@@ -185,3 +187,20 @@ def test_renderers_draw_every_transition(capsys: pytest.CaptureFixture[str]) -> 
     assert '  IDLE -> STARTING [label="Start"];' in dot
     assert packml.main(["--dot"]) == 0
     assert capsys.readouterr().out == dot
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.sampled_from([*Command, SC]), max_size=40), st.sampled_from(list(UnitMode)))
+def test_any_trigger_sequence_follows_the_table_or_leaves_the_state_unchanged(
+    triggers: list[object], mode: UnitMode
+) -> None:
+    m = PackMLMachine(mode=mode)
+    for trig in triggers:
+        before = m.state
+        legal = (before, trig) in TRANSITIONS and (trig is SC or trig in MODE_COMMANDS[mode])
+        try:
+            t = m.state_complete() if trig is SC else m.command(trig)  # type: ignore[arg-type]
+        except IllegalCommand:
+            assert not legal and m.state is before
+        else:
+            assert legal and t.target is TRANSITIONS[(before, trig)] and m.state is t.target  # type: ignore[index]

@@ -25,7 +25,9 @@ What the station controller calls::
 `move_to` raises `MoveRejected` (bad target: NaN, outside soft limits, not homed, axis busy),
 `MotionRefused` (an interlock is open), `MotionStopped` (stopped on request or by an interlock
 trip) or `AxisFault` (stall, timeout, lost home, limit switch, drive fault; latched until
-`clear_fault`).
+`clear_fault`).  `MotionStopped` is raised as soon as the halt is commanded; the drive may still be
+braking, and the next command waits for it to come to rest.  Unit-mode rules (which kinds of move
+PackML allows in which state, `edge.packml.check_move`) are the controller's to check before calling.
 """
 
 from __future__ import annotations

@@ -3,6 +3,8 @@ from __future__ import annotations
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from edge.motion.profile import TrapezoidProfile, move_time_s, stopping_distance
 
@@ -44,3 +46,25 @@ def test_bad_profiles_are_refused(args: tuple[float, float, float, float], messa
     with pytest.raises(ValueError) as info:
         TrapezoidProfile(*args)
     assert str(info.value) == message
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    start=st.floats(-180, 180),
+    target=st.floats(-180, 180),
+    speed=st.floats(0.1, 200),
+    accel=st.floats(0.1, 2000),
+    frac=st.floats(0, 1),
+)
+def test_profile_stays_within_its_limits_and_ends_at_rest_on_target(
+    start: float, target: float, speed: float, accel: float, frac: float
+) -> None:
+    p = TrapezoidProfile(start, target, speed, accel)
+    pos, vel = p.at(frac * p.duration)
+    lo, hi = min(start, target), max(start, target)
+    assert lo - 1e-9 <= pos <= hi + 1e-9
+    assert abs(vel) <= speed + 1e-9
+    assert p.at(p.duration) == (target, 0.0) or p.distance == 0
+    assert move_time_s(target - start, speed, accel) == pytest.approx(p.duration)
+    # never slower than cruising the whole way, never faster than the speed limit allows
+    assert p.duration >= p.distance / speed - 1e-9
