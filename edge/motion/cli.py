@@ -52,8 +52,8 @@ async def _demo(cfg: object, time_scale: float) -> list[str]:
     from edge.config import StationConfig
     from edge.motion.drivers import open_rig
     from edge.safety import build_supervisor
-    from edge.safety.config import HeartbeatSource, SignalSource
     from edge.safety.signals import SignalTable
+    from edge.safety.sim import SimulatedPlantIO
 
     assert isinstance(cfg, StationConfig)
     clock = VirtualClock(time_scale=time_scale)
@@ -62,21 +62,13 @@ async def _demo(cfg: object, time_scale: float) -> list[str]:
     rig = await open_rig(cfg.motion, clock=clock, gate=supervisor)
     supervisor.attach(rig)
 
-    async def simulated_io() -> None:
-        # the simulated station: e-stop healthy, guard closed, conveyor stopped, PLC alive
-        beat = 0
-        while True:
-            beat += 1
-            for name in ("estop_healthy", "guard_closed", "conveyor_stopped", "plc_heartbeat_fresh"):
-                src = getattr(cfg.safety, name)
-                if isinstance(src, HeartbeatSource):
-                    signals.set(src.signal, beat, clock.now())
-                elif isinstance(src, SignalSource):
-                    signals.set(src.signal, src.holds_when, clock.now())
-            await clock.sleep(0.1)
+    plant = SimulatedPlantIO(
+        cfg.safety, signals, clock=clock
+    )  # e-stop healthy, guard closed, conveyor stopped
+    plant.publish()
 
     lines: list[str] = []
-    tasks = [asyncio.create_task(simulated_io()), asyncio.create_task(supervisor.run())]
+    tasks = [asyncio.create_task(plant.run()), asyncio.create_task(supervisor.run())]
     try:
         await clock.sleep(0.05)
         t0 = clock.now()

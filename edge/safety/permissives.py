@@ -98,17 +98,12 @@ class HeartbeatPermissive:
         self._table = table
         self._name = name
         self._timeout_s = timeout_s
-        self._last_value: object = None
-        self._changed_s: float | None = None
 
     def read(self, now_s: float) -> Reading:
         sig = self._table.get(self._name)
         if sig is None:
             return Reading(False, f"heartbeat {self._name} has never been received")
-        if self._changed_s is None or sig.value != self._last_value:
-            self._changed_s = sig.updated_s
-            self._last_value = sig.value
-        age = now_s - self._changed_s
+        age = now_s - sig.changed_s
         if age > self._timeout_s:
             return Reading(
                 False, f"heartbeat {self._name} unchanged for {age:.2f} s (limit {self._timeout_s:g} s)"

@@ -23,7 +23,8 @@ class SignalError(EdgeError, ValueError):
 @dataclass(frozen=True)
 class Signal:
     value: SignalValue
-    updated_s: float  # on the station clock
+    updated_s: float  # when it was last written, on the station clock
+    changed_s: float  # when its value last changed (a heartbeat counter must keep this recent)
 
 
 class SignalReader(Protocol):
@@ -54,7 +55,9 @@ class SignalTable:
                 raise SignalError(f"signal {name}: value {value!r} is not a finite number")
         else:
             raise SignalError(f"signal {name}: value {value!r} is not a bool or a number")
-        self._signals[name] = Signal(value, now_s)
+        prev = self._signals.get(name)
+        changed_s = prev.changed_s if prev is not None and prev.value == value else now_s
+        self._signals[name] = Signal(value, now_s, changed_s)
 
     def get(self, name: str) -> Signal | None:
         return self._signals.get(name)

@@ -126,3 +126,14 @@ def test_bad_safety_config_is_refused_and_nothing_can_be_switched_off(
     with pytest.raises(ConfigError) as info:
         config_from_dict({"safety": safety})
     assert fragment in str(info.value)
+
+
+def test_signal_table_keeps_when_a_value_last_changed() -> None:
+    table = SignalTable()
+    table.set("plc.heartbeat", 7, now_s=1.0)
+    table.set("plc.heartbeat", 7, now_s=2.0)
+    sig = table.get("plc.heartbeat")
+    assert sig is not None and (sig.updated_s, sig.changed_s) == (2.0, 1.0)
+    table.set("plc.heartbeat", 8, now_s=3.0)
+    sig = table.get("plc.heartbeat")
+    assert sig is not None and (sig.updated_s, sig.changed_s) == (3.0, 3.0)

@@ -22,6 +22,7 @@ from edge.packml import MoveKind
 from edge.safety import build_supervisor
 from edge.safety.interlock import Interlock, InterlockOpen, LatchedFault, Permissive, Reading, ResetRefused
 from edge.safety.signals import SignalTable
+from edge.safety.sim import SimulatedPlantIO
 from edge.safety.supervisor import SafetySupervisor
 
 
@@ -31,10 +32,7 @@ class Station:
     signals: SignalTable
     supervisor: SafetySupervisor
     rig: Rig
-    plc_alive: bool = True
-
-    def io(self, name: str, value: bool) -> None:
-        self.signals.set(name, value, self.clock.now())
+    plant: SimulatedPlantIO
 
     @property
     def rail_sim(self) -> SimAxisDriver:
@@ -51,28 +49,10 @@ async def station(lift: bool = False) -> AsyncIterator[Station]:
     sup = build_supervisor(cfg.safety, clock=clock, signals=signals)
     rig = await open_rig(cfg.motion, clock=clock, gate=sup)
     sup.attach(rig)
-    st = Station(clock, signals, sup, rig)
-    for name, value in (
-        ("io.estop_healthy", True),
-        ("io.guard_closed", True),
-        ("plc.conveyor_running", False),
-    ):
-        st.io(name, value)
-
-    async def plc() -> None:
-        # the fieldbus refreshes the PLC's signals every 100 ms; the heartbeat counts while the PLC lives
-        count = 0
-        while True:
-            if st.plc_alive:
-                count += 1
-            signals.set("plc.heartbeat", count, clock.now())
-            for name in ("io.estop_healthy", "io.guard_closed", "plc.conveyor_running"):
-                sig = signals.get(name)
-                assert sig is not None
-                signals.set(name, sig.value, clock.now())
-            await clock.sleep(0.1)
-
-    tasks = [asyncio.create_task(plc()), asyncio.create_task(sup.run())]
+    plant = SimulatedPlantIO(cfg.safety, signals, clock=clock)
+    plant.publish()
+    st = Station(clock, signals, sup, rig, plant)
+    tasks = [asyncio.create_task(plant.run()), asyncio.create_task(sup.run())]
     await clock.sleep(0.05)
     try:
         yield st
@@ -96,7 +76,8 @@ def test_guard_opened_mid_move_stops_latches_and_reset_never_moves() -> None:
             move = asyncio.create_task(rail.move_to(60.0))
             await st.clock.sleep(1.0)
             with capture_logs() as logs:
-                st.io("io.guard_closed", False)
+                st.plant.guard_closed = False
+                st.plant.publish()  # the fieldbus delivers the change
                 dropped_at = st.clock.now()
                 with pytest.raises(MotionStopped, match="GUARD_OPEN"):
                     await move
@@ -115,7 +96,7 @@ def test_guard_opened_mid_move_stops_latches_and_reset_never_moves() -> None:
                 await rail.move_to(0.0)
             with pytest.raises(ResetRefused, match="guard_closed does not hold"):
                 await st.supervisor.reset()
-            st.io("io.guard_closed", True)
+            st.plant.guard_closed = True
             await st.clock.sleep(1.0)  # the de-energised rig coasts to rest
             moves, pos = len(sim.moves), sim.true_position
             cleared = await st.supervisor.reset()
@@ -133,13 +114,15 @@ def test_guard_opened_mid_move_stops_latches_and_reset_never_moves() -> None:
 def test_motion_refused_while_a_permissive_does_not_hold() -> None:
     async def scenario() -> None:
         async with station() as st:
-            st.io("plc.conveyor_running", True)
+            st.plant.conveyor_running = True
+            st.plant.publish()
             with pytest.raises(InterlockOpen) as info:
                 await st.rig.rail.home()
             assert info.value.code is FaultCode.CONVEYOR_RUNNING
             assert st.rail_sim.moves == []
             assert st.supervisor.interlock.latched is None  # refusing at rest latches nothing
-            st.io("plc.conveyor_running", False)
+            st.plant.conveyor_running = False
+            st.plant.publish()
             # the axis refuses an unhomed move itself; the gate refuses it too, independently
             with pytest.raises(InterlockOpen, match=r"rig_homed does not hold \(rig not homed\)"):
                 st.supervisor.require_start("rail", MoveKind.CAPTURE)
@@ -154,7 +137,7 @@ def test_plc_heartbeat_loss_trips_the_move() -> None:
             await st.rig.rail.home()
             move = asyncio.create_task(st.rig.rail.move_to(-60.0))
             await st.clock.sleep(0.5)
-            st.plc_alive = False
+            st.plant.plc_alive = False
             with pytest.raises(MotionStopped):
                 await move
             latched = st.supervisor.interlock.latched
@@ -168,10 +151,10 @@ def test_estop_at_rest_latches_and_needs_reset() -> None:
     async def scenario() -> None:
         async with station() as st:
             await st.rig.rail.home()
-            st.io("io.estop_healthy", False)
-            await st.clock.sleep(0.05)
-            st.io("io.estop_healthy", True)
-            await st.clock.sleep(0.05)
+            st.plant.estop_healthy = False
+            await st.clock.sleep(0.15)
+            st.plant.estop_healthy = True
+            await st.clock.sleep(0.15)
             latched = st.supervisor.interlock.latched
             assert latched is not None and latched.code is FaultCode.ESTOP_CHAIN_OPEN
             with pytest.raises(InterlockOpen):
@@ -212,7 +195,7 @@ def test_supervisor_trips_every_moving_axis() -> None:
             await lift.home()
             moves = [asyncio.create_task(rail.move_to(-60.0)), asyncio.create_task(lift.move_to(250.0))]
             await st.clock.sleep(0.5)
-            st.io("io.estop_healthy", False)
+            st.plant.estop_healthy = False
             results = await asyncio.gather(*moves, return_exceptions=True)
             assert all(isinstance(r, MotionStopped) for r in results), results
             assert not any(a._driver.energised for a in st.rig.axes)  # type: ignore[attr-defined]
