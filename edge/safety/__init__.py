@@ -1,8 +1,9 @@
 """Interlocks: software permissives that refuse and stop motion.  Not a safety function.
 
 See docs/safety.md.  `interlock` holds the pure rules, `permissives` the input sources, `signals`
-the seam the fieldbus writes into, `supervisor` the async shell the station controller runs, and
-`build_supervisor` assembles it from ``[safety]``.
+the seam the fieldbus writes into (`SignalTable`: name -> value, when written, when changed),
+`supervisor` the async shell the station controller runs, `sim` the simulated plant that writes
+those signals on a station without hardware, and `build_supervisor` assembles it from ``[safety]``.
 """
 
 from __future__ import annotations
