@@ -22,20 +22,40 @@ from edge.vision.sim import random_scene, scene_truth, shape_for, simulate_captu
 
 # Guo et al. 2023, Table 4: measured length, width, height (mm) of the 21 test bags.
 PAPER_TABLE4_MM: tuple[tuple[float, float, float], ...] = (
-    (153, 155, 85), (225, 190, 90), (240, 180, 90), (235, 160, 105), (240, 170, 104), (205, 175, 118),
-    (240, 226, 127), (235, 175, 105), (283, 225, 98), (235, 195, 85), (220, 185, 89), (210, 185, 95),
-    (174, 167, 78), (165, 150, 83), (186, 177, 109), (250, 212, 102), (248, 192, 121), (251, 215, 94),
-    (256, 197, 86), (263, 230, 81), (272, 220, 112),
+    (153, 155, 85),
+    (225, 190, 90),
+    (240, 180, 90),
+    (235, 160, 105),
+    (240, 170, 104),
+    (205, 175, 118),
+    (240, 226, 127),
+    (235, 175, 105),
+    (283, 225, 98),
+    (235, 195, 85),
+    (220, 185, 89),
+    (210, 185, 95),
+    (174, 167, 78),
+    (165, 150, 83),
+    (186, 177, 109),
+    (250, 212, 102),
+    (248, 192, 121),
+    (251, 215, 94),
+    (256, 197, 86),
+    (263, 230, 81),
+    (272, 220, 112),
 )
 PAPER = {
     "accuracy_pct": {"length": 97.76, "width": 97.02, "height": 96.81},
     "rmse_mm": {"length": 5.38, "width": 5.79, "height": 3.45},
     "max_residual_mm": {"length": 8.53, "width": 8.78, "height": 6.94},
 }
-TARGET = {
-    "accuracy_pct": 98.0,
-    "rmse_mm": {"length": 5.0, "width": 5.0, "height": 3.0},
-    "max_residual_mm": {"length": 10.0, "width": 10.0, "height": 6.5},
+TARGET_ACCURACY_PCT = 98.0
+TARGET_RMSE_MM = {"length": 5.0, "width": 5.0, "height": 3.0}
+TARGET_MAX_RESIDUAL_MM = {"length": 10.0, "width": 10.0, "height": 6.5}
+TARGET: dict[str, Any] = {
+    "accuracy_pct": TARGET_ACCURACY_PCT,
+    "rmse_mm": TARGET_RMSE_MM,
+    "max_residual_mm": TARGET_MAX_RESIDUAL_MM,
 }
 DIMS = ("length", "width", "height")
 
@@ -80,18 +100,27 @@ def run_case(case: Case, angles_deg: tuple[float, ...], cfg: StationConfig) -> C
     rng = np.random.default_rng(case.seed)
     bag = None
     if case.sizes_mm is not None:
-        l, w, h = case.sizes_mm
-        bag = replace(shape_for(l, w, h, rng), yaw_deg=float(rng.uniform(-90.0, 90.0)))
+        length, width, height = case.sizes_mm
+        bag = replace(shape_for(length, width, height, rng), yaw_deg=float(rng.uniform(-90.0, 90.0)))
     spec = random_scene(rng, cut=case.cut, bag=bag, angles_deg=angles_deg)
     if bag is not None:
         # Fixed sizes still get a random offset, neighbours and guards; random_scene placed them centred.
-        spec = replace(spec, bag=replace(spec.bag, offset_x_mm=float(rng.uniform(-60, 60)),
-                                         offset_y_mm=float(rng.uniform(-40, 40))))
+        spec = replace(
+            spec,
+            bag=replace(
+                spec.bag, offset_x_mm=float(rng.uniform(-60, 60)), offset_y_mm=float(rng.uniform(-40, 40))
+            ),
+        )
     capture = simulate_capture(spec, rng)
     truth = scene_truth(spec)
     m = measure_capture(capture, cfg)
-    res = CaseResult(case, m.status, m.reason.slug if m.status != "ok" else "", truth,
-                     total_ms=m.timings_ms.get("total", 0.0))
+    res = CaseResult(
+        case,
+        m.status,
+        m.reason.slug if m.status != "ok" else "",
+        truth,
+        total_ms=m.timings_ms.get("total", 0.0),
+    )
     if m.status == "ok" and m.dims is not None:
         res.measured = {"length": m.dims.length_mm, "width": m.dims.width_mm, "height": m.dims.height_mm}
     return res
@@ -125,12 +154,14 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
         groups.setdefault(orientation_of(float(r.truth["yaw_deg"])), []).append(r)
     stats: dict[str, Any] = {}
     for g, rs in groups.items():
-        stats[g] = {d: dimension_stats([(float(r.truth[f"{d}_mm"]), r.measured[d]) for r in rs]) for d in DIMS}
+        stats[g] = {
+            d: dimension_stats([(float(r.truth[f"{d}_mm"]), r.measured[d]) for r in rs]) for d in DIMS
+        }
     overall = stats["all"]
     passed = bool(ok) and all(
-        overall[d]["accuracy_pct"] >= TARGET["accuracy_pct"]
-        and overall[d]["rmse_mm"] <= TARGET["rmse_mm"][d]
-        and overall[d]["max_residual_mm"] <= TARGET["max_residual_mm"][d]
+        overall[d]["accuracy_pct"] >= TARGET_ACCURACY_PCT
+        and overall[d]["rmse_mm"] <= TARGET_RMSE_MM[d]
+        and overall[d]["max_residual_mm"] <= TARGET_MAX_RESIDUAL_MM[d]
         for d in DIMS
     )
     wrongly_rejected = [f"{r.case.name} ({r.reason})" for r in measurable if r.status != "ok"]
@@ -150,10 +181,14 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
         "meets_target": passed and not wrongly_rejected and not cut_accepted,
         "median_ms_total": statistics.median(r.total_ms for r in results) if results else 0.0,
         "per_case": [
-            {"name": r.case.name, "status": r.status, "reason": r.reason,
-             "orientation": orientation_of(float(r.truth["yaw_deg"])),
-             **{f"true_{d}_mm": round(float(r.truth[f"{d}_mm"]), 2) for d in DIMS},
-             **{f"{d}_mm": round(r.measured[d], 2) for d in r.measured}}
+            {
+                "name": r.case.name,
+                "status": r.status,
+                "reason": r.reason,
+                "orientation": orientation_of(float(r.truth["yaw_deg"])),
+                **{f"true_{d}_mm": round(float(r.truth[f"{d}_mm"]), 2) for d in DIMS},
+                **{f"{d}_mm": round(r.measured[d], 2) for d in r.measured},
+            }
             for r in results
         ],
     }
@@ -190,8 +225,8 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
             per_stage.setdefault(k, []).append(v)
         per_stage.setdefault("wall", []).append(wall)
     out: dict[str, Any] = {"runs": runs, "frames": len(capture.frames), "status": m.status}
-    for k, v in per_stage.items():
-        out[f"median_ms_{k}"] = round(statistics.median(v), 2)
+    for stage, samples in per_stage.items():
+        out[f"median_ms_{stage}"] = round(statistics.median(samples), 2)
     out["p90_ms_total"] = round(float(np.percentile(per_stage["total"], 90)), 2)
     return out
 
@@ -206,7 +241,18 @@ def format_accuracy(summary: dict[str, Any]) -> list[list[str]]:
                 continue
             paper_acc = f"{PAPER['accuracy_pct'][d]:.2f}" if g == "all" else ""
             paper_rmse = f"{PAPER['rmse_mm'][d]:.2f}" if g == "all" else ""
-            rows.append([g, d, str(s["n"]), f"{s['accuracy_pct']:.2f}", f"{s['rmse_mm']:.2f}",
-                         f"{s['max_residual_mm']:.2f}", f"{s['bias_mm']:+.2f}",
-                         f"{s['r2']:.4f}" if math.isfinite(s["r2"]) else "-", paper_acc, paper_rmse])
+            rows.append(
+                [
+                    g,
+                    d,
+                    str(s["n"]),
+                    f"{s['accuracy_pct']:.2f}",
+                    f"{s['rmse_mm']:.2f}",
+                    f"{s['max_residual_mm']:.2f}",
+                    f"{s['bias_mm']:+.2f}",
+                    f"{s['r2']:.4f}" if math.isfinite(s["r2"]) else "-",
+                    paper_acc,
+                    paper_rmse,
+                ]
+            )
     return rows

@@ -35,7 +35,14 @@ class Intrinsics:
     cy: float
 
     def as_dict(self) -> dict[str, float | int]:
-        return {"width": self.width, "height": self.height, "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+        }
 
 
 D435I_640x480 = Intrinsics(width=640, height=480, fx=384.0, fy=384.0, cx=319.5, cy=239.5)
@@ -142,7 +149,9 @@ def read_capture(directory: str | Path) -> Capture:
     except UnicodeDecodeError:
         raise CaptureError(f"{manifest}: not UTF-8 text") from None
     except json.JSONDecodeError as exc:
-        raise CaptureError(f"{manifest}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+        raise CaptureError(
+            f"{manifest}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}"
+        ) from None
     if not isinstance(doc, dict):
         raise CaptureError(f"{manifest}: top level must be an object")
     fmt = doc.get("format")
@@ -177,7 +186,7 @@ def read_capture(directory: str | Path) -> Capture:
             cimg = cv2.imread(str(d / fr["color"]), cv2.IMREAD_COLOR)
             if cimg is None:
                 raise CaptureError(f"{d / fr['color']}: colour image missing or unreadable")
-            color = np.ascontiguousarray(cimg[:, :, ::-1])
+            color = np.ascontiguousarray(cimg[:, :, ::-1]).astype(np.uint8)
         frames.append(CaptureFrame(angle, depth, pose, timestamp, color, name))
     extra = {k: v for k, v in doc.items() if k not in ("format", "intrinsics", "depth_scale", "frames")}
     return Capture(intrinsics=intr, frames=frames, depth_scale=depth_scale, path=d, extra=extra)

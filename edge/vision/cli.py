@@ -32,14 +32,28 @@ def _parse_angles(text: str) -> tuple[float, ...]:
 
 def sim_scene(
     out: Annotated[Path, typer.Option("--out", help="Directory to write the capture into.")],
-    length: Annotated[float | None, typer.Option("--length", help="Bag length, mm.", min=50, max=2000)] = None,
+    length: Annotated[
+        float | None, typer.Option("--length", help="Bag length, mm.", min=50, max=2000)
+    ] = None,
     width: Annotated[float | None, typer.Option("--width", help="Bag width, mm.", min=50, max=2000)] = None,
-    height: Annotated[float | None, typer.Option("--height", help="Bag height, mm.", min=20, max=1000)] = None,
-    yaw: Annotated[float | None, typer.Option("--yaw", help="Yaw of the length axis from X, deg.", min=-180, max=180)] = None,
-    offset_x: Annotated[float | None, typer.Option("--offset-x", help="Offset along X, mm.", min=-1000, max=1000)] = None,
-    offset_y: Annotated[float | None, typer.Option("--offset-y", help="Offset along Y, mm.", min=-1000, max=1000)] = None,
-    radius: Annotated[float | None, typer.Option("--radius", help="Rail radius, m.", min=0.25, max=3.0)] = None,
-    axis_height: Annotated[float | None, typer.Option("--axis-height", help="Rail axis height, m.", min=-0.5, max=2.0)] = None,
+    height: Annotated[
+        float | None, typer.Option("--height", help="Bag height, mm.", min=20, max=1000)
+    ] = None,
+    yaw: Annotated[
+        float | None, typer.Option("--yaw", help="Yaw of the length axis from X, deg.", min=-180, max=180)
+    ] = None,
+    offset_x: Annotated[
+        float | None, typer.Option("--offset-x", help="Offset along X, mm.", min=-1000, max=1000)
+    ] = None,
+    offset_y: Annotated[
+        float | None, typer.Option("--offset-y", help="Offset along Y, mm.", min=-1000, max=1000)
+    ] = None,
+    radius: Annotated[
+        float | None, typer.Option("--radius", help="Rail radius, m.", min=0.25, max=3.0)
+    ] = None,
+    axis_height: Annotated[
+        float | None, typer.Option("--axis-height", help="Rail axis height, m.", min=-0.5, max=2.0)
+    ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Random seed (scene and sensor noise).")] = 0,
     cut: Annotated[bool, typer.Option("--cut", help="Put the bag partly out of the top view.")] = False,
 ) -> None:
@@ -54,13 +68,20 @@ def sim_scene(
         raise _fail("--length, --width and --height go together (or leave all three out for a random bag)")
     bag = shape_for(length, width, height, rng) if length and width and height else random_bag(rng)
     bag = replace(bag, yaw_deg=float(rng.uniform(-90, 90)) if yaw is None else yaw)
-    spec = random_scene(rng, cut=cut, bag=bag if not cut else None) if not cut else random_scene(rng, cut=True)
+    spec = (
+        random_scene(rng, cut=cut, bag=bag if not cut else None) if not cut else random_scene(rng, cut=True)
+    )
     if cut and any(s is not None for s in sizes):
         spec = random_scene(rng, cut=True, bag=None)
     if not cut:
-        spec = replace(spec, bag=replace(spec.bag, offset_x_mm=float(rng.uniform(-50, 50)) if offset_x is None
-                                         else offset_x, offset_y_mm=float(rng.uniform(-30, 30)) if offset_y is None
-                                         else offset_y))
+        spec = replace(
+            spec,
+            bag=replace(
+                spec.bag,
+                offset_x_mm=float(rng.uniform(-50, 50)) if offset_x is None else offset_x,
+                offset_y_mm=float(rng.uniform(-30, 30)) if offset_y is None else offset_y,
+            ),
+        )
     if radius is not None:
         spec = replace(spec, radius_m=radius)
     if axis_height is not None:
@@ -70,21 +91,28 @@ def sim_scene(
     except (OSError, EdgeError) as exc:
         raise _fail(f"{out}: cannot write the capture ({exc})") from None
     t = scene_truth(spec)
-    typer.echo(f"{d}: L {t['length_mm']:.1f} × W {t['width_mm']:.1f} × H {t['height_mm']:.1f} mm, "
-               f"yaw {t['yaw_deg']:+.1f} deg, rail R {spec.radius_m:.3f} m, axis {spec.axis_height_m:.3f} m")
+    typer.echo(
+        f"{d}: L {t['length_mm']:.1f} × W {t['width_mm']:.1f} × H {t['height_mm']:.1f} mm, "
+        f"yaw {t['yaw_deg']:+.1f} deg, rail R {spec.radius_m:.3f} m, axis {spec.axis_height_m:.3f} m"
+    )
 
 
 def measure(
     captures: Annotated[list[Path], typer.Argument(help="Capture directories (edge-capture/1).")],
     config: Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per capture per line.")] = False,
-    mesh: Annotated[Path | None, typer.Option("--mesh", help="Write the α-shape mesh (PLY) of the first ok capture.")] = None,
-    snapshot: Annotated[Path | None, typer.Option("--snapshot", help="Write a check-at-a-glance PNG (first capture).")] = None,
+    mesh: Annotated[
+        Path | None, typer.Option("--mesh", help="Write the α-shape mesh (PLY) of the first ok capture.")
+    ] = None,
+    snapshot: Annotated[
+        Path | None, typer.Option("--snapshot", help="Write a check-at-a-glance PNG (first capture).")
+    ] = None,
 ) -> None:
     """Measure captures: length, width, height, volume and yaw, or why not."""
     from edge.config import load_config
     from edge.log import configure_logging
-    from edge.vision.capture import read_capture
+    from edge.results import ReasonCode
+    from edge.vision.capture import Capture, read_capture
     from edge.vision.pipeline import Measurement, measure_capture
     from edge.vision.roi import make_roi
     from edge.vision.snapshot import write_mesh, write_snapshot
@@ -98,14 +126,11 @@ def measure(
     rows: list[dict[str, Any]] = []
     mesh_done = snap_done = False
     for c in captures:
+        cap: Capture | None = None
         try:
             cap = read_capture(c)
         except EdgeError as exc:
-            m = Measurement(str(c), "error", message=str(exc))
-            from edge.results import ReasonCode
-
-            m.reason = ReasonCode.BAD_CAPTURE
-            cap = None
+            m = Measurement(str(c), "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
         else:
             m = measure_capture(cap, cfg, roi)
         m.capture = str(c)
@@ -128,19 +153,37 @@ def measure(
             table.add_column(col)
         for r in rows:
             ok = r["status"] == "ok"
-            table.add_row(r["capture"], r["status"],
-                          *([f"{r['length_mm']:.1f}", f"{r['width_mm']:.1f}", f"{r['height_mm']:.1f}",
-                             f"{r['volume_l']:.2f}", f"{r['yaw_deg']:+.1f}", ""] if ok else
-                            ["", "", "", "", "", f"{r['reason']['code']}: {r['reason']['message']}"]),
-                          f"{r['timings_ms'].get('total', 0):.0f}")
+            table.add_row(
+                r["capture"],
+                r["status"],
+                *(
+                    [
+                        f"{r['length_mm']:.1f}",
+                        f"{r['width_mm']:.1f}",
+                        f"{r['height_mm']:.1f}",
+                        f"{r['volume_l']:.2f}",
+                        f"{r['yaw_deg']:+.1f}",
+                        "",
+                    ]
+                    if ok
+                    else ["", "", "", "", "", f"{r['reason']['code']}: {r['reason']['message']}"]
+                ),
+                f"{r['timings_ms'].get('total', 0):.0f}",
+            )
         Console().print(table)
 
 
 def bench_accuracy_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
-    angles: Annotated[str, typer.Option("--angles", help="Shooting layout, comma-separated degrees.")] = "-60,0,60",
-    count: Annotated[int, typer.Option("--count", help="Random bags besides the paper's 21.", min=0, max=1000)] = 40,
-    cut: Annotated[int, typer.Option("--cut", help="Cut-off bags that must be rejected.", min=0, max=200)] = 8,
+    angles: Annotated[
+        str, typer.Option("--angles", help="Shooting layout, comma-separated degrees.")
+    ] = "-60,0,60",
+    count: Annotated[
+        int, typer.Option("--count", help="Random bags besides the paper's 21.", min=0, max=1000)
+    ] = 40,
+    cut: Annotated[
+        int, typer.Option("--cut", help="Cut-off bags that must be rejected.", min=0, max=200)
+    ] = 8,
     seed: Annotated[int, typer.Option("--seed")] = 2024,
     config: Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")] = None,
 ) -> None:
@@ -155,24 +198,45 @@ def bench_accuracy_cmd(
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     configure_logging("error", "json")
-    summary = bench_accuracy(layout, count, cut, seed, cfg,
-                             progress=None if as_json else (lambda it: track(list(it), description="measuring")))
+    summary = bench_accuracy(
+        layout,
+        count,
+        cut,
+        seed,
+        cfg,
+        progress=None if as_json else (lambda it: track(list(it), description="measuring")),
+    )
     if as_json:
         typer.echo(json.dumps(summary))
         return
     table = Table(title=f"accuracy, angles {','.join(f'{a:g}' for a in layout)}")
-    for col in ("group", "dim", "n", "acc %", "RMSE mm", "max mm", "bias mm", "R²", "paper acc %", "paper RMSE"):
+    for col in (
+        "group",
+        "dim",
+        "n",
+        "acc %",
+        "RMSE mm",
+        "max mm",
+        "bias mm",
+        "R²",
+        "paper acc %",
+        "paper RMSE",
+    ):
         table.add_column(col)
     for row in format_accuracy(summary):
         table.add_row(*row)
     con = Console()
     con.print(table)
-    con.print(f"measurable {summary['measured_ok']}/{summary['measurable']} measured; wrongly rejected: "
-              f"{summary['wrongly_rejected'] or 'none'}; cut-off rejected {summary['cut_off_rejected']}/"
-              f"{summary['cut_off']}; median {summary['median_ms_total']:.0f} ms per capture")
-    con.print(f"target: accuracy ≥ {TARGET['accuracy_pct']} %, RMSE ≤ {TARGET['rmse_mm']}, max ≤ "
-              f"{TARGET['max_residual_mm']} → {'MET' if summary['meets_target'] else 'NOT MET'}; paper max residual "
-              f"{PAPER['max_residual_mm']}")
+    con.print(
+        f"measurable {summary['measured_ok']}/{summary['measurable']} measured; wrongly rejected: "
+        f"{summary['wrongly_rejected'] or 'none'}; cut-off rejected {summary['cut_off_rejected']}/"
+        f"{summary['cut_off']}; median {summary['median_ms_total']:.0f} ms per capture"
+    )
+    con.print(
+        f"target: accuracy ≥ {TARGET['accuracy_pct']} %, RMSE ≤ {TARGET['rmse_mm']}, max ≤ "
+        f"{TARGET['max_residual_mm']} → {'MET' if summary['meets_target'] else 'NOT MET'}; paper max residual "
+        f"{PAPER['max_residual_mm']}"
+    )
 
 
 def bench_pipeline_cmd(
@@ -228,11 +292,24 @@ def demo(
         true_s = f"{t['length_mm']:.1f}×{t['width_mm']:.1f}×{t['height_mm']:.1f}"
         if m.status == "ok" and m.dims is not None:
             d = m.dims
-            table.add_row(str(i + 1), true_s, f"{d.length_mm:.1f}×{d.width_mm:.1f}×{d.height_mm:.1f}",
-                          f"{d.length_mm - t['length_mm']:+.1f}/{d.width_mm - t['width_mm']:+.1f}/"
-                          f"{d.height_mm - t['height_mm']:+.1f}", "ok", f"{m.timings_ms['total']:.0f}")
+            table.add_row(
+                str(i + 1),
+                true_s,
+                f"{d.length_mm:.1f}×{d.width_mm:.1f}×{d.height_mm:.1f}",
+                f"{d.length_mm - t['length_mm']:+.1f}/{d.width_mm - t['width_mm']:+.1f}/"
+                f"{d.height_mm - t['height_mm']:+.1f}",
+                "ok",
+                f"{m.timings_ms['total']:.0f}",
+            )
         else:
-            table.add_row(str(i + 1), true_s, "", "", f"{m.status}: {m.reason.slug}", f"{m.timings_ms.get('total', 0):.0f}")
+            table.add_row(
+                str(i + 1),
+                true_s,
+                "",
+                "",
+                f"{m.status}: {m.reason.slug}",
+                f"{m.timings_ms.get('total', 0):.0f}",
+            )
     Console().print(table)
 
 

@@ -24,8 +24,12 @@ class VisionSection(Section):
     roi: Literal["detector", "geometric"] = Field(
         "geometric", description="Region-of-interest stage: the neural detector or the geometric one"
     )
-    min_range_m: float = Field(0.15, ge=0.1, le=2.0, json_schema_extra=unit("m"), description="Pass-through near")
-    max_range_m: float = Field(2.5, gt=0.2, le=10.0, json_schema_extra=unit("m"), description="Pass-through far")
+    min_range_m: float = Field(
+        0.15, ge=0.1, le=2.0, json_schema_extra=unit("m"), description="Pass-through near"
+    )
+    max_range_m: float = Field(
+        2.5, gt=0.2, le=10.0, json_schema_extra=unit("m"), description="Pass-through far"
+    )
     station_half_length_m: float = Field(
         0.6, gt=0.05, le=3.0, json_schema_extra=unit("m"), description="Half the region of interest along X"
     )
@@ -34,7 +38,10 @@ class VisionSection(Section):
     )
     belt_plane: Literal["ransac", "calibrated"] = "ransac"
     belt_plane_coeffs: list[float] | None = Field(
-        None, min_length=4, max_length=4, description="Calibrated plane a,b,c,d (a x + b y + c z + d = 0, metres)"
+        None,
+        min_length=4,
+        max_length=4,
+        description="Calibrated plane a,b,c,d (a x + b y + c z + d = 0, metres)",
     )
     belt_search_band_m: float = Field(
         0.05, gt=0.005, le=0.5, json_schema_extra=unit("m"), description="Belt expected within ±band of z=0"
@@ -43,14 +50,28 @@ class VisionSection(Section):
     refine_views: bool = Field(True, description="Correct each view's rail angle against the belt plane")
     max_refine_deg: float = Field(4.0, gt=0, le=15, json_schema_extra=unit("deg"))
     min_object_height_m: float = Field(
-        0.012, gt=0.002, le=0.2, json_schema_extra=unit("m"), description="Points higher than this are objects"
+        0.012,
+        gt=0.002,
+        le=0.2,
+        json_schema_extra=unit("m"),
+        description="Points higher than this are objects",
     )
-    grid_mm: float = Field(2.0, ge=0.5, le=20, json_schema_extra=unit("mm"), description="Height-map cell size")
-    min_bag_points: int = Field(3000, ge=50, le=1_000_000, description="Fewer fused bag points is a rejection")
+    grid_mm: float = Field(
+        2.0, ge=0.5, le=20, json_schema_extra=unit("mm"), description="Height-map cell size"
+    )
+    min_bag_points: int = Field(
+        3000, ge=50, le=1_000_000, description="Fewer fused bag points is a rejection"
+    )
     edge_margin_px: int = Field(4, ge=0, le=100, json_schema_extra=unit("px"))
-    shoulder_model: bool = Field(True, description="Extrapolate grazing-lost bag ends from the shoulder profile")
+    shoulder_model: bool = Field(
+        True, description="Extrapolate grazing-lost bag ends from the shoulder profile"
+    )
     stereo_baseline_m: float = Field(
-        0.050, gt=0.01, le=0.2, json_schema_extra=unit("m"), description="Depth camera stereo baseline (D435: 50 mm)"
+        0.050,
+        gt=0.01,
+        le=0.2,
+        json_schema_extra=unit("m"),
+        description="Depth camera stereo baseline (D435: 50 mm)",
     )
     alpha: float = Field(0.03, gt=0.001, le=1.0, json_schema_extra=unit("m"), description="Alpha-shape alpha")
     seed: int = Field(0, ge=0, description="Seed for RANSAC, so a capture always measures the same")

@@ -57,7 +57,7 @@ def side_edge_m(along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: f
     which follows the surface rather than the noise tail that the plain maximum would.
     """
     rel = h_m / top_m
-    bands: list[tuple[float, float]] = []
+    bands: list[tuple[float, float, int]] = []
     for lo in np.arange(0.05, 0.95, 0.075):
         m = (rel >= lo) & (rel < lo + 0.075)
         if int(m.sum()) < 20:
@@ -76,8 +76,9 @@ def side_edge_m(along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: f
     return best, (min(reached) if reached else 1.0)
 
 
-def shoulder_extension_mm(along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: float, edge_m: float,
-                          low_rel: float) -> float:
+def shoulder_extension_mm(
+    along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: float, edge_m: float, low_rel: float
+) -> float:
     """How far past the last seen point the side goes, from the curvature of the shoulder that is seen.
 
     A side facing along the rail axis is seen only down to where its slope turns grazing.  The seen
@@ -110,7 +111,7 @@ def shoulder_extension_mm(along_m: NDArray[np.float64], h_m: NDArray[np.float64]
     fit = _fit_circle(u[sh], z[sh])
     if fit is None:
         return 0.0
-    cu, cz, r = fit
+    cu, _, r = fit
     r = min(r, 0.6 * top_m)
     ext = (cu + r) - edge_m
     return float(np.clip(ext, 0.0, 0.2 * r)) * 1000.0
@@ -131,8 +132,13 @@ SEEN_BELOW_REL = (0.2, 0.45)  # where a filled bag is widest, as a fraction of i
 
 
 def free_space_bound_m(
-    free: list[FreeSpace], centre: NDArray[np.float64], axis: NDArray[np.float64], across: NDArray[np.float64],
-    edge_m: float, half_band_m: float, bulge_m: float,
+    free: list[FreeSpace],
+    centre: NDArray[np.float64],
+    axis: NDArray[np.float64],
+    across: NDArray[np.float64],
+    edge_m: float,
+    half_band_m: float,
+    bulge_m: float,
 ) -> float | None:
     """How far out along ``axis`` the bag's bulge can reach, given the belt the cameras saw beyond it.
 
@@ -169,7 +175,7 @@ def measure_dimensions(
     free: list[FreeSpace] | None = None,
 ) -> BagDimensions:
     """L, W, H, volume and yaw of the isolated bag's points (world frame, heights above the belt)."""
-    hmap, counts = height_map(bag_xyz[:, :2], bag_h, grid)
+    hmap, _ = height_map(bag_xyz[:, :2], bag_h, grid)
     filled = np.isfinite(hmap)
     rows, cols = np.nonzero(filled)
     cells_xy = grid.centres(rows, cols)
@@ -185,8 +191,12 @@ def measure_dimensions(
     q_v = np.percentile(pv, [1.0, 99.0])
     core_v = np.abs(pv - q_v.mean()) < 0.3 * (q_v[1] - q_v[0])
     core_u = np.abs(pu - q_u.mean()) < 0.3 * (q_u[1] - q_u[0])
-    sides = ((-pu[core_v], bag_h[core_v]), (pu[core_v], bag_h[core_v]),
-             (-pv[core_u], bag_h[core_u]), (pv[core_u], bag_h[core_u]))
+    sides = (
+        (-pu[core_v], bag_h[core_v]),
+        (pu[core_v], bag_h[core_v]),
+        (-pv[core_u], bag_h[core_u]),
+        (pv[core_u], bag_h[core_u]),
+    )
     edges = [side_edge_m(a, h, top_m) for a, h in sides]
     exts = [0.0, 0.0, 0.0, 0.0]
     if use_shoulder_model:
@@ -196,12 +206,15 @@ def measure_dimensions(
             if free:
                 mid_across = float(np.mean(q))
                 c_side = centre + d_across * mid_across
-                bound = free_space_bound_m(free, c_side, d_axis, d_across, e, 0.12 * float(q[1] - q[0]),
-                                           BULGE_REL * top_m)
+                bound = free_space_bound_m(
+                    free, c_side, d_axis, d_across, e, 0.12 * float(q[1] - q[0]), BULGE_REL * top_m
+                )
             # The seen shoulder, continued to vertical, is a lower bound; the free space an upper one.
             # How much of the side the cameras missed: 0 when dense data reach below the bulge,
             # 1 when they stop on the shoulder (a side facing along the rail axis).
-            missed = float(np.clip((low - SEEN_BELOW_REL[0]) / (SEEN_BELOW_REL[1] - SEEN_BELOW_REL[0]), 0.0, 1.0))
+            missed = float(
+                np.clip((low - SEEN_BELOW_REL[0]) / (SEEN_BELOW_REL[1] - SEEN_BELOW_REL[0]), 0.0, 1.0)
+            )
             if missed == 0.0:
                 continue
             lower = shoulder_extension_mm(sides[i][0], sides[i][1], top_m, e, low)

@@ -34,7 +34,9 @@ class RoiStage(Protocol):
 
     name: str
 
-    def boxes(self, depth_m: NDArray[np.float32], intr: Intrinsics, camera_to_world: Mat4) -> list[PixelBox]: ...
+    def boxes(
+        self, depth_m: NDArray[np.float32], intr: Intrinsics, camera_to_world: Mat4
+    ) -> list[PixelBox]: ...
 
 
 @dataclass
@@ -56,14 +58,18 @@ def validate_frame(frame: CaptureFrame, intr: Intrinsics, min_valid_fraction: fl
     d = frame.depth_m
     where = frame.name or f"frame at {frame.angle_deg:g} deg"
     if d.shape != (intr.height, intr.width):
-        raise CaptureError(f"{where}: depth is {d.shape[1]}×{d.shape[0]}, intrinsics say {intr.width}×{intr.height}")
+        raise CaptureError(
+            f"{where}: depth is {d.shape[1]}×{d.shape[0]}, intrinsics say {intr.width}×{intr.height}"
+        )
     if not np.all(np.isfinite(d)):
         raise CaptureError(f"{where}: depth contains NaN or infinity")
     if float(d.min()) < 0.0:
         raise CaptureError(f"{where}: depth contains negative values")
     frac = float(np.count_nonzero(d)) / d.size
     if frac < min_valid_fraction:
-        raise CaptureError(f"{where}: only {100 * frac:.1f} % of pixels have depth (need {100 * min_valid_fraction:g} %)")
+        raise CaptureError(
+            f"{where}: only {100 * frac:.1f} % of pixels have depth (need {100 * min_valid_fraction:g} %)"
+        )
 
 
 def left_data_limit(depth_m: NDArray[np.float32]) -> NDArray[np.int32]:
@@ -84,7 +90,7 @@ def deproject(
 ) -> ViewPoints:
     """Pinhole back-projection of the ROI's valid pixels, with the pass-through range filter."""
     d = frame.depth_m
-    mask = (d > min_range_m) & (d < max_range_m)
+    mask = (d > min_range_m) & (d < max_range_m)  # the pass-through filter
     if roi:
         inside = np.zeros_like(mask)
         for b in roi:
@@ -125,8 +131,14 @@ class GeometricRoi:
             return [PixelBox(0, 0, intr.width, intr.height, "station")]
         u = intr.fx * cam[:, 0] / cam[:, 2] + intr.cx
         v = intr.fy * cam[:, 1] / cam[:, 2] + intr.cy
-        x0, x1 = int(np.clip(np.floor(u.min()), 0, intr.width)), int(np.clip(np.ceil(u.max()) + 1, 0, intr.width))
-        y0, y1 = int(np.clip(np.floor(v.min()), 0, intr.height)), int(np.clip(np.ceil(v.max()) + 1, 0, intr.height))
+        x0, x1 = (
+            int(np.clip(np.floor(u.min()), 0, intr.width)),
+            int(np.clip(np.ceil(u.max()) + 1, 0, intr.width)),
+        )
+        y0, y1 = (
+            int(np.clip(np.floor(v.min()), 0, intr.height)),
+            int(np.clip(np.ceil(v.max()) + 1, 0, intr.height)),
+        )
         if x1 <= x0 or y1 <= y0:
             return []
         return [PixelBox(x0, y0, x1, y1, "station")]

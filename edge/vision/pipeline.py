@@ -20,7 +20,14 @@ from edge.errors import EdgeError
 from edge.results import ReasonCode
 from edge.vision.capture import Capture, CaptureFrame
 from edge.vision.dimensions import BagDimensions, FreeSpace, measure_dimensions
-from edge.vision.frames import GeometricRoi, RoiStage, ViewPoints, deproject, drop_flying_pixels, validate_frame
+from edge.vision.frames import (
+    GeometricRoi,
+    RoiStage,
+    ViewPoints,
+    deproject,
+    drop_flying_pixels,
+    validate_frame,
+)
 from edge.vision.fuse import FusedCloud, ViewCorrection, fuse, level_view
 from edge.vision.plane import BeltPlane, ransac_plane
 from edge.vision.pose import Mat4, rig_camera_to_world
@@ -119,8 +126,12 @@ def _cut_by_image_edge(view: ViewPoints, bag_sel: np.ndarray, width: int, height
     if u.size == 0:
         return False
     left = view.left_limit[v] + margin
-    return bool(np.any(u < np.maximum(left, margin)) | np.any(u >= width - margin)
-                | np.any(v < margin) | np.any(v >= height - margin))
+    return bool(
+        np.any(u < np.maximum(left, margin))
+        | np.any(u >= width - margin)
+        | np.any(v < margin)
+        | np.any(v >= height - margin)
+    )
 
 
 def measure_capture(capture: Capture, cfg: StationConfig, roi: RoiStage | None = None) -> Measurement:
@@ -132,8 +143,13 @@ def measure_capture(capture: Capture, cfg: StationConfig, roi: RoiStage | None =
         except EdgeError as exc:
             m = Measurement(cid, "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
         if m.status == "ok" and m.dims is not None:
-            log.info("measured", length_mm=round(m.dims.length_mm, 1), width_mm=round(m.dims.width_mm, 1),
-                     height_mm=round(m.dims.height_mm, 1), total_ms=round(m.timings_ms.get("total", 0.0), 1))
+            log.info(
+                "measured",
+                length_mm=round(m.dims.length_mm, 1),
+                width_mm=round(m.dims.width_mm, 1),
+                height_mm=round(m.dims.height_mm, 1),
+                total_ms=round(m.timings_ms.get("total", 0.0), 1),
+            )
         else:
             log.info("not measured", status=m.status, reason=m.reason.slug, message=m.message)
         return m
@@ -146,7 +162,9 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
     t_all = time.perf_counter()
     rng = np.random.default_rng(vc.seed)
     intr = capture.intrinsics
-    roi = roi_stage or GeometricRoi(vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000)
+    roi = roi_stage or GeometricRoi(
+        vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000
+    )
     views: list[ViewPoints] = []
     poses = [frame_pose(fr, cfg.rig) for fr in capture.frames]
     axis_h = rail_axis_height_m(poses, cfg.rig.axis_height_m)
@@ -162,14 +180,22 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
             work = CaptureFrame(fr.angle_deg, depth, pose, name=fr.name)
             views.append(deproject(work, intr, pose, boxes, vc.min_range_m, vc.max_range_m))
     if not views:
-        return Measurement(cid, "rejected", reason=ReasonCode.NO_BAG, message="no view shows a bag",
-                           timings_ms=_total(timer, t_all))
+        return Measurement(
+            cid,
+            "rejected",
+            reason=ReasonCode.NO_BAG,
+            message="no view shows a bag",
+            timings_ms=_total(timer, t_all),
+        )
     corrections: list[ViewCorrection] = []
     with timer.stage("refine"):
         if vc.refine_views:
             for view in views:
-                corrections.append(level_view(view, axis_h, vc.belt_search_band_m,
-                                              vc.plane_tolerance_m, vc.max_refine_deg, rng))
+                corrections.append(
+                    level_view(
+                        view, axis_h, vc.belt_search_band_m, vc.plane_tolerance_m, vc.max_refine_deg, rng
+                    )
+                )
     with timer.stage("fuse"):
         cloud: FusedCloud = fuse(views)
     with timer.stage("plane"):
@@ -190,49 +216,87 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
         edge_band = 2.0 * grid.cell_m
         for obj in seg.others:
             xy = cloud.points[obj, :2]
-            off_region = bool(np.any(np.abs(xy[:, 0]) > grid.half_length_m - edge_band)
-                              | np.any(np.abs(xy[:, 1]) > grid.half_width_m - edge_band))
+            off_region = bool(
+                np.any(np.abs(xy[:, 0]) > grid.half_length_m - edge_band)
+                | np.any(np.abs(xy[:, 1]) > grid.half_width_m - edge_band)
+            )
             for i in top_views:
-                if off_region or _cut_by_image_edge(views[i], obj[cloud.view_index == i], intr.width, intr.height,
-                                                    vc.edge_margin_px):
-                    return Measurement(cid, "rejected", reason=ReasonCode.BAG_PARTIAL,
-                                       message=f"the bag is off the station centre and cut off at the edge of the "
-                                               f"{views[i].angle_deg:g} deg view",
-                                       timings_ms=_total(timer, t_all), corrections=corrections)
+                if off_region or _cut_by_image_edge(
+                    views[i], obj[cloud.view_index == i], intr.width, intr.height, vc.edge_margin_px
+                ):
+                    return Measurement(
+                        cid,
+                        "rejected",
+                        reason=ReasonCode.BAG_PARTIAL,
+                        message=f"the bag is off the station centre and cut off at the edge of the "
+                        f"{views[i].angle_deg:g} deg view",
+                        timings_ms=_total(timer, t_all),
+                        corrections=corrections,
+                    )
     if seg.reason != ReasonCode.NONE or seg.bag_mask is None:
-        return Measurement(cid, "rejected", reason=seg.reason, message=seg.message, timings_ms=_total(timer, t_all),
-                           corrections=corrections)
+        return Measurement(
+            cid,
+            "rejected",
+            reason=seg.reason,
+            message=seg.message,
+            timings_ms=_total(timer, t_all),
+            corrections=corrections,
+        )
     bag = seg.bag_mask
     n_bag = int(bag.sum())
     if n_bag < vc.min_bag_points:
-        return Measurement(cid, "rejected", reason=ReasonCode.TOO_FEW_POINTS,
-                           message=f"{n_bag} points on the bag (need {vc.min_bag_points})",
-                           timings_ms=_total(timer, t_all), corrections=corrections, bag_points=n_bag)
+        return Measurement(
+            cid,
+            "rejected",
+            reason=ReasonCode.TOO_FEW_POINTS,
+            message=f"{n_bag} points on the bag (need {vc.min_bag_points})",
+            timings_ms=_total(timer, t_all),
+            corrections=corrections,
+            bag_points=n_bag,
+        )
     for i in top_views:
         view = views[i]
         sel = bag[cloud.view_index == i]
         if _cut_by_image_edge(view, sel, intr.width, intr.height, vc.edge_margin_px):
-            return Measurement(cid, "rejected", reason=ReasonCode.BAG_PARTIAL,
-                               message=f"the bag is cut off at the edge of the {view.angle_deg:g} deg view",
-                               timings_ms=_total(timer, t_all), corrections=corrections, bag_points=n_bag)
+            return Measurement(
+                cid,
+                "rejected",
+                reason=ReasonCode.BAG_PARTIAL,
+                message=f"the bag is cut off at the edge of the {view.angle_deg:g} deg view",
+                timings_ms=_total(timer, t_all),
+                corrections=corrections,
+                bag_points=n_bag,
+            )
     with timer.stage("dimensions"):
         free = free_space(views, cloud, plane, vc.stereo_baseline_m)
         dims = measure_dimensions(cloud.points[bag], height[bag], grid, vc.shoulder_model, free)
     lim = vc.limits
-    for name, val, lo, hi in (("length", dims.length_mm, lim.min_length_mm, lim.max_length_mm),
-                              ("width", dims.width_mm, lim.min_width_mm, lim.max_width_mm),
-                              ("height", dims.height_mm, lim.min_height_mm, lim.max_height_mm)):
+    for name, val, lo, hi in (
+        ("length", dims.length_mm, lim.min_length_mm, lim.max_length_mm),
+        ("width", dims.width_mm, lim.min_width_mm, lim.max_width_mm),
+        ("height", dims.height_mm, lim.min_height_mm, lim.max_height_mm),
+    ):
         if not lo <= val <= hi:
-            return Measurement(cid, "rejected", dims=dims, reason=ReasonCode.SIZE_OUT_OF_LIMITS,
-                               message=f"{name} {val:.1f} mm is outside the configured {lo:g}..{hi:g} mm",
-                               timings_ms=_total(timer, t_all), corrections=corrections, bag_points=n_bag)
-    m = Measurement(cid, "ok", dims=dims, timings_ms=_total(timer, t_all), corrections=corrections,
-                    bag_points=n_bag)
+            return Measurement(
+                cid,
+                "rejected",
+                dims=dims,
+                reason=ReasonCode.SIZE_OUT_OF_LIMITS,
+                message=f"{name} {val:.1f} mm is outside the configured {lo:g}..{hi:g} mm",
+                timings_ms=_total(timer, t_all),
+                corrections=corrections,
+                bag_points=n_bag,
+            )
+    m = Measurement(
+        cid, "ok", dims=dims, timings_ms=_total(timer, t_all), corrections=corrections, bag_points=n_bag
+    )
     m.debug = {"cloud": cloud, "bag": bag, "height": height, "views": views, "grid": grid, "plane": plane}
     return m
 
 
-def free_space(views: list[ViewPoints], cloud: FusedCloud, plane: BeltPlane, baseline_m: float) -> list[FreeSpace]:
+def free_space(
+    views: list[ViewPoints], cloud: FusedCloud, plane: BeltPlane, baseline_m: float
+) -> list[FreeSpace]:
     """Per view, the belt it saw and where its imagers were, for the free-space bound on the bag's ends."""
     out = []
     height = plane.height_m(cloud.points)

@@ -58,7 +58,8 @@ def rigid_problem(m: NDArray[np.floating], tol: float = 1e-4) -> str | None:
     return None
 
 
-def transform_points(m: Mat4, pts: NDArray[np.floating]) -> NDArray[np.float64]:
+def transform_points(m: NDArray[np.floating], pts: NDArray[np.floating]) -> NDArray[np.float64]:
     """Apply a 4×4 transform to N×3 points."""
     p = np.asarray(pts, dtype=np.float64)
-    return p @ m[:3, :3].T + m[:3, 3]
+    a = np.asarray(m, dtype=np.float64)
+    return np.asarray(p @ a[:3, :3].T + a[:3, 3], dtype=np.float64)

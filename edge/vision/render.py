@@ -7,7 +7,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 
-def colorize_depth(depth_m: NDArray[np.floating], near_m: float = 0.2, far_m: float = 1.6) -> NDArray[np.uint8]:
+def colorize_depth(
+    depth_m: NDArray[np.floating], near_m: float = 0.2, far_m: float = 1.6
+) -> NDArray[np.uint8]:
     """Map depth to a JET-like RGB image (near = red, far = blue); no data is black.  Returns H×W×3 RGB."""
     if depth_m.ndim != 2:
         raise ValueError(f"depth must be a 2-D array, got shape {depth_m.shape}")

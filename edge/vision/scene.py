@@ -49,7 +49,9 @@ class Surroundings:
     neighbours: tuple[BagShape, ...] = field(default_factory=tuple)
 
 
-def _profile(t: NDArray[np.float64], shape: BagShape, shoulder_mm: float, half_mm: float) -> NDArray[np.float64]:
+def _profile(
+    t: NDArray[np.float64], shape: BagShape, shoulder_mm: float, half_mm: float
+) -> NDArray[np.float64]:
     """Half-extent (mm) of the slice at relative height t in [0, 1] for one axis."""
     tb = shape.bulge_frac
     out = np.empty_like(t)
@@ -65,7 +67,9 @@ def _profile(t: NDArray[np.float64], shape: BagShape, shoulder_mm: float, half_m
     return out
 
 
-def bag_mesh(shape: BagShape, n_around: int = 144, n_side: int = 40, n_top: int = 14) -> o3d.geometry.TriangleMesh:
+def bag_mesh(
+    shape: BagShape, n_around: int = 144, n_side: int = 40, n_top: int = 14
+) -> o3d.geometry.TriangleMesh:
     """Triangle mesh of the bag in world coordinates (on the belt, yawed and offset)."""
     h_mm = shape.height_mm
     tb = shape.bulge_frac
@@ -110,7 +114,9 @@ def bag_mesh(shape: BagShape, n_around: int = 144, n_side: int = 40, n_top: int 
     tris.append(np.stack([last + j, last + jn, np.full(n_around, top_c)], axis=1))
     tris.append(np.stack([jn, j, np.full(n_around, bot_c)], axis=1))
     yaw = math.radians(shape.yaw_deg)
-    rot = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    rot = np.array(
+        [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
+    )
     world = (verts @ rot.T + [shape.offset_x_mm, shape.offset_y_mm, 0.0]) / 1000.0
     mesh = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(world), o3d.utility.Vector3iVector(np.concatenate(tris).astype(np.int32))

@@ -24,9 +24,13 @@ class Grid:
     @property
     def shape(self) -> tuple[int, int]:
         """(rows along Y, columns along X)."""
-        return int(np.ceil(2 * self.half_width_m / self.cell_m)), int(np.ceil(2 * self.half_length_m / self.cell_m))
+        return int(np.ceil(2 * self.half_width_m / self.cell_m)), int(
+            np.ceil(2 * self.half_length_m / self.cell_m)
+        )
 
-    def cells(self, xy: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
+    def cells(
+        self, xy: NDArray[np.float64]
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
         """(row, col, inside) for each XY point."""
         col = np.floor((xy[:, 0] + self.half_length_m) / self.cell_m).astype(np.int64)
         row = np.floor((xy[:, 1] + self.half_width_m) / self.cell_m).astype(np.int64)
@@ -36,7 +40,8 @@ class Grid:
 
     def centres(self, rows: NDArray[np.int64], cols: NDArray[np.int64]) -> NDArray[np.float64]:
         return np.stack(
-            [(cols + 0.5) * self.cell_m - self.half_length_m, (rows + 0.5) * self.cell_m - self.half_width_m], axis=1
+            [(cols + 0.5) * self.cell_m - self.half_length_m, (rows + 0.5) * self.cell_m - self.half_width_m],
+            axis=1,
         )
 
 
@@ -65,11 +70,12 @@ def segment_bag(
     rows, cols = grid.shape
     counts = np.zeros(rows * cols, np.int32)
     np.add.at(counts, row[sel] * cols + col[sel], 1)
-    occ = (counts.reshape(rows, cols) > 0).astype(np.uint8)
+    occupied = (counts.reshape(rows, cols) > 0).astype(np.uint8)
     k = np.ones((3, 3), np.uint8)
-    occ = cv2.morphologyEx(occ, cv2.MORPH_CLOSE, k)
-    occ = cv2.morphologyEx(occ, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(occ, connectivity=8)
+    # Close pinholes, then open away thin strings (flying pixels, noise) that would bridge objects.
+    closed = cv2.morphologyEx(occupied, cv2.MORPH_CLOSE, k)
+    opened = cv2.morphologyEx(closed, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
     min_cells = int((0.03 / grid.cell_m) ** 2)
     rr, cc = np.mgrid[0:rows, 0:cols]
     centre_xy = grid.centres(rr.reshape(-1), cc.reshape(-1)).reshape(rows, cols, 2)
@@ -86,8 +92,10 @@ def segment_bag(
         if np.any(near_centre & (labels == lab)):
             at_station.append(lab)
     if not at_station:
-        msg = "nothing stands on the belt at the station" if objects == 0 else (
-            f"{objects} object(s) on the belt, none at the station centre"
+        msg = (
+            "nothing stands on the belt at the station"
+            if objects == 0
+            else (f"{objects} object(s) on the belt, none at the station centre")
         )
         others = []
         for lab in range(1, n):
@@ -98,7 +106,11 @@ def segment_bag(
         return Segmentation(None, None, objects, ReasonCode.NO_BAG, msg, others)
     if len(at_station) > 1:
         return Segmentation(
-            None, None, objects, ReasonCode.MULTIPLE_OBJECTS, f"{len(at_station)} separate objects at the station"
+            None,
+            None,
+            objects,
+            ReasonCode.MULTIPLE_OBJECTS,
+            f"{len(at_station)} separate objects at the station",
         )
     lab = at_station[0]
     footprint = labels == lab

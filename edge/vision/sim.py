@@ -206,10 +206,10 @@ def _pixel_rays(intr: Intrinsics) -> NDArray[np.float64]:
 def _correlated_noise(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> NDArray[np.float32]:
     """Unit-variance Gaussian noise, low-pass filtered to a correlation length of ``sigma_px``."""
     small = (max(8, shape[1] // 4), max(8, shape[0] // 4))
-    field_ = rng.standard_normal((small[1], small[0])).astype(np.float32)
-    field_ = cv2.GaussianBlur(field_, (0, 0), sigma_px / 4.0)
-    field_ /= max(float(field_.std()), 1e-6)
-    return cv2.resize(field_, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+    white = rng.standard_normal((small[1], small[0])).astype(np.float32)
+    blurred = np.asarray(cv2.GaussianBlur(white, (0, 0), sigma_px / 4.0), np.float32)
+    blurred /= max(float(blurred.std()), 1e-6)
+    return np.asarray(cv2.resize(blurred, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC), np.float32)
 
 
 def _render_one(
@@ -224,7 +224,7 @@ def _render_one(
     rot, origin = true_pose[:3, :3], true_pose[:3, 3]
     dirs_w = unit_cam @ rot.T
     rays = np.concatenate([np.broadcast_to(origin, dirs_w.shape), dirs_w], axis=-1).astype(np.float32)
-    hit = sc.scene.cast_rays(o3d.core.Tensor(rays))
+    hit = sc.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
     t = hit["t_hit"].numpy().astype(np.float64)
     gid = hit["geometry_ids"].numpy().astype(np.int64)
     normals = hit["primitive_normals"].numpy().astype(np.float64)
@@ -249,7 +249,7 @@ def _render_one(
     rr_flat = rr.reshape(-1, 6)[sel].astype(np.float32)
     shadow = np.zeros(sel.shape, dtype=bool)
     if rr_flat.shape[0]:
-        t_r = sc.scene.cast_rays(o3d.core.Tensor(rr_flat))["t_hit"].numpy()
+        t_r = sc.scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rr_flat)))["t_hit"].numpy()
         shadow[sel] = t_r < dist.reshape(-1)[sel] - 0.004
     valid &= ~shadow.reshape(z.shape)
     u_right = np.arange(intr.width)[None, :] - intr.fx * BASELINE_M / np.maximum(z, 1e-6)

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from edge.config import RigSection
 from edge.errors import EdgeError
 from edge.vision.capture import Capture
 from edge.vision.frames import RoiStage
@@ -22,21 +23,23 @@ def _text(img: NDArray[np.uint8], s: str, org: tuple[int, int], scale: float = 0
     cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
 
 
-def _view_panels(capture: Capture, m: Measurement, roi: RoiStage | None, cfg_rig: object) -> list[NDArray[np.uint8]]:
+def _view_panels(
+    capture: Capture, m: Measurement, roi: RoiStage | None, rig: RigSection
+) -> list[NDArray[np.uint8]]:
     panels = []
     views = {v.angle_deg: v for v in m.debug.get("views", [])}
     for fr in capture.frames:
         rgb = colorize_depth(fr.depth_m)
-        bgr = np.ascontiguousarray(rgb[:, :, ::-1])
+        bgr = np.ascontiguousarray(rgb[:, :, ::-1], dtype=np.uint8)
         view = views.get(fr.angle_deg)
         boxes = view.roi if view is not None else []
         if not boxes and roi is not None:
-            boxes = roi.boxes(fr.depth_m, capture.intrinsics, frame_pose(fr, cfg_rig))  # type: ignore[arg-type]
+            boxes = roi.boxes(fr.depth_m, capture.intrinsics, frame_pose(fr, rig))
         for b in boxes:
             colour = (0, 255, 0) if b.label in ("bag", "station") else (0, 165, 255)
             cv2.rectangle(bgr, (b.x0, b.y0), (b.x1 - 1, b.y1 - 1), colour, 2)
             _text(bgr, f"{b.label} {b.score:.2f}" if b.label != "station" else "ROI", (b.x0 + 4, b.y0 + 18))
-        small = cv2.resize(bgr, (PANEL_W, PANEL_H), interpolation=cv2.INTER_AREA)
+        small = np.asarray(cv2.resize(bgr, (PANEL_W, PANEL_H), interpolation=cv2.INTER_AREA), np.uint8)
         _text(small, f"{fr.angle_deg:+g} deg", (8, 22), 0.6)
         panels.append(small)
     return panels
@@ -46,7 +49,7 @@ def _top_panel(m: Measurement, width: int) -> NDArray[np.uint8]:
     h_px = PANEL_H + 60
     img = np.full((h_px, width, 3), 40, np.uint8)
     cloud, bag, height, grid = (m.debug.get(k) for k in ("cloud", "bag", "height", "grid"))
-    if cloud is None or grid is None:
+    if cloud is None or grid is None or bag is None or height is None:
         _text(img, f"{m.status}: {m.reason.slug} - {m.message}"[:90], (10, 30))
         return img
     hx, hy = grid.half_length_m, grid.half_width_m
@@ -64,7 +67,9 @@ def _top_panel(m: Measurement, width: int) -> NDArray[np.uint8]:
     sel[::step] = True
     px = to_px(pts[sel, :2])
     h = np.clip(height[sel] / max(float(height[bag].max()), 1e-3), 0, 1)
-    colours = cv2.applyColorMap((h * 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_VIRIDIS).reshape(-1, 3)
+    colours = cv2.applyColorMap((h * 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_VIRIDIS).reshape(
+        -1, 3
+    )
     colours[~bag[sel]] = (colours[~bag[sel]] * 0.35).astype(np.uint8)
     ok = (px[:, 0] >= 0) & (px[:, 0] < width) & (px[:, 1] >= 0) & (px[:, 1] < h_px)
     img[px[ok, 1], px[ok, 0]] = colours[ok]
@@ -72,15 +77,22 @@ def _top_panel(m: Measurement, width: int) -> NDArray[np.uint8]:
         corners = to_px(np.array(m.dims.corners_xy_m))
         cv2.polylines(img, [corners.reshape(-1, 1, 2)], True, (0, 0, 255), 2, cv2.LINE_AA)
         d = m.dims
-        _text(img, f"L {d.length_mm:.1f} mm   W {d.width_mm:.1f} mm   H {d.height_mm:.1f} mm   "
-                   f"V {d.volume_l:.2f} l   yaw {d.yaw_deg:+.1f} deg", (10, h_px - 14), 0.6)
+        _text(
+            img,
+            f"L {d.length_mm:.1f} mm   W {d.width_mm:.1f} mm   H {d.height_mm:.1f} mm   "
+            f"V {d.volume_l:.2f} l   yaw {d.yaw_deg:+.1f} deg",
+            (10, h_px - 14),
+            0.6,
+        )
     else:
         _text(img, f"{m.status}: {m.reason.slug} - {m.message}"[:90], (10, h_px - 14))
     _text(img, "fused cloud, top view (world X right)", (10, 22))
     return img
 
 
-def write_snapshot(path: str | Path, capture: Capture, m: Measurement, roi: RoiStage | None, rig: object) -> Path:
+def write_snapshot(
+    path: str | Path, capture: Capture, m: Measurement, roi: RoiStage | None, rig: RigSection
+) -> Path:
     """Compose and write the snapshot PNG; returns its path."""
     panels = _view_panels(capture, m, roi, rig)
     row = np.concatenate(panels, axis=1) if panels else np.zeros((PANEL_H, PANEL_W, 3), np.uint8)
@@ -103,7 +115,7 @@ def write_mesh(path: str | Path, m: Measurement, alpha_m: float, voxel_m: float 
     pcd = pcd.voxel_down_sample(voxel_m)
     mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_alpha_shape(pcd, alpha_m)
     mesh.compute_vertex_normals()
-    if not o3d.io.write_triangle_mesh(str(path), mesh):
+    if not o3d.io.write_triangle_mesh(Path(path), mesh):
         raise EdgeError(f"{path}: could not write the mesh")
     watertight = bool(mesh.is_watertight())
     info: dict[str, object] = {"mesh": str(path), "triangles": len(mesh.triangles), "watertight": watertight}
