@@ -25,6 +25,8 @@ app = typer.Typer(
 )
 config_app = typer.Typer(help="Inspect and validate configuration.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
+bench_app = typer.Typer(help="Benchmarks: accuracy, speed, detector.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
@@ -56,11 +58,17 @@ def config_check(file: Annotated[Path, typer.Argument(help="TOML config file to 
 
 def _register_subcommands() -> None:
     # Imported here so `edge --help` stays fast and each room owns its own commands.
+    from edge.fieldbus import cli as fieldbus_cli
+    from edge.motion import cli as motion_cli
+    from edge.safety import cli as safety_cli
     from edge.vision import cli as vision_cli
     from edge.vision.detector import cli as detector_cli
 
-    vision_cli.register(app)
-    detector_cli.register(app)
+    vision_cli.register(app, bench_app)
+    detector_cli.register(app, bench_app)
+    fieldbus_cli.register(app)
+    motion_cli.register(app)
+    safety_cli.register(app)
 
 
 _register_subcommands()
