@@ -47,8 +47,12 @@ def train_detector_cmd(
     batch: Annotated[int, typer.Option("--batch", help="Batch size.")] = 32,
     max_minutes: Annotated[
         float | None,
-        typer.Option("--max-minutes", help="Stop after the epoch that would overrun this budget."),
+        typer.Option("--max-minutes", help="Time budget: the schedule anneals and training stops within it."),
     ] = None,
+    init: Annotated[
+        Path | None, typer.Option("--init", help="Start from this checkpoint's weights and anchors.")
+    ] = None,
+    lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (AdamW).")] = 3e-3,
 ) -> None:
     """Train the bag detector on CPU (needs the `train` extra: torch, onnx)."""
     configure_logging("info")  # progress per epoch, on stderr
@@ -65,6 +69,8 @@ def train_detector_cmd(
         dataset=str(dataset) if dataset is not None else None,
         threads=threads,
         batch_size=batch,
+        init_checkpoint=str(init) if init is not None else None,
+        lr=lr,
     )
     try:
         result = train_detector(cfg, deadline_s=max_minutes * 60.0 if max_minutes is not None else None)

@@ -62,6 +62,7 @@ class TrainConfig:
     weight_decay: float = 5e-4
     threads: int = 2
     dataset: str | None = None  # an existing YOLO dataset root (train/ and val/) instead of rendering
+    init_checkpoint: str | None = None  # start from these weights (and their anchors) instead of scratch
     ema_decay: float = 0.998
 
     def check(self) -> None:
@@ -304,18 +305,23 @@ def _datasets(cfg: TrainConfig, out: Path) -> tuple[list[Sample], list[Sample], 
     return train, val, f"simulated station (edge.vision.sim), rendered to {root}"
 
 
-def _lr_at(step: int, total: int, base: float, warmup: int) -> float:
+def _lr_at(progress: float, step: int, base: float, warmup: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine from ``base`` to 2 % of it as progress goes 0 → 1."""
     if step < warmup:
         return base * (step + 1) / warmup
-    progress = (step - warmup) / max(1, total - warmup)
-    return base * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * progress)))
+    return base * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
+
+
+RESERVE_S = 120.0  # kept back from a time budget for the last validation, export and model card
 
 
 def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainResult:
     """Render (or read) the data, fit anchors, train, keep the best epoch on val, export and describe it.
 
-    ``deadline_s`` (seconds from the start) stops after the epoch that would overrun it; the best
-    checkpoint so far is exported and the model card says how many epochs ran.
+    With ``deadline_s`` (seconds from the start) the run is time-budgeted: the learning-rate schedule
+    advances by whichever is further along, steps or time, so it anneals fully by the deadline, and
+    training stops there (mid-epoch if need be, followed by a last validation).  A budgeted run on a
+    busy machine is therefore not bit-reproducible; without a deadline it is.
     """
     cfg.check()
     torch.set_num_threads(cfg.threads)
@@ -334,13 +340,24 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
         raise TrainingError(
             f"the training split has {len(wh)} boxes; at least {2 * ANCHORS_PER_LEVEL} are needed"
         )
-    anchors_flat = kmeans_anchors(wh, 2 * ANCHORS_PER_LEVEL, np.random.default_rng(cfg.seed))
-    anchors_px = split_levels(anchors_flat, len(STRIDES))
+    init_state = None
+    if cfg.init_checkpoint is not None:
+        init_path = Path(cfg.init_checkpoint)
+        if not init_path.is_file():
+            raise TrainingError(f"{init_path}: initial checkpoint not found")
+        init_state = torch.load(init_path, weights_only=True)
+        anchors_px = np.asarray(init_state["anchors_px"], np.float32)
+        anchors_flat = anchors_px.reshape(-1, 2)
+    else:
+        anchors_flat = kmeans_anchors(wh, 2 * ANCHORS_PER_LEVEL, np.random.default_rng(cfg.seed))
+        anchors_px = split_levels(anchors_flat, len(STRIDES))
     anchor_fit = mean_best_iou(wh, anchors_flat)
     log.info("anchors", anchors_px=np.round(anchors_px, 1).tolist(), mean_best_iou=round(anchor_fit, 3))
     anchors_t = torch.from_numpy(anchors_px.copy())
 
     model = YoloFastestV2()
+    if init_state is not None:
+        model.load_state_dict(init_state["model"])
     ema = ModelEMA(model, cfg.ema_decay)
     decay: list[nn.Parameter] = []
     no_decay: list[nn.Parameter] = []
@@ -352,23 +369,37 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
     )
     steps_per_epoch = max(1, len(train_imgs) // cfg.batch_size)
     total_steps = steps_per_epoch * cfg.epochs
-    warmup = min(200, total_steps // 10 + 1)
+    warmup = min(200 if init_state is None else 30, total_steps // 10 + 1)
     best_map, best_epoch, best_ap = -1.0, 0, {}
     history: list[dict[str, float]] = []
     ckpt_path = out / "checkpoint.pt"
     step = 0
     epochs_run = 0
+    loop_start = time.perf_counter()
+    loop_budget_s = None if deadline_s is None else max(60.0, deadline_s - (loop_start - started) - RESERVE_S)
+    out_of_time = False
+
+    def progress() -> float:
+        by_steps = step / total_steps
+        if loop_budget_s is None:
+            return by_steps
+        return max(by_steps, (time.perf_counter() - loop_start) / loop_budget_s)
+
     for epoch in range(1, cfg.epochs + 1):
         epoch_start = time.perf_counter()
         model.train()
         order = rng.permutation(len(train_imgs))
         flips = rng.random(len(train_imgs)) < 0.5
         sums = {"loss": 0.0, "box": 0.0, "obj": 0.0, "cls": 0.0}
+        steps_done = 0
         for k in range(steps_per_epoch):
+            if loop_budget_s is not None and progress() >= 1.0:
+                out_of_time = True
+                break
             idx = order[k * cfg.batch_size : (k + 1) * cfg.batch_size]
             x, tgt = make_batch(train_imgs, train_tgts, idx, flips[idx])
             for group in opt.param_groups:
-                group["lr"] = _lr_at(step, total_steps, cfg.lr, warmup)
+                group["lr"] = _lr_at(progress(), step, cfg.lr, warmup)
             loss, parts = yolo_loss(model(x), tgt, anchors_t)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -376,15 +407,20 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
             opt.step()
             ema.update(model)
             step += 1
+            steps_done += 1
             sums["loss"] += float(loss.detach())
             for key, val in parts.items():
                 sums[key] += val
         epochs_run = epoch
         preds = predict_arrays(ema.ema, val_imgs, anchors_px)
         val_map, val_ap = mean_ap(preds, val_tgts, CLASSES)
-        row = {k: round(v / steps_per_epoch, 5) for k, v in sums.items()}
+        row = {k: round(v / max(1, steps_done), 5) for k, v in sums.items()}
         row.update(
-            epoch=epoch, val_map50=round(val_map, 5), seconds=round(time.perf_counter() - epoch_start, 1)
+            epoch=epoch,
+            steps=steps_done,
+            lr=round(opt.param_groups[0]["lr"], 6),
+            val_map50=round(val_map, 5),
+            seconds=round(time.perf_counter() - epoch_start, 1),
         )
         history.append(row)
         log.info("epoch", **row, **{f"ap_{k}": round(v, 4) for k, v in val_ap.items()})
@@ -400,10 +436,8 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
                 },
                 ckpt_path,
             )
-        elapsed = time.perf_counter() - started
-        per_epoch = time.perf_counter() - epoch_start
-        if deadline_s is not None and epoch < cfg.epochs and elapsed + per_epoch > deadline_s:
-            log.warning("deadline_stop", epoch=epoch, of=cfg.epochs, elapsed_s=round(elapsed))
+        if out_of_time:
+            log.warning("time_budget_stop", epoch=epoch, of=cfg.epochs, steps=step, of_steps=total_steps)
             break
     train_seconds = time.perf_counter() - started
 
@@ -425,6 +459,7 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
     )
     write_model_card(
         result,
+        deadline_s / 60.0 if deadline_s is not None else None,
         cfg,
         data_source,
         (box_counts(train_tgts), box_counts(val_tgts)),
@@ -443,6 +478,7 @@ def box_counts(targets: Sequence[NDArray[np.float32]]) -> dict[str, int]:
 
 def write_model_card(
     result: TrainResult,
+    budget_min: float | None,
     cfg: TrainConfig,
     data_source: str,
     counts: tuple[dict[str, int], dict[str, int]],
@@ -481,6 +517,8 @@ def write_model_card(
         f"- Wall time (rendering included): {result.train_seconds / 60:.1f} min on {machine}, "
         f"torch {torch.__version__}",
         f"- Best epoch on validation: {result.best_epoch}",
+        f"- Started from: {cfg.init_checkpoint or 'random initialisation (seeded)'}",
+        f"- Time budget: {f'{budget_min:.0f} min (schedule annealed by time)' if budget_min else 'none'}",
         "",
         "## Metrics",
         f"- Validation mAP@0.5: {result.val_map50:.4f} (per class: {ap})",
@@ -504,7 +542,10 @@ def write_model_card(
         "Label real renders in the same YOLO layout and retrain with `edge train detector --dataset DIR`.",
         "",
         "Reproduce: `edge train detector "
-        f"--images {cfg.images} --val-images {cfg.val_images} --epochs {cfg.epochs} --seed {cfg.seed}`",
+        f"--images {cfg.images} --val-images {cfg.val_images} --epochs {cfg.epochs} --seed {cfg.seed}"
+        f"{f' --lr {cfg.lr}' if cfg.lr != 3e-3 else ''}"
+        f"{f' --init {cfg.init_checkpoint}' if cfg.init_checkpoint else ''}"
+        f"{f' --dataset {cfg.dataset}' if cfg.dataset else ''}`",
         "",
     ]
     result.model_card.write_text("\n".join(lines))
