@@ -221,12 +221,12 @@ def render_sim_dataset(
         cut: bool | None = True if rng.random() < cut_fraction else None
         spec = random_scene(rng, cut=cut)
         views = render_views(spec, rng, angles_deg=scene_angles_deg(rng, cut))
-        for view in views:
+        for k, view in enumerate(views):
             if len(samples) >= n_images:
                 break
             rgb = colorize_depth(view.depth_m)
             boxes = label_boxes_to_array(view.boxes)
-            name = f"s{seed}_{scene:05d}_{view.angle_deg:+06.1f}"
+            name = f"s{seed}_{scene:05d}_{k}_{view.angle_deg:+06.1f}"  # k: two views may share an angle
             path = write_sample(root, split, name, rgb, boxes)
             samples.append(
                 Sample(image_path=path, width_px=rgb.shape[1], height_px=rgb.shape[0], boxes=boxes)
