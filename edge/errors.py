@@ -17,3 +17,7 @@ class CaptureError(EdgeError, ValueError):
 
 class PipelineError(EdgeError, RuntimeError):
     """A measurement stage could not run on its input."""
+
+
+class CalibrationError(EdgeError, ValueError):
+    """Calibration input cannot give a trustworthy result (wrong scene, too few views, implausible fit)."""

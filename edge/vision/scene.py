@@ -153,3 +153,36 @@ def surroundings_meshes(s: Surroundings) -> list[o3d.geometry.TriangleMesh]:
             x, y = sx * s.frame_post_x_m, sy * (half + 0.12)
             parts.append(_box(x - 0.03, x + 0.03, y - 0.03, y + 0.03, s.floor_z_m, 0.35))
     return parts
+
+
+@dataclass(frozen=True)
+class ReferenceBox:
+    """A rigid calibration box with crisp edges and a flat top, measured by hand (mm)."""
+
+    length_mm: float
+    width_mm: float
+    height_mm: float
+    yaw_deg: float = 0.0
+    offset_x_mm: float = 0.0
+    offset_y_mm: float = 0.0
+
+
+def reference_box_mesh(box: ReferenceBox) -> o3d.geometry.TriangleMesh:
+    """Triangle mesh of the box standing on the belt, yawed and offset (world coordinates)."""
+    lx, wy, hz = box.length_mm / 1000.0, box.width_mm / 1000.0, box.height_mm / 1000.0
+    mesh = o3d.geometry.TriangleMesh.create_box(lx, wy, hz)
+    mesh.translate((-lx / 2.0, -wy / 2.0, 0.0))
+    yaw = math.radians(box.yaw_deg)
+    rot = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    mesh.rotate(rot, center=(0.0, 0.0, 0.0))
+    mesh.translate((box.offset_x_mm / 1000.0, box.offset_y_mm / 1000.0, 0.0))
+    mesh.compute_triangle_normals()
+    return mesh
+
+
+def reference_truth_mm(box: ReferenceBox) -> dict[str, float]:
+    """The box's extents with L ≥ W, and the yaw of its length axis in (-90, 90]."""
+    length, width = max(box.length_mm, box.width_mm), min(box.length_mm, box.width_mm)
+    yaw = box.yaw_deg if box.length_mm >= box.width_mm else box.yaw_deg + 90.0
+    return {"length_mm": length, "width_mm": width, "height_mm": box.height_mm,
+            "yaw_deg": (yaw + 90.0) % 180.0 - 90.0}

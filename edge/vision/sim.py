@@ -24,7 +24,16 @@ from numpy.typing import NDArray
 
 from edge.vision.capture import D435I_640x480, Capture, CaptureFrame, Intrinsics, write_capture
 from edge.vision.pose import Mat4, rig_camera_to_world
-from edge.vision.scene import BagShape, Surroundings, bag_mesh, bag_truth_mm, surroundings_meshes
+from edge.vision.scene import (
+    BagShape,
+    ReferenceBox,
+    Surroundings,
+    bag_mesh,
+    bag_truth_mm,
+    reference_box_mesh,
+    reference_truth_mm,
+    surroundings_meshes,
+)
 
 BASELINE_M = 0.050
 SUBPIXEL_RMS = 0.08
@@ -32,7 +41,16 @@ MIN_RANGE_M = 0.2
 MAX_RANGE_M = 4.0
 GRAZING_LIMIT_DEG = 75.0
 
-__all__ = ["LabelBox", "SceneSpec", "SimView", "random_bag", "random_scene", "render_views", "simulate_capture"]
+__all__ = [
+    "LabelBox",
+    "SceneSpec",
+    "SimView",
+    "random_bag",
+    "random_scene",
+    "reference_scene",
+    "render_views",
+    "simulate_capture",
+]
 
 
 @dataclass(frozen=True)
@@ -57,6 +75,8 @@ class SceneSpec:
     angles_deg: tuple[float, ...] = (-60.0, 0.0, 60.0)
     angle_errors_deg: tuple[float, ...] = (0.0, 0.0, 0.0)  # true angle = nominal + error, unknown to the pose
     intrinsics: Intrinsics = D435I_640x480
+    # A calibration scene: a rigid reference box stands where the bag would, and the bag is not rendered.
+    reference: ReferenceBox | None = None
 
 
 @dataclass
@@ -182,6 +202,34 @@ def random_scene(
     return replace(spec0, bag=base, surroundings=surroundings, angle_errors_deg=errors)
 
 
+def reference_scene(
+    box: ReferenceBox,
+    *,
+    radius_m: float = 0.55,
+    axis_height_m: float = 0.05,
+    angles_deg: tuple[float, ...] = (-60.0, 0.0, 60.0),
+    angle_errors_deg: tuple[float, ...] = (0.0, 0.0, 0.0),
+    belt_width_m: float = 0.7,
+) -> SceneSpec:
+    """A calibration scene: the reference box on an otherwise empty belt, the rig as built.
+
+    ``radius_m``, ``axis_height_m`` and ``angle_errors_deg`` are the rig's *true* geometry, which the
+    recorded poses do not know; calibration has to recover them.
+    """
+    if len(angle_errors_deg) != len(angles_deg):
+        raise ValueError(f"{len(angle_errors_deg)} angle errors for {len(angles_deg)} angles")
+    stand_in = BagShape(box.length_mm, box.width_mm, box.height_mm, box.yaw_deg, box.offset_x_mm, box.offset_y_mm)
+    return SceneSpec(
+        bag=stand_in,
+        surroundings=Surroundings(belt_width_m=belt_width_m),
+        radius_m=radius_m,
+        axis_height_m=axis_height_m,
+        angles_deg=angles_deg,
+        angle_errors_deg=angle_errors_deg,
+        reference=box,
+    )
+
+
 class _Scene:
     """The ray-casting scene of a spec, with the geometry id of each bag."""
 
@@ -189,7 +237,7 @@ class _Scene:
         self.scene = o3d.t.geometry.RaycastingScene()
         self.bag_ids: list[int] = []
         self.bag_vertices: list[NDArray[np.float64]] = []
-        self.bag_mesh = bag_mesh(spec.bag)
+        self.bag_mesh = bag_mesh(spec.bag) if spec.reference is None else reference_box_mesh(spec.reference)
         for i, shape in enumerate((spec.bag, *spec.surroundings.neighbours)):
             mesh = self.bag_mesh if i == 0 else bag_mesh(shape, n_around=96, n_side=24, n_top=8)
             self.bag_ids.append(self.scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh)))
@@ -324,11 +372,18 @@ def render_views(
 
 def scene_truth(spec: SceneSpec) -> dict[str, Any]:
     """Ground truth for the bag under test: its own extents, plus how the scene was built."""
-    truth: dict[str, Any] = bag_truth_mm(spec.bag, bag_mesh(spec.bag))
+    obj: BagShape | ReferenceBox
+    if spec.reference is not None:
+        obj = spec.reference
+        truth: dict[str, Any] = reference_truth_mm(spec.reference)
+        truth["reference"] = True
+    else:
+        obj = spec.bag
+        truth = bag_truth_mm(spec.bag, bag_mesh(spec.bag))
     truth.update(
         {
-            "offset_x_mm": spec.bag.offset_x_mm,
-            "offset_y_mm": spec.bag.offset_y_mm,
+            "offset_x_mm": obj.offset_x_mm,
+            "offset_y_mm": obj.offset_y_mm,
             "radius_m": spec.radius_m,
             "axis_height_m": spec.axis_height_m,
             "angle_errors_deg": list(spec.angle_errors_deg),
