@@ -95,15 +95,17 @@ def angle_key(angle_deg: float) -> str:
     return f"{angle_deg:g}"
 
 
-def area_centroid(x_m: NDArray[np.float64], y_m: NDArray[np.float64], cell_m: float = 0.004) -> tuple[float, float]:
+def area_centroid(
+    x_m: NDArray[np.float64], y_m: NDArray[np.float64], cell_m: float = 0.004
+) -> tuple[float, float]:
     """Centroid of the area the points cover (not of the points, whose density follows perspective)."""
     x0, y0 = float(x_m.min()), float(y_m.min())
     ix = ((x_m - x0) / cell_m).astype(np.int32)
     iy = ((y_m - y0) / cell_m).astype(np.int32)
     grid = np.zeros((int(iy.max()) + 3, int(ix.max()) + 3), np.uint8)
     grid[iy + 1, ix + 1] = 1
-    grid = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(grid, connectivity=8)
+    closed = cv2.morphologyEx(grid, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(closed, connectivity=8)
     biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA])) if n > 1 else 0
     rows, cols = np.nonzero(labels == biggest)
     return x0 + (float(cols.mean()) - 0.5) * cell_m, y0 + (float(rows.mean()) - 0.5) * cell_m
@@ -115,13 +117,19 @@ def observe_view(
     """Belt plane and reference top of one frame, in camera coordinates."""
     frame = capture.frames[index]
     where = f"{capture.capture_id}: view at {frame.angle_deg:g} deg"
-    guess = rig_camera_to_world(frame.angle_deg + rig.offset_for(frame.angle_deg), rig.radius_m, rig.axis_height_m)
+    guess = rig_camera_to_world(
+        frame.angle_deg + rig.offset_for(frame.angle_deg), rig.radius_m, rig.axis_height_m
+    )
     pts = frame_points(frame, capture.intrinsics, guess, vision.min_range_m, vision.max_range_m)
     w = pts.world
-    in_station = (np.abs(w[:, 0]) < vision.station_half_length_m) & (np.abs(w[:, 1]) < vision.station_half_width_m)
+    in_station = (np.abs(w[:, 0]) < vision.station_half_length_m) & (
+        np.abs(w[:, 1]) < vision.station_half_width_m
+    )
     near = in_station & (np.abs(w[:, 2]) < BELT_BAND_M)
     if int(near.sum()) < MIN_BELT_POINTS:
-        raise CalibrationError(f"{where}: only {int(near.sum())} belt points near the station (need {MIN_BELT_POINTS})")
+        raise CalibrationError(
+            f"{where}: only {int(near.sum())} belt points near the station (need {MIN_BELT_POINTS})"
+        )
     try:
         rough = ransac_plane(w[near], vision.plane_tolerance_m, rng, iterations=250)
     except PipelineError as exc:
@@ -136,16 +144,24 @@ def observe_view(
 
     height = pts.cam @ n + d
     above = in_station & (height > MIN_TOP_ABOVE_BELT_M)
-    if int(above.sum()) < MIN_TOP_POINTS:
-        raise CalibrationError(f"{where}: no reference object on the belt (put the box at the station)")
+    # The box is looked for at the station centre, away from the side guards.
+    central = (np.abs(w[:, 0]) < 0.5 * vision.station_half_length_m) & (
+        np.abs(w[:, 1]) < 0.5 * vision.station_half_width_m
+    )
+    if int((above & central).sum()) < MIN_TOP_POINTS:
+        raise CalibrationError(
+            f"{where}: no reference object on the belt (put the box at the station centre)"
+        )
     # The flat top is the most populated height; sides and shoulders spread over many heights.
-    hist, edges = np.histogram(height[above], bins=np.arange(MIN_TOP_ABOVE_BELT_M, float(height[above].max()) + 0.004,
-                                                             0.002))
+    hc = height[above & central]
+    hist, edges = np.histogram(hc, bins=np.arange(MIN_TOP_ABOVE_BELT_M, float(hc.max()) + 0.004, 0.002))
     peak = 0.5 * (edges[int(np.argmax(hist))] + edges[int(np.argmax(hist)) + 1])
-    top_h = float(np.median(height[above & (np.abs(height - peak) < 2.0 * TOP_BAND_M)]))
+    top_h = float(np.median(hc[np.abs(hc - peak) < 2.0 * TOP_BAND_M]))
     top = above & (np.abs(height - top_h) < TOP_BAND_M)
     if int(top.sum()) < MIN_TOP_POINTS:
-        raise CalibrationError(f"{where}: the reference object has no flat top ({int(top.sum())} points on it)")
+        raise CalibrationError(
+            f"{where}: the reference object has no flat top ({int(top.sum())} points on it)"
+        )
     t = math.radians(angle)
     c = pts.cam[top]
     y_rel = -math.cos(t) * c[:, 1] - math.sin(t) * c[:, 2]
@@ -182,7 +198,8 @@ def solve_rig(observations: list[CaptureObservation]) -> RigCalibration:
     cosines = {round(math.cos(math.radians(v.angle_deg)), 3) for v in views}
     if len(nominal) < 2 or len(cosines) < 2:
         raise CalibrationError(
-            "rig calibration needs views at two or more rail angles with different tilts (e.g. -60, 0, 60 deg); "
+            "rig calibration needs views at two or more rail angles with different tilts "
+            "(e.g. -60, 0, 60 deg); "
             f"got {', '.join(f'{a:g}' for a in nominal)} deg"
         )
     n_cap = len(observations)
@@ -206,7 +223,9 @@ def solve_rig(observations: list[CaptureObservation]) -> RigCalibration:
     sol, *_ = np.linalg.lstsq(a, b, rcond=None)
     radius, axis_h = float(sol[0]), float(sol[1])
     if not (0.1 < radius < 5.0) or not math.isfinite(axis_h):
-        raise CalibrationError(f"rig calibration: implausible fit (radius {radius:.3f} m, axis height {axis_h:.3f} m)")
+        raise CalibrationError(
+            f"rig calibration: implausible fit (radius {radius:.3f} m, axis height {axis_h:.3f} m)"
+        )
     kinds_a = np.array(kinds)
     res_mm = (a @ sol - b) * 1000.0 / np.where(kinds_a == "belt", BELT_WEIGHT, TOP_WEIGHT)
     offsets: dict[str, float] = {}
@@ -229,19 +248,30 @@ def solve_rig(observations: list[CaptureObservation]) -> RigCalibration:
         "offset_spread_max_deg": float(max(spread.values())),
     }
     per_view = [
-        {"capture": o.capture, "nominal_deg": v.nominal_deg, "angle_deg": round(v.angle_deg, 4),
-         "belt_distance_m": round(v.belt_distance_m, 5), "top_height_mm": round(v.top_height_mm, 2),
-         "tilt_x_deg": round(v.tilt_x_deg, 3), "belt_points": v.belt_points, "top_points": v.top_points}
-        for o in observations for v in o.views
+        {
+            "capture": o.capture,
+            "nominal_deg": v.nominal_deg,
+            "angle_deg": round(v.angle_deg, 4),
+            "belt_distance_m": round(v.belt_distance_m, 5),
+            "top_height_mm": round(v.top_height_mm, 2),
+            "tilt_x_deg": round(v.tilt_x_deg, 3),
+            "belt_points": v.belt_points,
+            "top_points": v.top_points,
+        }
+        for o in observations
+        for v in o.views
     ]
-    return RigCalibration(radius, axis_h, offsets, spread, residuals, n_cap,
-                          [float(y) for y in sol[2:]], per_view)
+    return RigCalibration(
+        radius, axis_h, offsets, spread, residuals, n_cap, [float(y) for y in sol[2:]], per_view
+    )
 
 
 def apply_rig(rig: RigSection, cal: dict[str, Any]) -> RigSection:
     """``rig`` with a rig calibration file's radius, axis height and offsets."""
-    return rig.model_copy(update={
-        "radius_m": float(cal["radius_m"]),
-        "axis_height_m": float(cal["axis_height_m"]),
-        "angle_offsets_deg": {str(k): float(v) for k, v in cal["angle_offsets_deg"].items()},
-    })
+    return rig.model_copy(
+        update={
+            "radius_m": float(cal["radius_m"]),
+            "axis_height_m": float(cal["axis_height_m"]),
+            "angle_offsets_deg": {str(k): float(v) for k, v in cal["angle_offsets_deg"].items()},
+        }
+    )

@@ -31,5 +31,6 @@ def frame_points(
     v, u = np.nonzero((d > min_range_m) & (d < max_range_m))
     z = d[v, u].astype(np.float64)
     cam = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=1)
-    return FramePoints(frame.angle_deg, cam, transform_points(camera_to_world, cam), u.astype(np.int32),
-                       v.astype(np.int32))
+    return FramePoints(
+        frame.angle_deg, cam, transform_points(camera_to_world, cam), u.astype(np.int32), v.astype(np.int32)
+    )

@@ -82,6 +82,7 @@ def measure(
     snapshot: Annotated[Path | None, typer.Option("--snapshot", help="Write a check-at-a-glance PNG (first capture).")] = None,
 ) -> None:
     """Measure captures: length, width, height, volume and yaw, or why not."""
+    from edge.calibration.store import apply_calibration
     from edge.config import load_config
     from edge.log import configure_logging
     from edge.vision.capture import read_capture
@@ -90,7 +91,7 @@ def measure(
     from edge.vision.snapshot import write_mesh, write_snapshot
 
     try:
-        cfg = load_config(config)
+        cfg = apply_calibration(load_config(config))
         roi = make_roi(cfg)
     except EdgeError as exc:
         raise _fail(str(exc)) from None

@@ -20,6 +20,18 @@ class LimitsSection(Section):
     max_height_mm: float = Field(400.0, gt=0, le=2000, json_schema_extra=unit("mm"))
 
 
+class ScaleSection(Section):
+    """Per-axis factors from `edge calibrate scale` (1 = uncorrected); volume scales with all three."""
+
+    length: float = Field(1.0, ge=0.8, le=1.25, description="Factor applied to the measured length")
+    width: float = Field(1.0, ge=0.8, le=1.25, description="Factor applied to the measured width")
+    height: float = Field(1.0, ge=0.8, le=1.25, description="Factor applied to the measured height")
+
+    @property
+    def is_identity(self) -> bool:
+        return self.length == 1.0 and self.width == 1.0 and self.height == 1.0
+
+
 class VisionSection(Section):
     roi: Literal["detector", "geometric"] = Field(
         "geometric", description="Region-of-interest stage: the neural detector or the geometric one"
@@ -55,3 +67,4 @@ class VisionSection(Section):
     alpha: float = Field(0.03, gt=0.001, le=1.0, json_schema_extra=unit("m"), description="Alpha-shape alpha")
     seed: int = Field(0, ge=0, description="Seed for RANSAC, so a capture always measures the same")
     limits: LimitsSection = Field(default_factory=LimitsSection)
+    scale: ScaleSection = Field(default_factory=lambda: ScaleSection.model_validate({}))

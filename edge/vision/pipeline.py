@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -19,8 +19,16 @@ from edge.config import RigSection, StationConfig
 from edge.errors import EdgeError
 from edge.results import ReasonCode
 from edge.vision.capture import Capture, CaptureFrame
+from edge.vision.config import ScaleSection
 from edge.vision.dimensions import BagDimensions, FreeSpace, measure_dimensions
-from edge.vision.frames import GeometricRoi, RoiStage, ViewPoints, deproject, drop_flying_pixels, validate_frame
+from edge.vision.frames import (
+    GeometricRoi,
+    RoiStage,
+    ViewPoints,
+    deproject,
+    drop_flying_pixels,
+    validate_frame,
+)
 from edge.vision.fuse import FusedCloud, ViewCorrection, fuse, level_view
 from edge.vision.plane import BeltPlane, ransac_plane
 from edge.vision.pose import Mat4, rig_camera_to_world
@@ -217,7 +225,8 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
                                timings_ms=_total(timer, t_all), corrections=corrections, bag_points=n_bag)
     with timer.stage("dimensions"):
         free = free_space(views, cloud, plane, vc.stereo_baseline_m)
-        dims = measure_dimensions(cloud.points[bag], height[bag], grid, vc.shoulder_model, free)
+        dims = apply_scale(measure_dimensions(cloud.points[bag], height[bag], grid, vc.shoulder_model, free),
+                           vc.scale)
     lim = vc.limits
     for name, val, lo, hi in (("length", dims.length_mm, lim.min_length_mm, lim.max_length_mm),
                               ("width", dims.width_mm, lim.min_width_mm, lim.max_width_mm),
@@ -230,6 +239,15 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
                     bag_points=n_bag)
     m.debug = {"cloud": cloud, "bag": bag, "height": height, "views": views, "grid": grid, "plane": plane}
     return m
+
+
+def apply_scale(dims: BagDimensions, scale: ScaleSection) -> BagDimensions:
+    """Dimensions with the calibrated per-axis factors applied (unchanged when uncalibrated)."""
+    if scale.is_identity:
+        return dims
+    return replace(dims, length_mm=dims.length_mm * scale.length, width_mm=dims.width_mm * scale.width,
+                   height_mm=dims.height_mm * scale.height,
+                   volume_l=dims.volume_l * scale.length * scale.width * scale.height)
 
 
 def free_space(views: list[ViewPoints], cloud: FusedCloud, plane: BeltPlane, baseline_m: float) -> list[FreeSpace]:

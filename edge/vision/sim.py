@@ -22,7 +22,7 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
-from edge.vision.capture import D435I_640x480, Capture, CaptureFrame, Intrinsics, write_capture
+from edge.vision.capture import Capture, CaptureFrame, D435I_640x480, Intrinsics, write_capture
 from edge.vision.pose import Mat4, rig_camera_to_world
 from edge.vision.scene import (
     BagShape,
@@ -77,6 +77,8 @@ class SceneSpec:
     intrinsics: Intrinsics = D435I_640x480
     # A calibration scene: a rigid reference box stands where the bag would, and the bag is not rendered.
     reference: ReferenceBox | None = None
+    # The camera reads depth as (1 + this) × the true depth: an uncalibrated D4xx is off by up to ~2 %.
+    depth_scale_error: float = 0.0
 
 
 @dataclass
@@ -218,7 +220,8 @@ def reference_scene(
     """
     if len(angle_errors_deg) != len(angles_deg):
         raise ValueError(f"{len(angle_errors_deg)} angle errors for {len(angles_deg)} angles")
-    stand_in = BagShape(box.length_mm, box.width_mm, box.height_mm, box.yaw_deg, box.offset_x_mm, box.offset_y_mm)
+    stand_in = BagShape(box.length_mm, box.width_mm, box.height_mm, box.yaw_deg, box.offset_x_mm,
+                        box.offset_y_mm)
     return SceneSpec(
         bag=stand_in,
         surroundings=Surroundings(belt_width_m=belt_width_m),
@@ -306,7 +309,7 @@ def _render_one(
     # Noise in disparity, mapped to depth: white + spatially correlated, worse on slanted surfaces.
     sigma = z**2 * SUBPIXEL_RMS / (intr.fx * BASELINE_M) / np.sqrt(np.clip(cos_inc, 0.25, 1.0))
     noise = 0.75 * rng.standard_normal(z.shape) + 0.66 * _correlated_noise(rng, z.shape, 6.0)
-    depth = z + sigma * noise
+    depth = z * (1.0 + spec.depth_scale_error) + sigma * noise
 
     # Flying pixels: at depth steps, some pixels land between foreground and background.
     zf = np.where(valid, z, 0.0).astype(np.float32)
