@@ -60,6 +60,7 @@ def _register_subcommands() -> None:
     # Imported here so `edge --help` stays fast and each room owns its own commands.
     from edge.calibration import cli as calibration_cli
     from edge.fieldbus import cli as fieldbus_cli
+    from edge.maintenance import cli as maintenance_cli
     from edge.motion import cli as motion_cli
     from edge.safety import cli as safety_cli
     from edge.vision import cli as vision_cli
@@ -69,6 +70,7 @@ def _register_subcommands() -> None:
     motion_cli.register(app)
     safety_cli.register(app)
     calibration_cli.register(app)
+    maintenance_cli.register(app)
 
 
 _register_subcommands()

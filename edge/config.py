@@ -17,6 +17,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator
 from edge.config_base import Section, unit
 from edge.errors import ConfigError
 from edge.fieldbus.config import GpioSection, ModbusSection, OpcUaSection
+from edge.maintenance.config import ControlSection
 from edge.motion.config import MotionSection
 from edge.safety.config import SafetySection
 from edge.vision.config import VisionSection
@@ -74,6 +75,7 @@ class StationConfig(Section):
     gpio: GpioSection = Field(default_factory=lambda: GpioSection.model_validate({}))
     motion: MotionSection = Field(default_factory=lambda: MotionSection())
     safety: SafetySection = Field(default_factory=lambda: SafetySection())
+    control: ControlSection = Field(default_factory=lambda: ControlSection.model_validate({}))
 
 
 def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str | None, str | None]:

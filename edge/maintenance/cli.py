@@ -1,0 +1,105 @@
+"""`edge status | home | jog | capture`: the technician's commands, sent to the running controller."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from edge.errors import EdgeError
+
+ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")]
+SocketOpt = Annotated[
+    Path | None, typer.Option("--socket", help="Control socket (default: from the config).")
+]
+TimeoutOpt = Annotated[
+    float | None, typer.Option("--timeout", help="Seconds to wait for the controller.", min=0.1)
+]
+
+# How long each request may take by default: moves and captures wait for the rail.
+DEFAULT_TIMEOUT_S = {"status": 5.0, "home": 120.0, "jog": 60.0, "capture": 180.0, "reset": 10.0}
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(2)
+
+
+def _call(config: Path | None, sock: Path | None, timeout_s: float | None, method: str, **params: Any) -> Any:
+    from edge.config import load_config
+    from edge.maintenance.control import ControlClient, socket_path_for
+
+    try:
+        if sock is None:
+            cfg = load_config(config)
+            sock = socket_path_for(cfg.control.socket_path, cfg.station.state_dir)
+        client = ControlClient(sock, timeout_s or DEFAULT_TIMEOUT_S[method])
+        return asyncio.run(client.call(method, **params))
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+
+
+def _flatten(doc: Any, prefix: str = "") -> list[tuple[str, str]]:
+    if isinstance(doc, dict):
+        out: list[tuple[str, str]] = []
+        for k, v in doc.items():
+            out.extend(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    return [(prefix, json.dumps(doc) if isinstance(doc, list | dict) else str(doc))]
+
+
+def status(
+    config: ConfigOpt = None,
+    sock: SocketOpt = None,
+    timeout: TimeoutOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the status as JSON.")] = False,
+) -> None:
+    """State, interlocks, last result and counters of the running controller."""
+    doc = _call(config, sock, timeout, "status")
+    if as_json:
+        typer.echo(json.dumps(doc))
+        return
+    rows = _flatten(doc)
+    width = max((len(k) for k, _ in rows), default=0)
+    for k, v in rows:
+        typer.echo(f"{k.ljust(width)}  {v}")
+
+
+def home(config: ConfigOpt = None, sock: SocketOpt = None, timeout: TimeoutOpt = None) -> None:
+    """Home the rail (Maintenance mode, interlocks permitting)."""
+    _call(config, sock, timeout, "home")
+    typer.echo("homed")
+
+
+def jog(
+    angle: Annotated[float, typer.Option("--angle", help="Rail angle to move to, deg.", min=-90.0, max=90.0)],
+    config: ConfigOpt = None,
+    sock: SocketOpt = None,
+    timeout: TimeoutOpt = None,
+) -> None:
+    """Move the rail to an angle (Maintenance mode, interlocks permitting)."""
+    _call(config, sock, timeout, "jog", angle_deg=angle)
+    typer.echo(f"at {angle:g} deg")
+
+
+def capture(
+    out: Annotated[Path, typer.Option("--out", help="Directory for the capture (edge-capture/1).")],
+    config: ConfigOpt = None,
+    sock: SocketOpt = None,
+    timeout: TimeoutOpt = None,
+) -> None:
+    """Record a capture at the configured angles into a directory the controller may write."""
+    # The controller runs elsewhere (another working directory): send it an absolute path.
+    written = _call(config, sock, timeout, "capture", out_dir=str(out.expanduser().resolve()))
+    typer.echo(f"captured {written}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the maintenance commands to the top-level app."""
+    app.command("status")(status)
+    app.command("home")(home)
+    app.command("jog")(jog)
+    app.command("capture")(capture)

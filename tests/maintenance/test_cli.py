@@ -1,0 +1,98 @@
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from edge.cli import app
+from edge.maintenance.control import ControlServer
+from tests.maintenance.fakes import FakeController
+
+runner = CliRunner()
+
+
+@pytest.fixture
+def controller(tmp_path: Path) -> Iterator[tuple[Path, FakeController]]:
+    """A control server on its own event loop thread, as the real controller would run it."""
+    fake = FakeController()
+    path = tmp_path / "control.sock"
+    loop = asyncio.new_event_loop()
+    server = ControlServer(fake, path)
+    ready = threading.Event()
+
+    def run() -> None:
+        asyncio.set_event_loop(loop)
+        loop.run_until_complete(server.start())
+        ready.set()
+        loop.run_forever()
+        loop.run_until_complete(server.aclose())
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    assert ready.wait(5)
+    yield path, fake
+    loop.call_soon_threadsafe(loop.stop)
+    thread.join(5)
+    loop.close()
+
+
+def test_status_prints_flattened_fields(controller: tuple[Path, FakeController]) -> None:
+    path, _ = controller
+    res = runner.invoke(app, ["status", "--socket", str(path)])
+    assert res.exit_code == 0, res.output
+    assert res.stdout.splitlines() == [
+        "state           Idle",
+        "unit_mode       Production",
+        "rail.angle_deg  0.0",
+        "counters.ok     3",
+    ]
+
+
+def test_status_json(controller: tuple[Path, FakeController]) -> None:
+    path, _ = controller
+    res = runner.invoke(app, ["status", "--json", "--socket", str(path)])
+    assert json.loads(res.stdout)["unit_mode"] == "Production"
+
+
+def test_jog_refused_outside_maintenance_is_one_line(controller: tuple[Path, FakeController]) -> None:
+    path, fake = controller
+    res = runner.invoke(app, ["jog", "--angle", "30", "--socket", str(path)])
+    assert res.exit_code == 2
+    assert res.stderr == "error: jog refused: jog needs unit mode Maintenance (now Production)\n"
+    assert fake.angle_deg == 0.0
+
+
+def test_home_jog_capture_in_maintenance(
+    controller: tuple[Path, FakeController], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path, fake = controller
+    fake.mode = "Maintenance"
+    assert runner.invoke(app, ["home", "--socket", str(path)]).stdout == "homed\n"
+    assert runner.invoke(app, ["jog", "--angle", "-45.5", "--socket", str(path)]).stdout == "at -45.5 deg\n"
+    monkeypatch.chdir(tmp_path)
+    res = runner.invoke(app, ["capture", "--out", "caps/c1", "--socket", str(path)])
+    assert res.exit_code == 0, res.output
+    # A relative directory is sent as an absolute path: the controller has another working directory.
+    assert fake.calls[-1] == ("capture", str(tmp_path / "caps" / "c1"))
+    assert res.stdout == f"captured {tmp_path / 'caps' / 'c1'}\n"
+    assert fake.angle_deg == -45.5
+
+
+def test_out_of_range_angle_is_refused_before_sending(controller: tuple[Path, FakeController]) -> None:
+    path, fake = controller
+    res = runner.invoke(app, ["jog", "--angle", "120", "--socket", str(path)])
+    assert res.exit_code == 2
+    assert fake.calls == []
+
+
+def test_no_controller(tmp_path: Path) -> None:
+    cfg = tmp_path / "edge.toml"
+    cfg.write_text(f'[station]\nstate_dir = "{tmp_path}"\n', encoding="utf-8")
+    res = runner.invoke(app, ["status", "--config", str(cfg)])
+    assert res.exit_code == 2
+    assert res.stderr == f"error: controller not running at {tmp_path / 'control.sock'}\n"
