@@ -69,7 +69,7 @@ def _register_subcommands() -> None:
     fieldbus_cli.register(app)
     motion_cli.register(app)
     safety_cli.register(app)
-    calibration_cli.register(app)
+    calibration_cli.register(app, bench_app)
     maintenance_cli.register(app)
 
 

@@ -197,6 +197,51 @@ def calibrate_rig(
     _emit(as_json, {**doc, "file": str(path), "report": str(png)}, lines)
 
 
-def register(app: typer.Typer) -> None:
-    """Add `edge calibrate ...` to the top-level app."""
+def bench_calibration(
+    as_json: JsonOpt = False,
+    part: Annotated[str, typer.Option("--part", help="rig, scale or all.")] = "all",
+    trials: Annotated[int, typer.Option("--trials", help="Random rigs to calibrate.", min=1, max=100)] = 5,
+    seed: Annotated[int, typer.Option("--seed")] = 7,
+) -> None:
+    """Calibrations on simulated rigs with known errors: recovered vs injected, measurements before/after."""
+    from edge.calibration.bench import bench_rig, bench_scale, format_rig
+    from edge.log import configure_logging
+
+    if part not in ("rig", "scale", "all"):
+        raise _fail(f"--part {part!r}: expected rig, scale or all")
+    configure_logging("error", "json")
+    out: dict[str, Any] = {}
+    try:
+        if part in ("rig", "all"):
+            out["rig"] = bench_rig(
+                trials, seed, progress=lambda it: _progress(it, "calibrating simulated rigs")
+            )
+        if part in ("scale", "all"):
+            out["scale"] = bench_scale(seed=seed + 4, progress=lambda it: _progress(it, "scale captures"))
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    if as_json:
+        typer.echo(json.dumps(out))
+        return
+    if "rig" in out:
+        for line in format_rig(out["rig"]):
+            typer.echo(line)
+    for case in out.get("scale", {}).get("cases", []):
+        typer.echo(
+            f"scale, camera depth {case['depth_scale_error_pct']:+.1f} %: factors "
+            + " ".join(f"{k} {v:.4f}" for k, v in case["factors"].items())
+        )
+        for a, before in case["check_before"].items():
+            after = case["check_after"][a]
+            typer.echo(
+                f"  {a:6s} held-out bias {before['bias_mm']:+.2f} → {after['bias_mm']:+.2f} mm, "
+                f"RMSE {before['rmse_mm']:.2f} → {after['rmse_mm']:.2f} mm, "
+                f"accuracy {before['accuracy_pct']:.2f} → {after['accuracy_pct']:.2f} %"
+            )
+
+
+def register(app: typer.Typer, bench_app: typer.Typer | None = None) -> None:
+    """Add `edge calibrate ...` to the top-level app and `edge bench calibration` to its bench group."""
     app.add_typer(calibrate_app, name="calibrate")
+    if bench_app is not None:
+        bench_app.command("calibration")(bench_calibration)
