@@ -70,6 +70,8 @@ if [ "$SRC" != "$PREFIX/src" ]; then
     rm -rf "$PREFIX/src/.venv" "$PREFIX/src/.git"
 fi
 "$PY" -m pip install -q --upgrade "$PREFIX/src"
+# Technicians type `edge ...`; it finds /etc/edge/edge.toml by itself.
+ln -sf "$VENV/bin/edge" /usr/local/bin/edge
 
 if [ "$WITH_REALSENSE" -eq 1 ]; then
     if "$PY" -c 'import pyrealsense2' 2>/dev/null; then

@@ -20,7 +20,10 @@ calibrate_app = typer.Typer(
 )
 
 CapturesArg = Annotated[list[Path], typer.Argument(help="Capture directories (edge-capture/1).")]
-ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="Station config (default: $EDGE_CONFIG, else /etc/edge/edge.toml)."),
+]
 StateOpt = Annotated[
     Path | None, typer.Option("--state-dir", help="State directory (default: station.state_dir).")
 ]
@@ -40,8 +43,9 @@ def _progress(items: Iterable[T], description: str) -> Iterator[T]:
 def _setup(config: Path | None, state_dir: Path | None) -> tuple[Any, Path]:
     from edge.config import load_config
     from edge.log import configure_logging
+    from edge.maintenance.config import resolve_config_path
 
-    cfg = load_config(config)
+    cfg = load_config(resolve_config_path(config))
     configure_logging("warning", "json")
     return cfg, state_dir if state_dir is not None else Path(cfg.station.state_dir)
 

@@ -11,7 +11,10 @@ import typer
 
 from edge.errors import EdgeError
 
-ConfigOpt = Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")]
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", help="Station config (default: $EDGE_CONFIG, else /etc/edge/edge.toml)."),
+]
 SocketOpt = Annotated[
     Path | None, typer.Option("--socket", help="Control socket (default: from the config).")
 ]
@@ -30,11 +33,12 @@ def _fail(message: str) -> typer.Exit:
 
 def _call(config: Path | None, sock: Path | None, timeout_s: float | None, method: str, **params: Any) -> Any:
     from edge.config import load_config
+    from edge.maintenance.config import resolve_config_path
     from edge.maintenance.control import ControlClient, socket_path_for
 
     try:
         if sock is None:
-            cfg = load_config(config)
+            cfg = load_config(resolve_config_path(config))
             sock = socket_path_for(cfg.control.socket_path, cfg.station.state_dir)
         client = ControlClient(sock, timeout_s or DEFAULT_TIMEOUT_S[method])
         return asyncio.run(client.call(method, **params))

@@ -96,3 +96,22 @@ def test_no_controller(tmp_path: Path) -> None:
     res = runner.invoke(app, ["status", "--config", str(cfg)])
     assert res.exit_code == 2
     assert res.stderr == f"error: controller not running at {tmp_path / 'control.sock'}\n"
+
+
+def test_config_resolution_order(tmp_path: Path) -> None:
+    from edge.maintenance.config import SYSTEM_CONFIG, resolve_config_path
+
+    given = tmp_path / "given.toml"
+    assert resolve_config_path(given, env={"EDGE_CONFIG": "/x.toml"}) == given
+    assert resolve_config_path(None, env={"EDGE_CONFIG": "/x.toml"}) == Path("/x.toml")
+    assert resolve_config_path(None, env={}) == (SYSTEM_CONFIG if SYSTEM_CONFIG.is_file() else None)
+
+
+def test_edge_config_env_points_the_cli_at_the_station(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = tmp_path / "edge.toml"
+    cfg.write_text(f'[control]\nsocket_path = "{tmp_path}/ctl.sock"\n', encoding="utf-8")
+    monkeypatch.setenv("EDGE_CONFIG", str(cfg))
+    res = runner.invoke(app, ["home"])
+    assert res.stderr == f"error: controller not running at {tmp_path}/ctl.sock\n"
