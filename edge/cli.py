@@ -56,6 +56,14 @@ def config_check(file: Annotated[Path, typer.Argument(help="TOML config file to 
     typer.echo(f"{file}: OK")
 
 
+@config_app.command("example")
+def config_example() -> None:
+    """Print every config key with its default, unit and allowed range (deploy/edge.example.toml)."""
+    from edge.config import example_toml
+
+    typer.echo(example_toml(), nl=False)
+
+
 def _register_subcommands() -> None:
     # Imported here so `edge --help` stays fast and each room owns its own commands.
     from edge.fieldbus import cli as fieldbus_cli

@@ -234,8 +234,8 @@ def bench_accuracy_cmd(
     )
     con.print(
         f"target: accuracy ≥ {TARGET['accuracy_pct']} %, RMSE ≤ {TARGET['rmse_mm']}, max ≤ "
-        f"{TARGET['max_residual_mm']} → {'MET' if summary['meets_target'] else 'NOT MET'}; paper max residual "
-        f"{PAPER['max_residual_mm']}"
+        f"{TARGET['max_residual_mm']} → {'MET' if summary['meets_target'] else 'NOT MET'}; "
+        f"paper max residual {PAPER['max_residual_mm']}"
     )
 
 

@@ -167,6 +167,21 @@ def free_space_bound_m(
     return float(np.percentile(np.concatenate(bounds), 1.0))
 
 
+def height_map_volume_l(hmap: NDArray[np.float64], cell_m: float) -> float:
+    """Volume under the height map (litres), its empty cells inside the footprint filled from around."""
+    filled = np.isfinite(hmap)
+    if not filled.any():
+        return 0.0
+    inside = cv2.morphologyEx(filled.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8)) > 0
+    h = np.nan_to_num(hmap, nan=0.0).astype(np.float32)
+    # Normalised convolution: each hole takes the mean height of the filled cells around it.
+    num = cv2.blur(h, (7, 7))
+    den = cv2.blur(filled.astype(np.float32), (7, 7))
+    holes = inside & ~filled
+    h[holes] = num[holes] / np.maximum(den[holes], 1e-6)
+    return float(np.clip(h[inside], 0.0, None).sum()) * cell_m**2 * 1000.0
+
+
 def measure_dimensions(
     bag_xyz: NDArray[np.float64],
     bag_h: NDArray[np.float64],
@@ -233,8 +248,7 @@ def measure_dimensions(
         theta += math.pi / 2
         exts = [exts[2], exts[3], exts[0], exts[1]]
     yaw = (math.degrees(theta) + 90.0) % 180.0 - 90.0
-    cell_area = grid.cell_m**2
-    volume_l = float(np.nansum(np.clip(hmap, 0.0, None))) * cell_area * 1000.0
+    volume_l = height_map_volume_l(hmap, grid.cell_m)
     a2 = np.array([math.cos(theta), math.sin(theta)])
     b2 = np.array([-math.sin(theta), math.cos(theta)])
     hl, hw = length / 2000.0, width / 2000.0

@@ -30,7 +30,10 @@ def rig_camera_to_world(angle_deg: float, radius_m: float, axis_height_m: float)
 
 
 def rotation_about_axis(delta_deg: float, axis_height_m: float) -> Mat4:
-    """World-frame rotation by ``delta_deg`` about the rail axis (the line y = 0, z = h along X)."""
+    """World-frame rotation by ``delta_deg`` about the rail axis (the line y = 0, z = h along X).
+
+    Positive turns +Y toward +Z (right-handed about +X), so a camera at rail angle θ ends up at θ − δ.
+    """
     t = math.radians(delta_deg)
     s, c = math.sin(t), math.cos(t)
     rot = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])

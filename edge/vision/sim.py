@@ -22,7 +22,7 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
-from edge.vision.capture import D435I_640x480, Capture, CaptureFrame, Intrinsics, write_capture
+from edge.vision.capture import Capture, CaptureFrame, D435I_640x480, Intrinsics, write_capture
 from edge.vision.pose import Mat4, rig_camera_to_world
 from edge.vision.scene import BagShape, Surroundings, bag_mesh, bag_truth_mm, surroundings_meshes
 

@@ -1,0 +1,88 @@
+"""The vision commands through the real CLI: every capture reported, bad arguments refused."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from edge.cli import app
+from tests.conftest import FIXTURES
+
+runner = CliRunner()
+
+
+def test_sim_scene_then_measure_json(tmp_path: Path) -> None:
+    out = tmp_path / "scene"
+    r = runner.invoke(
+        app,
+        [
+            "sim-scene",
+            "--out",
+            str(out),
+            "--length",
+            "250",
+            "--width",
+            "180",
+            "--height",
+            "100",
+            "--yaw",
+            "30",
+            "--seed",
+            "3",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    truth = json.loads((out / "truth.json").read_text())
+    assert abs(truth["length_mm"] - 250) < 3 and abs(truth["yaw_deg"] - 30) < 1e-6
+    broken = tmp_path / "broken"
+    shutil.copytree(FIXTURES / "capture-320", broken)
+    (broken / "depth_0.png").write_bytes(b"not a png")
+    snap = tmp_path / "snap.png"
+    r = runner.invoke(
+        app, ["measure", "--json", "--snapshot", str(snap), str(out), str(broken), str(tmp_path / "missing")]
+    )
+    assert r.exit_code == 0, r.output
+    lines = [json.loads(x) for x in r.stdout.strip().splitlines()]
+    assert [x["capture"] for x in lines] == [str(out), str(broken), str(tmp_path / "missing")]
+    ok, bad, missing = lines
+    assert ok["status"] == "ok" and abs(ok["length_mm"] - truth["length_mm"]) < 8
+    assert set(ok) >= {"length_mm", "width_mm", "height_mm", "volume_l", "yaw_deg", "timings_ms"}
+    assert "reason" not in ok
+    assert bad["status"] == "error" and bad["reason"]["code"] == "bad_capture"
+    assert "depth_0.png: not a readable PNG" in bad["reason"]["message"]
+    assert "length_mm" not in bad
+    assert missing["reason"]["message"].endswith("capture directory not found")
+    assert snap.stat().st_size > 10_000
+
+
+def test_measure_table_and_mesh(tmp_path: Path) -> None:
+    mesh = tmp_path / "bag.ply"
+    r = runner.invoke(app, ["measure", "--mesh", str(mesh), str(FIXTURES / "capture-320")])
+    assert r.exit_code == 0, r.output
+    assert "ok" in r.stdout and mesh.stat().st_size > 1000
+
+
+def test_bad_arguments_exit_2_with_a_message(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[vision]\nmin_range_m = 9.0\n")
+    r = runner.invoke(app, ["measure", "--config", str(bad), str(FIXTURES / "capture-320")])
+    assert r.exit_code == 2
+    assert "vision.min_range_m = 9.0" in r.stderr and "(unit: m)" in r.stderr and "[0.1, 2.0]" in r.stderr
+    r = runner.invoke(app, ["bench", "accuracy", "--angles", "-60,zero"])
+    assert r.exit_code == 2 and "--angles '-60,zero'" in r.stderr
+    r = runner.invoke(app, ["sim-scene", "--out", str(tmp_path / "x"), "--length", "200"])
+    assert r.exit_code == 2 and "go together" in r.stderr
+
+
+def test_bench_accuracy_json_on_a_tiny_set() -> None:
+    r = runner.invoke(
+        app, ["bench", "accuracy", "--json", "--count", "1", "--cut", "1", "--angles", "-60,0,60"]
+    )
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["cases"] == 21 + 1 + 1 and s["cut_off"] == 1
+    for d in ("length", "width", "height"):
+        assert {"accuracy_pct", "rmse_mm", "max_residual_mm", "bias_mm", "r2"} <= set(s["stats"]["all"][d])

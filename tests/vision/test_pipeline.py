@@ -1,0 +1,170 @@
+"""End to end on rendered scenes: the measurement, its gates, and that bad content never raises."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import structlog
+
+from edge.config import StationConfig
+from edge.results import ReasonCode
+from edge.vision.capture import Capture, CaptureFrame, read_capture
+from edge.vision.pipeline import measure_capture, rail_axis_height_m
+from edge.vision.pose import rig_camera_to_world
+from tests.conftest import FIXTURES, rendered
+
+CFG = StationConfig()
+
+
+@pytest.mark.parametrize(
+    ("size", "yaw", "seed"),
+    [
+        ((240.0, 180.0, 100.0), 0.0, 11),  # along the rail axis: the ends are seen only at grazing angles
+        ((240.0, 180.0, 100.0), 90.0, 12),  # across
+        ((260.0, 190.0, 110.0), 40.0, 13),  # in between
+        ((520.0, 360.0, 180.0), 10.0, 14),  # a warehouse bag at a larger rail radius
+    ],
+)
+def test_rendered_bags_measure_within_tolerance(
+    size: tuple[float, float, float], yaw: float, seed: int
+) -> None:
+    _, capture, truth = rendered(*size, yaw, seed=seed)
+    m = measure_capture(capture, CFG)
+    assert m.status == "ok", m.message
+    assert m.dims is not None
+    assert m.dims.length_mm == pytest.approx(truth["length_mm"], abs=8.0)
+    assert m.dims.width_mm == pytest.approx(truth["width_mm"], abs=8.0)
+    assert m.dims.height_mm == pytest.approx(truth["height_mm"], abs=3.0)
+    assert abs(((m.dims.yaw_deg - truth["yaw_deg"]) + 90) % 180 - 90) < 4.0
+    assert set(m.timings_ms) >= {
+        "validate",
+        "roi",
+        "deproject",
+        "refine",
+        "fuse",
+        "plane",
+        "segment",
+        "dimensions",
+    }
+
+
+def test_rail_angle_errors_are_found_per_view() -> None:
+    spec, capture, _ = rendered(240.0, 180.0, 100.0, 20.0, seed=21)
+    m = measure_capture(capture, CFG)
+    assert m.status == "ok"
+    found = [c.roll_deg for c in m.corrections]
+    # The sim rotates the camera by +e on the rail; levelling rotates the view back by −e.
+    np.testing.assert_allclose(found, [-e for e in spec.angle_errors_deg], atol=0.25)
+
+
+def test_the_committed_fixture_measures_close_to_its_truth() -> None:
+    import json
+
+    truth = json.loads((FIXTURES / "capture-320" / "truth.json").read_text())
+    m = measure_capture(read_capture(FIXTURES / "capture-320"), CFG)
+    assert m.status == "ok" and m.dims is not None
+    assert m.dims.length_mm == pytest.approx(truth["length_mm"], abs=8.0)
+    assert m.dims.width_mm == pytest.approx(truth["width_mm"], abs=8.0)
+    assert m.dims.height_mm == pytest.approx(truth["height_mm"], abs=3.0)
+
+
+def test_measurement_is_deterministic() -> None:
+    _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
+    a, b = measure_capture(capture, CFG), measure_capture(capture, CFG)
+    assert a.dims == b.dims
+
+
+@pytest.mark.parametrize("seed", [31, 32, 33])
+def test_cut_off_bags_are_rejected(seed: int) -> None:
+    _, capture, _ = rendered(0, 0, 0, 0, seed=seed, cut=True)
+    m = measure_capture(capture, CFG)
+    assert m.status == "rejected"
+    assert m.reason == ReasonCode.BAG_PARTIAL
+
+
+def _empty_belt(capture: Capture) -> Capture:
+    """The same views with the bag gone: what the belt alone would show (bag pixels replaced by belt)."""
+    frames = []
+    for fr in capture.frames:
+        assert fr.camera_to_world is not None
+        r, t = fr.camera_to_world[:3, :3], fr.camera_to_world[:3, 3]
+        h, w = fr.depth_m.shape
+        u, v = np.meshgrid(np.arange(w), np.arange(h))
+        i = capture.intrinsics
+        ray = np.stack([(u - i.cx) / i.fx, (v - i.cy) / i.fy, np.ones_like(u, dtype=float)], -1) @ r.T
+        z = np.where(ray[..., 2] < -1e-6, -t[2] / np.minimum(ray[..., 2], -1e-6), 0.0)
+        frames.append(
+            CaptureFrame(
+                fr.angle_deg, np.where(z < 3.0, z, 0.0).astype(np.float32), fr.camera_to_world, name=fr.name
+            )
+        )
+    return Capture(capture.intrinsics, frames)
+
+
+def test_an_empty_belt_is_no_bag() -> None:
+    _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
+    m = measure_capture(_empty_belt(capture), CFG)
+    assert (m.status, m.reason) == ("rejected", ReasonCode.NO_BAG)
+    assert m.message == "nothing stands on the belt at the station"
+
+
+def test_size_limits_reject_instead_of_publishing() -> None:
+    _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
+    cfg = StationConfig()
+    cfg.vision.limits.max_length_mm = 200.0
+    m = measure_capture(capture, cfg)
+    assert (m.status, m.reason) == ("rejected", ReasonCode.SIZE_OUT_OF_LIMITS)
+    assert m.message.startswith("length ") and m.message.endswith("is outside the configured 100..200 mm")
+
+
+def test_too_few_points_is_a_rejection() -> None:
+    _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
+    cfg = StationConfig()
+    cfg.vision.min_bag_points = 1_000_000
+    m = measure_capture(capture, cfg)
+    assert (m.status, m.reason) == ("rejected", ReasonCode.TOO_FEW_POINTS)
+
+
+def test_bad_frame_content_becomes_an_error_result_not_an_exception() -> None:
+    _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
+    broken = Capture(
+        capture.intrinsics,
+        [CaptureFrame(f.angle_deg, f.depth_m.copy(), f.camera_to_world, name=f.name) for f in capture.frames],
+    )
+    broken.frames[1].depth_m[10, 10] = np.nan
+    m = measure_capture(broken, CFG)
+    assert m.status == "error" and m.reason == ReasonCode.BAD_CAPTURE
+    assert "depth_0.png" in m.message and "NaN" in m.message
+
+
+def test_frames_without_poses_use_the_rig_model_from_config() -> None:
+    spec, capture, truth = rendered(240.0, 180.0, 100.0, 30.0, seed=15)
+    bare = Capture(
+        capture.intrinsics, [CaptureFrame(f.angle_deg, f.depth_m, None, name=f.name) for f in capture.frames]
+    )
+    cfg = StationConfig()
+    cfg.rig.radius_m, cfg.rig.axis_height_m = spec.radius_m, spec.axis_height_m
+    m = measure_capture(bare, cfg)
+    assert m.status == "ok" and m.dims is not None
+    assert m.dims.length_mm == pytest.approx(truth["length_mm"], abs=8.0)
+
+
+def test_rail_axis_height_follows_from_the_poses() -> None:
+    poses = [rig_camera_to_world(a, 0.6, 0.087) for a in (-60.0, 0.0, 60.0)]
+    assert rail_axis_height_m(poses, 0.0) == pytest.approx(0.087, abs=1e-9)
+    assert rail_axis_height_m(poses[1:2], 0.05) == 0.05  # one view: the configured height stands
+
+
+def test_each_measurement_logs_with_its_capture_id() -> None:
+    _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
+    cap = structlog.testing.LogCapture()
+    old = structlog.get_config()
+    structlog.configure(
+        processors=[structlog.contextvars.merge_contextvars, cap],
+        wrapper_class=structlog.make_filtering_bound_logger(0),
+    )
+    try:
+        measure_capture(capture, CFG)
+    finally:
+        structlog.configure(**old)
+    assert any(e["event"] == "measured" and e.get("capture_id") == "capture" for e in cap.entries)

@@ -1,0 +1,249 @@
+"""Each pipeline stage on synthetic input, with its bad-input cases."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from edge.errors import CaptureError, PipelineError
+from edge.results import ReasonCode
+from edge.vision.capture import CaptureFrame, Intrinsics
+from edge.vision.dimensions import measure_dimensions
+from edge.vision.frames import (
+    GeometricRoi,
+    PixelBox,
+    deproject,
+    drop_flying_pixels,
+    left_data_limit,
+    validate_frame,
+)
+from edge.vision.fuse import level_view
+from edge.vision.plane import BeltPlane, ransac_plane
+from edge.vision.pose import rig_camera_to_world, rotation_about_axis, transform_points
+from edge.vision.render import colorize_depth
+from edge.vision.segment import Grid, height_map, segment_bag
+
+INTR = Intrinsics(64, 48, 40.0, 40.0, 31.5, 23.5)
+
+
+def frame(depth: np.ndarray, angle: float = 0.0) -> CaptureFrame:
+    return CaptureFrame(angle, depth.astype(np.float32), name=f"view {angle:g}")
+
+
+# --- validate ---------------------------------------------------------------------------------
+
+
+def test_validate_accepts_a_normal_frame() -> None:
+    validate_frame(frame(np.full((48, 64), 0.5)), INTR)
+
+
+@pytest.mark.parametrize(
+    ("depth", "message"),
+    [
+        (np.full((48, 63), 0.5), "depth is 63×48, intrinsics say 64×48"),
+        (np.where(np.eye(48, 64) > 0, np.nan, 0.5), "NaN or infinity"),
+        (np.full((48, 64), -0.1), "negative values"),
+        (np.zeros((48, 64)), "only 0.0 % of pixels have depth"),
+    ],
+)
+def test_validate_names_the_frame_and_the_defect(depth: np.ndarray, message: str) -> None:
+    with pytest.raises(CaptureError, match="view 0") as info:
+        validate_frame(frame(depth), INTR)
+    assert message in str(info.value)
+
+
+# --- render, flying pixels, left band --------------------------------------------------------------
+
+
+def test_colorize_marks_no_data_black_and_near_red() -> None:
+    d = np.array([[0.0, 0.2, 1.6]], np.float32)
+    rgb = colorize_depth(d)
+    assert rgb.shape == (1, 3, 3) and rgb.dtype == np.uint8
+    assert rgb[0, 0].tolist() == [0, 0, 0]
+    assert rgb[0, 1, 0] > rgb[0, 1, 2]  # near: red dominates
+    assert rgb[0, 2, 2] > rgb[0, 2, 0]  # far: blue dominates
+    with pytest.raises(ValueError, match="2-D"):
+        colorize_depth(np.zeros((2, 2, 2)))
+    with pytest.raises(ValueError, match="must exceed"):
+        colorize_depth(d, 1.0, 0.5)
+
+
+def test_flying_pixel_between_foreground_and_background_is_dropped() -> None:
+    d = np.full((9, 9), 1.0, np.float32)
+    d[:, :4] = 0.5
+    d[4, 4] = 0.75  # a mixed pixel on the edge
+    out = drop_flying_pixels(d)
+    assert out[4, 4] == 0.0
+    assert out[4, 3] == 0.5 and out[4, 5] == 1.0  # true edge pixels stay
+
+
+def test_left_data_limit_finds_the_invalid_band() -> None:
+    d = np.full((3, 10), 0.5, np.float32)
+    d[:, :4] = 0.0
+    d[2, :] = 0.0
+    assert left_data_limit(d).tolist() == [4, 4, 10]
+
+
+# --- deproject and ROI -----------------------------------------------------------------------
+
+
+def test_deproject_principal_point_lands_on_the_optical_axis() -> None:
+    d = np.zeros((48, 64), np.float32)
+    d[23, 31] = 0.5  # near the principal point (31.5, 23.5)
+    d[0, 0] = 5.0  # beyond the pass-through range
+    pose = rig_camera_to_world(0.0, 0.6, 0.0)
+    vp = deproject(frame(d), INTR, pose, [PixelBox(0, 0, 64, 48)], 0.15, 2.5)
+    assert vp.cam.shape == (1, 3)
+    np.testing.assert_allclose(vp.cam[0], [-0.5 * 0.5 / 40, -0.5 * 0.5 / 40, 0.5], atol=1e-9)
+    # The top camera sits 0.6 m above the belt: a point 0.5 m in front of it is 0.1 m up.
+    assert vp.world[0, 2] == pytest.approx(0.1, abs=1e-3)
+
+
+def test_deproject_keeps_only_roi_pixels() -> None:
+    d = np.full((48, 64), 0.5, np.float32)
+    vp = deproject(frame(d), INTR, np.eye(4), [PixelBox(10, 5, 20, 15)], 0.15, 2.5)
+    assert vp.u.min() == 10 and vp.u.max() == 19 and vp.v.min() == 5 and vp.v.max() == 14
+    assert deproject(frame(d), INTR, np.eye(4), [], 0.15, 2.5).cam.shape == (0, 3)
+
+
+def test_geometric_roi_covers_the_station_and_clips_to_the_image() -> None:
+    roi = GeometricRoi(0.2, 0.15, 0.2)
+    box = roi.boxes(np.zeros((48, 64), np.float32), INTR, rig_camera_to_world(0.0, 0.6, 0.0))[0]
+    assert 0 <= box.x0 < 32 < box.x1 <= 64 and 0 <= box.y0 < 24 < box.y1 <= 48
+    wide = GeometricRoi(3.0, 3.0, 0.2).boxes(
+        np.zeros((48, 64), np.float32), INTR, rig_camera_to_world(0.0, 0.6, 0)
+    )
+    assert wide[0].area == 64 * 48
+
+
+# --- plane and levelling -----------------------------------------------------------------------
+
+
+def belt(n: int, rng: np.random.Generator, tilt_deg: float = 0.0, noise: float = 0.001) -> np.ndarray:
+    xy = rng.uniform(-0.4, 0.4, (n, 2))
+    z = xy[:, 1] * math.tan(math.radians(tilt_deg)) + rng.normal(0, noise, n)
+    return np.column_stack([xy, z])
+
+
+def test_ransac_finds_the_belt_among_outliers() -> None:
+    rng = np.random.default_rng(3)
+    pts = np.vstack([belt(5000, rng, tilt_deg=1.0), rng.uniform(-0.4, 0.4, (2000, 3))])
+    plane = ransac_plane(pts, 0.004, rng)
+    assert plane.tilt_about_x_deg == pytest.approx(-1.0, abs=0.05)
+    assert plane.inliers > 4000
+    assert plane.rms_m < 0.002
+
+
+def test_ransac_refuses_too_few_points_and_vertical_planes() -> None:
+    rng = np.random.default_rng(0)
+    with pytest.raises(PipelineError, match="only 10 candidate points"):
+        ransac_plane(rng.uniform(size=(10, 3)), 0.004, rng)
+    wall = np.column_stack([np.zeros(500), rng.uniform(size=500), rng.uniform(size=500)])
+    with pytest.raises(PipelineError, match="no near-horizontal plane"):
+        ransac_plane(wall, 0.004, rng)
+
+
+def test_calibrated_plane_from_coeffs_normalises_and_points_up() -> None:
+    p = BeltPlane.from_coeffs([0.0, 0.0, -2.0, 0.02])
+    assert p.normal == (0.0, 0.0, 1.0) and p.d == pytest.approx(-0.01)
+    with pytest.raises(PipelineError, match="has no normal"):
+        BeltPlane.from_coeffs([0.0, 0.0, 0.0, 1.0])
+
+
+def test_level_view_recovers_a_rail_angle_error() -> None:
+    from edge.vision.frames import ViewPoints
+
+    rng = np.random.default_rng(5)
+    true_belt = belt(8000, rng)
+    # A camera whose rail angle is off by +1.2° sees the world rotated; the recorded pose does not know.
+    seen = transform_points(rotation_about_axis(1.2, 0.08), true_belt)
+    vp = ViewPoints(
+        60.0,
+        seen,
+        seen.copy(),
+        np.zeros(len(seen), np.int32),
+        np.zeros(len(seen), np.int32),
+        np.zeros(48, np.int32),
+        [],
+        rig_camera_to_world(60.0, 0.6, 0.08),
+    )
+    corr = level_view(vp, 0.08, 0.05, 0.004, 4.0, rng)
+    assert corr.roll_deg == pytest.approx(-1.2, abs=0.03)
+    assert abs(float(np.median(vp.world[:, 2]))) < 0.0005
+    far = transform_points(rotation_about_axis(8.0, 0.08), true_belt)
+    vp2 = ViewPoints(60.0, far, far.copy(), vp.u, vp.v, vp.left_limit, [], vp.camera_to_world)
+    with pytest.raises(PipelineError, match=r"rolled .* about the rail axis"):
+        level_view(vp2, 0.08, 0.2, 0.004, 4.0, rng)
+
+
+# --- segmentation -----------------------------------------------------------------------------------
+
+
+def box_points(cx: float, cy: float, lx: float, ly: float, h: float, step: float = 0.003) -> np.ndarray:
+    xs, ys = np.meshgrid(np.arange(cx - lx / 2, cx + lx / 2, step), np.arange(cy - ly / 2, cy + ly / 2, step))
+    return np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, h)])
+
+
+GRID = Grid(0.6, 0.5, 0.002)
+
+
+def test_segment_picks_the_bag_at_the_centre_and_ignores_a_guard() -> None:
+    bag = box_points(0.02, 0.0, 0.24, 0.16, 0.1)
+    neighbour = box_points(0.4, 0.0, 0.2, 0.16, 0.1)
+    guard = box_points(0.0, 0.45, 1.3, 0.02, 0.08)
+    pts = np.vstack([bag, neighbour, guard])
+    seg = segment_bag(pts, pts[:, 2], GRID, 0.012)
+    assert seg.reason == ReasonCode.NONE and seg.bag_mask is not None
+    assert seg.bag_mask[: len(bag)].all() and not seg.bag_mask[len(bag) :].any()
+    assert seg.objects == 2
+
+
+def test_segment_reasons() -> None:
+    empty = np.column_stack([np.random.default_rng(0).uniform(-0.5, 0.5, (1000, 2)), np.zeros(1000)])
+    assert segment_bag(empty, empty[:, 2], GRID, 0.012).reason == ReasonCode.NO_BAG
+    two = np.vstack([box_points(-0.06, 0.0, 0.1, 0.1, 0.1), box_points(0.06, 0.0, 0.1, 0.1, 0.1)])
+    seg = segment_bag(two, two[:, 2], GRID, 0.012)
+    assert seg.reason == ReasonCode.MULTIPLE_OBJECTS and "2 separate objects" in seg.message
+    edge = box_points(0.5, 0.0, 0.3, 0.1, 0.1)
+    wide = np.vstack([box_points(0.0, 0.0, 0.2, 0.1, 0.1), edge])
+    assert segment_bag(wide, wide[:, 2], GRID, 0.012).reason == ReasonCode.NONE
+    spill = box_points(0.3, 0.0, 0.7, 0.2, 0.1)
+    assert segment_bag(spill, spill[:, 2], GRID, 0.012).reason == ReasonCode.BAG_PARTIAL
+
+
+def test_height_map_takes_the_median_per_cell() -> None:
+    xy = np.array([[0.0005, 0.0005]] * 3 + [[0.01, 0.01]])
+    h = np.array([0.1, 0.3, 0.2, 0.05])
+    hm, counts = height_map(xy, h, Grid(0.02, 0.02, 0.002))
+    assert np.nanmax(hm) == pytest.approx(0.2) and counts.max() == 3 and int(np.isfinite(hm).sum()) == 2
+
+
+# --- dimensions --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 30.0, -55.0, 90.0])
+def test_dimensions_of_a_box_are_yaw_invariant(yaw_deg: float) -> None:
+    rng = np.random.default_rng(1)
+    top = box_points(0.0, 0.0, 0.3, 0.2, 0.0, 0.002)
+    top[:, 2] = 0.12 + rng.normal(0, 0.0005, len(top))
+    zs = np.linspace(0.0, 0.12, 60)
+    sides = []
+    for z in zs:
+        for x in np.arange(-0.15, 0.15, 0.002):
+            sides += [[x, -0.1, z], [x, 0.1, z]]
+        for y in np.arange(-0.1, 0.1, 0.002):
+            sides += [[-0.15, y, z], [0.15, y, z]]
+    pts = np.vstack([top, np.array(sides)])
+    t = math.radians(yaw_deg)
+    rot = np.array([[math.cos(t), -math.sin(t), 0], [math.sin(t), math.cos(t), 0], [0, 0, 1]])
+    pts = pts @ rot.T + [0.03, -0.02, 0.0]
+    d = measure_dimensions(pts, pts[:, 2], GRID, use_shoulder_model=True)
+    assert d.length_mm == pytest.approx(300, abs=2.5)
+    assert d.width_mm == pytest.approx(200, abs=2.5)
+    assert d.height_mm == pytest.approx(120, abs=1.0)
+    assert d.length_mm >= d.width_mm
+    assert abs(((d.yaw_deg - yaw_deg) + 90) % 180 - 90) < 1.0
+    assert d.volume_l == pytest.approx(0.3 * 0.2 * 0.12 * 1000, rel=0.05)
+    assert d.extensions_mm == (0.0, 0.0, 0.0, 0.0)  # every side was seen to the belt
