@@ -47,17 +47,15 @@ def level_view(
             f"(more than the {max_roll_deg:g} deg a rail error can explain); check the pose or calibration"
         )
     fix = rotation_about_axis(roll, axis_height_m)
+    on_belt = near.copy()
+    on_belt[near] = np.abs(plane.height_m(view.world[near])) < tolerance_m
     view.world = transform_points(fix, view.world)
     view.camera_to_world = fix @ view.camera_to_world
     # After the roll, the belt's remaining height error is a lift along Z.
-    near = np.abs(view.world[:, 2]) < band_m
-    lift = 0.0
-    if int(near.sum()) >= 200:
-        lift = -ransac_plane(view.world[near], tolerance_m, rng).height_m(np.zeros((1, 3)))[0]
-        lift = float(np.clip(lift, -band_m, band_m))
-        view.world[:, 2] += lift
-        view.camera_to_world[2, 3] += lift
-    return ViewCorrection(view.angle_deg, roll, lift * 1000.0, int(near.sum()))
+    lift = float(np.clip(-np.median(view.world[on_belt, 2]), -band_m, band_m)) if on_belt.any() else 0.0
+    view.world[:, 2] += lift
+    view.camera_to_world[2, 3] += lift
+    return ViewCorrection(view.angle_deg, roll, lift * 1000.0, int(on_belt.sum()))
 
 
 @dataclass

@@ -303,6 +303,8 @@ def free_space(
     for i, view in enumerate(views):
         sel = cloud.view_index == i
         belt = np.abs(height[sel]) < 0.006
+        # Every other belt point is plenty for a 1st-percentile bound, at half the cost.
+        belt[1::2] = False
         pose = view.camera_to_world
         left = pose[:3, 3]
         right = left + pose[:3, 0] * baseline_m

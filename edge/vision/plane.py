@@ -22,7 +22,8 @@ class BeltPlane:
 
     def height_m(self, pts: NDArray[np.float64]) -> NDArray[np.float64]:
         """Signed height of points above the plane."""
-        return pts @ np.asarray(self.normal) + self.d
+        a, b, c = self.normal
+        return pts[:, 0] * a + pts[:, 1] * b + pts[:, 2] * c + self.d
 
     @property
     def tilt_about_x_deg(self) -> float:
@@ -41,10 +42,14 @@ class BeltPlane:
         return BeltPlane((a / n, b / n, c / n), d / n)
 
 
-def fit_plane_lsq(pts: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+def fit_plane_lsq(pts: NDArray[np.float64], max_points: int = 20000) -> tuple[NDArray[np.float64], float]:
+    """Least-squares plane (unit normal up, offset) through ``pts``; a regular subsample past ``max_points``."""
+    if pts.shape[0] > max_points:
+        pts = pts[:: pts.shape[0] // max_points + 1]
     c = pts.mean(axis=0)
-    _, _, vt = np.linalg.svd(pts - c, full_matrices=False)
-    n = vt[2]
+    q = pts - c
+    _, vecs = np.linalg.eigh(q.T @ q)  # 3×3 scatter matrix: its smallest eigenvector is the normal
+    n = vecs[:, 0]
     if n[2] < 0:
         n = -n
     return n, float(-n @ c)
@@ -77,10 +82,18 @@ def ransac_plane(
     dist = np.abs(sample @ n.T + d)
     counts = (dist < tolerance_m).sum(axis=0)
     best = int(np.argmax(counts))
-    inl = pts[np.abs(pts @ n[best] + d[best]) < tolerance_m]
+    # Polish on a regular subsample of all candidates: plenty for three parameters, and fast.
+    polish = pts if pts.shape[0] <= 4 * max_sample else pts[:: pts.shape[0] // (4 * max_sample) + 1]
+    inl = polish[np.abs(_dot(polish, n[best]) + d[best]) < tolerance_m]
     normal, off = fit_plane_lsq(inl)
-    inl = pts[np.abs(pts @ normal + off) < tolerance_m * 0.75]
+    inl = polish[np.abs(_dot(polish, normal) + off) < tolerance_m * 0.75]
     if inl.shape[0] >= 3:
         normal, off = fit_plane_lsq(inl)
-    rms = float(np.sqrt(np.mean((inl @ normal + off) ** 2))) if inl.shape[0] else 0.0
-    return BeltPlane((float(normal[0]), float(normal[1]), float(normal[2])), off, int(inl.shape[0]), rms)
+    rms = float(np.sqrt(np.mean((_dot(inl, normal) + off) ** 2))) if inl.shape[0] else 0.0
+    n_inliers = int(inl.shape[0] * pts.shape[0] / max(polish.shape[0], 1))
+    return BeltPlane((float(normal[0]), float(normal[1]), float(normal[2])), off, n_inliers, rms)
+
+
+def _dot(pts: NDArray[np.float64], n: NDArray[np.float64]) -> NDArray[np.float64]:
+    """pts · n without BLAS threads (which only cost time on N×3 data)."""
+    return pts[:, 0] * n[0] + pts[:, 1] * n[1] + pts[:, 2] * n[2]

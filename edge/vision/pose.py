@@ -65,4 +65,7 @@ def transform_points(m: NDArray[np.floating], pts: NDArray[np.floating]) -> NDAr
     """Apply a 4×4 transform to N×3 points."""
     p = np.asarray(pts, dtype=np.float64)
     a = np.asarray(m, dtype=np.float64)
-    return np.asarray(p @ a[:3, :3].T + a[:3, 3], dtype=np.float64)
+    out = np.empty((p.shape[0], 3))
+    for i in range(3):  # column by column: no BLAS threads for a 3×3 product
+        out[:, i] = p[:, 0] * a[i, 0] + p[:, 1] * a[i, 1] + p[:, 2] * a[i, 2] + a[i, 3]
+    return out
