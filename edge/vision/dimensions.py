@@ -57,7 +57,7 @@ def side_edge_m(along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: f
     which follows the surface rather than the noise tail that the plain maximum would.
     """
     rel = h_m / top_m
-    bands: list[tuple[float, float]] = []
+    bands: list[tuple[float, float, int]] = []
     for lo in np.arange(0.05, 0.95, 0.075):
         m = (rel >= lo) & (rel < lo + 0.075)
         if int(m.sum()) < 20:
@@ -76,8 +76,9 @@ def side_edge_m(along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: f
     return best, (min(reached) if reached else 1.0)
 
 
-def shoulder_extension_mm(along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: float, edge_m: float,
-                          low_rel: float) -> float:
+def shoulder_extension_mm(
+    along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: float, edge_m: float, low_rel: float
+) -> float:
     """How far past the last seen point the side goes, from the curvature of the shoulder that is seen.
 
     A side facing along the rail axis is seen only down to where its slope turns grazing.  The seen
@@ -110,7 +111,7 @@ def shoulder_extension_mm(along_m: NDArray[np.float64], h_m: NDArray[np.float64]
     fit = _fit_circle(u[sh], z[sh])
     if fit is None:
         return 0.0
-    cu, cz, r = fit
+    cu, _, r = fit
     r = min(r, 0.6 * top_m)
     ext = (cu + r) - edge_m
     return float(np.clip(ext, 0.0, 0.2 * r)) * 1000.0
@@ -131,8 +132,13 @@ SEEN_BELOW_REL = (0.2, 0.45)  # where a filled bag is widest, as a fraction of i
 
 
 def free_space_bound_m(
-    free: list[FreeSpace], centre: NDArray[np.float64], axis: NDArray[np.float64], across: NDArray[np.float64],
-    edge_m: float, half_band_m: float, bulge_m: float,
+    free: list[FreeSpace],
+    centre: NDArray[np.float64],
+    axis: NDArray[np.float64],
+    across: NDArray[np.float64],
+    edge_m: float,
+    half_band_m: float,
+    bulge_m: float,
 ) -> float | None:
     """How far out along ``axis`` the bag's bulge can reach, given the belt the cameras saw beyond it.
 
@@ -161,6 +167,21 @@ def free_space_bound_m(
     return float(np.percentile(np.concatenate(bounds), 1.0))
 
 
+def height_map_volume_l(hmap: NDArray[np.float64], cell_m: float) -> float:
+    """Volume under the height map (litres), its empty cells inside the footprint filled from around."""
+    filled = np.isfinite(hmap)
+    if not filled.any():
+        return 0.0
+    inside = cv2.morphologyEx(filled.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((7, 7), np.uint8)) > 0
+    h = np.nan_to_num(hmap, nan=0.0).astype(np.float32)
+    # Normalised convolution: each hole takes the mean height of the filled cells around it.
+    num = cv2.blur(h, (7, 7))
+    den = cv2.blur(filled.astype(np.float32), (7, 7))
+    holes = inside & ~filled
+    h[holes] = num[holes] / np.maximum(den[holes], 1e-6)
+    return float(np.clip(h[inside], 0.0, None).sum()) * cell_m**2 * 1000.0
+
+
 def measure_dimensions(
     bag_xyz: NDArray[np.float64],
     bag_h: NDArray[np.float64],
@@ -169,7 +190,7 @@ def measure_dimensions(
     free: list[FreeSpace] | None = None,
 ) -> BagDimensions:
     """L, W, H, volume and yaw of the isolated bag's points (world frame, heights above the belt)."""
-    hmap, counts = height_map(bag_xyz[:, :2], bag_h, grid)
+    hmap, _ = height_map(bag_xyz[:, :2], bag_h, grid)
     filled = np.isfinite(hmap)
     rows, cols = np.nonzero(filled)
     cells_xy = grid.centres(rows, cols)
@@ -185,8 +206,12 @@ def measure_dimensions(
     q_v = np.percentile(pv, [1.0, 99.0])
     core_v = np.abs(pv - q_v.mean()) < 0.3 * (q_v[1] - q_v[0])
     core_u = np.abs(pu - q_u.mean()) < 0.3 * (q_u[1] - q_u[0])
-    sides = ((-pu[core_v], bag_h[core_v]), (pu[core_v], bag_h[core_v]),
-             (-pv[core_u], bag_h[core_u]), (pv[core_u], bag_h[core_u]))
+    sides = (
+        (-pu[core_v], bag_h[core_v]),
+        (pu[core_v], bag_h[core_v]),
+        (-pv[core_u], bag_h[core_u]),
+        (pv[core_u], bag_h[core_u]),
+    )
     edges = [side_edge_m(a, h, top_m) for a, h in sides]
     exts = [0.0, 0.0, 0.0, 0.0]
     if use_shoulder_model:
@@ -196,12 +221,15 @@ def measure_dimensions(
             if free:
                 mid_across = float(np.mean(q))
                 c_side = centre + d_across * mid_across
-                bound = free_space_bound_m(free, c_side, d_axis, d_across, e, 0.12 * float(q[1] - q[0]),
-                                           BULGE_REL * top_m)
+                bound = free_space_bound_m(
+                    free, c_side, d_axis, d_across, e, 0.12 * float(q[1] - q[0]), BULGE_REL * top_m
+                )
             # The seen shoulder, continued to vertical, is a lower bound; the free space an upper one.
             # How much of the side the cameras missed: 0 when dense data reach below the bulge,
             # 1 when they stop on the shoulder (a side facing along the rail axis).
-            missed = float(np.clip((low - SEEN_BELOW_REL[0]) / (SEEN_BELOW_REL[1] - SEEN_BELOW_REL[0]), 0.0, 1.0))
+            missed = float(
+                np.clip((low - SEEN_BELOW_REL[0]) / (SEEN_BELOW_REL[1] - SEEN_BELOW_REL[0]), 0.0, 1.0)
+            )
             if missed == 0.0:
                 continue
             lower = shoulder_extension_mm(sides[i][0], sides[i][1], top_m, e, low)
@@ -220,8 +248,7 @@ def measure_dimensions(
         theta += math.pi / 2
         exts = [exts[2], exts[3], exts[0], exts[1]]
     yaw = (math.degrees(theta) + 90.0) % 180.0 - 90.0
-    cell_area = grid.cell_m**2
-    volume_l = float(np.nansum(np.clip(hmap, 0.0, None))) * cell_area * 1000.0
+    volume_l = height_map_volume_l(hmap, grid.cell_m)
     a2 = np.array([math.cos(theta), math.sin(theta)])
     b2 = np.array([-math.sin(theta), math.cos(theta)])
     hl, hw = length / 2000.0, width / 2000.0

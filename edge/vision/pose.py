@@ -30,7 +30,10 @@ def rig_camera_to_world(angle_deg: float, radius_m: float, axis_height_m: float)
 
 
 def rotation_about_axis(delta_deg: float, axis_height_m: float) -> Mat4:
-    """World-frame rotation by ``delta_deg`` about the rail axis (the line y = 0, z = h along X)."""
+    """World-frame rotation by ``delta_deg`` about the rail axis (the line y = 0, z = h along X).
+
+    Positive turns +Y toward +Z (right-handed about +X), so a camera at rail angle θ ends up at θ − δ.
+    """
     t = math.radians(delta_deg)
     s, c = math.sin(t), math.cos(t)
     rot = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
@@ -58,7 +61,11 @@ def rigid_problem(m: NDArray[np.floating], tol: float = 1e-4) -> str | None:
     return None
 
 
-def transform_points(m: Mat4, pts: NDArray[np.floating]) -> NDArray[np.float64]:
+def transform_points(m: NDArray[np.floating], pts: NDArray[np.floating]) -> NDArray[np.float64]:
     """Apply a 4×4 transform to N×3 points."""
     p = np.asarray(pts, dtype=np.float64)
-    return p @ m[:3, :3].T + m[:3, 3]
+    a = np.asarray(m, dtype=np.float64)
+    out = np.empty((p.shape[0], 3))
+    for i in range(3):  # column by column: no BLAS threads for a 3×3 product
+        out[:, i] = p[:, 0] * a[i, 0] + p[:, 1] * a[i, 1] + p[:, 2] * a[i, 2] + a[i, 3]
+    return out
