@@ -21,7 +21,7 @@ class ControlSection(Section):
         None,
         min_length=1,
         max_length=32,
-        description="Group allowed to use the socket (mode 0660); None: our own",
+        description="Group allowed to use the socket (mode 0660); unset: the controller's own group",
     )
     max_request_bytes: int = Field(65536, ge=256, le=1_048_576, description="Longest request line accepted")
 

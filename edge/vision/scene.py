@@ -191,5 +191,9 @@ def reference_truth_mm(box: ReferenceBox) -> dict[str, float]:
     """The box's extents with L ≥ W, and the yaw of its length axis in (-90, 90]."""
     length, width = max(box.length_mm, box.width_mm), min(box.length_mm, box.width_mm)
     yaw = box.yaw_deg if box.length_mm >= box.width_mm else box.yaw_deg + 90.0
-    return {"length_mm": length, "width_mm": width, "height_mm": box.height_mm,
-            "yaw_deg": (yaw + 90.0) % 180.0 - 90.0}
+    return {
+        "length_mm": length,
+        "width_mm": width,
+        "height_mm": box.height_mm,
+        "yaw_deg": (yaw + 90.0) % 180.0 - 90.0,
+    }

@@ -220,8 +220,9 @@ def reference_scene(
     """
     if len(angle_errors_deg) != len(angles_deg):
         raise ValueError(f"{len(angle_errors_deg)} angle errors for {len(angles_deg)} angles")
-    stand_in = BagShape(box.length_mm, box.width_mm, box.height_mm, box.yaw_deg, box.offset_x_mm,
-                        box.offset_y_mm)
+    stand_in = BagShape(
+        box.length_mm, box.width_mm, box.height_mm, box.yaw_deg, box.offset_x_mm, box.offset_y_mm
+    )
     return SceneSpec(
         bag=stand_in,
         surroundings=Surroundings(belt_width_m=belt_width_m),
@@ -254,7 +255,9 @@ def _pixel_rays(intr: Intrinsics) -> NDArray[np.float64]:
     return np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], axis=-1)
 
 
-def _correlated_noise(rng: np.random.Generator, shape: tuple[int, int], sigma_px: float) -> NDArray[np.float32]:
+def _correlated_noise(
+    rng: np.random.Generator, shape: tuple[int, int], sigma_px: float
+) -> NDArray[np.float32]:
     """Unit-variance Gaussian noise, low-pass filtered to a correlation length of ``sigma_px``."""
     small = (max(8, shape[1] // 4), max(8, shape[0] // 4))
     white = rng.standard_normal((small[1], small[0])).astype(np.float32)
@@ -296,7 +299,9 @@ def _render_one(
     to_pt = pts_w - right
     dist = np.linalg.norm(to_pt, axis=-1)
     sel = valid.reshape(-1)
-    rr = np.concatenate([np.broadcast_to(right, to_pt.shape), to_pt / np.maximum(dist, 1e-9)[..., None]], axis=-1)
+    rr = np.concatenate(
+        [np.broadcast_to(right, to_pt.shape), to_pt / np.maximum(dist, 1e-9)[..., None]], axis=-1
+    )
     rr_flat = rr.reshape(-1, 6)[sel].astype(np.float32)
     shadow = np.zeros(sel.shape, dtype=bool)
     if rr_flat.shape[0]:

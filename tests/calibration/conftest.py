@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+import structlog
 
 from edge.config import StationConfig, config_from_dict
 from edge.vision.scene import ReferenceBox
@@ -74,3 +76,11 @@ def reference_bag_captures(
         t = scene_truth(spec)
         truth = (t["length_mm"], t["width_mm"], t["height_mm"])
     return out, truth
+
+
+@pytest.fixture(autouse=True)
+def _fresh_logging() -> Iterator[None]:
+    # A CLI command under CliRunner configures structlog onto a stream that is closed afterwards.
+    structlog.reset_defaults()
+    yield
+    structlog.reset_defaults()

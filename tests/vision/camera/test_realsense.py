@@ -14,11 +14,6 @@ from tests.vision.camera.fake_rs import TIMEOUT, UNPLUG, FakeClock, FakeRealSens
 pytestmark = pytest.mark.anyio
 
 
-@pytest.fixture
-def anyio_backend() -> str:
-    return "asyncio"
-
-
 def _camera(rs: FakeRealSense, clock: FakeClock, **kw: object) -> RealSenseCamera:
     rs.clock = clock
     return RealSenseCamera(rs=rs, clock=clock, sleep=clock.sleep, warmup_frames=0, **kw)  # type: ignore[arg-type]
