@@ -206,6 +206,10 @@ def bench_calibration(
     part: Annotated[str, typer.Option("--part", help="rig, scale or all.")] = "all",
     trials: Annotated[int, typer.Option("--trials", help="Random rigs to calibrate.", min=1, max=100)] = 5,
     seed: Annotated[int, typer.Option("--seed")] = 7,
+    scale_captures: Annotated[
+        int,
+        typer.Option("--scale-captures", help="Captures to fit the scale on, and as many to check.", min=1),
+    ] = 4,
 ) -> None:
     """Calibrations on simulated rigs with known errors: recovered vs injected, measurements before/after."""
     from edge.calibration.bench import bench_rig, bench_scale, format_rig
@@ -221,7 +225,12 @@ def bench_calibration(
                 trials, seed, progress=lambda it: _progress(it, "calibrating simulated rigs")
             )
         if part in ("scale", "all"):
-            out["scale"] = bench_scale(seed=seed + 4, progress=lambda it: _progress(it, "scale captures"))
+            out["scale"] = bench_scale(
+                seed=seed + 4,
+                fit=scale_captures,
+                check=scale_captures,
+                progress=lambda it: _progress(it, "scale captures"),
+            )
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     if as_json:
