@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import cv2
+import pytest
 from typer.testing import CliRunner
 
 from edge.cli import app
@@ -91,3 +92,26 @@ def test_bad_reference_is_one_clear_line(tmp_path: Path) -> None:
     )
     assert res.exit_code == 2
     assert "error: --reference 'big': expected LxWxH in mm" in res.stderr
+
+
+def test_measure_applies_the_newest_scale_calibration(tmp_path: Path) -> None:
+    from edge.calibration.store import save_calibration
+    from tests.conftest import FIXTURES
+
+    cfg = tmp_path / "edge.toml"
+    cfg.write_text(f'[station]\nstate_dir = "{tmp_path}"\n', encoding="utf-8")
+    capture = str(FIXTURES / "capture-320")
+
+    def measured() -> dict[str, float]:
+        res = runner.invoke(app, ["measure", "--json", "--config", str(cfg), capture])
+        assert res.exit_code == 0, res.output
+        row = json.loads(res.stdout.strip().splitlines()[-1])
+        assert row["status"] == "ok", row
+        return row
+
+    raw = measured()
+    save_calibration(tmp_path, "scale", {"factors": {"length": 1.02, "width": 0.98, "height": 1.01}})
+    corrected = measured()
+    assert corrected["length_mm"] == pytest.approx(raw["length_mm"] * 1.02, abs=0.02)
+    assert corrected["width_mm"] == pytest.approx(raw["width_mm"] * 0.98, abs=0.02)
+    assert corrected["height_mm"] == pytest.approx(raw["height_mm"] * 1.01, abs=0.02)
