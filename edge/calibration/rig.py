@@ -265,13 +265,3 @@ def solve_rig(observations: list[CaptureObservation]) -> RigCalibration:
         radius, axis_h, offsets, spread, residuals, n_cap, [float(y) for y in sol[2:]], per_view
     )
 
-
-def apply_rig(rig: RigSection, cal: dict[str, Any]) -> RigSection:
-    """``rig`` with a rig calibration file's radius, axis height and offsets."""
-    return rig.model_copy(
-        update={
-            "radius_m": float(cal["radius_m"]),
-            "axis_height_m": float(cal["axis_height_m"]),
-            "angle_offsets_deg": {str(k): float(v) for k, v in cal["angle_offsets_deg"].items()},
-        }
-    )
