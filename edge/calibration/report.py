@@ -139,7 +139,8 @@ def rig_report(path: Path, cal: RigCalibration, nominal_radius_m: float, nominal
         (nominal_radius_m, nominal_axis_m, GREY),
         (cal.radius_m, cal.axis_height_m, BLUE),
     ):
-        cv2.circle(img, px(0.0, h_m), int(r_m * scale), colour, 1, cv2.LINE_AA)
+        r_px = int(r_m * scale)
+        cv2.ellipse(img, px(0.0, h_m), (r_px, r_px), 0.0, 180.0, 360.0, colour, 1, cv2.LINE_AA)  # the rail
         cv2.circle(img, px(0.0, h_m), 3, colour, -1)
     for key, off in cal.angle_offsets_deg.items():
         nominal = float(key)

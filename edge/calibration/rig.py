@@ -264,4 +264,3 @@ def solve_rig(observations: list[CaptureObservation]) -> RigCalibration:
     return RigCalibration(
         radius, axis_h, offsets, spread, residuals, n_cap, [float(y) for y in sol[2:]], per_view
     )
-
