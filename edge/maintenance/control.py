@@ -26,11 +26,14 @@ import stat
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import structlog
 
 from edge.errors import EdgeError
+
+if TYPE_CHECKING:
+    from edge.config import StationConfig
 
 log = structlog.get_logger(component="maintenance.control")
 
@@ -210,6 +213,17 @@ class ControlServer:
         self.group = group
         self.max_line_bytes = max_line_bytes
         self._server: asyncio.Server | None = None
+
+    @classmethod
+    def from_config(cls, handler: ControlHandler, cfg: StationConfig) -> ControlServer:
+        """The server the `[control]` section describes (socket, group, request size)."""
+        c = cfg.control
+        return cls(
+            handler,
+            socket_path_for(c.socket_path, cfg.station.state_dir),
+            group=c.group,
+            max_line_bytes=c.max_request_bytes,
+        )
 
     def __repr__(self) -> str:
         return f"ControlServer({str(self.path)!r}, {'serving' if self._server else 'closed'})"

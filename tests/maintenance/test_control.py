@@ -214,3 +214,16 @@ async def test_slow_controller_times_out_on_the_client(tmp_path: Path) -> None:
 def test_default_socket_path_is_in_the_state_dir() -> None:
     assert socket_path_for(None, "/var/lib/edge") == Path("/var/lib/edge/control.sock")
     assert socket_path_for("/run/edge/control.sock", "/var/lib/edge") == Path("/run/edge/control.sock")
+
+
+async def test_server_from_config(tmp_path: Path) -> None:
+    from edge.config import config_from_dict
+
+    group = grp.getgrgid(os.getgid()).gr_name
+    cfg = config_from_dict(
+        {"station": {"state_dir": str(tmp_path)}, "control": {"group": group, "max_request_bytes": 512}}
+    )
+    async with ControlServer.from_config(FakeController(), cfg) as server:
+        assert server.path == tmp_path / "control.sock"
+        assert server.group == group and server.max_line_bytes == 512
+        assert (await ControlClient(server.path).call("status"))["state"] == "Idle"
