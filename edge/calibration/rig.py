@@ -128,7 +128,9 @@ def observe_view(
     near = in_station & (np.abs(w[:, 2]) < BELT_BAND_M)
     if int(near.sum()) < MIN_BELT_POINTS:
         raise CalibrationError(
-            f"{where}: only {int(near.sum())} belt points near the station (need {MIN_BELT_POINTS})"
+            f"{where}: only {int(near.sum())} belt points where the configured rig puts the belt "
+            f"(need {MIN_BELT_POINTS}); rig.radius_m and rig.axis_height_m must be within about "
+            f"{BELT_BAND_M * 1000:.0f} mm of the rail as built"
         )
     try:
         rough = ransac_plane(w[near], vision.plane_tolerance_m, rng, iterations=250)
