@@ -128,7 +128,11 @@ class FreeSpace:
 BULGE_REL = 0.4
 # Dense data down to the first relative height: the side was seen past its bulge; stopping at the
 # second or higher: it was lost on the shoulder.  Between, partly.
-SEEN_BELOW_REL = (0.2, 0.45)  # where a filled bag is widest, as a fraction of its height (typical 0.3–0.5)
+SEEN_BELOW_REL = (0.2, 0.45)
+# Incidence at a side's bulge from its best imager: measured up to the first, lost past the second
+# (the D4xx loses depth from ~67° and has none past ~75°).
+GRAZING_SEEN_DEG = 60.0
+GRAZING_LOST_DEG = 75.0
 
 
 def free_space_bound_m(
@@ -182,6 +186,28 @@ def height_map_volume_l(hmap: NDArray[np.float64], cell_m: float) -> float:
     return float(np.clip(h[inside], 0.0, None).sum()) * cell_m**2 * 1000.0
 
 
+def missed_fraction(
+    free: list[FreeSpace] | None, bulge_xy_m: NDArray[np.float64], normal_xy: NDArray[np.float64], bulge_z_m: float
+) -> float:
+    """How much of a side's bulge the cameras missed, 0..1, from the best view's incidence angle.
+
+    A side seen by some imager at less than GRAZING_SEEN_DEG from its normal was measured where it
+    bulges; one that every imager sees beyond GRAZING_LOST_DEG lost its last centimetres (a side
+    facing along the rail axis, since the cameras ride in the rail's Y–Z plane).
+    """
+    if not free:
+        return 0.0
+    p = np.array([bulge_xy_m[0], bulge_xy_m[1], bulge_z_m])
+    n = np.array([normal_xy[0], normal_xy[1], 0.0])
+    best = -1.0
+    for fs in free:
+        for cam in fs.imagers_m:
+            v = cam - p
+            best = max(best, float(n @ v) / max(float(np.linalg.norm(v)), 1e-9))
+    incidence = math.degrees(math.acos(float(np.clip(best, -1.0, 1.0))))
+    return float(np.clip((incidence - GRAZING_SEEN_DEG) / (GRAZING_LOST_DEG - GRAZING_SEEN_DEG), 0.0, 1.0))
+
+
 def measure_dimensions(
     bag_xyz: NDArray[np.float64],
     bag_h: NDArray[np.float64],
@@ -217,22 +243,21 @@ def measure_dimensions(
     if use_shoulder_model:
         dirs = ((-ax, ay, q_v), (ax, ay, q_v), (-ay, ax, q_u), (ay, ax, q_u))
         for i, ((e, low), (d_axis, d_across, q)) in enumerate(zip(edges, dirs, strict=True)):
-            bound = None
-            if free:
-                mid_across = float(np.mean(q))
-                c_side = centre + d_across * mid_across
-                bound = free_space_bound_m(
-                    free, c_side, d_axis, d_across, e, 0.12 * float(q[1] - q[0]), BULGE_REL * top_m
-                )
-            # The seen shoulder, continued to vertical, is a lower bound; the free space an upper one.
-            # How much of the side the cameras missed: 0 when dense data reach below the bulge,
-            # 1 when they stop on the shoulder (a side facing along the rail axis).
-            missed = float(
-                np.clip((low - SEEN_BELOW_REL[0]) / (SEEN_BELOW_REL[1] - SEEN_BELOW_REL[0]), 0.0, 1.0)
+            c_side = centre + d_across * float(np.mean(q))
+            # Two findings must agree: the data stop on the shoulder, and no imager faces the bulge.
+            seen_low = (low - SEEN_BELOW_REL[0]) / (SEEN_BELOW_REL[1] - SEEN_BELOW_REL[0])
+            missed = float(np.clip(seen_low, 0.0, 1.0)) * missed_fraction(
+                free, c_side + d_axis * e, d_axis, BULGE_REL * top_m
             )
             if missed == 0.0:
                 continue
+            # The seen shoulder, continued to vertical, is a lower bound; the free space an upper one.
             lower = shoulder_extension_mm(sides[i][0], sides[i][1], top_m, e, low)
+            bound = None
+            if free:
+                bound = free_space_bound_m(
+                    free, c_side, d_axis, d_across, e, 0.12 * float(q[1] - q[0]), BULGE_REL * top_m
+                )
             if bound is not None:
                 upper = float(np.clip(bound - e, 0.0, 0.3 * top_m)) * 1000.0
                 exts[i] = missed * 0.5 * (lower + max(upper, lower))
