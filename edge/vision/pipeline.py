@@ -165,6 +165,19 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
     roi = roi_stage or GeometricRoi(
         vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000
     )
+    corrections: list[ViewCorrection] = []
+
+    def reject(reason: ReasonCode, message: str, **extra: Any) -> Measurement:
+        return Measurement(
+            cid,
+            "rejected",
+            reason=reason,
+            message=message,
+            timings_ms=_total(timer, t_all),
+            corrections=corrections,
+            **extra,
+        )
+
     views: list[ViewPoints] = []
     poses = [frame_pose(fr, cfg.rig) for fr in capture.frames]
     axis_h = rail_axis_height_m(poses, cfg.rig.axis_height_m)
@@ -180,14 +193,8 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
             work = CaptureFrame(fr.angle_deg, depth, pose, name=fr.name)
             views.append(deproject(work, intr, pose, boxes, vc.min_range_m, vc.max_range_m))
     if not views:
-        return Measurement(
-            cid,
-            "rejected",
-            reason=ReasonCode.NO_BAG,
-            message="no view shows a bag",
-            timings_ms=_total(timer, t_all),
-        )
-    corrections: list[ViewCorrection] = []
+        return reject(ReasonCode.NO_BAG, "no view shows a bag")
+
     with timer.stage("refine"):
         if vc.refine_views:
             for view in views:
@@ -224,51 +231,32 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
                 if off_region or _cut_by_image_edge(
                     views[i], obj[cloud.view_index == i], intr.width, intr.height, vc.edge_margin_px
                 ):
-                    return Measurement(
-                        cid,
-                        "rejected",
-                        reason=ReasonCode.BAG_PARTIAL,
-                        message=f"the bag is off the station centre and cut off at the edge of the "
+                    return reject(
+                        ReasonCode.BAG_PARTIAL,
+                        f"the bag is off the station centre and cut off at the edge of the "
                         f"{views[i].angle_deg:g} deg view",
-                        timings_ms=_total(timer, t_all),
-                        corrections=corrections,
                     )
     if seg.reason != ReasonCode.NONE or seg.bag_mask is None:
-        return Measurement(
-            cid,
-            "rejected",
-            reason=seg.reason,
-            message=seg.message,
-            timings_ms=_total(timer, t_all),
-            corrections=corrections,
-        )
+        return reject(seg.reason, seg.message)
     bag = seg.bag_mask
     n_bag = int(bag.sum())
     if n_bag < vc.min_bag_points:
-        return Measurement(
-            cid,
-            "rejected",
-            reason=ReasonCode.TOO_FEW_POINTS,
-            message=f"{n_bag} points on the bag (need {vc.min_bag_points})",
-            timings_ms=_total(timer, t_all),
-            corrections=corrections,
+        return reject(
+            ReasonCode.TOO_FEW_POINTS,
+            f"{n_bag} points on the bag (need {vc.min_bag_points})",
             bag_points=n_bag,
         )
     for i in top_views:
         view = views[i]
         sel = bag[cloud.view_index == i]
         if _cut_by_image_edge(view, sel, intr.width, intr.height, vc.edge_margin_px):
-            return Measurement(
-                cid,
-                "rejected",
-                reason=ReasonCode.BAG_PARTIAL,
-                message=f"the bag is cut off at the edge of the {view.angle_deg:g} deg view",
-                timings_ms=_total(timer, t_all),
-                corrections=corrections,
+            return reject(
+                ReasonCode.BAG_PARTIAL,
+                f"the bag is cut off at the edge of the {view.angle_deg:g} deg view",
                 bag_points=n_bag,
             )
     with timer.stage("dimensions"):
-        free = free_space(views, cloud, plane, vc.stereo_baseline_m)
+        free = free_space(views, cloud, height, plane, vc.stereo_baseline_m)
         dims = measure_dimensions(cloud.points[bag], height[bag], grid, vc.shoulder_model, free)
     lim = vc.limits
     for name, val, lo, hi in (
@@ -277,14 +265,10 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
         ("height", dims.height_mm, lim.min_height_mm, lim.max_height_mm),
     ):
         if not lo <= val <= hi:
-            return Measurement(
-                cid,
-                "rejected",
+            return reject(
+                ReasonCode.SIZE_OUT_OF_LIMITS,
+                f"{name} {val:.1f} mm is outside the configured {lo:g}..{hi:g} mm",
                 dims=dims,
-                reason=ReasonCode.SIZE_OUT_OF_LIMITS,
-                message=f"{name} {val:.1f} mm is outside the configured {lo:g}..{hi:g} mm",
-                timings_ms=_total(timer, t_all),
-                corrections=corrections,
                 bag_points=n_bag,
             )
     m = Measurement(
@@ -295,11 +279,14 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
 
 
 def free_space(
-    views: list[ViewPoints], cloud: FusedCloud, plane: BeltPlane, baseline_m: float
+    views: list[ViewPoints],
+    cloud: FusedCloud,
+    height: np.ndarray,
+    plane: BeltPlane,
+    baseline_m: float,
 ) -> list[FreeSpace]:
     """Per view, the belt it saw and where its imagers were, for the free-space bound on the bag's ends."""
     out = []
-    height = plane.height_m(cloud.points)
     for i, view in enumerate(views):
         sel = cloud.view_index == i
         belt = np.abs(height[sel]) < 0.006
