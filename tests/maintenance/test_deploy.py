@@ -54,6 +54,14 @@ def test_unit_hardening_and_watchdog() -> None:
     assert svc["StateDirectory"] == "edge" and svc["RuntimeDirectory"] == "edge"
 
 
+def test_unit_leaves_device_access_to_groups() -> None:
+    # Any DeviceAllow= (also implied by ProtectClock=) closes the device policy: no GPIO, no camera.
+    svc = _unit()["Service"]
+    for key in ("DeviceAllow", "ProtectClock"):
+        assert key not in svc
+    assert svc["PrivateDevices"] == "no" and svc["DevicePolicy"] == "auto"
+
+
 def test_example_config_is_valid_and_matches_the_unit() -> None:
     cfg = load_config(DEPLOY / "edge.rig.example.toml")
     svc = _unit()["Service"]
