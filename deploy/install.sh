@@ -16,12 +16,14 @@ LIBREALSENSE_VERSION=v2.55.1
 SRC="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 
 usage() {
-    sed -n '2,10p' "$0" | sed 's/^# \{0,1\}//'
+    sed -n '2,9p' "$0" | sed 's/^# \{0,1\}//'
 }
 
 while [ $# -gt 0 ]; do
     case "$1" in
-        --prefix) PREFIX="$2"; shift 2 ;;
+        --prefix)
+            [ $# -ge 2 ] || { echo "install.sh: --prefix needs a directory" >&2; exit 2; }
+            PREFIX="$2"; shift 2 ;;
         --no-realsense) WITH_REALSENSE=0; shift ;;
         --no-start) START=0; shift ;;
         -h|--help) usage; exit 0 ;;

@@ -124,3 +124,8 @@ def test_install_script_refuses_without_root_or_unknown_options() -> None:
     )
     assert res.returncode == 2
     assert "install.sh: unknown option --frobnicate" in res.stderr
+    res = subprocess.run(
+        ["bash", str(DEPLOY / "install.sh"), "--prefix"], capture_output=True, text=True, timeout=30
+    )
+    assert res.returncode == 2
+    assert res.stderr == "install.sh: --prefix needs a directory\n"
