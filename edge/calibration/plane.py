@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from edge.config import StationConfig
 from edge.errors import CalibrationError, PipelineError
-from edge.vision.capture import Capture
+from edge.vision.capture import Capture, CaptureFrame
 from edge.vision.frames import PixelBox, deproject, drop_flying_pixels, validate_frame
 from edge.vision.fuse import level_view
 from edge.vision.pipeline import frame_pose, rail_axis_height_m
@@ -73,7 +73,7 @@ def belt_views(capture: Capture, cfg: StationConfig, rng: np.random.Generator) -
     out = []
     for fr, pose in zip(capture.frames, poses, strict=True):
         validate_frame(fr, intr)
-        work = type(fr)(fr.angle_deg, drop_flying_pixels(fr.depth_m), pose, name=fr.name)
+        work = CaptureFrame(fr.angle_deg, drop_flying_pixels(fr.depth_m), pose, name=fr.name)
         view = deproject(
             work, intr, pose, [PixelBox(0, 0, intr.width, intr.height)], vc.min_range_m, vc.max_range_m
         )
