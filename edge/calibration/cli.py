@@ -5,13 +5,16 @@ from __future__ import annotations
 import json
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
 from rich.progress import track
 
 from edge.errors import EdgeError
+
+if TYPE_CHECKING:
+    from edge.config import StationConfig
 
 T = TypeVar("T")
 
@@ -40,7 +43,7 @@ def _progress(items: Iterable[T], description: str) -> Iterator[T]:
     yield from track(list(items), description=description, console=Console(stderr=True), transient=True)
 
 
-def _setup(config: Path | None, state_dir: Path | None) -> tuple[Any, Path]:
+def _setup(config: Path | None, state_dir: Path | None) -> tuple[StationConfig, Path]:
     from edge.config import load_config
     from edge.log import configure_logging
     from edge.maintenance.config import resolve_config_path
