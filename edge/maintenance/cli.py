@@ -1,8 +1,9 @@
-"""`edge status | home | jog | capture`: the technician's commands, sent to the running controller."""
+"""`edge status | home | jog | capture | unit-mode | reset`: the technician's commands to the controller."""
 
 from __future__ import annotations
 
 import asyncio
+import enum
 import json
 from pathlib import Path
 from typing import Annotated, Any
@@ -23,7 +24,14 @@ TimeoutOpt = Annotated[
 ]
 
 # How long each request may take by default: moves and captures wait for the rail.
-DEFAULT_TIMEOUT_S = {"status": 5.0, "home": 120.0, "jog": 60.0, "capture": 180.0, "reset": 10.0}
+DEFAULT_TIMEOUT_S = {
+    "status": 5.0,
+    "home": 120.0,
+    "jog": 60.0,
+    "capture": 180.0,
+    "reset": 10.0,
+    "set_unit_mode": 10.0,
+}
 
 
 def _fail(message: str) -> typer.Exit:
@@ -101,9 +109,39 @@ def capture(
     typer.echo(f"captured {written}")
 
 
+class ModeName(enum.StrEnum):
+    """The PackML unit modes this station uses (`edge.packml.UnitMode`)."""
+
+    production = "production"
+    maintenance = "maintenance"
+    manual = "manual"
+
+
+def unit_mode(
+    mode: Annotated[
+        ModeName, typer.Argument(help="production, maintenance or manual.", case_sensitive=False)
+    ],
+    config: ConfigOpt = None,
+    sock: SocketOpt = None,
+    timeout: TimeoutOpt = None,
+) -> None:
+    """Ask the controller to change the unit mode (it may refuse, e.g. while a cycle runs)."""
+    # Sent as PackTags spells it, e.g. "Maintenance"; the controller maps it to UnitMode.
+    _call(config, sock, timeout, "set_unit_mode", mode=mode.value.capitalize())
+    typer.echo(f"unit mode {mode.value}")
+
+
+def reset(config: ConfigOpt = None, sock: SocketOpt = None, timeout: TimeoutOpt = None) -> None:
+    """Reset the controller after a fault has been cleared."""
+    _call(config, sock, timeout, "reset")
+    typer.echo("reset")
+
+
 def register(app: typer.Typer) -> None:
     """Add the maintenance commands to the top-level app."""
     app.command("status")(status)
     app.command("home")(home)
     app.command("jog")(jog)
     app.command("capture")(capture)
+    app.command("unit-mode")(unit_mode)
+    app.command("reset")(reset)

@@ -115,3 +115,20 @@ def test_edge_config_env_points_the_cli_at_the_station(
     monkeypatch.setenv("EDGE_CONFIG", str(cfg))
     res = runner.invoke(app, ["home"])
     assert res.stderr == f"error: controller not running at {tmp_path}/ctl.sock\n"
+
+
+def test_unit_mode_and_reset(controller: tuple[Path, FakeController]) -> None:
+    path, fake = controller
+    res = runner.invoke(app, ["unit-mode", "Maintenance", "--socket", str(path)])
+    assert res.exit_code == 0, res.output
+    assert res.stdout == "unit mode maintenance\n"
+    assert fake.mode == "Maintenance"
+    assert runner.invoke(app, ["reset", "--socket", str(path)]).stdout == "reset\n"
+    assert fake.calls[-2:] == [("set_unit_mode", "Maintenance"), ("reset", None)]
+
+
+def test_unknown_unit_mode_is_refused_before_sending(controller: tuple[Path, FakeController]) -> None:
+    path, fake = controller
+    res = runner.invoke(app, ["unit-mode", "turbo", "--socket", str(path)])
+    assert res.exit_code == 2
+    assert fake.calls == []
