@@ -187,7 +187,10 @@ def height_map_volume_l(hmap: NDArray[np.float64], cell_m: float) -> float:
 
 
 def missed_fraction(
-    free: list[FreeSpace] | None, bulge_xy_m: NDArray[np.float64], normal_xy: NDArray[np.float64], bulge_z_m: float
+    free: list[FreeSpace] | None,
+    bulge_xy_m: NDArray[np.float64],
+    normal_xy: NDArray[np.float64],
+    bulge_z_m: float,
 ) -> float:
     """How much of a side's bulge the cameras missed, 0..1, from the best view's incidence angle.
 

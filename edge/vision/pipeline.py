@@ -23,6 +23,7 @@ from edge.vision.config import ScaleSection
 from edge.vision.dimensions import BagDimensions, FreeSpace, measure_dimensions
 from edge.vision.frames import (
     GeometricRoi,
+    PixelBox,
     RoiStage,
     ViewPoints,
     deproject,
@@ -31,7 +32,7 @@ from edge.vision.frames import (
 )
 from edge.vision.fuse import FusedCloud, ViewCorrection, fuse, level_view
 from edge.vision.plane import BeltPlane, ransac_plane
-from edge.vision.pose import Mat4, rig_camera_to_world
+from edge.vision.pose import Mat4, rig_camera_to_world, transform_points
 from edge.vision.segment import Grid, segment_bag
 
 log = structlog.get_logger(component="vision.pipeline")
@@ -118,8 +119,48 @@ def rail_axis_height_m(poses: list[Mat4], fallback_m: float) -> float:
     return float(z) if np.isfinite(z) else fallback_m
 
 
-def _top_view_index(capture: Capture) -> int:
-    return int(np.argmin([abs(f.angle_deg) for f in capture.frames]))
+def _box_at_station(boxes: list[PixelBox], intr: Any, camera_to_world: Mat4) -> PixelBox | None:
+    """The detected box that holds the station centre, or the one nearest it."""
+    if not boxes:
+        return None
+    centre = transform_points(np.linalg.inv(camera_to_world), np.array([[0.0, 0.0, 0.05]]))[0]
+    if centre[2] <= 0:
+        return max(boxes, key=lambda b: b.area)
+    u = intr.fx * centre[0] / centre[2] + intr.cx
+    v = intr.fy * centre[1] / centre[2] + intr.cy
+
+    def distance(b: PixelBox) -> float:
+        du = max(b.x0 - u, 0.0, u - b.x1)
+        dv = max(b.y0 - v, 0.0, v - b.y1)
+        return float(np.hypot(du, dv))
+
+    return min(boxes, key=distance)
+
+
+def _keep_inside_detections(
+    bag: np.ndarray, cloud: FusedCloud, detections: list[list[PixelBox]], margin_px: int = 6
+) -> np.ndarray:
+    """Drop bag points that lie outside the detected box holding most of that view's bag points."""
+    out = bag.copy()
+    for i, boxes in enumerate(detections):
+        sel = np.nonzero(bag & (cloud.view_index == i))[0]
+        if sel.size == 0 or not boxes:
+            continue
+        u, v = cloud.u[sel], cloud.v[sel]
+
+        def inside(b: PixelBox, u: np.ndarray = u, v: np.ndarray = v) -> np.ndarray:
+            return (
+                (u >= b.x0 - margin_px)
+                & (u < b.x1 + margin_px)
+                & (v >= b.y0 - margin_px)
+                & (v < b.y1 + margin_px)
+            )
+
+        best = max(boxes, key=lambda b: int(inside(b).sum()))
+        keep = inside(best)
+        if keep.any():  # a detector that missed this view leaves the 3-D segmentation alone
+            out[sel[~keep]] = False
+    return out
 
 
 def _cut_by_image_edge(view: ViewPoints, bag_sel: np.ndarray, width: int, height: int, margin: int) -> bool:
@@ -163,9 +204,14 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
     t_all = time.perf_counter()
     rng = np.random.default_rng(vc.seed)
     intr = capture.intrinsics
-    roi = roi_stage or GeometricRoi(
+    station_roi = GeometricRoi(
         vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000
     )
+    # A detector finds the bag; the station volume is still deprojected, since levelling and free
+    # space need the belt around the bag.  A geometric stage given in its place simply replaces it.
+    detector = roi_stage if roi_stage is not None and roi_stage.name == "detector" else None
+    roi = roi_stage if roi_stage is not None and detector is None else station_roi
+    detections: list[list[PixelBox]] = []
     corrections: list[ViewCorrection] = []
 
     def reject(reason: ReasonCode, message: str, **extra: Any) -> Measurement:
@@ -190,11 +236,27 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
             boxes = roi.boxes(depth, intr, pose)
         if not boxes:
             continue
+        if detector is not None:
+            with timer.stage("detect"):
+                detections.append(detector.boxes(depth, intr, pose))
         with timer.stage("deproject"):
             work = CaptureFrame(fr.angle_deg, depth, pose, name=fr.name)
             views.append(deproject(work, intr, pose, boxes, vc.min_range_m, vc.max_range_m))
     if not views:
         return reject(ReasonCode.NO_BAG, "no view shows a bag")
+    top_index = int(np.argmin([abs(v.angle_deg) for v in views]))  # the view nearest straight down
+    if detector is not None:
+        top_view = views[top_index]
+        station_box = _box_at_station(detections[top_index], intr, top_view.camera_to_world)
+        if station_box is None:
+            return reject(
+                ReasonCode.NO_BAG, f"the detector finds no bag in the {top_view.angle_deg:g} deg view"
+            )
+        if station_box.label == "bag_partial":
+            return reject(
+                ReasonCode.BAG_PARTIAL,
+                f"the detector sees the bag cut by the edge of the {top_view.angle_deg:g} deg view",
+            )
 
     with timer.stage("refine"):
         if vc.refine_views:
@@ -216,30 +278,30 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
     grid = Grid(vc.station_half_length_m, vc.station_half_width_m, vc.grid_mm / 1000.0)
     with timer.stage("segment"):
         seg = segment_bag(cloud.points, height, grid, vc.min_object_height_m)
-    top = _top_view_index(capture)
-    top_views = [i for i, v in enumerate(views) if v.angle_deg == capture.frames[top].angle_deg]
     if seg.reason == ReasonCode.NO_BAG and seg.others:
         # No bag covers the station centre, but one is cut by the edge of the top view: it is the
         # bag under test, misplaced, rather than an empty station.
         edge_band = 2.0 * grid.cell_m
+        top = views[top_index]
         for obj in seg.others:
             xy = cloud.points[obj, :2]
             off_region = bool(
                 np.any(np.abs(xy[:, 0]) > grid.half_length_m - edge_band)
                 | np.any(np.abs(xy[:, 1]) > grid.half_width_m - edge_band)
             )
-            for i in top_views:
-                if off_region or _cut_by_image_edge(
-                    views[i], obj[cloud.view_index == i], intr.width, intr.height, vc.edge_margin_px
-                ):
-                    return reject(
-                        ReasonCode.BAG_PARTIAL,
-                        f"the bag is off the station centre and cut off at the edge of the "
-                        f"{views[i].angle_deg:g} deg view",
-                    )
+            if off_region or _cut_by_image_edge(
+                top, obj[cloud.view_index == top_index], intr.width, intr.height, vc.edge_margin_px
+            ):
+                return reject(
+                    ReasonCode.BAG_PARTIAL,
+                    f"the bag is off the station centre and cut off at the edge of the "
+                    f"{top.angle_deg:g} deg view",
+                )
     if seg.reason != ReasonCode.NONE or seg.bag_mask is None:
         return reject(seg.reason, seg.message)
     bag = seg.bag_mask
+    if detector is not None:
+        bag = _keep_inside_detections(bag, cloud, detections)
     n_bag = int(bag.sum())
     if n_bag < vc.min_bag_points:
         return reject(
@@ -247,15 +309,14 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
             f"{n_bag} points on the bag (need {vc.min_bag_points})",
             bag_points=n_bag,
         )
-    for i in top_views:
-        view = views[i]
-        sel = bag[cloud.view_index == i]
-        if _cut_by_image_edge(view, sel, intr.width, intr.height, vc.edge_margin_px):
-            return reject(
-                ReasonCode.BAG_PARTIAL,
-                f"the bag is cut off at the edge of the {view.angle_deg:g} deg view",
-                bag_points=n_bag,
-            )
+    view = views[top_index]
+    sel = bag[cloud.view_index == top_index]
+    if _cut_by_image_edge(view, sel, intr.width, intr.height, vc.edge_margin_px):
+        return reject(
+            ReasonCode.BAG_PARTIAL,
+            f"the bag is cut off at the edge of the {view.angle_deg:g} deg view",
+            bag_points=n_bag,
+        )
     with timer.stage("dimensions"):
         free = free_space(views, cloud, height, plane, vc.stereo_baseline_m)
         dims = apply_scale(

@@ -43,7 +43,7 @@ class BeltPlane:
 
 
 def fit_plane_lsq(pts: NDArray[np.float64], max_points: int = 20000) -> tuple[NDArray[np.float64], float]:
-    """Least-squares plane (unit normal up, offset) through ``pts``; a regular subsample past ``max_points``."""
+    """Least-squares plane (unit normal up, offset) through ``pts``, on a regular subsample if large."""
     if pts.shape[0] > max_points:
         pts = pts[:: pts.shape[0] // max_points + 1]
     c = pts.mean(axis=0)

@@ -9,8 +9,10 @@ import structlog
 from edge.config import StationConfig
 from edge.results import ReasonCode
 from edge.vision.capture import Capture, CaptureFrame, read_capture
+from edge.vision.frames import PixelBox
 from edge.vision.pipeline import measure_capture, rail_axis_height_m
 from edge.vision.pose import rig_camera_to_world
+from edge.vision.sim import render_views
 from tests.conftest import FIXTURES, rendered
 
 CFG = StationConfig()
@@ -168,3 +170,48 @@ def test_each_measurement_logs_with_its_capture_id() -> None:
     finally:
         structlog.configure(**old)
     assert any(e["event"] == "measured" and e.get("capture_id") == "capture" for e in cap.entries)
+
+
+class ScriptedDetector:
+    """A detector stand-in that returns given boxes per view (in frame order)."""
+
+    name = "detector"
+
+    def __init__(self, per_view: list[list[PixelBox]]) -> None:
+        self.per_view = per_view
+        self.calls = 0
+
+    def boxes(self, depth_m: np.ndarray, intr: object, camera_to_world: object) -> list[PixelBox]:
+        out = self.per_view[self.calls % len(self.per_view)]
+        self.calls += 1
+        return out
+
+
+def _true_boxes(spec: object) -> list[list[PixelBox]]:
+    views = render_views(spec, np.random.default_rng(0))  # type: ignore[arg-type]
+    return [
+        [PixelBox(int(b.x0), int(b.y0), int(np.ceil(b.x1)), int(np.ceil(b.y1)), b.label) for b in v.boxes]
+        for v in views
+    ]
+
+
+def test_detector_roi_measures_like_the_geometric_one() -> None:
+    spec, capture, _ = rendered(240.0, 180.0, 100.0, 30.0, seed=16)
+    geometric = measure_capture(capture, CFG)
+    detected = measure_capture(capture, CFG, ScriptedDetector(_true_boxes(spec)))
+    assert detected.status == "ok" and geometric.dims is not None and detected.dims is not None
+    assert detected.dims.length_mm == pytest.approx(geometric.dims.length_mm, abs=1.5)
+    assert detected.dims.width_mm == pytest.approx(geometric.dims.width_mm, abs=1.5)
+    assert "detect" in detected.timings_ms
+
+
+def test_detector_gates_no_bag_and_partial() -> None:
+    spec, capture, _ = rendered(240.0, 180.0, 100.0, 30.0, seed=16)
+    boxes = _true_boxes(spec)
+    none_on_top = [boxes[0], [], boxes[2]]
+    m = measure_capture(capture, CFG, ScriptedDetector(none_on_top))
+    assert (m.status, m.reason) == ("rejected", ReasonCode.NO_BAG)
+    assert m.message == "the detector finds no bag in the 0 deg view"
+    partial = [[PixelBox(b.x0, b.y0, b.x1, b.y1, "bag_partial") for b in v] for v in boxes]
+    m = measure_capture(capture, CFG, ScriptedDetector(partial))
+    assert (m.status, m.reason) == ("rejected", ReasonCode.BAG_PARTIAL)
