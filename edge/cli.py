@@ -56,9 +56,19 @@ def config_check(file: Annotated[Path, typer.Argument(help="TOML config file to 
     typer.echo(f"{file}: OK")
 
 
+@config_app.command("example")
+def config_example() -> None:
+    """Print every config key with its default, unit and allowed range (deploy/edge.example.toml)."""
+    from edge.config import example_toml
+
+    typer.echo(example_toml(), nl=False)
+
+
 def _register_subcommands() -> None:
     # Imported here so `edge --help` stays fast and each room owns its own commands.
+    from edge.calibration import cli as calibration_cli
     from edge.fieldbus import cli as fieldbus_cli
+    from edge.maintenance import cli as maintenance_cli
     from edge.motion import cli as motion_cli
     from edge.safety import cli as safety_cli
     from edge.vision import cli as vision_cli
@@ -69,6 +79,8 @@ def _register_subcommands() -> None:
     fieldbus_cli.register(app)
     motion_cli.register(app)
     safety_cli.register(app)
+    calibration_cli.register(app, bench_app)
+    maintenance_cli.register(app)
 
 
 _register_subcommands()

@@ -7,6 +7,7 @@ package and are collected here.
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from pathlib import Path
@@ -17,14 +18,19 @@ from pydantic import BaseModel, Field, ValidationError, field_validator
 from edge.config_base import Section, unit
 from edge.errors import ConfigError
 from edge.fieldbus.config import GpioSection, ModbusSection, OpcUaSection
+from edge.maintenance.config import ControlSection
 from edge.motion.config import MotionSection
 from edge.safety.config import SafetySection
 from edge.vision.config import VisionSection
 
 
 class StationSection(Section):
-    name: str = Field("edge-station-1", min_length=1, max_length=64, description="Station name (OPC UA folder, logs)")
-    state_dir: str = Field("state", min_length=1, description="Directory for the journal, calibration, certificates")
+    name: str = Field(
+        "edge-station-1", min_length=1, max_length=64, description="Station name (OPC UA folder, logs)"
+    )
+    state_dir: str = Field(
+        "state", min_length=1, description="Directory for the journal, calibration, certificates"
+    )
 
 
 class RigSection(Section):
@@ -74,6 +80,7 @@ class StationConfig(Section):
     gpio: GpioSection = Field(default_factory=lambda: GpioSection.model_validate({}))
     motion: MotionSection = Field(default_factory=lambda: MotionSection())
     safety: SafetySection = Field(default_factory=lambda: SafetySection())
+    control: ControlSection = Field(default_factory=lambda: ControlSection.model_validate({}))
 
 
 def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str | None, str | None]:
@@ -94,7 +101,12 @@ def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str
     lo = hi = None
     lo_open = hi_open = False
     for m in info.metadata:
-        for attr, is_lo, open_ in (("ge", True, False), ("gt", True, True), ("le", False, False), ("lt", False, True)):
+        for attr, is_lo, open_ in (
+            ("ge", True, False),
+            ("gt", True, True),
+            ("le", False, False),
+            ("lt", False, True),
+        ):
             val = getattr(m, attr, None)
             if val is not None:
                 if is_lo:
@@ -157,3 +169,76 @@ def config_from_dict(data: dict[str, Any], source: str = "<config>") -> StationC
         return StationConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, source)) from None
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{json.dumps(str(k))} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def _field_comment(info: Any) -> list[str]:
+    parts = []
+    if info.description:
+        parts.append(str(info.description))
+    extra = info.json_schema_extra if isinstance(info.json_schema_extra, dict) else {}
+    if extra.get("unit"):
+        parts.append(f"unit: {extra['unit']}")
+    lo = hi = None
+    for m in info.metadata:
+        for attr in ("ge", "gt"):
+            if getattr(m, attr, None) is not None:
+                lo = f"{'≥' if attr == 'ge' else '>'} {getattr(m, attr)}"
+        for attr in ("le", "lt"):
+            if getattr(m, attr, None) is not None:
+                hi = f"{'≤' if attr == 'le' else '<'} {getattr(m, attr)}"
+    if lo or hi:
+        parts.append("allowed: " + ", ".join(p for p in (lo, hi) if p))
+    ann = getattr(info.annotation, "__args__", None)
+    if ann and all(isinstance(a, str) for a in ann):
+        parts.append("one of: " + ", ".join(ann))
+    return [f"# {'; '.join(parts)}"] if parts else []
+
+
+def _example_section(model: BaseModel, path: str, out: list[str]) -> None:
+    scalars: list[str] = []
+    nested: list[tuple[str, BaseModel]] = []
+    for name, info in type(model).model_fields.items():
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):
+            nested.append((name, value))
+            continue
+        scalars.extend(_field_comment(info))
+        dumped = model.model_dump(mode="json", include={name})[name]
+        if dumped is None:
+            scalars.append(f"# {name} =   (unset by default)")
+        elif isinstance(dumped, list) and dumped and isinstance(dumped[0], dict):
+            scalars.append(f"# {name}: a list of tables, e.g. [[{path}.{name}]]; none by default")
+        else:
+            scalars.append(f"{name} = {_toml_value(dumped)}")
+    if scalars:
+        out.append(f"\n[{path}]")
+        out.extend(scalars)
+    for name, sub in nested:
+        _example_section(sub, f"{path}.{name}", out)
+
+
+def example_toml() -> str:
+    """Every key of the station config with its default, unit and allowed range, as TOML."""
+    lines = [
+        "# edge station configuration: every key with its default.",
+        "# Generated by `edge config example`; a test fails when this file and the code disagree.",
+        "# Validate your copy with `edge config check FILE`.",
+    ]
+    cfg = StationConfig()
+    for name in StationConfig.model_fields:
+        _example_section(getattr(cfg, name), name, lines)
+    return "\n".join(lines) + "\n"

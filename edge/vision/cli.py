@@ -109,6 +109,7 @@ def measure(
     ] = None,
 ) -> None:
     """Measure captures: length, width, height, volume and yaw, or why not."""
+    from edge.calibration.store import apply_calibration
     from edge.config import load_config
     from edge.log import configure_logging
     from edge.results import ReasonCode
@@ -118,7 +119,7 @@ def measure(
     from edge.vision.snapshot import write_mesh, write_snapshot
 
     try:
-        cfg = load_config(config)
+        cfg = apply_calibration(load_config(config))
         roi = make_roi(cfg)
     except EdgeError as exc:
         raise _fail(str(exc)) from None
@@ -234,8 +235,8 @@ def bench_accuracy_cmd(
     )
     con.print(
         f"target: accuracy ≥ {TARGET['accuracy_pct']} %, RMSE ≤ {TARGET['rmse_mm']}, max ≤ "
-        f"{TARGET['max_residual_mm']} → {'MET' if summary['meets_target'] else 'NOT MET'}; paper max residual "
-        f"{PAPER['max_residual_mm']}"
+        f"{TARGET['max_residual_mm']} → {'MET' if summary['meets_target'] else 'NOT MET'}; "
+        f"paper max residual {PAPER['max_residual_mm']}"
     )
 
 

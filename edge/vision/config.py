@@ -31,6 +31,18 @@ class DetectorSection(Section):
     threads: int = Field(1, ge=1, le=8, description="ONNX Runtime intra-op threads")
 
 
+class ScaleSection(Section):
+    """Per-axis factors from `edge calibrate scale` (1 = uncorrected); volume scales with all three."""
+
+    length: float = Field(1.0, ge=0.8, le=1.25, description="Factor applied to the measured length")
+    width: float = Field(1.0, ge=0.8, le=1.25, description="Factor applied to the measured width")
+    height: float = Field(1.0, ge=0.8, le=1.25, description="Factor applied to the measured height")
+
+    @property
+    def is_identity(self) -> bool:
+        return self.length == 1.0 and self.width == 1.0 and self.height == 1.0
+
+
 class VisionSection(Section):
     roi: Literal["detector", "geometric"] = Field(
         "geometric", description="Region-of-interest stage: the neural detector or the geometric one"
@@ -88,3 +100,4 @@ class VisionSection(Section):
     seed: int = Field(0, ge=0, description="Seed for RANSAC, so a capture always measures the same")
     limits: LimitsSection = Field(default_factory=LimitsSection)
     detector: DetectorSection = Field(default_factory=DetectorSection)
+    scale: ScaleSection = Field(default_factory=lambda: ScaleSection.model_validate({}))
