@@ -7,6 +7,10 @@ from edge.vision.frames import GeometricRoi, RoiStage
 
 
 def make_roi(cfg: StationConfig) -> RoiStage:
-    """The configured ROI stage (the geometric one until the detector is selected)."""
+    """The configured ROI stage: the shipped (or configured) detector, or the geometric station volume."""
     vc = cfg.vision
+    if vc.roi == "detector":
+        from edge.vision.detector.infer import detector_from_config
+
+        return detector_from_config(vc.detector)
     return GeometricRoi(vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000.0)

@@ -215,3 +215,17 @@ def test_detector_gates_no_bag_and_partial() -> None:
     partial = [[PixelBox(b.x0, b.y0, b.x1, b.y1, "bag_partial") for b in v] for v in boxes]
     m = measure_capture(capture, CFG, ScriptedDetector(partial))
     assert (m.status, m.reason) == ("rejected", ReasonCode.BAG_PARTIAL)
+
+
+def test_config_selects_the_shipped_detector() -> None:
+    from edge.vision.roi import make_roi
+
+    cfg = StationConfig()
+    assert make_roi(cfg).name == "geometric"
+    cfg.vision.roi = "detector"
+    roi = make_roi(cfg)
+    assert roi.name == "detector"
+    _, capture, truth = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
+    m = measure_capture(capture, cfg, roi)
+    assert m.status == "ok" and m.dims is not None
+    assert m.dims.length_mm == pytest.approx(truth["length_mm"], abs=8.0)
