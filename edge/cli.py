@@ -58,6 +58,7 @@ def config_check(file: Annotated[Path, typer.Argument(help="TOML config file to 
 
 def _register_subcommands() -> None:
     # Imported here so `edge --help` stays fast and each room owns its own commands.
+    from edge.controller import cli as controller_cli
     from edge.fieldbus import cli as fieldbus_cli
     from edge.motion import cli as motion_cli
     from edge.safety import cli as safety_cli
@@ -67,6 +68,7 @@ def _register_subcommands() -> None:
     fieldbus_cli.register(app)
     motion_cli.register(app)
     safety_cli.register(app)
+    controller_cli.register(app, bench_app)
 
 
 _register_subcommands()

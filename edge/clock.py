@@ -10,10 +10,12 @@ of real time, so the simulated station runs at the speed of the real one.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import heapq
 import itertools
 import math
 import time
+from collections.abc import Iterator
 from typing import Protocol
 
 from edge.errors import ConfigError
@@ -59,9 +61,26 @@ class VirtualClock:
         self._sleepers: list[tuple[float, int, asyncio.Future[None]]] = []
         self._seq = itertools.count()
         self._ticker: asyncio.Task[None] | None = None
+        self._holds = 0
+        self._released: asyncio.Event | None = None
 
     def now(self) -> float:
         return self._now
+
+    @contextlib.contextmanager
+    def hold(self) -> Iterator[None]:
+        """Keep time still while real work runs (a socket round trip, a measurement in a worker).
+
+        Without it, virtual time would race on while a task waits for something that is not a
+        sleep, and e.g. a heartbeat sent over a real socket would look stale in virtual seconds.
+        """
+        self._holds += 1
+        try:
+            yield
+        finally:
+            self._holds -= 1
+            if self._holds == 0 and self._released is not None:
+                self._released.set()
 
     def advance(self, seconds: float) -> None:
         """Move time forward by hand (for pure-logic tests that do not sleep)."""
@@ -85,6 +104,11 @@ class VirtualClock:
                 await asyncio.sleep(0)
             if not self._sleepers:
                 break
+            if self._holds:
+                self._released = self._released or asyncio.Event()
+                self._released.clear()
+                await self._released.wait()
+                continue
             deadline, _, fut = heapq.heappop(self._sleepers)
             if fut.done():  # its sleeper was cancelled
                 continue
@@ -96,3 +120,10 @@ class VirtualClock:
 
     def __repr__(self) -> str:
         return f"VirtualClock(now={self._now:.6f}, time_scale={self.time_scale})"
+
+
+def hold_time(clock: Clock) -> contextlib.AbstractContextManager[None]:
+    """`VirtualClock.hold` for a virtual clock; nothing for real time, which cannot be held."""
+    if isinstance(clock, VirtualClock):
+        return clock.hold()
+    return contextlib.nullcontext()

@@ -15,6 +15,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from edge.config_base import Section, unit
+from edge.controller.config import CycleSection, JournalSection, SimStationSection
 from edge.errors import ConfigError
 from edge.fieldbus.config import GpioSection, ModbusSection, OpcUaSection
 from edge.motion.config import MotionSection
@@ -74,6 +75,9 @@ class StationConfig(Section):
     gpio: GpioSection = Field(default_factory=lambda: GpioSection.model_validate({}))
     motion: MotionSection = Field(default_factory=lambda: MotionSection())
     safety: SafetySection = Field(default_factory=lambda: SafetySection())
+    cycle: CycleSection = Field(default_factory=lambda: CycleSection())
+    journal: JournalSection = Field(default_factory=lambda: JournalSection())
+    sim: SimStationSection = Field(default_factory=lambda: SimStationSection())
 
 
 def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str | None, str | None]:

@@ -350,6 +350,11 @@ class Axis:
             await asyncio.shield(self._driver.aclose())
             self._log.info("closed")
 
+    @property
+    def driver(self) -> AxisDriver:
+        """The back-end (read-only use: a simulated station injects its faults through it)."""
+        return self._driver
+
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(name={self.name!r}, state={self._state.value}, "

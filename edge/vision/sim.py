@@ -22,7 +22,7 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
-from edge.vision.capture import D435I_640x480, Capture, CaptureFrame, Intrinsics, write_capture
+from edge.vision.capture import Capture, CaptureFrame, D435I_640x480, Intrinsics, write_capture
 from edge.vision.pose import Mat4, rig_camera_to_world
 from edge.vision.scene import BagShape, Surroundings, bag_mesh, bag_truth_mm, surroundings_meshes
 
@@ -32,7 +32,18 @@ MIN_RANGE_M = 0.2
 MAX_RANGE_M = 4.0
 GRAZING_LIMIT_DEG = 75.0
 
-__all__ = ["LabelBox", "SceneSpec", "SimView", "random_bag", "random_scene", "render_views", "simulate_capture"]
+__all__ = [
+    "LabelBox",
+    "PreparedScene",
+    "SceneSpec",
+    "SimView",
+    "prepare_scene",
+    "random_bag",
+    "random_scene",
+    "render_view",
+    "render_views",
+    "simulate_capture",
+]
 
 
 @dataclass(frozen=True)
@@ -320,6 +331,29 @@ def render_views(
         err = spec.angle_errors_deg[i] if i < len(spec.angle_errors_deg) else float(rng.uniform(-1.5, 1.5))
         out.append(_render_one(sc, spec, float(a), err, rng))
     return out
+
+
+class PreparedScene:
+    """A scene built once for ray casting, so a camera can render it view by view as the rig moves."""
+
+    def __init__(self, spec: SceneSpec) -> None:
+        self.spec = spec
+        self._scene = _Scene(spec)
+
+
+def prepare_scene(spec: SceneSpec) -> PreparedScene:
+    """Build the ray-casting scene of ``spec`` (the costly part of rendering, done once per bag)."""
+    return PreparedScene(spec)
+
+
+def render_view(
+    prepared: PreparedScene, angle_deg: float, true_angle_deg: float, rng: np.random.Generator
+) -> SimView:
+    """One view as the camera sees it from ``true_angle_deg``, recorded as taken at ``angle_deg``."""
+    for label, a in (("angle", angle_deg), ("true angle", true_angle_deg)):
+        if not math.isfinite(a) or not -90.0 - 5.0 <= a <= 90.0 + 5.0:
+            raise ValueError(f"{label} {a} deg is outside the rail's -90..90 deg")
+    return _render_one(prepared._scene, prepared.spec, float(angle_deg), float(true_angle_deg - angle_deg), rng)
 
 
 def scene_truth(spec: SceneSpec) -> dict[str, Any]:

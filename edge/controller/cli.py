@@ -1,0 +1,298 @@
+"""`edge run`, `edge history`, `edge bench modbus`, `edge bench soak`."""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import json
+import sys
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from edge.errors import EdgeError
+
+
+def _fail(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(2)
+
+
+def run(
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="Station TOML config.")] = None,
+    sim: Annotated[
+        bool, typer.Option("--sim", help="Run the complete simulated station (no hardware).")
+    ] = False,
+    bags: Annotated[int | None, typer.Option("--bags", help="Stop after N bags and print the table.")] = None,
+    time_scale: Annotated[
+        float | None, typer.Option("--time-scale", help="Simulated time: 1 real time, 0 as fast as possible.")
+    ] = None,
+    faults: Annotated[
+        str | None,
+        typer.Option(
+            "--faults", help="NAME@BAG[,...]: plc-disconnect, estop, camera-timeout, stall, bad-frame."
+        ),
+    ] = None,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the simulated bags and faults.")] = 0,
+    modbus_port: Annotated[
+        int | None, typer.Option("--modbus-port", help="Modbus TCP port (sim: 5020).")
+    ] = None,
+    opcua_port: Annotated[int | None, typer.Option("--opcua-port", help="OPC UA port (sim: 4840).")] = None,
+    state_dir: Annotated[
+        Path | None, typer.Option("--state-dir", help="Journal, certificates (default: config).")
+    ] = None,
+) -> None:
+    """Run the station: wait for bags, measure them, publish to the PLC and SCADA."""
+    from edge.config import load_config
+    from edge.controller.fault_plan import parse_faults
+    from edge.log import configure_logging
+
+    try:
+        cfg = load_config(config)
+        plan = parse_faults(faults, bags)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    if not sim:
+        raise _fail(
+            "only the simulated station (--sim) can run in this build: the camera driver "
+            "(edge/vision/camera/realsense.py) is not merged yet"
+        )
+    if bags is not None and bags < 1:
+        raise _fail(f"--bags {bags}: must be at least 1")
+    if time_scale is not None and not 0 <= time_scale <= 100:
+        raise _fail(f"--time-scale {time_scale}: must be between 0 and 100")
+    if seed < 0:
+        raise _fail(f"--seed {seed}: must be >= 0")
+    for name, port in (("--modbus-port", modbus_port), ("--opcua-port", opcua_port)):
+        if port is not None and not 0 <= port <= 65535:
+            raise _fail(f"{name} {port}: not a TCP port (0..65535)")
+    tty = sys.stderr.isatty()
+    configure_logging("warning" if tty else cfg.logging.level, cfg.logging.format)
+    summary = _run_sim(cfg, bags, plan, seed, time_scale, modbus_port, opcua_port, state_dir, progress=tty)
+    if bags is not None:
+        print_table(summary)
+    code = 0 if summary.journal_counts.get("pending", 0) == 0 else 1
+    raise typer.Exit(code)
+
+
+def _run_sim(
+    cfg: Any,
+    bags: int | None,
+    plan: Any,
+    seed: int,
+    time_scale: float | None,
+    modbus_port: int | None,
+    opcua_port: int | None,
+    state_dir: Path | None,
+    *,
+    progress: bool,
+) -> Any:
+    from edge.controller.sim_station import SimulatedStation
+
+    try:
+        sim = SimulatedStation(
+            cfg,
+            bags=bags,
+            faults=plan,
+            seed=seed,
+            time_scale=time_scale,
+            modbus_port=modbus_port,
+            opcua_port=opcua_port,
+            state_dir=state_dir,
+        )
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+
+    async def main() -> Any:
+        if not progress:
+            return await sim.run()
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        with Progress(
+            TextColumn("[bold]bags"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True
+        ) as bar:
+            task = bar.add_task("bags", total=bags)
+            return await sim.run(on_progress=lambda n: bar.update(task, completed=n))
+
+    try:
+        return asyncio.run(main())
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    except KeyboardInterrupt:  # a second Ctrl-C during shutdown
+        raise typer.Exit(130) from None
+
+
+def print_table(summary: Any) -> None:
+    """True vs measured sizes, accuracy and cycle time, as `edge run --bags N` ends."""
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title="Simulated station: true vs measured (mm)")
+    for col in ("bag", "seq", "status", "true L×W×H", "measured L×W×H", "error L/W/H", "cycle s", "fault"):
+        t.add_column(col, justify="right" if col not in ("status", "fault") else "left")
+    acc: dict[str, list[float]] = {"L": [], "W": [], "H": []}
+    cycles = []
+    for r in summary.rows:
+        true = "—" if r.true_mm is None else "×".join(f"{v:.1f}" for v in r.true_mm)
+        meas = "—" if r.measured_mm is None else "×".join(f"{v:.1f}" for v in r.measured_mm)
+        err = "—"
+        if r.true_mm is not None and r.measured_mm is not None:
+            diffs = [m - tv for m, tv in zip(r.measured_mm, r.true_mm, strict=True)]
+            err = "/".join(f"{d:+.1f}" for d in diffs)
+            for k, m, tv in zip("LWH", r.measured_mm, r.true_mm, strict=True):
+                acc[k].append(100.0 * (1.0 - abs(m - tv) / tv))
+        status = r.status if r.status == "ok" else f"{r.status} ({r.reason})"
+        cycles.append(r.cycle_s)
+        t.add_row(
+            str(r.bag), str(r.sequence), status, true, meas, err, f"{r.cycle_s:.1f}", ",".join(r.faults)
+        )
+    console = Console(width=None if sys.stdout.isatty() else 150)
+    console.print(t)
+    parts = []
+    for k, vals in acc.items():
+        if vals:
+            parts.append(f"{k} {sum(vals) / len(vals):.2f} %")
+    c = summary.journal_counts
+    console.print(
+        f"mean accuracy (ok bags): {', '.join(parts) or 'n/a'}; "
+        f"mean cycle time {sum(cycles) / max(1, len(cycles)):.1f} s (station clock); "
+        f"journal: {c.get('ok', 0)} ok, {c.get('rejected', 0)} rejected, {c.get('failed', 0)} failed, "
+        f"{c.get('pending', 0)} pending, {c.get('unacked', 0)} unacknowledged; state dir {summary.state_dir}"
+    )
+
+
+def parse_since(text: str) -> datetime:
+    """An ISO 8601 time (naive = UTC) or a relative age like 30m, 2h, 7d."""
+    t = text.strip()
+    units = {"s": 1, "m": 60, "h": 3600, "d": 86400}
+    if t and t[-1] in units and t[:-1].replace(".", "", 1).isdigit():
+        return datetime.now(UTC) - timedelta(seconds=float(t[:-1]) * units[t[-1]])
+    try:
+        dt = datetime.fromisoformat(t)
+    except ValueError:
+        raise EdgeError(
+            f"--since {text!r}: not a time "
+            "(use ISO 8601 like 2026-12-13T08:00:00Z, or an age like 30m, 2h, 7d)"
+        ) from None
+    return dt if dt.tzinfo is not None else dt.replace(tzinfo=UTC)
+
+
+def history(
+    as_json: Annotated[bool, typer.Option("--json", help="One JSON object per record per line.")] = False,
+    as_csv: Annotated[bool, typer.Option("--csv", help="CSV with a header row, for a spreadsheet.")] = False,
+    since: Annotated[
+        str | None, typer.Option("--since", help="ISO 8601 time, or an age: 30m, 2h, 7d.")
+    ] = None,
+    state_dir: Annotated[
+        Path | None, typer.Option("--state-dir", help="Where the journal is (default: config).")
+    ] = None,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="Station TOML config.")] = None,
+) -> None:
+    """Print the result journal."""
+    from edge.config import load_config
+    from edge.controller.journal import HISTORY_KEYS, JournalDb
+
+    if as_json and as_csv:
+        raise _fail("--json and --csv are exclusive")
+    try:
+        cfg = load_config(config)
+        when = parse_since(since) if since is not None else None
+        root = state_dir if state_dir is not None else Path(cfg.station.state_dir)
+        path = root / cfg.journal.file
+        if not path.is_file():
+            raise EdgeError(f"{path}: no journal here (is --state-dir right?)")
+        db = JournalDb(path)
+        try:
+            records = db.history(when)
+        finally:
+            db.close()
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    if as_json:
+        for r in records:
+            typer.echo(json.dumps(r.as_json()))
+        return
+    if as_csv:
+        w = csv.DictWriter(sys.stdout, fieldnames=list(HISTORY_KEYS), lineterminator="\n")
+        w.writeheader()
+        for r in records:
+            w.writerow(r.as_json())
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"journal {path} ({len(records)} records)")
+    for col in ("seq", "arrived (UTC)", "status", "reason", "L mm", "W mm", "H mm", "cycle s", "acked"):
+        t.add_column(col)
+    for r in records:
+        j = r.as_json()
+        t.add_row(
+            str(r.sequence),
+            r.arrived_at[:23],
+            j["status"],
+            r.reason or "",
+            *(f"{v:.1f}" if v is not None else "" for v in (r.length_mm, r.width_mm, r.height_mm)),
+            f"{(r.cycle_time_ms or 0) / 1000:.1f}",
+            "yes" if r.acked else "no",
+        )
+    Console().print(t)
+
+
+def bench_modbus(
+    bags: Annotated[int, typer.Option("--bags", help="Bags measured while the reader polls.")] = 5,
+    interval_ms: Annotated[float, typer.Option("--interval-ms", help="Reader poll period.")] = 10.0,
+    worker: Annotated[
+        str, typer.Option("--worker", help="Measurement worker: process or thread.")
+    ] = "process",
+    time_scale: Annotated[float, typer.Option("--time-scale", help="Simulated time scale.")] = 0.0,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+    config: Annotated[Path | None, typer.Option("--config", "-c")] = None,
+) -> None:
+    """Modbus read latency from a second process while bags are measured, and software time per bag."""
+    from edge.config import load_config
+    from edge.controller.bench import bench_modbus as run_bench
+    from edge.log import configure_logging
+
+    if worker not in ("process", "thread"):
+        raise _fail(f"--worker {worker!r}: must be process or thread")
+    try:
+        cfg = load_config(config)
+        configure_logging("error", "json")
+        out = run_bench(cfg, bags=bags, interval_ms=interval_ms, worker=worker, time_scale=time_scale)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    typer.echo(json.dumps(out) if as_json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+
+
+def bench_soak(
+    bags: Annotated[int, typer.Option("--bags")] = 500,
+    fault_rate: Annotated[
+        float, typer.Option("--fault-rate", help="Share of bags that get a random fault.")
+    ] = 0.1,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+    config: Annotated[Path | None, typer.Option("--config", "-c")] = None,
+) -> None:
+    """Soak: many bags with random faults at time scale 0; lost, duplicated, unacknowledged, memory."""
+    from edge.config import load_config
+    from edge.controller.bench import bench_soak as run_soak
+    from edge.log import configure_logging
+
+    try:
+        cfg = load_config(config)
+        configure_logging("error", "json")
+        out = run_soak(cfg, bags=bags, fault_rate=fault_rate, seed=seed)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    typer.echo(json.dumps(out) if as_json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+    raise typer.Exit(0 if out["passed"] else 1)
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    """Add the controller's commands to the top-level app and its `bench` group."""
+    app.command("run")(run)
+    app.command("history")(history)
+    bench_app.command("modbus")(bench_modbus)
+    bench_app.command("soak")(bench_soak)

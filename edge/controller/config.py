@@ -1,0 +1,73 @@
+"""The controller's config sections: ``[cycle]`` (one bag's sequence), ``[journal]`` and ``[sim]``
+(the simulated station: conveyor, operator, PLC outages)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from edge.config_base import Section, unit
+
+
+class CycleSection(Section):
+    """How one bag is sequenced."""
+
+    conveyor_stop_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        le=300,
+        json_schema_extra=unit("s"),
+        description="Wait this long after an arrival for the PLC to confirm the conveyor stopped",
+    )
+    capture_average: int = Field(1, ge=1, le=30, description="Depth frames averaged (median) per view")
+    camera_timeout_s: float = Field(2.0, gt=0, le=30, json_schema_extra=unit("s"), description="Per grab")
+    capture_retries: int = Field(1, ge=0, le=5, description="Re-grabs of a view after a timeout or bad frame")
+    measure_worker: Literal["process", "thread"] = Field(
+        "process", description="Where the measurement runs: a worker process (default) or a thread"
+    )
+    measure_timeout_s: float = Field(
+        60.0, gt=0, le=600, json_schema_extra=unit("s"), description="A measurement longer than this fails"
+    )
+    status_period_s: float = Field(
+        0.1, gt=0, le=5, json_schema_extra=unit("s"), description="How often status is refreshed on the buses"
+    )
+    keep_captures: int = Field(
+        0, ge=0, le=100000, description="Keep the last N bags' captures in state_dir/captures (0: none)"
+    )
+
+
+class JournalSection(Section):
+    """The result journal (SQLite in the state directory)."""
+
+    file: str = Field("journal.sqlite3", min_length=1, description="File name under station.state_dir")
+
+
+class SimStationSection(Section):
+    """The simulated station (`edge run --sim`): conveyor, operator and PLC behaviour."""
+
+    transport_s: float = Field(
+        2.0, ge=0, le=120, json_schema_extra=unit("s"), description="Conveyor run time to bring the next bag"
+    )
+    cut_fraction: float = Field(0.1, ge=0, le=1, description="Share of bags placed partly out of view")
+    max_angle_error_deg: float = Field(
+        1.5, ge=0, le=5, json_schema_extra=unit("deg"), description="The rig's unknown angle error, at most"
+    )
+    operator_delay_s: float = Field(
+        3.0,
+        ge=0,
+        le=600,
+        json_schema_extra=unit("s"),
+        description="How long the simulated operator takes to release an e-stop or react to a fault",
+    )
+    plc_outage_s: float = Field(
+        4.0, gt=0, le=600, json_schema_extra=unit("s"), description="Length of a plc-disconnect fault"
+    )
+    plc_poll_s: float = Field(0.1, gt=0, le=5, json_schema_extra=unit("s"), description="Simulated PLC scan")
+    camera_outage_s: float = Field(
+        6.0,
+        gt=0,
+        le=600,
+        json_schema_extra=unit("s"),
+        description="How long the camera delivers nothing in a camera-timeout fault",
+    )

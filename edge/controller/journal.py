@@ -1,0 +1,422 @@
+"""The result journal: SQLite in the state directory, so no bag's result is lost or duplicated.
+
+Rules (each one a test in tests/controller/test_journal.py):
+
+* A bag gets its row, and its sequence number, the moment it arrives (`record_arrival`); the row is
+  made final exactly once (`finalise`), as ok, rejected or failed with a reason.  A row still
+  pending when the station starts again is finalised as failed (``aborted``: the station stopped
+  during that bag's cycle), so every bag that arrived ends with exactly one final record.
+* Sequence numbers come from an AUTOINCREMENT key: they only grow, also across restarts and even
+  if rows were deleted.  The PLC sees them modulo 65535 (`wire_sequence`; 0 means "no result").
+* A result is final in the journal (committed with ``synchronous=FULL``) before it is published;
+  results not yet acknowledged are published again, oldest first, after a restart.
+
+The database runs in one worker thread (sqlite3 objects stay on the thread that made them); the
+async `Journal` is the station's handle, `JournalDb` the synchronous core the CLI also reads.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import contextlib
+import sqlite3
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, TypeVar
+
+from edge.errors import EdgeError
+from edge.fieldbus.base import SEQUENCE_MAX
+from edge.results import ReasonCode, ResultStatus
+
+_T = TypeVar("_T")
+
+SCHEMA_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS results (
+    sequence      INTEGER PRIMARY KEY AUTOINCREMENT,
+    arrived_at    TEXT NOT NULL,
+    source        TEXT NOT NULL DEFAULT '',
+    final         INTEGER NOT NULL DEFAULT 0 CHECK (final IN (0, 1)),
+    finished_at   TEXT,
+    status        TEXT CHECK (status IS NULL OR status IN ('ok', 'rejected', 'failed')),
+    reason        TEXT,
+    message       TEXT,
+    length_mm     REAL,
+    width_mm      REAL,
+    height_mm     REAL,
+    volume_l      REAL,
+    cycle_time_ms INTEGER,
+    capture_id    TEXT,
+    published_at  TEXT,
+    acked_at      TEXT
+);
+CREATE INDEX IF NOT EXISTS results_unacked ON results (sequence) WHERE acked_at IS NULL;
+"""
+
+STATUS_NAMES = {ResultStatus.OK: "ok", ResultStatus.REJECTED: "rejected", ResultStatus.FAILED: "failed"}
+STATUS_BY_NAME = {v: k for k, v in STATUS_NAMES.items()}
+
+
+class JournalError(EdgeError, RuntimeError):
+    """The journal file cannot be opened or written, or a rule was about to be broken."""
+
+
+def wire_sequence(sequence: int) -> int:
+    """The journal sequence as the uint16 register carries it: 1..65535, never 0."""
+    if sequence < 1:
+        raise ValueError(f"journal sequence {sequence} must be >= 1")
+    return (sequence - 1) % SEQUENCE_MAX + 1
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+@dataclass(frozen=True)
+class Record:
+    """One journal row."""
+
+    sequence: int
+    arrived_at: str
+    source: str
+    final: bool
+    finished_at: str | None
+    status: str | None
+    reason: str | None
+    message: str | None
+    length_mm: float | None
+    width_mm: float | None
+    height_mm: float | None
+    volume_l: float | None
+    cycle_time_ms: int | None
+    capture_id: str | None
+    published_at: str | None
+    acked_at: str | None
+
+    @property
+    def acked(self) -> bool:
+        return self.acked_at is not None
+
+    @property
+    def wire_sequence(self) -> int:
+        return wire_sequence(self.sequence)
+
+    def as_json(self) -> dict[str, Any]:
+        """The keys `edge history --json` prints."""
+        return {
+            "sequence": self.sequence,
+            "wire_sequence": self.wire_sequence,
+            "status": self.status if self.final else "pending",
+            "reason": self.reason,
+            "message": self.message or None,
+            "length_mm": self.length_mm,
+            "width_mm": self.width_mm,
+            "height_mm": self.height_mm,
+            "volume_l": self.volume_l,
+            "cycle_time_ms": self.cycle_time_ms,
+            "arrived_at": self.arrived_at,
+            "finished_at": self.finished_at,
+            "published_at": self.published_at,
+            "acked": self.acked,
+            "acked_at": self.acked_at,
+            "source": self.source,
+            "capture_id": self.capture_id,
+        }
+
+
+HISTORY_KEYS = (
+    "sequence",
+    "wire_sequence",
+    "status",
+    "reason",
+    "message",
+    "length_mm",
+    "width_mm",
+    "height_mm",
+    "volume_l",
+    "cycle_time_ms",
+    "arrived_at",
+    "finished_at",
+    "published_at",
+    "acked",
+    "acked_at",
+    "source",
+    "capture_id",
+)
+"""The keys of `Record.as_json`, in order (the CSV columns of `edge history --csv`)."""
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a bag ended as, for `JournalDb.finalise`."""
+
+    status: ResultStatus
+    reason: ReasonCode = ReasonCode.NONE
+    message: str = ""
+    length_mm: float | None = None
+    width_mm: float | None = None
+    height_mm: float | None = None
+    volume_l: float | None = None
+    cycle_time_ms: int = 0
+    capture_id: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.status not in STATUS_NAMES:
+            raise ValueError(f"a final record is ok, rejected or failed, not {self.status.name}")
+        dims = (self.length_mm, self.width_mm, self.height_mm)
+        if self.status is ResultStatus.OK and any(d is None for d in dims):
+            raise ValueError("an ok result needs length, width and height")
+        if self.status is ResultStatus.OK and self.reason is not ReasonCode.NONE:
+            raise ValueError(f"an ok result carries no reason, got {self.reason.slug}")
+        if self.status is not ResultStatus.OK and self.reason is ReasonCode.NONE:
+            raise ValueError(f"a {STATUS_NAMES[self.status]} result needs a reason")
+
+
+class JournalDb:
+    """The synchronous journal; use from one thread at a time."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        except (OSError, sqlite3.Error) as exc:
+            raise JournalError(f"{self.path}: cannot open the journal ({exc})") from None
+        try:
+            self._db.row_factory = sqlite3.Row
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.execute("PRAGMA busy_timeout=5000")
+            with self._tx():
+                for stmt in _SCHEMA.strip().split(";"):
+                    if stmt.strip():
+                        self._db.execute(stmt)
+                row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
+                if row is None:
+                    self._db.execute("INSERT INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
+                elif row[0] != str(SCHEMA_VERSION):
+                    raise JournalError(
+                        f"{self.path}: journal schema {row[0]} is not the supported {SCHEMA_VERSION}"
+                    )
+            self._db.execute("PRAGMA quick_check").fetchone()
+        except sqlite3.DatabaseError as exc:
+            self._db.close()
+            raise JournalError(f"{self.path}: not a usable journal database ({exc})") from None
+        except BaseException:
+            self._db.close()
+            raise
+
+    def __repr__(self) -> str:
+        return f"<JournalDb {self.path}>"
+
+    @contextlib.contextmanager
+    def _tx(self) -> Iterator[None]:
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            yield
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
+        self._db.execute("COMMIT")
+
+    def close(self) -> None:
+        with contextlib.suppress(sqlite3.Error):
+            self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        self._db.close()
+
+    # -- writes -------------------------------------------------------------------------------------
+
+    def record_arrival(self, source: str = "") -> int:
+        """A bag arrived: its row and sequence number, committed."""
+        with self._write("record the arrival"), self._tx():
+            cur = self._db.execute("INSERT INTO results (arrived_at, source) VALUES (?, ?)", (_now(), source))
+            assert cur.lastrowid is not None
+            return int(cur.lastrowid)
+
+    def finalise(self, sequence: int, outcome: Outcome) -> Record:
+        """Make the bag's record final; a second final record for the same bag is refused."""
+        with self._write(f"finalise sequence {sequence}"), self._tx():
+            cur = self._db.execute(
+                "UPDATE results SET final=1, finished_at=?, status=?, reason=?, message=?, length_mm=?, "
+                "width_mm=?, height_mm=?, volume_l=?, cycle_time_ms=?, capture_id=? "
+                "WHERE sequence=? AND final=0",
+                (
+                    _now(),
+                    STATUS_NAMES[outcome.status],
+                    None if outcome.reason is ReasonCode.NONE else outcome.reason.slug,
+                    outcome.message,
+                    outcome.length_mm,
+                    outcome.width_mm,
+                    outcome.height_mm,
+                    outcome.volume_l,
+                    outcome.cycle_time_ms,
+                    outcome.capture_id,
+                    sequence,
+                ),
+            )
+            if cur.rowcount != 1:
+                known = self._db.execute("SELECT final FROM results WHERE sequence=?", (sequence,)).fetchone()
+                why = "no such bag" if known is None else "it already has its final record"
+                raise JournalError(f"journal: cannot finalise sequence {sequence}: {why}")
+        rec = self.get(sequence)
+        assert rec is not None
+        return rec
+
+    def mark_published(self, sequence: int) -> None:
+        with self._write(f"mark sequence {sequence} published"), self._tx():
+            self._db.execute(
+                "UPDATE results SET published_at=? WHERE sequence=? AND published_at IS NULL",
+                (_now(), sequence),
+            )
+
+    def mark_acked(self, sequence: int) -> bool:
+        """Record the PLC's acknowledgement; False if it was already recorded (a repeated ack)."""
+        with self._write(f"mark sequence {sequence} acknowledged"), self._tx():
+            cur = self._db.execute(
+                "UPDATE results SET acked_at=? WHERE sequence=? AND final=1 AND acked_at IS NULL",
+                (_now(), sequence),
+            )
+            return cur.rowcount == 1
+
+    def recover(self) -> list[int]:
+        """At start-up: finalise bags whose cycle was cut short; returns their sequences."""
+        with self._write("recover unfinished bags"), self._tx():
+            rows = self._db.execute("SELECT sequence FROM results WHERE final=0 ORDER BY sequence").fetchall()
+            for (seq,) in rows:
+                self._db.execute(
+                    "UPDATE results SET final=1, finished_at=?, status='failed', reason=?, message=? "
+                    "WHERE sequence=? AND final=0",
+                    (_now(), ReasonCode.ABORTED.slug, "the station stopped during this bag's cycle", seq),
+                )
+        return [int(r[0]) for r in rows]
+
+    @contextlib.contextmanager
+    def _write(self, what: str) -> Iterator[None]:
+        try:
+            yield
+        except sqlite3.Error as exc:
+            raise JournalError(f"{self.path}: cannot {what} ({exc})") from exc
+
+    # -- reads --------------------------------------------------------------------------------------
+
+    def get(self, sequence: int) -> Record | None:
+        row = self._db.execute("SELECT * FROM results WHERE sequence=?", (sequence,)).fetchone()
+        return None if row is None else _record(row)
+
+    def unacked(self) -> list[Record]:
+        """Final results the PLC has not acknowledged, oldest first (the publish queue)."""
+        rows = self._db.execute(
+            "SELECT * FROM results WHERE final=1 AND acked_at IS NULL ORDER BY sequence"
+        ).fetchall()
+        return [_record(r) for r in rows]
+
+    def history(self, since: datetime | None = None) -> list[Record]:
+        try:
+            if since is None:
+                rows = self._db.execute("SELECT * FROM results ORDER BY sequence").fetchall()
+            else:
+                rows = self._db.execute(
+                    "SELECT * FROM results WHERE arrived_at >= ? ORDER BY sequence",
+                    (since.astimezone(UTC).isoformat(timespec="milliseconds"),),
+                ).fetchall()
+        except sqlite3.DatabaseError as exc:
+            raise JournalError(f"{self.path}: cannot read the journal ({exc})") from None
+        return [_record(r) for r in rows]
+
+    def last_sequence(self) -> int:
+        row = self._db.execute("SELECT seq FROM sqlite_sequence WHERE name='results'").fetchone()
+        return int(row[0]) if row is not None else 0
+
+    def counts(self) -> dict[str, int]:
+        out = dict.fromkeys(("ok", "rejected", "failed", "pending", "unacked"), 0)
+        for status, final, acked, n in self._db.execute(
+            "SELECT status, final, acked_at IS NOT NULL, count(*) FROM results GROUP BY 1, 2, 3"
+        ):
+            if not final:
+                out["pending"] += n
+                continue
+            out[status] += n
+            if not acked:
+                out["unacked"] += n
+        return out
+
+
+def _record(row: sqlite3.Row) -> Record:
+    return Record(
+        sequence=int(row["sequence"]),
+        arrived_at=row["arrived_at"],
+        source=row["source"],
+        final=bool(row["final"]),
+        finished_at=row["finished_at"],
+        status=row["status"],
+        reason=row["reason"],
+        message=row["message"],
+        length_mm=row["length_mm"],
+        width_mm=row["width_mm"],
+        height_mm=row["height_mm"],
+        volume_l=row["volume_l"],
+        cycle_time_ms=row["cycle_time_ms"],
+        capture_id=row["capture_id"],
+        published_at=row["published_at"],
+        acked_at=row["acked_at"],
+    )
+
+
+class Journal:
+    """The station's async handle: every call runs on the journal's own thread, one at a time."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal")
+        self._db: JournalDb | None = None
+
+    async def _run(self, fn: Callable[..., _T], *args: Any) -> _T:
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._pool, fn, *args)
+
+    @property
+    def db(self) -> JournalDb:
+        if self._db is None:
+            raise JournalError(f"{self.path}: journal is not open")
+        return self._db
+
+    async def open(self) -> list[int]:
+        """Open (creating if needed) and recover; returns the sequences finalised by recovery."""
+        self._db = await self._run(JournalDb, self.path)
+        return await self._run(self._db.recover)
+
+    async def record_arrival(self, source: str = "") -> int:
+        return await self._run(self.db.record_arrival, source)
+
+    async def finalise(self, sequence: int, outcome: Outcome) -> Record:
+        return await self._run(self.db.finalise, sequence, outcome)
+
+    async def mark_published(self, sequence: int) -> None:
+        await self._run(self.db.mark_published, sequence)
+
+    async def mark_acked(self, sequence: int) -> bool:
+        return await self._run(self.db.mark_acked, sequence)
+
+    async def unacked(self) -> list[Record]:
+        return await self._run(self.db.unacked)
+
+    async def get(self, sequence: int) -> Record | None:
+        return await self._run(self.db.get, sequence)
+
+    async def history(self) -> list[Record]:
+        return await self._run(self.db.history)
+
+    async def counts(self) -> dict[str, int]:
+        return await self._run(self.db.counts)
+
+    async def aclose(self) -> None:
+        """Flush (checkpoint the WAL) and close; safe to call twice."""
+        db, self._db = self._db, None
+        if db is not None:
+            await self._run(db.close)
+        self._pool.shutdown(wait=True)
