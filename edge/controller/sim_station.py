@@ -135,9 +135,21 @@ class LinePlc(SimulatedPlc):
         self.state = State.STOPPED
         self.status_bits = 0
         self._last_command: tuple[State, float] | None = None
+        self._closing = False
+
+    async def aclose(self) -> None:
+        # pymodbus can swallow a cancellation that lands inside a request, so the loop also has a
+        # flag, and the cancel is repeated until the task has really ended.
+        self._closing = True
+        task = self._task
+        while task is not None and not task.done():
+            task.cancel()
+            await asyncio.wait({task}, timeout=0.2)
+        self._task = None
+        await super().aclose()
 
     async def _run(self) -> None:
-        while True:
+        while not self._closing:
             if self.online:
                 with hold_time(self.clock):
                     try:
