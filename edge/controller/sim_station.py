@@ -22,6 +22,7 @@ import asyncio
 import contextlib
 import math
 import signal
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -440,16 +441,23 @@ class SimulatedStation:
         from edge.fieldbus.opcua_server import OpcUaServer
 
         for ep in self.hub.endpoints:
-            if isinstance(ep, OpcUaServer) and ep._server is not None:
-                port = ep._server.bserver._server.sockets[0].getsockname()[1]  # type: ignore[union-attr]
-                return f"opc.tcp://{ep.cfg.bind_host}:{port}/edge/"
+            if isinstance(ep, OpcUaServer):
+                return ep.endpoint_url
         return None
 
     def request_stop(self) -> None:
         self._stop.set()
 
-    async def run(self, *, on_progress: Any = None, ready: asyncio.Event | None = None) -> RunSummary:
-        """Run until ``bags`` bags are final and acknowledged (or until `request_stop`)."""
+    async def run(
+        self,
+        *,
+        on_progress: Callable[[int], None] | None = None,
+        on_done: Callable[[], Awaitable[None]] | None = None,
+    ) -> RunSummary:
+        """Run until ``bags`` bags are final and acknowledged (or until `request_stop`).
+
+        ``on_done`` runs after the last bag, while every server still answers (tests read the
+        registers and the OPC UA nodes there)."""
         self.state_dir.mkdir(parents=True, exist_ok=True)
         await self._assemble()
         plant_task: asyncio.Task[None] | None = None
@@ -468,9 +476,9 @@ class SimulatedStation:
             self.plc = LinePlc("127.0.0.1", self.modbus_port, station=self)
             await self.plc.start()
             line_task = asyncio.ensure_future(self._line(on_progress))
-            if ready is not None:
-                ready.set()
             await self._until_done(line_task)
+            if on_done is not None and self.station.failure is None:
+                await on_done()
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -509,7 +517,7 @@ class SimulatedStation:
             self.station.recovered,
             self.station.publisher.republished,
             self.modbus_port,
-            None,
+            self.opcua_url,
             self.state_dir,
             self.stopped_by_signal,
         )
@@ -534,7 +542,7 @@ class SimulatedStation:
             stop.cancel()
             failed.cancel()
 
-    async def _line(self, on_progress: Any) -> None:
+    async def _line(self, on_progress: Callable[[int], None] | None) -> None:
         """The conveyor and the PLC's line logic: one bag at a time, each after the last was acked."""
         n = 0
         obs = self.observer

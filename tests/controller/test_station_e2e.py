@@ -1,0 +1,121 @@
+"""The whole simulated station over real loopback sockets, with faults: the journal, the Modbus
+registers (read by a second, real pymodbus client) and the OPC UA nodes (a real asyncua client)
+must agree, and every bag must end with exactly one final, acknowledged record."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+from typing import Any
+
+import pytest
+from asyncua import Client
+from pymodbus.client import AsyncModbusTcpClient
+
+from edge.config import StationConfig
+from edge.controller.fault_plan import parse_faults
+from edge.controller.journal import JournalDb, wire_sequence
+from edge.controller.sim_station import SimulatedStation
+from edge.fieldbus.registers import (
+    BY_NAME,
+    RESULT_BLOCK_COUNT,
+    RESULT_BLOCK_START,
+    StatusBit,
+    value_from_words,
+)
+from edge.packml import State
+
+pytestmark = [pytest.mark.anyio, pytest.mark.timeout(240)]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _reg(words: list[int], name: str) -> Any:
+    r = BY_NAME[name]
+    raw = value_from_words(words[r.address : r.address + r.width], r.type, "ABCD")
+    return raw / r.scale if r.scale != 1 else raw
+
+
+async def test_simulated_station_end_to_end_with_faults(tmp_path: Path) -> None:
+    cfg = StationConfig.model_validate({"sim": {"cut_fraction": 0.0, "operator_delay_s": 1.0}})
+    sim = SimulatedStation(
+        cfg, bags=4, faults=parse_faults("plc-disconnect@1,estop@2,bad-frame@3,camera-timeout@4", 4),
+        seed=5, time_scale=0.0, modbus_port=_free_port(), opcua_port=_free_port(), state_dir=tmp_path,
+    )  # fmt: skip
+    seen: dict[str, Any] = {}
+
+    async def read_buses() -> None:
+        # A second Modbus client, as another PLC or an HMI would read the station.
+        client = AsyncModbusTcpClient("127.0.0.1", port=sim.modbus_port, timeout=3, retries=0)
+        assert await client.connect()
+        try:
+            rr = await client.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT)
+            assert not rr.isError()
+            seen["modbus"] = list(rr.registers)
+        finally:
+            client.close()
+        url = sim.opcua_url
+        assert url is not None
+        async with Client(url, timeout=5) as c:
+            ns = await c.get_namespace_index(f"urn:edge:{cfg.station.name}")
+            meas = await c.nodes.objects.get_child([f"{ns}:{cfg.station.name}", f"{ns}:Measurement"])
+            seen["opcua"] = {
+                name: await (await meas.get_child([f"{ns}:{name}"])).read_value()
+                for name in ("Sequence", "Length", "Width", "Height", "Status", "ReasonCode")
+            }
+            stats = await c.nodes.objects.get_child([f"{ns}:{cfg.station.name}", f"{ns}:Statistics"])
+            seen["failed"] = await (await stats.get_child([f"{ns}:BagsFailed"])).read_value()
+
+    summary = await sim.run(on_done=read_buses)
+
+    # The journal: one final, acknowledged record per bag, sequences 1..4, the documented outcomes.
+    db = JournalDb(tmp_path / cfg.journal.file)
+    records = db.history()
+    db.close()
+    assert [r.sequence for r in records] == [1, 2, 3, 4]
+    assert all(r.final and r.acked and r.published_at for r in records)
+    by_seq = {r.sequence: r for r in records}
+    assert by_seq[1].status == "ok"  # its result waited out the PLC outage, then was acknowledged
+    assert (by_seq[2].status, by_seq[2].reason) == ("failed", "interlock")  # e-stop mid-move
+    assert by_seq[3].status == "ok"  # the torn frame was caught and the view grabbed again
+    assert (by_seq[4].status, by_seq[4].reason) == ("failed", "camera_timeout")
+    assert summary.journal_counts == {"ok": 2, "rejected": 0, "failed": 2, "pending": 0, "unacked": 0}
+    assert [sorted(r.faults) for r in summary.rows] == [
+        ["plc-disconnect"],
+        ["estop"],
+        ["bad-frame"],
+        ["camera-timeout"],
+    ]
+
+    # The ok bags are measured to within a few millimetres of the simulator's truth.
+    for row in summary.rows:
+        if row.status == "ok":
+            assert row.true_mm is not None and row.measured_mm is not None
+            for t, m in zip(row.true_mm, row.measured_mm, strict=True):
+                assert abs(m - t) < 15.0, (row.bag, row.true_mm, row.measured_mm)
+
+    # Registers and OPC UA show the last result, and agree with the journal.
+    last = records[-1]
+    words = seen["modbus"]
+    assert _reg(words, "sequence") == wire_sequence(last.sequence)
+    assert _reg(words, "result_status") == 3 and _reg(words, "reason_code") == 7  # failed, camera_timeout
+    assert not words[BY_NAME["status_bits"].address] >> StatusBit.RESULT_VALID & 1  # acknowledged
+    assert _reg(words, "packml_state") == int(State.EXECUTE)
+    ua_vals = seen["opcua"]
+    assert ua_vals["Sequence"] == wire_sequence(last.sequence)
+    assert (ua_vals["Status"], ua_vals["ReasonCode"]) == (3, 7)
+    assert seen["failed"] == 2
+
+    ok_last = by_seq[3]
+    # The last ok result as the PLC received it over Modbus equals the journal's figures.
+    plc_got = {int(v["sequence"]): v for v in sim.plc.received}
+    got = plc_got[wire_sequence(ok_last.sequence)]
+    assert got["length_mm"] == pytest.approx(ok_last.length_mm, abs=1e-3)
+    assert got["width_mm"] == pytest.approx(ok_last.width_mm, abs=1e-3)
+    assert got["height_mm"] == pytest.approx(ok_last.height_mm, abs=1e-3)
+    assert sorted(plc_got) == [1, 2, 3, 4]  # each result reached the PLC exactly once
+    assert len(sim.plc.received) == 4
