@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/edge demo
+	$(VENV)/bin/edge run --sim --bags 5 --time-scale 0 --state-dir state/demo
 
 test: $(STAMP)
 	$(PY) -m pytest

@@ -104,6 +104,8 @@ class CycleReport:
     real_total_s: float = 0.0
     waits_s: dict[str, float] = field(default_factory=dict)  # motion, grab, conveyor, ack (real time)
     measure: MeasureOutcome | None = None
+    measure_wall: tuple[float, float] | None = None  # wall-clock span of the measurement (benchmarks)
+    real_wall_start: float = field(default_factory=time.time)
 
     @property
     def software_s(self) -> float:
@@ -747,6 +749,7 @@ class Station:
             path=Path(f"bag-{self.sequencer.sequence:08d}"),
         )
         self._capture_obj = capture
+        wall0 = time.time()
         try:
             with hold_time(self.clock):
                 outcome = await self.measurer.measure(capture, self.cfg.cycle.measure_timeout_s)
@@ -754,6 +757,7 @@ class Station:
             outcome = MeasureOutcome(ResultStatus.FAILED, ReasonCode.PIPELINE_ERROR, str(exc))
         if self._report is not None:
             self._report.measure = outcome
+            self._report.measure_wall = (wall0, time.time())
         await self._keep_capture(capture)
         return sq.Measured(outcome.status, outcome.reason, outcome.message)
 

@@ -1,0 +1,206 @@
+"""Station benchmarks (commands, not timed tests): `edge bench modbus` and `edge bench soak`.
+
+* modbus: a second *process* polls the Modbus server (FC3, the 21-register result block) every
+  ``interval_ms`` while the simulated station measures bags; p50/p99/max latency overall and
+  restricted to the moments a measurement was running, plus software time per bag.
+* soak: many bags with random faults at time scale 0; counts lost, duplicated and unacknowledged
+  results and the resident memory growth of the station process (and of its measurement worker).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import multiprocessing
+import os
+import socket
+import statistics
+import tempfile
+import time
+from multiprocessing.synchronize import Event as MpEvent
+from pathlib import Path
+from typing import Any
+
+from edge.config import StationConfig
+from edge.controller.fault_plan import random_faults
+from edge.controller.journal import JournalDb, wire_sequence
+from edge.controller.sim_station import SimulatedStation
+from edge.errors import EdgeError
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _reader(port: int, interval_s: float, stop: MpEvent, out: Any) -> None:
+    """The second process: poll like a PLC and record (wall time, latency) of each read."""
+    from pymodbus.client import ModbusTcpClient
+
+    from edge.fieldbus.registers import RESULT_BLOCK_COUNT, RESULT_BLOCK_START
+
+    client = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
+    samples: list[tuple[float, float]] = []
+    errors = 0
+    while not stop.is_set() and not client.connect():
+        time.sleep(0.2)
+    next_t = time.perf_counter()
+    while not stop.is_set():
+        t0 = time.perf_counter()
+        try:
+            rr = client.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT)
+            ok = not rr.isError()
+        except Exception:  # a dropped connection is counted, and the reader reconnects
+            ok = False
+            client.close()
+            client.connect()
+        dt = time.perf_counter() - t0
+        if ok:
+            samples.append((time.time(), dt * 1000.0))
+        else:
+            errors += 1
+        next_t += interval_s
+        time.sleep(max(0.0, next_t - time.perf_counter()))
+    client.close()
+    out.put((samples, errors))
+
+
+def _pct(values: list[float], q: float) -> float:
+    if not values:
+        return float("nan")
+    s = sorted(values)
+    k = min(len(s) - 1, max(0, round(q / 100.0 * (len(s) - 1))))
+    return round(s[k], 3)
+
+
+def _rss_mb(pid: int | None = None) -> float:
+    path = f"/proc/{pid or os.getpid()}/status"
+    try:
+        with open(path, encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _children() -> list[int]:
+    try:
+        with open(f"/proc/{os.getpid()}/task/{os.getpid()}/children", encoding="ascii") as fh:
+            return [int(p) for p in fh.read().split()]
+    except OSError:
+        return []
+
+
+def bench_modbus(
+    cfg: StationConfig, *, bags: int, interval_ms: float, worker: str, time_scale: float
+) -> dict[str, Any]:
+    if bags < 1 or not interval_ms > 0:
+        raise EdgeError("--bags must be >= 1 and --interval-ms > 0")
+    state = Path(tempfile.mkdtemp(prefix="edge-bench-modbus-"))
+    port = _free_port()
+    sim = SimulatedStation(cfg, bags=bags, seed=1, time_scale=time_scale, modbus_port=port,
+                           opcua_port=_free_port(), state_dir=state, measure_worker=worker)  # fmt: skip
+    ctx = multiprocessing.get_context("spawn")
+    stop = ctx.Event()
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_reader, args=(port, interval_ms / 1000.0, stop, queue), daemon=True)
+    proc.start()
+
+    async def done() -> None:
+        stop.set()
+
+    try:
+        summary = asyncio.run(sim.run(on_done=done))
+        samples, errors = queue.get(timeout=30)
+    finally:
+        stop.set()
+        proc.join(timeout=10)
+    windows = [r.measure_wall for r in sim.station.reports if r.measure_wall is not None]
+    # Start-up (the OPC UA server generating its key, the worker importing open3d) is not the
+    # steady state a PLC lives with: count from the first bag's arrival on.
+    first = min((r.real_wall_start for r in sim.station.reports), default=0.0)
+    samples = [(t, ms) for t, ms in samples if t >= first]
+    lat = [ms for _, ms in samples]
+    during = [ms for t, ms in samples if any(a <= t <= b for a, b in windows)]
+    soft = [r.software_ms for r in summary.rows]
+    meas = [r.measure_ms for r in summary.rows if r.measure_ms > 0]
+    return {
+        "bags": bags,
+        "worker": worker,
+        "reads": len(lat),
+        "read_errors": errors,
+        "p50_ms": _pct(lat, 50),
+        "p99_ms": _pct(lat, 99),
+        "max_ms": round(max(lat), 3) if lat else None,
+        "reads_while_measuring": len(during),
+        "p50_ms_while_measuring": _pct(during, 50),
+        "p99_ms_while_measuring": _pct(during, 99),
+        "max_ms_while_measuring": round(max(during), 3) if during else None,
+        "software_ms_per_bag_median": round(statistics.median(soft), 1) if soft else None,
+        "software_ms_per_bag_max": round(max(soft), 1) if soft else None,
+        "measure_ms_median": round(statistics.median(meas), 1) if meas else None,
+        "software_ms_excluding_measure_median": round(
+            statistics.median([r.software_ms - r.measure_ms for r in summary.rows]), 1
+        ),
+    }
+
+
+def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -> dict[str, Any]:
+    if bags < 1:
+        raise EdgeError(f"--bags {bags}: must be at least 1")
+    plan = random_faults(bags, fault_rate, seed)
+    state = Path(tempfile.mkdtemp(prefix="edge-bench-soak-"))
+    sim = SimulatedStation(cfg, bags=bags, faults=plan, seed=seed, time_scale=0.0, modbus_port=_free_port(),
+                           opcua_port=_free_port(), state_dir=state)  # fmt: skip
+    rss: dict[str, float] = {}
+    warm = min(20, max(1, bags // 10))
+    t0 = time.perf_counter()
+
+    def progress(n: int) -> None:
+        if n == 1:
+            rss["first"] = _rss_mb()
+        if n == warm:
+            rss["warm"] = _rss_mb()
+            rss["worker_warm"] = sum(_rss_mb(p) for p in _children())
+        if n == bags:
+            rss["end"] = _rss_mb()
+            rss["worker_end"] = sum(_rss_mb(p) for p in _children())
+
+    summary = asyncio.run(sim.run(on_progress=progress))
+    wall = time.perf_counter() - t0
+    db = JournalDb(state / cfg.journal.file)
+    records = db.history()
+    db.close()
+    seqs = [r.sequence for r in records]
+    received = [int(v["sequence"]) for v in sim.plc.received]
+    expected_wire = [wire_sequence(s) for s in seqs]
+    lost = bags - sum(1 for r in records if r.final)
+    duplicated = (len(seqs) - len(set(seqs))) + (len(received) - len(set(received)))
+    unacked = sum(1 for r in records if not r.acked)
+    growth = rss.get("end", float("nan")) - rss.get("warm", float("nan"))
+    statuses: dict[str, int] = {}
+    for r in records:
+        statuses[f"{r.status}/{r.reason or '-'}"] = statuses.get(f"{r.status}/{r.reason or '-'}", 0) + 1
+    return {
+        "bags": bags,
+        "faults_planned": len(plan.by_bag),
+        "faults": plan.describe(),
+        "records": len(records),
+        "lost": lost,
+        "duplicated": duplicated,
+        "unacknowledged": unacked,
+        "plc_received_in_order": received == expected_wire,
+        "outcomes": statuses,
+        "rss_mb_after_first_bag": round(rss.get("first", float("nan")), 1),
+        f"rss_mb_after_{warm}_bags": round(rss.get("warm", float("nan")), 1),
+        "rss_mb_end": round(rss.get("end", float("nan")), 1),
+        "rss_growth_mb_after_warmup": round(growth, 1),
+        "worker_rss_mb_warm": round(rss.get("worker_warm", float("nan")), 1),
+        "worker_rss_mb_end": round(rss.get("worker_end", float("nan")), 1),
+        "wall_s": round(wall, 1),
+        "state_dir": str(state),
+        "passed": lost == 0 and duplicated == 0 and unacked == 0 and len(records) == bags and growth <= 20.0,
+        "summary_rows": len(summary.rows),
+    }

@@ -1,0 +1,100 @@
+"""The maintenance API the technician's CLI uses: rig moves only in Maintenance, only with the
+interlocks made; status is plain data."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+
+from edge.config import StationConfig
+from edge.controller.sim_station import SimulatedStation
+from edge.controller.station import StationError
+from edge.fieldbus.base import PeerHeartbeat
+from edge.packml import Command, State, UnitMode
+from edge.vision.capture import read_capture
+
+pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]
+
+
+@pytest.fixture
+async def sim(tmp_path: Path) -> AsyncIterator[SimulatedStation]:
+    s = SimulatedStation(
+        StationConfig(), bags=None, time_scale=0.0, state_dir=tmp_path, measure_worker="thread"
+    )
+    await s._assemble()  # the real station on the simulated plant; no sockets (the hub is not started)
+    s.plant.publish()
+    tasks = [asyncio.ensure_future(s.plant.run())]
+
+    async def plc_heartbeat() -> None:
+        n = 0
+        while True:
+            n += 1
+            s.station.handle_event(PeerHeartbeat(n, "test"))
+            await s.clock.sleep(0.1)
+
+    tasks.append(asyncio.ensure_future(plc_heartbeat()))
+    await s.station.start()
+    try:
+        yield s
+    finally:
+        await s.station.aclose()
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+
+
+async def _until(sim: SimulatedStation, state: State) -> None:
+    for _ in range(2000):
+        if sim.station.machine.state is state:
+            return
+        await sim.clock.sleep(0.05)
+    raise AssertionError(f"station never reached {state.name}; it is in {sim.station.machine.state.name}")
+
+
+async def test_moves_need_maintenance_mode_and_the_interlocks(sim: SimulatedStation, tmp_path: Path) -> None:
+    st = sim.station
+    with pytest.raises(StationError, match="jog needs unit mode Maintenance"):
+        await st.jog(-30.0)
+    st.set_unit_mode("maintenance")
+    assert await st.command(Command.RESET)
+    await _until(sim, State.IDLE)  # Resetting homed the rig
+    assert st.rig.homed
+
+    assert await st.jog(-30.0) == pytest.approx(-30.0, abs=0.3)
+    status = st.status()
+    assert status["state"] == "Idle" and status["unit_mode"] == "Maintenance" and status["rig"]["homed"]
+    assert status["interlocks"]["guard_closed"] and status["fault"] is None
+
+    sim.plant.guard_closed = False
+    await sim.clock.sleep(0.2)
+    with pytest.raises(StationError, match=r"jog refused: guard_closed does not hold"):
+        await st.jog(10.0)
+    assert st.rig.rail.position_deg == pytest.approx(-30.0, abs=0.3)  # nothing moved
+    sim.plant.guard_closed = True
+    await sim.clock.sleep(0.2)
+
+    await sim.conveyor.next_bag()
+    out = await st.capture(tmp_path / "cap")
+    cap = read_capture(out)
+    assert [f.angle_deg for f in cap.frames] == [-60.0, 0.0, 60.0]
+    assert all(f.camera_to_world is not None for f in cap.frames)
+
+    with pytest.raises(StationError, match="unit mode 'turbo' is not one of"):
+        st.set_unit_mode("turbo")
+    assert st.machine.mode is UnitMode.MAINTENANCE
+
+
+async def test_reset_reports_the_fault_it_cleared(sim: SimulatedStation) -> None:
+    st = sim.station
+    sim.plant.estop_healthy = False
+    await sim.clock.sleep(0.2)
+    with pytest.raises(StationError, match="reset refused: estop_healthy does not hold"):
+        await st.reset()
+    sim.plant.estop_healthy = True
+    await sim.clock.sleep(0.2)
+    cleared = await st.reset()
+    assert cleared is not None and "ESTOP_CHAIN_OPEN" in cleared
+    assert st.status()["fault"] is None
