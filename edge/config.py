@@ -75,9 +75,9 @@ class StationConfig(Section):
     gpio: GpioSection = Field(default_factory=lambda: GpioSection.model_validate({}))
     motion: MotionSection = Field(default_factory=lambda: MotionSection())
     safety: SafetySection = Field(default_factory=lambda: SafetySection())
-    cycle: CycleSection = Field(default_factory=lambda: CycleSection())
-    journal: JournalSection = Field(default_factory=lambda: JournalSection())
-    sim: SimStationSection = Field(default_factory=lambda: SimStationSection())
+    cycle: CycleSection = Field(default_factory=lambda: CycleSection.model_validate({}))
+    journal: JournalSection = Field(default_factory=lambda: JournalSection.model_validate({}))
+    sim: SimStationSection = Field(default_factory=lambda: SimStationSection.model_validate({}))
 
 
 def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str | None, str | None]:

@@ -26,7 +26,8 @@ def test_a_good_spec_maps_bags_to_faults() -> None:
         ("estop", "--faults item 'estop': expected NAME@BAG, e.g. estop@3"),
         (
             "fire@2",
-            "--faults item 'fire@2': unknown fault 'fire' (known: plc-disconnect, estop, camera-timeout, stall, bad-frame)",
+            "--faults item 'fire@2': unknown fault 'fire' "
+            "(known: plc-disconnect, estop, camera-timeout, stall, bad-frame)",
         ),
         ("stall@two", "--faults item 'stall@two': bag 'two' is not a whole number"),
         ("stall@0", "--faults item 'stall@0': bag numbers start at 1"),

@@ -57,7 +57,8 @@ def test_a_good_bag_runs_the_whole_cycle_in_order() -> None:
     cmds = drive(seqr, {}, sq.BagArrived())
     assert cmds == [
         sq.JournalArrival(), sq.CheckPermissives(), sq.WaitConveyorStopped(),
-        sq.MoveTo(-60.0), sq.Capture(-60.0), sq.MoveTo(0.0), sq.Capture(0.0), sq.MoveTo(60.0), sq.Capture(60.0),
+        sq.MoveTo(-60.0), sq.Capture(-60.0), sq.MoveTo(0.0), sq.Capture(0.0),
+        sq.MoveTo(60.0), sq.Capture(60.0),
         sq.Park(), sq.Measure(), sq.JournalResult(7, ResultStatus.OK, ReasonCode.NONE, ""),
         sq.Publish(7), sq.WaitAck(7), sq.CycleDone(7, ResultStatus.OK, ReasonCode.NONE),
     ]  # fmt: skip
