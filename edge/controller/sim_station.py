@@ -33,7 +33,7 @@ from edge.clock import Clock, MonotonicClock, VirtualClock, hold_time
 from edge.config import StationConfig
 from edge.controller import sequencer as sq
 from edge.controller.fault_plan import NO_FAULTS, FaultName, FaultPlan
-from edge.controller.journal import Journal, Record
+from edge.controller.journal import Journal, JournalDb, Record
 from edge.controller.measure import MeasureWorker
 from edge.controller.station import CycleReport, Station
 from edge.errors import EdgeError
@@ -229,7 +229,7 @@ class _Faults:
     def __init__(self, sim: SimulatedStation, plan: FaultPlan) -> None:
         self.sim = sim
         self.plan = plan
-        self.by_sequence: dict[int, SimBag] = {}
+        self.truth_by_sequence: dict[int, dict[str, Any]] = {}
         self.done: dict[int, tuple[Record, CycleReport]] = {}
         self.done_event = asyncio.Event()
         self._tasks: set[asyncio.Task[None]] = set()
@@ -241,8 +241,9 @@ class _Faults:
         t.add_done_callback(self._tasks.discard)
 
     def on_arrival(self, sequence: int, bag: int) -> None:
+        # Only the truth is kept: the bag's ray-casting scene goes when the bag leaves the station.
         if self.sim.conveyor.at_station is not None:
-            self.by_sequence[sequence] = self.sim.conveyor.at_station
+            self.truth_by_sequence[sequence] = self.sim.conveyor.at_station.truth
 
     async def on_step(self, sequence: int, bag: int, command: sq.Command) -> None:
         faults = self.plan.at(bag)
@@ -499,16 +500,17 @@ class SimulatedStation:
             if plant_task is not None:
                 plant_task.cancel()
                 await asyncio.gather(plant_task, return_exceptions=True)
-        counts = Journal(self.state_dir / self.cfg.journal.file)
-        await counts.open()
+        # Read back what the run left in the journal (without recovering: a bag cut short by a
+        # signal stays pending, for the next start to finalise and publish).
+        db = JournalDb(self.state_dir / self.cfg.journal.file)
         try:
-            journal_counts = await counts.counts()
-            rows = summary_rows
-            acked = {r.sequence for r in await counts.history() if r.acked}
-            for row in rows:
-                row.acked = row.sequence in acked
+            journal_counts = db.counts()
+            acked = {r.sequence for r in db.history() if r.acked}
         finally:
-            await counts.aclose()
+            db.close()
+        rows = summary_rows
+        for row in rows:
+            row.acked = row.sequence in acked
         if self.station.failure is not None:
             raise EdgeError(f"the station stopped on an internal failure: {self.station.failure}")
         return RunSummary(
@@ -585,11 +587,11 @@ class SimulatedStation:
             faults_by_bag.setdefault(b, []).append(what)
         for seq in sorted(self.observer.done):
             rec, rep = self.observer.done[seq]
-            bag = self.observer.by_sequence.get(seq)
+            truth_d = self.observer.truth_by_sequence.get(seq)
             truth = (
                 None
-                if bag is None
-                else tuple(round(float(bag.truth[k]), 1) for k in ("length_mm", "width_mm", "height_mm"))
+                if truth_d is None
+                else tuple(round(float(truth_d[k]), 1) for k in ("length_mm", "width_mm", "height_mm"))
             )
             meas = None
             if (

@@ -336,11 +336,11 @@ class Station:
         self._closing = True
         log.info("station_stopping", phase=self.sequencer.phase.value)
         await self._trip_rig("station shutting down")
-        cycle = next((t for t in self._tasks if t.get_name() == "station cycle"), None)
-        if cycle is not None and self.sequencer.phase in (sq.Phase.MEASURING, sq.Phase.JOURNAL_RESULT):
-            # A result being measured or journalled is nearly safe: give it a moment to be recorded.
+        if self.sequencer.busy:
+            # The stopped move (or the measurement under way) ends the bag; give it a moment to
+            # journal its final record, so the bag is not left for the next start to recover.
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._until_phase_past_journal(), grace_s)
+                await asyncio.wait_for(self._until_recorded(), grace_s)
         for t in self._tasks:
             t.cancel()
         if self._acting is not None:
@@ -356,8 +356,8 @@ class Station:
             await self.journal.aclose()
             log.info("station_stopped")
 
-    async def _until_phase_past_journal(self) -> None:
-        while self.sequencer.phase in (sq.Phase.MEASURING, sq.Phase.JOURNAL_RESULT):
+    async def _until_recorded(self) -> None:
+        while self.sequencer.phase not in (sq.Phase.READY, sq.Phase.PUBLISHING, sq.Phase.WAIT_ACK):
             await asyncio.sleep(0.01)
 
     async def _trip_rig(self, why: str) -> None:
@@ -662,12 +662,16 @@ class Station:
             self._wait("conveyor", t0)
 
     async def _home_in_cycle(self) -> None:
+        if self._closing:
+            raise IllegalMove("the station is shutting down: no new motion")
         # Production allows homing only in Resetting: a rig that lost its home mid-production fails
         # the bag and the station aborts, so the operator's Reset homes it.
         check_move(self.machine.mode, self.machine.state, MoveKind.HOME)
         await self.rig.rail.home()
 
     async def _capture_move(self, angle_deg: float) -> None:
+        if self._closing:
+            raise IllegalMove("the station is shutting down: no new motion")
         if self.machine.state is not State.EXECUTE:
             raise IllegalMove(
                 f"capture moves need state Execute, the station is in {self.machine.state.name.title()}"
