@@ -158,7 +158,12 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
     warm = min(20, max(1, bags // 10))
     t0 = time.perf_counter()
 
+    checkpoints: list[tuple[int, float, float]] = []
+    every = max(1, bags // 10)
+
     def progress(n: int) -> None:
+        if n % every == 0 or n == bags:
+            checkpoints.append((n, round(_rss_mb(), 1), round(sum(_rss_mb(p) for p in _children()), 1)))
         if n == 1:
             rss["first"] = _rss_mb()
         if n == warm:
@@ -199,6 +204,7 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
         "rss_growth_mb_after_warmup": round(growth, 1),
         "worker_rss_mb_warm": round(rss.get("worker_warm", float("nan")), 1),
         "worker_rss_mb_end": round(rss.get("worker_end", float("nan")), 1),
+        "rss_checkpoints_bag_main_worker_mb": checkpoints,
         "wall_s": round(wall, 1),
         "state_dir": str(state),
         "passed": lost == 0 and duplicated == 0 and unacked == 0 and len(records) == bags and growth <= 20.0,

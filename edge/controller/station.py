@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import sys
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable
@@ -271,6 +272,7 @@ class Station:
         self._failure: BaseException | None = None
         self.failed = asyncio.Event()
         self._trip_task: asyncio.Future[None] | None = None
+        self._trim: asyncio.Future[None] | None = None
         self._hb_signal = self._heartbeat_signal()
 
     def __repr__(self) -> str:
@@ -557,6 +559,7 @@ class Station:
                 pending.extend(self.sequencer.handle(event))
 
     def _cycle_done(self, cmd: sq.CycleDone, report: CycleReport) -> None:
+        self._trim = asyncio.ensure_future(asyncio.to_thread(trim_heap))
         report.real_total_s = time.perf_counter() - report.real_start
         key = {ResultStatus.OK: "ok", ResultStatus.REJECTED: "rejected"}.get(cmd.status, "failed")
         self.counters[key] += 1
@@ -927,6 +930,26 @@ class Station:
                 )
             await self.rig.rail.move_to(self.cfg.motion.rail.park_deg, MoveKind.JOG)
             return await asyncio.to_thread(write_capture, out_dir, Capture(self.camera.intrinsics, frames))
+
+
+def trim_heap() -> None:
+    """Hand freed heap back to the OS after a cycle (glibc only; elsewhere nothing).
+
+    Depth images are allocated and freed on several threads (camera, journal, executor); glibc
+    keeps a per-thread arena for each and does not return their free pages by itself, so without
+    this the resident size steps up after the first unusual cycle (a re-grab, a homing) and stays
+    there.  A soak shows the steps; see docs/benchmarks.md.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name or not sys.platform.startswith("linux"):
+        return
+    try:
+        ctypes.CDLL(name).malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc (e.g. musl): nothing to trim
+        return
 
 
 def _rmtree(p: Path) -> None:
