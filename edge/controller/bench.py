@@ -22,6 +22,7 @@ from typing import Any
 
 from edge.config import StationConfig
 from edge.controller.fault_plan import random_faults
+from edge.controller.heap import trim_heap
 from edge.controller.journal import JournalDb, wire_sequence
 from edge.controller.sim_station import SimulatedStation
 from edge.errors import EdgeError
@@ -162,6 +163,7 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
     every = max(1, bags // 10)
 
     def progress(n: int) -> None:
+        trim_heap()  # what the station does after every cycle anyway; sampled after it, not before
         if n % every == 0 or n == bags:
             checkpoints.append((n, round(_rss_mb(), 1), round(sum(_rss_mb(p) for p in _children()), 1)))
         if n == 1:

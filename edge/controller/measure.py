@@ -70,6 +70,9 @@ def measure_in_worker(capture: Capture) -> MeasureOutcome:
     t0 = time.perf_counter()
     m = measure_capture(capture, _worker_cfg, _worker_roi)  # type: ignore[arg-type]
     ms = (time.perf_counter() - t0) * 1000.0
+    from edge.controller.heap import trim_heap
+
+    trim_heap()
     status = _STATUS[m.status]
     if status is ResultStatus.OK and m.dims is not None:
         d = m.dims

@@ -23,7 +23,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import sys
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable
@@ -37,6 +36,7 @@ import structlog
 from edge.clock import Clock, hold_time
 from edge.config import StationConfig
 from edge.controller import sequencer as sq
+from edge.controller.heap import trim_heap
 from edge.controller.journal import STATUS_BY_NAME, Journal, Outcome, Record, wire_sequence
 from edge.controller.measure import MeasureError, MeasureOutcome, MeasureWorker
 from edge.errors import CaptureError, EdgeError
@@ -930,26 +930,6 @@ class Station:
                 )
             await self.rig.rail.move_to(self.cfg.motion.rail.park_deg, MoveKind.JOG)
             return await asyncio.to_thread(write_capture, out_dir, Capture(self.camera.intrinsics, frames))
-
-
-def trim_heap() -> None:
-    """Hand freed heap back to the OS after a cycle (glibc only; elsewhere nothing).
-
-    Depth images are allocated and freed on several threads (camera, journal, executor); glibc
-    keeps a per-thread arena for each and does not return their free pages by itself, so without
-    this the resident size steps up after the first unusual cycle (a re-grab, a homing) and stays
-    there.  A soak shows the steps; see docs/benchmarks.md.
-    """
-    import ctypes
-    import ctypes.util
-
-    name = ctypes.util.find_library("c")
-    if not name or not sys.platform.startswith("linux"):
-        return
-    try:
-        ctypes.CDLL(name).malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc (e.g. musl): nothing to trim
-        return
 
 
 def _rmtree(p: Path) -> None:
