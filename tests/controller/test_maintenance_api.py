@@ -98,3 +98,32 @@ async def test_reset_reports_the_fault_it_cleared(sim: SimulatedStation) -> None
     cleared = await st.reset()
     assert cleared is not None and "ESTOP_CHAIN_OPEN" in cleared
     assert st.status()["fault"] is None
+
+
+async def test_shutdown_mid_move_stops_the_rig_and_records_the_bag(
+    sim: SimulatedStation, tmp_path: Path
+) -> None:
+    from edge.controller import sequencer as sq
+    from edge.controller.journal import JournalDb
+    from edge.fieldbus.base import BagArrived
+
+    st = sim.station
+    assert await st.command(Command.RESET)
+    await _until(sim, State.IDLE)
+    assert await st.command(Command.START)
+    await _until(sim, State.EXECUTE)
+    await sim.conveyor.next_bag()
+    st.handle_event(BagArrived("test"))
+    for _ in range(2000):
+        if st.sequencer.phase is sq.Phase.MOVING and st.rig.rail.moving:
+            break
+        await sim.clock.sleep(0.01)
+    assert st.rig.rail.moving
+    await st.aclose()
+    driver = st.rig.rail.driver
+    assert not getattr(driver, "energised", True)  # de-energised on the way out
+    db = JournalDb(tmp_path / sim.cfg.journal.file)
+    (rec,) = db.history()
+    db.close()
+    assert rec.final and rec.status == "failed" and rec.reason == "aborted"
+    assert "shutting down" in (rec.message or "")
