@@ -352,7 +352,7 @@ def render_view(
     """One view as the camera sees it from ``true_angle_deg``, recorded as taken at ``angle_deg``."""
     for label, a in (("angle", angle_deg), ("true angle", true_angle_deg)):
         if not math.isfinite(a) or not -90.0 - 5.0 <= a <= 90.0 + 5.0:
-            raise ValueError(f"{label} {a} deg is outside the rail's -90..90 deg")
+            raise ValueError(f"{label} {a:g} deg is outside the rail's -90..90 deg")
     error_deg = float(true_angle_deg - angle_deg)
     return _render_one(prepared._scene, prepared.spec, float(angle_deg), error_deg, rng)
 
