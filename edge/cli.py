@@ -67,6 +67,7 @@ def config_example() -> None:
 def _register_subcommands() -> None:
     # Imported here so `edge --help` stays fast and each room owns its own commands.
     from edge.calibration import cli as calibration_cli
+    from edge.controller import cli as controller_cli
     from edge.fieldbus import cli as fieldbus_cli
     from edge.maintenance import cli as maintenance_cli
     from edge.motion import cli as motion_cli
@@ -81,6 +82,7 @@ def _register_subcommands() -> None:
     safety_cli.register(app)
     calibration_cli.register(app, bench_app)
     maintenance_cli.register(app)
+    controller_cli.register(app, bench_app)
 
 
 _register_subcommands()

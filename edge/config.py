@@ -16,6 +16,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from edge.config_base import Section, unit
+from edge.controller.config import CycleSection, JournalSection, SimStationSection
 from edge.errors import ConfigError
 from edge.fieldbus.config import GpioSection, ModbusSection, OpcUaSection
 from edge.maintenance.config import ControlSection
@@ -81,6 +82,9 @@ class StationConfig(Section):
     motion: MotionSection = Field(default_factory=lambda: MotionSection())
     safety: SafetySection = Field(default_factory=lambda: SafetySection())
     control: ControlSection = Field(default_factory=lambda: ControlSection.model_validate({}))
+    cycle: CycleSection = Field(default_factory=lambda: CycleSection.model_validate({}))
+    journal: JournalSection = Field(default_factory=lambda: JournalSection.model_validate({}))
+    sim: SimStationSection = Field(default_factory=lambda: SimStationSection.model_validate({}))
 
 
 def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str | None, str | None]:

@@ -43,11 +43,14 @@ GRAZING_LIMIT_DEG = 75.0
 
 __all__ = [
     "LabelBox",
+    "PreparedScene",
     "SceneSpec",
     "SimView",
+    "prepare_scene",
     "random_bag",
     "random_scene",
     "reference_scene",
+    "render_view",
     "render_views",
     "simulate_capture",
 ]
@@ -376,6 +379,30 @@ def render_views(
         err = spec.angle_errors_deg[i] if i < len(spec.angle_errors_deg) else float(rng.uniform(-1.5, 1.5))
         out.append(_render_one(sc, spec, float(a), err, rng))
     return out
+
+
+class PreparedScene:
+    """A scene built once for ray casting, so a camera can render it view by view as the rig moves."""
+
+    def __init__(self, spec: SceneSpec) -> None:
+        self.spec = spec
+        self._scene = _Scene(spec)
+
+
+def prepare_scene(spec: SceneSpec) -> PreparedScene:
+    """Build the ray-casting scene of ``spec`` (the costly part of rendering, done once per bag)."""
+    return PreparedScene(spec)
+
+
+def render_view(
+    prepared: PreparedScene, angle_deg: float, true_angle_deg: float, rng: np.random.Generator
+) -> SimView:
+    """One view as the camera sees it from ``true_angle_deg``, recorded as taken at ``angle_deg``."""
+    for label, a in (("angle", angle_deg), ("true angle", true_angle_deg)):
+        if not math.isfinite(a) or not -90.0 - 5.0 <= a <= 90.0 + 5.0:
+            raise ValueError(f"{label} {a:g} deg is outside the rail's -90..90 deg")
+    error_deg = float(true_angle_deg - angle_deg)
+    return _render_one(prepared._scene, prepared.spec, float(angle_deg), error_deg, rng)
 
 
 def scene_truth(spec: SceneSpec) -> dict[str, Any]:
