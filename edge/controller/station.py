@@ -53,6 +53,7 @@ from edge.fieldbus.base import (
     StationStatus,
 )
 from edge.log import get_logger
+from edge.maintenance.control import ControlServer
 from edge.motion.base import Rig
 from edge.motion.errors import AxisFault, MotionError, MotionRefused, MotionStopped, MoveRejected
 from edge.packml import (
@@ -269,6 +270,7 @@ class Station:
         self.reports: list[CycleReport] = []
         self.recovered: list[int] = []
         self._closing = False
+        self._control: ControlServer | None = None
         self._failure: BaseException | None = None
         self.failed = asyncio.Event()
         self._trip_task: asyncio.Future[None] | None = None
@@ -302,6 +304,7 @@ class Station:
         spawn(self.publisher.run(), "publisher")
         spawn(self._cycles(), "cycle")
         spawn(self._status_loop(), "status")
+        await self._open_control_channel()
         log.info(
             "station_started",
             state=self.machine.state.name,
@@ -331,12 +334,27 @@ class Station:
     def failure(self) -> BaseException | None:
         return self._failure
 
+    async def _open_control_channel(self) -> None:
+        """Serve the technician's CLI on the local socket; a station that cannot still measures bags."""
+        from edge.controller.control import StationControl
+
+        server = ControlServer.from_config(StationControl(self), self.cfg)
+        try:
+            await server.start()
+        except (OSError, EdgeError) as exc:
+            log.error("control_channel_unavailable", path=str(server.path), error=str(exc))
+            return
+        self._control = server
+
     async def aclose(self, grace_s: float = 3.0) -> None:
         """Stop safely: halt and de-energise the rig, let the cycle record its bag, flush the journal."""
         if self._closing:
             return
         self._closing = True
         log.info("station_stopping", phase=self.sequencer.phase.value)
+        if self._control is not None:
+            await self._control.aclose()
+            self._control = None
         await self._trip_rig("station shutting down")
         if self.sequencer.busy:
             # The stopped move (or the measurement under way) ends the bag; give it a moment to

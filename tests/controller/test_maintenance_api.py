@@ -127,3 +127,16 @@ async def test_shutdown_mid_move_stops_the_rig_and_records_the_bag(
     db.close()
     assert rec.final and rec.status == "failed" and rec.reason == "aborted"
     assert "shutting down" in (rec.message or "")
+
+
+async def test_the_cli_reaches_the_station_over_its_control_socket(sim: SimulatedStation) -> None:
+    from edge.maintenance.control import ControlClient, ControlError, socket_path_for
+
+    path = socket_path_for(sim.cfg.control.socket_path, sim.cfg.station.state_dir)
+    client = ControlClient(path)
+    status = await client.call("status")
+    assert status["unit_mode"] == "Production" and "interlocks" in status
+    with pytest.raises(ControlError, match="jog needs unit mode Maintenance"):
+        await client.call("jog", angle_deg=-20.0)
+    await client.call("set_unit_mode", mode="maintenance")
+    assert sim.station.machine.mode is UnitMode.MAINTENANCE
