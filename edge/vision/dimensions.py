@@ -228,9 +228,12 @@ def measure_dimensions(
     ay = np.array([-math.sin(theta), math.cos(theta)])
     rel = bag_xyz[:, :2] - centre
     pu, pv = rel @ ax, rel @ ay
-    # Height: the top of the median height map, robust to noise and to flying pixels.
-    med = cv2.medianBlur(cv2.medianBlur(np.nan_to_num(hmap, nan=0.0).astype(np.float32), 5), 5)
-    top_m = float(np.percentile(med[filled], 98.0))
+    # Height: a high percentile of the locally averaged height map (normalised convolution, so empty
+    # cells of a sparse map neither count nor drag their neighbours down).
+    h = np.nan_to_num(hmap, nan=0.0).astype(np.float32)
+    f = filled.astype(np.float32)
+    smooth = cv2.blur(h, (7, 7)) / np.maximum(cv2.blur(f, (7, 7)), 1e-6)
+    top_m = float(np.percentile(smooth[filled], 98.0))
     q_u = np.percentile(pu, [1.0, 99.0])
     q_v = np.percentile(pv, [1.0, 99.0])
     core_v = np.abs(pv - q_v.mean()) < 0.3 * (q_v[1] - q_v[0])

@@ -87,8 +87,14 @@ def deproject(
     roi: list[PixelBox],
     min_range_m: float,
     max_range_m: float,
+    belt_step: int = 1,
+    belt_band_m: float = 0.025,
 ) -> ViewPoints:
-    """Pinhole back-projection of the ROI's valid pixels, with the pass-through range filter."""
+    """Pinhole back-projection of the ROI's valid pixels, with the pass-through range filter.
+
+    With ``belt_step`` > 1, points within ``belt_band_m`` of the belt (z = 0 by the recorded pose)
+    keep only every n-th pixel in both directions: the belt is flat and redundant, the bag is not.
+    """
     d = frame.depth_m
     mask = (d > min_range_m) & (d < max_range_m)  # the pass-through filter
     if roi:
@@ -101,10 +107,14 @@ def deproject(
     v, u = np.nonzero(mask)
     z = d[v, u].astype(np.float64)
     cam = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=1)
+    world = transform_points(camera_to_world, cam)
+    if belt_step > 1:
+        keep = (np.abs(world[:, 2]) > belt_band_m) | ((u % belt_step == 0) & (v % belt_step == 0))
+        u, v, cam, world = u[keep], v[keep], cam[keep], world[keep]
     return ViewPoints(
         angle_deg=frame.angle_deg,
         cam=cam,
-        world=transform_points(camera_to_world, cam),
+        world=world,
         u=u.astype(np.int32),
         v=v.astype(np.int32),
         left_limit=left_data_limit(d),

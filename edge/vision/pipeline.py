@@ -241,7 +241,18 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
                 detections.append(detector.boxes(depth, intr, pose))
         with timer.stage("deproject"):
             work = CaptureFrame(fr.angle_deg, depth, pose, name=fr.name)
-            views.append(deproject(work, intr, pose, boxes, vc.min_range_m, vc.max_range_m))
+            views.append(
+                deproject(
+                    work,
+                    intr,
+                    pose,
+                    boxes,
+                    vc.min_range_m,
+                    vc.max_range_m,
+                    vc.belt_pixel_step,
+                    vc.belt_search_band_m,
+                )
+            )
     if not views:
         return reject(ReasonCode.NO_BAG, "no view shows a bag")
     top_index = int(np.argmin([abs(v.angle_deg) for v in views]))  # the view nearest straight down
