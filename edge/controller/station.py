@@ -222,6 +222,7 @@ def to_result(rec: Record) -> Result:
         height_mm=rec.height_mm or 0.0,
         cycle_time_ms=min(int(rec.cycle_time_ms or 0), 0xFFFFFFFF),
         timestamp=ts,
+        measured_volume_l=rec.volume_l,
     )
 
 

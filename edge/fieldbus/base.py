@@ -51,6 +51,7 @@ class Result:
     height_mm: float
     cycle_time_ms: int
     timestamp: datetime = field(default_factory=lambda: datetime.now(UTC))
+    measured_volume_l: float | None = None  # under the bag's height map, when the pipeline measured it
 
     def __post_init__(self) -> None:
         if not 1 <= self.sequence <= SEQUENCE_MAX:
@@ -65,12 +66,18 @@ class Result:
             )
         if self.status is ResultStatus.OK and self.reason is not ReasonCode.NONE:
             raise FieldbusValueError(f"an OK result carries no reason code, got {self.reason.slug}")
+        if self.measured_volume_l is not None and not (
+            math.isfinite(self.measured_volume_l) and self.measured_volume_l >= 0.0
+        ):
+            raise FieldbusValueError(f"result measured_volume_l = {self.measured_volume_l!r} is not a volume")
         if self.timestamp.tzinfo is None:
             raise FieldbusValueError("result timestamp must be timezone-aware (UTC)")
 
     @property
     def volume_l(self) -> float:
-        """Bounding-box volume in litres (dm³)."""
+        """The measured volume in litres (dm³); the bounding box L × W × H when none was measured."""
+        if self.measured_volume_l is not None:
+            return self.measured_volume_l
         return self.length_mm * self.width_mm * self.height_mm / 1e6
 
 

@@ -40,6 +40,7 @@ def test_sequence_wraps_past_zero() -> None:
         ({"reason": ReasonCode.BAG_PARTIAL}, "an OK result carries no reason code, got bag_partial"),
         ({"timestamp": datetime(2026, 1, 1)}, "timestamp must be timezone-aware"),
         ({"cycle_time_ms": -5}, "cycle_time_ms = -5 is outside"),
+        ({"measured_volume_l": -1.0}, "measured_volume_l = -1.0 is not a volume"),
     ],
 )
 def test_result_rejects_unrepresentable_values(kwargs: dict[str, object], message: str) -> None:
@@ -52,8 +53,11 @@ def test_result_rejects_unrepresentable_values(kwargs: dict[str, object], messag
         Result(**base)  # type: ignore[arg-type]
 
 
-def test_volume_is_litres() -> None:
-    assert result(1, 600.0, 400.0, 150.0).volume_l == pytest.approx(36.0)
+def test_volume_is_litres_measured_when_known_else_the_bounding_box() -> None:
+    r = result(1, 600.0, 400.0, 150.0)
+    assert r.volume_l == pytest.approx(36.0)
+    measured = Result(r.sequence, r.status, r.reason, 600.0, 400.0, 150.0, 4000, measured_volume_l=29.5)
+    assert measured.volume_l == 29.5
 
 
 def test_status_rejects_unknown_interlock() -> None:
