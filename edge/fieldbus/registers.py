@@ -76,7 +76,9 @@ REGISTERS: tuple[Register, ...] = (
     Register("length_mm", "holding", 11, "float32", 1, "mm", "r", "Length"),
     Register("width_mm", "holding", 13, "float32", 1, "mm", "r", "Width"),
     Register("height_mm", "holding", 15, "float32", 1, "mm", "r", "Height"),
-    Register("volume_l", "holding", 17, "float32", 1, "L", "r", "Measured volume (under the bag's height map); L × W × H if none"),
+    Register(
+        "volume_l", "holding", 17, "float32", 1, "L", "r", "Measured volume (under the height map); else L × W × H"
+    ),
     Register("cycle_time_ms", "holding", 19, "uint32", 1, "ms", "r", "Arrival to result"),
     Register(
         "command", "holding", 100, "uint16", 1, "", "rw",

@@ -83,7 +83,7 @@ class VisionSection(Section):
         2.0, ge=0.5, le=20, json_schema_extra=unit("mm"), description="Height-map cell size"
     )
     belt_pixel_step: int = Field(
-        2, ge=1, le=4, json_schema_extra=unit("px"), description="Thin belt pixels to every n-th (bag kept whole)"
+        2, ge=1, le=4, json_schema_extra=unit("px"), description="Keep every n-th belt pixel (the bag: all)"
     )
     min_bag_points: int = Field(
         3000, ge=50, le=1_000_000, description="Fewer fused bag points is a rejection"
