@@ -77,7 +77,7 @@ REGISTERS: tuple[Register, ...] = (
     Register("width_mm", "holding", 13, "float32", 1, "mm", "r", "Width"),
     Register("height_mm", "holding", 15, "float32", 1, "mm", "r", "Height"),
     Register(
-        "volume_l", "holding", 17, "float32", 1, "L", "r", "Measured volume (under the height map); else L × W × H"
+        "volume_l", "holding", 17, "float32", 1, "L", "r", "Measured volume (height map), else L × W × H"
     ),
     Register("cycle_time_ms", "holding", 19, "uint32", 1, "ms", "r", "Arrival to result"),
     Register(

@@ -177,8 +177,14 @@ def _cut_by_image_edge(view: ViewPoints, bag_sel: np.ndarray, width: int, height
 
 
 def measure_capture(capture: Capture, cfg: StationConfig, roi: RoiStage | None = None) -> Measurement:
-    """Measure one capture.  Never raises for bad content: that becomes an `error`/`rejected` result."""
+    """Measure one capture.  Never raises for bad content: that becomes an `error`/`rejected` result.
+
+    ``roi`` defaults to the stage the config selects (`vision.roi`)."""
     cid = capture.capture_id
+    if roi is None:  # a model that will not load is a configuration error, not a bad capture: it raises
+        from edge.vision.roi import make_roi
+
+        roi = make_roi(cfg)
     with structlog.contextvars.bound_contextvars(capture_id=cid):
         try:
             m = _measure(capture, cfg, roi)
