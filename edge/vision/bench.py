@@ -100,17 +100,16 @@ def run_case(case: Case, angles_deg: tuple[float, ...], cfg: StationConfig) -> C
     rng = np.random.default_rng(case.seed)
     bag = None
     if case.sizes_mm is not None:
+        # Fixed sizes still get a random yaw and offset, set before the scene is built so that the
+        # neighbours are placed around where the bag really is.
         length, width, height = case.sizes_mm
-        bag = replace(shape_for(length, width, height, rng), yaw_deg=float(rng.uniform(-90.0, 90.0)))
-    spec = random_scene(rng, cut=case.cut, bag=bag, angles_deg=angles_deg)
-    if bag is not None:
-        # Fixed sizes still get a random offset, neighbours and guards; random_scene placed them centred.
-        spec = replace(
-            spec,
-            bag=replace(
-                spec.bag, offset_x_mm=float(rng.uniform(-60, 60)), offset_y_mm=float(rng.uniform(-40, 40))
-            ),
+        bag = replace(
+            shape_for(length, width, height, rng),
+            yaw_deg=float(rng.uniform(-90.0, 90.0)),
+            offset_x_mm=float(rng.uniform(-60, 60)),
+            offset_y_mm=float(rng.uniform(-40, 40)),
         )
+    spec = random_scene(rng, cut=case.cut, bag=bag, angles_deg=angles_deg)
     capture = simulate_capture(spec, rng)
     truth = scene_truth(spec)
     m = measure_capture(capture, cfg)

@@ -66,22 +66,21 @@ def sim_scene(
     sizes = (length, width, height)
     if any(s is not None for s in sizes) and not all(s is not None for s in sizes):
         raise _fail("--length, --width and --height go together (or leave all three out for a random bag)")
-    bag = shape_for(length, width, height, rng) if length and width and height else random_bag(rng)
-    bag = replace(bag, yaw_deg=float(rng.uniform(-90, 90)) if yaw is None else yaw)
-    spec = (
-        random_scene(rng, cut=cut, bag=bag if not cut else None) if not cut else random_scene(rng, cut=True)
-    )
-    if cut and any(s is not None for s in sizes):
-        spec = random_scene(rng, cut=True, bag=None)
-    if not cut:
-        spec = replace(
-            spec,
-            bag=replace(
-                spec.bag,
-                offset_x_mm=float(rng.uniform(-50, 50)) if offset_x is None else offset_x,
-                offset_y_mm=float(rng.uniform(-30, 30)) if offset_y is None else offset_y,
-            ),
+    if cut:
+        placed = [n for n, v in (("--length", length), ("--yaw", yaw), ("--offset-x", offset_x),
+                                 ("--offset-y", offset_y)) if v is not None]  # fmt: skip
+        if placed:
+            raise _fail(f"--cut places a random bag off the station; leave out {', '.join(placed)}")
+        spec = random_scene(rng, cut=True)
+    else:
+        bag = shape_for(length, width, height, rng) if length and width and height else random_bag(rng)
+        bag = replace(
+            bag,
+            yaw_deg=float(rng.uniform(-90, 90)) if yaw is None else yaw,
+            offset_x_mm=float(rng.uniform(-50, 50)) if offset_x is None else offset_x,
+            offset_y_mm=float(rng.uniform(-30, 30)) if offset_y is None else offset_y,
         )
+        spec = random_scene(rng, cut=False, bag=bag)
     if radius is not None:
         spec = replace(spec, radius_m=radius)
     if axis_height is not None:
@@ -268,56 +267,9 @@ def bench_pipeline_cmd(
     Console().print(table)
 
 
-def demo(
-    bags: Annotated[int, typer.Option("--bags", min=1, max=200)] = 5,
-    seed: Annotated[int, typer.Option("--seed")] = 1,
-) -> None:
-    """Render a handful of simulated bags, measure them, print true vs measured."""
-    import numpy as np
-
-    from edge.config import StationConfig
-    from edge.log import configure_logging
-    from edge.vision.pipeline import measure_capture
-    from edge.vision.sim import random_scene, scene_truth, simulate_capture
-
-    configure_logging("error", "json")
-    cfg = StationConfig()
-    table = Table(title="simulated station: true vs measured (mm)")
-    for col in ("bag", "true L×W×H", "measured L×W×H", "error L/W/H", "status", "ms"):
-        table.add_column(col)
-    for i in track(range(bags), description="measuring", transient=True):
-        rng = np.random.default_rng(seed * 1000 + i)
-        spec = random_scene(rng, cut=False)
-        t = scene_truth(spec)
-        m = measure_capture(simulate_capture(spec, rng), cfg)
-        true_s = f"{t['length_mm']:.1f}×{t['width_mm']:.1f}×{t['height_mm']:.1f}"
-        if m.status == "ok" and m.dims is not None:
-            d = m.dims
-            table.add_row(
-                str(i + 1),
-                true_s,
-                f"{d.length_mm:.1f}×{d.width_mm:.1f}×{d.height_mm:.1f}",
-                f"{d.length_mm - t['length_mm']:+.1f}/{d.width_mm - t['width_mm']:+.1f}/"
-                f"{d.height_mm - t['height_mm']:+.1f}",
-                "ok",
-                f"{m.timings_ms['total']:.0f}",
-            )
-        else:
-            table.add_row(
-                str(i + 1),
-                true_s,
-                "",
-                "",
-                f"{m.status}: {m.reason.slug}",
-                f"{m.timings_ms.get('total', 0):.0f}",
-            )
-    Console().print(table)
-
-
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     """Add the vision commands to the top-level app and its `bench` group."""
     app.command("sim-scene")(sim_scene)
     app.command("measure")(measure)
-    app.command("demo")(demo)
     bench_app.command("accuracy")(bench_accuracy_cmd)
     bench_app.command("pipeline")(bench_pipeline_cmd)
