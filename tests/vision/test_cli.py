@@ -75,6 +75,9 @@ def test_bad_arguments_exit_2_with_a_message(tmp_path: Path) -> None:
     assert r.exit_code == 2 and "--angles '-60,zero'" in r.stderr
     r = runner.invoke(app, ["sim-scene", "--out", str(tmp_path / "x"), "--length", "200"])
     assert r.exit_code == 2 and "go together" in r.stderr
+    r = runner.invoke(app, ["sim-scene", "--out", str(tmp_path / "y"), "--cut", "--yaw", "10"])
+    assert r.exit_code == 2
+    assert "--cut places a random bag off the station; leave out --yaw" in r.stderr
 
 
 def test_bench_accuracy_json_on_a_tiny_set() -> None:
