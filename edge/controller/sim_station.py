@@ -56,15 +56,16 @@ log = get_logger("sim")
 
 
 class _PlantSignals:
-    """The plant's writes into the signal table, minus the PLC heartbeat: on the simulated station
-    that one arrives the real way, over Modbus from `LinePlc`, so a PLC outage makes it stale."""
+    """The plant's writes into the signal table, minus the PLC's: on the simulated station the
+    heartbeat and the conveyor state arrive the real way, over Modbus from `LinePlc` (registers
+    102..103), so a PLC outage makes them stale."""
 
-    def __init__(self, table: SignalTable, skip: str | None) -> None:
+    def __init__(self, table: SignalTable, skip: set[str]) -> None:
         self._table = table
         self._skip = skip
 
     def set(self, name: str, value: SignalValue, now_s: float) -> None:
-        if name != self._skip:
+        if name not in self._skip:
             self._table.set(name, value, now_s)
 
     def get(self, name: str) -> Any:
@@ -129,6 +130,7 @@ class LinePlc(SimulatedPlc):
             word_order=cfg.modbus.word_order,
             poll_interval_s=cfg.sim.plc_poll_s,
             sleep=station.clock.sleep,
+            conveyor_running=lambda: station.plant.conveyor_running,
         )
         self.sim = station
         self.clock = station.clock
@@ -381,8 +383,11 @@ class SimulatedStation:
         self.seed = seed
         self.clock: Clock = MonotonicClock() if scale == 1.0 else VirtualClock(time_scale=scale)
         self.signals = SignalTable()
-        hb = self.cfg.safety.plc_heartbeat_fresh
-        skip = hb.signal if isinstance(hb, HeartbeatSource | SignalSource) else None
+        skip = {
+            src.signal
+            for src in (self.cfg.safety.plc_heartbeat_fresh, self.cfg.safety.conveyor_stopped)
+            if isinstance(src, HeartbeatSource | SignalSource) and src.signal.startswith("plc.")
+        }
         self.plant = SimulatedPlantIO(self.cfg.safety, _PlantSignals(self.signals, skip), clock=self.clock)  # type: ignore[arg-type]
         self.conveyor = SimulatedConveyor(self.cfg, seed)
         self.angle_error = RigAngleError(np.random.default_rng(seed + 7), self.cfg.sim.max_angle_error_deg)

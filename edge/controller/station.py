@@ -48,6 +48,7 @@ from edge.fieldbus.base import (
     FieldbusEvent,
     InputChanged,
     PeerHeartbeat,
+    PeerSignal,
     Result,
     ResultAcknowledged,
     StationStatus,
@@ -405,6 +406,9 @@ class Station:
             self._arrivals.put_nowait(event.source)
         elif isinstance(event, CommandReceived):
             self._commands.put_nowait((event.command, event.source))
+        elif isinstance(event, PeerSignal):
+            # e.g. the PLC's conveyor_running register -> signal plc.conveyor_running ([safety]).
+            self.signals.set(f"plc.{event.name}", bool(event.value), self.clock.now())
         elif isinstance(event, InputChanged):
             log.debug("input_changed", input=event.name, active=event.active)
 

@@ -162,7 +162,17 @@ class InputChanged:
     source: str
 
 
-FieldbusEvent = CommandReceived | ResultAcknowledged | BagArrived | PeerHeartbeat | InputChanged
+@dataclass(frozen=True)
+class PeerSignal:
+    """A value the PLC writes on every scan (e.g. ``conveyor_running``); each write refreshes it,
+    so the station can tell a current value from one the PLC stopped sending."""
+
+    name: str
+    value: int
+    source: str
+
+
+FieldbusEvent = CommandReceived | ResultAcknowledged | BagArrived | PeerHeartbeat | InputChanged | PeerSignal
 EventSink = Callable[[FieldbusEvent], None]
 
 

@@ -188,7 +188,9 @@ class ModbusClient:
         await conn.write_words(
             self.ccfg.result_address, image.output_block(RESULT_BLOCK_START, RESULT_BLOCK_COUNT)
         )
-        command, ack, heartbeat = await conn.read_words(self.ccfg.command_address, COMMAND_BLOCK_COUNT)
+        command, ack, heartbeat, conveyor = await conn.read_words(
+            self.ccfg.command_address, COMMAND_BLOCK_COUNT
+        )
         if command:
             # Take it (write 0) before acting, so a slow controller never sees it twice.
             cmd_addr = self.ccfg.command_address + BY_NAME["command"].address - COMMAND_BLOCK_START
@@ -201,6 +203,10 @@ class ModbusClient:
             self.link.ack(ack)
         self._last_ack = ack
         self.link.peer_heartbeat(heartbeat)
+        if conveyor in (0, 1):
+            self.link.peer_signal("conveyor_running", conveyor)
+        else:  # not refreshed: the value goes stale and the conveyor permissive drops
+            log.warning("plc_conveyor_running_invalid", value=conveyor)
 
     async def _poll_forever(self, conn: PlcConnection) -> None:
         while True:

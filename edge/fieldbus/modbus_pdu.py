@@ -171,6 +171,11 @@ class RegisterImage:
         for reg, v in zip(regs, values, strict=True):
             if reg.name == "command" and v not in VALID_COMMANDS:
                 raise ModbusRefusal(ExceptionCode.ILLEGAL_DATA_VALUE, f"command {v} is not a known command")
+            if reg.name == "plc_conveyor_running" and v not in (0, 1):
+                raise ModbusRefusal(
+                    ExceptionCode.ILLEGAL_DATA_VALUE,
+                    f"plc_conveyor_running {v} is not 0 (stopped) or 1 (running)",
+                )
         for a, v in enumerate(values, start=address):
             self.holding[a] = v
         return [Write(reg, v) for reg, v in zip(regs, values, strict=True)]

@@ -22,6 +22,7 @@ from edge.fieldbus.base import (
     EventSink,
     FieldbusError,
     PeerHeartbeat,
+    PeerSignal,
     Result,
     ResultAcknowledged,
     StationStatus,
@@ -62,7 +63,9 @@ class PlcLink:
     def attach(self, sink: EventSink) -> None:
         self._sink = sink
 
-    def _emit(self, event: CommandReceived | BagArrived | ResultAcknowledged | PeerHeartbeat) -> None:
+    def _emit(
+        self, event: CommandReceived | BagArrived | ResultAcknowledged | PeerHeartbeat | PeerSignal
+    ) -> None:
         if self._sink is not None:
             self._sink(event)
 
@@ -101,6 +104,10 @@ class PlcLink:
             self._last_peer_heartbeat = value
             self._emit(PeerHeartbeat(value, self.source))
 
+    def peer_signal(self, name: str, value: int) -> None:
+        """Every write counts (not only changes): the write's time is what keeps the value fresh."""
+        self._emit(PeerSignal(name, value, self.source))
+
     def take_writes(self, writes: list[Write]) -> None:
         """React to what the peer wrote; trigger registers read back 0 once taken."""
         for w in writes:
@@ -116,6 +123,8 @@ class PlcLink:
                 self.ack(w.value)
             elif name == "plc_heartbeat":
                 self.peer_heartbeat(w.value)
+            elif name == "plc_conveyor_running":
+                self.peer_signal("conveyor_running", w.value)
 
 
 class ModbusServer:

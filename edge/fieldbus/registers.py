@@ -2,7 +2,7 @@
 and docs/register-map.md are all derived.
 
 Addresses are 0-based (the number on the wire).  Outputs (the edge writes, the PLC reads) sit in
-holding registers 0..20 so every PLC can read them with FC3; the PLC's inputs sit at 100..102.  The
+holding registers 0..20 so every PLC can read them with FC3; the PLC's inputs sit at 100..103.  The
 status bits are mirrored as discrete inputs and the "bag arrived" trigger is also a coil, for PLCs
 that prefer bit access.
 """
@@ -86,6 +86,11 @@ REGISTERS: tuple[Register, ...] = (
     ),
     Register("ack_sequence", "holding", 101, "uint16", 1, "", "rw", "Write the sequence you have consumed"),
     Register("plc_heartbeat", "holding", 102, "uint16", 1, "", "rw", "The PLC's own counter; write it often"),
+    Register(
+        "plc_conveyor_running", "holding", 103, "uint16", 1, "", "rw",
+        "1 while the conveyor runs, 0 when it is stopped; write it with plc_heartbeat on every scan "
+        "(FC16 102..103): the rig moves only while this reads 0 and was written recently",
+    ),
     Register("ready", "discrete", 0, "bool", 1, "", "r", "Mirror of status bit 0"),
     Register("busy", "discrete", 1, "bool", 1, "", "r", "Mirror of status bit 1"),
     Register("result_valid", "discrete", 2, "bool", 1, "", "r", "Mirror of status bit 2"),
@@ -100,9 +105,9 @@ BY_NAME: dict[str, Register] = {r.name: r for r in REGISTERS}
 #: The contiguous output block (sequence and values) that client mode writes into the PLC.
 RESULT_BLOCK_START = 0
 RESULT_BLOCK_COUNT = 21
-#: The PLC-writable block (command, ack, heartbeat).
+#: The PLC-writable block (command, ack, heartbeat, conveyor running).
 COMMAND_BLOCK_START = 100
-COMMAND_BLOCK_COUNT = 3
+COMMAND_BLOCK_COUNT = 4
 
 
 def _check_table() -> None:

@@ -114,8 +114,11 @@ class SimulatedPlc:
         word_order: WordOrder = "ABCD",
         poll_interval_s: float = 0.1,
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+        conveyor_running: Callable[[], bool] | None = None,
     ) -> None:
         self.host, self.port = host, port
+        # The line's conveyor state, written with the heartbeat each scan (None: heartbeat only).
+        self.conveyor_running = conveyor_running
         self.word_order: WordOrder = word_order
         self.poll_interval_s = poll_interval_s
         self._sleep = sleep
@@ -177,7 +180,17 @@ class SimulatedPlc:
             self.received.append(values)
             await self._write("ack_sequence", seq)
         self.heartbeat = (self.heartbeat + 1) & 0xFFFF
-        await self._write("plc_heartbeat", self.heartbeat)
+        if self.conveyor_running is None:
+            await self._write("plc_heartbeat", self.heartbeat)
+            return
+        # One FC16 for heartbeat and conveyor state, as the register map asks of a real PLC.
+        words = [self.heartbeat, int(self.conveyor_running())]
+        rr = await self._client.write_registers(BY_NAME["plc_heartbeat"].address, words)
+        if rr.isError():
+            raise FieldbusError(
+                f"simulated PLC: writing plc_heartbeat/plc_conveyor_running refused with "
+                f"exception {rr.exception_code}"
+            )
 
     async def _run(self) -> None:
         while True:

@@ -12,7 +12,7 @@ import pytest
 from edge.config import StationConfig
 from edge.controller.sim_station import SimulatedStation
 from edge.controller.station import StationError
-from edge.fieldbus.base import PeerHeartbeat
+from edge.fieldbus.base import PeerHeartbeat, PeerSignal
 from edge.packml import Command, State, UnitMode
 from edge.vision.capture import read_capture
 
@@ -28,11 +28,12 @@ async def sim(tmp_path: Path) -> AsyncIterator[SimulatedStation]:
     s.plant.publish()
     tasks = [asyncio.ensure_future(s.plant.run())]
 
-    async def plc_heartbeat() -> None:
+    async def plc_heartbeat() -> None:  # what the PLC writes every scan: registers 102..103
         n = 0
         while True:
             n += 1
             s.station.handle_event(PeerHeartbeat(n, "test"))
+            s.station.handle_event(PeerSignal("conveyor_running", int(s.plant.conveyor_running), "test"))
             await s.clock.sleep(0.1)
 
     tasks.append(asyncio.ensure_future(plc_heartbeat()))

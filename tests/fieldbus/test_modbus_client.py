@@ -17,6 +17,7 @@ from edge.fieldbus.base import (
     FieldbusError,
     FieldbusEvent,
     PeerHeartbeat,
+    PeerSignal,
     ResultAcknowledged,
     StationStatus,
 )
@@ -120,11 +121,32 @@ async def test_scripted_plc_handshake_and_commands() -> None:
         await _until(lambda: plc.memory[200] == 0, "trigger taken")
     finally:
         await client.aclose()
-    assert [e for e in events if not isinstance(e, PeerHeartbeat)] == [
+    assert [e for e in events if not isinstance(e, PeerHeartbeat | PeerSignal)] == [
         ResultAcknowledged(1, "modbus-client"),
         CommandReceived(Command.RESET, "modbus-client"),
         BagArrived("modbus-client"),
     ]
+    # The conveyor word (command block + 3) is refreshed on every poll, not only when it changes.
+    assert sum(e == PeerSignal("conveyor_running", 0, "modbus-client") for e in events) >= 3
+
+
+async def test_conveyor_word_refreshes_each_poll_and_bad_values_are_not_trusted() -> None:
+    plc, sleep = ScriptedPlc(fail_connects=0), VirtualSleep()
+    events: list[FieldbusEvent] = []
+    client = ModbusClient(_cfg(command_address=200), connect=plc, sleep=sleep)
+    await client.start(events.append)
+    try:
+        plc.memory[203] = 1
+        await _until(lambda: PeerSignal("conveyor_running", 1, "modbus-client") in events, "running")
+        plc.memory[203] = 7  # garbage: not 0/1, so the value is not refreshed and goes stale
+        n = plc.reads
+        await _until(lambda: plc.reads >= n + 3, "polls with a bad conveyor word")
+        tail = len(events)
+        n = plc.reads
+        await _until(lambda: plc.reads >= n + 3, "more polls")
+    finally:
+        await client.aclose()
+    assert not [e for e in events[tail:] if isinstance(e, PeerSignal)]
 
 
 def _free_port() -> int:

@@ -15,6 +15,7 @@ from edge.fieldbus.base import (
     CommandReceived,
     FieldbusEvent,
     PeerHeartbeat,
+    PeerSignal,
     ResultAcknowledged,
     StationStatus,
 )
@@ -113,6 +114,31 @@ async def test_commands_trigger_and_plc_heartbeat_become_events(
         BagArrived("modbus"),
         PeerHeartbeat(41, "modbus"),
         PeerHeartbeat(42, "modbus"),
+    ]
+
+
+async def test_heartbeat_and_conveyor_in_one_write_and_bad_conveyor_values_refused(
+    served: tuple[ModbusServer, list[FieldbusEvent]],
+) -> None:
+    server, events = served
+    plc = await _client(server.port)
+    try:
+        assert not (await plc.write_registers(102, [7, 1])).isError()
+        assert not (await plc.write_registers(102, [8, 1])).isError()
+        assert not (await plc.write_registers(102, [9, 0])).isError()
+        # 2 is neither stopped nor running: exception 03, and neither register changes.
+        rr = await plc.write_registers(102, [10, 2])
+        assert rr.isError() and rr.exception_code == 3
+        assert (await plc.read_holding_registers(102, count=2)).registers == [9, 0]
+    finally:
+        plc.close()
+    assert events == [
+        PeerHeartbeat(7, "modbus"),
+        PeerSignal("conveyor_running", 1, "modbus"),
+        PeerHeartbeat(8, "modbus"),
+        PeerSignal("conveyor_running", 1, "modbus"),  # every write refreshes, not only a change
+        PeerHeartbeat(9, "modbus"),
+        PeerSignal("conveyor_running", 0, "modbus"),
     ]
 
 

@@ -59,13 +59,14 @@ def test_required_content_is_in_the_map() -> None:
     for name in (
         "heartbeat", "packml_state", "status_bits", "fault_code", "sequence", "length_01mm", "width_01mm",
         "height_01mm", "length_mm", "width_mm", "height_mm", "volume_l", "result_status", "reason_code",
-        "cycle_time_ms", "command", "ack_sequence", "plc_heartbeat",
+        "cycle_time_ms", "command", "ack_sequence", "plc_heartbeat", "plc_conveyor_running",
     ):  # fmt: skip
         assert name in BY_NAME
     assert {r.name for r in REGISTERS if r.access == "rw" and r.table == "holding"} == {
         "command",
         "ack_sequence",
         "plc_heartbeat",
+        "plc_conveyor_running",
     }
 
 
