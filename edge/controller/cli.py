@@ -55,10 +55,19 @@ def run(
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     if not sim:
-        raise _fail(
-            "only the simulated station (--sim) can run in this build: the camera driver "
-            "(edge/vision/camera/realsense.py) is not merged yet"
-        )
+        for name, given in (
+            ("--bags", bags is not None),
+            ("--time-scale", time_scale is not None),
+            ("--faults", faults is not None),
+            ("--seed", seed != 0),
+        ):
+            if given:
+                raise _fail(f"{name} is for the simulated station; add --sim, or leave it out")
+        for name, port in (("--modbus-port", modbus_port), ("--opcua-port", opcua_port)):
+            if port is not None and not 0 <= port <= 65535:
+                raise _fail(f"{name} {port}: not a TCP port (0..65535)")
+        configure_logging(cfg.logging.level, cfg.logging.format)
+        raise typer.Exit(_run_hardware(cfg, modbus_port, opcua_port, state_dir))
     if bags is not None and bags < 1:
         raise _fail(f"--bags {bags}: must be at least 1")
     if time_scale is not None and not 0 <= time_scale <= 100:
@@ -75,6 +84,25 @@ def run(
         print_table(summary)
     code = 0 if summary.journal_counts.get("pending", 0) == 0 else 1
     raise typer.Exit(code)
+
+
+def _run_hardware(cfg: Any, modbus_port: int | None, opcua_port: int | None, state_dir: Path | None) -> int:
+    """The station on its configured hardware until SIGTERM/SIGINT; the exit code for systemd."""
+    from edge.controller.hardware import HardwareStation, hardware_config
+
+    async def main() -> None:
+        await HardwareStation(
+            hardware_config(cfg, modbus_port=modbus_port, opcua_port=opcua_port, state_dir=state_dir)
+        ).run()
+
+    try:
+        asyncio.run(main())
+    except EdgeError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        return 1  # systemd: Restart=on-failure
+    except KeyboardInterrupt:  # a second Ctrl-C during shutdown
+        return 130
+    return 0
 
 
 def _run_sim(

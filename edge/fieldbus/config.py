@@ -154,7 +154,8 @@ class OpcUaSection(Section):
 
 
 class GpioInputSection(Section):
-    pin: str = Field(..., min_length=1, description="Pin name as gpiozero takes it (e.g. GPIO17, BOARD11)")
+    enabled: bool = Field(True, description="false: not wired (e.g. the pin is a [safety] input instead)")
+    pin: str = Field("", description="Pin name as gpiozero takes it (e.g. GPIO17, BOARD11)")
     pull: Literal["up", "down", "none"] = Field("up", description="Internal pull resistor")
     active_high: bool | None = Field(
         None, description="Only with pull none: whether a high level means active (a pull fixes it otherwise)"
@@ -163,6 +164,8 @@ class GpioInputSection(Section):
 
     @model_validator(mode="after")
     def _active_state(self) -> GpioInputSection:
+        if self.enabled and not self.pin:
+            raise ValueError("an enabled input needs a pin (or set enabled = false)")
         if self.pull == "none" and self.active_high is None:
             raise ValueError(f"pin {self.pin}: pull none needs active_high = true or false")
         if self.pull != "none" and self.active_high is not None:
@@ -174,7 +177,13 @@ class GpioInputSection(Section):
 
 
 class GpioSection(Section):
-    """Digital inputs wired straight to the Pi."""
+    """Digital inputs wired straight to the Pi (reported as events; the permissives read their own
+    pins from ``[safety]``, and a pin can belong to one of them only)."""
+
+    def wired(self) -> dict[str, GpioInputSection]:
+        """The enabled inputs by name."""
+        found = {"arrival": self.arrival, "estop_aux": self.estop_aux, "guard": self.guard, "home": self.home}
+        return {k: v for k, v in found.items() if v is not None and v.enabled}
 
     pin_factory: Literal["lgpio", "rpigpio", "mock"] = Field("lgpio", description="gpiozero pin back-end")
     arrival: GpioInputSection | None = Field(
@@ -196,7 +205,11 @@ class GpioSection(Section):
 
     @model_validator(mode="after")
     def _distinct_pins(self) -> GpioSection:
-        pins = [s.pin for s in (self.arrival, self.estop_aux, self.guard, self.home) if s is not None]
+        pins = [
+            s.pin
+            for s in (self.arrival, self.estop_aux, self.guard, self.home)
+            if s is not None and s.enabled
+        ]
         dup = {p for p in pins if pins.count(p) > 1}
         if dup:
             raise ValueError(f"pin(s) used by more than one input: {', '.join(sorted(dup))}")

@@ -37,7 +37,7 @@ def build_endpoints(
         from edge.fieldbus.opcua_server import OpcUaServer
 
         endpoints.append(OpcUaServer(cfg.opcua, cfg.station.name, Path(cfg.station.state_dir), sim=sim))
-    if any(s is not None for s in (cfg.gpio.arrival, cfg.gpio.estop_aux, cfg.gpio.guard, cfg.gpio.home)):
+    if cfg.gpio.wired():
         from edge.fieldbus.gpio import GpioInputs
 
         endpoints.append(GpioInputs(cfg.gpio, pin_factory=pin_factory))

@@ -68,13 +68,7 @@ class GpioInputs:
         return f"<GpioInputs {states or 'closed'}>"
 
     def configured(self) -> dict[str, GpioInputSection]:
-        found = {
-            "arrival": self.cfg.arrival,
-            "estop_aux": self.cfg.estop_aux,
-            "guard": self.cfg.guard,
-            "home": self.cfg.home,
-        }
-        return {k: v for k, v in found.items() if v is not None}
+        return self.cfg.wired()
 
     async def start(self, sink: EventSink) -> None:
         from gpiozero import DigitalInputDevice, GPIOZeroError

@@ -2,7 +2,8 @@
 
 Under ``Type=notify`` systemd passes a datagram socket in ``$NOTIFY_SOCKET``; outside systemd (a
 laptop, the tests) the variable is unset and every call is a no-op, so the controller always calls
-these unconditionally.  A failed send is logged, never raised: if the watchdog cannot be petted,
+these unconditionally.  Sends never block (the controller's event loop calls them): a full queue
+drops the line.  A failed send is logged, never raised: if the watchdog cannot be petted,
 systemd restarting the service is the right outcome, and the controller should not die first.
 """
 
@@ -37,6 +38,8 @@ class SdNotifier:
         addr = "\0" + self.address[1:] if self.address.startswith("@") else self.address
         try:
             with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as sock:
+                # Never block the event loop: a notify socket whose queue is full drops the line.
+                sock.setblocking(False)
                 sock.sendto("\n".join(states).encode("utf-8"), addr)
         except OSError as exc:
             if not self._warned:  # once: a broken socket would otherwise log at the watchdog's rate

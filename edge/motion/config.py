@@ -171,9 +171,10 @@ class SimSection(Section):
 class GpioStepperSection(Section):
     """A step/direction stepper driver on Raspberry Pi GPIO (rail only)."""
 
-    step_pin: PinName = 17
-    dir_pin: PinName = 27
-    enable_pin: PinName = 22
+    # BCM numbers, clear of the [gpio] inputs' defaults (17, 22, 23, 27).
+    step_pin: PinName = 12
+    dir_pin: PinName = 16
+    enable_pin: PinName = 20
     home_pin: PinName = 5
     limit_min_pin: PinName = 6
     limit_max_pin: PinName = 13

@@ -85,13 +85,29 @@ def test_signal_table_rejects_bad_values(name: str, value: object, message: str)
     assert str(info.value) == message
 
 
+@pytest.mark.parametrize(
+    ("safety_pin", "other"),
+    [
+        ("GPIO27", {"gpio": {}}),  # [gpio] estop_aux's default pin
+        ("BOARD13", {"gpio": {}}),  # the same wire (BCM 27) by its header position
+        (12, {"motion": {"driver": "gpio-stepper"}}),  # the stepper's STEP pin
+    ],
+)
+def test_a_pin_claimed_twice_is_a_config_error_naming_both_keys(safety_pin: object, other: dict) -> None:
+    with pytest.raises(
+        ConfigError, match=r"is used by both .* and safety\.estop_healthy|safety\.estop_healthy and"
+    ):
+        config_from_dict({"safety": {"estop_healthy": {"source": "gpio", "pin": safety_pin}}, **other})
+
+
 def test_build_supervisor_from_config_mixes_gpio_and_signals(factory: MockFactory) -> None:
     cfg = config_from_dict(
         {
             "safety": {
                 "estop_healthy": {"source": "gpio", "pin": 23, "pull_up": False},
                 "guard_closed": {"source": "gpio", "pin": 24},
-            }
+            },
+            "gpio": {"home": {"enabled": False}},  # GPIO23 is the e-stop input here
         }
     ).safety
     table = SignalTable()

@@ -62,7 +62,7 @@ def test_a_dead_plc_and_a_dead_fieldbus_both_stop_holding() -> None:
 
 def test_gpio_permissives_are_left_to_the_pins_and_bad_period_is_refused() -> None:
     clock = VirtualClock()
-    cfg = config_from_dict({"safety": {"estop_healthy": {"source": "gpio", "pin": 23}}}).safety
+    cfg = config_from_dict({"safety": {"estop_healthy": {"source": "gpio", "pin": 24}}}).safety
     signals = SignalTable()
     SimulatedPlantIO(cfg, signals, clock=clock).publish()
     assert "io.estop_healthy" not in signals.names()
