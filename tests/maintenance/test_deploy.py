@@ -81,10 +81,14 @@ def test_example_config_is_valid_and_matches_the_unit() -> None:
             stepper.limit_max_pin,
         )
     }
-    inputs = {
-        s.pin for s in (cfg.gpio.arrival, cfg.gpio.estop_aux, cfg.gpio.guard, cfg.gpio.home) if s is not None
-    }
+    inputs = {s.pin for s in cfg.gpio.wired().values()}
     assert stepper_pins.isdisjoint(inputs)
+    # A real rig reads its e-stop chain and guard from pins and its conveyor/heartbeat from the PLC;
+    # nothing is left on the simulated station's io.* signals, which nobody writes on a rig.
+    assert cfg.safety.estop_healthy.source == "gpio" and cfg.safety.guard_closed.source == "gpio"
+    for src in (cfg.safety.conveyor_stopped, cfg.safety.plc_heartbeat_fresh):
+        assert src.source == "gpio" or src.signal.startswith("plc.")
+    assert cfg.camera.driver == "realsense" and cfg.gpio.pin_factory == "lgpio"
 
 
 def test_udev_rule_matches_the_d435i() -> None:
