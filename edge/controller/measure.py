@@ -4,6 +4,12 @@ A worker process is the default: the pipeline holds the GIL in stretches (Python
 numpy/open3d calls), and in a thread those stretches land on the event loop's latency (see
 docs/benchmarks.md, "Station").  The process is started (and the pipeline imported and warmed)
 once, at station start, not on the first bag.
+
+Views are measured as they arrive: `add_view` runs a view's per-view stages (validate, ROI,
+deproject, level) in the worker while the rail moves to the next angle, and `finish` fuses them
+after the last capture, so only the fusion is left between the last view and the result.  The
+worker keeps the prepared views of the one bag in hand; if they are incomplete (a worker that was
+replaced, a view that failed) `finish` measures the whole capture instead.
 """
 
 from __future__ import annotations
@@ -13,12 +19,15 @@ import concurrent.futures
 import multiprocessing
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from edge.config import StationConfig
 from edge.errors import EdgeError
+from edge.log import get_logger
 from edge.results import ReasonCode, ResultStatus
-from edge.vision.capture import Capture
+from edge.vision.capture import Capture, CaptureFrame, Intrinsics
+
+log = get_logger("measure")
 
 _STATUS = {"ok": ResultStatus.OK, "rejected": ResultStatus.REJECTED, "error": ResultStatus.FAILED}
 
@@ -39,7 +48,8 @@ class MeasureOutcome:
     height_mm: float | None = None
     volume_l: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
-    worker_ms: float = 0.0
+    worker_ms: float = 0.0  # all the worker's time on this bag, views prepared during motion included
+    finish_ms: float = 0.0  # the part after the last view was captured
 
 
 _worker_cfg: StationConfig | None = None
@@ -62,6 +72,55 @@ def _warm() -> bool:
     return True
 
 
+@dataclass
+class _Bag:
+    key: str
+    axis_height_m: float
+    views: dict[int, object] = field(default_factory=dict)  # index -> PreparedView
+    worker_ms: float = 0.0
+
+
+_worker_bag: _Bag | None = None
+
+
+def begin_in_worker(key: str, axis_height_m: float) -> None:
+    """A new bag: forget any other bag's views (a cycle that ended early leaves them behind)."""
+    global _worker_bag
+    _worker_bag = _Bag(key, axis_height_m)
+
+
+def add_view_in_worker(key: str, index: int, frame: CaptureFrame, intrinsics: Intrinsics) -> bool:
+    """Run one view's per-view stages; False when it could not (the bag is then measured whole)."""
+    from edge.vision.pipeline import prepare_view
+
+    bag = _worker_bag
+    if bag is None or bag.key != key or _worker_cfg is None:
+        return False
+    t0 = time.perf_counter()
+    try:
+        bag.views[index] = prepare_view(frame, index, intrinsics, _worker_cfg, _worker_roi, bag.axis_height_m)  # type: ignore[arg-type]
+    except EdgeError:
+        return False  # measure_capture reports the bad frame the one documented way
+    finally:
+        bag.worker_ms += (time.perf_counter() - t0) * 1000.0
+    return True
+
+
+def finish_in_worker(key: str, count: int, capture_id: str, intrinsics: Intrinsics) -> MeasureOutcome | None:
+    """Fuse the bag's prepared views 0..count-1, or None if any is missing."""
+    from edge.vision.pipeline import finish_measurement
+
+    global _worker_bag
+    bag, _worker_bag = _worker_bag, None
+    if bag is None or bag.key != key or sorted(bag.views) != list(range(count)) or _worker_cfg is None:
+        return None
+    t0 = time.perf_counter()
+    views = [bag.views[i] for i in range(count)]
+    m = finish_measurement(capture_id, intrinsics, views, _worker_cfg, _worker_roi)  # type: ignore[arg-type]
+    finish_ms = (time.perf_counter() - t0) * 1000.0
+    return _outcome(m, bag.worker_ms + finish_ms, finish_ms)
+
+
 def measure_in_worker(capture: Capture) -> MeasureOutcome:
     """The worker's job: one capture in, a `MeasureOutcome` out (never raises for bad content)."""
     from edge.vision.pipeline import measure_capture
@@ -70,6 +129,10 @@ def measure_in_worker(capture: Capture) -> MeasureOutcome:
     t0 = time.perf_counter()
     m = measure_capture(capture, _worker_cfg, _worker_roi)  # type: ignore[arg-type]
     ms = (time.perf_counter() - t0) * 1000.0
+    return _outcome(m, ms, ms)
+
+
+def _outcome(m: Any, worker_ms: float, finish_ms: float) -> MeasureOutcome:
     from edge.controller.heap import trim_heap
 
     trim_heap()
@@ -77,10 +140,21 @@ def measure_in_worker(capture: Capture) -> MeasureOutcome:
     if status is ResultStatus.OK and m.dims is not None:
         d = m.dims
         return MeasureOutcome(
-            status, ReasonCode.NONE, "", d.length_mm, d.width_mm, d.height_mm, d.volume_l, m.timings_ms, ms
+            status,
+            ReasonCode.NONE,
+            "",
+            d.length_mm,
+            d.width_mm,
+            d.height_mm,
+            d.volume_l,
+            m.timings_ms,
+            worker_ms,
+            finish_ms,
         )
     reason = m.reason if m.reason is not ReasonCode.NONE else ReasonCode.PIPELINE_ERROR
-    return MeasureOutcome(status, reason, m.message, timings_ms=m.timings_ms, worker_ms=ms)
+    return MeasureOutcome(
+        status, reason, m.message, timings_ms=m.timings_ms, worker_ms=worker_ms, finish_ms=finish_ms
+    )
 
 
 class MeasureWorker:
@@ -90,6 +164,8 @@ class MeasureWorker:
         self.cfg = cfg
         self.kind = kind
         self._pool: concurrent.futures.Executor | None = None
+        self._pending: list[asyncio.Future[bool]] = []
+        self.fallbacks = 0  # bags measured whole because their prepared views were incomplete
 
     def __repr__(self) -> str:
         return f"<MeasureWorker {self.kind} {'running' if self._pool else 'stopped'}>"
@@ -122,6 +198,50 @@ class MeasureWorker:
             await self.aclose()
             await self.start()
             raise MeasureError(f"the measurement worker died ({exc})") from exc
+
+    async def begin(self, key: str, axis_height_m: float) -> None:
+        """Start a bag whose views will follow one by one (`add_view`)."""
+        self._pending = []
+        if self._pool is not None:
+            await asyncio.get_running_loop().run_in_executor(self._pool, begin_in_worker, key, axis_height_m)
+
+    def add_view(self, key: str, index: int, frame: CaptureFrame, intrinsics: Intrinsics) -> None:
+        """Queue view ``index`` for its per-view stages and return at once (they run during motion)."""
+        if self._pool is None:
+            return
+        loop = asyncio.get_running_loop()
+        fut = loop.run_in_executor(self._pool, add_view_in_worker, key, index, frame, intrinsics)
+        self._pending.append(fut)
+
+    async def finish(self, key: str, capture: Capture, timeout_s: float) -> MeasureOutcome:
+        """The bag's result from its prepared views; the whole capture is measured if any is missing."""
+        if self._pool is None:
+            raise MeasureError("the measurement worker is not running")
+        pending, self._pending = self._pending, []
+        loop = asyncio.get_running_loop()
+
+        async def fused() -> MeasureOutcome | None:
+            oks = await asyncio.gather(*pending, return_exceptions=True)
+            if not all(ok is True for ok in oks):
+                return None
+            assert self._pool is not None
+            return await loop.run_in_executor(
+                self._pool, finish_in_worker, key, len(capture.frames), capture.capture_id, capture.intrinsics
+            )
+
+        try:
+            outcome = await asyncio.wait_for(fused(), timeout_s)
+        except TimeoutError:
+            raise MeasureError(f"measurement took longer than {timeout_s:g} s") from None
+        except concurrent.futures.BrokenExecutor as exc:
+            await self.aclose()
+            await self.start()
+            raise MeasureError(f"the measurement worker died ({exc})") from exc
+        if outcome is not None:
+            return outcome
+        self.fallbacks += 1
+        log.warning("measure_whole_capture", why="views prepared during motion are incomplete", bag=key)
+        return await self.measure(capture, timeout_s)
 
     async def aclose(self) -> None:
         pool, self._pool = self._pool, None

@@ -77,6 +77,7 @@ from edge.safety.supervisor import SafetySupervisor
 from edge.vision.camera.base import CameraError, CameraTimeout, DepthCamera
 from edge.vision.capture import Capture, CaptureFrame, write_capture
 from edge.vision.frames import validate_frame
+from edge.vision.pipeline import rail_axis_height_m
 from edge.vision.pose import rig_camera_to_world
 
 log = get_logger("station")
@@ -278,6 +279,7 @@ class Station:
         self._trip_task: asyncio.Future[None] | None = None
         self._trim: asyncio.Future[None] | None = None
         self._hb_signal = self._heartbeat_signal()
+        self._axis_height_m = self._nominal_axis_height_m()
 
     def __repr__(self) -> str:
         return f"<Station {self.machine.state.name} {self.sequencer!r}>"
@@ -723,6 +725,20 @@ class Station:
             self._wait("motion", t0)
         return done
 
+    @property
+    def _bag_key(self) -> str:
+        return f"bag-{self._bag}"
+
+    def _nominal_axis_height_m(self) -> float:
+        """The rail axis height the views are levelled about, from the rig's poses at the configured
+        angles (what `measure_capture` finds from the recorded poses of the same capture)."""
+        rig = self.cfg.rig
+        poses = [
+            rig_camera_to_world(a + rig.offset_for(a), rig.radius_m, rig.axis_height_m)
+            for a in rig.angles_deg
+        ]
+        return rail_axis_height_m(poses, rig.axis_height_m)
+
     def _pose_now(self, nominal_deg: float) -> Any:
         """The recorded pose: the rail's settled encoder angle plus its calibrated offset."""
         rig = self.cfg.rig
@@ -768,7 +784,11 @@ class Station:
                 self.counters["regrabs"] += 1
                 log.warning("bad_frame", angle_deg=angle_deg, attempt=attempt + 1, error=last)
                 continue
+            if not self._frames:
+                await self.measurer.begin(self._bag_key, self._axis_height_m)
             self._frames.append(frame)
+            # Its per-view stages run in the worker now, while the rail moves to the next angle.
+            self.measurer.add_view(self._bag_key, len(self._frames) - 1, frame, img.intrinsics)
             return sq.CaptureDone(angle_deg)
         return sq.StepFailed(reason, f"view at {angle_deg:g} deg: {last}", can_park=True)
 
@@ -782,7 +802,7 @@ class Station:
         wall0 = time.time()
         try:
             with hold_time(self.clock):
-                outcome = await self.measurer.measure(capture, self.cfg.cycle.measure_timeout_s)
+                outcome = await self.measurer.finish(self._bag_key, capture, self.cfg.cycle.measure_timeout_s)
         except MeasureError as exc:
             outcome = MeasureOutcome(ResultStatus.FAILED, ReasonCode.PIPELINE_ERROR, str(exc))
         if self._report is not None:

@@ -190,35 +190,153 @@ def measure_capture(capture: Capture, cfg: StationConfig, roi: RoiStage | None =
             m = _measure(capture, cfg, roi)
         except EdgeError as exc:
             m = Measurement(cid, "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
-        if m.status == "ok" and m.dims is not None:
-            log.info(
-                "measured",
-                length_mm=round(m.dims.length_mm, 1),
-                width_mm=round(m.dims.width_mm, 1),
-                height_mm=round(m.dims.height_mm, 1),
-                total_ms=round(m.timings_ms.get("total", 0.0), 1),
-            )
-        else:
-            log.info("not measured", status=m.status, reason=m.reason.slug, message=m.message)
+        _log_outcome(m)
         return m
 
 
-def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -> Measurement:
+def _log_outcome(m: Measurement) -> None:
+    if m.status == "ok" and m.dims is not None:
+        log.info(
+            "measured",
+            length_mm=round(m.dims.length_mm, 1),
+            width_mm=round(m.dims.width_mm, 1),
+            height_mm=round(m.dims.height_mm, 1),
+            total_ms=round(m.timings_ms.get("total", 0.0), 1),
+        )
+    else:
+        log.info("not measured", status=m.status, reason=m.reason.slug, message=m.message)
+
+
+@dataclass
+class PreparedView:
+    """One view through the per-view stages (validate, ROI, detect, deproject, level).
+
+    `measure_capture` prepares every view and then fuses them; the station prepares each view as
+    soon as it is captured, while the rail moves on, and fuses them after the last (`finish`).
+    Both run the same code with the same per-view seeds, so they measure alike."""
+
+    angle_deg: float
+    view: ViewPoints | None  # None: the ROI stage found nothing in this view
+    detections: list[PixelBox] | None  # the detector's boxes (detector ROI only)
+    correction: ViewCorrection | None
+    timings_ms: dict[str, float]
+
+
+def _stages(cfg: StationConfig, roi_stage: RoiStage | None) -> tuple[RoiStage, RoiStage | None]:
+    """(ROI stage for deprojection, detector or None).  A detector finds the bag; the station volume
+    is still deprojected, since levelling and free space need the belt around the bag.  A geometric
+    stage given in its place simply replaces it."""
     vc = cfg.vision
-    cid = capture.capture_id
-    timer = _Timer()
-    t_all = time.perf_counter()
-    rng = np.random.default_rng(vc.seed)
-    intr = capture.intrinsics
     station_roi = GeometricRoi(
         vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000
     )
-    # A detector finds the bag; the station volume is still deprojected, since levelling and free
-    # space need the belt around the bag.  A geometric stage given in its place simply replaces it.
     detector = roi_stage if roi_stage is not None and roi_stage.name == "detector" else None
     roi = roi_stage if roi_stage is not None and detector is None else station_roi
-    detections: list[list[PixelBox]] = []
-    corrections: list[ViewCorrection] = []
+    return roi, detector
+
+
+def capture_axis_height_m(frames: list[CaptureFrame], rig: RigSection) -> float:
+    """The rail axis height for a capture's views (from their poses, see `rail_axis_height_m`)."""
+    return rail_axis_height_m([frame_pose(fr, rig) for fr in frames], rig.axis_height_m)
+
+
+def prepare_view(
+    frame: CaptureFrame,
+    index: int,
+    intr: Any,
+    cfg: StationConfig,
+    roi_stage: RoiStage | None,
+    axis_height_m: float,
+) -> PreparedView:
+    """The per-view stages for view ``index`` of a capture; raises `EdgeError` for a bad frame."""
+    vc = cfg.vision
+    timer = _Timer()
+    roi, detector = _stages(cfg, roi_stage)
+    pose = frame_pose(frame, cfg.rig)
+    with timer.stage("validate"):
+        validate_frame(frame, intr)
+        depth = drop_flying_pixels(frame.depth_m)
+    with timer.stage("roi"):
+        boxes = roi.boxes(depth, intr, pose)
+    if not boxes:
+        return PreparedView(frame.angle_deg, None, None, None, timer.ms)
+    detections = None
+    if detector is not None:
+        with timer.stage("detect"):
+            detections = detector.boxes(depth, intr, pose)
+    with timer.stage("deproject"):
+        work = CaptureFrame(frame.angle_deg, depth, pose, name=frame.name)
+        view = deproject(
+            work, intr, pose, boxes, vc.min_range_m, vc.max_range_m, vc.belt_pixel_step, vc.belt_search_band_m
+        )
+    correction = None
+    if vc.refine_views:
+        with timer.stage("refine"):
+            rng = np.random.default_rng([vc.seed, index])  # per view: the same result in any order
+            correction = level_view(
+                view, axis_height_m, vc.belt_search_band_m, vc.plane_tolerance_m, vc.max_refine_deg, rng
+            )
+    return PreparedView(frame.angle_deg, view, detections, correction, timer.ms)
+
+
+def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -> Measurement:
+    t_all = time.perf_counter()
+    axis_h = capture_axis_height_m(capture.frames, cfg.rig)
+    prepared = [
+        prepare_view(fr, i, capture.intrinsics, cfg, roi_stage, axis_h) for i, fr in enumerate(capture.frames)
+    ]
+    return finish(capture.capture_id, capture.intrinsics, prepared, cfg, roi_stage, t_all=t_all)
+
+
+def finish_measurement(
+    capture_id: str,
+    intr: Any,
+    prepared: list[PreparedView],
+    cfg: StationConfig,
+    roi_stage: RoiStage | None,
+) -> Measurement:
+    """Fuse views prepared one by one (`prepare_view`) into a `Measurement`; never raises for bad
+    content, like `measure_capture`."""
+    with structlog.contextvars.bound_contextvars(capture_id=capture_id):
+        try:
+            m = finish(capture_id, intr, prepared, cfg, roi_stage)
+        except EdgeError as exc:
+            m = Measurement(capture_id, "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
+        _log_outcome(m)
+        return m
+
+
+def finish(
+    cid: str,
+    intr: Any,
+    prepared: list[PreparedView],
+    cfg: StationConfig,
+    roi_stage: RoiStage | None,
+    t_all: float | None = None,
+) -> Measurement:
+    """Everything after the per-view stages: detector gating, fusion, belt plane, segmentation,
+    dimensions and limits.  ``total`` is the per-view stages' time plus this function's."""
+    vc = cfg.vision
+    t_finish = time.perf_counter()
+    timer = _Timer()
+    for p in prepared:
+        for k, v in p.timings_ms.items():
+            timer.ms[k] = timer.ms.get(k, 0.0) + v
+    prepared_ms = sum(sum(p.timings_ms.values()) for p in prepared)
+    _, detector = _stages(cfg, roi_stage)
+    kept = [p for p in prepared if p.view is not None]
+    views: list[ViewPoints] = [p.view for p in kept if p.view is not None]
+    detections: list[list[PixelBox]] = [p.detections or [] for p in kept]
+    corrections: list[ViewCorrection] = [p.correction for p in kept if p.correction is not None]
+    rng = np.random.default_rng(vc.seed)
+
+    def totals() -> dict[str, float]:
+        out = dict(timer.ms)
+        if t_all is not None:
+            out["total"] = (time.perf_counter() - t_all) * 1000.0
+        else:
+            out["total"] = prepared_ms + (time.perf_counter() - t_finish) * 1000.0
+        return out
 
     def reject(reason: ReasonCode, message: str, **extra: Any) -> Measurement:
         return Measurement(
@@ -226,39 +344,11 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
             "rejected",
             reason=reason,
             message=message,
-            timings_ms=_total(timer, t_all),
+            timings_ms=totals(),
             corrections=corrections,
             **extra,
         )
 
-    views: list[ViewPoints] = []
-    poses = [frame_pose(fr, cfg.rig) for fr in capture.frames]
-    axis_h = rail_axis_height_m(poses, cfg.rig.axis_height_m)
-    for fr, pose in zip(capture.frames, poses, strict=True):
-        with timer.stage("validate"):
-            validate_frame(fr, intr)
-            depth = drop_flying_pixels(fr.depth_m)
-        with timer.stage("roi"):
-            boxes = roi.boxes(depth, intr, pose)
-        if not boxes:
-            continue
-        if detector is not None:
-            with timer.stage("detect"):
-                detections.append(detector.boxes(depth, intr, pose))
-        with timer.stage("deproject"):
-            work = CaptureFrame(fr.angle_deg, depth, pose, name=fr.name)
-            views.append(
-                deproject(
-                    work,
-                    intr,
-                    pose,
-                    boxes,
-                    vc.min_range_m,
-                    vc.max_range_m,
-                    vc.belt_pixel_step,
-                    vc.belt_search_band_m,
-                )
-            )
     if not views:
         return reject(ReasonCode.NO_BAG, "no view shows a bag")
     top_index = int(np.argmin([abs(v.angle_deg) for v in views]))  # the view nearest straight down
@@ -275,14 +365,6 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
                 f"the detector sees the bag cut by the edge of the {top_view.angle_deg:g} deg view",
             )
 
-    with timer.stage("refine"):
-        if vc.refine_views:
-            for view in views:
-                corrections.append(
-                    level_view(
-                        view, axis_h, vc.belt_search_band_m, vc.plane_tolerance_m, vc.max_refine_deg, rng
-                    )
-                )
     with timer.stage("fuse"):
         cloud: FusedCloud = fuse(views)
     with timer.stage("plane"):
@@ -352,9 +434,7 @@ def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -
                 dims=dims,
                 bag_points=n_bag,
             )
-    m = Measurement(
-        cid, "ok", dims=dims, timings_ms=_total(timer, t_all), corrections=corrections, bag_points=n_bag
-    )
+    m = Measurement(cid, "ok", dims=dims, timings_ms=totals(), corrections=corrections, bag_points=n_bag)
     m.debug = {"cloud": cloud, "bag": bag, "height": height, "views": views, "grid": grid, "plane": plane}
     return m
 
@@ -392,10 +472,4 @@ def free_space(
         imagers = np.stack([left, right])
         imagers[:, 2] = plane.height_m(imagers)
         out.append(FreeSpace(cloud.points[sel][belt][:, :2], imagers))
-    return out
-
-
-def _total(timer: _Timer, t0: float) -> dict[str, float]:
-    out = dict(timer.ms)
-    out["total"] = (time.perf_counter() - t0) * 1000.0
     return out

@@ -1,0 +1,68 @@
+"""The measurement worker: views prepared one by one during motion measure exactly like the whole
+capture, and anything incomplete falls back to measuring the whole capture."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from edge.config import StationConfig
+from edge.controller.measure import MeasureWorker
+from edge.results import ResultStatus
+from edge.vision.capture import Capture, read_capture
+from edge.vision.pipeline import measure_capture
+
+pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]
+
+FIXTURE = Path(__file__).parents[1] / "fixtures" / "capture-320"
+
+
+def _cfg() -> StationConfig:
+    # The rig the fixture was recorded on (tests/fixtures/capture-320/truth.json).
+    return StationConfig.model_validate({"rig": {"radius_m": 0.5818, "axis_height_m": 0.0599}})
+
+
+@pytest.mark.parametrize("kind", ["thread", "process"])
+async def test_views_prepared_during_motion_measure_like_the_whole_capture(kind: str) -> None:
+    cfg, cap = _cfg(), read_capture(FIXTURE)
+    whole = measure_capture(cap, cfg)
+    assert whole.status == "ok" and whole.dims is not None
+    worker = MeasureWorker(cfg, kind)  # type: ignore[arg-type]
+    await worker.start()
+    try:
+        from edge.vision.pipeline import capture_axis_height_m
+
+        await worker.begin("bag-1", capture_axis_height_m(cap.frames, cfg.rig))
+        for i, frame in enumerate(cap.frames):
+            worker.add_view("bag-1", i, frame, cap.intrinsics)
+        out = await worker.finish("bag-1", cap, 60)
+    finally:
+        await worker.aclose()
+    assert worker.fallbacks == 0
+    assert out.status is ResultStatus.OK
+    assert (out.length_mm, out.width_mm, out.height_mm) == pytest.approx(
+        (whole.dims.length_mm, whole.dims.width_mm, whole.dims.height_mm), abs=1e-9
+    )
+    assert out.finish_ms < out.worker_ms, "the per-view part ran before finish"
+
+
+async def test_a_missing_or_foreign_view_falls_back_to_the_whole_capture() -> None:
+    cfg, cap = _cfg(), read_capture(FIXTURE)
+    worker = MeasureWorker(cfg, "thread")
+    await worker.start()
+    try:
+        await worker.begin("bag-1", cfg.rig.axis_height_m)
+        worker.add_view("bag-1", 0, cap.frames[0], cap.intrinsics)
+        worker.add_view("bag-2", 1, cap.frames[1], cap.intrinsics)  # another bag's key: not taken
+        out = await worker.finish("bag-1", cap, 60)
+        assert worker.fallbacks == 1 and out.status is ResultStatus.OK
+        # A bad frame in a view: that view is not prepared, the whole capture reports it.
+        await worker.begin("bag-3", cfg.rig.axis_height_m)
+        broken = Capture(cap.intrinsics, [cap.frames[0]], path=Path("bag-3"))
+        bad = cap.frames[0].__class__(cap.frames[0].angle_deg, cap.frames[0].depth_m[:10], None)
+        worker.add_view("bag-3", 0, bad, cap.intrinsics)
+        out = await worker.finish("bag-3", broken, 60)
+        assert worker.fallbacks == 2
+    finally:
+        await worker.aclose()
