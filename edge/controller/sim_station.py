@@ -23,7 +23,7 @@ import contextlib
 import math
 import signal
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -109,8 +109,14 @@ class SimulatedConveyor:
         """Place the next random bag at the station (built in a thread: ray-casting scenes take time)."""
         cut = bool(self._rng.random() < self._cfg.sim.cut_fraction)
         rig = self._cfg.rig
-        spec = random_scene(self._rng, cut=cut, angles_deg=tuple(rig.angles_deg), max_angle_error_deg=0.0)
-        spec = replace(spec, radius_m=rig.radius_m, axis_height_m=rig.axis_height_m)
+        spec = random_scene(
+            self._rng,
+            cut=cut,
+            angles_deg=tuple(rig.angles_deg),
+            max_angle_error_deg=0.0,
+            radius_m=rig.radius_m,
+            axis_height_m=rig.axis_height_m,
+        )
         prepared = await asyncio.to_thread(prepare_scene, spec)
         self.delivered += 1
         bag = SimBag(self.delivered, spec, prepared, scene_truth(spec))

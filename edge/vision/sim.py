@@ -150,8 +150,14 @@ def random_scene(
     bag: BagShape | None = None,
     angles_deg: tuple[float, ...] = (-60.0, 0.0, 60.0),
     max_angle_error_deg: float = 1.5,
+    radius_m: float | None = None,
+    axis_height_m: float | None = None,
 ) -> SceneSpec:
-    """A random, realistic station scene.  ``cut=True`` puts the bag partly out of the top view."""
+    """A random, realistic station scene.  ``cut=True`` puts the bag partly out of the top view.
+
+    The rig's radius and axis height are random (sized to the bag) unless given: a station with a
+    fixed rig passes its own, so that placements (in view, or cut by the top view's edge) are made
+    for the camera it really has."""
     if cut is None:
         cut = bool(rng.random() < 0.15)
     base = bag if bag is not None else random_bag(rng)
@@ -159,6 +165,8 @@ def random_scene(
         base = replace(base, yaw_deg=float(rng.uniform(-90.0, 90.0)))
     radius = radius_for(base) * float(rng.uniform(0.95, 1.08))
     axis_h = float(rng.uniform(0.02, 0.12))
+    radius = radius if radius_m is None else radius_m  # drawn anyway: the same stream either way
+    axis_h = axis_h if axis_height_m is None else axis_height_m
     belt_w = float(np.clip(max(base.width_mm, base.length_mm) / 1000.0 + rng.uniform(0.15, 0.45), 0.5, 1.3))
     spec0 = SceneSpec(bag=base, radius_m=radius, axis_height_m=axis_h, angles_deg=angles_deg)
     fx, fy = _fov_half_extent_m(spec0, base.height_mm / 1000.0)
