@@ -131,6 +131,15 @@ class Plc:
         self.client.close()
 
 
+async def _opcua_policies(port: int) -> set[str]:
+    """The security policies the station's OPC UA endpoint offers (GetEndpoints needs no session)."""
+    from asyncua import Client
+
+    client = Client(f"opc.tcp://127.0.0.1:{port}/edge/", timeout=5)
+    endpoints = await client.connect_and_get_server_endpoints()
+    return {e.SecurityPolicyUri.rsplit("#", 1)[-1] for e in endpoints}
+
+
 @pytest.fixture
 async def pins() -> AsyncIterator[MockFactory]:
     factory = MockFactory()
@@ -144,7 +153,8 @@ async def test_station_runs_on_configured_hardware_and_reports_to_systemd(
     monkeypatch.setenv("WATCHDOG_USEC", "200000")  # WatchdogSec=0.2s: pet every 0.1 s
     monkeypatch.delenv("WATCHDOG_PID", raising=False)
     systemd = Systemd(tmp_path / "notify.sock")
-    cfg = _cfg(tmp_path)
+    # OPC UA as on a rig: its own certificate, Basic256Sha256 only, no anonymous access.
+    cfg = _cfg(tmp_path, opcua={"enabled": True, "bind_host": "127.0.0.1", "port": _free_port()})
     hw = HardwareStation(
         hardware_config(cfg), notifier=SdNotifier(address=str(systemd.path)), pin_factory=pins
     )
@@ -158,6 +168,7 @@ async def test_station_runs_on_configured_hardware_and_reports_to_systemd(
         # powered up with the chain open would).  The PLC's start-up: Clear, then Reset.
         pins.pin(ESTOP_PIN).drive_low()
         pins.pin(GUARD_PIN).drive_low()
+        seen["opcua"] = await _opcua_policies(cfg.opcua.port)
         await plc.start()
         await plc.until("Aborted (chain was open at start)", lambda w: w[1] == State.ABORTED)
         await plc.command(int(Command.CLEAR))
@@ -196,6 +207,7 @@ async def test_station_runs_on_configured_hardware_and_reports_to_systemd(
     assert "STOPPING=1" in lines and lines.index("STOPPING=1") > lines.index("READY=1")
     assert any(line.startswith("STATUS=Execute") for line in lines)
 
+    assert seen["opcua"] == {"Basic256Sha256", "Aes128_Sha256_RsaOaep"}, "no None policy on a rig"
     words = plc.results[0]
     status = words[BY_NAME["result_status"].address]
     length = value_from_words(words[11:13], "float32", "ABCD")
