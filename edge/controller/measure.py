@@ -18,6 +18,7 @@ import asyncio
 import concurrent.futures
 import multiprocessing
 import time
+from collections.abc import Awaitable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -187,14 +188,19 @@ class MeasureWorker:
         if self._pool is None:
             raise MeasureError("the measurement worker is not running")
         loop = asyncio.get_running_loop()
+        outcome = await self._guarded(loop.run_in_executor(self._pool, measure_in_worker, capture), timeout_s)
+        assert outcome is not None
+        return outcome
+
+    async def _guarded(
+        self, work: Awaitable[MeasureOutcome | None], timeout_s: float
+    ) -> MeasureOutcome | None:
+        """``work`` within the timeout; a crashed worker is replaced so the next bag is measured again."""
         try:
-            return await asyncio.wait_for(
-                loop.run_in_executor(self._pool, measure_in_worker, capture), timeout_s
-            )
+            return await asyncio.wait_for(work, timeout_s)
         except TimeoutError:
             raise MeasureError(f"measurement took longer than {timeout_s:g} s") from None
         except concurrent.futures.BrokenExecutor as exc:
-            # A crashed worker is replaced so the next bag is measured again.
             await self.aclose()
             await self.start()
             raise MeasureError(f"the measurement worker died ({exc})") from exc
@@ -229,14 +235,7 @@ class MeasureWorker:
                 self._pool, finish_in_worker, key, len(capture.frames), capture.capture_id, capture.intrinsics
             )
 
-        try:
-            outcome = await asyncio.wait_for(fused(), timeout_s)
-        except TimeoutError:
-            raise MeasureError(f"measurement took longer than {timeout_s:g} s") from None
-        except concurrent.futures.BrokenExecutor as exc:
-            await self.aclose()
-            await self.start()
-            raise MeasureError(f"the measurement worker died ({exc})") from exc
+        outcome = await self._guarded(fused(), timeout_s)
         if outcome is not None:
             return outcome
         self.fallbacks += 1
