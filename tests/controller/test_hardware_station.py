@@ -287,3 +287,53 @@ def test_cli_missing_camera_library_is_a_clear_error(tmp_path: Path) -> None:
     assert r.exit_code == 1
     assert "error: the realsense camera driver needs pyrealsense2" in r.output
     assert "Traceback" not in r.output
+
+
+def test_edge_run_as_systemd_starts_it_and_sigterm_stops_it_cleanly(tmp_path: Path) -> None:
+    """The real command in its own process, as edge.service runs it: READY=1, then SIGTERM → exit 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = _cfg(tmp_path)
+    toml = tmp_path / "edge.toml"
+    toml.write_text(
+        f'[station]\nstate_dir = "{cfg.station.state_dir}"\n'
+        f"[rig]\nradius_m = 0.5818\naxis_height_m = 0.0599\n"
+        f'[modbus]\nbind_host = "127.0.0.1"\nport = {cfg.modbus.port}\n'
+        f"[opcua]\nenabled = false\n"
+        f'[gpio]\npin_factory = "mock"\n'
+        f'[control]\nsocket_path = "{tmp_path / "control.sock"}"\n'
+        f'[camera]\ndriver = "replay"\n[camera.replay]\ncaptures = "{FIXTURE}"\n'
+        f'[motion]\ndriver = "sim"\n'
+    )
+    systemd = Systemd(tmp_path / "notify.sock")
+    env = {**os.environ, "NOTIFY_SOCKET": str(systemd.path), "WATCHDOG_USEC": "1000000"}
+    env.pop("WATCHDOG_PID", None)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "edge", "run", "--config", str(toml)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while "READY=1" not in systemd.drain():
+            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+            assert time.monotonic() < deadline, "no READY=1 within 60 s"
+            time.sleep(0.05)
+        time.sleep(1.2)  # a watchdog period
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    lines = systemd.drain()
+    systemd.close()
+    assert proc.returncode == 0, err.decode()[-2000:]
+    assert "WATCHDOG=1" in lines, "petted while running"
+    assert "STOPPING=1" in lines
+    assert b"station_stopped" in err and b"Traceback" not in err
