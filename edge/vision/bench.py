@@ -227,7 +227,19 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
     for stage, samples in per_stage.items():
         out[f"median_ms_{stage}"] = round(statistics.median(samples), 2)
     out["p90_ms_total"] = round(float(np.percentile(per_stage["total"], 90)), 2)
+    # The station runs the per-view stages while the rail moves on; what is left after the last view:
+    per_view = [k for k in PER_VIEW_STAGES if k in per_stage]
+    n = len(per_stage["total"])
+    pv = [sum(per_stage[k][i] for k in per_view) for i in range(n)]
+    out["median_ms_per_view_stages"] = round(statistics.median(pv), 2)
+    out["median_ms_after_last_view"] = round(
+        statistics.median([per_stage["total"][i] - pv[i] * (1 - 1 / out["frames"]) for i in range(n)]), 2
+    )
     return out
+
+
+#: Stages `edge.vision.pipeline.prepare_view` runs, one view at a time.
+PER_VIEW_STAGES = ("validate", "roi", "detect", "deproject", "refine")
 
 
 def format_accuracy(summary: dict[str, Any]) -> list[list[str]]:

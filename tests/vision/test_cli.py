@@ -6,6 +6,7 @@ import json
 import shutil
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from edge.cli import app
@@ -89,3 +90,13 @@ def test_bench_accuracy_json_on_a_tiny_set() -> None:
     assert s["cases"] == 21 + 1 + 1 and s["cut_off"] == 1
     for d in ("length", "width", "height"):
         assert {"accuracy_pct", "rmse_mm", "max_residual_mm", "bias_mm", "r2"} <= set(s["stats"]["all"][d])
+
+
+def test_bench_pipeline_json_splits_per_view_stages_from_what_follows_the_last_view() -> None:
+    r = runner.invoke(app, ["bench", "pipeline", "--json", "--runs", "1"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["status"] == "ok" and s["frames"] == 3
+    stages = ("validate", "roi", "deproject", "refine")
+    assert s["median_ms_per_view_stages"] == pytest.approx(sum(s[f"median_ms_{k}"] for k in stages), abs=0.05)
+    assert 0 < s["median_ms_after_last_view"] < s["median_ms_total"]
