@@ -23,3 +23,28 @@ def trim_heap() -> None:
         ctypes.CDLL(name).malloc_trim(0)
     except (OSError, AttributeError):  # not glibc (e.g. musl): nothing to trim
         return
+
+
+M_ARENA_MAX = -8  # glibc <malloc.h>
+
+
+def limit_arenas(count: int = 2) -> bool:
+    """Cap glibc's malloc arenas for this process and the workers it spawns (glibc only).
+
+    glibc gives threads their own arenas (up to 8 per core); the station's threads (camera,
+    journal, executor) each keep freed depth images in theirs, so resident memory wanders by tens
+    of MB with what each arena happens to hold.  Two arenas keep it flat (docs/benchmarks.md, soak).
+    Call it first thing, before threads start; the environment variable reaches spawned workers.
+    """
+    import ctypes
+    import ctypes.util
+    import os
+
+    os.environ.setdefault("MALLOC_ARENA_MAX", str(count))
+    name = ctypes.util.find_library("c")
+    if not name or not sys.platform.startswith("linux"):
+        return False
+    try:
+        return bool(ctypes.CDLL(name).mallopt(M_ARENA_MAX, count))
+    except (OSError, AttributeError):  # not glibc
+        return False

@@ -66,3 +66,16 @@ async def test_a_missing_or_foreign_view_falls_back_to_the_whole_capture() -> No
         assert worker.fallbacks == 2
     finally:
         await worker.aclose()
+
+
+def test_limit_arenas_sets_glibc_and_the_environment_workers_inherit(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    from edge.controller.heap import limit_arenas
+
+    monkeypatch.delenv("MALLOC_ARENA_MAX", raising=False)
+    applied = limit_arenas(2)
+    import os
+
+    assert os.environ["MALLOC_ARENA_MAX"] == "2"
+    assert applied is sys.platform.startswith("linux")
