@@ -58,7 +58,8 @@ __all__ = [
 
 @dataclass(frozen=True)
 class LabelBox:
-    """A labelled box in pixels: `bag` when the whole bag is in view, `bag_partial` when an edge cuts it."""
+    """A labelled box in pixels around the bag's measured pixels: `bag` when the whole bag is in the
+    measured field, `bag_partial` when an image edge or the stereo no-data band cuts it."""
 
     label: str
     x0: float
@@ -312,7 +313,8 @@ def _render_one(
         shadow[sel] = t_r < dist.reshape(-1)[sel] - 0.004
     valid &= ~shadow.reshape(z.shape)
     u_right = np.arange(intr.width)[None, :] - intr.fx * BASELINE_M / np.maximum(z, 1e-6)
-    valid &= u_right >= 0.0  # the left band the right imager does not overlap
+    in_band = finite & (u_right < 0.0)  # the left band the right imager does not overlap
+    valid &= ~in_band
 
     # Noise in disparity, mapped to depth: white + spatially correlated, worse on slanted surfaces.
     sigma = z**2 * SUBPIXEL_RMS / (intr.fx * BASELINE_M) / np.sqrt(np.clip(cos_inc, 0.25, 1.0))
@@ -337,32 +339,49 @@ def _render_one(
     valid &= holes == 0
 
     depth_m = np.where(valid, np.round(depth * 1000.0) / 1000.0, 0.0).astype(np.float32)
-    boxes = _label_boxes(sc, gid, finite, true_pose, intr)
+    boxes = _label_boxes(sc, gid, finite, depth_m > 0, in_band, true_pose, intr)
     return SimView(angle_deg, depth_m, intr, boxes, recorded, true_pose)
 
 
 def _label_boxes(
-    sc: _Scene, gid: NDArray[np.int64], finite: NDArray[np.bool_], pose: Mat4, intr: Intrinsics
+    sc: _Scene,
+    gid: NDArray[np.int64],
+    finite: NDArray[np.bool_],
+    measured: NDArray[np.bool_],
+    in_band: NDArray[np.bool_],
+    pose: Mat4,
+    intr: Intrinsics,
 ) -> list[LabelBox]:
-    """Boxes of every bag seen in the view, from the rendered geometry ids."""
+    """Boxes of every bag seen in the view, labelled by what the depth image can show.
+
+    The box spans the bag's pixels that carry depth (``measured``): parts lost to the stereo band,
+    shadows or grazing incidence are not in the image, so they are not in the box either.  A bag is
+    `bag_partial` when the edge of the measured field cuts it: part of it projects outside the image
+    (and its silhouette reaches that edge), part of it lies in the left band the right imager does not
+    overlap (``in_band``, where a D4xx has no depth), or part of it is behind the camera.  A bag that
+    runs into the no-data band looks the same whether or not the image edge would also cut it, and the
+    pipeline treats the band as an edge of the view too, so both get the same label.
+    """
     boxes: list[LabelBox] = []
     world_to_cam = np.linalg.inv(pose)
     for bag_id, verts in zip(sc.bag_ids, sc.bag_vertices, strict=True):
-        mask = finite & (gid == bag_id)
+        silhouette = finite & (gid == bag_id)
+        mask = silhouette & measured
         if int(mask.sum()) < 150:
             continue
         ys, xs = np.nonzero(mask)
         x0, x1, y0, y1 = float(xs.min()), float(xs.max() + 1), float(ys.min()), float(ys.max() + 1)
         if (x1 - x0) < 8 or (y1 - y0) < 8:
             continue
+        sy, sx = np.nonzero(silhouette)
+        touches = sx.min() <= 1 or sy.min() <= 1 or sx.max() >= intr.width - 2 or sy.max() >= intr.height - 2
         cam = verts @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
         front = cam[:, 2] > 0.05
         u = intr.fx * cam[front, 0] / cam[front, 2] + intr.cx
         v = intr.fy * cam[front, 1] / cam[front, 2] + intr.cy
         outside = (u < -0.5) | (u > intr.width - 0.5) | (v < -0.5) | (v > intr.height - 0.5)
-        touches = x0 <= 1 or y0 <= 1 or x1 >= intr.width - 1 or y1 >= intr.height - 1
-        label = "bag_partial" if (bool(outside.any()) and touches) or not front.all() else "bag"
-        boxes.append(LabelBox(label, x0, y0, x1, y1))
+        cut = (bool(outside.any()) and touches) or bool(np.any(silhouette & in_band)) or not front.all()
+        boxes.append(LabelBox("bag_partial" if cut else "bag", x0, y0, x1, y1))
     return boxes
 
 

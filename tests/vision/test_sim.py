@@ -70,3 +70,20 @@ def test_bad_angle_is_refused() -> None:
     rng = np.random.default_rng(0)
     with pytest.raises(ValueError, match=r"outside the rail's -90\.\.90 deg"):
         render_views(random_scene(rng), rng, angles_deg=[0.0, 100.0])
+
+
+def test_labels_follow_the_measured_field() -> None:
+    # Held-out scene 0 of `edge bench detector`: at -60 deg the bag lies inside the image but runs
+    # into the left band where the D4xx has no depth, so it is cut as far as the image can show.
+    from edge.vision.detector.dataset import scene_angles_deg
+
+    rng = np.random.default_rng(424_242)
+    cut = True if rng.random() < 0.3 else None
+    spec = random_scene(rng, cut=cut)
+    views = render_views(spec, rng, angles_deg=scene_angles_deg(rng, cut))
+    (bag,) = views[0].boxes
+    assert bag.label == "bag_partial" and bag.x0 > 20
+    for view in views:
+        for b in view.boxes:  # every box is tight on pixels with depth: its edge rows/columns have data
+            d = view.depth_m[int(b.y0) : int(b.y1), int(b.x0) : int(b.x1)]
+            assert d[:, 0].any() and d[:, -1].any() and d[0].any() and d[-1].any()
