@@ -206,7 +206,10 @@ def render_sim_dataset(
     """Render ``n_images`` labelled views of random simulated scenes into one split of ``root``.
 
     A third of the scenes have the station bag forced cut by the top view's edge, so the
-    `bag_partial` class is well represented; the others leave the cut to chance.
+    `bag_partial` class is well represented; the others leave the cut to chance.  The labels are the
+    simulator's (`edge.vision.sim`): each box spans the bag's pixels that carry depth, and a bag is
+    `bag_partial` when the image edge cuts it or it runs into the left stereo no-data band; the
+    held-out set of `edge bench detector` is labelled by the same rule.
     """
     from edge.vision.sim import random_scene, render_views  # type: ignore[import-untyped,unused-ignore]
 

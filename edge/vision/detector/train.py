@@ -495,7 +495,8 @@ def write_model_card(
         f"- Date: {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- File: `{result.onnx_path.name}`, {size_kb:.0f} KiB, ONNX opset 17, float32",
         f"- Parameters: {result.params:,}",
-        f"- Classes: {', '.join(CLASSES)} (`bag_partial`: a bag cut by an image edge)",
+        f"- Classes: {', '.join(CLASSES)} (`bag_partial`: a bag cut by an image edge or running into "
+        "the stereo no-data band)",
         f"- Input: 1×3×{INPUT_SIZE_PX}×{INPUT_SIZE_PX} RGB in 0..1, the 640×480 `colorize_depth` render "
         "plain-resized (INTER_AREA); outputs: one activated NHWC map per stride "
         f"{', '.join(str(s) for s in STRIDES)}",
@@ -509,6 +510,8 @@ def write_model_card(
         "- Views: two per scene, one at -60/0/+60° and one anywhere in ±80°; 30 % of scenes force the "
         "station bag cut by the top view's edge; neighbours, guards, noise and rig geometry as the "
         "simulator randomises them; horizontal flips at train time",
+        "- Labels: each box spans the bag's pixels that carry depth; `bag_partial` when the bag is cut "
+        "by the image edge or runs into the left band where the stereo pair has no depth",
         "",
         "## Training",
         f"- {result.epochs_run} of {cfg.epochs} epochs planned, batch {cfg.batch_size}, AdamW lr {cfg.lr} "
