@@ -118,7 +118,9 @@ def bench_modbus(
     finally:
         stop.set()
         proc.join(timeout=10)
+    # The worker is busy while it prepares each view (during motion) and while it fuses them.
     windows = [r.measure_wall for r in sim.station.reports if r.measure_wall is not None]
+    windows += list(sim.station.measurer.busy_windows)
     # Start-up (the OPC UA server generating its key, the worker importing open3d) is not the
     # steady state a PLC lives with: count from the first bag's arrival on.
     first = min((r.real_wall_start for r in sim.station.reports), default=0.0)
@@ -127,6 +129,7 @@ def bench_modbus(
     during = [ms for t, ms in samples if any(a <= t <= b for a, b in windows)]
     soft = [r.software_ms for r in summary.rows]
     meas = [r.measure_ms for r in summary.rows if r.measure_ms > 0]
+    fin = [r.finish_ms for r in summary.rows if r.measure_ms > 0]
     return {
         "bags": bags,
         "worker": worker,
@@ -142,8 +145,9 @@ def bench_modbus(
         "software_ms_per_bag_median": round(statistics.median(soft), 1) if soft else None,
         "software_ms_per_bag_max": round(max(soft), 1) if soft else None,
         "measure_ms_median": round(statistics.median(meas), 1) if meas else None,
+        "measure_ms_after_last_view_median": round(statistics.median(fin), 1) if fin else None,
         "software_ms_excluding_measure_median": round(
-            statistics.median([r.software_ms - r.measure_ms for r in summary.rows]), 1
+            statistics.median([r.software_ms - r.finish_ms for r in summary.rows]), 1
         ),
     }
 

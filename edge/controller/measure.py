@@ -18,6 +18,7 @@ import asyncio
 import concurrent.futures
 import multiprocessing
 import time
+from collections import deque
 from collections.abc import Awaitable
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -90,21 +91,25 @@ def begin_in_worker(key: str, axis_height_m: float) -> None:
     _worker_bag = _Bag(key, axis_height_m)
 
 
-def add_view_in_worker(key: str, index: int, frame: CaptureFrame, intrinsics: Intrinsics) -> bool:
-    """Run one view's per-view stages; False when it could not (the bag is then measured whole)."""
+def add_view_in_worker(
+    key: str, index: int, frame: CaptureFrame, intrinsics: Intrinsics
+) -> tuple[bool, float, float]:
+    """Run one view's per-view stages: (done, wall-clock start, end).  Not done: the bag is then
+    measured whole."""
     from edge.vision.pipeline import prepare_view
 
+    wall0 = time.time()
     bag = _worker_bag
     if bag is None or bag.key != key or _worker_cfg is None:
-        return False
+        return False, wall0, wall0
     t0 = time.perf_counter()
     try:
         bag.views[index] = prepare_view(frame, index, intrinsics, _worker_cfg, _worker_roi, bag.axis_height_m)  # type: ignore[arg-type]
     except EdgeError:
-        return False  # measure_capture reports the bad frame the one documented way
+        return False, wall0, time.time()  # measure_capture reports the bad frame the documented way
     finally:
         bag.worker_ms += (time.perf_counter() - t0) * 1000.0
-    return True
+    return True, wall0, time.time()
 
 
 def finish_in_worker(key: str, count: int, capture_id: str, intrinsics: Intrinsics) -> MeasureOutcome | None:
@@ -165,7 +170,9 @@ class MeasureWorker:
         self.cfg = cfg
         self.kind = kind
         self._pool: concurrent.futures.Executor | None = None
-        self._pending: list[asyncio.Future[bool]] = []
+        self._pending: list[asyncio.Future[tuple[bool, float, float]]] = []
+        # When the worker prepared views (wall clock), for benchmarks: the last few hundred.
+        self.busy_windows: deque[tuple[float, float]] = deque(maxlen=300)
         self.fallbacks = 0  # bags measured whole because their prepared views were incomplete
 
     def __repr__(self) -> str:
@@ -227,8 +234,11 @@ class MeasureWorker:
         loop = asyncio.get_running_loop()
 
         async def fused() -> MeasureOutcome | None:
-            oks = await asyncio.gather(*pending, return_exceptions=True)
-            if not all(ok is True for ok in oks):
+            done = await asyncio.gather(*pending, return_exceptions=True)
+            for r in done:
+                if isinstance(r, tuple):
+                    self.busy_windows.append((r[1], r[2]))
+            if not all(isinstance(r, tuple) and r[0] for r in done):
                 return None
             assert self._pool is not None
             return await loop.run_in_executor(

@@ -318,7 +318,8 @@ class BagRow:
     measured_mm: tuple[float, float, float] | None
     cycle_s: float
     software_ms: float
-    measure_ms: float
+    measure_ms: float  # the worker's whole time on the bag, views prepared during motion included
+    finish_ms: float  # the part after the last view
     faults: list[str]
     acked: bool
 
@@ -623,6 +624,7 @@ class SimulatedStation:
                     cycle_s=(rec.cycle_time_ms or 0) / 1000.0,
                     software_ms=rep.software_s * 1000.0,
                     measure_ms=rep.measure.worker_ms if rep.measure else 0.0,
+                    finish_ms=rep.measure.finish_ms if rep.measure else 0.0,
                     faults=faults_by_bag.get(rep.bag, []),
                     acked=False,
                 )
