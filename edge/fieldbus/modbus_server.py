@@ -139,6 +139,8 @@ class ModbusServer:
         self._networks = [ipaddress.ip_network(n, strict=False) for n in cfg.allow_clients]
         self._server: asyncio.Server | None = None
         self._connections: set[asyncio.Task[None]] = set()
+        self._writers: dict[asyncio.Task[None], asyncio.StreamWriter] = {}
+        self._closing = False
         self._heartbeat_task: asyncio.Task[None] | None = None
         self.port: int = cfg.port
 
@@ -163,6 +165,7 @@ class ModbusServer:
                 f"Modbus server cannot listen on {self.cfg.bind_host}:{self.cfg.port}: {exc.strerror}"
             ) from exc
         self.port = self._server.sockets[0].getsockname()[1]
+        self._closing = False
         self._heartbeat_task = asyncio.create_task(self._heartbeat(), name="modbus heartbeat")
         log.info("modbus_server_listening", host=self.cfg.bind_host, port=self.port)
 
@@ -173,11 +176,20 @@ class ModbusServer:
                 await self._heartbeat_task
             self._heartbeat_task = None
         if self._server is not None:
+            self._closing = True
             self._server.close()
-            for task in list(self._connections):
+            # Abort the sockets as well as cancelling: on Python 3.11 asyncio.wait_for can swallow a
+            # cancel that lands as a read completes, and a PLC scanning every few ms makes that
+            # likely; an aborted socket ends the session whatever the read was doing.
+            for writer in list(self._writers.values()):
+                writer.transport.abort()
+            tasks = list(self._connections)
+            for task in tasks:
                 task.cancel()
-            if self._connections:
-                await asyncio.gather(*self._connections, return_exceptions=True)
+            if tasks:
+                _, stuck = await asyncio.wait(tasks, timeout=5.0)
+                if stuck:
+                    log.error("modbus_connections_not_closed", count=len(stuck))
             await self._server.wait_closed()
             self._server = None
             log.info("modbus_server_closed", port=self.port)
@@ -218,6 +230,7 @@ class ModbusServer:
         task = asyncio.current_task()
         assert task is not None
         self._connections.add(task)
+        self._writers[task] = writer
         log.info("modbus_client_connected", peer=host, connections=len(self._connections))
         why = "closed by peer"
         try:
@@ -229,6 +242,7 @@ class ModbusServer:
             why = f"connection error: {exc}"
         finally:
             self._connections.discard(task)
+            self._writers.pop(task, None)
             writer.close()
             with contextlib.suppress(Exception, asyncio.CancelledError):
                 await writer.wait_closed()
@@ -236,7 +250,7 @@ class ModbusServer:
 
     async def _session(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> str:
         idle = self.cfg.idle_timeout_s
-        while True:
+        while not self._closing:
             try:
                 header = await asyncio.wait_for(reader.readexactly(MBAP_HEADER_LEN), idle)
                 mbap = parse_mbap(header)
@@ -258,3 +272,4 @@ class ModbusServer:
             self.link.take_writes(writes)
             writer.write(frame(mbap, response))
             await writer.drain()
+        return "server closing"

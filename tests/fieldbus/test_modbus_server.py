@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import struct
 import time
 from collections.abc import AsyncIterator
@@ -329,3 +330,27 @@ async def test_random_garbage_never_hurts_other_clients() -> None:
     finally:
         plc.close()
         await server.aclose()
+
+
+async def test_close_ends_sessions_of_a_plc_that_keeps_scanning() -> None:
+    """A PLC polling flat out must not keep the server open: aclose() returns promptly every time
+    (on Python 3.11 a cancel that lands as a read completes can be lost inside asyncio.wait_for)."""
+    for _ in range(15):
+        events: list[FieldbusEvent] = []
+        server = await _server(events)
+        plc = await _client(server.port)
+
+        async def scan(plc: AsyncModbusTcpClient = plc, events: list[FieldbusEvent] = events) -> None:
+            with contextlib.suppress(Exception):
+                while True:
+                    await plc.write_registers(102, [len(events) & 0xFFFF, 0])
+
+        task = asyncio.ensure_future(scan())
+        while len(events) < 20:
+            await asyncio.sleep(0.001)
+        t0 = time.perf_counter()
+        await asyncio.wait_for(server.aclose(), 3.0)
+        assert time.perf_counter() - t0 < 1.0
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+        plc.close()
