@@ -21,9 +21,7 @@ STOPPING=1 on SIGTERM before it parks and de-energises the rig and flushes the j
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import os
-import signal
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
@@ -32,7 +30,7 @@ from edge.clock import Clock, MonotonicClock
 from edge.config import StationConfig
 from edge.controller.journal import Journal
 from edge.controller.measure import MeasureWorker
-from edge.controller.station import Station
+from edge.controller.station import Station, catch_stop_signals, release_stop_signals
 from edge.errors import EdgeError
 from edge.fieldbus.factory import build_hub
 from edge.fieldbus.gpio import make_pin_factory
@@ -183,9 +181,7 @@ class HardwareStation:
     async def run(self, *, on_started: Callable[[Station], Awaitable[None]] | None = None) -> None:
         """Run until SIGTERM/SIGINT (or `request_stop`, or an internal failure, which is raised)."""
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.add_signal_handler(sig, self._on_signal)
+        catch_stop_signals(loop, self._on_signal)
         tasks: list[asyncio.Task[None]] = []
         try:
             self.notifier.status("starting: opening rig, camera and fieldbus")
@@ -204,9 +200,7 @@ class HardwareStation:
                 await on_started(station)
             await self._until_stopped(station)
         finally:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                    loop.remove_signal_handler(sig)
+            release_stop_signals(loop)
             self.notifier.stopping("stopping: parking the rig, flushing the journal")
             for t in tasks:
                 t.cancel()

@@ -19,9 +19,7 @@ Faults (`--faults`, `edge.controller.fault_plan`) are injected through the `Stat
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import math
-import signal
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +33,7 @@ from edge.controller import sequencer as sq
 from edge.controller.fault_plan import NO_FAULTS, FaultName, FaultPlan
 from edge.controller.journal import Journal, JournalDb, Record
 from edge.controller.measure import MeasureWorker
-from edge.controller.station import CycleReport, Station
+from edge.controller.station import CycleReport, Station, catch_stop_signals, release_stop_signals
 from edge.errors import EdgeError
 from edge.fieldbus.factory import build_hub, sim_config
 from edge.fieldbus.gpio import make_pin_factory
@@ -477,9 +475,7 @@ class SimulatedStation:
         line_task: asyncio.Task[None] | None = None
         started = False
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.add_signal_handler(sig, self._on_signal)
+        catch_stop_signals(loop, self._on_signal)
         try:
             self.plant.publish()  # the e-stop and guard are read before the supervisor's first poll
             plant_task = asyncio.ensure_future(self.plant.run())
@@ -493,9 +489,7 @@ class SimulatedStation:
             if on_done is not None and self.station.failure is None:
                 await on_done()
         finally:
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                    loop.remove_signal_handler(sig)
+            release_stop_signals(loop)
             if line_task is not None:
                 line_task.cancel()
                 await asyncio.gather(line_task, return_exceptions=True)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import signal
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable
@@ -81,6 +82,22 @@ from edge.vision.pipeline import rail_axis_height_m
 from edge.vision.pose import rig_camera_to_world
 
 log = get_logger("station")
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def catch_stop_signals(loop: asyncio.AbstractEventLoop, handler: Callable[[], None]) -> None:
+    """SIGINT/SIGTERM call ``handler`` on the loop (where signals can be handled at all)."""
+    for sig in STOP_SIGNALS:
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, handler)
+
+
+def release_stop_signals(loop: asyncio.AbstractEventLoop) -> None:
+    for sig in STOP_SIGNALS:
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.remove_signal_handler(sig)
 
 
 class StationError(EdgeError, RuntimeError):
