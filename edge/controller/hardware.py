@@ -127,7 +127,6 @@ class HardwareStation:
         from edge.vision.roi import make_roi
 
         cfg = self.cfg
-        station: Station | None = None
         try:
             _check_state_dir(self.state_dir)
             if cfg.vision.roi == "detector":
@@ -149,25 +148,23 @@ class HardwareStation:
                 cfg.camera, angle_deg=lambda: rail.position_deg, **self._camera_parts
             )
             self._opened("camera", camera.aclose)
-            self.hub = build_hub(cfg, sim=False, pin_factory=pins)
-            self.journal = Journal(self.state_dir / cfg.journal.file)
-            self.measurer = MeasureWorker(cfg, cfg.cycle.measure_worker)
+            hub = build_hub(cfg, sim=False, pin_factory=pins)
             station = Station(
                 cfg,
                 clock=self.clock,
-                fieldbus=self.hub,
+                fieldbus=hub,
                 rig=rig,
                 supervisor=supervisor,
                 signals=self.signals,
                 camera=camera,
-                journal=self.journal,
-                measurer=self.measurer,
+                journal=Journal(self.state_dir / cfg.journal.file),
+                measurer=MeasureWorker(cfg, cfg.cycle.measure_worker),
             )
             # From here the station owns rig, supervisor, camera, journal and worker (Station.aclose).
             self._closers = [c for c in self._closers if c[0] == "gpio pin factory"]
             self._opened("station", station.aclose)
-            await self.hub.start()
-            self._opened("fieldbus", self.hub.aclose)
+            await hub.start()
+            self._opened("fieldbus", hub.aclose)
             await station.start()
         except BaseException:
             await self._close_opened()

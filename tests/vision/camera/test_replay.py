@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -102,3 +103,21 @@ async def test_config_picks_the_driver_and_maps_its_options(tmp_path: Path) -> N
     rs = CameraSection.model_validate({"realsense": {"serial": "", "preset": "high_accuracy"}})
     opts = camera_options(rs, angle_deg=lambda: 0.0)
     assert opts["serial"] is None and opts["preset"] == "high_accuracy"
+
+
+@pytest.mark.parametrize(
+    ("section", "key"),
+    [
+        ({"driver": "kinect"}, "camera.driver"),
+        ({"realsense": {"preset": "far"}}, "camera.realsense.preset"),
+        ({"realsense": {"frame_timeout_s": 0}}, "camera.realsense.frame_timeout_s"),
+        ({"replay": {"max_angle_gap_deg": 45}}, "camera.replay.max_angle_gap_deg"),
+        ({"replay": {"folder": "/tmp"}}, "camera.replay.folder"),
+    ],
+)
+def test_bad_camera_config_names_the_key(section: dict[str, object], key: str) -> None:
+    from edge.config import config_from_dict
+    from edge.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=re.escape(key)):
+        config_from_dict({"camera": section})
