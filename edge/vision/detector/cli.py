@@ -53,6 +53,12 @@ def train_detector_cmd(
         Path | None, typer.Option("--init", help="Start from this checkpoint's weights and anchors.")
     ] = None,
     lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (AdamW).")] = 3e-3,
+    hflip: Annotated[
+        float,
+        typer.Option(
+            "--hflip", help="Probability of a horizontal flip per image (0: the sensor is not symmetric)."
+        ),
+    ] = 0.0,
 ) -> None:
     """Train the bag detector on CPU (needs the `train` extra: torch, onnx)."""
     configure_logging("info")  # progress per epoch, on stderr
@@ -71,6 +77,7 @@ def train_detector_cmd(
         batch_size=batch,
         init_checkpoint=str(init) if init is not None else None,
         lr=lr,
+        hflip=hflip,
     )
     try:
         result = train_detector(cfg, deadline_s=max_minutes * 60.0 if max_minutes is not None else None)

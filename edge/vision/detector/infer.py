@@ -28,6 +28,7 @@ log = get_logger("vision.detector")
 
 DEFAULT_MODEL_NAME = "bag_yolofastestv2.onnx"
 METADATA_KEY = "edge_detector"
+ASPECT_TOLERANCE = 0.01  # relative width/height mismatch still taken as the training view's aspect
 
 
 class DetectorModelError(EdgeError, RuntimeError):
@@ -345,14 +346,30 @@ class DetectorROI:
             )
         return str(inputs[0].name)
 
+    def check_resolution(self, width_px: int, height_px: int) -> None:
+        """Refuse depth images the model was not trained for, naming both resolutions.
+
+        The network sees a plain resize of the whole view, so a view with the training view's
+        aspect ratio (the same field of view at another resolution, such as 320×240 for 640×480)
+        gives it the same picture; another aspect ratio (848×480, 1280×720) would stretch every bag
+        differently from training, and a view under a quarter of the training width has lost the
+        detail the boxes need.
+        """
+        tw, th = self.spec.image_width_px, self.spec.image_height_px
+        same_aspect = abs(width_px * th - height_px * tw) <= ASPECT_TOLERANCE * tw * height_px
+        if not same_aspect or width_px * 4 < tw:
+            raise DetectorInputError(
+                f"depth image is {width_px}×{height_px}; the detector {self.model_path.name} was trained on "
+                f"{tw}×{th} views and takes that aspect ratio at {tw // 4}×{th // 4} or more "
+                f'(set the camera to {tw}×{th}, or vision.roi = "geometric")'
+            )
+
     def _check_depth(self, depth_m: Any) -> NDArray[np.floating]:
         if not isinstance(depth_m, np.ndarray):
             raise DetectorInputError(f"depth image must be a numpy array, got {type(depth_m).__name__}")
-        want = (self.spec.image_height_px, self.spec.image_width_px)
-        if depth_m.shape != want:
-            raise DetectorInputError(
-                f"depth image has shape {depth_m.shape}, the detector expects {want} (H, W)"
-            )
+        if depth_m.ndim != 2:
+            raise DetectorInputError(f"depth image must be 2-D (H, W), got shape {depth_m.shape}")
+        self.check_resolution(depth_m.shape[1], depth_m.shape[0])
         if not np.issubdtype(depth_m.dtype, np.floating):
             raise DetectorInputError(
                 f"depth image has dtype {depth_m.dtype}; the detector expects float metres (0 = no data)"

@@ -64,6 +64,9 @@ class TrainConfig:
     dataset: str | None = None  # an existing YOLO dataset root (train/ and val/) instead of rendering
     init_checkpoint: str | None = None  # start from these weights (and their anchors) instead of scratch
     ema_decay: float = 0.998
+    # Off by default: the D435i is not left-right symmetric (the no-data band and the stereo shadows
+    # are always on the left), so a mirrored view is one the station never sees.
+    hflip: float = 0.0
 
     def check(self) -> None:
         for name in ("images", "val_images", "epochs", "batch_size", "threads"):
@@ -73,6 +76,8 @@ class TrainConfig:
             raise TrainingError(f"seed must be non-negative, got {self.seed}")
         if not 0 < self.lr < 1:
             raise TrainingError(f"learning rate must be in (0, 1), got {self.lr}")
+        if not 0.0 <= self.hflip <= 1.0:
+            raise TrainingError(f"horizontal flip probability must be in [0, 1], got {self.hflip}")
 
 
 @dataclass
@@ -389,7 +394,7 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
         epoch_start = time.perf_counter()
         model.train()
         order = rng.permutation(len(train_imgs))
-        flips = rng.random(len(train_imgs)) < 0.5
+        flips = rng.random(len(train_imgs)) < cfg.hflip
         sums = {"loss": 0.0, "box": 0.0, "obj": 0.0, "cls": 0.0}
         steps_done = 0
         for k in range(steps_per_epoch):
@@ -509,7 +514,12 @@ def write_model_card(
         f"- Validation: {n_images[1]} images (a separate seed stream), boxes {counts[1]}",
         "- Views: two per scene, one at -60/0/+60° and one anywhere in ±80°; 30 % of scenes force the "
         "station bag cut by the top view's edge; neighbours, guards, noise and rig geometry as the "
-        "simulator randomises them; horizontal flips at train time",
+        "simulator randomises them; "
+        + (
+            f"horizontal flips with probability {cfg.hflip}"
+            if cfg.hflip
+            else "no flips (the sensor is not mirror-symmetric)"
+        ),
         "- Labels: each box spans the bag's pixels that carry depth; `bag_partial` when the bag is cut "
         "by the image edge or runs into the left band where the stereo pair has no depth",
         "",
@@ -546,7 +556,10 @@ def write_model_card(
         "",
         "Reproduce: `edge train detector "
         f"--images {cfg.images} --val-images {cfg.val_images} --epochs {cfg.epochs} --seed {cfg.seed}"
+        f"{f' --batch {cfg.batch_size}' if cfg.batch_size != 32 else ''}"
         f"{f' --lr {cfg.lr}' if cfg.lr != 3e-3 else ''}"
+        f"{f' --hflip {cfg.hflip}' if cfg.hflip else ''}"
+        f"{f' --max-minutes {budget_min:.0f}' if budget_min else ''}"
         f"{f' --init {cfg.init_checkpoint}' if cfg.init_checkpoint else ''}"
         f"{f' --dataset {cfg.dataset}' if cfg.dataset else ''}`",
         "",

@@ -15,7 +15,13 @@ pytest.importorskip("onnx", reason="export tests need onnx (pip install '.[train
 from edge.vision.detector.export import export_onnx  # noqa: E402
 from edge.vision.detector.infer import DetectorROI  # noqa: E402
 from edge.vision.detector.model import YoloFastestV2, count_parameters  # noqa: E402
-from edge.vision.detector.train import TrainConfig, build_targets, train_detector, yolo_loss  # noqa: E402
+from edge.vision.detector.train import (  # noqa: E402
+    TrainConfig,
+    build_targets,
+    make_batch,
+    train_detector,
+    yolo_loss,
+)
 
 from .toy import write_toy_dataset  # noqa: E402
 
@@ -114,6 +120,7 @@ def test_training_is_deterministic_and_writes_model_and_card(tmp_path: Path) -> 
     assert runs[0].onnx_path.read_bytes() == runs[1].onnx_path.read_bytes()
     card = runs[0].model_card.read_text()
     assert "Validation mAP@0.5" in card and "--epochs 1 --seed 0" in card
+    assert "no flips (the sensor is not mirror-symmetric)" in card and "--hflip" not in card
     DetectorROI(runs[0].onnx_path)  # the exported file passes the loader's checks
 
 
@@ -122,3 +129,17 @@ def test_bad_training_settings_are_refused(tmp_path: Path) -> None:
 
     with pytest.raises(TrainingError, match="epochs must be at least 1, got 0"):
         train_detector(TrainConfig(out_dir=str(tmp_path), epochs=0))
+    with pytest.raises(TrainingError, match=r"horizontal flip probability must be in \[0, 1\], got 1.5"):
+        train_detector(TrainConfig(out_dir=str(tmp_path), hflip=1.5))
+
+
+def test_a_flipped_image_carries_its_mirrored_box() -> None:
+    images = np.zeros((1, 352, 352, 3), np.uint8)
+    images[0, 100:150, 10:60] = 255  # a box hard against the left edge, where the no-data band is
+    targets = [np.array([[1, 10, 100, 60, 150]], np.float32)]
+    idx = np.array([0, 0])
+    x, tgt = make_batch(images, targets, idx, np.array([False, True]))
+    assert x[0, :, 120, 30].min() == 1.0 and x[1, :, 120, 30].max() == 0.0
+    assert x[1, :, 120, 352 - 30].min() == 1.0
+    np.testing.assert_allclose(tgt[0].numpy(), [0, 1, 35, 125, 50, 50])
+    np.testing.assert_allclose(tgt[1].numpy(), [1, 1, 352 - 35, 125, 50, 50])

@@ -79,6 +79,24 @@ def test_a_bag_cut_by_the_top_view_is_bag_partial(detector: DetectorROI, seed: i
     assert max(box_iou(p, found).max() for p in partial) >= 0.5
 
 
+@pytest.mark.parametrize("seed", [31, 33, 34])
+def test_a_half_resolution_view_finds_the_bag_as_well(detector: DetectorROI, seed: int) -> None:
+    # 320×240 has the training view's field of view, so the network sees nearly the same picture.
+    rng = np.random.default_rng(seed)
+    view = render_views(random_scene(rng, cut=False), rng, angles_deg=[0.0])[0]
+    truth, label = station_bag_box(view.boxes)
+    assert label == "bag"
+
+    def best_iou(depth: np.ndarray, scale: float) -> float:
+        found = [[d.x0, d.y0, d.x1, d.y1] for d in detector.detect(depth) if d.label == "bag"]
+        if not found:
+            return 0.0
+        return float(box_iou(truth, np.array(found, np.float64).reshape(-1, 4) * scale).max())
+
+    assert best_iou(view.depth_m, 1.0) >= 0.85
+    assert best_iou(np.ascontiguousarray(view.depth_m[::2, ::2]), 2.0) >= 0.85
+
+
 def test_an_empty_belt_has_no_bag(detector: DetectorROI) -> None:
     assert detector.detect(np.zeros((480, 640), np.float32)) == []
 
@@ -87,10 +105,13 @@ def test_an_empty_belt_has_no_bag(detector: DetectorROI) -> None:
     ("depth", "message"),
     [
         (
-            np.zeros((240, 320), np.float32),
-            r"depth image has shape \(240, 320\), the detector expects \(480, 640\)",
+            np.zeros((480, 848), np.float32),
+            r"depth image is 848×480; the detector bag_yolofastestv2.onnx was trained on 640×480 views "
+            r"and takes that aspect ratio at 160×120 or more \(set the camera to 640×480, "
+            r'or vision.roi = "geometric"\)',
         ),
-        (np.zeros((480, 640, 3), np.float32), r"depth image has shape \(480, 640, 3\)"),
+        (np.zeros((90, 120), np.float32), r"depth image is 120×90; .* at 160×120 or more"),
+        (np.zeros((480, 640, 3), np.float32), r"depth image must be 2-D \(H, W\), got shape \(480, 640, 3\)"),
         (np.zeros((480, 640), np.uint16), r"depth image has dtype uint16; the detector expects float metres"),
         (
             np.full((480, 640), np.nan, np.float32),
