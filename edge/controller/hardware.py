@@ -124,13 +124,12 @@ class HardwareStation:
         from edge.motion.drivers import open_rig
         from edge.safety import build_supervisor
         from edge.vision.camera import open_configured_camera
-        from edge.vision.roi import make_roi
+        from edge.vision.roi import check_roi_model
 
         cfg = self.cfg
         try:
             _check_state_dir(self.state_dir)
-            if cfg.vision.roi == "detector":
-                make_roi(cfg)  # a missing or corrupt model fails here, naming the file, not on bag 1
+            check_roi_model(cfg)  # a missing or corrupt model fails here, naming the file, not on bag 1
             pins = self._pin_factory
             if pins is None:
                 pins = make_pin_factory(cfg.gpio.pin_factory)

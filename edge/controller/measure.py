@@ -189,7 +189,14 @@ class MeasureWorker:
             _init_worker(self.cfg)
             self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="measure")
         loop = asyncio.get_running_loop()
-        await loop.run_in_executor(self._pool, _warm)
+        try:
+            await loop.run_in_executor(self._pool, _warm)
+        except concurrent.futures.BrokenExecutor:
+            # The worker's initializer failed (it logs why on stderr); the station must not start.
+            await self.aclose()
+            raise MeasureError(
+                f"the measurement worker ({self.kind}) did not start; its error is logged above"
+            ) from None
 
     async def measure(self, capture: Capture, timeout_s: float) -> MeasureOutcome:
         if self._pool is None:

@@ -469,6 +469,9 @@ class SimulatedStation:
 
         ``on_done`` runs after the last bag, while every server still answers (tests read the
         registers and the OPC UA nodes there)."""
+        from edge.vision.roi import check_roi_model
+
+        check_roi_model(self.cfg)  # a missing or corrupt model stops here, naming the file
         self.state_dir.mkdir(parents=True, exist_ok=True)
         await self._assemble()
         plant_task: asyncio.Task[None] | None = None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -52,6 +53,20 @@ def test_edge_run_refuses_a_bad_spec_before_starting_anything() -> None:
     assert res.exit_code == 2
     assert "error: --faults item 'meteor@3': unknown fault 'meteor'" in res.output
     assert "Traceback" not in res.output
+
+
+def test_edge_run_sim_with_a_missing_model_names_it_and_starts_nothing(tmp_path: Path) -> None:
+    toml = tmp_path / "edge.toml"
+    model = tmp_path / "gone.onnx"
+    toml.write_text(f'[vision]\nroi = "detector"\n[vision.detector]\nmodel_path = "{model}"\n')
+    state = tmp_path / "state"
+    res = CliRunner().invoke(
+        app, ["run", "--sim", "--bags", "1", "--config", str(toml), "--state-dir", str(state)]
+    )
+    assert res.exit_code == 2
+    assert f"error: {tmp_path / 'gone.onnx'}: detector model file not found" in res.output
+    assert "Traceback" not in res.output
+    assert not state.exists(), "nothing was started"
 
 
 @pytest.mark.anyio

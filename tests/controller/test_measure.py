@@ -8,9 +8,10 @@ from pathlib import Path
 import pytest
 
 from edge.config import StationConfig
-from edge.controller.measure import MeasureWorker
+from edge.controller.measure import MeasureError, MeasureWorker
 from edge.results import ResultStatus
 from edge.vision.capture import Capture, read_capture
+from edge.vision.detector.infer import DetectorModelError
 from edge.vision.pipeline import measure_capture
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]
@@ -79,3 +80,21 @@ def test_limit_arenas_sets_glibc_and_the_environment_workers_inherit(monkeypatch
 
     assert os.environ["MALLOC_ARENA_MAX"] == "2"
     assert applied is sys.platform.startswith("linux")
+
+
+async def test_a_worker_process_that_cannot_load_the_model_is_a_start_up_error(tmp_path: Path) -> None:
+    cfg = _cfg()
+    cfg.vision.roi = "detector"
+    cfg.vision.detector.model_path = str(tmp_path / "gone.onnx")
+    worker = MeasureWorker(cfg, "process")
+    with pytest.raises(MeasureError, match=r"the measurement worker \(process\) did not start"):
+        await worker.start()
+    assert repr(worker) == "<MeasureWorker process stopped>"
+
+
+async def test_a_worker_thread_that_cannot_load_the_model_names_the_file(tmp_path: Path) -> None:
+    cfg = _cfg()
+    cfg.vision.roi = "detector"
+    cfg.vision.detector.model_path = str(tmp_path / "gone.onnx")
+    with pytest.raises(DetectorModelError, match=r"gone.onnx: detector model file not found"):
+        await MeasureWorker(cfg, "thread").start()
