@@ -132,7 +132,7 @@ def bench_detector(
         "onnxruntime": _version("onnxruntime"),
     }
     if with_torch and torch_available():
-        torch_ms, weights = torch_eager_ms(tensor, detector.threads, max(20, runs // 4), checkpoint)
+        torch_ms, weights = torch_eager_ms(tensor, detector.threads, runs, checkpoint)
         result["torch_ms_median"] = round(torch_ms, 3)
         result["torch_weights"] = weights
         result["torch"] = _version("torch")
