@@ -45,7 +45,7 @@ class ScaleSection(Section):
 
 class VisionSection(Section):
     roi: Literal["detector", "geometric"] = Field(
-        "geometric", description="Region-of-interest stage: the neural detector or the geometric one"
+        "detector", description="Region-of-interest stage: the neural detector or the geometric one"
     )
     min_range_m: float = Field(
         0.15, ge=0.1, le=2.0, json_schema_extra=unit("m"), description="Pass-through near"

@@ -97,6 +97,7 @@ def test_bench_pipeline_json_splits_per_view_stages_from_what_follows_the_last_v
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
     assert s["status"] == "ok" and s["frames"] == 3
-    stages = ("validate", "roi", "deproject", "refine")
+    stages = ("validate", "roi", "detect", "deproject", "refine")  # detect: the default ROI is the detector
+    assert all(f"median_ms_{k}" in s for k in stages)
     assert s["median_ms_per_view_stages"] == pytest.approx(sum(s[f"median_ms_{k}"] for k in stages), abs=0.05)
     assert 0 < s["median_ms_after_last_view"] < s["median_ms_total"]

@@ -103,11 +103,20 @@ def _empty_belt(capture: Capture) -> Capture:
     return Capture(capture.intrinsics, frames)
 
 
-def test_an_empty_belt_is_no_bag() -> None:
+@pytest.mark.parametrize(
+    ("roi", "message"),
+    [
+        ("detector", "the detector finds no bag in the 0 deg view"),
+        ("geometric", "nothing stands on the belt at the station"),
+    ],
+)
+def test_an_empty_belt_is_no_bag(roi: str, message: str) -> None:
     _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
-    m = measure_capture(_empty_belt(capture), CFG)
+    cfg = StationConfig()
+    cfg.vision.roi = roi  # type: ignore[assignment]
+    m = measure_capture(_empty_belt(capture), cfg)
     assert (m.status, m.reason) == ("rejected", ReasonCode.NO_BAG)
-    assert m.message == "nothing stands on the belt at the station"
+    assert m.message == message
 
 
 def test_size_limits_reject_instead_of_publishing() -> None:
@@ -217,14 +226,15 @@ def test_detector_gates_no_bag_and_partial() -> None:
     assert (m.status, m.reason) == ("rejected", ReasonCode.BAG_PARTIAL)
 
 
-def test_config_selects_the_shipped_detector() -> None:
+def test_the_shipped_detector_is_the_default_roi_and_geometric_stays_selectable() -> None:
     from edge.vision.roi import make_roi
 
     cfg = StationConfig()
+    assert make_roi(cfg).name == "detector"
+    cfg.vision.roi = "geometric"
     assert make_roi(cfg).name == "geometric"
     cfg.vision.roi = "detector"
     roi = make_roi(cfg)
-    assert roi.name == "detector"
     _, capture, truth = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
     m = measure_capture(capture, cfg, roi)
     assert m.status == "ok" and m.dims is not None
