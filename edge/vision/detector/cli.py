@@ -59,6 +59,10 @@ def train_detector_cmd(
             "--hflip", help="Probability of a horizontal flip per image (0: the sensor is not symmetric)."
         ),
     ] = 0.0,
+    patience: Annotated[
+        int | None,
+        typer.Option("--patience", help="Stop after this many epochs without a better validation mAP."),
+    ] = None,
 ) -> None:
     """Train the bag detector on CPU (needs the `train` extra: torch, onnx)."""
     configure_logging("info")  # progress per epoch, on stderr
@@ -78,6 +82,7 @@ def train_detector_cmd(
         init_checkpoint=str(init) if init is not None else None,
         lr=lr,
         hflip=hflip,
+        patience=patience,
     )
     try:
         result = train_detector(cfg, deadline_s=max_minutes * 60.0 if max_minutes is not None else None)

@@ -34,7 +34,14 @@ from edge.vision.detector.export import export_onnx, model_spec
 from edge.vision.detector.infer import postprocess
 from edge.vision.detector.metrics import mean_ap
 from edge.vision.detector.model import YoloFastestV2, count_parameters
-from edge.vision.detector.spec import ANCHORS_PER_LEVEL, CLASSES, INPUT_SIZE_PX, STRIDES
+from edge.vision.detector.spec import (
+    ANCHORS_PER_LEVEL,
+    CLASSES,
+    IMAGE_HEIGHT_PX,
+    IMAGE_WIDTH_PX,
+    INPUT_SIZE_PX,
+    STRIDES,
+)
 
 log = get_logger("vision.detector.train")
 
@@ -67,6 +74,8 @@ class TrainConfig:
     # Off by default: the D435i is not left-right symmetric (the no-data band and the stereo shadows
     # are always on the left), so a mirrored view is one the station never sees.
     hflip: float = 0.0
+    # Stop after this many epochs without a better validation mAP (None: run every epoch planned).
+    patience: int | None = None
 
     def check(self) -> None:
         for name in ("images", "val_images", "epochs", "batch_size", "threads"):
@@ -78,6 +87,8 @@ class TrainConfig:
             raise TrainingError(f"learning rate must be in (0, 1), got {self.lr}")
         if not 0.0 <= self.hflip <= 1.0:
             raise TrainingError(f"horizontal flip probability must be in [0, 1], got {self.hflip}")
+        if self.patience is not None and self.patience < 1:
+            raise TrainingError(f"patience must be at least 1 epoch, got {self.patience}")
 
 
 @dataclass
@@ -93,6 +104,7 @@ class TrainResult:
     params: int
     anchors_px: list[list[list[float]]]
     history: list[dict[str, float]] = field(default_factory=list)
+    stopped_early: bool = False  # by `TrainConfig.patience`
 
 
 def to_input_arrays(samples: Sequence[Sample]) -> tuple[NDArray[np.uint8], list[NDArray[np.float32]]]:
@@ -383,6 +395,7 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
     loop_start = time.perf_counter()
     loop_budget_s = None if deadline_s is None else max(60.0, deadline_s - (loop_start - started) - RESERVE_S)
     out_of_time = False
+    stopped_early = False
 
     def progress() -> float:
         by_steps = step / total_steps
@@ -444,6 +457,10 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
         if out_of_time:
             log.warning("time_budget_stop", epoch=epoch, of=cfg.epochs, steps=step, of_steps=total_steps)
             break
+        if cfg.patience is not None and epoch - best_epoch >= cfg.patience:
+            log.info("early_stop", epoch=epoch, best_epoch=best_epoch, best_val_map50=round(best_map, 5))
+            stopped_early = True
+            break
     train_seconds = time.perf_counter() - started
 
     best = YoloFastestV2()
@@ -461,6 +478,7 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
         params=count_parameters(best),
         anchors_px=np.round(anchors_px.astype(np.float64), 1).tolist(),
         history=history,
+        stopped_early=stopped_early,
     )
     write_model_card(
         result,
@@ -529,7 +547,8 @@ def write_model_card(
         f"CPU with {cfg.threads} threads",
         f"- Wall time (rendering included): {result.train_seconds / 60:.1f} min on {machine}, "
         f"torch {torch.__version__}",
-        f"- Best epoch on validation: {result.best_epoch}",
+        f"- Best epoch on validation: {result.best_epoch}"
+        + (f" (stopped after {cfg.patience} epochs without a better one)" if result.stopped_early else ""),
         f"- Started from: {cfg.init_checkpoint or 'random initialisation (seeded)'}",
         f"- Time budget: {f'{budget_min:.0f} min (schedule annealed by time)' if budget_min else 'none'}",
         "",
@@ -553,6 +572,8 @@ def write_model_card(
         "## Limits",
         "- Trained on simulated D435i depth only; real captures differ in noise and surroundings. "
         "Label real renders in the same YOLO layout and retrain with `edge train detector --dataset DIR`.",
+        f"- Takes views of the {IMAGE_WIDTH_PX}×{IMAGE_HEIGHT_PX} aspect ratio only (320×240 too; "
+        "not 848×480 or 1280×720); the RealSense driver streams 640×480.",
         "",
         "Reproduce: `edge train detector "
         f"--images {cfg.images} --val-images {cfg.val_images} --epochs {cfg.epochs} --seed {cfg.seed}"
@@ -560,6 +581,7 @@ def write_model_card(
         f"{f' --lr {cfg.lr}' if cfg.lr != 3e-3 else ''}"
         f"{f' --hflip {cfg.hflip}' if cfg.hflip else ''}"
         f"{f' --max-minutes {budget_min:.0f}' if budget_min else ''}"
+        f"{f' --patience {cfg.patience}' if cfg.patience else ''}"
         f"{f' --init {cfg.init_checkpoint}' if cfg.init_checkpoint else ''}"
         f"{f' --dataset {cfg.dataset}' if cfg.dataset else ''}`",
         "",

@@ -124,6 +124,27 @@ def test_training_is_deterministic_and_writes_model_and_card(tmp_path: Path) -> 
     DetectorROI(runs[0].onnx_path)  # the exported file passes the loader's checks
 
 
+def test_patience_stops_when_validation_stops_improving(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import edge.vision.detector.train as train_mod
+
+    scores = iter([0.5, 0.7, 0.6, 0.65, 0.9, 0.95])  # best at epoch 2, then two epochs without a better one
+    monkeypatch.setattr(
+        train_mod, "mean_ap", lambda *a, **k: (next(scores), {"bag": 0.0, "bag_partial": 0.0})
+    )
+    root = write_toy_dataset(tmp_path / "ds", n_train=8, n_val=2, seed=5)
+    cfg = TrainConfig(
+        out_dir=str(tmp_path / "run"), dataset=str(root), epochs=6, batch_size=4, threads=1, patience=2
+    )
+    result = train_detector(cfg)
+    assert (result.epochs_run, result.best_epoch, result.stopped_early) == (4, 2, True)
+    assert torch.load(result.checkpoint, weights_only=True)["epoch"] == 2
+    card = result.model_card.read_text()
+    assert "Best epoch on validation: 2 (stopped after 2 epochs without a better one)" in card
+    assert "--patience 2" in card
+
+
 def test_bad_training_settings_are_refused(tmp_path: Path) -> None:
     from edge.vision.detector.train import TrainingError
 
@@ -131,6 +152,8 @@ def test_bad_training_settings_are_refused(tmp_path: Path) -> None:
         train_detector(TrainConfig(out_dir=str(tmp_path), epochs=0))
     with pytest.raises(TrainingError, match=r"horizontal flip probability must be in \[0, 1\], got 1.5"):
         train_detector(TrainConfig(out_dir=str(tmp_path), hflip=1.5))
+    with pytest.raises(TrainingError, match="patience must be at least 1 epoch, got 0"):
+        train_detector(TrainConfig(out_dir=str(tmp_path), patience=0))
 
 
 def test_a_flipped_image_carries_its_mirrored_box() -> None:
