@@ -19,12 +19,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edge.vision.detector.dataset import label_boxes_to_array, scene_angles_deg
+from edge.vision.detector.dataset import HELDOUT_SEED, label_boxes_to_array, scene_angles_deg
 from edge.vision.detector.infer import DetectorROI
 from edge.vision.detector.metrics import mean_ap
 from edge.vision.detector.spec import CLASSES, depth_to_input
 
-HELDOUT_SEED = 424_242
 MAP_SCORE_THRESHOLD = 0.001
 
 

@@ -1,4 +1,4 @@
-"""Detector commands: `edge train detector`, `edge detect`, `edge bench detector`."""
+"""Detector commands: `edge train detector|dataset`, `edge detect`, `edge bench detector`."""
 
 from __future__ import annotations
 
@@ -93,6 +93,27 @@ def train_detector_cmd(
         f"{result.train_seconds / 60:.1f} min\n"
         f"model: {result.onnx_path}\ncard: {result.model_card}\ncheckpoint: {result.checkpoint}"
     )
+
+
+def train_dataset_cmd(
+    out: Annotated[Path, typer.Option("--out", help="Dataset root (YOLO layout); created or added to.")],
+    images: Annotated[int, typer.Option("--images", help="Views to render.")] = 3200,
+    seed: Annotated[int, typer.Option("--seed", help="Scene seed; another seed gives other scenes.")] = 0,
+    split: Annotated[str, typer.Option("--split", help="train or val.")] = "train",
+) -> None:
+    """Render labelled views from the simulated station into a dataset (no torch needed).
+
+    Adds to an existing root, so more seeds mean more data: `edge train detector --dataset DIR`
+    then trains on all of it. The held-out seed of `edge bench detector` is refused."""
+    configure_logging("info")
+    from edge.vision.detector.dataset import render_sim_dataset
+
+    try:
+        samples = render_sim_dataset(out, images, seed=seed, split=split)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    boxes = sum(len(smp.boxes) for smp in samples)
+    typer.echo(f"{len(samples)} views, {boxes} boxes written to {out / 'images' / split}")
 
 
 def draw_detections(rgb: np.ndarray, detections: list[Detection]) -> np.ndarray:
@@ -223,6 +244,7 @@ def register(app: typer.Typer, bench_app: typer.Typer | None = None) -> None:
     """
     train_app = typer.Typer(help="Train the station's models.", no_args_is_help=True)
     train_app.command("detector")(train_detector_cmd)
+    train_app.command("dataset")(train_dataset_cmd)
     app.add_typer(train_app, name="train")
     app.command("detect")(detect_cmd)
     if bench_app is None:

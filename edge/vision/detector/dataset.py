@@ -33,6 +33,8 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 STANDARD_ANGLES_DEG = (-60.0, 0.0, 60.0)
 MAX_RANDOM_ANGLE_DEG = 80.0
 MIN_BOX_PX = 2.0
+# The scenes `edge bench detector` measures mAP on; no training or validation data may come from it.
+HELDOUT_SEED = 424_242
 
 
 class DatasetError(EdgeError, ValueError):
@@ -215,7 +217,18 @@ def render_sim_dataset(
 
     if n_images < 1:
         raise DatasetError(f"number of images must be at least 1, got {n_images}")
+    if seed < 0:
+        raise DatasetError(f"seed must be non-negative, got {seed}")
+    if seed == HELDOUT_SEED:
+        raise DatasetError(
+            f"seed {seed} is the held-out seed of `edge bench detector`; "
+            "rendering data from it would train on the test set"
+        )
+    if split not in SPLITS:
+        raise DatasetError(f"split must be one of {SPLITS}, got {split!r}")
     root = Path(root)
+    if (root / "classes.txt").is_file():
+        read_classes(root)  # adding to an existing dataset: its classes must be the detector's
     write_dataset_meta(root)
     rng = np.random.default_rng(seed)
     samples: list[Sample] = []

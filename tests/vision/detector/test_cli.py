@@ -74,3 +74,43 @@ def test_bench_detector_json_keys() -> None:
         assert "torch_ms_median" not in doc
     else:
         assert doc["torch_ms_median"] > 0
+
+
+def test_train_dataset_renders_and_adds_seeds_to_one_root(tmp_path: Path) -> None:
+    from edge.vision.detector.dataset import read_split
+
+    root = tmp_path / "ds"
+    for seed in (3, 4):
+        r = runner.invoke(app, ["train", "dataset", "--out", str(root), "--images", "2", "--seed", str(seed)])
+        assert r.exit_code == 0, r.output
+        assert "2 views" in r.stdout and "written to" in r.stdout
+    samples = read_split(root, "train")
+    assert len(samples) == 4
+    assert {smp.image_path.name.split("_")[0] for smp in samples} == {"s3", "s4"}
+    assert sum(len(smp.boxes) for smp in samples) >= 4  # every scene has the station bag
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--seed", "424242"], "seed 424242 is the held-out seed of `edge bench detector`"),
+        (["--seed", "-1"], "seed must be non-negative, got -1"),
+        (["--images", "0"], "number of images must be at least 1, got 0"),
+        (["--split", "test"], "split must be one of ('train', 'val'), got 'test'"),
+    ],
+)
+def test_train_dataset_refuses_bad_settings(tmp_path: Path, args: list[str], message: str) -> None:
+    r = runner.invoke(app, ["train", "dataset", "--out", str(tmp_path / "ds"), *args])
+    assert r.exit_code == 2
+    assert f"error: {message}" in r.output
+    assert not (tmp_path / "ds" / "images").exists()
+
+
+def test_train_dataset_will_not_mix_into_a_dataset_of_other_classes(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    root.mkdir()
+    (root / "classes.txt").write_text("cat\ndog\n")
+    r = runner.invoke(app, ["train", "dataset", "--out", str(root), "--images", "1"])
+    assert r.exit_code == 2
+    assert "classes ['cat', 'dog'] differ from the detector's ['bag', 'bag_partial']" in r.output
+    assert (root / "classes.txt").read_text() == "cat\ndog\n"
