@@ -42,6 +42,11 @@ def _root(
     if version:
         typer.echo(f"edge {__version__}")
         raise typer.Exit(0)
+    from edge.log import configure_logging
+
+    # Until a command sets its own level: warnings and errors only, on stderr. Unconfigured,
+    # structlog prints to stdout, where a log line would corrupt a command's --json output.
+    configure_logging("warning")
 
 
 @config_app.command("check")

@@ -119,10 +119,10 @@ def measure(
 
     try:
         cfg = apply_calibration(load_config(config))
+        configure_logging(cfg.logging.level if cfg.logging.level != "info" else "warning", "json")
         roi = make_roi(cfg)
     except EdgeError as exc:
         raise _fail(str(exc)) from None
-    configure_logging(cfg.logging.level if cfg.logging.level != "info" else "warning", "json")
     rows: list[dict[str, Any]] = []
     mesh_done = snap_done = False
     for c in captures:

@@ -101,3 +101,12 @@ def test_bench_pipeline_json_splits_per_view_stages_from_what_follows_the_last_v
     assert all(f"median_ms_{k}" in s for k in stages)
     assert s["median_ms_per_view_stages"] == pytest.approx(sum(s[f"median_ms_{k}"] for k in stages), abs=0.05)
     assert 0 < s["median_ms_after_last_view"] < s["median_ms_total"]
+
+
+def test_measure_json_stdout_is_only_json_with_the_detector_loading() -> None:
+    # The detector logs when it loads; that line belongs on stderr, never in the JSON on stdout.
+    r = runner.invoke(app, ["measure", "--json", str(FIXTURES / "capture-320")])
+    assert r.exit_code == 0, r.output
+    rows = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [row["status"] for row in rows] == ["ok"]
+    assert "detect" in rows[0]["timings_ms"]
