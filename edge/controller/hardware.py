@@ -124,12 +124,15 @@ class HardwareStation:
         from edge.motion.drivers import open_rig
         from edge.safety import build_supervisor
         from edge.vision.camera import open_configured_camera
-        from edge.vision.roi import check_roi_model
 
         cfg = self.cfg
         try:
             _check_state_dir(self.state_dir)
-            check_roi_model(cfg)  # a missing or corrupt model fails here, naming the file, not on bag 1
+            # The worker first: a missing or corrupt detector model fails here, naming the file, before
+            # any pin or port is opened (and it is loaded only in the worker, not in this process too).
+            measurer = MeasureWorker(cfg, cfg.cycle.measure_worker)
+            await measurer.start()
+            self._opened("measurement worker", measurer.aclose)
             pins = self._pin_factory
             if pins is None:
                 pins = make_pin_factory(cfg.gpio.pin_factory)
@@ -157,7 +160,7 @@ class HardwareStation:
                 signals=self.signals,
                 camera=camera,
                 journal=Journal(self.state_dir / cfg.journal.file),
-                measurer=MeasureWorker(cfg, cfg.cycle.measure_worker),
+                measurer=measurer,
             )
             # From here the station owns rig, supervisor, camera, journal and worker (Station.aclose).
             self._closers = [c for c in self._closers if c[0] == "gpio pin factory"]

@@ -56,19 +56,25 @@ class MeasureOutcome:
 
 _worker_cfg: StationConfig | None = None
 _worker_roi: object | None = None
+_worker_error: EdgeError | None = None  # why the ROI stage would not load; `_warm` reports it
 
 
 def _init_worker(cfg: StationConfig) -> None:
-    global _worker_cfg, _worker_roi
+    global _worker_cfg, _worker_roi, _worker_error
     from edge.log import configure_logging
     from edge.vision.roi import make_roi
 
     configure_logging("warning", "json")  # the station logs the outcome; the worker stays quiet
-    _worker_cfg = cfg
-    _worker_roi = make_roi(cfg)
+    _worker_cfg, _worker_roi, _worker_error = cfg, None, None
+    try:
+        _worker_roi = make_roi(cfg)
+    except EdgeError as exc:  # raised from an initializer it would only break the pool, unnamed
+        _worker_error = exc
 
 
 def _warm() -> bool:
+    if _worker_error is not None:
+        raise _worker_error
     import edge.vision.pipeline  # noqa: F401  (import open3d/cv2 now, not on the first bag)
 
     return True
@@ -179,6 +185,11 @@ class MeasureWorker:
         return f"<MeasureWorker {self.kind} {'running' if self._pool else 'stopped'}>"
 
     async def start(self) -> None:
+        """Start the worker and load its ROI stage; a model that will not load raises its own error
+        (naming the file) and leaves nothing running.  Starting a running worker does nothing, so an
+        assembly may start it first, before the parts that a bad model should not open."""
+        if self._pool is not None:
+            return
         if self.kind == "process":
             # spawn, not fork: the parent runs an event loop and library threads a fork would copy.
             ctx = multiprocessing.get_context("spawn")
@@ -191,8 +202,11 @@ class MeasureWorker:
         loop = asyncio.get_running_loop()
         try:
             await loop.run_in_executor(self._pool, _warm)
+        except EdgeError:
+            await self.aclose()
+            raise
         except concurrent.futures.BrokenExecutor:
-            # The worker's initializer failed (it logs why on stderr); the station must not start.
+            # The worker process died while starting (it logs why on stderr); the station must not start.
             await self.aclose()
             raise MeasureError(
                 f"the measurement worker ({self.kind}) did not start; its error is logged above"

@@ -398,6 +398,7 @@ class SimulatedStation:
         self.angle_error = RigAngleError(np.random.default_rng(seed + 7), self.cfg.sim.max_angle_error_deg)
         self._stop = asyncio.Event()
         self.stopped_by_signal = False
+        self.measurer = MeasureWorker(self.cfg, self.cfg.cycle.measure_worker)  # started by `run`, first
 
     @property
     def state_dir(self) -> Path:
@@ -423,7 +424,6 @@ class SimulatedStation:
         )
         self.hub = build_hub(cfg, sim=True, pin_factory=pins)
         self.journal = Journal(self.state_dir / cfg.journal.file)
-        self.measurer = MeasureWorker(cfg, cfg.cycle.measure_worker)
         self.observer = _Faults(self, self.plan)
         self.station = Station(
             cfg,
@@ -469,11 +469,13 @@ class SimulatedStation:
 
         ``on_done`` runs after the last bag, while every server still answers (tests read the
         registers and the OPC UA nodes there)."""
-        from edge.vision.roi import check_roi_model
-
-        check_roi_model(self.cfg)  # a missing or corrupt model stops here, naming the file
-        self.state_dir.mkdir(parents=True, exist_ok=True)
-        await self._assemble()
+        await self.measurer.start()  # first: a missing or corrupt model stops here, naming the file
+        try:
+            self.state_dir.mkdir(parents=True, exist_ok=True)
+            await self._assemble()
+        except BaseException:
+            await self.measurer.aclose()
+            raise
         plant_task: asyncio.Task[None] | None = None
         line_task: asyncio.Task[None] | None = None
         started = False
@@ -505,6 +507,7 @@ class SimulatedStation:
             else:
                 await self.rig.aclose()
                 self.supervisor.close()
+                await self.measurer.aclose()
             await self.hub.aclose()
             if plant_task is not None:
                 plant_task.cancel()

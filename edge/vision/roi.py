@@ -14,13 +14,3 @@ def make_roi(cfg: StationConfig) -> RoiStage:
 
         return detector_from_config(vc.detector)
     return GeometricRoi(vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000.0)
-
-
-def check_roi_model(cfg: StationConfig) -> None:
-    """Load the configured detector once, so a missing or corrupt model stops the start naming the file.
-
-    Nothing to check for the geometric ROI.  The measurement worker loads its own copy; this is the
-    start-up check the station assemblies run before they open anything else.
-    """
-    if cfg.vision.roi == "detector":
-        make_roi(cfg)

@@ -82,19 +82,27 @@ def test_limit_arenas_sets_glibc_and_the_environment_workers_inherit(monkeypatch
     assert applied is sys.platform.startswith("linux")
 
 
-async def test_a_worker_process_that_cannot_load_the_model_is_a_start_up_error(tmp_path: Path) -> None:
+@pytest.mark.parametrize("kind", ["process", "thread"])
+async def test_a_worker_that_cannot_load_the_model_names_it_and_stops(kind: str, tmp_path: Path) -> None:
+    # The process worker loads the model in its initializer; the error must come back named, not as
+    # a broken pool, and nothing may stay running.
     cfg = _cfg()
     cfg.vision.roi = "detector"
     cfg.vision.detector.model_path = str(tmp_path / "gone.onnx")
-    worker = MeasureWorker(cfg, "process")
-    with pytest.raises(MeasureError, match=r"the measurement worker \(process\) did not start"):
-        await worker.start()
-    assert repr(worker) == "<MeasureWorker process stopped>"
-
-
-async def test_a_worker_thread_that_cannot_load_the_model_names_the_file(tmp_path: Path) -> None:
-    cfg = _cfg()
-    cfg.vision.roi = "detector"
-    cfg.vision.detector.model_path = str(tmp_path / "gone.onnx")
+    worker = MeasureWorker(cfg, kind)  # type: ignore[arg-type]
     with pytest.raises(DetectorModelError, match=r"gone.onnx: detector model file not found"):
-        await MeasureWorker(cfg, "thread").start()
+        await worker.start()
+    assert repr(worker) == f"<MeasureWorker {kind} stopped>"
+    with pytest.raises(MeasureError, match="the measurement worker is not running"):
+        await worker.measure(read_capture(FIXTURE), 10)
+
+
+async def test_starting_a_running_worker_does_nothing() -> None:
+    worker = MeasureWorker(_cfg(), "thread")
+    await worker.start()
+    try:
+        pool = worker._pool
+        await worker.start()
+        assert worker._pool is pool
+    finally:
+        await worker.aclose()
