@@ -29,6 +29,13 @@ class DetectorSection(Section):
     score_threshold: float = Field(0.3, gt=0.0, lt=1.0, description="Minimum objectness × class score")
     nms_iou: float = Field(0.45, gt=0.0, le=1.0, description="Boxes of one class overlapping more are merged")
     threads: int = Field(1, ge=1, le=8, description="ONNX Runtime intra-op threads")
+    graph: Literal["auto", "plain", "nchwc"] = Field(
+        "auto",
+        description=(
+            "Which graph of the model to run: nchwc (NAME.nchwc.onnx, for ONNX Runtime's blocked "
+            "kernels on x86-64), plain, or auto (nchwc on x86-64 when the file is there, else plain)"
+        ),
+    )
 
 
 class ScaleSection(Section):

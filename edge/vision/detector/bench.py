@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.vision.detector.dataset import HELDOUT_SEED, label_boxes_to_array, scene_angles_deg
-from edge.vision.detector.infer import DetectorROI
+from edge.vision.detector.infer import DetectorROI, nchwc_path
 from edge.vision.detector.metrics import mean_ap
 from edge.vision.detector.spec import CLASSES, depth_to_input
 
@@ -98,24 +98,41 @@ def bench_detector(
 ) -> dict[str, Any]:
     """The figures `edge bench detector` reports (JSON-ready)."""
     views = render_heldout(n_images, seed)
-    low = DetectorROI(detector.model_path, threads=detector.threads, score_threshold=MAP_SCORE_THRESHOLD)
-    preds = []
-    for v in views:
-        dets = low.detect(v.depth_m)
-        preds.append(
-            np.asarray(
-                [[CLASSES.index(d.label), d.score, d.x0, d.y0, d.x1, d.y1] for d in dets], np.float32
-            ).reshape(-1, 6)
-        )
     truths = [v.boxes for v in views]
-    map50, per_class = mean_ap(preds, truths, CLASSES)
     frame = views[0].depth_m
     tensor = depth_to_input(frame, detector.spec.input_size_px)
-    ort_ms = median_ms(lambda: detector.run_raw(tensor), runs)
+    map_by_graph: dict[str, float] = {}
+    ms_by_graph: dict[str, float] = {}
+    per_class: dict[str, float] = {}
+    # The station's graph first; then the model's other graph, if its file is there.
+    for graph in dict.fromkeys((detector.graph, "plain", "nchwc")):
+        if graph == "nchwc" and not nchwc_path(detector.model_path).is_file():
+            continue
+        low = DetectorROI(
+            detector.model_path, threads=detector.threads, score_threshold=MAP_SCORE_THRESHOLD, graph=graph
+        )
+        preds = []
+        for v in views:
+            dets = low.detect(v.depth_m)
+            preds.append(
+                np.asarray(
+                    [[CLASSES.index(d.label), d.score, d.x0, d.y0, d.x1, d.y1] for d in dets], np.float32
+                ).reshape(-1, 6)
+            )
+        map_by_graph[graph], classes_ap = mean_ap(preds, truths, CLASSES)
+        if graph == detector.graph:
+            per_class = classes_ap
+            ms_by_graph[graph] = median_ms(lambda: detector.run_raw(tensor), runs)
+        else:
+            ms_by_graph[graph] = median_ms(lambda r=low: r.run_raw(tensor), runs)  # type: ignore[misc]
+    ort_ms = ms_by_graph[detector.graph]
     detect_ms = median_ms(lambda: detector.detect(frame), runs)
     result: dict[str, Any] = {
-        "map50": round(map50, 5),
+        "map50": round(map_by_graph[detector.graph], 5),
         "ap50_per_class": {k: round(v, 5) for k, v in per_class.items()},
+        "graph": detector.graph,
+        "map50_by_graph": {k: round(v, 5) for k, v in map_by_graph.items()},
+        "ort_ms_median_by_graph": {k: round(v, 3) for k, v in ms_by_graph.items()},
         "heldout_images": len(views),
         "heldout_boxes": {
             c: int(sum(int(np.sum(t[:, 0] == i)) for t in truths)) for i, c in enumerate(CLASSES)
@@ -126,6 +143,8 @@ def bench_detector(
         "threads": detector.threads,
         "model": str(detector.model_path),
         "model_bytes": detector.model_path.stat().st_size,
+        "graph_file": str(detector.graph_path),
+        "graph_bytes": detector.graph_path.stat().st_size,
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "cpu_count": os.cpu_count(),
         "onnxruntime": _version("onnxruntime"),

@@ -24,9 +24,20 @@ def _fail(message: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
-def _load_detector(model: Path | None, threads: int, score_threshold: float = 0.3) -> DetectorROI:
+GraphOption = Annotated[
+    str,
+    typer.Option(
+        "--graph",
+        help="Which graph of the model: auto (nchwc on x86-64 when present), plain or nchwc.",
+    ),
+]
+
+
+def _load_detector(
+    model: Path | None, threads: int, score_threshold: float = 0.3, graph: str = "auto"
+) -> DetectorROI:
     try:
-        return DetectorROI(model, threads=threads, score_threshold=score_threshold)
+        return DetectorROI(model, threads=threads, score_threshold=score_threshold, graph=graph)
     except EdgeError as exc:
         raise _fail(str(exc)) from None
 
@@ -95,6 +106,27 @@ def train_detector_cmd(
     )
 
 
+def train_export_cmd(
+    checkpoint: Annotated[Path, typer.Argument(help="Checkpoint written by `edge train detector`.")],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Directory for the two ONNX graphs (default: beside it).")
+    ] = None,
+) -> None:
+    """Export a trained checkpoint again: the plain ONNX graph and its NCHWc graph, both checked
+    against the torch model. Needs the train extra."""
+    configure_logging("warning")
+    if importlib.util.find_spec("torch") is None or importlib.util.find_spec("onnx") is None:
+        raise _fail("exporting needs torch and onnx: pip install '.[train]'")
+    from edge.vision.detector.export import export_checkpoint
+    from edge.vision.detector.infer import nchwc_path
+
+    try:
+        path = export_checkpoint(checkpoint, out)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    typer.echo(f"model: {path}\nnchwc graph: {nchwc_path(path)}")
+
+
 def train_dataset_cmd(
     out: Annotated[Path, typer.Option("--out", help="Dataset root (YOLO layout); created or added to.")],
     images: Annotated[int, typer.Option("--images", help="Views to render.")] = 3200,
@@ -145,12 +177,13 @@ def detect_cmd(
     ] = None,
     threads: Annotated[int, typer.Option("--threads", help="ONNX Runtime threads.")] = 1,
     score_threshold: Annotated[float, typer.Option("--score-threshold", help="Minimum box score.")] = 0.3,
+    graph: GraphOption = "auto",
 ) -> None:
     """Print the detector's boxes for every frame of each capture (maintenance view)."""
     configure_logging("warning")  # stdout is the report
     from edge.vision.capture import read_capture
 
-    detector = _load_detector(model, threads, score_threshold)
+    detector = _load_detector(model, threads, score_threshold, graph)
     report: list[dict[str, Any]] = []
     failed = 0
     for directory in captures:
@@ -212,12 +245,16 @@ def bench_detector(
     checkpoint: Annotated[
         Path | None, typer.Option("--checkpoint", help="Trained torch checkpoint for the torch timing.")
     ] = None,
+    graph: GraphOption = "auto",
 ) -> None:
-    """Detector mAP@0.5 on held-out rendered views and median latency in ONNX Runtime vs torch eager."""
+    """Detector mAP@0.5 on held-out rendered views and median latency in ONNX Runtime vs torch eager.
+
+    The headline figures are for the graph ``--graph`` selects (the station's); the other graph of
+    the model, when its file is there, is measured too (``*_by_graph``)."""
     configure_logging("warning")  # stdout is the report
     from edge.vision.detector.bench import bench_detector as run_bench
 
-    detector = _load_detector(model, threads)
+    detector = _load_detector(model, threads, graph=graph)
     try:
         result = run_bench(detector, n_images=images, seed=seed, runs=runs, checkpoint=checkpoint)
     except EdgeError as exc:
@@ -227,7 +264,13 @@ def bench_detector(
         return
     ap = ", ".join(f"{k} {v:.4f}" for k, v in result["ap50_per_class"].items())
     typer.echo(f"mAP@0.5 {result['map50']:.4f} on {result['heldout_images']} held-out views ({ap})")
-    typer.echo(f"ONNX Runtime: {result['ort_ms_median']:.2f} ms/frame median ({threads} threads)")
+    typer.echo(
+        f"ONNX Runtime: {result['ort_ms_median']:.2f} ms/frame median ({threads} threads, "
+        f"{result['graph']} graph)"
+    )
+    for name, ms in result["ort_ms_median_by_graph"].items():
+        if name != result["graph"]:
+            typer.echo(f"  {name} graph: {ms:.2f} ms/frame, mAP@0.5 {result['map50_by_graph'][name]:.4f}")
     typer.echo(f"detect() incl. render + decode: {result['detect_ms_median']:.2f} ms/frame median")
     if "torch_ms_median" in result:
         typer.echo(
@@ -245,6 +288,7 @@ def register(app: typer.Typer, bench_app: typer.Typer | None = None) -> None:
     train_app = typer.Typer(help="Train the station's models.", no_args_is_help=True)
     train_app.command("detector")(train_detector_cmd)
     train_app.command("dataset")(train_dataset_cmd)
+    train_app.command("export")(train_export_cmd)
     app.add_typer(train_app, name="train")
     app.command("detect")(detect_cmd)
     if bench_app is None:

@@ -3,16 +3,24 @@
 The ONNX file carries what decoding needs in its metadata (classes, anchors, strides, input and
 image size), written by `edge.vision.detector.export`; a file without it, with the wrong input
 shape or outputs that do not match it is refused at load with an error naming the file.
+
+A model comes as two graphs of the same weights: the plain file, and beside it ``NAME.nchwc.onnx``,
+rewritten for ONNX Runtime's blocked-channel (NCHWc) kernels (`edge.vision.detector.nchwc`).
+``graph = "auto"`` runs the NCHWc graph on x86-64, where ONNX Runtime has those kernels, and the
+plain one elsewhere (its aarch64 builds leave them out by default, and there the rewrite's extra
+multiply-adds on zeros make it the slower of the two).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import platform
 import threading
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +36,10 @@ log = get_logger("vision.detector")
 
 DEFAULT_MODEL_NAME = "bag_yolofastestv2.onnx"
 METADATA_KEY = "edge_detector"
+SOURCE_KEY = "edge_detector_plain_sha256"  # in an NCHWc graph: the plain file it was built with
+GraphChoice = Literal["auto", "plain", "nchwc"]
+GRAPH_CHOICES: tuple[str, ...] = ("auto", "plain", "nchwc")
+BLOCKED_KERNEL_MACHINES = frozenset({"x86_64", "amd64"})
 ASPECT_TOLERANCE = 0.01  # relative width/height mismatch still taken as the training view's aspect
 
 
@@ -271,6 +283,35 @@ def _open_session(path: Path, threads: int) -> Any:
         return session
 
 
+def nchwc_path(model_path: Path) -> Path:
+    """Where the NCHWc graph of the model in ``model_path`` lives: ``NAME.nchwc.onnx`` beside it."""
+    return model_path.with_name(f"{model_path.stem}.nchwc.onnx")
+
+
+def blocked_kernels_expected(machine: str | None = None) -> bool:
+    """Whether ONNX Runtime on this machine runs NCHWc convolutions (its x86-64 builds do)."""
+    return (machine if machine is not None else platform.machine()).lower() in BLOCKED_KERNEL_MACHINES
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def resolve_graph(model_path: Path, graph: str) -> tuple[Path, Literal["plain", "nchwc"]]:
+    """The file to run for ``graph`` and which graph it is; a missing or stale NCHWc file is named."""
+    if graph not in GRAPH_CHOICES:
+        raise DetectorModelError(f"detector graph must be one of {', '.join(GRAPH_CHOICES)}, got {graph!r}")
+    blocked = nchwc_path(model_path)
+    if graph == "plain" or (graph == "auto" and not (blocked_kernels_expected() and blocked.is_file())):
+        return model_path, "plain"
+    if not blocked.is_file():
+        raise DetectorModelError(
+            f'{blocked}: NCHWc graph not found (graph = "nchwc" runs the file `edge train detector` '
+            f'writes beside {model_path.name}; set graph = "plain" or "auto")'
+        )
+    return blocked, "nchwc"
+
+
 def default_model_path() -> Path:
     """The model shipped inside the package."""
     return Path(str(resources.files("edge.vision.detector").joinpath("models", DEFAULT_MODEL_NAME)))
@@ -292,6 +333,7 @@ class DetectorROI:
         threads: int = 1,
         score_threshold: float = 0.3,
         nms_iou: float = 0.45,
+        graph: str = "auto",
     ) -> None:
         if not 1 <= threads <= 64:
             raise DetectorModelError(f"detector threads must be 1..64, got {threads}")
@@ -303,33 +345,46 @@ class DetectorROI:
         if not path.is_file():
             raise DetectorModelError(f"{path}: detector model file not found")
         self.model_path = path
+        self.graph_path, self.graph = resolve_graph(path, graph)
         self.threads = threads
         self.score_threshold = score_threshold
         self.nms_iou = nms_iou
-        self._session = _open_session(path, threads)
+        self._session = _open_session(self.graph_path, threads)
         self.spec = self._read_spec()
         self._input_name = self._check_io()
-        log.info("detector_loaded", model=str(path), threads=threads, classes=list(self.spec.classes))
+        log.info(
+            "detector_loaded",
+            model=str(path),
+            graph=self.graph,
+            threads=threads,
+            classes=list(self.spec.classes),
+        )
 
     def _read_spec(self) -> ModelSpec:
         meta = self._session.get_modelmeta().custom_metadata_map
         if METADATA_KEY not in meta:
             raise DetectorModelError(
-                f"{self.model_path}: no {METADATA_KEY!r} metadata (classes, anchors); "
+                f"{self.graph_path}: no {METADATA_KEY!r} metadata (classes, anchors); "
                 "export the model with `edge train detector`"
             )
-        return ModelSpec.from_json(meta[METADATA_KEY], str(self.model_path))
+        if self.graph == "nchwc" and meta.get(SOURCE_KEY) != _sha256(self.model_path):
+            raise DetectorModelError(
+                f"{self.graph_path}: NCHWc graph was not built from {self.model_path} (its "
+                f"{SOURCE_KEY!r} does not match that file); copy both files of one export, "
+                'or set graph = "plain"'
+            )
+        return ModelSpec.from_json(meta[METADATA_KEY], str(self.graph_path))
 
     def _check_io(self) -> str:
         inputs = self._session.get_inputs()
         size = self.spec.input_size_px
         if len(inputs) != 1:
-            raise DetectorModelError(f"{self.model_path}: expected one input, the model has {len(inputs)}")
+            raise DetectorModelError(f"{self.graph_path}: expected one input, the model has {len(inputs)}")
         shape = list(inputs[0].shape)
         fixed = [d if isinstance(d, int) else None for d in shape]
         if len(shape) != 4 or fixed[1:] != [3, size, size] or fixed[0] not in (1, None):
             raise DetectorModelError(
-                f"{self.model_path}: input {inputs[0].name!r} has shape {shape}, "
+                f"{self.graph_path}: input {inputs[0].name!r} has shape {shape}, "
                 f"expected [1, 3, {size}, {size}]"
             )
         grids = sorted(size // s for s in self.spec.strides)
@@ -342,7 +397,7 @@ class DetectorROI:
         if sorted(got) != grids:
             shapes = [list(o.shape) for o in self._session.get_outputs()]
             raise DetectorModelError(
-                f"{self.model_path}: outputs {shapes} do not match grids {grids} with {want_ch} channels each"
+                f"{self.graph_path}: outputs {shapes} do not match grids {grids} with {want_ch} channels each"
             )
         return str(inputs[0].name)
 
@@ -420,9 +475,9 @@ class DetectorROI:
         ]
 
 
-def load_default_detector(threads: int = 1) -> DetectorROI:
+def load_default_detector(threads: int = 1, graph: str = "auto") -> DetectorROI:
     """The detector shipped in the package, with default thresholds."""
-    return DetectorROI(None, threads=threads)
+    return DetectorROI(None, threads=threads, graph=graph)
 
 
 def detector_from_config(section: Any) -> DetectorROI:
@@ -432,4 +487,5 @@ def detector_from_config(section: Any) -> DetectorROI:
         threads=section.threads,
         score_threshold=section.score_threshold,
         nms_iou=section.nms_iou,
+        graph=section.graph,
     )

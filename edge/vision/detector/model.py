@@ -46,7 +46,7 @@ class ShuffleV2Block(nn.Module):
             nn.BatchNorm2d(main_out),
             nn.ReLU(inplace=True),
         )
-        self.branch_proj: nn.Module | None = None
+        self.branch_proj: nn.Sequential | None = None
         if stride == 2:
             self.branch_proj = nn.Sequential(
                 nn.Conv2d(in_ch, in_ch, 3, stride, 1, groups=in_ch, bias=False),

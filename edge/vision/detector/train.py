@@ -31,7 +31,7 @@ from edge.log import get_logger
 from edge.vision.detector.anchors import kmeans_anchors, mean_best_iou, split_levels
 from edge.vision.detector.dataset import Sample, load_rgb, read_split, render_sim_dataset
 from edge.vision.detector.export import export_onnx, model_spec
-from edge.vision.detector.infer import postprocess
+from edge.vision.detector.infer import nchwc_path, postprocess
 from edge.vision.detector.metrics import mean_ap
 from edge.vision.detector.model import YoloFastestV2, count_parameters
 from edge.vision.detector.spec import (
@@ -517,6 +517,9 @@ def write_model_card(
         "",
         f"- Date: {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')}",
         f"- File: `{result.onnx_path.name}`, {size_kb:.0f} KiB, ONNX opset 17, float32",
+        f"- NCHWc graph of the same weights: `{nchwc_path(result.onnx_path).name}`, "
+        f"{nchwc_path(result.onnx_path).stat().st_size / 1024:.0f} KiB (run on x86-64; "
+        "`edge.vision.detector.nchwc`)",
         f"- Parameters: {result.params:,}",
         f"- Classes: {', '.join(CLASSES)} (`bag_partial`: a bag cut by an image edge or running into "
         "the stereo no-data band)",

@@ -68,12 +68,27 @@ def test_bench_detector_json_keys() -> None:
     assert 0.0 <= doc["map50"] <= 1.0
     assert doc["heldout_images"] == 6
     assert doc["ort_ms_median"] > 0
+    assert doc["graph"] in ("plain", "nchwc")
+    assert set(doc["map50_by_graph"]) == set(doc["ort_ms_median_by_graph"]) == {"plain", "nchwc"}
+    assert doc["ort_ms_median"] == doc["ort_ms_median_by_graph"][doc["graph"]]
     try:
         import torch  # noqa: F401
     except ImportError:
         assert "torch_ms_median" not in doc
     else:
         assert doc["torch_ms_median"] > 0
+
+
+def test_bench_and_detect_take_the_graph(capture_dir: Path) -> None:
+    result = runner.invoke(
+        app,
+        ["bench", "detector", "--json", "--images", "2", "--runs", "2", "--threads", "1", "--graph", "plain"],
+    )
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["graph"] == "plain"
+    result = runner.invoke(app, ["detect", "--graph", "gpu", str(capture_dir)])
+    assert result.exit_code == 2
+    assert result.stderr.strip() == "error: detector graph must be one of auto, plain, nchwc, got 'gpu'"
 
 
 def test_train_dataset_renders_and_adds_seeds_to_one_root(tmp_path: Path) -> None:

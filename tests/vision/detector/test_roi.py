@@ -17,6 +17,8 @@ from edge.vision.detector.infer import (
     default_model_path,
     detector_from_config,
     load_default_detector,
+    nchwc_path,
+    resolve_graph,
 )
 from edge.vision.detector.spec import CLASSES
 from edge.vision.sim import random_scene, render_views
@@ -30,8 +32,87 @@ def detector() -> DetectorROI:
 def test_shipped_model_is_package_data_with_its_card() -> None:
     models = resources.files("edge.vision.detector").joinpath("models")
     assert models.joinpath("bag_yolofastestv2.onnx").is_file()
+    assert models.joinpath("bag_yolofastestv2.nchwc.onnx").is_file()
     assert models.joinpath("MODEL_CARD.md").is_file()
     assert default_model_path().stat().st_size < 2 * 1024 * 1024
+    assert nchwc_path(default_model_path()).stat().st_size < 2 * 1024 * 1024
+
+
+def test_the_shipped_graphs_find_the_same_boxes() -> None:
+    plain = DetectorROI(None, graph="plain", score_threshold=0.05)
+    blocked = DetectorROI(None, graph="nchwc", score_threshold=0.05)
+    assert (plain.graph, blocked.graph) == ("plain", "nchwc")
+    rng = np.random.default_rng(21)
+    compared = 0
+    for cut in (False, True):
+        for view in render_views(random_scene(rng, cut=cut), rng):
+            a, b = plain.detect(view.depth_m), blocked.detect(view.depth_m)
+            assert [d.label for d in a] == [d.label for d in b]
+            for da, db in zip(a, b, strict=True):
+                assert abs(da.score - db.score) < 1e-4
+                assert (
+                    max(abs(da.x0 - db.x0), abs(da.y0 - db.y0), abs(da.x1 - db.x1), abs(da.y1 - db.y1)) < 0.01
+                )
+                compared += 1
+    assert compared >= 6
+
+
+@pytest.mark.parametrize(
+    ("machine", "graph", "expected"),
+    [
+        ("x86_64", "auto", "nchwc"),
+        ("AMD64", "auto", "nchwc"),
+        ("aarch64", "auto", "plain"),
+        ("armv7l", "auto", "plain"),
+        ("aarch64", "nchwc", "nchwc"),
+        ("x86_64", "plain", "plain"),
+    ],
+)
+def test_graph_choice_by_platform(
+    monkeypatch: pytest.MonkeyPatch, machine: str, graph: str, expected: str
+) -> None:
+    import edge.vision.detector.infer as infer
+
+    monkeypatch.setattr(infer.platform, "machine", lambda: machine)
+    path, chosen = resolve_graph(default_model_path(), graph)
+    assert chosen == expected
+    assert path == (nchwc_path(default_model_path()) if expected == "nchwc" else default_model_path())
+
+
+def test_auto_runs_the_plain_graph_of_a_model_without_an_nchwc_file(tmp_path: Path) -> None:
+    path = tmp_path / "mine.onnx"
+    path.write_bytes(default_model_path().read_bytes())
+    assert DetectorROI(path, graph="auto").graph == "plain"
+    with pytest.raises(
+        DetectorModelError,
+        match=rf"{tmp_path / 'mine.nchwc.onnx'}: NCHWc graph not found \(graph = \"nchwc\"",
+    ):
+        DetectorROI(path, graph="nchwc")
+
+
+def test_an_nchwc_graph_of_another_model_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "mine.onnx"
+    path.write_bytes(b"a different model's plain file")
+    nchwc_path(path).write_bytes(nchwc_path(default_model_path()).read_bytes())
+    with pytest.raises(
+        DetectorModelError, match=rf"{nchwc_path(path)}: NCHWc graph was not built from {path}"
+    ):
+        DetectorROI(path, graph="nchwc")
+
+
+def test_a_corrupt_nchwc_graph_is_named(tmp_path: Path) -> None:
+    path = tmp_path / "mine.onnx"
+    path.write_bytes(default_model_path().read_bytes())
+    nchwc_path(path).write_bytes(nchwc_path(default_model_path()).read_bytes()[:4000])
+    with pytest.raises(DetectorModelError, match=rf"{nchwc_path(path)}: not a loadable ONNX model"):
+        DetectorROI(path, graph="nchwc")
+
+
+def test_an_unknown_graph_is_refused() -> None:
+    with pytest.raises(
+        DetectorModelError, match=r"detector graph must be one of auto, plain, nchwc, got 'gpu'"
+    ):
+        DetectorROI(None, graph="gpu")
 
 
 def test_shipped_model_describes_itself(detector: DetectorROI) -> None:
