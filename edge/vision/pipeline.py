@@ -137,32 +137,6 @@ def _box_at_station(boxes: list[PixelBox], intr: Any, camera_to_world: Mat4) -> 
     return min(boxes, key=distance)
 
 
-def _keep_inside_detections(
-    bag: np.ndarray, cloud: FusedCloud, detections: list[list[PixelBox]], margin_px: int = 6
-) -> np.ndarray:
-    """Drop bag points that lie outside the detected box holding most of that view's bag points."""
-    out = bag.copy()
-    for i, boxes in enumerate(detections):
-        sel = np.nonzero(bag & (cloud.view_index == i))[0]
-        if sel.size == 0 or not boxes:
-            continue
-        u, v = cloud.u[sel], cloud.v[sel]
-
-        def inside(b: PixelBox, u: np.ndarray = u, v: np.ndarray = v) -> np.ndarray:
-            return (
-                (u >= b.x0 - margin_px)
-                & (u < b.x1 + margin_px)
-                & (v >= b.y0 - margin_px)
-                & (v < b.y1 + margin_px)
-            )
-
-        best = max(boxes, key=lambda b: int(inside(b).sum()))
-        keep = inside(best)
-        if keep.any():  # a detector that missed this view leaves the 3-D segmentation alone
-            out[sel[~keep]] = False
-    return out
-
-
 def _cut_by_image_edge(view: ViewPoints, bag_sel: np.ndarray, width: int, height: int, margin: int) -> bool:
     u, v = view.u[bag_sel], view.v[bag_sel]
     if u.size == 0:
@@ -398,9 +372,9 @@ def finish(
                 )
     if seg.reason != ReasonCode.NONE or seg.bag_mask is None:
         return reject(seg.reason, seg.message)
+    # The detector's boxes gate the capture (above) but do not trim the bag: a box edge is where the
+    # detector found the bag, not a measurement, and a large bag's boxes fall short of its ends.
     bag = seg.bag_mask
-    if detector is not None:
-        bag = _keep_inside_detections(bag, cloud, detections)
     n_bag = int(bag.sum())
     if n_bag < vc.min_bag_points:
         return reject(

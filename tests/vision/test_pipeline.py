@@ -214,6 +214,31 @@ def test_detector_roi_measures_like_the_geometric_one() -> None:
     assert "detect" in detected.timings_ms
 
 
+def test_detector_boxes_short_of_the_bag_do_not_change_its_size() -> None:
+    # A large bag's boxes can fall short of its ends, or come as two partial boxes (soak bags 32, 181,
+    # 475). Trimming the bag to them once turned 616 x 312 mm into a 46 mm width; the boxes gate the
+    # capture and the bag is measured from the 3-D segmentation alone.
+    spec, capture, _ = rendered(240.0, 180.0, 100.0, 30.0, seed=16)
+    geometric = measure_capture(capture, CFG)
+    short, split = [], []
+    for view in _true_boxes(spec):
+        b = view[0]
+        w, h = b.x1 - b.x0, b.y1 - b.y0
+        short.append([PixelBox(b.x0 + w // 5, b.y0 + h // 5, b.x1 - w // 5, b.y1 - h // 5)])
+        split.append(
+            [
+                PixelBox(b.x0, b.y0, b.x0 + 2 * w // 3, b.y1 - h // 3),
+                PixelBox(b.x0 + w // 2, b.y0 + h // 3, b.x1, b.y1),
+            ]
+        )
+    for boxes in (short, split):
+        detected = measure_capture(capture, CFG, ScriptedDetector(boxes))
+        assert detected.status == "ok" and detected.dims is not None and geometric.dims is not None
+        assert detected.dims.length_mm == geometric.dims.length_mm
+        assert detected.dims.width_mm == geometric.dims.width_mm
+        assert detected.dims.height_mm == geometric.dims.height_mm
+
+
 def test_detector_gates_no_bag_and_partial() -> None:
     spec, capture, _ = rendered(240.0, 180.0, 100.0, 30.0, seed=16)
     boxes = _true_boxes(spec)
