@@ -61,6 +61,11 @@ def median_ms(fn: Callable[[], object], runs: int, warmup: int = 10) -> float:
     return statistics.median(times) * 1000.0
 
 
+def _network_ms(roi: DetectorROI, tensor: NDArray[np.float32], runs: int) -> float:
+    """Median ms of the network alone (ONNX Runtime session run) on one prepared input."""
+    return median_ms(lambda: roi.run_raw(tensor), runs)
+
+
 def torch_available() -> bool:
     return importlib.util.find_spec("torch") is not None
 
@@ -122,9 +127,7 @@ def bench_detector(
         map_by_graph[graph], classes_ap = mean_ap(preds, truths, CLASSES)
         if graph == detector.graph:
             per_class = classes_ap
-            ms_by_graph[graph] = median_ms(lambda: detector.run_raw(tensor), runs)
-        else:
-            ms_by_graph[graph] = median_ms(lambda r=low: r.run_raw(tensor), runs)  # type: ignore[misc]
+        ms_by_graph[graph] = _network_ms(detector if graph == detector.graph else low, tensor, runs)
     ort_ms = ms_by_graph[detector.graph]
     detect_ms = median_ms(lambda: detector.detect(frame), runs)
     result: dict[str, Any] = {

@@ -47,11 +47,14 @@ def export_onnx(model: YoloFastestV2, anchors_px: NDArray[np.float32], path: str
     """Write ``model`` (activations inside the graph, NHWC outputs) to ``path`` and return it.
 
     The NCHWc graph goes to `nchwc_path` (``path``), carrying the SHA-256 of the plain file so
-    inference can tell a stale pair.  Both are run against the torch model on one input; a
-    difference over `EXPORT_TOLERANCE` raises `ExportError`.
+    inference can tell a stale pair.  Both are run against the torch model on one input before they
+    replace any files there; a difference over `EXPORT_TOLERANCE` raises `ExportError` and writes
+    nothing.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    staged_plain = path.with_name(f".{path.name}.partial")
+    staged_nchwc = path.with_name(f".{nchwc_path(path).name}.partial")
     was_training, was_export = model.training, model.export
     model.eval()
     model.export = True
@@ -62,27 +65,35 @@ def export_onnx(model: YoloFastestV2, anchors_px: NDArray[np.float32], path: str
             torch.onnx.export(
                 model,
                 (dummy,),
-                str(path),
+                str(staged_plain),
                 opset_version=OPSET,
                 input_names=["images"],
                 output_names=[f"stride{s}" for s in STRIDES],
                 dynamo=False,
             )
-        proto = onnx.load(str(path))
+        proto = onnx.load(str(staged_plain))
         entry = proto.metadata_props.add()
         entry.key = METADATA_KEY
         entry.value = model_spec(anchors_px).to_json()
         proto.producer_name = "edge-bagdim"
         proto.doc_string = "Yolo-FastestV2 bag detector on colour-rendered depth (classes: bag, bag_partial)"
         onnx.checker.check_model(proto)
-        onnx.save(proto, str(path))
+        onnx.save(proto, str(staged_plain))
         blocked = build_nchwc_graph(model, proto)
-        blocked.metadata_props.add(key=SOURCE_KEY, value=hashlib.sha256(path.read_bytes()).hexdigest())
-        onnx.save(blocked, str(nchwc_path(path)))
-        _check_against_torch(model, [path, nchwc_path(path)])
+        blocked.metadata_props.add(
+            key=SOURCE_KEY, value=hashlib.sha256(staged_plain.read_bytes()).hexdigest()
+        )
+        onnx.save(blocked, str(staged_nchwc))
+        _check_against_torch(model, {path: staged_plain, nchwc_path(path): staged_nchwc})
+        # Only a checked pair replaces what is there; a crash between the two leaves a pair whose
+        # hashes do not match, which the loader refuses.
+        staged_plain.replace(path)
+        staged_nchwc.replace(nchwc_path(path))
     finally:
         model.train(was_training)
         model.export = was_export
+        staged_plain.unlink(missing_ok=True)
+        staged_nchwc.unlink(missing_ok=True)
     return path
 
 
@@ -114,20 +125,23 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path | None = None)
     return export_onnx(model, anchors, out / DEFAULT_MODEL_NAME)
 
 
-def _check_against_torch(model: YoloFastestV2, paths: list[Path], seed: int = 0) -> None:
-    """Raise `ExportError` unless each file gives ``model``'s outputs (eval, export mode) for one input."""
+def _check_against_torch(model: YoloFastestV2, files: dict[Path, Path], seed: int = 0) -> None:
+    """Raise `ExportError` unless each file gives ``model``'s outputs (eval, export mode) for one input.
+
+    ``files`` maps the name to report (the file's destination) to the file to run.
+    """
     import onnxruntime as ort
 
     x = np.random.default_rng(seed).random((1, 3, INPUT_SIZE_PX, INPUT_SIZE_PX), dtype=np.float32)
     with torch.inference_mode():
         expected = [o.numpy() for o in model(torch.from_numpy(x))]
-    for p in paths:
+    for name, p in files.items():
         session = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
         got = session.run(None, {session.get_inputs()[0].name: x})
         for want, have in zip(expected, got, strict=True):
             worst = float(np.max(np.abs(want - np.asarray(have))))
             if worst > EXPORT_TOLERANCE:
                 raise ExportError(
-                    f"{p}: output differs from the torch model by {worst:.2e} (> {EXPORT_TOLERANCE:.0e}); "
+                    f"{name}: output differs from the torch model by {worst:.2e} (> {EXPORT_TOLERANCE:.0e}); "
                     "the graph builder does not match the architecture"
                 )

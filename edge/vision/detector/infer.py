@@ -37,7 +37,6 @@ log = get_logger("vision.detector")
 DEFAULT_MODEL_NAME = "bag_yolofastestv2.onnx"
 METADATA_KEY = "edge_detector"
 SOURCE_KEY = "edge_detector_plain_sha256"  # in an NCHWc graph: the plain file it was built with
-GraphChoice = Literal["auto", "plain", "nchwc"]
 GRAPH_CHOICES: tuple[str, ...] = ("auto", "plain", "nchwc")
 BLOCKED_KERNEL_MACHINES = frozenset({"x86_64", "amd64"})
 ASPECT_TOLERANCE = 0.01  # relative width/height mismatch still taken as the training view's aspect

@@ -129,8 +129,11 @@ def test_export_refuses_a_graph_that_does_not_match_the_model(
 ) -> None:
     other = _trained_looking_model(2)
     monkeypatch.setattr(export_mod, "build_nchwc_graph", lambda _model, tpl: build_nchwc_graph(other, tpl))
-    with pytest.raises(ExportError, match=r"m.nchwc.onnx: output differs from the torch model by"):
+    with pytest.raises(
+        ExportError, match=rf"{tmp_path / 'm.nchwc.onnx'}: output differs from the torch model by"
+    ):
         export_onnx(_trained_looking_model(1), ANCHORS, tmp_path / "m.onnx")
+    assert list(tmp_path.iterdir()) == []  # nothing half-checked is left to load
 
 
 def test_export_checkpoint_reexports_both_graphs(
