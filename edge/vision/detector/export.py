@@ -125,16 +125,28 @@ def export_checkpoint(checkpoint: str | Path, out_dir: str | Path | None = None)
     return export_onnx(model, anchors, out / DEFAULT_MODEL_NAME)
 
 
+def torch_outputs(model: YoloFastestV2, x: NDArray[np.float32]) -> list[NDArray[np.float32]]:
+    """What an exported graph must give for input ``x``: ``model``'s activated NHWC maps in eval mode."""
+    was_training, was_export = model.training, model.export
+    model.eval()
+    model.export = True
+    try:
+        with torch.inference_mode():
+            return [o.numpy() for o in model(torch.from_numpy(x))]
+    finally:
+        model.train(was_training)
+        model.export = was_export
+
+
 def _check_against_torch(model: YoloFastestV2, files: dict[Path, Path], seed: int = 0) -> None:
-    """Raise `ExportError` unless each file gives ``model``'s outputs (eval, export mode) for one input.
+    """Raise `ExportError` unless each file gives `torch_outputs` of ``model`` for one input.
 
     ``files`` maps the name to report (the file's destination) to the file to run.
     """
     import onnxruntime as ort
 
     x = np.random.default_rng(seed).random((1, 3, INPUT_SIZE_PX, INPUT_SIZE_PX), dtype=np.float32)
-    with torch.inference_mode():
-        expected = [o.numpy() for o in model(torch.from_numpy(x))]
+    expected = torch_outputs(model, x)
     for name, p in files.items():
         session = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])
         got = session.run(None, {session.get_inputs()[0].name: x})

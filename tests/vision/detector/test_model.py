@@ -12,7 +12,7 @@ torch = pytest.importorskip(
 )
 pytest.importorskip("onnx", reason="export tests need onnx (pip install '.[train]')")
 
-from edge.vision.detector.export import export_onnx  # noqa: E402
+from edge.vision.detector.export import export_onnx, torch_outputs  # noqa: E402
 from edge.vision.detector.infer import DetectorROI  # noqa: E402
 from edge.vision.detector.model import YoloFastestV2, count_parameters  # noqa: E402
 from edge.vision.detector.train import (  # noqa: E402
@@ -55,16 +55,11 @@ def test_stage_layout_matches_the_reference(model: YoloFastestV2) -> None:
 def test_onnx_export_matches_torch_and_has_activations_in_graph(model: YoloFastestV2, tmp_path: Path) -> None:
     path = export_onnx(model, ANCHORS, tmp_path / "m.onnx")
     assert path.stat().st_size < 2 * 1024 * 1024
-    roi = DetectorROI(path, threads=1)
+    roi = DetectorROI(path, threads=1, graph="plain")  # the NCHWc graph: test_nchwc.py
     np.testing.assert_allclose(roi.spec.anchors_px, ANCHORS)
     x = np.random.default_rng(0).random((1, 3, 352, 352), dtype=np.float32)
     ort_out = sorted(roi.run_raw(x), key=lambda o: -o.shape[1])
-    model.export = True
-    try:
-        with torch.no_grad():
-            torch_out = [o.numpy() for o in model(torch.from_numpy(x))]
-    finally:
-        model.export = False
+    torch_out = torch_outputs(model, x)
     for a, b in zip(ort_out, torch_out, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-5)
         assert a.min() >= 0.0 and a.max() <= 1.0

@@ -16,7 +16,12 @@ from typer.testing import CliRunner  # noqa: E402
 
 import edge.vision.detector.export as export_mod  # noqa: E402
 from edge.cli import app  # noqa: E402
-from edge.vision.detector.export import ExportError, export_checkpoint, export_onnx  # noqa: E402
+from edge.vision.detector.export import (  # noqa: E402
+    ExportError,
+    export_checkpoint,
+    export_onnx,
+    torch_outputs,
+)
 from edge.vision.detector.infer import (  # noqa: E402
     SOURCE_KEY,
     DetectorROI,
@@ -58,12 +63,7 @@ def _run(path: Path, x: np.ndarray, **kwargs: object) -> list[np.ndarray]:
 def test_nchwc_graph_computes_what_the_torch_model_computes(exported: tuple[YoloFastestV2, Path]) -> None:
     model, path = exported
     x = np.random.default_rng(7).random((1, 3, 352, 352), dtype=np.float32)
-    model.export = True
-    try:
-        with torch.no_grad():
-            want = [o.numpy() for o in model(torch.from_numpy(x))]
-    finally:
-        model.export = False
+    want = torch_outputs(model, x)
     # With and without ONNX Runtime's layout rewrite: the graph is right on any CPU.
     for kwargs in ({}, {"disabled_optimizers": ["NchwcTransformer"]}):
         got = _run(nchwc_path(path), x, **kwargs)
