@@ -226,7 +226,8 @@ def detect_cmd(
             if "snapshot" in entry:
                 typer.echo(f"snapshot: {entry['snapshot']}")
     if as_json:
-        typer.echo(json.dumps({"captures": report}, indent=2))
+        doc = {"model": str(detector.model_path), "graph": detector.graph, "captures": report}
+        typer.echo(json.dumps(doc, indent=2))
     if failed:
         raise typer.Exit(2)
 

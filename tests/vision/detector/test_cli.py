@@ -38,6 +38,7 @@ def test_detect_json_and_snapshot(capture_dir: Path, tmp_path: Path) -> None:
     result = runner.invoke(app, ["detect", "--json", "--snapshot", str(snap), str(capture_dir)])
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
+    assert doc["model"].endswith("bag_yolofastestv2.onnx") and doc["graph"] in ("plain", "nchwc")
     frames = doc["captures"][0]["frames"]
     assert [f["angle_deg"] for f in frames] == [-60.0, 0.0, 60.0]
     assert all(any(d["label"] == "bag" for d in f["detections"]) for f in frames)
