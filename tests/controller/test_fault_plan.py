@@ -69,6 +69,24 @@ def test_edge_run_sim_with_a_missing_model_names_it_and_starts_nothing(tmp_path:
     assert not state.exists(), "nothing was started"
 
 
+def test_edge_run_sim_with_a_corrupt_nchwc_graph_names_it_and_starts_nothing(tmp_path: Path) -> None:
+    from edge.vision.detector.infer import default_model_path, nchwc_path
+
+    model = tmp_path / "mine.onnx"
+    model.write_bytes(default_model_path().read_bytes())  # the plain file...
+    nchwc_path(model).write_bytes(b"not an ONNX file")  # ...beside a damaged NCHWc graph
+    toml = tmp_path / "edge.toml"
+    toml.write_text(f'[vision.detector]\nmodel_path = "{model}"\ngraph = "nchwc"\n')
+    state = tmp_path / "state"
+    res = CliRunner().invoke(
+        app, ["run", "--sim", "--bags", "1", "--config", str(toml), "--state-dir", str(state)]
+    )
+    assert res.exit_code == 2
+    assert f"error: {nchwc_path(model)}: not a loadable ONNX model" in res.output
+    assert "Traceback" not in res.output
+    assert not state.exists(), "nothing was started"
+
+
 @pytest.mark.anyio
 async def test_a_held_virtual_clock_does_not_advance() -> None:
     clock = VirtualClock()
