@@ -55,34 +55,28 @@ def test_edge_run_refuses_a_bad_spec_before_starting_anything() -> None:
     assert "Traceback" not in res.output
 
 
-def test_edge_run_sim_with_a_missing_model_names_it_and_starts_nothing(tmp_path: Path) -> None:
-    toml = tmp_path / "edge.toml"
-    model = tmp_path / "gone.onnx"
-    toml.write_text(f'[vision]\nroi = "detector"\n[vision.detector]\nmodel_path = "{model}"\n')
-    state = tmp_path / "state"
-    res = CliRunner().invoke(
-        app, ["run", "--sim", "--bags", "1", "--config", str(toml), "--state-dir", str(state)]
-    )
-    assert res.exit_code == 2
-    assert f"error: {tmp_path / 'gone.onnx'}: detector model file not found" in res.output
-    assert "Traceback" not in res.output
-    assert not state.exists(), "nothing was started"
-
-
-def test_edge_run_sim_with_a_corrupt_nchwc_graph_names_it_and_starts_nothing(tmp_path: Path) -> None:
+@pytest.mark.parametrize("damage", ["missing model", "damaged NCHWc graph"])
+def test_edge_run_sim_with_a_bad_model_names_the_file_and_starts_nothing(tmp_path: Path, damage: str) -> None:
     from edge.vision.detector.infer import default_model_path, nchwc_path
 
     model = tmp_path / "mine.onnx"
-    model.write_bytes(default_model_path().read_bytes())  # the plain file...
-    nchwc_path(model).write_bytes(b"not an ONNX file")  # ...beside a damaged NCHWc graph
+    settings = f'model_path = "{model}"'
+    bad = model
+    message = "detector model file not found"
+    if damage == "damaged NCHWc graph":
+        model.write_bytes(default_model_path().read_bytes())  # the plain file, beside a broken NCHWc one
+        bad = nchwc_path(model)
+        bad.write_bytes(b"not an ONNX file")
+        settings += '\ngraph = "nchwc"'
+        message = "not a loadable ONNX model"
     toml = tmp_path / "edge.toml"
-    toml.write_text(f'[vision.detector]\nmodel_path = "{model}"\ngraph = "nchwc"\n')
+    toml.write_text(f'[vision]\nroi = "detector"\n[vision.detector]\n{settings}\n')
     state = tmp_path / "state"
     res = CliRunner().invoke(
         app, ["run", "--sim", "--bags", "1", "--config", str(toml), "--state-dir", str(state)]
     )
     assert res.exit_code == 2
-    assert f"error: {nchwc_path(model)}: not a loadable ONNX model" in res.output
+    assert f"error: {bad}: {message}" in res.output
     assert "Traceback" not in res.output
     assert not state.exists(), "nothing was started"
 
