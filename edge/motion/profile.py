@@ -57,8 +57,12 @@ class TrapezoidProfile:
         """(position, signed velocity) ``t`` seconds after the start (clamped to the ends)."""
         sign = 1.0 if self.target >= self.start else -1.0
         v, ta, tc = self.peak_speed, self.accel_time, self.cruise_time
-        if t <= 0 or self.distance == 0:
-            return (self.start if t <= 0 else self.target), 0.0
+        # A move too short to take any time (a distance so small that distance × accel underflows)
+        # is over at once: at its end, never stuck at its start.
+        if self.distance == 0 or t >= self.duration:
+            return self.target, 0.0
+        if t <= 0:
+            return self.start, 0.0
         if t < ta:
             s, vel = 0.5 * self.accel * t * t, self.accel * t
         elif t < ta + tc:

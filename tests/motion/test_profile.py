@@ -3,7 +3,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from edge.motion.profile import TrapezoidProfile, move_time_s, stopping_distance
@@ -14,6 +14,7 @@ def test_trapezoid_reaches_cruise_speed_on_a_long_move() -> None:
     # 0.5 s accelerating (7.5 deg), 1.5 s cruising (45 deg), 0.5 s braking (7.5 deg)
     assert p.peak_speed == 30.0
     assert p.duration == pytest.approx(2.5)
+    assert p.at(0.0) == (0.0, 0.0) and p.at(-1.0) == (0.0, 0.0)
     assert p.at(0.5) == pytest.approx((7.5, 30.0))
     assert p.at(1.25) == pytest.approx((30.0, 30.0))
     assert p.at(2.5) == (60.0, 0.0)
@@ -56,6 +57,9 @@ def test_bad_profiles_are_refused(args: tuple[float, float, float, float], messa
     accel=st.floats(0.1, 2000),
     frac=st.floats(0, 1),
 )
+# Found by hypothesis: distance × accel underflows to 0, so the move takes no time; it must still end
+# on its target rather than report its start.
+@example(start=0.0, target=5e-324, speed=1.0, accel=0.5, frac=0.0)
 def test_profile_stays_within_its_limits_and_ends_at_rest_on_target(
     start: float, target: float, speed: float, accel: float, frac: float
 ) -> None:
