@@ -35,6 +35,15 @@ class CycleSection(Section):
     keep_captures: int = Field(
         0, ge=0, le=100000, description="Keep the last N bags' captures in state_dir/captures (0: none)"
     )
+    keep_rejected_captures: int = Field(
+        20,
+        ge=0,
+        le=100000,
+        description=(
+            "Keep the captures of the last N bags not measured ok (rejected, or failed after the views "
+            "were taken) in state_dir/captures-rejected, to replay with `edge measure` (0: none)"
+        ),
+    )
 
 
 class JournalSection(Section):

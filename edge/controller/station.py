@@ -825,14 +825,18 @@ class Station:
         if self._report is not None:
             self._report.measure = outcome
             self._report.measure_wall = (wall0, time.time())
-        await self._keep_capture(capture)
+        state = Path(self.cfg.station.state_dir)
+        await self._keep_capture(capture, state / "captures", self.cfg.cycle.keep_captures)
+        if outcome.status is not ResultStatus.OK:
+            await self._keep_capture(
+                capture, state / "captures-rejected", self.cfg.cycle.keep_rejected_captures
+            )
         return sq.Measured(outcome.status, outcome.reason, outcome.message)
 
-    async def _keep_capture(self, capture: Capture) -> None:
-        keep = self.cfg.cycle.keep_captures
+    async def _keep_capture(self, capture: Capture, root: Path, keep: int) -> None:
+        """Write ``capture`` under ``root`` and delete all but the newest ``keep`` there."""
         if keep <= 0:
             return
-        root = Path(self.cfg.station.state_dir) / "captures"
         assert capture.path is not None
         try:
             await asyncio.to_thread(write_capture, root / capture.path.name, capture)
@@ -840,7 +844,7 @@ class Station:
             for p in old:
                 await asyncio.to_thread(_rmtree, p)
         except OSError as exc:  # a full disk must not cost the result
-            log.warning("capture_not_kept", error=str(exc))
+            log.warning("capture_not_kept", directory=str(root), error=str(exc))
 
     async def _journal_result(self, cmd: sq.JournalResult) -> sq.Event:
         m = self._report.measure if self._report is not None else None

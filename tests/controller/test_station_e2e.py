@@ -119,3 +119,29 @@ async def test_simulated_station_end_to_end_with_faults(tmp_path: Path) -> None:
     assert got["height_mm"] == pytest.approx(ok_last.height_mm, abs=1e-3)
     assert sorted(plc_got) == [1, 2, 3, 4]  # each result reached the PLC exactly once
     assert len(sim.plc.received) == 4
+
+
+async def test_the_station_keeps_the_last_captures_and_those_of_bags_not_measured_ok(tmp_path: Path) -> None:
+    from edge.vision.capture import read_capture
+    from edge.vision.pipeline import measure_capture
+
+    cfg = StationConfig.model_validate(
+        {"sim": {"cut_fraction": 0.5}, "cycle": {"keep_captures": 2, "keep_rejected_captures": 2}}
+    )
+    sim = SimulatedStation(
+        cfg, bags=6, faults=parse_faults("", 6), seed=2, time_scale=0.0, modbus_port=_free_port(),
+        opcua_port=_free_port(), state_dir=tmp_path,
+    )  # fmt: skip
+    await sim.run()
+    db = JournalDb(tmp_path / cfg.journal.file)
+    records = db.history()
+    db.close()
+    names = [f"bag-{r.sequence:08d}" for r in records]
+    not_ok = [f"bag-{r.sequence:08d}" for r in records if r.status != "ok"]
+    assert 2 <= len(not_ok) < len(records), [(r.sequence, r.status, r.reason) for r in records]
+    assert sorted(p.name for p in (tmp_path / "captures").iterdir()) == names[-2:]
+    assert sorted(p.name for p in (tmp_path / "captures-rejected").iterdir()) == not_ok[-2:]
+    # A kept capture replays to the result the station journalled for it.
+    last_rejected = next(r for r in reversed(records) if r.status != "ok")
+    replay = measure_capture(read_capture(tmp_path / "captures-rejected" / not_ok[-1]), cfg)
+    assert (replay.status, replay.reason.slug) == (last_rejected.status, last_rejected.reason)
