@@ -8,6 +8,9 @@ from pydantic import Field
 
 from edge.config_base import Section, unit
 
+# Which graph of the detector model to run (`edge.vision.detector.infer.resolve_graph`).
+DetectorGraph = Literal["auto", "plain", "nchwc"]
+
 
 class LimitsSection(Section):
     """Plausible bag sizes; a measurement outside them is rejected, not published."""
@@ -29,7 +32,7 @@ class DetectorSection(Section):
     score_threshold: float = Field(0.3, gt=0.0, lt=1.0, description="Minimum objectness × class score")
     nms_iou: float = Field(0.45, gt=0.0, le=1.0, description="Boxes of one class overlapping more are merged")
     threads: int = Field(1, ge=1, le=8, description="ONNX Runtime intra-op threads")
-    graph: Literal["auto", "plain", "nchwc"] = Field(
+    graph: DetectorGraph = Field(
         "auto",
         description=(
             "Which graph of the model to run: nchwc (NAME.nchwc.onnx, for ONNX Runtime's blocked "

@@ -20,7 +20,7 @@ import threading
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.vision.capture import Intrinsics
+from edge.vision.config import DetectorGraph
 from edge.vision.detector.spec import depth_to_input, rgb_to_input
 from edge.vision.frames import PixelBox
 from edge.vision.pose import Mat4
@@ -37,7 +38,7 @@ log = get_logger("vision.detector")
 DEFAULT_MODEL_NAME = "bag_yolofastestv2.onnx"
 METADATA_KEY = "edge_detector"
 SOURCE_KEY = "edge_detector_plain_sha256"  # in an NCHWc graph: the plain file it was built with
-GRAPH_CHOICES: tuple[str, ...] = ("auto", "plain", "nchwc")
+GRAPH_CHOICES: tuple[str, ...] = get_args(DetectorGraph)
 BLOCKED_KERNEL_MACHINES = frozenset({"x86_64", "amd64"})
 ASPECT_TOLERANCE = 0.01  # relative width/height mismatch still taken as the training view's aspect
 
@@ -287,9 +288,9 @@ def nchwc_path(model_path: Path) -> Path:
     return model_path.with_name(f"{model_path.stem}.nchwc.onnx")
 
 
-def blocked_kernels_expected(machine: str | None = None) -> bool:
+def blocked_kernels_expected() -> bool:
     """Whether ONNX Runtime on this machine runs NCHWc convolutions (its x86-64 builds do)."""
-    return (machine if machine is not None else platform.machine()).lower() in BLOCKED_KERNEL_MACHINES
+    return platform.machine().lower() in BLOCKED_KERNEL_MACHINES
 
 
 def _sha256(path: Path) -> str:
