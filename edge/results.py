@@ -6,7 +6,11 @@ publishes), so a reason code means the same thing everywhere.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
 from enum import IntEnum
+from typing import Any
 
 
 class ResultStatus(IntEnum):
@@ -33,6 +37,7 @@ class ReasonCode(IntEnum):
     INTERLOCK = 9
     PIPELINE_ERROR = 10
     ABORTED = 11
+    LOW_CONFIDENCE = 12  # measured, but a dimension's uncertainty is over vision.max_uncertainty_mm
 
     @property
     def slug(self) -> str:
@@ -45,3 +50,68 @@ class ReasonCode(IntEnum):
             return cls[slug.upper()]
         except KeyError:
             raise ValueError(f"unknown reason code {slug!r}") from None
+
+
+class Evidence(IntEnum):
+    """What one dimension was measured from (the value is its register code), strongest first.
+
+    A dimension is as strong as the weaker of its two ends.
+    """
+
+    NONE = 0  # no measurement
+    SEEN_FACE = 1  # both ends were seen where the bag is widest: measured
+    FREE_SPACE = 2  # an end was not seen; it lies between the last surface seen and the belt seen beyond it
+    MODEL = 3  # an end was not seen and nothing close bounds it: the shoulder model's extrapolation
+
+    @property
+    def slug(self) -> str:
+        return self.name.lower()
+
+    @classmethod
+    def from_slug(cls, slug: str) -> Evidence:
+        try:
+            return cls[slug.upper()]
+        except KeyError:
+            raise ValueError(f"unknown evidence kind {slug!r}") from None
+
+
+DIMENSIONS = ("length", "width", "height")
+
+
+@dataclass(frozen=True)
+class DimensionQuality:
+    """How one dimension is known: from what, and its 1-σ uncertainty in mm."""
+
+    evidence: Evidence
+    uncertainty_mm: float
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.uncertainty_mm) or self.uncertainty_mm < 0.0:
+            raise ValueError(f"uncertainty {self.uncertainty_mm!r} mm is not a non-negative number")
+
+
+@dataclass(frozen=True)
+class Quality:
+    """Evidence and uncertainty of L, W and H, carried with a result from the pipeline to every bus."""
+
+    length: DimensionQuality
+    width: DimensionQuality
+    height: DimensionQuality
+
+    def __iter__(self) -> Iterator[tuple[str, DimensionQuality]]:
+        return iter(zip(DIMENSIONS, (self.length, self.width, self.height), strict=True))
+
+    def as_json(self) -> dict[str, dict[str, Any]]:
+        """The ``evidence`` and ``uncertainty_mm`` objects of `edge measure --json` and the journal."""
+        return {
+            "evidence": {name: q.evidence.slug for name, q in self},
+            "uncertainty_mm": {name: round(q.uncertainty_mm, 2) for name, q in self},
+        }
+
+    @classmethod
+    def from_json(cls, evidence: dict[str, str], uncertainty_mm: dict[str, float]) -> Quality:
+        parts = [
+            DimensionQuality(Evidence.from_slug(evidence[name]), float(uncertainty_mm[name]))
+            for name in DIMENSIONS
+        ]
+        return cls(*parts)

@@ -99,6 +99,23 @@ class VisionSection(Section):
         3000, ge=50, le=1_000_000, description="Fewer fused bag points is a rejection"
     )
     edge_margin_px: int = Field(4, ge=0, le=100, json_schema_extra=unit("px"))
+    bag_shape: Literal["soft", "rigid"] = Field(
+        "soft",
+        description=(
+            "What a side no camera saw is like: soft (a grain bag, bulging past its top) or rigid "
+            "(a box or crate: vertical sides, the top is the footprint)"
+        ),
+    )
+    max_uncertainty_mm: float = Field(
+        5.0,
+        gt=0.1,
+        le=100.0,
+        json_schema_extra=unit("mm"),
+        description=(
+            "A dimension known less well than this (1 sigma) rejects the bag as low_confidence instead "
+            "of publishing it"
+        ),
+    )
     shoulder_model: bool = Field(
         True, description="Extrapolate grazing-lost bag ends from the shoulder profile"
     )
@@ -108,6 +125,16 @@ class VisionSection(Section):
         le=0.2,
         json_schema_extra=unit("m"),
         description="Depth camera stereo baseline (D435: 50 mm)",
+    )
+    depth_noise_mm_at_1m: float = Field(
+        4.2,
+        gt=0.1,
+        le=50.0,
+        json_schema_extra=unit("mm"),
+        description=(
+            "Depth noise (1 sigma) at 1 m; it grows with the square of the range. D435i at 640x480: "
+            "z^2 x 0.08 px / (fx 384 px x B 50 mm) = 4.2 mm. An imported capture may carry its own"
+        ),
     )
     alpha: float = Field(0.03, gt=0.001, le=1.0, json_schema_extra=unit("m"), description="Alpha-shape alpha")
     seed: int = Field(0, ge=0, description="Seed for RANSAC, so a capture always measures the same")

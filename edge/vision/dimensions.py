@@ -1,20 +1,30 @@
 """Dimensions from the bag's points: L and W from a minimum-area rectangle, H above the belt, volume.
 
-The footprint rectangle is yaw-invariant (the paper's axis-aligned bounds are not).  The bag's ends
-that face along the rail axis are seen only at grazing angles, so their last centimetres lose their
-depth; `shoulder_extension_mm` recovers them from the shape of the shoulder that *is* seen.
+The footprint rectangle gives the bag's axes (yaw-invariant, unlike the paper's axis-aligned bounds);
+each of its four sides is then placed from the evidence on that side (`edge.vision.sides`: a face seen,
+free space, or the shoulder model) and the height from the top surface, averaged until the depth noise
+is below a third of a millimetre.  Every dimension carries what it rests on and a 1-σ uncertainty.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from edge.results import DimensionQuality, Evidence, Quality
 from edge.vision.segment import Grid, height_map
+from edge.vision.sides import (
+    BULGE_REL,
+    BagShapeKind,
+    SideEstimate,
+    best_incidence_deg,
+    dimension_sigma_m,
+    estimate_side,
+)
 
 
 @dataclass(frozen=True)
@@ -26,7 +36,9 @@ class BagDimensions:
     yaw_deg: float  # direction of the length axis from world X, in (-90, 90]
     centre_xy_m: tuple[float, float]
     corners_xy_m: tuple[tuple[float, float], ...]  # the fitted footprint rectangle
-    extensions_mm: tuple[float, float, float, float]  # added at -L, +L, -W, +W ends
+    extensions_mm: tuple[float, float, float, float]  # past the last surface seen, at -L, +L, -W, +W ends
+    quality: Quality | None = None  # evidence and 1-σ uncertainty per dimension
+    sides: tuple[SideEstimate, ...] = ()  # -L, +L, -W, +W
 
 
 def _axis_frame(footprint_xy: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
@@ -38,101 +50,14 @@ def _axis_frame(footprint_xy: NDArray[np.float64]) -> tuple[NDArray[np.float64],
     return np.array([cx, cy]), theta
 
 
-def _fit_circle(u: NDArray[np.float64], z: NDArray[np.float64]) -> tuple[float, float, float] | None:
-    """Least-squares (Kåsa) circle through profile points: centre u, centre z, radius."""
-    a = np.stack([u, z, np.ones_like(u)], axis=1)
-    b = u**2 + z**2
-    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
-    cu, cz = sol[0] / 2.0, sol[1] / 2.0
-    r2 = sol[2] + cu**2 + cz**2
-    if not np.isfinite(r2) or r2 <= 0:
-        return None
-    return float(cu), float(cz), float(math.sqrt(r2))
-
-
-def side_edge_m(along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: float) -> tuple[float, float]:
-    """Outermost position of one side (m from the centre) and the lowest relative height seen there.
-
-    Per height band the side's position is a high quantile of the points near the band's outside,
-    which follows the surface rather than the noise tail that the plain maximum would.
-    """
-    rel = h_m / top_m
-    bands: list[tuple[float, float, int]] = []
-    for lo in np.arange(0.05, 0.95, 0.075):
-        m = (rel >= lo) & (rel < lo + 0.075)
-        if int(m.sum()) < 20:
-            continue
-        a = along_m[m]
-        outer = a[a > a.max() - 0.010]
-        if outer.size >= 5:
-            bands.append((float(lo), float(np.percentile(outer, 75)), int(m.sum())))
-    if not bands:
-        return (float(np.percentile(along_m, 99.5)) if along_m.size else 0.0), 1.0
-    best = max(p for _, p, _ in bands)
-    # The lowest well-populated band: below the bulge when the side itself was seen; a few stray
-    # grazing points low on the side do not count.
-    dense = max(60, int(0.15 * float(np.median([n for _, _, n in bands]))))
-    reached = [lo for lo, _, n in bands if n >= dense]
-    return best, (min(reached) if reached else 1.0)
-
-
-def shoulder_extension_mm(
-    along_m: NDArray[np.float64], h_m: NDArray[np.float64], top_m: float, edge_m: float, low_rel: float
-) -> float:
-    """How far past the last seen point the side goes, from the curvature of the shoulder that is seen.
-
-    A side facing along the rail axis is seen only down to where its slope turns grazing.  The seen
-    shoulder is fitted with a circle; the side continues along it until it is vertical (the bulge).
-    When the data already reach the lower half of the bag, the bulge was seen and nothing is added.
-    """
-    if along_m.size < 50 or top_m <= 0 or low_rel <= SEEN_BELOW_REL[0]:
-        return 0.0
-    # The top profile: highest surface point per 2 mm of outward position, over the shoulder.
-    start = edge_m - 0.5 * top_m
-    sel = along_m > start
-    if int(sel.sum()) < 30:
-        return 0.0
-    bins = np.floor((along_m[sel] - start) / 0.002).astype(np.int64)
-    hv = h_m[sel]
-    us, zs = [], []
-    for b in np.unique(bins):
-        m = bins == b
-        if int(m.sum()) >= 4:
-            us.append(start + (b + 0.5) * 0.002)
-            zs.append(float(np.percentile(hv[m], 90)))
-    if len(us) < 6:
-        return 0.0
-    u, z = np.asarray(us), np.asarray(zs)
-    slope = np.gradient(z, u)
-    # Only the curved shoulder: below the flat top, where the surface already falls away.
-    sh = (z < 0.97 * top_m) & (slope < -0.25)
-    if int(sh.sum()) < 4:
-        return 0.0
-    fit = _fit_circle(u[sh], z[sh])
-    if fit is None:
-        return 0.0
-    cu, _, r = fit
-    r = min(r, 0.6 * top_m)
-    ext = (cu + r) - edge_m
-    return float(np.clip(ext, 0.0, 0.2 * r)) * 1000.0
-
-
 @dataclass(frozen=True)
 class FreeSpace:
     """Belt points one view saw, and where its two imagers were: their rays cannot pass through the bag."""
 
     belt_xy_m: NDArray[np.float64]
     imagers_m: NDArray[np.float64]  # 2×3: left (depth origin) and right imager centres, world frame
-
-
-BULGE_REL = 0.4
-# Dense data down to the first relative height: the side was seen past its bulge; stopping at the
-# second or higher: it was lost on the shoulder.  Between, partly.
-SEEN_BELOW_REL = (0.2, 0.45)
-# Incidence at a side's bulge from its best imager: measured up to the first, lost past the second
-# (the D4xx loses depth from ~67° and has none past ~75°).
-GRAZING_SEEN_DEG = 60.0
-GRAZING_LOST_DEG = 75.0
+    belt_sigma_m: float = 0.0  # depth noise where this view sees the belt
+    belt_h_m: NDArray[np.float64] | None = None  # the belt points' heights above the fitted plane
 
 
 def free_space_bound_m(
@@ -147,7 +72,10 @@ def free_space_bound_m(
     """How far out along ``axis`` the bag's bulge can reach, given the belt the cameras saw beyond it.
 
     A belt point P seen from an imager C means the segment C–P is empty; at the bulge height z_b
-    that segment sits at u_P + (u_C − u_P)·z_b/z_C, which bounds the bag's outermost point.
+    that segment sits at u_P + (u_C − u_P)·z_b/z_C, which bounds the bag's outermost point.  The bound
+    is the innermost of these (a low percentile); each is first moved out by twice the depth noise
+    along the axis (a point's depth error moves it along its ray), or the innermost would be the one
+    whose noise happened to pull it in furthest, and the bound would cut into the bag at long range.
     """
     bounds: list[NDArray[np.float64]] = []
     for fs in free:
@@ -158,10 +86,16 @@ def free_space_bound_m(
         beyond = (u > edge_m) & (u < edge_m + 0.15)
         if int(beyond.sum()) < 10:
             continue
+        origin = fs.imagers_m[0]
+        ray = np.concatenate(
+            [fs.belt_xy_m[beyond] - origin[:2], np.full((int(beyond.sum()), 1), -origin[2])], axis=1
+        )
+        along = np.abs(ray[:, :2] @ axis) / np.maximum(np.linalg.norm(ray, axis=1), 1e-9)
+        noise_out = 2.0 * fs.belt_sigma_m * along
         for cam in fs.imagers_m:
             f = bulge_m / float(cam[2])
             c_rel = cam[:2] - centre
-            uq = u[beyond] + (float(c_rel @ axis) - u[beyond]) * f
+            uq = u[beyond] + noise_out + (float(c_rel @ axis) - u[beyond]) * f
             vq = v[beyond] + (float(c_rel @ across) - v[beyond]) * f
             ok = np.abs(vq) < half_band_m
             if int(ok.sum()) >= 5:
@@ -186,29 +120,117 @@ def height_map_volume_l(hmap: NDArray[np.float64], cell_m: float) -> float:
     return float(np.clip(h[inside], 0.0, None).sum()) * cell_m**2 * 1000.0
 
 
-def missed_fraction(
-    free: list[FreeSpace] | None,
-    bulge_xy_m: NDArray[np.float64],
-    normal_xy: NDArray[np.float64],
-    bulge_z_m: float,
-) -> float:
-    """How much of a side's bulge the cameras missed, 0..1, from the best view's incidence angle.
+HEIGHT_NOISE_TARGET_M = 0.0003  # average the top until its noise is this small (or the window is full)
+HEIGHT_FLOOR_M = 0.0006  # what the top's statistics do not see (shape, quantile): calibrated on the simulator
+HEIGHT_CORRELATED = 0.15  # of one point's vertical noise, left after averaging the top's patches
+HEIGHT_QUANTILE = 98.0
+TOP_FIT_QUANTILE = 90.0  # of the fitted top over its points
+CORE_STRIP = 0.3  # half-width of a side's core strip, as a fraction of the side's length
+TOP_FRACTION = 0.8  # cells this high (of a first estimate) are the top
 
-    A side seen by some imager at less than GRAZING_SEEN_DEG from its normal was measured where it
-    bulges; one that every imager sees beyond GRAZING_LOST_DEG lost its last centimetres (a side
-    facing along the rail axis, since the cameras ride in the rail's Y–Z plane).
-    """
-    if not free:
-        return 0.0
-    p = np.array([bulge_xy_m[0], bulge_xy_m[1], bulge_z_m])
-    n = np.array([normal_xy[0], normal_xy[1], 0.0])
-    best = -1.0
-    for fs in free:
-        for cam in fs.imagers_m:
-            v = cam - p
-            best = max(best, float(n @ v) / max(float(np.linalg.norm(v)), 1e-9))
-    incidence = math.degrees(math.acos(float(np.clip(best, -1.0, 1.0))))
-    return float(np.clip((incidence - GRAZING_SEEN_DEG) / (GRAZING_LOST_DEG - GRAZING_SEEN_DEG), 0.0, 1.0))
+
+@dataclass(frozen=True)
+class TopHeight:
+    height_m: float
+    sigma_m: float
+    points: int  # the top's points the fit rests on
+
+
+def _surface_terms(x: NDArray[np.float64], y: NDArray[np.float64], quadratic: bool) -> NDArray[np.float64]:
+    cols = [np.ones_like(x), x, y] + ([x * x, x * y, y * y] if quadratic else [])
+    return np.stack(cols, axis=1)
+
+
+TOP_FIT_MAX_POINTS = 8_000  # a regular subsample beyond this: plenty for six coefficients
+
+
+def top_height(
+    xy: NDArray[np.float64],
+    h: NDArray[np.float64],
+    sigma_pt: NDArray[np.float64],
+    hmap: NDArray[np.float64],
+    shape: BagShapeKind = "soft",
+) -> TopHeight:
+    """The bag's height: the highest part of a smooth surface fitted to its top.
+
+    A high quantile of the raw heights is a quantile of the noise as much as of the top (at 1.2 m a
+    D435i reads ~5 mm a point, a stereo camera at 1.5 m more than 1 cm), so it reads high by about
+    twice the noise.  A surface fitted to every point of the top averages that away.  A soft bag's top
+    is a quadratic (a dome or a sag; its height is the 90th percentile of the fit over the top's
+    points); a rigid box's is a plane parallel to the belt, and any tilt the camera shows in it is the
+    camera's distortion, so its height is the plane's middle.  ``hmap`` is the bag's height map (a
+    first estimate to start from).  The uncertainty is the fit's standard error."""
+    quadratic = shape == "soft"
+    quantile = TOP_FIT_QUANTILE if quadratic else 50.0
+    filled = np.isfinite(hmap)
+    hm = np.nan_to_num(hmap, nan=0.0).astype(np.float32)
+    f = filled.astype(np.float32)
+    smooth = cv2.blur(hm, (7, 7)) / np.maximum(cv2.blur(f, (7, 7)), 1e-6)
+    h0 = float(np.percentile(smooth[filled], HEIGHT_QUANTILE))
+    upper = h > 0.5 * h0
+    sigma_p = float(np.median(sigma_pt[upper])) if upper.any() else float(np.median(sigma_pt))
+    # The top's candidates: within a fifth of the height of it, or 4 σ where the noise is larger (a cut
+    # into the noise would keep only its upper half and read the top high).
+    cand = h > h0 - max((1.0 - TOP_FRACTION) * h0, 4.0 * sigma_p)
+    if int(cand.sum()) < 12:
+        return TopHeight(h0, math.hypot(sigma_p, HEIGHT_FLOOR_M), 0)
+    step = int(cand.sum()) // TOP_FIT_MAX_POINTS + 1
+    cxy, ch = xy[cand][::step], h[cand][::step]
+    c = cxy.mean(axis=0)
+    terms = _surface_terms(cxy[:, 0] - c[0], cxy[:, 1] - c[1], quadratic)
+    # Start from points near the top's level (its upper quartile: unbiased by noise, which the first
+    # estimate h0, a quantile of few-point windows, is not), cut wide enough not to truncate the noise.
+    fit_h = float(np.percentile(ch, 75.0))
+    sel = ch > fit_h - max(3.5 * sigma_p, 0.003)
+    rms = sigma_p
+    for _ in range(3):
+        if int(sel.sum()) < 12:
+            return TopHeight(h0, math.hypot(sigma_p, HEIGHT_FLOOR_M), 0)
+        coef, *_ = np.linalg.lstsq(terms[sel], ch[sel], rcond=None)
+        full = terms @ coef
+        rms = float(np.sqrt(np.mean((ch[sel] - full[sel]) ** 2)))
+        fit_h = float(np.percentile(full[sel], quantile))
+        # Points of the top: within 3 noise of the fitted surface, and where that surface is near its top.
+        sel = (np.abs(ch - full) < max(3.0 * max(rms, sigma_p), 0.002)) & (
+            full > fit_h - max(0.004, 0.05 * fit_h)
+        )
+    n = int(sel.sum()) * step
+    # Standard error of the fit's top: the residual noise over the points it rests on; the depth noise's
+    # spatially correlated part averages only over the patches the top spans, not over its points.
+    se = rms / math.sqrt(max(n / terms.shape[1], 1.0))
+    return TopHeight(fit_h, math.sqrt(se**2 + HEIGHT_FLOOR_M**2 + (HEIGHT_CORRELATED * sigma_p) ** 2), n)
+
+
+def belt_offset_m(
+    belt_xy: NDArray[np.float64] | None,
+    belt_h: NDArray[np.float64] | None,
+    centre: NDArray[np.float64],
+    ax: NDArray[np.float64],
+    ay: NDArray[np.float64],
+    half_extents: tuple[float, float],
+) -> tuple[float, float]:
+    """Where the belt really is around the bag, against the fitted plane: (offset, its 1-σ), metres.
+
+    The belt in a ring 2-15 cm outside the footprint: a floor that is not one plane (a stereo floor
+    sags by centimetres far out) sits higher or lower under the bag than the plane fitted over the
+    whole station.  Half the offset counts as uncertainty: the floor under the bag is not seen."""
+    if belt_xy is None or belt_h is None or belt_xy.shape[0] < 20:
+        return 0.0, 0.0
+    rel = belt_xy - centre
+    du = np.abs(rel @ ax) - half_extents[0]
+    dv = np.abs(rel @ ay) - half_extents[1]
+    outside = np.maximum(du, dv)
+    ring = (outside > 0.02) & (outside < 0.15)
+    if int(ring.sum()) < 20:
+        return 0.0, 0.0
+    hr = belt_h[ring]
+    offset = float(np.median(hr))
+    spread = float(1.4826 * np.median(np.abs(hr - offset)))
+    return offset, math.hypot(spread / math.sqrt(hr.size), 0.5 * offset)
+
+
+def _weaker(a: Evidence, b: Evidence) -> Evidence:
+    return a if a.value >= b.value else b
 
 
 def measure_dimensions(
@@ -217,8 +239,22 @@ def measure_dimensions(
     grid: Grid,
     use_shoulder_model: bool = True,
     free: list[FreeSpace] | None = None,
+    *,
+    sigma_pt: NDArray[np.float64] | None = None,
+    rays: NDArray[np.float64] | None = None,
+    spacing_m: float = 0.0,
+    shape: BagShapeKind = "soft",
 ) -> BagDimensions:
-    """L, W, H, volume and yaw of the isolated bag's points (world frame, heights above the belt)."""
+    """L, W, H, volume and yaw of the isolated bag's points (world frame, heights above the belt).
+
+    ``free`` is what each view saw of the belt (the free-space bounds, and the belt's level around the
+    bag); ``sigma_pt`` is each point's depth noise (default 1 mm) and ``rays`` its unit viewing ray (the
+    noise lies along it; default vertical); ``spacing_m`` the points' spacing on the bag."""
+    if sigma_pt is None:
+        sigma_pt = np.full(bag_h.shape, 0.001)
+    if rays is None:
+        rays = np.tile([0.0, 0.0, -1.0], (bag_h.shape[0], 1))
+    sigma_h_all = sigma_pt * np.abs(rays[:, 2])
     hmap, _ = height_map(bag_xyz[:, :2], bag_h, grid)
     filled = np.isfinite(hmap)
     rows, cols = np.nonzero(filled)
@@ -228,58 +264,93 @@ def measure_dimensions(
     ay = np.array([-math.sin(theta), math.cos(theta)])
     rel = bag_xyz[:, :2] - centre
     pu, pv = rel @ ax, rel @ ay
-    # Height: a high percentile of the locally averaged height map (normalised convolution, so empty
-    # cells of a sparse map neither count nor drag their neighbours down).
-    h = np.nan_to_num(hmap, nan=0.0).astype(np.float32)
-    f = filled.astype(np.float32)
-    smooth = cv2.blur(h, (7, 7)) / np.maximum(cv2.blur(f, (7, 7)), 1e-6)
-    top_m = float(np.percentile(smooth[filled], 98.0))
+    top = top_height(bag_xyz[:, :2], bag_h, sigma_h_all, hmap, shape)
+    top_m = top.height_m
     q_u = np.percentile(pu, [1.0, 99.0])
     q_v = np.percentile(pv, [1.0, 99.0])
-    core_v = np.abs(pv - q_v.mean()) < 0.3 * (q_v[1] - q_v[0])
-    core_u = np.abs(pu - q_u.mean()) < 0.3 * (q_u[1] - q_u[0])
-    sides = (
-        (-pu[core_v], bag_h[core_v]),
-        (pu[core_v], bag_h[core_v]),
-        (-pv[core_u], bag_h[core_u]),
-        (pv[core_u], bag_h[core_u]),
+    # Each side's core strip: the middle 60 % of it, away from the rounded corners; `across` is the
+    # position across the strip, -1..1.
+    across_v = (pv - q_v.mean()) / (CORE_STRIP * (q_v[1] - q_v[0]))
+    across_u = (pu - q_u.mean()) / (CORE_STRIP * (q_u[1] - q_u[0]))
+    core_v = np.abs(across_v) < 1.0
+    core_u = np.abs(across_u) < 1.0
+    strips = (
+        (-pu, core_v, across_v, -ax, ay, q_v),
+        (pu, core_v, across_v, ax, ay, q_v),
+        (-pv, core_u, across_u, -ay, ax, q_u),
+        (pv, core_u, across_u, ay, ax, q_u),
     )
-    edges = [side_edge_m(a, h, top_m) for a, h in sides]
-    exts = [0.0, 0.0, 0.0, 0.0]
-    if use_shoulder_model:
-        dirs = ((-ax, ay, q_v), (ax, ay, q_v), (-ay, ax, q_u), (ay, ax, q_u))
-        for i, ((e, low), (d_axis, d_across, q)) in enumerate(zip(edges, dirs, strict=True)):
+    sides: list[SideEstimate] = []
+    cameras = np.concatenate([fs.imagers_m for fs in free]) if free else np.zeros((0, 3))
+    if free:  # only the belt within reach of the sides' bounds (15 cm past them) matters
+        reach_u = max(abs(q_u[0]), abs(q_u[1])) + 0.2
+        reach_v = max(abs(q_v[0]), abs(q_v[1])) + 0.2
+        cropped = []
+        for fs in free:
+            r = fs.belt_xy_m - centre
+            near = (np.abs(r @ ax) < reach_u) & (np.abs(r @ ay) < reach_v)
+            h_near = fs.belt_h_m[near] if fs.belt_h_m is not None else None
+            cropped.append(replace(fs, belt_xy_m=fs.belt_xy_m[near], belt_h_m=h_near))
+        free = cropped
+    # Each point's depth noise along the footprint axes (the noise lies along its ray).
+    noise_u = sigma_pt * np.abs(rays[:, 0] * ax[0] + rays[:, 1] * ax[1])
+    noise_v = sigma_pt * np.abs(rays[:, 0] * ay[0] + rays[:, 1] * ay[1])
+    for (along, core, across, d_axis, d_across, q), noise_axis in zip(
+        strips, (noise_u, noise_u, noise_v, noise_v), strict=True
+    ):
+        a, hh = along[core], bag_h[core]
+        sa = noise_axis[core]
+        sh = sigma_h_all[core]
+        bound = None
+        if free:
             c_side = centre + d_across * float(np.mean(q))
-            # Two findings must agree: the data stop on the shoulder, and no imager faces the bulge.
-            seen_low = (low - SEEN_BELOW_REL[0]) / (SEEN_BELOW_REL[1] - SEEN_BELOW_REL[0])
-            missed = float(np.clip(seen_low, 0.0, 1.0)) * missed_fraction(
-                free, c_side + d_axis * e, d_axis, BULGE_REL * top_m
+            rim = (
+                float(np.percentile(a[hh >= 0.9 * top_m], 99.0))
+                if np.any(hh >= 0.9 * top_m)
+                else float(a.max())
             )
-            if missed == 0.0:
-                continue
-            # The seen shoulder, continued to vertical, is a lower bound; the free space an upper one.
-            lower = shoulder_extension_mm(sides[i][0], sides[i][1], top_m, e, low)
-            bound = None
-            if free:
-                bound = free_space_bound_m(
-                    free, c_side, d_axis, d_across, e, 0.12 * float(q[1] - q[0]), BULGE_REL * top_m
-                )
-            if bound is not None:
-                upper = float(np.clip(bound - e, 0.0, 0.3 * top_m)) * 1000.0
-                exts[i] = missed * 0.5 * (lower + max(upper, lower))
-            else:
-                exts[i] = missed * lower
-    lo_u, hi_u = -edges[0][0], edges[1][0]
-    lo_v, hi_v = -edges[2][0], edges[3][0]
-    length = (hi_u - lo_u) * 1000.0 + exts[0] + exts[1]
-    width = (hi_v - lo_v) * 1000.0 + exts[2] + exts[3]
+            bound = free_space_bound_m(
+                free, c_side, d_axis, d_across, rim, 0.12 * float(q[1] - q[0]), BULGE_REL * top_m
+            )
+        c_side = centre + d_across * float(np.mean(q))
+        at = c_side + d_axis * float(np.percentile(a, 99.0))
+        incidence = (
+            best_incidence_deg(cameras, np.array([at[0], at[1], BULGE_REL * top_m]), np.array([*d_axis, 0.0]))
+            if cameras.size
+            else 90.0
+        )
+        sides.append(
+            estimate_side(
+                a, hh, sa, sh, top_m, spacing_m, bound, shape, use_shoulder_model, incidence, across[core]
+            )
+        )
+    lo_u, hi_u = -sides[0].position_m, sides[1].position_m
+    lo_v, hi_v = -sides[2].position_m, sides[3].position_m
+    length = (hi_u - lo_u) * 1000.0
+    width = (hi_v - lo_v) * 1000.0
+    exts = [max(0.0, (s.position_m - s.last_seen_m) * 1000.0) for s in sides]
+    q_len = DimensionQuality(
+        _weaker(sides[0].evidence, sides[1].evidence), dimension_sigma_m(sides[0], sides[1]) * 1000.0
+    )
+    q_wid = DimensionQuality(
+        _weaker(sides[2].evidence, sides[3].evidence), dimension_sigma_m(sides[2], sides[3]) * 1000.0
+    )
     mid = centre + ax * (0.5 * (lo_u + hi_u)) + ay * (0.5 * (lo_v + hi_v))
     if width > length:
         length, width = width, length
         theta += math.pi / 2
         exts = [exts[2], exts[3], exts[0], exts[1]]
+        q_len, q_wid = q_wid, q_len
+        sides = [sides[2], sides[3], sides[0], sides[1]]
+    levelled = [fs for fs in free or [] if fs.belt_h_m is not None]
+    belt_xy = np.concatenate([fs.belt_xy_m for fs in levelled]) if levelled else None
+    belt_h = np.concatenate([fs.belt_h_m for fs in levelled if fs.belt_h_m is not None]) if levelled else None
+    half = ((hi_u - lo_u) / 2, (hi_v - lo_v) / 2)
+    offset, offset_sigma = belt_offset_m(belt_xy, belt_h, centre, ax, ay, half)
+    height_m = top_m - offset
+    q_h = DimensionQuality(Evidence.SEEN_FACE, math.hypot(top.sigma_m, offset_sigma) * 1000.0)
     yaw = (math.degrees(theta) + 90.0) % 180.0 - 90.0
-    volume_l = height_map_volume_l(hmap, grid.cell_m)
+    volume_l = height_map_volume_l(hmap - offset, grid.cell_m)
     a2 = np.array([math.cos(theta), math.sin(theta)])
     b2 = np.array([-math.sin(theta), math.cos(theta)])
     hl, hw = length / 2000.0, width / 2000.0
@@ -290,10 +361,12 @@ def measure_dimensions(
     return BagDimensions(
         length_mm=float(length),
         width_mm=float(width),
-        height_mm=top_m * 1000.0,
+        height_mm=height_m * 1000.0,
         volume_l=volume_l,
         yaw_deg=float(yaw),
         centre_xy_m=(float(mid[0]), float(mid[1])),
         corners_xy_m=corners,
         extensions_mm=(exts[0], exts[1], exts[2], exts[3]),
+        quality=Quality(q_len, q_wid, q_h),
+        sides=tuple(sides),
     )

@@ -154,16 +154,60 @@ class GeometricRoi:
         return [PixelBox(x0, y0, x1, y1, "station")]
 
 
+_NEIGHBOURS = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+# A sorting network for nine values (25 compare-exchanges): sorts nine column arrays elementwise,
+# far faster than numpy's per-row sort of an N×9 array.
+_NETWORK_9 = (
+    (0, 1), (3, 4), (6, 7), (1, 2), (4, 5), (7, 8), (0, 1), (3, 4), (6, 7), (0, 3), (3, 6), (0, 3),
+    (1, 4), (4, 7), (1, 4), (2, 5), (5, 8), (2, 5), (1, 3), (5, 7), (2, 6), (4, 6), (2, 4), (2, 3),
+    (5, 6),
+)  # fmt: skip
+
+
+def _sort9(cols: list[NDArray[np.float32]]) -> None:
+    """Sort nine equal-length arrays elementwise, in place (column k holds the k-th smallest)."""
+    for i, j in _NETWORK_9:
+        lo = np.minimum(cols[i], cols[j])
+        cols[j] = np.maximum(cols[i], cols[j])
+        cols[i] = lo
+
+
 def drop_flying_pixels(depth_m: NDArray[np.float32], step_m: float = 0.02) -> NDArray[np.float32]:
     """Clear pixels that sit between foreground and background at a depth edge.
 
-    A flying pixel differs from the median of its 3×3 neighbourhood by more than ``step_m``; a true
-    edge pixel equals the majority side and is kept.
+    A flying pixel differs from the median of the valid pixels of its 3×3 neighbourhood by more than
+    ``step_m``; a true edge pixel equals the majority side and is kept.  Empty neighbours do not vote:
+    in a sparse image (holes, a voxel-thinned cloud) every pixel next to a hole would otherwise be
+    compared with "no data" and dropped.  A pixel with fewer than three valid neighbours is kept, as
+    nothing can outvote it.
     """
     import cv2
 
     d = depth_m.astype(np.float32)
-    med = cv2.medianBlur(d, 3)
+    valid = d > 0
     out = d.copy()
-    out[np.abs(d - med) > step_m] = 0.0
+    count = cv2.boxFilter(
+        valid.astype(np.float32), -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT
+    )
+    med = cv2.medianBlur(d, 3)
+    out[(count > 8.5) & (np.abs(d - med) > step_m)] = 0.0
+    # Where a neighbour is empty, the median of the valid ones decides (3 or more of them).
+    flat = np.flatnonzero(valid & (count < 8.5) & (count > 2.5))
+    if flat.size:
+        w = d.shape[1]
+        pad = np.pad(d, 1).ravel()  # outside the image is no data, not a repeated edge
+        centre = flat + (flat // w) * 2 + (w + 2) + 1  # the same pixels in the padded image
+        cols = [pad.take(centre + dy * (w + 2) + dx) for dy, dx in _NEIGHBOURS]
+        for c in cols:
+            c[c <= 0] = np.inf  # no data sorts last
+        _sort9(cols)
+        nb = np.stack(cols, axis=1)
+        # Median of the first `n_valid` sorted values (the valid ones), per row.
+        n_valid = np.rint(count.ravel()[flat]).astype(np.int64)
+        rows = np.arange(flat.size)
+        lo = nb[rows, (n_valid - 1) // 2]
+        hi = nb[rows, n_valid // 2]
+        m = np.where(n_valid % 2 == 1, lo, 0.5 * (lo + hi))
+        bad = flat[np.abs(d.ravel()[flat] - m) > step_m]
+        out.ravel()[bad] = 0.0
     return out

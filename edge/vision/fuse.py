@@ -66,6 +66,7 @@ class FusedCloud:
     view_index: NDArray[np.int16]
     u: NDArray[np.int32]
     v: NDArray[np.int32]
+    range_m: NDArray[np.float64]  # camera Z of each point: what its depth noise follows
 
 
 def fuse(views: list[ViewPoints]) -> FusedCloud:
@@ -77,4 +78,5 @@ def fuse(views: list[ViewPoints]) -> FusedCloud:
         view_index=np.concatenate([np.full(v.world.shape[0], i, np.int16) for i, v in enumerate(views)]),
         u=np.concatenate([v.u for v in views]),
         v=np.concatenate([v.v for v in views]),
+        range_m=np.concatenate([v.cam[:, 2] for v in views]),
     )

@@ -17,7 +17,7 @@ import structlog
 
 from edge.config import RigSection, StationConfig
 from edge.errors import EdgeError
-from edge.results import ReasonCode
+from edge.results import Evidence, Quality, ReasonCode
 from edge.vision.capture import Capture, CaptureFrame
 from edge.vision.config import ScaleSection
 from edge.vision.dimensions import BagDimensions, FreeSpace, measure_dimensions
@@ -31,9 +31,10 @@ from edge.vision.frames import (
     validate_frame,
 )
 from edge.vision.fuse import FusedCloud, ViewCorrection, fuse, level_view
+from edge.vision.noise import DepthNoise, depth_noise
 from edge.vision.plane import BeltPlane, ransac_plane
 from edge.vision.pose import Mat4, rig_camera_to_world, transform_points
-from edge.vision.segment import Grid, segment_bag
+from edge.vision.segment import Grid, point_spacing_m, segment_bag, segmentation_grid
 
 log = structlog.get_logger(component="vision.pipeline")
 
@@ -52,6 +53,10 @@ class Measurement:
     timings_ms: dict[str, float] = field(default_factory=dict)
     corrections: list[ViewCorrection] = field(default_factory=list)
     bag_points: int = 0
+    # The detector's verdict on the top view (bag, bag_partial, no_bag) and whether the geometry
+    # agreed; None without a detector.  The geometry decides (docs/detector.md, "In the pipeline").
+    detector_verdict: str | None = None
+    detector_agrees: bool | None = None
     debug: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def as_json(self) -> dict[str, Any]:
@@ -67,6 +72,13 @@ class Measurement:
             )
         else:
             out["reason"] = {"code": self.reason.slug, "message": self.message}
+        if self.dims is not None and self.dims.quality is not None:
+            out.update(self.dims.quality.as_json())
+            lacking = [n for n, q in self.dims.quality if q.evidence is not Evidence.SEEN_FACE]
+            if lacking:
+                out["lacking_evidence"] = lacking
+        if self.detector_verdict is not None:
+            out["detector"] = {"verdict": self.detector_verdict, "agrees": self.detector_agrees}
         out["timings_ms"] = {k: round(v, 2) for k, v in self.timings_ms.items()}
         if self.corrections:
             out["view_roll_deg"] = {f"{c.angle_deg:g}": round(c.roll_deg, 3) for c in self.corrections}
@@ -137,17 +149,45 @@ def _box_at_station(boxes: list[PixelBox], intr: Any, camera_to_world: Mat4) -> 
     return min(boxes, key=distance)
 
 
+DIMENSION_MAX_POINTS = 60_000  # bag points the dimension stage works on (a regular subsample beyond)
+REFERENCE_PIXELS = 640 * 480  # the view `vision.min_bag_points` is stated for
+
+
+def min_bag_points_for(min_bag_points: int, width: int, height: int) -> int:
+    """`vision.min_bag_points`, stated for a 640×480 view, scaled to a view of another resolution."""
+    return max(50, round(min_bag_points * width * height / REFERENCE_PIXELS))
+
+
+def robust_sigma(values: np.ndarray, max_samples: int = 20_000) -> float:
+    """1.4826 × the median absolute deviation: a standard deviation that outliers do not inflate
+    (on a regular subsample of ``max_samples`` when there are more)."""
+    if values.size < 10:
+        return 0.0
+    v = values[:: values.size // max_samples + 1]
+    return float(1.4826 * np.median(np.abs(v - np.median(v))))
+
+
+BAND_CUT_ROWS = 0.15  # of the bag's image rows: fewer touching the left no-data band is a hole, not a cut
+
+
 def _cut_by_image_edge(view: ViewPoints, bag_sel: np.ndarray, width: int, height: int, margin: int) -> bool:
+    """Whether the bag's pixels reach the image border, or run into the left no-data band.
+
+    The band test is per image row: the bag's leftmost pixel in that row sits at the row's first pixel
+    with data.  A D4xx's band does that over a stretch of rows; a hole or a stereo shadow that happens
+    to reach the image's left edge does it in a few, so it takes `BAND_CUT_ROWS` of the bag's rows."""
     u, v = view.u[bag_sel], view.v[bag_sel]
     if u.size == 0:
         return False
-    left = view.left_limit[v] + margin
-    return bool(
-        np.any(u < np.maximum(left, margin))
-        | np.any(u >= width - margin)
-        | np.any(v < margin)
-        | np.any(v >= height - margin)
-    )
+    if bool(
+        np.any(u < margin) | np.any(u >= width - margin) | np.any(v < margin) | np.any(v >= height - margin)
+    ):
+        return True
+    first_u = np.full(height, width, np.int64)
+    np.minimum.at(first_u, v, u)
+    rows = np.nonzero(first_u < width)[0]
+    touching = first_u[rows] < view.left_limit[rows] + margin
+    return int(touching.sum()) >= max(3, int(np.ceil(BAND_CUT_ROWS * rows.size)))
 
 
 def measure_capture(capture: Capture, cfg: StationConfig, roi: RoiStage | None = None) -> Measurement:
@@ -209,6 +249,11 @@ def _stages(cfg: StationConfig, roi_stage: RoiStage | None) -> tuple[RoiStage, R
     return roi, detector
 
 
+def top_view_angle_deg(angles_deg: list[float]) -> float:
+    """The view nearest straight down: the one whose detector verdict is cross-checked."""
+    return min(angles_deg, key=abs)
+
+
 def capture_axis_height_m(frames: list[CaptureFrame], rig: RigSection) -> float:
     """The rail axis height for a capture's views (from their poses, see `rail_axis_height_m`)."""
     return rail_axis_height_m([frame_pose(fr, rig) for fr in frames], rig.axis_height_m)
@@ -221,9 +266,15 @@ def prepare_view(
     cfg: StationConfig,
     roi_stage: RoiStage | None,
     axis_height_m: float,
+    noise: DepthNoise | None = None,
+    detect: bool = True,
 ) -> PreparedView:
-    """The per-view stages for view ``index`` of a capture; raises `EdgeError` for a bad frame."""
+    """The per-view stages for view ``index`` of a capture; raises `EdgeError` for a bad frame.
+
+    ``noise`` is the capture's depth noise (default: the config's camera); ``detect`` runs the
+    detector on this view (only the top view's verdict is used, see `top_view_angle_deg`)."""
     vc = cfg.vision
+    noise = noise or depth_noise(vc.depth_noise_mm_at_1m)
     timer = _Timer()
     roi, detector = _stages(cfg, roi_stage)
     pose = frame_pose(frame, cfg.rig)
@@ -235,7 +286,7 @@ def prepare_view(
     if not boxes:
         return PreparedView(frame.angle_deg, None, None, None, timer.ms)
     detections = None
-    if detector is not None:
+    if detector is not None and detect:
         with timer.stage("detect"):
             detections = detector.boxes(depth, intr, pose)
     with timer.stage("deproject"):
@@ -247,19 +298,29 @@ def prepare_view(
     if vc.refine_views:
         with timer.stage("refine"):
             rng = np.random.default_rng([vc.seed, index])  # per view: the same result in any order
+            near = np.abs(view.world[:, 2]) < vc.belt_search_band_m
+            tolerance = belt_tolerance_m(vc.plane_tolerance_m, noise.at_median_range(view.cam[near, 2]))
             correction = level_view(
-                view, axis_height_m, vc.belt_search_band_m, vc.plane_tolerance_m, vc.max_refine_deg, rng
+                view, axis_height_m, vc.belt_search_band_m, tolerance, vc.max_refine_deg, rng
             )
     return PreparedView(frame.angle_deg, view, detections, correction, timer.ms)
+
+
+def belt_tolerance_m(configured_m: float, sigma_m: float) -> float:
+    """The belt's inlier band: the configured one, or 2.5 σ of the depth noise where the belt is seen."""
+    return max(configured_m, 2.5 * sigma_m)
 
 
 def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -> Measurement:
     t_all = time.perf_counter()
     axis_h = capture_axis_height_m(capture.frames, cfg.rig)
+    noise = depth_noise(cfg.vision.depth_noise_mm_at_1m, capture.extra)
+    top_angle = top_view_angle_deg([fr.angle_deg for fr in capture.frames])
     prepared = [
-        prepare_view(fr, i, capture.intrinsics, cfg, roi_stage, axis_h) for i, fr in enumerate(capture.frames)
+        prepare_view(fr, i, capture.intrinsics, cfg, roi_stage, axis_h, noise, fr.angle_deg == top_angle)
+        for i, fr in enumerate(capture.frames)
     ]
-    return finish(capture.capture_id, capture.intrinsics, prepared, cfg, roi_stage, t_all=t_all)
+    return finish(capture.capture_id, capture.intrinsics, prepared, cfg, roi_stage, t_all=t_all, noise=noise)
 
 
 def finish_measurement(
@@ -287,10 +348,12 @@ def finish(
     cfg: StationConfig,
     roi_stage: RoiStage | None,
     t_all: float | None = None,
+    noise: DepthNoise | None = None,
 ) -> Measurement:
     """Everything after the per-view stages: detector gating, fusion, belt plane, segmentation,
     dimensions and limits.  ``total`` is the per-view stages' time plus this function's."""
     vc = cfg.vision
+    noise = noise or depth_noise(vc.depth_noise_mm_at_1m)
     t_finish = time.perf_counter()
     timer = _Timer()
     for p in prepared:
@@ -312,8 +375,20 @@ def finish(
             out["total"] = prepared_ms + (time.perf_counter() - t_finish) * 1000.0
         return out
 
+    if not views:
+        return _with_verdict(
+            Measurement(cid, "rejected", reason=ReasonCode.NO_BAG, message="no view shows a bag",
+                        timings_ms=totals(), corrections=corrections), None)  # fmt: skip
+    top_index = int(np.argmin([abs(v.angle_deg) for v in views]))  # the view nearest straight down
+    # The detector's verdict on the top view: a second opinion, never the judge (docs/detector.md).
+    verdict: str | None = None
+    if detector is not None and kept[top_index].detections is not None:
+        top_view = views[top_index]
+        station_box = _box_at_station(detections[top_index], intr, top_view.camera_to_world)
+        verdict = "no_bag" if station_box is None else station_box.label
+
     def reject(reason: ReasonCode, message: str, **extra: Any) -> Measurement:
-        return Measurement(
+        m = Measurement(
             cid,
             "rejected",
             reason=reason,
@@ -322,39 +397,33 @@ def finish(
             corrections=corrections,
             **extra,
         )
-
-    if not views:
-        return reject(ReasonCode.NO_BAG, "no view shows a bag")
-    top_index = int(np.argmin([abs(v.angle_deg) for v in views]))  # the view nearest straight down
-    if detector is not None:
-        top_view = views[top_index]
-        station_box = _box_at_station(detections[top_index], intr, top_view.camera_to_world)
-        if station_box is None:
-            return reject(
-                ReasonCode.NO_BAG, f"the detector finds no bag in the {top_view.angle_deg:g} deg view"
-            )
-        if station_box.label == "bag_partial":
-            return reject(
-                ReasonCode.BAG_PARTIAL,
-                f"the detector sees the bag cut by the edge of the {top_view.angle_deg:g} deg view",
-            )
+        return _with_verdict(m, verdict)
 
     with timer.stage("fuse"):
         cloud: FusedCloud = fuse(views)
     with timer.stage("plane"):
+        near = np.abs(cloud.points[:, 2]) < vc.belt_search_band_m
+        cam_z = np.concatenate([v.cam[:, 2] for v in views])
+        tolerance = belt_tolerance_m(vc.plane_tolerance_m, noise.at_median_range(cam_z[near]))
         if vc.belt_plane == "calibrated" and vc.belt_plane_coeffs is not None:
             plane = BeltPlane.from_coeffs(vc.belt_plane_coeffs)
         else:
-            near = np.abs(cloud.points[:, 2]) < vc.belt_search_band_m
-            plane = ransac_plane(cloud.points[near], vc.plane_tolerance_m, rng)
+            plane = ransac_plane(cloud.points[near], tolerance, rng)
         height = plane.height_m(cloud.points)
+        belt_sigma = robust_sigma(height[near & (np.abs(height) < 3.0 * tolerance)])
+    # Objects stand clear of the belt's own noise (and of what a floor that is not flat adds to it).
+    min_height = max(vc.min_object_height_m, 3.5 * belt_sigma)
     grid = Grid(vc.station_half_length_m, vc.station_half_width_m, vc.grid_mm / 1000.0)
     with timer.stage("segment"):
-        seg = segment_bag(cloud.points, height, grid, vc.min_object_height_m)
+        above = height > min_height
+        seg_grid = segmentation_grid(grid, point_spacing_m(cloud.points[above, :2]))
+        seg = segment_bag(
+            cloud.points, height, seg_grid, min_height, belt_band_m=max(2.0 * belt_sigma, tolerance)
+        )
     if seg.reason == ReasonCode.NO_BAG and seg.others:
         # No bag covers the station centre, but one is cut by the edge of the top view: it is the
         # bag under test, misplaced, rather than an empty station.
-        edge_band = 2.0 * grid.cell_m
+        edge_band = 2.0 * seg_grid.cell_m
         top = views[top_index]
         for obj in seg.others:
             xy = cloud.points[obj, :2]
@@ -376,12 +445,6 @@ def finish(
     # detector found the bag, not a measurement, and a large bag's boxes fall short of its ends.
     bag = seg.bag_mask
     n_bag = int(bag.sum())
-    if n_bag < vc.min_bag_points:
-        return reject(
-            ReasonCode.TOO_FEW_POINTS,
-            f"{n_bag} points on the bag (need {vc.min_bag_points})",
-            bag_points=n_bag,
-        )
     view = views[top_index]
     sel = bag[cloud.view_index == top_index]
     if _cut_by_image_edge(view, sel, intr.width, intr.height, vc.edge_margin_px):
@@ -390,10 +453,34 @@ def finish(
             f"the bag is cut off at the edge of the {view.angle_deg:g} deg view",
             bag_points=n_bag,
         )
+    need = min_bag_points_for(vc.min_bag_points, intr.width, intr.height)
+    if n_bag < need:
+        return reject(
+            ReasonCode.TOO_FEW_POINTS,
+            f"{n_bag} points on the bag (need {need} at {intr.width}×{intr.height})",
+            bag_points=n_bag,
+        )
     with timer.stage("dimensions"):
-        free = free_space(views, cloud, height, plane, vc.stereo_baseline_m)
+        belt_band = max(2.0 * belt_sigma, tolerance)
+        free = free_space(views, cloud, height, plane, vc.stereo_baseline_m, belt_band, noise)
+        # Dense views put ~100 k points on a bag; the sides' statistics are noise-limited long before
+        # that, so a regular subsample measures alike at a fraction of the cost (sparse data: all).
+        idx = np.flatnonzero(bag)
+        spacing = point_spacing_m(cloud.points[idx, :2])
+        idx = idx[:: idx.size // DIMENSION_MAX_POINTS + 1]
         dims = apply_scale(
-            measure_dimensions(cloud.points[bag], height[bag], grid, vc.shoulder_model, free), vc.scale
+            measure_dimensions(
+                cloud.points[idx],
+                height[idx],
+                grid,
+                vc.shoulder_model,
+                free,
+                sigma_pt=noise.sigma_m(cloud.range_m[idx]),
+                rays=viewing_rays(cloud, views, idx),
+                spacing_m=spacing,
+                shape=vc.bag_shape,
+            ),
+            vc.scale,
         )
     lim = vc.limits
     for name, val, lo, hi in (
@@ -408,8 +495,49 @@ def finish(
                 dims=dims,
                 bag_points=n_bag,
             )
-    m = Measurement(cid, "ok", dims=dims, timings_ms=totals(), corrections=corrections, bag_points=n_bag)
+    if dims.quality is not None:
+        for name, q in dims.quality:
+            if q.uncertainty_mm > vc.max_uncertainty_mm:
+                return reject(
+                    ReasonCode.LOW_CONFIDENCE,
+                    f"{name} is known only to ±{q.uncertainty_mm:.1f} mm (1 sigma, from {q.evidence.slug}); "
+                    f"the configured limit is {vc.max_uncertainty_mm:g} mm",
+                    dims=dims,
+                    bag_points=n_bag,
+                )
+    m = _with_verdict(
+        Measurement(cid, "ok", dims=dims, timings_ms=totals(), corrections=corrections, bag_points=n_bag),
+        verdict,
+    )
     m.debug = {"cloud": cloud, "bag": bag, "height": height, "views": views, "grid": grid, "plane": plane}
+    return m
+
+
+#: What the geometry's outcome says the detector should have seen in the top view.
+_EXPECTED_VERDICT: dict[ReasonCode, str] = {
+    ReasonCode.NONE: "bag",
+    ReasonCode.NO_BAG: "no_bag",
+    ReasonCode.BAG_PARTIAL: "bag_partial",
+}
+
+
+def _with_verdict(m: Measurement, verdict: str | None) -> Measurement:
+    """Record the detector's verdict beside the geometry's outcome, and log when they disagree.
+
+    Only outcomes the detector can judge are compared (a whole bag, none, a cut one); a rejection for
+    another reason (too few points, low confidence) says nothing either way."""
+    if verdict is None:
+        return m
+    m.detector_verdict = verdict
+    expected = _EXPECTED_VERDICT.get(
+        ReasonCode.NONE
+        if m.reason in (ReasonCode.LOW_CONFIDENCE, ReasonCode.SIZE_OUT_OF_LIMITS)
+        else m.reason
+    )
+    if expected is not None:
+        m.detector_agrees = verdict == expected
+        if not m.detector_agrees:
+            log.warning("detector_disagrees", detector=verdict, geometry=expected, status=m.status)
     return m
 
 
@@ -417,13 +545,30 @@ def apply_scale(dims: BagDimensions, scale: ScaleSection) -> BagDimensions:
     """Dimensions with the calibrated per-axis factors applied (unchanged when uncalibrated)."""
     if scale.is_identity:
         return dims
+    quality = dims.quality
+    if quality is not None:
+        quality = Quality(
+            *(
+                replace(q, uncertainty_mm=q.uncertainty_mm * f)
+                for (_, q), f in zip(quality, (scale.length, scale.width, scale.height), strict=True)
+            )
+        )
     return replace(
         dims,
         length_mm=dims.length_mm * scale.length,
         width_mm=dims.width_mm * scale.width,
         height_mm=dims.height_mm * scale.height,
         volume_l=dims.volume_l * scale.length * scale.width * scale.height,
+        quality=quality,
     )
+
+
+def viewing_rays(cloud: FusedCloud, views: list[ViewPoints], sel: np.ndarray) -> np.ndarray:
+    """Unit rays from each selected point's camera to the point (world frame)."""
+    origins = np.stack([v.camera_to_world[:3, 3] for v in views])[cloud.view_index[sel]]
+    d = cloud.points[sel] - origins
+    out: np.ndarray = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    return out
 
 
 def free_space(
@@ -432,18 +577,21 @@ def free_space(
     height: np.ndarray,
     plane: BeltPlane,
     baseline_m: float,
+    belt_band_m: float = 0.006,
+    noise: DepthNoise | None = None,
 ) -> list[FreeSpace]:
     """Per view, the belt it saw and where its imagers were, for the free-space bound on the bag's ends."""
     out = []
+    # Every other belt point is plenty for a 1st-percentile bound, at half the cost.
+    belt_idx = np.flatnonzero(np.abs(height) < max(0.006, belt_band_m))[::2]
+    belt_view = cloud.view_index[belt_idx]
     for i, view in enumerate(views):
-        sel = cloud.view_index == i
-        belt = np.abs(height[sel]) < 0.006
-        # Every other belt point is plenty for a 1st-percentile bound, at half the cost.
-        belt[1::2] = False
+        idx = belt_idx[belt_view == i]
         pose = view.camera_to_world
         left = pose[:3, 3]
         right = left + pose[:3, 0] * baseline_m
         imagers = np.stack([left, right])
         imagers[:, 2] = plane.height_m(imagers)
-        out.append(FreeSpace(cloud.points[sel][belt][:, :2], imagers))
+        belt_sigma = noise.at_median_range(cloud.range_m[idx]) if noise is not None else 0.0
+        out.append(FreeSpace(cloud.points[idx, :2], imagers, belt_sigma, height[idx]))
     return out

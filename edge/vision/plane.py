@@ -97,3 +97,33 @@ def ransac_plane(
 def _dot(pts: NDArray[np.float64], n: NDArray[np.float64]) -> NDArray[np.float64]:
     """pts · n without BLAS threads (which only cost time on N×3 data)."""
     return pts[:, 0] * n[0] + pts[:, 1] * n[1] + pts[:, 2] * n[2]
+
+
+def dominant_plane(
+    pts: NDArray[np.float64],
+    tolerance_m: float,
+    rng: np.random.Generator,
+    iterations: int = 500,
+    max_sample: int = 20000,
+) -> tuple[NDArray[np.float64], float]:
+    """The plane (unit normal, offset: n·p + d = 0) holding the most of ``pts`` within ``tolerance_m``,
+    whatever its tilt: seeded numpy RANSAC, so the same points always give the same plane (Open3D's
+    `segment_plane` runs threads and does not)."""
+    if pts.shape[0] < 50:
+        raise PipelineError(f"plane: only {pts.shape[0]} points (need 50)")
+    sample = pts if pts.shape[0] <= max_sample else pts[rng.choice(pts.shape[0], max_sample, replace=False)]
+    idx = rng.integers(0, sample.shape[0], size=(iterations, 3))
+    a, b, c = sample[idx[:, 0]], sample[idx[:, 1]], sample[idx[:, 2]]
+    n = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12
+    if not ok.any():
+        raise PipelineError("plane: the points are collinear")
+    n, a = n[ok] / norm[ok, None], a[ok]
+    d = -np.sum(n * a, axis=1)
+    counts = np.zeros(n.shape[0], np.int64)
+    for start in range(0, n.shape[0], 100):  # in blocks: a sample × iterations matrix can be large
+        dist = np.abs(sample @ n[start : start + 100].T + d[start : start + 100])
+        counts[start : start + 100] = (dist < tolerance_m).sum(axis=0)
+    best = int(np.argmax(counts))
+    return n[best], float(d[best])

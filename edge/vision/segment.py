@@ -10,6 +10,7 @@ from numpy.typing import NDArray
 
 from edge.results import ReasonCode
 
+SPANNING = 0.95  # an object spanning this much of the station along the belt is a guard or frame
 STATION_RADIUS_M = 0.05  # an object covering a cell this close to the station centre is "at the station"
 
 
@@ -57,40 +58,154 @@ class Segmentation:
     others: list[NDArray[np.bool_]] | None = None  # per object off the centre: its points
 
 
+def point_spacing_m(xy: NDArray[np.float64], probe_cell_m: float = 0.02) -> float:
+    """Typical distance between neighbouring points of a surface seen from above (m).
+
+    The median number of points in the occupied cells of a coarse grid gives the density where there is
+    data; a dense station view is ~1-3 mm, a voxel-thinned or hole-riddled real cloud can be ~1 cm.
+    """
+    if xy.shape[0] < 10:
+        return probe_cell_m
+    # On a regular subsample of a dense cloud, each count scaled back by the sampling step.
+    step = xy.shape[0] // 20_000 + 1
+    xy = xy[::step]
+    ij = np.floor((xy - xy.min(axis=0)) / probe_cell_m).astype(np.int64)
+    width = int(ij[:, 1].max()) + 1
+    counts = np.bincount(ij[:, 0] * width + ij[:, 1])
+    counts = counts[counts > 0]
+    return float(probe_cell_m / np.sqrt(max(float(np.median(counts)) * step, 1.0)))
+
+
+def segmentation_grid(grid: Grid, spacing_m: float) -> Grid:
+    """The grid to isolate objects on: the measurement grid, or coarser where the points are sparser.
+
+    Occupancy on cells finer than the points' spacing is a sieve (every cell between two points is
+    empty), which splits one object into dust; 1.5 × the spacing makes most cells of a surface hold a
+    point."""
+    cell = max(grid.cell_m, 1.5 * spacing_m)
+    return Grid(grid.half_length_m, grid.half_width_m, cell) if cell > grid.cell_m else grid
+
+
+def _occupancy(
+    row: NDArray[np.int64], col: NDArray[np.int64], sel: NDArray[np.bool_], grid: Grid
+) -> NDArray[np.uint8]:
+    rows, cols = grid.shape
+    counts = np.bincount(row[sel] * cols + col[sel], minlength=rows * cols)
+    return (counts.reshape(rows, cols) > 0).astype(np.uint8)
+
+
+def join_fragments(
+    labels: NDArray[np.int32],
+    n: int,
+    belt_seen: NDArray[np.bool_],
+    cell_height: NDArray[np.float64],
+    max_gap_cells: int,
+    min_cells: int,
+) -> NDArray[np.int32]:
+    """Relabel components that are fragments of one object: separated only by cells nobody saw.
+
+    Holes in the depth (dark print, shine) split an object's top into pieces with no data between them,
+    at the same height on either side; two objects have belt between them that the cameras see, or stand
+    at different heights (a bag beside a side guard, whose gap the bag's own shadow hides).  A pair closer
+    than ``max_gap_cells`` is joined when under a fifth of the cells in the gap between them show the belt
+    and their heights beside the gap agree within 15 % (at least 15 mm).  Components that span the
+    station along the belt (guards, frames) are never joined.
+    """
+    if n <= 2:
+        return labels
+    parent = list(range(n))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    cols = labels.shape[1]
+    k = np.ones((2 * max_gap_cells + 1, 2 * max_gap_cells + 1), np.uint8)
+    masks: dict[int, NDArray[np.bool_]] = {}
+    grown: dict[int, NDArray[np.bool_]] = {}
+    for lab in range(1, n):
+        m = labels == lab
+        if int(m.sum()) < min_cells // 4 or int(m.any(axis=0).sum()) >= SPANNING * cols:
+            continue
+        masks[lab] = m
+        grown[lab] = cv2.dilate(m.astype(np.uint8), k).astype(bool)
+    ids = sorted(masks)
+    for i, a in enumerate(ids):
+        for b in ids[i + 1 :]:
+            gap = grown[a] & grown[b] & ~masks[a] & ~masks[b]
+            if not gap.any() or not (grown[a] & masks[b]).any():
+                continue
+            if float(belt_seen[gap].mean()) >= 0.2:
+                continue
+            h_a = np.nanmedian(cell_height[masks[a] & grown[b]])
+            h_b = np.nanmedian(cell_height[masks[b] & grown[a]])
+            if abs(h_a - h_b) <= max(0.015, 0.15 * max(h_a, h_b)):
+                parent[root(b)] = root(a)
+    if all(root(i) == i for i in range(n)):
+        return labels
+    lut = np.array([root(i) for i in range(n)], np.int32)
+    out: NDArray[np.int32] = lut[labels]
+    return out
+
+
 def segment_bag(
     points: NDArray[np.float64],
     height_m: NDArray[np.float64],
     grid: Grid,
     min_height_m: float,
+    belt_band_m: float | None = None,
+    max_gap_m: float = 0.03,
 ) -> Segmentation:
-    """Find the one object at the station centre and the points that belong to it."""
+    """Find the one object at the station centre and the points that belong to it.
+
+    ``grid`` is the grid to segment on (`segmentation_grid` for sparse data); points within
+    ``belt_band_m`` of the belt (default: half of ``min_height_m``) are where the belt was seen, which is
+    what keeps two objects apart when fragments of one are joined (`join_fragments`).
+    """
     obj = height_m > min_height_m
     row, col, inside = grid.cells(points[:, :2])
     sel = obj & inside
     rows, cols = grid.shape
-    counts = np.zeros(rows * cols, np.int32)
-    np.add.at(counts, row[sel] * cols + col[sel], 1)
-    occupied = (counts.reshape(rows, cols) > 0).astype(np.uint8)
+    occupied = _occupancy(row, col, sel, grid)
+    belt_band = 0.5 * min_height_m if belt_band_m is None else belt_band_m
+    belt_seen = _occupancy(row, col, inside & (np.abs(height_m) < belt_band), grid).astype(bool)
     k = np.ones((3, 3), np.uint8)
-    # Close pinholes, then open away thin strings (flying pixels, noise) that would bridge objects.
+    # Close pinholes, then open away thin strings (flying pixels, noise) that would bridge objects:
+    # strings up to ~10 mm, or a cell on a coarse (sparse-data) grid.
     closed = cv2.morphologyEx(occupied, cv2.MORPH_CLOSE, k)
-    opened = cv2.morphologyEx(closed, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(opened, connectivity=8)
+    open_px = max(3, round(0.010 / grid.cell_m) // 2 * 2 + 1)
+    opened = cv2.morphologyEx(closed, cv2.MORPH_OPEN, np.ones((open_px, open_px), np.uint8))
+    n, labels_raw = cv2.connectedComponents(opened, connectivity=8)
+    labels: NDArray[np.int32] = np.asarray(labels_raw, np.int32)
     min_cells = int((0.03 / grid.cell_m) ** 2)
+    labels = join_fragments(
+        labels, n, belt_seen, cell_max_height(points[sel, :2], height_m[sel], grid),
+        max(1, round(max_gap_m / grid.cell_m)), min_cells,
+    )  # fmt: skip
     rr, cc = np.mgrid[0:rows, 0:cols]
     centre_xy = grid.centres(rr.reshape(-1), cc.reshape(-1)).reshape(rows, cols, 2)
     near_centre = np.hypot(centre_xy[..., 0], centre_xy[..., 1]) < STATION_RADIUS_M
     at_station: list[int] = []
     objects = 0
-    for lab in range(1, n):
-        x, y, w, h, area = stats[lab]
+    kept: list[int] = []
+    for lab in np.unique(labels):
+        if lab == 0:
+            continue
+        member = labels == lab
+        area = int(member.sum())
         if area < min_cells:
             continue
-        if w >= 0.95 * cols:  # spans the whole station along the belt: a guard or frame, not a bag
+        c_idx = np.nonzero(member.any(axis=0))[0]
+        if (
+            c_idx.size >= SPANNING * cols
+        ):  # spans the whole station along the belt: a guard or frame, not a bag
             continue
         objects += 1
-        if np.any(near_centre & (labels == lab)):
-            at_station.append(lab)
+        kept.append(int(lab))
+        if np.any(near_centre & member):
+            at_station.append(int(lab))
     if not at_station:
         msg = (
             "nothing stands on the belt at the station"
@@ -98,11 +213,10 @@ def segment_bag(
             else (f"{objects} object(s) on the belt, none at the station centre")
         )
         others = []
-        for lab in range(1, n):
-            if stats[lab][4] >= min_cells and stats[lab][2] < 0.95 * cols:
-                m = np.zeros(points.shape[0], bool)
-                m[sel] = labels[row[sel], col[sel]] == lab
-                others.append(m)
+        for lab in kept:
+            m = np.zeros(points.shape[0], bool)
+            m[sel] = labels[row[sel], col[sel]] == lab
+            others.append(m)
         return Segmentation(None, None, objects, ReasonCode.NO_BAG, msg, others)
     if len(at_station) > 1:
         return Segmentation(
@@ -114,8 +228,9 @@ def segment_bag(
         )
     lab = at_station[0]
     footprint = labels == lab
-    x, y, w, h, _ = stats[lab]
-    if x == 0 or y == 0 or x + w >= cols or y + h >= rows:
+    r_idx = np.nonzero(footprint.any(axis=1))[0]
+    c_idx = np.nonzero(footprint.any(axis=0))[0]
+    if c_idx[0] == 0 or r_idx[0] == 0 or c_idx[-1] >= cols - 1 or r_idx[-1] >= rows - 1:
         return Segmentation(
             None, footprint, objects, ReasonCode.BAG_PARTIAL, "the bag reaches the edge of the station region"
         )
@@ -123,6 +238,21 @@ def segment_bag(
     bag = np.zeros(points.shape[0], bool)
     bag[sel] = grown[row[sel], col[sel]]
     return Segmentation(bag, footprint, objects)
+
+
+def cell_max_height(xy: NDArray[np.float64], h: NDArray[np.float64], grid: Grid) -> NDArray[np.float64]:
+    """Highest point per grid cell (NaN where empty)."""
+    row, col, inside = grid.cells(xy)
+    rows, cols = grid.shape
+    out = np.full(rows * cols, np.nan)
+    flat, hv = row[inside] * cols + col[inside], h[inside]
+    if flat.size:
+        lo, span = float(hv.min()), float(np.ptp(hv)) + 1e-9
+        order = np.argsort(flat + 0.999 * (hv - lo) / span)  # by cell, then by height
+        flat, hv = flat[order], hv[order]
+        last = np.flatnonzero(np.r_[flat[1:] != flat[:-1], True])
+        out[flat[last]] = hv[last]
+    return out.reshape(rows, cols)
 
 
 def height_map(
@@ -133,12 +263,18 @@ def height_map(
     rows, cols = grid.shape
     flat = row[inside] * cols + col[inside]
     hv = h[inside]
-    order = np.lexsort((hv, flat))
-    flat, hv = flat[order], hv[order]
-    uniq, start, cnt = np.unique(flat, return_index=True, return_counts=True)
-    med = hv[start + cnt // 2]
     out = np.full(rows * cols, np.nan)
-    out[uniq] = med
     counts = np.zeros(rows * cols, np.int32)
+    if flat.size == 0:
+        return out.reshape(rows, cols), counts.reshape(rows, cols)
+    # One sort on cell + height scaled into [0, 1): by cell, and by height within a cell.
+    lo, span = float(hv.min()), float(np.ptp(hv)) + 1e-9
+    order = np.argsort(flat + 0.999 * (hv - lo) / span, kind="stable")
+    flat, hv = flat[order], hv[order]
+    start = np.flatnonzero(np.r_[True, flat[1:] != flat[:-1]])
+    cnt = np.diff(np.r_[start, flat.size])
+    uniq = flat[start]
+    med = hv[start + cnt // 2]
+    out[uniq] = med
     counts[uniq] = cnt
     return out.reshape(rows, cols), counts.reshape(rows, cols)

@@ -7,15 +7,18 @@ import pytest
 import structlog
 
 from edge.config import StationConfig
-from edge.results import ReasonCode
+from edge.results import Evidence, ReasonCode
 from edge.vision.capture import Capture, CaptureFrame, read_capture
 from edge.vision.frames import PixelBox
 from edge.vision.pipeline import measure_capture, rail_axis_height_m
 from edge.vision.pose import rig_camera_to_world
+from edge.vision.recordings.station_frame import rail_angle_deg
 from edge.vision.sim import render_views
 from tests.conftest import FIXTURES, rendered
 
 CFG = StationConfig()
+# The pipeline's accuracy, not its gate: no dimension is rejected for its uncertainty.
+UNGATED = StationConfig.model_validate({"vision": {"max_uncertainty_mm": 100.0}})
 
 
 @pytest.mark.parametrize(
@@ -31,12 +34,17 @@ def test_rendered_bags_measure_within_tolerance(
     size: tuple[float, float, float], yaw: float, seed: int
 ) -> None:
     _, capture, truth = rendered(*size, yaw, seed=seed)
-    m = measure_capture(capture, CFG)
+    m = measure_capture(capture, UNGATED)
     assert m.status == "ok", m.message
-    assert m.dims is not None
-    assert m.dims.length_mm == pytest.approx(truth["length_mm"], abs=8.0)
+    assert m.dims is not None and m.dims.quality is not None
+    for name, q in m.dims.quality:
+        # Within 3σ of the truth, and the σ is a sensible size (not a blanket 100 mm).
+        assert abs(getattr(m.dims, f"{name}_mm") - truth[f"{name}_mm"]) <= 3.0 * q.uncertainty_mm + 0.5, name
+        assert 0.3 <= q.uncertainty_mm <= 12.0, (name, q)
+    assert m.dims.length_mm == pytest.approx(truth["length_mm"], abs=10.0)
     assert m.dims.width_mm == pytest.approx(truth["width_mm"], abs=8.0)
     assert m.dims.height_mm == pytest.approx(truth["height_mm"], abs=3.0)
+    assert m.dims.quality.height.evidence is Evidence.SEEN_FACE
     assert abs(((m.dims.yaw_deg - truth["yaw_deg"]) + 90) % 180 - 90) < 4.0
     assert set(m.timings_ms) >= {
         "validate",
@@ -103,20 +111,16 @@ def _empty_belt(capture: Capture) -> Capture:
     return Capture(capture.intrinsics, frames)
 
 
-@pytest.mark.parametrize(
-    ("roi", "message"),
-    [
-        ("detector", "the detector finds no bag in the 0 deg view"),
-        ("geometric", "nothing stands on the belt at the station"),
-    ],
-)
-def test_an_empty_belt_is_no_bag(roi: str, message: str) -> None:
+@pytest.mark.parametrize(("roi", "verdict"), [("detector", "no_bag"), ("geometric", None)])
+def test_an_empty_belt_is_no_bag(roi: str, verdict: str | None) -> None:
     _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
     cfg = StationConfig()
     cfg.vision.roi = roi  # type: ignore[assignment]
     m = measure_capture(_empty_belt(capture), cfg)
     assert (m.status, m.reason) == ("rejected", ReasonCode.NO_BAG)
-    assert m.message == message
+    assert m.message == "nothing stands on the belt at the station"
+    assert m.detector_verdict == verdict
+    assert m.detector_agrees is (None if verdict is None else True)
 
 
 def test_size_limits_reject_instead_of_publishing() -> None:
@@ -153,7 +157,7 @@ def test_frames_without_poses_use_the_rig_model_from_config() -> None:
     bare = Capture(
         capture.intrinsics, [CaptureFrame(f.angle_deg, f.depth_m, None, name=f.name) for f in capture.frames]
     )
-    cfg = StationConfig()
+    cfg = UNGATED.model_copy(deep=True)
     cfg.rig.radius_m, cfg.rig.axis_height_m = spec.radius_m, spec.axis_height_m
     m = measure_capture(bare, cfg)
     assert m.status == "ok" and m.dims is not None
@@ -182,18 +186,20 @@ def test_each_measurement_logs_with_its_capture_id() -> None:
 
 
 class ScriptedDetector:
-    """A detector stand-in that returns given boxes per view (in frame order)."""
+    """A detector stand-in that returns given boxes per view, picked by the view's rail angle."""
 
     name = "detector"
 
-    def __init__(self, per_view: list[list[PixelBox]]) -> None:
-        self.per_view = per_view
-        self.calls = 0
+    def __init__(
+        self, per_view: list[list[PixelBox]], angles_deg: tuple[float, ...] = (-60.0, 0.0, 60.0)
+    ) -> None:
+        self.per_angle = dict(zip(angles_deg, per_view, strict=True))
+        self.calls: list[float] = []
 
-    def boxes(self, depth_m: np.ndarray, intr: object, camera_to_world: object) -> list[PixelBox]:
-        out = self.per_view[self.calls % len(self.per_view)]
-        self.calls += 1
-        return out
+    def boxes(self, depth_m: np.ndarray, intr: object, camera_to_world: np.ndarray) -> list[PixelBox]:
+        angle = round(rail_angle_deg(camera_to_world))
+        self.calls.append(angle)
+        return self.per_angle[angle]
 
 
 def _true_boxes(spec: object) -> list[list[PixelBox]]:
@@ -239,16 +245,38 @@ def test_detector_boxes_short_of_the_bag_do_not_change_its_size() -> None:
         assert detected.dims.height_mm == geometric.dims.height_mm
 
 
-def test_detector_gates_no_bag_and_partial() -> None:
+def test_the_detector_runs_on_the_top_view_only() -> None:
+    spec, capture, _ = rendered(240.0, 180.0, 100.0, 30.0, seed=16)
+    detector = ScriptedDetector(_true_boxes(spec))
+    m = measure_capture(capture, CFG, detector)
+    assert detector.calls == [0]  # only the view nearest straight down has a verdict that is used
+    assert (m.detector_verdict, m.detector_agrees) == ("bag", True)
+    assert m.as_json()["detector"] == {"verdict": "bag", "agrees": True}
+
+
+def test_the_detector_is_a_second_opinion_never_the_judge() -> None:
+    # Where the geometry finds one whole bag at the station, a detector that sees none, or sees it cut,
+    # does not reject it: the disagreement is recorded and logged (docs/detector.md, "In the pipeline").
     spec, capture, _ = rendered(240.0, 180.0, 100.0, 30.0, seed=16)
     boxes = _true_boxes(spec)
-    none_on_top = [boxes[0], [], boxes[2]]
-    m = measure_capture(capture, CFG, ScriptedDetector(none_on_top))
-    assert (m.status, m.reason) == ("rejected", ReasonCode.NO_BAG)
-    assert m.message == "the detector finds no bag in the 0 deg view"
+    geometric = measure_capture(capture, UNGATED)
     partial = [[PixelBox(b.x0, b.y0, b.x1, b.y1, "bag_partial") for b in v] for v in boxes]
-    m = measure_capture(capture, CFG, ScriptedDetector(partial))
+    for scripted, verdict in (([boxes[0], [], boxes[2]], "no_bag"), (partial, "bag_partial")):
+        with structlog.testing.capture_logs() as logs:
+            m = measure_capture(capture, UNGATED, ScriptedDetector(scripted))
+        assert m.status == "ok" and m.dims == geometric.dims
+        assert (m.detector_verdict, m.detector_agrees) == (verdict, False)
+        assert {"event": "detector_disagrees", "detector": verdict, "geometry": "bag"}.items() <= next(
+            e for e in logs if e["event"] == "detector_disagrees"
+        ).items()
+
+
+def test_a_cut_bag_is_rejected_by_the_geometry_whatever_the_detector_says() -> None:
+    _, capture, _ = rendered(0, 0, 0, 0, seed=31, cut=True)
+    whole = [[PixelBox(0, 0, 640, 480, "bag")]] * 3
+    m = measure_capture(capture, CFG, ScriptedDetector(whole))
     assert (m.status, m.reason) == ("rejected", ReasonCode.BAG_PARTIAL)
+    assert (m.detector_verdict, m.detector_agrees) == ("bag", False)
 
 
 def test_the_shipped_detector_is_the_default_roi_and_geometric_stays_selectable() -> None:
@@ -264,3 +292,82 @@ def test_the_shipped_detector_is_the_default_roi_and_geometric_stays_selectable(
     m = measure_capture(capture, cfg, roi)
     assert m.status == "ok" and m.dims is not None
     assert m.dims.length_mm == pytest.approx(truth["length_mm"], abs=8.0)
+
+
+def test_a_single_view_capture_is_measured_and_says_what_lacked_evidence() -> None:
+    # Only the top view: the ends along the rail axis are seen at grazing angles, or not at all.
+    _, capture, truth = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
+    top = Capture(capture.intrinsics, [f for f in capture.frames if f.angle_deg == 0.0])
+    m = measure_capture(top, UNGATED)
+    assert m.status == "ok" and m.dims is not None and m.dims.quality is not None
+    out = m.as_json()
+    assert out["evidence"]["height"] == "seen_face"
+    assert out["lacking_evidence"] == [n for n, q in m.dims.quality if q.evidence is not Evidence.SEEN_FACE]
+    assert "length" in out["lacking_evidence"]
+    assert m.dims.length_mm == pytest.approx(
+        truth["length_mm"], abs=3.0 * m.dims.quality.length.uncertainty_mm
+    )
+
+
+def test_a_dimension_known_too_loosely_is_rejected_naming_it() -> None:
+    _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
+    cfg = StationConfig.model_validate({"vision": {"max_uncertainty_mm": 0.2}})
+    m = measure_capture(capture, cfg)
+    assert (m.status, m.reason) == ("rejected", ReasonCode.LOW_CONFIDENCE)
+    assert m.dims is not None and m.dims.quality is not None
+    worst = next(n for n, q in m.dims.quality if q.uncertainty_mm > 0.2)
+    assert m.message.startswith(f"{worst} is known only to ±")
+    assert m.message.endswith("the configured limit is 0.2 mm")
+    out = m.as_json()
+    assert out["reason"]["code"] == "low_confidence" and "uncertainty_mm" in out and "length_mm" not in out
+
+
+def test_scale_factors_scale_the_uncertainty_too() -> None:
+    from edge.vision.config import ScaleSection
+    from edge.vision.pipeline import apply_scale
+
+    _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
+    m = measure_capture(capture, UNGATED)
+    assert m.dims is not None and m.dims.quality is not None
+    scaled = apply_scale(m.dims, ScaleSection(length=1.1, width=1.0, height=0.9))
+    assert scaled.quality is not None
+    assert scaled.quality.length.uncertainty_mm == pytest.approx(1.1 * m.dims.quality.length.uncertainty_mm)
+    assert scaled.quality.height.uncertainty_mm == pytest.approx(0.9 * m.dims.quality.height.uncertainty_mm)
+    assert scaled.quality.width == m.dims.quality.width
+
+
+def test_the_point_count_needed_follows_the_resolution() -> None:
+    from edge.vision.pipeline import min_bag_points_for
+
+    assert min_bag_points_for(3000, 640, 480) == 3000
+    assert min_bag_points_for(3000, 320, 240) == 750
+    assert min_bag_points_for(3000, 64, 48) == 50  # never below 50
+
+
+def test_a_few_rows_reaching_the_left_band_are_a_hole_not_a_cut() -> None:
+    from edge.vision.frames import ViewPoints
+    from edge.vision.pipeline import _cut_by_image_edge
+
+    def view(rows_reaching_the_bag: int) -> ViewPoints:
+        v, u = np.mgrid[100:200, 0:200]
+        u = u.ravel() + 60
+        v = v.ravel()
+        left = np.full(480, 20, np.int32)
+        left[100 : 100 + rows_reaching_the_bag] = 58
+        n = u.size
+        return ViewPoints(
+            0.0,
+            np.zeros((n, 3)),
+            np.zeros((n, 3)),
+            u.astype(np.int32),
+            v.astype(np.int32),
+            left,
+            [],
+            np.eye(4),
+        )
+
+    bag = np.ones(100 * 200, bool)
+    # The bag starts at column 60 in every row; the band ends at column 20 except where a shadow
+    # reaches the bag in 4 rows (a hole), or in 40 rows (the band itself runs into the bag).
+    assert not _cut_by_image_edge(view(4), bag, 640, 480, 4)
+    assert _cut_by_image_edge(view(40), bag, 640, 480, 4)

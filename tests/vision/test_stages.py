@@ -23,7 +23,7 @@ from edge.vision.fuse import level_view
 from edge.vision.plane import BeltPlane, ransac_plane
 from edge.vision.pose import rig_camera_to_world, rotation_about_axis, transform_points
 from edge.vision.render import colorize_depth
-from edge.vision.segment import Grid, height_map, segment_bag
+from edge.vision.segment import Grid, height_map, point_spacing_m, segment_bag, segmentation_grid
 
 INTR = Intrinsics(64, 48, 40.0, 40.0, 31.5, 23.5)
 
@@ -77,6 +77,22 @@ def test_flying_pixel_between_foreground_and_background_is_dropped() -> None:
     out = drop_flying_pixels(d)
     assert out[4, 4] == 0.0
     assert out[4, 3] == 0.5 and out[4, 5] == 1.0  # true edge pixels stay
+
+
+def test_flying_pixels_in_a_sparse_image_are_judged_by_their_valid_neighbours() -> None:
+    # A voxel-thinned cloud re-gridded into an image has a hole in every other pixel: empty neighbours
+    # must not vote, or every pixel next to a hole would be dropped as "far from the median".
+    d = np.zeros((20, 20), np.float32)
+    d[::2, ::2] = 1.0
+    d[1::2, 1::2] = 1.0
+    out = drop_flying_pixels(d)
+    assert np.array_equal(out, d)  # a sieve of one surface keeps every pixel
+    d[9, 9] = 1.3  # a streak pixel among sparse valid neighbours
+    out = drop_flying_pixels(d)
+    assert out[9, 9] == 0.0 and np.count_nonzero(out) == np.count_nonzero(d) - 1
+    lonely = np.zeros((5, 5), np.float32)
+    lonely[2, 2], lonely[0, 0] = 2.0, 1.0  # too few neighbours to be outvoted: kept
+    assert np.array_equal(drop_flying_pixels(lonely), lonely)
 
 
 def test_left_data_limit_finds_the_invalid_band() -> None:
@@ -200,10 +216,26 @@ def test_segment_picks_the_bag_at_the_centre_and_ignores_a_guard() -> None:
     assert seg.objects == 2
 
 
+def belt_points(exclude: list[tuple[float, float, float, float]], step: float = 0.004) -> np.ndarray:
+    """Belt (z = 0) over the station, except inside the given (x0, x1, y0, y1) rectangles."""
+    pts = box_points(0.0, 0.0, 1.2, 1.0, 0.0, step)
+    keep = np.ones(len(pts), bool)
+    for x0, x1, y0, y1 in exclude:
+        keep &= ~((pts[:, 0] > x0) & (pts[:, 0] < x1) & (pts[:, 1] > y0) & (pts[:, 1] < y1))
+    return pts[keep]
+
+
 def test_segment_reasons() -> None:
     empty = np.column_stack([np.random.default_rng(0).uniform(-0.5, 0.5, (1000, 2)), np.zeros(1000)])
     assert segment_bag(empty, empty[:, 2], GRID, 0.012).reason == ReasonCode.NO_BAG
-    two = np.vstack([box_points(-0.06, 0.0, 0.1, 0.1, 0.1), box_points(0.06, 0.0, 0.1, 0.1, 0.1)])
+    # Two boxes 2 cm apart with the belt seen between them: two objects.
+    two = np.vstack(
+        [
+            box_points(-0.06, 0.0, 0.1, 0.1, 0.1),
+            box_points(0.06, 0.0, 0.1, 0.1, 0.1),
+            belt_points([(-0.11, -0.01, -0.05, 0.05), (0.01, 0.11, -0.05, 0.05)]),
+        ]
+    )
     seg = segment_bag(two, two[:, 2], GRID, 0.012)
     assert seg.reason == ReasonCode.MULTIPLE_OBJECTS and "2 separate objects" in seg.message
     edge = box_points(0.5, 0.0, 0.3, 0.1, 0.1)
@@ -211,6 +243,34 @@ def test_segment_reasons() -> None:
     assert segment_bag(wide, wide[:, 2], GRID, 0.012).reason == ReasonCode.NONE
     spill = box_points(0.3, 0.0, 0.7, 0.2, 0.1)
     assert segment_bag(spill, spill[:, 2], GRID, 0.012).reason == ReasonCode.BAG_PARTIAL
+
+
+def test_fragments_split_by_a_hole_are_one_object_and_neighbours_are_not() -> None:
+    # Dark print left a 2 cm strip across a box's top with no depth, and the belt under it is hidden
+    # by the box: the two halves are one object.  The same gap with the belt seen in it, or between a
+    # box and a lower guard-like block, keeps them apart.
+    halves = [box_points(-0.06, 0.0, 0.1, 0.1, 0.1), box_points(0.06, 0.0, 0.1, 0.1, 0.1)]
+    hidden_gap = np.vstack([*halves, belt_points([(-0.12, 0.12, -0.06, 0.06)])])
+    seg = segment_bag(hidden_gap, hidden_gap[:, 2], GRID, 0.012)
+    assert seg.reason == ReasonCode.NONE and seg.objects == 1 and seg.bag_mask is not None
+    assert seg.bag_mask[: len(halves[0]) + len(halves[1])].all()
+    lower = [halves[0], box_points(0.06, 0.0, 0.1, 0.1, 0.06)]
+    steps = np.vstack([*lower, belt_points([(-0.12, 0.12, -0.06, 0.06)])])
+    assert segment_bag(steps, steps[:, 2], GRID, 0.012).reason == ReasonCode.MULTIPLE_OBJECTS
+
+
+def test_sparse_points_segment_on_a_coarser_grid() -> None:
+    # A voxel-thinned real cloud: a point every 9 mm.  On the 2 mm grid every cell between two points is
+    # empty and the box falls apart; the segmentation grid follows the points' spacing.
+    box = box_points(0.0, 0.0, 0.28, 0.24, 0.1, step=0.009)
+    floor = belt_points([(-0.15, 0.15, -0.13, 0.13)], step=0.009)
+    pts = np.vstack([box, floor])
+    assert point_spacing_m(box[:, :2]) == pytest.approx(0.009, rel=0.15)
+    grid = segmentation_grid(GRID, point_spacing_m(box[:, :2]))
+    assert grid.cell_m == pytest.approx(1.5 * point_spacing_m(box[:, :2]))
+    seg = segment_bag(pts, pts[:, 2], grid, 0.012)
+    assert seg.reason == ReasonCode.NONE and seg.bag_mask is not None and seg.bag_mask[: len(box)].all()
+    assert segmentation_grid(GRID, 0.001) is GRID  # dense data keep the measurement grid
 
 
 def test_height_map_takes_the_median_per_cell() -> None:
