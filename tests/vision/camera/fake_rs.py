@@ -2,6 +2,10 @@
 
 Only the surface the driver uses exists.  Errors are what librealsense raises: RuntimeError with its
 messages.  Late frames advance the injected `FakeClock` by the wait they would have cost.
+
+Played back (``config.enable_device_from_file``), the script is the recording: its options are
+read-only, ``try_wait_for_frames`` returns ``(False, None)`` for a late frame, and the playback is
+stopped once the script is used up.  ``recorded_streams`` and ``load_error`` say what the file holds.
 """
 
 from __future__ import annotations
@@ -70,6 +74,8 @@ class _Sensor:
         return option in ("visual_preset", "depth_units")
 
     def set_option(self, option: str, value: float) -> None:
+        if self.rs.playing is not None:
+            raise RuntimeError("This option is read-only!")
         self.rs.options[option] = value
 
     def get_depth_scale(self) -> float:
@@ -81,7 +87,9 @@ class _Profile:
         self.rs = rs
 
     def get_device(self) -> Any:
-        return SimpleNamespace(first_depth_sensor=lambda: _Sensor(self.rs))
+        return SimpleNamespace(
+            first_depth_sensor=lambda: _Sensor(self.rs), as_playback=lambda: _Playback(self.rs)
+        )
 
     def get_stream(self, stream: str) -> Any:
         return SimpleNamespace(
@@ -89,15 +97,53 @@ class _Profile:
         )
 
 
+class _Playback:
+    def __init__(self, rs: FakeRealSense) -> None:
+        self.rs = rs
+
+    def set_real_time(self, real_time: bool) -> None:
+        self.rs.real_time = real_time
+
+    def current_status(self) -> str:
+        return "playing" if self.rs.script else "stopped"
+
+
 class _Config:
     def __init__(self, rs: FakeRealSense) -> None:
         self.rs = rs
+        self.playback_file: str | None = None
 
     def enable_device(self, serial: str) -> None:
         self.rs.devices_enabled.append(serial)
 
-    def enable_stream(self, stream: str, width: int, height: int, fmt: str, fps: int) -> None:
-        self.rs.streams.append((stream, width, height, fmt, fps))
+    def enable_device_from_file(self, path: str, repeat_playback: bool = True) -> None:
+        self.playback_file = path
+        self.rs.playback_files.append((path, repeat_playback))
+
+    def enable_stream(self, stream: str, *args: Any) -> None:
+        self.rs.streams.append((stream, *args))
+
+
+class _RecordedDevice:
+    def __init__(self, streams: tuple[str, ...]) -> None:
+        self.streams = streams
+
+    def query_sensors(self) -> list[Any]:
+        profiles = [SimpleNamespace(stream_name=lambda s=s: s) for s in self.streams]
+        return [SimpleNamespace(get_stream_profiles=lambda: profiles)] if profiles else []
+
+
+class _Context:
+    def __init__(self, rs: FakeRealSense) -> None:
+        self.rs = rs
+
+    def load_device(self, path: str) -> _RecordedDevice:
+        if self.rs.load_error is not None:
+            raise RuntimeError(self.rs.load_error)
+        return _RecordedDevice(self.rs.recorded_streams)
+
+    def unload_device(self, path: str) -> None:
+        self.rs.unloaded.append(path)
 
 
 class _Pipeline:
@@ -105,6 +151,15 @@ class _Pipeline:
         self.rs = rs
 
     def start(self, cfg: _Config) -> _Profile:
+        if cfg.playback_file is not None:
+            if self.rs.load_error is not None:
+                raise RuntimeError(
+                    f'Failed to resolve request. Request to enable_device_from_file("{cfg.playback_file}") '
+                    f"was invalid, Reason: {self.rs.load_error}"
+                )
+            if "Depth" not in self.rs.recorded_streams:
+                raise RuntimeError("Couldn't resolve requests")
+            self.rs.playing = cfg.playback_file
         if self.rs.unplugged_starts > 0:
             self.rs.unplugged_starts -= 1
             raise RuntimeError("No device connected")
@@ -133,6 +188,18 @@ class _Pipeline:
         rs.frame_no += 1
         return _Frameset(_DepthFrame(event, 1000.0 * rs.frame_no / 30.0))
 
+    def try_wait_for_frames(self, timeout_ms: int = 5000) -> tuple[bool, _Frameset | None]:
+        rs = self.rs
+        late = bool(rs.script) and isinstance(rs.script[0], str) and rs.script[0] == TIMEOUT
+        if not rs.script or late:
+            rs.waits.append(timeout_ms)
+            if rs.script:
+                rs.script.pop(0)
+                if rs.clock is not None:
+                    rs.clock.now += timeout_ms / 1000.0
+            return False, None
+        return True, self.wait_for_frames(timeout_ms)
+
 
 @dataclass
 class FakeRealSense:
@@ -152,10 +219,18 @@ class FakeRealSense:
     options: dict[str, float] = field(default_factory=dict)
     streams: list[tuple[Any, ...]] = field(default_factory=list)
     devices_enabled: list[str] = field(default_factory=list)
+    # Playback: what the recording holds, or the error the SDK gives for the file.
+    recorded_streams: tuple[str, ...] = ("Depth",)
+    load_error: str | None = None
+    playback_files: list[tuple[str, bool]] = field(default_factory=list)
+    playing: str | None = None
+    real_time: bool | None = None
+    unloaded: list[str] = field(default_factory=list)
 
     stream = SimpleNamespace(depth="depth")
     format = SimpleNamespace(z16="z16")
     option = SimpleNamespace(visual_preset="visual_preset", depth_units="depth_units")
+    playback_status = SimpleNamespace(playing="playing", stopped="stopped")
     rs400_visual_preset = SimpleNamespace(
         default=1, hand=2, high_accuracy=3, high_density=4, medium_density=5
     )
@@ -165,6 +240,9 @@ class FakeRealSense:
 
     def config(self) -> _Config:
         return _Config(self)
+
+    def context(self) -> _Context:
+        return _Context(self)
 
 
 def scene_frames(n: int, rng: np.random.Generator, units_m: float = 0.0001) -> list[NDArray[np.uint16]]:

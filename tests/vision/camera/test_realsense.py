@@ -8,8 +8,8 @@ import pytest
 
 from edge.vision.camera import open_camera
 from edge.vision.camera.base import CameraError, CameraTimeout
-from edge.vision.camera.realsense import RealSenseCamera, median_depth
-from tests.vision.camera.fake_rs import TIMEOUT, UNPLUG, FakeClock, FakeRealSense, scene_frames
+from edge.vision.camera.realsense import RealSenseCamera, RecordingEnded, median_depth
+from tests.vision.camera.fake_rs import TIMEOUT, UNPLUG, FakeClock, FakeRealSense, _Intrinsics, scene_frames
 
 pytestmark = pytest.mark.anyio
 
@@ -147,13 +147,8 @@ async def test_factory_refuses_an_unknown_driver() -> None:
         await open_camera("kinect")
 
 
-async def test_without_pyrealsense2_the_error_says_how_to_install() -> None:
-    try:
-        import pyrealsense2  # type: ignore[import-not-found]  # noqa: F401
-    except ImportError:
-        pass
-    else:
-        pytest.skip("pyrealsense2 is installed here")
+async def test_without_pyrealsense2_the_error_says_how_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # `import pyrealsense2` fails as if absent
     with pytest.raises(CameraError, match=r"needs pyrealsense2: pip install 'edge-bagdim\[realsense\]'"):
         await open_camera("realsense")
 
@@ -162,3 +157,89 @@ def test_camera_package_does_not_import_the_driver() -> None:
     code = "import sys, edge.vision.camera; print('edge.vision.camera.realsense' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# --- playback: a recording through the same driver ------------------------------------------------
+
+
+def _playback(
+    rs: FakeRealSense, clock: FakeClock, path: str = "rec/bag.db3", **kw: object
+) -> RealSenseCamera:
+    rs.clock = clock
+    return RealSenseCamera(rs=rs, clock=clock, sleep=clock.sleep, playback_file=path, **kw)  # type: ignore[arg-type]
+
+
+async def test_playback_opens_the_file_at_its_own_resolution_and_sets_nothing() -> None:
+    intr = _Intrinsics(width=320, height=240, fx=193.1, fy=193.1, ppx=160.7, ppy=119.0)
+    rs, clock = FakeRealSense(intr=intr), FakeClock()
+    cam = await _playback(rs, clock, serial="123", warmup_frames=10, preset="high_accuracy").open()
+    assert rs.playback_files == [("rec/bag.db3", False)]  # played once, not looped
+    assert rs.streams == [("depth",)] and rs.devices_enabled == []  # the recording's stream, no camera
+    assert rs.real_time is False  # every recorded frame, as fast as they are read
+    assert rs.options == {} and rs.waits == []  # its options are read-only; no warm-up
+    assert (cam.width, cam.height, cam.intrinsics.fx, cam.depth_scale_m) == (320, 240, 193.1, 0.001)
+    assert cam.name == "rec/bag.db3" and repr(cam) == "RealSenseCamera(playback='rec/bag.db3', 320x240, open)"
+    await cam.aclose()
+    assert rs.stops == 1
+
+
+async def test_playback_grabs_the_median_and_the_end_is_recording_ended() -> None:
+    frames = scene_frames(4, np.random.default_rng(4))
+    rs, clock = FakeRealSense(script=list(frames)), FakeClock()
+    cam = await _playback(rs, clock).open()
+    img = await cam.grab(average=3)
+    expected = median_depth([f.astype(np.float32) * np.float32(0.001) for f in frames[:3]])
+    assert img.frames_averaged == 3 and np.array_equal(img.depth_m, expected)
+    with pytest.raises(
+        RecordingEnded, match=r"^rec/bag\.db3: the recording ended after 4 depth frames$"
+    ) as end:
+        await cam.grab(average=2)
+    assert end.value.frames == 4
+    assert rs.starts == 1 and cam.reconnects == 0 and clock.sleeps == []  # a file is not reconnected
+
+
+async def test_an_empty_playback_ends_at_once() -> None:
+    rs, clock = FakeRealSense(), FakeClock()
+    cam = await _playback(rs, clock).open()
+    with pytest.raises(RecordingEnded, match=r"ended after 0 depth frames$"):
+        await cam.grab()
+    assert rs.waits == [50, 50]  # one slice, then a last look once the playback has stopped
+
+
+async def test_a_slow_frame_is_waited_for_and_a_stalled_playback_times_out_without_reconnects() -> None:
+    rs, clock = (
+        FakeRealSense(script=[TIMEOUT, TIMEOUT, *scene_frames(1, np.random.default_rng(5)), *[TIMEOUT] * 40]),
+        FakeClock(),
+    )
+    cam = await _playback(rs, clock, frame_timeout_s=1.0).open()
+    img = await cam.grab(timeout_s=10.0)
+    assert img.frames_averaged == 1 and rs.waits[:3] == [50, 50, 50]
+    with pytest.raises(
+        CameraTimeout,
+        match=r"^rec/bag\.db3: no frame from the recording \(Frame didn't arrive within 1000\)$",
+    ):
+        await cam.grab(timeout_s=10.0)
+    assert rs.starts == 1 and cam.reconnects == 0 and clock.sleeps == []
+
+
+@pytest.mark.parametrize(
+    ("streams", "load_error", "problem"),
+    [
+        (
+            ("Depth",),
+            "Failed to create ros reader: Error reading version line",
+            "the RealSense SDK cannot read it: Failed to create ros reader: Error reading version line",
+        ),
+        (("Color", "Infrared"), None, "the recording has no depth stream (it holds Color, Infrared)"),
+        ((), None, "the recording is empty: it holds no streams"),
+    ],
+)
+async def test_a_recording_that_cannot_play_says_why_at_once(
+    streams: tuple[str, ...], load_error: str | None, problem: str
+) -> None:
+    rs, clock = FakeRealSense(recorded_streams=streams, load_error=load_error), FakeClock()
+    with pytest.raises(CameraError) as err:
+        await _playback(rs, clock, path="old.bag", reconnect_attempts=3).open()
+    assert str(err.value) == f"old.bag: {problem}"
+    assert rs.starts == 0 and clock.sleeps == []  # no reconnects
+    assert rs.unloaded == ([] if load_error else ["old.bag"])

@@ -1,0 +1,88 @@
+"""A RealSense recording, played back by pyrealsense2 through the rig's own camera driver.
+
+pyrealsense2 2.59 records a rosbag2 ``.db3``; older RealSense Viewers wrote a ROS1 ``.bag``, which the
+SDK still plays.  Either is opened by `edge.vision.camera.realsense` in playback mode, so the view is
+what the rig would have measured: the same per-pixel median of ``ReadOptions.frames`` frames, the
+recording's own intrinsics and depth units.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+from edge.vision.camera.base import CameraError, DepthImage
+from edge.vision.camera.realsense import RecordingEnded, import_pyrealsense2, open_realsense
+from edge.vision.recordings.base import ReadOptions, RecordedView, RecordingError
+
+KINDS = {".db3": "rosbag2 .db3", ".bag": "ROS1 .bag"}
+# Read as fast as the SDK decodes; these only bound a recording the SDK stops delivering.
+FRAME_TIMEOUT_S = 10.0
+GRAB_TIMEOUT_S = 120.0
+# A recording shorter than asked for is played again for what it holds; it must give that much again.
+MAX_PLAYS = 3
+
+
+def read_realsense_view(path: Path, options: ReadOptions) -> RecordedView:
+    """The per-pixel median of ``options.frames`` depth frames of a RealSense recording.
+
+    A recording with fewer frames gives the median of all it has (the view's notes say so); one with
+    no depth frame, no depth stream, or that the SDK cannot open is a `RecordingError` naming the file.
+    """
+    if options.frames < 1:
+        raise RecordingError(f"{path}: frames must be at least 1, got {options.frames}")
+    if path.stat().st_size == 0:
+        raise RecordingError(f"{path}: the file is empty (0 bytes)")
+    try:
+        rs = import_pyrealsense2()
+    except CameraError:
+        raise RecordingError(
+            f"{path}: reading a RealSense recording needs pyrealsense2: pip install 'edge-bagdim[realsense]'"
+        ) from None
+    try:
+        return asyncio.run(_read(path, options.frames, rs))
+    except RecordingError:
+        raise
+    except CameraError as exc:  # the driver's messages already begin with the file's name
+        raise RecordingError(str(exc)) from None
+
+
+async def _grab(path: Path, frames: int, rs: Any) -> tuple[DepthImage, float]:
+    camera = await open_realsense(rs=rs, playback_file=path, frame_timeout_s=FRAME_TIMEOUT_S)
+    try:
+        image = await camera.grab(average=frames, timeout_s=GRAB_TIMEOUT_S)
+    finally:
+        await camera.aclose()
+    return image, camera.depth_scale_m
+
+
+async def _read(path: Path, wanted: int, rs: Any) -> RecordedView:
+    take = wanted
+    for _ in range(MAX_PLAYS):
+        try:
+            image, scale = await _grab(path, take, rs)
+            break
+        except RecordingEnded as end:
+            if end.frames == 0:
+                raise RecordingError(f"{path}: the recording holds no depth frame") from None
+            take = end.frames
+    else:
+        raise RecordingError(f"{path}: the recording gave fewer frames each time it was played")
+    version = getattr(rs, "__version__", "")
+    notes = [
+        f"RealSense {KINDS.get(path.suffix.lower(), 'recording')} played back by pyrealsense2"
+        + (f" {version}" if version else ""),
+        f"depth scale {scale:g} m per unit",
+        f"per-pixel median of {take} frame{'' if take == 1 else 's'}",
+    ]
+    if take < wanted:
+        notes.append(f"the recording holds only {take} depth frame{'' if take == 1 else 's'}, not {wanted}")
+    return RecordedView(
+        depth_m=image.depth_m,
+        intrinsics=image.intrinsics,
+        source=str(path),
+        timestamp=image.timestamp,
+        frames_averaged=image.frames_averaged,
+        notes=tuple(notes),
+    )
