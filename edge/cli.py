@@ -27,6 +27,8 @@ config_app = typer.Typer(help="Inspect and validate configuration.", no_args_is_
 app.add_typer(config_app, name="config")
 bench_app = typer.Typer(help="Benchmarks: accuracy, speed, detector.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+capture_app = typer.Typer(help="Record a capture from the running controller, or import a recording.")
+app.add_typer(capture_app, name="capture")
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
@@ -80,13 +82,13 @@ def _register_subcommands() -> None:
     from edge.vision import cli as vision_cli
     from edge.vision.detector import cli as detector_cli
 
-    vision_cli.register(app, bench_app)
+    vision_cli.register(app, bench_app, capture_app)
     detector_cli.register(app, bench_app)
     fieldbus_cli.register(app)
     motion_cli.register(app)
     safety_cli.register(app)
     calibration_cli.register(app, bench_app)
-    maintenance_cli.register(app)
+    maintenance_cli.register(app, capture_app)
     controller_cli.register(app, bench_app)
 
 

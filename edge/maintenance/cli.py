@@ -98,12 +98,20 @@ def jog(
 
 
 def capture(
-    out: Annotated[Path, typer.Option("--out", help="Directory for the capture (edge-capture/1).")],
+    ctx: typer.Context,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Directory for the capture (edge-capture/1).")
+    ] = None,
     config: ConfigOpt = None,
     sock: SocketOpt = None,
     timeout: TimeoutOpt = None,
 ) -> None:
-    """Record a capture at the configured angles into a directory the controller may write."""
+    """Record a capture at the configured angles into a directory the controller may write
+    (`edge capture --out DIR`), or import a recording (`edge capture import --help`)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if out is None:
+        raise _fail("edge capture needs --out DIR (or a subcommand: edge capture import --help)")
     # The controller runs elsewhere (another working directory): send it an absolute path.
     written = _call(config, sock, timeout, "capture", out_dir=str(out.expanduser().resolve()))
     typer.echo(f"captured {written}")
@@ -137,11 +145,11 @@ def reset(config: ConfigOpt = None, sock: SocketOpt = None, timeout: TimeoutOpt 
     typer.echo("reset")
 
 
-def register(app: typer.Typer) -> None:
+def register(app: typer.Typer, capture_app: typer.Typer) -> None:
     """Add the maintenance commands to the top-level app."""
     app.command("status")(status)
     app.command("home")(home)
     app.command("jog")(jog)
-    app.command("capture")(capture)
+    capture_app.callback(invoke_without_command=True)(capture)
     app.command("unit-mode")(unit_mode)
     app.command("reset")(reset)

@@ -7,18 +7,22 @@ image edge that must be rejected.  `edge bench pipeline` times one three-view ca
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from edge.config import StationConfig
+from edge.results import Evidence, Quality, ReasonCode
 from edge.vision.pipeline import measure_capture
-from edge.vision.sim import random_scene, scene_truth, shape_for, simulate_capture
+from edge.vision.scene import BagShape
+from edge.vision.sim import radius_for, random_scene, scene_truth, shape_for, simulate_capture
 
 # Guo et al. 2023, Table 4: measured length, width, height (mm) of the 21 test bags.
 PAPER_TABLE4_MM: tuple[tuple[float, float, float], ...] = (
@@ -49,13 +53,19 @@ PAPER = {
     "rmse_mm": {"length": 5.38, "width": 5.79, "height": 3.45},
     "max_residual_mm": {"length": 8.53, "width": 8.78, "height": 6.94},
 }
-TARGET_ACCURACY_PCT = 98.0
-TARGET_RMSE_MM = {"length": 5.0, "width": 5.0, "height": 3.0}
-TARGET_MAX_RESIDUAL_MM = {"length": 10.0, "width": 10.0, "height": 6.5}
+# Issue 13's targets, for every range band of the simulated bench (on the bags published ok).
+TARGET_ACCURACY_PCT = 99.0
+TARGET_RMSE_MM = {"length": 3.0, "width": 3.0, "height": 3.0}
+TARGET_MAX_RESIDUAL_MM = {"length": 8.0, "width": 8.0, "height": 5.0}
+# How well the uncertainty is calibrated: the share of residuals within 1σ and within 2σ.
+TARGET_WITHIN_1_SIGMA = (0.60, 0.75)
+TARGET_WITHIN_2_SIGMA = 0.93
 TARGET: dict[str, Any] = {
     "accuracy_pct": TARGET_ACCURACY_PCT,
     "rmse_mm": TARGET_RMSE_MM,
     "max_residual_mm": TARGET_MAX_RESIDUAL_MM,
+    "within_1_sigma": list(TARGET_WITHIN_1_SIGMA),
+    "within_2_sigma": TARGET_WITHIN_2_SIGMA,
 }
 DIMS = ("length", "width", "height")
 
@@ -70,12 +80,51 @@ def orientation_of(yaw_deg: float) -> str:
     return "diagonal"
 
 
+#: Rail radii the bench draws from, one band at a time (m): the station's rig is fixed and every bag
+#: size passes under it, so each band gets bags of every size that its radius can frame.
+RANGE_BANDS_M: tuple[tuple[float, float], ...] = ((0.5, 0.75), (0.75, 1.0), (1.0, 1.2))
+MAX_BAG_MM = (650.0, 450.0, 250.0)
+
+
 @dataclass
 class Case:
     name: str
     seed: int
     cut: bool
     sizes_mm: tuple[float, float, float] | None = None
+    band_m: tuple[float, float] | None = None  # draw the rail radius (and a bag it frames) in this band
+
+
+def framing_limit_mm(radius_m: float) -> float:
+    """The largest max(L, 1.3 W) a rail of this radius frames (the inverse of `sim.radius_for`)."""
+    return (radius_m - 0.42) / 0.75 * 1000.0
+
+
+def band_bag(rng: np.random.Generator, band_m: tuple[float, float]) -> tuple[BagShape, float]:
+    """A random bag of any size the band's largest radius frames, and a radius in the band that frames it."""
+    lo, hi = band_m
+    limit = min(framing_limit_mm(hi), MAX_BAG_MM[0])
+    length = float(rng.uniform(150.0, limit))
+    width = float(rng.uniform(max(120.0, 0.5 * length), min(MAX_BAG_MM[1], 0.95 * length, limit / 1.3)))
+    width = min(width, length)
+    height = float(rng.uniform(max(60.0, 0.25 * width), min(MAX_BAG_MM[2], 0.7 * width)))
+    bag = shape_for(length, width, height, rng)
+    bag = replace(
+        bag,
+        yaw_deg=float(rng.uniform(-90.0, 90.0)),
+        offset_x_mm=float(rng.uniform(-50, 50)),
+        offset_y_mm=float(rng.uniform(-30, 30)),
+    )
+    radius = float(rng.uniform(max(lo, radius_for(bag)), hi))
+    return bag, radius
+
+
+def band_of(radius_m: float) -> str:
+    """The range band a rail radius falls in, e.g. ``0.75-1.00 m`` (the band's lower edge names it too)."""
+    for lo, hi in RANGE_BANDS_M:
+        if lo <= radius_m <= hi + 1e-9:
+            return f"{lo:.2f}-{hi:.2f} m"
+    return "outside the bands"
 
 
 @dataclass
@@ -86,13 +135,23 @@ class CaseResult:
     truth: dict[str, Any]
     measured: dict[str, float] = field(default_factory=dict)
     total_ms: float = 0.0
+    quality: Quality | None = None  # evidence and uncertainty (ok and low_confidence results)
+    estimate: dict[str, float] = field(default_factory=dict)  # the dimensions, published or not
 
 
-def default_cases(random_count: int = 40, cut_count: int = 8, seed: int = 2024) -> list[Case]:
-    """The paper's 21 sizes, ``random_count`` random bags (warehouse sizes included), cut-off bags."""
+def default_cases(
+    random_count: int = 40, cut_count: int = 8, seed: int = 2024, band_count: int = 30
+) -> list[Case]:
+    """The paper's 21 sizes, ``random_count`` random bags (warehouse sizes included), cut-off bags,
+    and ``band_count`` bags per range band (`RANGE_BANDS_M`, sizes up to `MAX_BAG_MM`)."""
     cases = [Case(f"paper-{i + 1:02d}", seed + i, False, s) for i, s in enumerate(PAPER_TABLE4_MM)]
     cases += [Case(f"random-{i + 1:02d}", seed + 1000 + i, False) for i in range(random_count)]
     cases += [Case(f"cut-{i + 1:02d}", seed + 2000 + i, True) for i in range(cut_count)]
+    for b, band in enumerate(RANGE_BANDS_M):
+        cases += [
+            Case(f"band{b + 1}-{i + 1:02d}", seed + 3000 + 100 * b + i, False, band_m=band)
+            for i in range(band_count)
+        ]
     return cases
 
 
@@ -109,7 +168,10 @@ def run_case(case: Case, angles_deg: tuple[float, ...], cfg: StationConfig) -> C
             offset_x_mm=float(rng.uniform(-60, 60)),
             offset_y_mm=float(rng.uniform(-40, 40)),
         )
-    spec = random_scene(rng, cut=case.cut, bag=bag, angles_deg=angles_deg)
+    radius = None
+    if case.band_m is not None:
+        bag, radius = band_bag(rng, case.band_m)
+    spec = random_scene(rng, cut=case.cut, bag=bag, angles_deg=angles_deg, radius_m=radius)
     capture = simulate_capture(spec, rng)
     truth = scene_truth(spec)
     m = measure_capture(capture, cfg)
@@ -120,8 +182,11 @@ def run_case(case: Case, angles_deg: tuple[float, ...], cfg: StationConfig) -> C
         truth,
         total_ms=m.timings_ms.get("total", 0.0),
     )
-    if m.status == "ok" and m.dims is not None:
-        res.measured = {"length": m.dims.length_mm, "width": m.dims.width_mm, "height": m.dims.height_mm}
+    if m.dims is not None:
+        res.quality = m.dims.quality
+        res.estimate = {"length": m.dims.length_mm, "width": m.dims.width_mm, "height": m.dims.height_mm}
+        if m.status == "ok":
+            res.measured = dict(res.estimate)
     return res
 
 
@@ -144,40 +209,122 @@ def dimension_stats(pairs: list[tuple[float, float]]) -> dict[str, float]:
     }
 
 
+def calibration_stats(rows: list[tuple[float, float]]) -> dict[str, float]:
+    """(residual, 1σ) pairs: the share within 1σ and within 2σ, and the median σ."""
+    if not rows:
+        return {"n": 0}
+    r = np.abs(np.array([x[0] for x in rows]))
+    s = np.array([x[1] for x in rows])
+    return {
+        "n": len(rows),
+        "within_1_sigma": float(np.mean(r <= s)),
+        "within_2_sigma": float(np.mean(r <= 2.0 * s)),
+        "median_sigma_mm": float(np.median(s)),
+    }
+
+
+def _meets(stats: dict[str, Any]) -> bool:
+    return all(
+        stats[d].get("n", 0) > 0
+        and stats[d]["accuracy_pct"] >= TARGET_ACCURACY_PCT
+        and stats[d]["rmse_mm"] <= TARGET_RMSE_MM[d]
+        and stats[d]["max_residual_mm"] <= TARGET_MAX_RESIDUAL_MM[d]
+        for d in DIMS
+    )
+
+
 def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[str, Any]:
+    """Figures on the bags published ok: overall, per orientation, per range band and per evidence
+    kind; how well the uncertainty is calibrated (on every bag with one, gated or not); the yield."""
     measurable = [r for r in results if not r.case.cut]
     cut = [r for r in results if r.case.cut]
     ok = [r for r in measurable if r.status == "ok"]
     groups: dict[str, list[CaseResult]] = {"all": ok}
     for r in ok:
         groups.setdefault(orientation_of(float(r.truth["yaw_deg"])), []).append(r)
-    stats: dict[str, Any] = {}
-    for g, rs in groups.items():
-        stats[g] = {
-            d: dimension_stats([(float(r.truth[f"{d}_mm"]), r.measured[d]) for r in rs]) for d in DIMS
-        }
-    overall = stats["all"]
-    passed = bool(ok) and all(
-        overall[d]["accuracy_pct"] >= TARGET_ACCURACY_PCT
-        and overall[d]["rmse_mm"] <= TARGET_RMSE_MM[d]
-        and overall[d]["max_residual_mm"] <= TARGET_MAX_RESIDUAL_MM[d]
+    bands: dict[str, list[CaseResult]] = {band_of(lo): [] for lo, _ in RANGE_BANDS_M}
+    for r in ok:
+        bands.setdefault(band_of(float(r.truth["radius_m"])), []).append(r)
+
+    def per_dim(rs: list[CaseResult]) -> dict[str, Any]:
+        return {d: dimension_stats([(float(r.truth[f"{d}_mm"]), r.measured[d]) for r in rs]) for d in DIMS}
+
+    stats = {g: per_dim(rs) for g, rs in groups.items()}
+    band_stats = {b: per_dim(rs) for b, rs in bands.items() if rs}
+    by_evidence: dict[str, dict[str, Any]] = {}
+    for kind in (Evidence.SEEN_FACE, Evidence.FREE_SPACE, Evidence.MODEL):
+        cell: dict[str, Any] = {}
+        for d in DIMS:
+            pairs = [
+                (float(r.truth[f"{d}_mm"]), r.measured[d])
+                for r in ok
+                if r.quality is not None and getattr(r.quality, d).evidence is kind
+            ]
+            if pairs:
+                cell[d] = dimension_stats(pairs)
+        if cell:
+            by_evidence[kind.slug] = cell
+    # Calibration: every bag measured, published or rejected as low_confidence (the gate must not hide
+    # how good the uncertainty is).
+    calibration = {
+        d: calibration_stats(
+            [
+                (r.estimate[d] - float(r.truth[f"{d}_mm"]), getattr(r.quality, d).uncertainty_mm)
+                for r in measurable
+                if r.quality is not None and r.estimate
+            ]
+        )
         for d in DIMS
+    }
+    calibration_published = {
+        d: calibration_stats(
+            [
+                (r.measured[d] - float(r.truth[f"{d}_mm"]), getattr(r.quality, d).uncertainty_mm)
+                for r in ok
+                if r.quality is not None
+            ]
+        )
+        for d in DIMS
+    }
+    calibrated = all(
+        c.get("n", 0) > 0
+        and TARGET_WITHIN_1_SIGMA[0] <= c["within_1_sigma"] <= TARGET_WITHIN_1_SIGMA[1]
+        and c["within_2_sigma"] >= TARGET_WITHIN_2_SIGMA
+        for c in calibration.values()
     )
-    wrongly_rejected = [f"{r.case.name} ({r.reason})" for r in measurable if r.status != "ok"]
+    low_confidence = [r.case.name for r in measurable if r.reason == ReasonCode.LOW_CONFIDENCE.slug]
+    wrongly_rejected = [
+        f"{r.case.name} ({r.reason})"
+        for r in measurable
+        if r.status != "ok" and r.reason != ReasonCode.LOW_CONFIDENCE.slug
+    ]
     cut_accepted = [r.case.name for r in cut if r.status == "ok"]
+    bands_met = {b: _meets(st) for b, st in band_stats.items()}
     return {
         "angles_deg": list(angles_deg),
         "cases": len(results),
         "measurable": len(measurable),
         "measured_ok": len(ok),
+        "yield": len(ok) / len(measurable) if measurable else 0.0,
+        "low_confidence": low_confidence,
         "wrongly_rejected": wrongly_rejected,
         "cut_off": len(cut),
         "cut_off_rejected": len(cut) - len(cut_accepted),
         "cut_off_accepted": cut_accepted,
         "stats": stats,
+        "bands": band_stats,
+        "bands_meet_target": bands_met,
+        "by_evidence": by_evidence,
+        "calibration": calibration,
+        "calibration_published": calibration_published,
+        "calibration_meets_target": calibrated,
         "paper": PAPER,
         "target": TARGET,
-        "meets_target": passed and not wrongly_rejected and not cut_accepted,
+        "meets_target": bool(ok)
+        and all(bands_met.values())
+        and calibrated
+        and not wrongly_rejected
+        and not cut_accepted,
         "median_ms_total": statistics.median(r.total_ms for r in results) if results else 0.0,
         "per_case": [
             {
@@ -185,8 +332,10 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
                 "status": r.status,
                 "reason": r.reason,
                 "orientation": orientation_of(float(r.truth["yaw_deg"])),
+                "radius_m": round(float(r.truth["radius_m"]), 3),
                 **{f"true_{d}_mm": round(float(r.truth[f"{d}_mm"]), 2) for d in DIMS},
                 **{f"{d}_mm": round(r.measured[d], 2) for d in r.measured},
+                **(r.quality.as_json() if r.quality is not None else {}),
             }
             for r in results
         ],
@@ -200,9 +349,10 @@ def bench_accuracy(
     seed: int = 2024,
     cfg: StationConfig | None = None,
     progress: Callable[[Iterable[Case]], Iterable[Case]] | None = None,
+    band_count: int = 30,
 ) -> dict[str, Any]:
     cfg = cfg or StationConfig()
-    cases = default_cases(random_count, cut_count, seed)
+    cases = default_cases(random_count, cut_count, seed, band_count)
     it = progress(cases) if progress else cases
     results = [run_case(c, angles_deg, cfg) for c in it]
     return summarise(results, angles_deg)
@@ -243,11 +393,17 @@ PER_VIEW_STAGES = ("validate", "roi", "detect", "deproject", "refine")
 
 
 def format_accuracy(summary: dict[str, Any]) -> list[list[str]]:
-    """Rows (group, dim, accuracy, rmse, max, bias, r2, paper accuracy, paper rmse) for a table."""
+    """Rows (group, dim, n, accuracy, rmse, max, bias, r2, paper accuracy, paper rmse) for a table:
+    overall and per orientation, per range band, per evidence kind."""
     rows = []
-    for g, per_dim in summary["stats"].items():
+    sections = [
+        *summary["stats"].items(),
+        *((f"R {b}", st) for b, st in summary.get("bands", {}).items()),
+        *((f"evidence {k}", st) for k, st in summary.get("by_evidence", {}).items()),
+    ]
+    for g, per_dim in sections:
         for d in DIMS:
-            s = per_dim[d]
+            s = per_dim.get(d, {})
             if not s.get("n"):
                 continue
             paper_acc = f"{PAPER['accuracy_pct'][d]:.2f}" if g == "all" else ""
@@ -267,3 +423,86 @@ def format_accuracy(summary: dict[str, Any]) -> list[list[str]]:
                 ]
             )
     return rows
+
+
+#: The real clouds in this repository (a checkout; an installed package has none).
+REALDATA_DIR = (
+    Path(__file__).resolve().parents[2] / "tests" / "fixtures" / "realdata" / "luxonis-box-measurement"
+)
+REAL_TOLERANCE = {"length_pct": 5.0, "width_pct": 5.0, "height_mm": 10.0}
+
+
+def _with_overrides(cfg: StationConfig, overrides: dict[str, Any]) -> StationConfig:
+    from edge.config import config_from_dict
+
+    data = cfg.model_dump(mode="json")
+    for section, values in overrides.items():
+        data.setdefault(section, {}).update(values)
+    return config_from_dict(data, source="clouds.json station_config")
+
+
+def bench_real(root: Path = REALDATA_DIR, cfg: StationConfig | None = None) -> dict[str, Any]:
+    """Import every real cloud `clouds.json` lists, measure it with the config there (on top of
+    ``cfg``) and with ``cfg`` alone, and compare with the top-face reference (box_reference.py).
+
+    A wrong ok result is an ok for a box that is not whole, or an ok outside `REAL_TOLERANCE`."""
+    import tempfile
+
+    from edge.errors import EdgeError
+    from edge.vision.box_reference import top_face_reference, world_points
+    from edge.vision.recordings.importer import ImportRequest, import_capture
+
+    cfg = cfg or StationConfig()
+    manifest_path = root / "clouds.json"
+    try:
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise EdgeError(f"{manifest_path}: cannot read the real clouds' manifest ({exc})") from None
+    station = _with_overrides(cfg, manifest.get("station_config", {}))
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for c in manifest["clouds"]:
+            floor = root / c["floor"] if c.get("floor") else None
+            imported = import_capture(ImportRequest([root / c["cloud"]], Path(tmp) / c["name"], floor=floor))
+            ref = top_face_reference(world_points(imported.capture))
+            row: dict[str, Any] = {"name": c["name"], "whole": bool(c["whole"]), "reference": ref.as_json()}
+            for label, conf in (("configured", station), ("default", cfg)):
+                m = measure_capture(imported.capture, conf)
+                out: dict[str, Any] = {
+                    "status": m.status,
+                    "reason": m.reason.slug if m.status != "ok" else "",
+                }
+                if m.status == "ok" and m.dims is not None:
+                    d = m.dims
+                    dev = {
+                        "length_pct": 100.0 * (d.length_mm - ref.length_mm) / ref.length_mm,
+                        "width_pct": 100.0 * (d.width_mm - ref.width_mm) / ref.width_mm,
+                        "height_mm": d.height_mm - ref.height_mm,
+                    }
+                    within = all(abs(v) <= REAL_TOLERANCE[k] for k, v in dev.items())
+                    out.update(
+                        length_mm=round(d.length_mm, 1),
+                        width_mm=round(d.width_mm, 1),
+                        height_mm=round(d.height_mm, 1),
+                        deviation={k: round(v, 2) for k, v in dev.items()},
+                        within_tolerance=within,
+                        wrong_ok=(not c["whole"]) or not within,
+                    )
+                else:
+                    out.update(message=m.message, wrong_ok=False)
+                if m.dims is not None and m.dims.quality is not None:
+                    out.update(m.dims.quality.as_json())
+                row[label] = out
+            rows.append(row)
+    whole = [r for r in rows if r["whole"]]
+    return {
+        "root": str(root),
+        "station_config": manifest.get("station_config", {}),
+        "tolerance": REAL_TOLERANCE,
+        "rows": rows,
+        "wrong_ok": sum(1 for r in rows for k in ("configured", "default") if r[k]["wrong_ok"]),
+        "whole_measured": sum(1 for r in whole if r["configured"]["status"] == "ok"),
+        "whole": len(whole),
+        "not_whole_rejected": sum(1 for r in rows if not r["whole"] and r["configured"]["status"] != "ok"),
+        "not_whole": len(rows) - len(whole),
+    }

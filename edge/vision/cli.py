@@ -181,16 +181,28 @@ def bench_accuracy_cmd(
     count: Annotated[
         int, typer.Option("--count", help="Random bags besides the paper's 21.", min=0, max=1000)
     ] = 40,
+    bands: Annotated[
+        int,
+        typer.Option(
+            "--bands", help="Bags per rail-radius band (0.5-0.75, 0.75-1.0, 1.0-1.2 m).", min=0, max=500
+        ),
+    ] = 30,
     cut: Annotated[
         int, typer.Option("--cut", help="Cut-off bags that must be rejected.", min=0, max=200)
     ] = 8,
     seed: Annotated[int, typer.Option("--seed")] = 2024,
+    real: Annotated[
+        Path | None,
+        typer.Option("--real", help="Directory of real clouds with clouds.json (default: the repository's)."),
+    ] = None,
+    no_real: Annotated[bool, typer.Option("--no-real", help="Skip the real clouds.")] = False,
     config: Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")] = None,
 ) -> None:
-    """Accuracy on simulated bags beside the paper's figures (Table 4), per orientation."""
+    """Accuracy on simulated bags beside the paper's figures (Table 4), per orientation, per range band
+    and per evidence kind; how well the uncertainty is calibrated; and the real clouds."""
     from edge.config import load_config
     from edge.log import configure_logging
-    from edge.vision.bench import PAPER, TARGET, bench_accuracy, format_accuracy
+    from edge.vision.bench import PAPER, REALDATA_DIR, TARGET, bench_accuracy, bench_real, format_accuracy
 
     layout = _parse_angles(angles)
     try:
@@ -205,11 +217,22 @@ def bench_accuracy_cmd(
         seed,
         cfg,
         progress=None if as_json else (lambda it: track(list(it), description="measuring")),
+        band_count=bands,
     )
+    root = real or REALDATA_DIR
+    if not no_real:
+        if (root / "clouds.json").is_file():
+            try:
+                summary["real"] = bench_real(root, cfg)
+            except EdgeError as exc:
+                raise _fail(str(exc)) from None
+        elif real is not None:
+            raise _fail(f"--real {real}: no clouds.json in it")
     if as_json:
         typer.echo(json.dumps(summary))
         return
-    table = Table(title=f"accuracy, angles {','.join(f'{a:g}' for a in layout)}")
+    con = Console()
+    table = Table(title=f"accuracy, angles {','.join(f'{a:g}' for a in layout)} (bags published ok)")
     for col in (
         "group",
         "dim",
@@ -225,18 +248,73 @@ def bench_accuracy_cmd(
         table.add_column(col)
     for row in format_accuracy(summary):
         table.add_row(*row)
-    con = Console()
     con.print(table)
+    cal = Table(title="uncertainty: residuals within 1σ / 2σ (every bag measured; published ok)")
+    for col in ("dim", "n", "within 1σ", "within 2σ", "median σ mm", "published: 1σ", "2σ"):
+        cal.add_column(col)
+    for d, c in summary["calibration"].items():
+        p = summary["calibration_published"][d]
+        if c.get("n"):
+            cal.add_row(
+                d, str(c["n"]), f"{100 * c['within_1_sigma']:.0f} %", f"{100 * c['within_2_sigma']:.0f} %",
+                f"{c['median_sigma_mm']:.2f}",
+                f"{100 * p['within_1_sigma']:.0f} %" if p.get("n") else "",
+                f"{100 * p['within_2_sigma']:.0f} %" if p.get("n") else "",
+            )  # fmt: skip
+    con.print(cal)
     con.print(
-        f"measurable {summary['measured_ok']}/{summary['measurable']} measured; wrongly rejected: "
-        f"{summary['wrongly_rejected'] or 'none'}; cut-off rejected {summary['cut_off_rejected']}/"
-        f"{summary['cut_off']}; median {summary['median_ms_total']:.0f} ms per capture"
+        f"measurable {summary['measured_ok']}/{summary['measurable']} published ok "
+        f"({100 * summary['yield']:.0f} %), {len(summary['low_confidence'])} rejected as low_confidence; "
+        f"wrongly rejected: {summary['wrongly_rejected'] or 'none'}; cut-off rejected "
+        f"{summary['cut_off_rejected']}/{summary['cut_off']}; "
+        f"median {summary['median_ms_total']:.0f} ms per capture"
     )
+    w1 = TARGET["within_1_sigma"]
     con.print(
-        f"target: accuracy ≥ {TARGET['accuracy_pct']} %, RMSE ≤ {TARGET['rmse_mm']}, max ≤ "
-        f"{TARGET['max_residual_mm']} → {'MET' if summary['meets_target'] else 'NOT MET'}; "
+        f"target per band: accuracy ≥ {TARGET['accuracy_pct']} %, "
+        f"RMSE ≤ {TARGET['rmse_mm']['length']:g} mm, "
+        f"max ≤ {'/'.join(f'{v:g}' for v in TARGET['max_residual_mm'].values())} mm; uncertainty "
+        f"{100 * w1[0]:.0f}-{100 * w1[1]:.0f} % within 1σ, "
+        f"≥ {100 * TARGET['within_2_sigma']:.0f} % within 2σ → "
+        f"{'MET' if summary['meets_target'] else 'NOT MET'} "
+        f"(bands {summary['bands_meet_target']}, calibration {summary['calibration_meets_target']}); "
         f"paper max residual {PAPER['max_residual_mm']}"
     )
+    real_summary = summary.get("real")
+    if real_summary:
+        rt = Table(title=f"real clouds ({real_summary['root']}), configured {real_summary['station_config']}")
+        for col in (
+            "cloud",
+            "whole",
+            "status",
+            "L mm (ref)",
+            "W mm (ref)",
+            "H mm (ref)",
+            "dev L/W %, H mm",
+            "±σ mm",
+            "default config",
+        ):
+            rt.add_column(col)
+        for r in real_summary["rows"]:
+            c, ref = r["configured"], r["reference"]
+            if c["status"] == "ok":
+                cells = [f"{c[f'{d}_mm']:.1f} ({ref[f'{d}_mm']:.1f})" for d in ("length", "width", "height")]
+                dev = c["deviation"]
+                devs = f"{dev['length_pct']:+.1f} / {dev['width_pct']:+.1f}, {dev['height_mm']:+.1f}"
+            else:
+                cells = ["", "", ""]
+                devs = f"{c['reason']}: {c.get('message', '')}"[:60]
+            sig = "/".join(f"{v:.1f}" for v in c.get("uncertainty_mm", {}).values())
+            default = r["default"]["status"] + (
+                f" {r['default']['reason']}" if r["default"]["reason"] else ""
+            )
+            rt.add_row(r["name"], "yes" if r["whole"] else "no", c["status"], *cells, devs, sig, default)
+        con.print(rt)
+        con.print(
+            f"real clouds: {real_summary['whole_measured']}/{real_summary['whole']} whole boxes measured, "
+            f"{real_summary['not_whole_rejected']}/{real_summary['not_whole']} cut rejected, "
+            f"wrong ok results: {real_summary['wrong_ok']}"
+        )
 
 
 def bench_pipeline_cmd(
@@ -267,9 +345,113 @@ def bench_pipeline_cmd(
     Console().print(table)
 
 
-def register(app: typer.Typer, bench_app: typer.Typer) -> None:
-    """Add the vision commands to the top-level app and its `bench` group."""
+def capture_import(
+    sources: Annotated[
+        list[Path],
+        typer.Argument(
+            help="Recordings, one view each: .ply/.pcd point clouds, .png uint16 depth (with --intrinsics), "
+            ".db3/.bag RealSense recordings."
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Directory to write the capture into (edge-capture/1).")],
+    floor: Annotated[
+        Path | None,
+        typer.Option(
+            "--floor", help="A recording of the empty floor (belt) from the same camera: places the view."
+        ),
+    ] = None,
+    intrinsics: Annotated[
+        Path | None,
+        typer.Option("--intrinsics", help="JSON: width, height, fx, fy, cx (ppx), cy (ppy)[, depth_scale]."),
+    ] = None,
+    axes: Annotated[
+        str,
+        typer.Option("--axes", help="A cloud's camera axes: auto, opencv (z forward) or opengl (z back)."),
+    ] = "auto",
+    depth_scale: Annotated[
+        float | None,
+        typer.Option("--depth-scale", help="Metres per unit of a depth PNG (default 0.001).", min=1e-7),
+    ] = None,
+    frames: Annotated[
+        int, typer.Option("--frames", help="RealSense: per-pixel median of this many frames.", min=1, max=300)
+    ] = 15,
+    pose: Annotated[
+        Path | None,
+        typer.Option("--pose", help="JSON: a 4×4 camera_to_world matrix, or a list, one per view."),
+    ] = None,
+    angles: Annotated[
+        str | None,
+        typer.Option(
+            "--angles", help="Rail angles of the views, e.g. -60,0,60: measured with the station rig config."
+        ),
+    ] = None,
+    centre: Annotated[
+        str,
+        typer.Option("--centre", help="Where a floor-placed view's station centre goes: object or axis."),
+    ] = "object",
+    as_json: Annotated[bool, typer.Option("--json", help="Print what was written as JSON.")] = False,
+) -> None:
+    """Import real recordings as a capture `edge measure` and the replay camera read."""
+    from edge.log import configure_logging
+    from edge.vision.recordings.base import ReadOptions, read_intrinsics_json
+    from edge.vision.recordings.importer import ImportRequest, import_capture, read_poses_json
+
+    configure_logging("warning", "json")
+    if axes not in ("auto", "opencv", "opengl"):
+        raise _fail(f"--axes {axes!r}: expected auto, opencv or opengl")
+    if centre not in ("object", "axis"):
+        raise _fail(f"--centre {centre!r}: expected object or axis")
+    if pose is not None and angles is not None:
+        raise _fail("--pose and --angles both place the views; give one")
+    try:
+        intr, file_scale = read_intrinsics_json(intrinsics) if intrinsics is not None else (None, None)
+        options = ReadOptions(
+            intrinsics=intr,
+            axes=axes,  # type: ignore[arg-type]
+            depth_scale=depth_scale if depth_scale is not None else file_scale,
+            frames=frames,
+        )
+        req = ImportRequest(
+            sources=list(sources),
+            out=out,
+            options=options,
+            floor=floor,
+            poses=read_poses_json(pose) if pose is not None else None,
+            angles_deg=list(_parse_angles(angles)) if angles is not None else None,
+            centre=centre,  # type: ignore[arg-type]
+        )
+        result = import_capture(req)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    cap = result.capture
+    i = cap.intrinsics
+    summary = {
+        "capture": str(result.directory),
+        "frames": [{"angle_deg": f.angle_deg, "depth": f.name} for f in cap.frames],
+        "intrinsics": i.as_dict(),
+        **{k: v for k, v in cap.extra.items() if k != "imported"},
+        **result.provenance,
+    }
+    if as_json:
+        typer.echo(json.dumps(summary))
+        return
+    typer.echo(
+        f"{result.directory}: {len(cap.frames)} view(s) at "
+        f"{', '.join(f'{f.angle_deg:g}' for f in cap.frames)} deg, {i.width}×{i.height} px, fx {i.fx:g}"
+    )
+    typer.echo(f"  pose: {result.provenance['pose']}")
+    for key in ("station_centre", "floor_rms_mm", "camera_height_m"):
+        if key in result.provenance:
+            typer.echo(f"  {key.replace('_', ' ')}: {result.provenance[key]}")
+    if "depth_noise_mm_at_1m" in cap.extra:
+        typer.echo(f"  depth noise read off the floor: {cap.extra['depth_noise_mm_at_1m']} mm at 1 m")
+    typer.echo(f"measure it with: edge measure {result.directory}")
+
+
+def register(app: typer.Typer, bench_app: typer.Typer, capture_app: typer.Typer) -> None:
+    """Add the vision commands to the top-level app, its `bench` group and its `capture` group."""
     app.command("sim-scene")(sim_scene)
+    capture_app.command("import")(capture_import)
     app.command("measure")(measure)
     bench_app.command("accuracy")(bench_accuracy_cmd)
     bench_app.command("pipeline")(bench_pipeline_cmd)

@@ -83,13 +83,68 @@ def test_bad_arguments_exit_2_with_a_message(tmp_path: Path) -> None:
 
 def test_bench_accuracy_json_on_a_tiny_set() -> None:
     r = runner.invoke(
-        app, ["bench", "accuracy", "--json", "--count", "1", "--cut", "1", "--angles", "-60,0,60"]
-    )
+        app,
+        ["bench", "accuracy", "--json", "--count", "1", "--bands", "1", "--cut", "1", "--angles", "-60,0,60",
+         "--no-real"],
+    )  # fmt: skip
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
-    assert s["cases"] == 21 + 1 + 1 and s["cut_off"] == 1
+    assert s["cases"] == 21 + 1 + 1 + 3 and s["cut_off"] == 1 and "real" not in s
     for d in ("length", "width", "height"):
         assert {"accuracy_pct", "rmse_mm", "max_residual_mm", "bias_mm", "r2"} <= set(s["stats"]["all"][d])
+        assert {"within_1_sigma", "within_2_sigma", "median_sigma_mm"} <= set(s["calibration"][d])
+    assert set(s["bands_meet_target"]) <= {"0.50-0.75 m", "0.75-1.00 m", "1.00-1.20 m"}
+    assert set(s["by_evidence"]) <= {"seen_face", "free_space", "model"}
+    case = next(c for c in s["per_case"] if c["status"] == "ok")
+    assert set(case["evidence"]) == set(case["uncertainty_mm"]) == {"length", "width", "height"}
+    assert 0.0 <= s["yield"] <= 1.0 and s["measured_ok"] + len(s["low_confidence"]) <= s["measurable"]
+
+
+def test_capture_import_of_a_real_cloud_then_measure(tmp_path: Path) -> None:
+    from edge.vision.bench import REALDATA_DIR
+
+    out = tmp_path / "box"
+    r = runner.invoke(
+        app,
+        ["capture", "import", str(REALDATA_DIR / "calibration" / "box.ply"), "--floor",
+         str(REALDATA_DIR / "calibration" / "calibration.ply"), "--out", str(out)],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert "1 view(s) at -29.3 deg" in r.stdout and "the empty-floor recording" in r.stdout
+    assert f"measure it with: edge measure {out}" in r.stdout
+    cfg = tmp_path / "rigid.toml"
+    cfg.write_text('[vision]\nbag_shape = "rigid"\nmax_uncertainty_mm = 8.0\n')
+    r = runner.invoke(app, ["measure", "--json", "--config", str(cfg), str(out)])
+    assert r.exit_code == 0, r.output
+    row = json.loads(r.stdout)
+    assert row["status"] == "ok" and 600 < row["length_mm"] < 670 and row["evidence"]["height"] == "seen_face"
+    r = runner.invoke(
+        app,
+        ["capture", "import", "--json", str(REALDATA_DIR / "example_1.ply"), "--out", str(tmp_path / "e1")],
+    )
+    doc = json.loads(r.stdout)
+    assert doc["frames"][0]["depth"] == "depth_0.png" and doc["depth_noise_mm_at_1m"] > 0
+    assert doc["views"][0]["source"].endswith("example_1.ply")
+
+
+def test_capture_import_bad_input_exits_2_naming_the_problem(tmp_path: Path) -> None:
+    (tmp_path / "x.ply").write_text("not a cloud")
+    x, out = str(tmp_path / "x.ply"), ["--out", str(tmp_path / "o")]
+    cases = [
+        (["capture", "import", x, *out], "x.ply: no points"),
+        (["capture", "import", str(tmp_path / "nope.ply"), *out], "nope.ply: recording not found"),
+        (["capture", "import", x, *out, "--axes", "up"], "--axes 'up'"),
+        (["capture", "import", x, *out, "--angles", "0", "--pose", str(tmp_path / "p.json")],
+         "--pose and --angles both place the views"),
+        (["capture", "import", str(tmp_path / "d.png"), *out, "--intrinsics", str(tmp_path / "none.json")],
+         "none.json: intrinsics file not found"),
+        (["capture"], "edge capture needs --out DIR"),
+    ]  # fmt: skip
+    for args, message in cases:
+        r = runner.invoke(app, args)
+        assert r.exit_code == 2, (args, r.output)
+        assert message in r.stderr, (message, r.stderr)
+        assert "Traceback" not in r.output
 
 
 def test_bench_pipeline_json_splits_per_view_stages_from_what_follows_the_last_view() -> None:
