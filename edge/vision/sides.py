@@ -42,10 +42,10 @@ BULGE_MAX_REL = 0.5
 BULGE_REL = 0.4  # the height the free-space bound is taken at
 # Systematic floors on the uncertainty (m): what band statistics and point counts do not see, calibrated
 # on simulated scenes (docs/benchmarks.md, "Uncertainty").
-SEEN_FLOOR_M = 0.0009
+SEEN_FLOOR_M = 0.00075
 # Depth noise is partly correlated over neighbouring pixels (a D4xx's errors come in patches), so a band
 # of a few dozen points keeps about this fraction of one point's noise, however many points it has.
-CORRELATED_NOISE_FRACTION = 0.5
+CORRELATED_NOISE_FRACTION = 0.4
 # A face band must have points on both outer thirds of the strip (beyond ±SPAN_HALF), SPAN_SHARE each.
 SPAN_HALF = 1.0 / 3.0
 SPAN_SHARE = 0.15
@@ -216,15 +216,15 @@ def shoulder_extension_m(
 #: simulator's bags of a training seed set (not the bench's; docs/benchmarks.md, "Uncertainty").
 #: Rows: (incidence up to deg, lowest band up to, fraction, sigma); the first row that fits applies.
 SOFT_FRACTION_TABLE: tuple[tuple[float, float, float, float], ...] = (
-    (65.0, 0.46, 0.11, 0.17),
-    (65.0, 0.60, 0.18, 0.15),
+    (65.0, 0.46, 0.11, 0.15),
+    (65.0, 0.60, 0.18, 0.14),
     (65.0, 1.01, 0.50, 0.29),
-    (75.0, 0.46, 0.08, 0.16),
-    (75.0, 0.60, 0.14, 0.12),
+    (75.0, 0.46, 0.08, 0.14),
+    (75.0, 0.60, 0.14, 0.11),
     (75.0, 1.01, 0.50, 0.29),
-    (181.0, 0.46, 0.37, 0.17),
-    (181.0, 0.60, 0.43, 0.18),
-    (181.0, 1.01, 0.62, 0.13),
+    (181.0, 0.46, 0.37, 0.15),
+    (181.0, 0.60, 0.43, 0.16),
+    (181.0, 1.01, 0.62, 0.12),
 )
 SOFT_UNBOUNDED_M = 0.010  # a soft side neither seen nor bounded could bulge this much further (1 σ)
 
