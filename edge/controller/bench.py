@@ -1,6 +1,6 @@
 """Station benchmarks (commands, not timed tests): `edge bench modbus` and `edge bench soak`.
 
-* modbus: a second *process* polls the Modbus server (FC3, the 21-register result block) every
+* modbus: a second *process* polls the Modbus server (FC3, the whole result block) every
   ``interval_ms`` while the simulated station measures bags; p50/p99/max latency overall and
   restricted to the moments a measurement was running, plus software time per bag.
 * soak: many bags with random faults at time scale 0; counts lost, duplicated and unacknowledged

@@ -13,6 +13,7 @@ from typing import Annotated, Any
 import typer
 
 from edge.errors import EdgeError
+from edge.results import Evidence, Quality, ReasonCode
 
 
 def _fail(message: str) -> typer.Exit:
@@ -155,16 +156,46 @@ def _run_sim(
         raise typer.Exit(130) from None
 
 
+#: How the tables abbreviate an `Evidence` (the JSON and CSV carry the full slug).
+EVIDENCE_ABBREVIATIONS: dict[Evidence, str] = {
+    Evidence.NONE: "none",
+    Evidence.SEEN_FACE: "face",
+    Evidence.FREE_SPACE: "free",
+    Evidence.MODEL: "model",
+}
+
+
+def dimension_cells(values_mm: tuple[float | None, ...], quality: Quality | None) -> list[str]:
+    """L, W, H as the tables show them: ``412.3 ±2.1`` (value, then 1-sigma uncertainty, each only
+    when known; a low_confidence rejection shows the uncertainty alone)."""
+    sigmas = [None] * len(values_mm) if quality is None else [q.uncertainty_mm for _, q in quality]
+    cells = []
+    for v, sigma in zip(values_mm, sigmas, strict=True):
+        parts = ([] if v is None else [f"{v:.1f}"]) + ([] if sigma is None else [f"±{sigma:.1f}"])
+        cells.append(" ".join(parts))
+    return cells
+
+
+def evidence_cell(quality: Quality | None) -> str:
+    """What L, W and H rest on, abbreviated: ``face/face/model``; empty when not known."""
+    if quality is None:
+        return ""
+    return "/".join(EVIDENCE_ABBREVIATIONS[q.evidence] for _, q in quality)
+
+
 def print_table(summary: Any) -> None:
-    """True vs measured sizes, accuracy and cycle time, as `edge run --bags N` ends."""
+    """True vs measured sizes, uncertainty, accuracy and cycle time, as `edge run --bags N` ends."""
     from rich.console import Console
     from rich.table import Table
 
     t = Table(title="Simulated station: true vs measured (mm)")
-    for col in ("bag", "seq", "status", "true L×W×H", "measured L×W×H", "error L/W/H", "cycle s", "fault"):
-        t.add_column(col, justify="right" if col not in ("status", "fault") else "left")
+    cols = ("bag", "seq", "status", "true L×W×H", "measured L×W×H", "error L/W/H", "±1σ L/W/H", "evidence")
+    for col in (*cols, "cycle s", "fault"):
+        t.add_column(col, justify="left" if col in ("status", "evidence", "fault") else "right")
     acc: dict[str, list[float]] = {"L": [], "W": [], "H": []}
+    sigma: dict[str, list[float]] = {"L": [], "W": [], "H": []}
     cycles = []
+    low_confidence = 0
     for r in summary.rows:
         true = "—" if r.true_mm is None else "×".join(f"{v:.1f}" for v in r.true_mm)
         meas = "—" if r.measured_mm is None else "×".join(f"{v:.1f}" for v in r.measured_mm)
@@ -174,20 +205,39 @@ def print_table(summary: Any) -> None:
             err = "/".join(f"{d:+.1f}" for d in diffs)
             for k, m, tv in zip("LWH", r.measured_mm, r.true_mm, strict=True):
                 acc[k].append(100.0 * (1.0 - abs(m - tv) / tv))
+        sig = "—"
+        if r.quality is not None:
+            sig = "±" + "/".join(f"{q.uncertainty_mm:.1f}" for _, q in r.quality)
+            if r.status == "ok":
+                for k, (_, q) in zip("LWH", r.quality, strict=True):
+                    sigma[k].append(q.uncertainty_mm)
+        low_confidence += r.reason == ReasonCode.LOW_CONFIDENCE.slug
         status = r.status if r.status == "ok" else f"{r.status} ({r.reason})"
         cycles.append(r.cycle_s)
         t.add_row(
-            str(r.bag), str(r.sequence), status, true, meas, err, f"{r.cycle_s:.1f}", ",".join(r.faults)
+            str(r.bag),
+            str(r.sequence),
+            status,
+            true,
+            meas,
+            err,
+            sig,
+            evidence_cell(r.quality) or "—",
+            f"{r.cycle_s:.1f}",
+            ",".join(r.faults),
         )
-    console = Console(width=None if sys.stdout.isatty() else 150)
+    console = Console(width=None if sys.stdout.isatty() else 160)
     console.print(t)
     parts = []
     for k, vals in acc.items():
         if vals:
             parts.append(f"{k} {sum(vals) / len(vals):.2f} %")
+    sigmas = [f"{k} {sum(v) / len(v):.1f}" for k, v in sigma.items() if v]
     c = summary.journal_counts
     console.print(
         f"mean accuracy (ok bags): {', '.join(parts) or 'n/a'}; "
+        f"mean ±1σ (ok bags): {' / '.join(sigmas) + ' mm' if sigmas else 'n/a'}; "
+        f"rejected as low_confidence: {low_confidence} of {len(summary.rows)} bags; "
         f"mean cycle time {sum(cycles) / max(1, len(cycles)):.1f} s (station clock); "
         f"journal: {c.get('ok', 0)} ok, {c.get('rejected', 0)} rejected, {c.get('failed', 0)} failed, "
         f"{c.get('pending', 0)} pending, {c.get('unacked', 0)} unacknowledged; state dir {summary.state_dir}"
@@ -249,13 +299,14 @@ def history(
         w = csv.DictWriter(sys.stdout, fieldnames=list(HISTORY_KEYS), lineterminator="\n")
         w.writeheader()
         for r in records:
-            w.writerow(r.as_json())
+            w.writerow(r.as_row())
         return
     from rich.console import Console
     from rich.table import Table
 
     t = Table(title=f"journal {path} ({len(records)} records)")
-    for col in ("seq", "arrived (UTC)", "status", "reason", "L mm", "W mm", "H mm", "cycle s", "acked"):
+    cols = ("seq", "arrived (UTC)", "status", "reason", "L mm", "W mm", "H mm", "evidence L/W/H", "cycle s")
+    for col in (*cols, "acked"):
         t.add_column(col)
     for r in records:
         j = r.as_json()
@@ -264,7 +315,8 @@ def history(
             r.arrived_at[:23],
             j["status"],
             r.reason or "",
-            *(f"{v:.1f}" if v is not None else "" for v in (r.length_mm, r.width_mm, r.height_mm)),
+            *dimension_cells((r.length_mm, r.width_mm, r.height_mm), r.quality),
+            evidence_cell(r.quality),
             f"{(r.cycle_time_ms or 0) / 1000:.1f}",
             "yes" if r.acked else "no",
         )

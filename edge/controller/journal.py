@@ -10,6 +10,9 @@ Rules (each one a test in tests/controller/test_journal.py):
   if rows were deleted.  The PLC sees them modulo 65535 (`wire_sequence`; 0 means "no result").
 * A result is final in the journal (committed with ``synchronous=FULL``) before it is published;
   results not yet acknowledged are published again, oldest first, after a restart.
+* A journal written by an older release is migrated in place when it is opened (`MIGRATIONS`, in
+  the same transaction that checks the schema), so an upgraded station keeps its history and its
+  sequence numbers; a journal from a newer release is refused, never rewritten.
 
 The database runs in one worker thread (sqlite3 objects stay on the thread that made them); the
 async `Journal` is the station's handle, `JournalDb` the synchronous core the CLI also reads.
@@ -29,13 +32,27 @@ from typing import Any, TypeVar
 
 from edge.errors import EdgeError
 from edge.fieldbus.base import SEQUENCE_MAX
-from edge.results import ReasonCode, ResultStatus
+from edge.log import get_logger
+from edge.results import DIMENSIONS, DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
 
 _T = TypeVar("_T")
 
-SCHEMA_VERSION = 1
+log = get_logger("journal")
 
-_SCHEMA = """
+SCHEMA_VERSION = 2
+
+#: Per dimension, how it is known (schema 2): the `Evidence` slug and the 1-sigma uncertainty in mm,
+#: both NULL when the result carries no quality.  One list, for the new table and the migration.
+_QUALITY_COLUMNS: tuple[tuple[str, str], ...] = tuple(
+    col
+    for d in DIMENSIONS
+    for col in (
+        (f"{d}_evidence", "TEXT"),
+        (f"{d}_uncertainty_mm", f"REAL CHECK ({d}_uncertainty_mm IS NULL OR {d}_uncertainty_mm >= 0)"),
+    )
+)
+
+_SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS results (
     sequence      INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -53,10 +70,19 @@ CREATE TABLE IF NOT EXISTS results (
     cycle_time_ms INTEGER,
     capture_id    TEXT,
     published_at  TEXT,
-    acked_at      TEXT
+    acked_at      TEXT,
+    {", ".join(f"{name} {decl}" for name, decl in _QUALITY_COLUMNS)}
 );
 CREATE INDEX IF NOT EXISTS results_unacked ON results (sequence) WHERE acked_at IS NULL;
 """
+
+_SET_QUALITY = ", ".join(f"{name}=?" for name, _ in _QUALITY_COLUMNS)
+
+#: The statements that take a journal from schema N to N + 1, run in order in the transaction that
+#: opens it.  A migration only adds (columns default to NULL): rows and sequences stay as they were.
+MIGRATIONS: dict[int, tuple[str, ...]] = {
+    1: tuple(f"ALTER TABLE results ADD COLUMN {name} {decl}" for name, decl in _QUALITY_COLUMNS),
+}
 
 STATUS_NAMES = {ResultStatus.OK: "ok", ResultStatus.REJECTED: "rejected", ResultStatus.FAILED: "failed"}
 STATUS_BY_NAME = {v: k for k, v in STATUS_NAMES.items()}
@@ -97,6 +123,7 @@ class Record:
     capture_id: str | None
     published_at: str | None
     acked_at: str | None
+    quality: Quality | None = None  # evidence and 1-sigma uncertainty per dimension, when measured
 
     @property
     def acked(self) -> bool:
@@ -126,7 +153,26 @@ class Record:
             "acked_at": self.acked_at,
             "source": self.source,
             "capture_id": self.capture_id,
+            **_quality_json(self.quality),
         }
+
+    def as_row(self) -> dict[str, Any]:
+        """The flat row of `edge history --csv` (keys `HISTORY_KEYS`): `as_json` with the ``evidence``
+        and ``uncertainty_mm`` objects spread into one column per dimension (``length_evidence``...)."""
+        row: dict[str, Any] = {}
+        for key, value in self.as_json().items():
+            if key in _QUALITY_KEYS:
+                row.update({f"{d}_{key}": None if value is None else value[d] for d in DIMENSIONS})
+            else:
+                row[key] = value
+        return row
+
+
+_QUALITY_KEYS = ("evidence", "uncertainty_mm")  # the keys of `Quality.as_json`
+
+
+def _quality_json(quality: Quality | None) -> dict[str, Any]:
+    return quality.as_json() if quality is not None else dict.fromkeys(_QUALITY_KEYS)
 
 
 HISTORY_KEYS = (
@@ -147,8 +193,10 @@ HISTORY_KEYS = (
     "acked_at",
     "source",
     "capture_id",
+    *(f"{d}_{key}" for key in _QUALITY_KEYS for d in DIMENSIONS),
 )
-"""The keys of `Record.as_json`, in order (the CSV columns of `edge history --csv`)."""
+"""The keys of `Record.as_row`, in order: the CSV columns of `edge history --csv` (those of
+`Record.as_json`, with its ``evidence`` and ``uncertainty_mm`` objects one column per dimension)."""
 
 
 @dataclass(frozen=True)
@@ -164,6 +212,7 @@ class Outcome:
     volume_l: float | None = None
     cycle_time_ms: int = 0
     capture_id: str | None = None
+    quality: Quality | None = None
 
     def __post_init__(self) -> None:
         if self.status not in STATUS_NAMES:
@@ -193,16 +242,15 @@ class JournalDb:
             self._db.execute("PRAGMA synchronous=FULL")
             self._db.execute("PRAGMA busy_timeout=5000")
             with self._tx():
+                # On an existing file the tables keep their columns; `_migrate` adds what is missing.
                 for stmt in _SCHEMA.strip().split(";"):
                     if stmt.strip():
                         self._db.execute(stmt)
                 row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
                 if row is None:
                     self._db.execute("INSERT INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
-                elif row[0] != str(SCHEMA_VERSION):
-                    raise JournalError(
-                        f"{self.path}: journal schema {row[0]} is not the supported {SCHEMA_VERSION}"
-                    )
+                else:
+                    self._migrate(row[0])
             self._db.execute("PRAGMA quick_check").fetchone()
         except sqlite3.DatabaseError as exc:
             self._db.close()
@@ -213,6 +261,23 @@ class JournalDb:
 
     def __repr__(self) -> str:
         return f"<JournalDb {self.path}>"
+
+    def _migrate(self, found: str) -> None:
+        """Bring a journal of an older schema up to `SCHEMA_VERSION` (inside the opening transaction,
+        so a failure leaves the file as it was); refuse one this release does not know."""
+        try:
+            version = int(found)
+        except ValueError:
+            version = 0
+        if not 1 <= version <= SCHEMA_VERSION:
+            raise JournalError(f"{self.path}: journal schema {found} is not the supported {SCHEMA_VERSION}")
+        if version == SCHEMA_VERSION:
+            return
+        for v in range(version, SCHEMA_VERSION):
+            for stmt in MIGRATIONS[v]:
+                self._db.execute(stmt)
+        self._db.execute("UPDATE meta SET value=? WHERE key='schema'", (str(SCHEMA_VERSION),))
+        log.info("journal_migrated", path=str(self.path), from_schema=version, to_schema=SCHEMA_VERSION)
 
     @contextlib.contextmanager
     def _tx(self) -> Iterator[None]:
@@ -243,7 +308,7 @@ class JournalDb:
         with self._write(f"finalise sequence {sequence}"), self._tx():
             cur = self._db.execute(
                 "UPDATE results SET final=1, finished_at=?, status=?, reason=?, message=?, length_mm=?, "
-                "width_mm=?, height_mm=?, volume_l=?, cycle_time_ms=?, capture_id=? "
+                f"width_mm=?, height_mm=?, volume_l=?, cycle_time_ms=?, capture_id=?, {_SET_QUALITY} "
                 "WHERE sequence=? AND final=0",
                 (
                     _now(),
@@ -256,6 +321,7 @@ class JournalDb:
                     outcome.volume_l,
                     outcome.cycle_time_ms,
                     outcome.capture_id,
+                    *_quality_columns(outcome.quality),
                     sequence,
                 ),
             )
@@ -306,14 +372,14 @@ class JournalDb:
 
     def get(self, sequence: int) -> Record | None:
         row = self._db.execute("SELECT * FROM results WHERE sequence=?", (sequence,)).fetchone()
-        return None if row is None else _record(row)
+        return None if row is None else _record(row, self.path)
 
     def unacked(self) -> list[Record]:
         """Final results the PLC has not acknowledged, oldest first (the publish queue)."""
         rows = self._db.execute(
             "SELECT * FROM results WHERE final=1 AND acked_at IS NULL ORDER BY sequence"
         ).fetchall()
-        return [_record(r) for r in rows]
+        return [_record(r, self.path) for r in rows]
 
     def history(self, since: datetime | None = None) -> list[Record]:
         try:
@@ -326,7 +392,7 @@ class JournalDb:
                 ).fetchall()
         except sqlite3.DatabaseError as exc:
             raise JournalError(f"{self.path}: cannot read the journal ({exc})") from None
-        return [_record(r) for r in rows]
+        return [_record(r, self.path) for r in rows]
 
     def last_sequence(self) -> int:
         row = self._db.execute("SELECT seq FROM sqlite_sequence WHERE name='results'").fetchone()
@@ -346,7 +412,34 @@ class JournalDb:
         return out
 
 
-def _record(row: sqlite3.Row) -> Record:
+def _quality_columns(quality: Quality | None) -> list[str | float | None]:
+    """The `_QUALITY_COLUMNS` values for a quality (all NULL for none)."""
+    if quality is None:
+        return [None] * len(_QUALITY_COLUMNS)
+    return [v for _, q in quality for v in (q.evidence.slug, q.uncertainty_mm)]
+
+
+def _quality(row: sqlite3.Row, path: Path) -> Quality | None:
+    """The row's quality: None when its quality columns are all NULL; a `JournalError` naming the
+    sequence when they are half filled or hold values no release writes."""
+    values = {name: row[name] for name, _ in _QUALITY_COLUMNS}
+    if all(v is None for v in values.values()):
+        return None
+    seq = row["sequence"]
+    missing = [name for name, v in values.items() if v is None]
+    if missing:
+        raise JournalError(f"{path}: sequence {seq} has a partial quality ({', '.join(missing)} empty)")
+    parts = []
+    for d in DIMENSIONS:
+        evidence, sigma = values[f"{d}_evidence"], values[f"{d}_uncertainty_mm"]
+        try:
+            parts.append(DimensionQuality(Evidence.from_slug(str(evidence)), float(sigma)))
+        except (ValueError, TypeError) as exc:
+            raise JournalError(f"{path}: sequence {seq} has a bad {d} quality: {exc}") from None
+    return Quality(*parts)
+
+
+def _record(row: sqlite3.Row, path: Path) -> Record:
     return Record(
         sequence=int(row["sequence"]),
         arrived_at=row["arrived_at"],
@@ -364,6 +457,7 @@ def _record(row: sqlite3.Row) -> Record:
         capture_id=row["capture_id"],
         published_at=row["published_at"],
         acked_at=row["acked_at"],
+        quality=_quality(row, path),
     )
 
 

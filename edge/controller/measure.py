@@ -26,7 +26,7 @@ from typing import Any, Literal
 from edge.config import StationConfig
 from edge.errors import EdgeError
 from edge.log import get_logger
-from edge.results import ReasonCode, ResultStatus
+from edge.results import Quality, ReasonCode, ResultStatus
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics
 
 log = get_logger("measure")
@@ -52,6 +52,9 @@ class MeasureOutcome:
     timings_ms: dict[str, float] = field(default_factory=dict)
     worker_ms: float = 0.0  # all the worker's time on this bag, views prepared during motion included
     finish_ms: float = 0.0  # the part after the last view was captured
+    # Evidence and 1-sigma uncertainty per dimension: for ok results, and for rejections that
+    # measured the bag (low_confidence, size_out_of_limits); None otherwise.
+    quality: Quality | None = None
 
 
 _worker_cfg: StationConfig | None = None
@@ -102,7 +105,7 @@ def add_view_in_worker(
 ) -> tuple[bool, float, float]:
     """Run one view's per-view stages: (done, wall-clock start, end).  Not done: the bag is then
     measured whole."""
-    from edge.vision.pipeline import prepare_view
+    from edge.vision.pipeline import prepare_view, top_view_angle_deg
 
     wall0 = time.time()
     bag = _worker_bag
@@ -110,7 +113,16 @@ def add_view_in_worker(
         return False, wall0, wall0
     t0 = time.perf_counter()
     try:
-        bag.views[index] = prepare_view(frame, index, intrinsics, _worker_cfg, _worker_roi, bag.axis_height_m)  # type: ignore[arg-type]
+        top = frame.angle_deg == top_view_angle_deg(_worker_cfg.rig.angles_deg)
+        bag.views[index] = prepare_view(
+            frame,
+            index,
+            intrinsics,
+            _worker_cfg,
+            _worker_roi,  # type: ignore[arg-type]
+            bag.axis_height_m,
+            detect=top,
+        )
     except EdgeError:
         return False, wall0, time.time()  # measure_capture reports the bad frame the documented way
     finally:
@@ -149,6 +161,7 @@ def _outcome(m: Any, worker_ms: float, finish_ms: float) -> MeasureOutcome:
 
     trim_heap()
     status = _STATUS[m.status]
+    quality = m.dims.quality if m.dims is not None else None
     if status is ResultStatus.OK and m.dims is not None:
         d = m.dims
         return MeasureOutcome(
@@ -162,10 +175,17 @@ def _outcome(m: Any, worker_ms: float, finish_ms: float) -> MeasureOutcome:
             m.timings_ms,
             worker_ms,
             finish_ms,
+            quality,
         )
     reason = m.reason if m.reason is not ReasonCode.NONE else ReasonCode.PIPELINE_ERROR
     return MeasureOutcome(
-        status, reason, m.message, timings_ms=m.timings_ms, worker_ms=worker_ms, finish_ms=finish_ms
+        status,
+        reason,
+        m.message,
+        timings_ms=m.timings_ms,
+        worker_ms=worker_ms,
+        finish_ms=finish_ms,
+        quality=quality,
     )
 
 

@@ -43,6 +43,7 @@ from edge.log import get_logger
 from edge.motion.drivers import open_rig
 from edge.motion.sim import SimAxisDriver, SimFault
 from edge.packml import Command, State
+from edge.results import Quality
 from edge.safety import build_supervisor
 from edge.safety.config import HeartbeatSource, SignalSource
 from edge.safety.signals import SignalTable, SignalValue
@@ -314,6 +315,7 @@ class BagRow:
     reason: str | None
     true_mm: tuple[float, float, float] | None
     measured_mm: tuple[float, float, float] | None
+    quality: Quality | None  # as journalled: ok bags, and rejections that measured the bag
     cycle_s: float
     software_ms: float
     measure_ms: float  # the worker's whole time on the bag, views prepared during motion included
@@ -621,6 +623,7 @@ class SimulatedStation:
                     reason=rec.reason,
                     true_mm=truth,  # type: ignore[arg-type]
                     measured_mm=meas,
+                    quality=rec.quality,
                     cycle_s=(rec.cycle_time_ms or 0) / 1000.0,
                     software_ms=rep.software_s * 1000.0,
                     measure_ms=rep.measure.worker_ms if rep.measure else 0.0,

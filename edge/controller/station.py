@@ -242,6 +242,7 @@ def to_result(rec: Record) -> Result:
         cycle_time_ms=min(int(rec.cycle_time_ms or 0), 0xFFFFFFFF),
         timestamp=ts,
         measured_volume_l=rec.volume_l,
+        quality=rec.quality,
     )
 
 
@@ -859,9 +860,11 @@ class Station:
             volume_l=round(m.volume_l, 3) if ok and m and m.volume_l is not None else None,
             cycle_time_ms=round((self.clock.now() - self._arrival_s) * 1000),
             capture_id=f"bag-{cmd.sequence:08d}",
+            quality=m.quality if m is not None else None,  # also a rejection's: which dimension failed
         )
         rec = await self.journal.finalise(cmd.sequence, outcome)
         self.last_result = rec
+        quality = rec.quality.as_json() if rec.quality is not None else {}
         log.info(
             "result_journalled",
             sequence=rec.sequence,
@@ -870,6 +873,8 @@ class Station:
             length_mm=rec.length_mm,
             width_mm=rec.width_mm,
             height_mm=rec.height_mm,
+            uncertainty_mm=quality.get("uncertainty_mm"),
+            evidence=quality.get("evidence"),
             message=rec.message or None,
         )
         return sq.ResultJournalled(cmd.sequence)

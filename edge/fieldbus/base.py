@@ -18,7 +18,7 @@ from typing import Protocol, runtime_checkable
 from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.packml import Command, State, UnitMode
-from edge.results import ReasonCode, ResultStatus
+from edge.results import Evidence, Quality, ReasonCode, ResultStatus
 
 log = get_logger("fieldbus")
 
@@ -52,6 +52,9 @@ class Result:
     cycle_time_ms: int
     timestamp: datetime = field(default_factory=lambda: datetime.now(UTC))
     measured_volume_l: float | None = None  # under the bag's height map, when the pipeline measured it
+    # Evidence and 1-sigma uncertainty of L, W, H: on ok results, and on rejections that measured the
+    # bag (a low_confidence one says which dimension was too uncertain); None when not known.
+    quality: Quality | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.sequence <= SEQUENCE_MAX:
@@ -72,6 +75,23 @@ class Result:
             raise FieldbusValueError(f"result measured_volume_l = {self.measured_volume_l!r} is not a volume")
         if self.timestamp.tzinfo is None:
             raise FieldbusValueError("result timestamp must be timezone-aware (UTC)")
+        if self.quality is not None:
+            self._check_quality(self.quality)
+
+    @staticmethod
+    def _check_quality(quality: Quality) -> None:
+        """`DimensionQuality` checks itself when built; checked again here, where a value leaves for
+        the wire, so a part mutated or built around its constructor is refused naming the field."""
+        if not isinstance(quality, Quality):
+            raise FieldbusValueError(f"result quality {quality!r} is not a Quality")
+        for name, q in quality:
+            v = q.uncertainty_mm
+            if not isinstance(v, int | float) or not (math.isfinite(v) and v >= 0.0):
+                raise FieldbusValueError(
+                    f"result {name}_uncertainty_mm = {v!r} is not an uncertainty (a finite number of mm >= 0)"
+                )
+            if not isinstance(q.evidence, Evidence):
+                raise FieldbusValueError(f"result {name}_evidence = {q.evidence!r} is not an Evidence")
 
     @property
     def volume_l(self) -> float:

@@ -59,7 +59,10 @@ class ModbusClientSection(Section):
         lo_r, hi_r = self.result_address, self.result_address + RESULT_BLOCK_COUNT
         lo_c, hi_c = self.command_address, self.command_address + COMMAND_BLOCK_COUNT
         if lo_r < hi_c and lo_c < hi_r:
-            raise ValueError("result block and command block overlap in the PLC's registers")
+            raise ValueError(
+                f"result block and command block overlap in the PLC's registers (results {lo_r}..{hi_r - 1}, "
+                f"{RESULT_BLOCK_COUNT} registers; commands {lo_c}..{hi_c - 1})"
+            )
         if self.backoff_max_s < self.backoff_initial_s:
             raise ValueError("backoff_max_s must not be smaller than backoff_initial_s")
         return self

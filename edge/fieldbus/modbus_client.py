@@ -1,11 +1,11 @@
 """Modbus client mode: the edge writes its results into the PLC's own holding registers.
 
 The same meaning as server mode, moved onto configured PLC addresses: the result block (holding
-0..20 of the register map) is written in one FC16 request at ``client.result_address`` so the PLC
-never sees half a result; the command block (command, ack, PLC heartbeat) is read from
-``client.command_address``.  A command is taken by writing 0 back.  The same `Handshake` holds a
-result until the PLC writes its sequence into the ack register.  A lost PLC is retried with
-exponential back-off on an injected sleep.
+0..26 of the register map, `RESULT_BLOCK_COUNT` registers) is written in one FC16 request at
+``client.result_address`` so the PLC never sees half a result; the command block (command, ack,
+PLC heartbeat) is read from ``client.command_address``.  A command is taken by writing 0 back.  The
+same `Handshake` holds a result until the PLC writes its sequence into the ack register.  A lost
+PLC is retried with exponential back-off on an injected sleep.
 """
 
 from __future__ import annotations

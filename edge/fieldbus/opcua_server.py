@@ -43,7 +43,7 @@ from edge.fieldbus.config import OpcUaSection
 from edge.fieldbus.passwords import verify_password
 from edge.log import get_logger
 from edge.packml import Command, State
-from edge.results import ResultStatus
+from edge.results import DIMENSIONS, ResultStatus
 
 log = get_logger("fieldbus.opcua")
 
@@ -324,15 +324,11 @@ class OpcUaServer:
         root = await server.nodes.objects.add_object(idx, self.station_name)
         self._nodes["root"] = root
         meas = await root.add_object(idx, "Measurement")
-        for name, unit in (("Length", "mm"), ("Width", "mm"), ("Height", "mm"), ("Volume", "L")):
-            node = await meas.add_variable(
-                idx, name, 0.0, varianttype=ua.VariantType.Double, datatype=ua.ObjectIds.Double
-            )
-            await node.add_property(
-                _auto_id(idx), ua.QualifiedName("EngineeringUnits", 0), eu_information(unit),
-                datatype=_std(ua.ObjectIds.EUInformation),
-            )  # fmt: skip
-            self._nodes[f"Measurement.{name}"] = node
+        for dim in DIMENSIONS:  # each dimension, then how it is known, side by side
+            await self._quantity(meas, dim.title(), "mm")
+            await self._quantity(meas, f"{dim.title()}Uncertainty", "mm")
+            await self._var(meas, f"Measurement.{dim.title()}Evidence", "", ua.VariantType.String)
+        await self._quantity(meas, "Volume", "L")
         await self._var(meas, "Measurement.Sequence", 0, ua.VariantType.UInt32)
         await self._var(
             meas, "Measurement.Timestamp", datetime(1970, 1, 1, tzinfo=UTC), ua.VariantType.DateTime
@@ -380,6 +376,17 @@ class OpcUaServer:
         )
         await root.add_method(idx, "Trigger", self._trigger, [source], [accepted])
 
+    async def _quantity(self, meas: Node, name: str, unit: str) -> None:
+        """A Double under Measurement with its EngineeringUnits property."""
+        node = await meas.add_variable(
+            self.ns, name, 0.0, varianttype=ua.VariantType.Double, datatype=ua.ObjectIds.Double
+        )
+        await node.add_property(
+            _auto_id(self.ns), ua.QualifiedName("EngineeringUnits", 0), eu_information(unit),
+            datatype=_std(ua.ObjectIds.EUInformation),
+        )  # fmt: skip
+        self._nodes[f"Measurement.{name}"] = node
+
     async def _var(self, parent: Node, key: str, value: Any, vtype: ua.VariantType) -> Node:
         node = await parent.add_variable(self.ns, key.rsplit(".", 1)[1], value, varianttype=vtype)
         # Read-only for everybody (the default access level; asserted by a test, said here for the reader).
@@ -422,6 +429,14 @@ class OpcUaServer:
         await self._write("Measurement.Width", result.width_mm, d)
         await self._write("Measurement.Height", result.height_mm, d)
         await self._write("Measurement.Volume", result.volume_l, d)
+        # Not known: 0 with evidence "" (as the Modbus registers carry it: 0 and code 0).
+        known = dict(result.quality) if result.quality is not None else {}
+        for dim in DIMENSIONS:
+            q = known.get(dim)
+            await self._write(f"Measurement.{dim.title()}Uncertainty", q.uncertainty_mm if q else 0.0, d)
+            await self._write(
+                f"Measurement.{dim.title()}Evidence", q.evidence.slug if q else "", ua.VariantType.String
+            )
         await self._write("Measurement.Status", int(result.status), ua.VariantType.Int32)
         await self._write("Measurement.ReasonCode", int(result.reason), ua.VariantType.Int32)
         await self._write("Measurement.Timestamp", result.timestamp, ua.VariantType.DateTime)

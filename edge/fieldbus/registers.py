@@ -2,7 +2,7 @@
 and docs/register-map.md are all derived.
 
 Addresses are 0-based (the number on the wire).  Outputs (the edge writes, the PLC reads) sit in
-holding registers 0..20 so every PLC can read them with FC3; the PLC's inputs sit at 100..103.  The
+holding registers 0..26 so every PLC can read them with FC3; the PLC's inputs sit at 100..103.  The
 status bits are mirrored as discrete inputs and the "bag arrived" trigger is also a coil, for PLCs
 that prefer bit access.
 """
@@ -15,8 +15,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
-from edge.fieldbus.base import FieldbusValueError, Result, StationStatus
+from edge.fieldbus.base import DIMENSION_MAX_MM, FieldbusValueError, Result, StationStatus
 from edge.packml import Command, State
+from edge.results import DIMENSIONS, Evidence, ReasonCode
 
 Table = Literal["holding", "input", "coil", "discrete"]
 RegType = Literal["uint16", "int16", "uint32", "int32", "float32", "bool"]
@@ -57,6 +58,9 @@ class StatusBit:
 
 _STATE_LIST = ", ".join(f"{s.value} {s.name.title()}" for s in State)
 _COMMAND_LIST = ", ".join(f"{c.value} {c.name.title()}" for c in Command)
+_REASON_LIST = ", ".join(f"{r.value} {r.slug}" for r in ReasonCode)
+_EVIDENCE_LIST = ", ".join(f"{e.value} {e.slug}" for e in Evidence)
+_SIGMA_TEXT = "1-sigma uncertainty in 0.1 mm steps, 0 when not known"
 
 REGISTERS: tuple[Register, ...] = (
     Register("heartbeat", "holding", 0, "uint16", 1, "", "r", "Counts up once a second, wraps 65535 → 0"),
@@ -69,7 +73,7 @@ REGISTERS: tuple[Register, ...] = (
     Register("fault_code", "holding", 4, "uint16", 1, "", "r", "0 = no fault"),
     Register("sequence", "holding", 5, "uint16", 1, "", "r", "Result shown, 1..65535 (0 = none yet)"),
     Register("result_status", "holding", 6, "uint16", 1, "", "r", "0 none, 1 OK, 2 rejected, 3 failed"),
-    Register("reason_code", "holding", 7, "uint16", 1, "", "r", "Why not OK (0 none); see edge.results"),
+    Register("reason_code", "holding", 7, "uint16", 1, "", "r", f"Why not OK: {_REASON_LIST}"),
     Register("length_01mm", "holding", 8, "uint16", 10, "mm", "r", "Length in 0.1 mm steps"),
     Register("width_01mm", "holding", 9, "uint16", 10, "mm", "r", "Width in 0.1 mm steps"),
     Register("height_01mm", "holding", 10, "uint16", 10, "mm", "r", "Height in 0.1 mm steps"),
@@ -80,6 +84,18 @@ REGISTERS: tuple[Register, ...] = (
         "volume_l", "holding", 17, "float32", 1, "L", "r", "Measured volume (height map), else L × W × H"
     ),
     Register("cycle_time_ms", "holding", 19, "uint32", 1, "ms", "r", "Arrival to result"),
+    Register("length_sigma_01mm", "holding", 21, "uint16", 10, "mm", "r", f"Length {_SIGMA_TEXT}"),
+    Register("width_sigma_01mm", "holding", 22, "uint16", 10, "mm", "r", f"Width {_SIGMA_TEXT}"),
+    Register("height_sigma_01mm", "holding", 23, "uint16", 10, "mm", "r", f"Height {_SIGMA_TEXT}"),
+    Register(
+        "length_evidence", "holding", 24, "uint16", 1, "", "r", f"What the length rests on: {_EVIDENCE_LIST}"
+    ),
+    Register(
+        "width_evidence", "holding", 25, "uint16", 1, "", "r", f"What the width rests on: {_EVIDENCE_LIST}"
+    ),
+    Register(
+        "height_evidence", "holding", 26, "uint16", 1, "", "r", f"What the height rests on: {_EVIDENCE_LIST}"
+    ),
     Register(
         "command", "holding", 100, "uint16", 1, "", "rw",
         f"Write a command: {_COMMAND_LIST}, {TRIGGER_COMMAND} bag arrived. Reads back 0 once taken",
@@ -104,7 +120,7 @@ BY_NAME: dict[str, Register] = {r.name: r for r in REGISTERS}
 
 #: The contiguous output block (sequence and values) that client mode writes into the PLC.
 RESULT_BLOCK_START = 0
-RESULT_BLOCK_COUNT = 21
+RESULT_BLOCK_COUNT = 27
 #: The PLC-writable block (command, ack, heartbeat, conveyor running).
 COMMAND_BLOCK_START = 100
 COMMAND_BLOCK_COUNT = 4
@@ -182,6 +198,19 @@ def result_values(result: Result) -> dict[str, int | float]:
         "height_mm": result.height_mm,
         "volume_l": result.volume_l,
         "cycle_time_ms": result.cycle_time_ms,
+        **_quality_values(result),
+    }
+
+
+def _quality_values(result: Result) -> dict[str, int | float]:
+    """The sigma and evidence registers: the uncertainty clipped to what the register carries (a
+    larger one is no more useful to a PLC), zeros (not known, ``none``) when the result has none."""
+    if result.quality is None:
+        return {f"{d}_{kind}": 0 for kind in ("sigma_01mm", "evidence") for d in DIMENSIONS}
+    parts = list(result.quality)
+    return {
+        **{f"{d}_sigma_01mm": min(q.uncertainty_mm, DIMENSION_MAX_MM) for d, q in parts},
+        **{f"{d}_evidence": int(q.evidence) for d, q in parts},
     }
 
 
@@ -241,7 +270,10 @@ def render_markdown(word_order: WordOrder = "ABCD") -> str:
     return "\n".join(lines) + "\n"
 
 
-HANDSHAKE_DIAGRAM = """\
+_BLOCK_LAST = RESULT_BLOCK_START + RESULT_BLOCK_COUNT - 1
+_QUALITY_AT = BY_NAME["length_sigma_01mm"].address  # sigmas then evidence codes, to the block's end
+
+HANDSHAKE_DIAGRAM = f"""\
 ```
                 result 7            result 8             PLC acks 7:           PLC acks 8:
                 published           published            8 shown now           none waiting
@@ -260,16 +292,18 @@ ack_sequence ................................................7..................
 4. A result published while another is unacknowledged waits in order (result 8 above): nothing on
    the wire changes until the ack.  On the ack the next queued result is shown at once (valid stays
    1 with a new sequence), or `result_valid` clears when none is waiting; the last values stay.
-5. Read `sequence` and the values in one request (FC3, 0..20).
+5. Read `sequence` and the values in one request (FC3, {RESULT_BLOCK_START}..{_BLOCK_LAST}).
 """
 
 
-MBPOLL_SNIPPET = """\
+MBPOLL_SNIPPET = f"""\
 ```sh
-# Holding registers 0..20, 0-based addresses (-0), unit 1, poll once (-1):
-mbpoll -m tcp -a 1 -t 4 -0 -r 0 -c 21 -1 -p 502 127.0.0.1
+# Holding registers {RESULT_BLOCK_START}..{_BLOCK_LAST}, 0-based addresses (-0), unit 1, poll once (-1):
+mbpoll -m tcp -a 1 -t 4 -0 -r {RESULT_BLOCK_START} -c {RESULT_BLOCK_COUNT} -1 -p 502 127.0.0.1
 # L, W, H and volume as float32 (ABCD = big-endian word order, -B), registers 11..18:
 mbpoll -m tcp -a 1 -t 4:float -B -0 -r 11 -c 4 -1 -p 502 127.0.0.1
+# 1-sigma uncertainty of L, W, H (0.1 mm), then their evidence codes, registers {_QUALITY_AT}..{_BLOCK_LAST}:
+mbpoll -m tcp -a 1 -t 4 -0 -r {_QUALITY_AT} -c {_BLOCK_LAST - _QUALITY_AT + 1} -1 -p 502 127.0.0.1
 # Acknowledge sequence 7 (write holding register 101), then send Start (2) to the command word (100):
 mbpoll -m tcp -a 1 -t 4 -0 -r 101 -p 502 127.0.0.1 7
 mbpoll -m tcp -a 1 -t 4 -0 -r 100 -p 502 127.0.0.1 2

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import asyncio
 import re
-import shutil
 import socket
+import sys
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -274,9 +274,9 @@ def test_cli_sim_only_options_need_sim(tmp_path: Path) -> None:
     assert "--faults is for the simulated station; add --sim" in r.output
 
 
-def test_cli_missing_camera_library_is_a_clear_error(tmp_path: Path) -> None:
-    if shutil.which("rs-enumerate-devices"):
-        pytest.skip("a RealSense installation is present")
+def test_cli_missing_camera_library_is_a_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The dev extra installs pyrealsense2 (for the recording tests); hide it, as on a station without it.
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)
     toml = tmp_path / "edge.toml"
     toml.write_text(
         f'[station]\nstate_dir = "{tmp_path / "state"}"\n[gpio]\npin_factory = "mock"\n'

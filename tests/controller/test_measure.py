@@ -4,12 +4,13 @@ capture, and anything incomplete falls back to measuring the whole capture."""
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
 from edge.config import StationConfig
 from edge.controller.measure import MeasureError, MeasureWorker
-from edge.results import ResultStatus
+from edge.results import DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
 from edge.vision.capture import Capture, read_capture
 from edge.vision.detector.infer import DetectorModelError
 from edge.vision.pipeline import measure_capture
@@ -46,6 +47,33 @@ async def test_views_prepared_during_motion_measure_like_the_whole_capture(kind:
         (whole.dims.length_mm, whole.dims.width_mm, whole.dims.height_mm), abs=1e-9
     )
     assert out.finish_ms < out.worker_ms, "the per-view part ran before finish"
+    assert out.quality == whole.dims.quality  # crosses the process boundary whole
+
+
+def _measurement(status: str, reason: ReasonCode, dims: object | None) -> SimpleNamespace:
+    """A scripted `edge.vision.pipeline.Measurement`: only what `_outcome` reads."""
+    return SimpleNamespace(status=status, reason=reason, message="why", dims=dims, timings_ms={"fuse": 1.0})
+
+
+def test_the_outcome_carries_the_quality_of_ok_results_and_of_rejections_that_measured() -> None:
+    from edge.controller.measure import _outcome
+
+    quality = Quality(
+        DimensionQuality(Evidence.SEEN_FACE, 1.0),
+        DimensionQuality(Evidence.SEEN_FACE, 1.5),
+        DimensionQuality(Evidence.MODEL, 9.0),
+    )
+    dims = SimpleNamespace(length_mm=600.0, width_mm=400.0, height_mm=150.0, volume_l=30.0, quality=quality)
+    ok = _outcome(_measurement("ok", ReasonCode.NONE, dims), 10.0, 2.0)
+    assert (ok.status, ok.length_mm, ok.quality) == (ResultStatus.OK, 600.0, quality)
+    low = _outcome(_measurement("rejected", ReasonCode.LOW_CONFIDENCE, dims), 10.0, 2.0)
+    assert (low.status, low.reason, low.length_mm, low.quality) == (
+        ResultStatus.REJECTED, ReasonCode.LOW_CONFIDENCE, None, quality,
+    )  # fmt: skip
+    partial = _outcome(_measurement("rejected", ReasonCode.BAG_PARTIAL, None), 10.0, 2.0)
+    assert (partial.reason, partial.quality) == (ReasonCode.BAG_PARTIAL, None)
+    unscored = SimpleNamespace(length_mm=600.0, width_mm=400.0, height_mm=150.0, volume_l=30.0, quality=None)
+    assert _outcome(_measurement("ok", ReasonCode.NONE, unscored), 1.0, 1.0).quality is None
 
 
 async def test_a_missing_or_foreign_view_falls_back_to_the_whole_capture() -> None:

@@ -41,7 +41,11 @@ def _reg(words: list[int], name: str) -> Any:
 
 
 async def test_simulated_station_end_to_end_with_faults(tmp_path: Path) -> None:
-    cfg = StationConfig.model_validate({"sim": {"cut_fraction": 0.0, "operator_delay_s": 1.0}})
+    # What the faults do to the cycle is the subject here, not the uncertainty gate (tested in
+    # tests/vision): a bag whose width is known to ±7 mm is published rather than rejected.
+    cfg = StationConfig.model_validate(
+        {"sim": {"cut_fraction": 0.0, "operator_delay_s": 1.0}, "vision": {"max_uncertainty_mm": 10.0}}
+    )
     sim = SimulatedStation(
         cfg, bags=4, faults=parse_faults("plc-disconnect@1,estop@2,bad-frame@3,camera-timeout@4", 4),
         seed=5, time_scale=0.0, modbus_port=_free_port(), opcua_port=_free_port(), state_dir=tmp_path,
@@ -63,9 +67,10 @@ async def test_simulated_station_end_to_end_with_faults(tmp_path: Path) -> None:
         async with Client(url, timeout=5) as c:
             ns = await c.get_namespace_index(f"urn:edge:{cfg.station.name}")
             meas = await c.nodes.objects.get_child([f"{ns}:{cfg.station.name}", f"{ns}:Measurement"])
+            names = ("Sequence", "Length", "Width", "Height", "Status", "ReasonCode")
             seen["opcua"] = {
                 name: await (await meas.get_child([f"{ns}:{name}"])).read_value()
-                for name in ("Sequence", "Length", "Width", "Height", "Status", "ReasonCode")
+                for name in (*names, "LengthUncertainty", "LengthEvidence")
             }
             stats = await c.nodes.objects.get_child([f"{ns}:{cfg.station.name}", f"{ns}:Statistics"])
             seen["failed"] = await (await stats.get_child([f"{ns}:BagsFailed"])).read_value()
@@ -119,6 +124,25 @@ async def test_simulated_station_end_to_end_with_faults(tmp_path: Path) -> None:
     assert got["height_mm"] == pytest.approx(ok_last.height_mm, abs=1e-3)
     assert sorted(plc_got) == [1, 2, 3, 4]  # each result reached the PLC exactly once
     assert len(sim.plc.received) == 4
+
+    # Every measured bag's quality went from the pipeline to the journal, the report and the PLC;
+    # the bags not measured carry none, and read 0 (not known) on both buses.
+    for rec in records:
+        if rec.status in ("ok", "failed"):  # a rejection carries one when it measured the bag
+            assert (rec.quality is not None) == (rec.status == "ok"), (rec.sequence, rec.quality)
+        got = plc_got[wire_sequence(rec.sequence)]
+        for d, q in rec.quality or ():
+            assert got[f"{d}_sigma_01mm"] == pytest.approx(q.uncertainty_mm, abs=0.05)
+            assert got[f"{d}_evidence"] == int(q.evidence)
+        if rec.quality is None:
+            assert all(
+                got[f"{d}_{k}"] == 0
+                for d in ("length", "width", "height")
+                for k in ("sigma_01mm", "evidence")
+            )
+    assert [row.quality for row in summary.rows] == [rec.quality for rec in records]
+    assert (ua_vals["LengthUncertainty"], ua_vals["LengthEvidence"]) == (0.0, "")  # the last bag failed
+    assert (_reg(words, "length_sigma_01mm"), _reg(words, "length_evidence")) == (0, 0)
 
 
 async def test_the_station_keeps_the_last_captures_and_those_of_bags_not_measured_ok(tmp_path: Path) -> None:

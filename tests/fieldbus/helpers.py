@@ -5,10 +5,23 @@ from __future__ import annotations
 from datetime import UTC, datetime, timedelta
 
 from edge.fieldbus.base import Result
-from edge.results import ReasonCode, ResultStatus
+from edge.results import DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
+
+#: A typical measured bag: two dimensions seen, the height's far end bounded by free space.
+QUALITY = Quality(
+    DimensionQuality(Evidence.SEEN_FACE, 1.2),
+    DimensionQuality(Evidence.SEEN_FACE, 0.8),
+    DimensionQuality(Evidence.FREE_SPACE, 3.46),
+)
 
 
-def result(seq: int, length_mm: float = 612.3, width_mm: float = 401.7, height_mm: float = 152.4) -> Result:
+def result(
+    seq: int,
+    length_mm: float = 612.3,
+    width_mm: float = 401.7,
+    height_mm: float = 152.4,
+    quality: Quality | None = None,
+) -> Result:
     return Result(
         sequence=seq,
         status=ResultStatus.OK,
@@ -18,4 +31,5 @@ def result(seq: int, length_mm: float = 612.3, width_mm: float = 401.7, height_m
         height_mm=height_mm,
         cycle_time_ms=4210 + seq,
         timestamp=datetime(2026, 12, 13, 8, 0, tzinfo=UTC) + timedelta(seconds=seq),
+        quality=quality,
     )

@@ -19,8 +19,8 @@ from edge.fieldbus.base import (
 from edge.fieldbus.passwords import hash_password, verify_password
 from edge.fieldbus.sim import MemoryEndpoint, MemoryFieldbus
 from edge.packml import Command
-from edge.results import ReasonCode, ResultStatus
-from tests.fieldbus.helpers import result
+from edge.results import DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
+from tests.fieldbus.helpers import QUALITY, result
 
 pytestmark = pytest.mark.anyio
 
@@ -51,6 +51,53 @@ def test_result_rejects_unrepresentable_values(kwargs: dict[str, object], messag
     base.update(kwargs)
     with pytest.raises(FieldbusValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
         Result(**base)  # type: ignore[arg-type]
+
+
+def _tampered(name: str, field: str, value: object) -> Quality:
+    """`QUALITY` with one part's field set around `DimensionQuality`'s own check."""
+    part = DimensionQuality(Evidence.SEEN_FACE, 1.0)
+    object.__setattr__(part, field, value)
+    parts = {"length": QUALITY.length, "width": QUALITY.width, "height": QUALITY.height, name: part}
+    return Quality(**parts)
+
+
+@pytest.mark.parametrize(
+    ("quality", "message"),
+    [
+        (
+            _tampered("width", "uncertainty_mm", -0.5),
+            "result width_uncertainty_mm = -0.5 is not an uncertainty (a finite number of mm >= 0)",
+        ),
+        (
+            _tampered("height", "uncertainty_mm", float("nan")),
+            "result height_uncertainty_mm = nan is not an uncertainty (a finite number of mm >= 0)",
+        ),
+        (
+            _tampered("length", "uncertainty_mm", float("inf")),
+            "result length_uncertainty_mm = inf is not an uncertainty (a finite number of mm >= 0)",
+        ),
+        (
+            _tampered("length", "uncertainty_mm", "2.0"),
+            "result length_uncertainty_mm = '2.0' is not an uncertainty (a finite number of mm >= 0)",
+        ),
+        (_tampered("width", "evidence", 7), "result width_evidence = 7 is not an Evidence"),
+        ({"length": 1.0}, "result quality {'length': 1.0} is not a Quality"),
+    ],
+)
+def test_result_refuses_a_quality_it_cannot_publish(quality: object, message: str) -> None:
+    with pytest.raises(FieldbusValueError) as err:
+        Result(1, ResultStatus.OK, ReasonCode.NONE, 600.0, 400.0, 150.0, 4000, quality=quality)  # type: ignore[arg-type]
+    assert str(err.value) == message
+
+
+def test_a_result_carries_its_quality_also_when_rejected() -> None:
+    assert result(1).quality is None
+    assert result(1, quality=QUALITY).quality == QUALITY
+    low = Quality(QUALITY.length, QUALITY.width, DimensionQuality(Evidence.MODEL, 12.5))
+    rejected = Result(2, ResultStatus.REJECTED, ReasonCode.LOW_CONFIDENCE, 0.0, 0.0, 0.0, 4000, quality=low)
+    assert rejected.quality is not None and rejected.quality.height.uncertainty_mm == 12.5
+    with pytest.raises(ValueError, match=r"uncertainty -1.0 mm is not a non-negative number"):
+        DimensionQuality(Evidence.SEEN_FACE, -1.0)  # what `_tampered` steps around
 
 
 def test_volume_is_litres_measured_when_known_else_the_bounding_box() -> None:
@@ -147,6 +194,12 @@ def test_station_config_carries_fieldbus_sections_with_clear_errors() -> None:
         config_from_dict({"modbus": {"allow_clients": ["everyone"]}})
     with pytest.raises(ConfigError, match="result block and command block overlap"):
         config_from_dict({"modbus": {"client": {"result_address": 90, "command_address": 100}}})
+    # 76 fitted the 21-register block below 100; the 27-register one does not, and the error says why.
+    with pytest.raises(
+        ConfigError,
+        match=r"overlap in the PLC's registers \(results 76\.\.102, 27 registers; commands 100\.\.103\)",
+    ):
+        config_from_dict({"modbus": {"client": {"result_address": 76, "command_address": 100}}})
     with pytest.raises(ConfigError, match="password_hash is not a scrypt hash"):
         config_from_dict({"opcua": {"users": [{"name": "op", "password_hash": "plain", "role": "operator"}]}})
     with pytest.raises(ConfigError, match=r"opcua\.users\.0\.role"):

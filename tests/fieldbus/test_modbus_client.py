@@ -23,8 +23,9 @@ from edge.fieldbus.base import (
 )
 from edge.fieldbus.config import ModbusClientSection, ModbusSection
 from edge.fieldbus.modbus_client import ModbusClient
+from edge.fieldbus.registers import RESULT_BLOCK_COUNT
 from edge.packml import Command, State
-from tests.fieldbus.helpers import result
+from tests.fieldbus.helpers import QUALITY, result
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(30)]
 
@@ -189,13 +190,16 @@ async def test_against_real_pymodbus_plc_over_loopback(plc_port: int) -> None:
     await client.start(events.append)
     try:
         await client.show_status(StationStatus(state=State.IDLE, ready=True))
-        await client.show_result(result(1, length_mm=612.5))
+        await client.show_result(result(1, length_mm=612.5, quality=QUALITY))
         await client.show_result(result(2, length_mm=500.0))
         await _until(lambda: seq_is(1), "result 1 in the PLC")
         words = await plc(20, 21)
         assert words[1] == State.IDLE and words[3] & 0b101 == 0b101
         assert words[8] == 6125
         assert [words[12], words[11]] == [0x4419, 0x2000], "612.5 as float32, CDAB: low word first"
+        # The whole block, quality registers included, landed at result_address in the one write.
+        block = await plc(20, RESULT_BLOCK_COUNT)
+        assert block[:21] == words and block[21:27] == [12, 8, 35, 1, 1, 2]
         await program.write_register(121, 1)  # the PLC acks 1
         await _until(lambda: seq_is(2), "result 2 after the ack")
         await program.write_register(120, int(Command.STOP))

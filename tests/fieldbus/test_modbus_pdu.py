@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 
 from edge.fieldbus.base import StationStatus
 from edge.fieldbus.modbus_pdu import MalformedFrame, RegisterImage, handle_pdu, parse_mbap
-from edge.fieldbus.registers import BY_NAME, value_from_words
+from edge.fieldbus.registers import BY_NAME, RESULT_BLOCK_COUNT, RESULT_BLOCK_START, value_from_words
 from edge.packml import State
 from tests.fieldbus.helpers import result
 
@@ -61,7 +61,10 @@ def test_unknown_function_code_is_exception_01() -> None:
 
 def test_unmapped_addresses_and_bad_quantities() -> None:
     img = RegisterImage()
-    assert handle_pdu(_read(3, 21, 1), img)[0] == bytes([0x83, 0x02])
+    after_block = RESULT_BLOCK_START + RESULT_BLOCK_COUNT  # the first holding register past the results
+    assert handle_pdu(_read(3, after_block, 1), img)[0] == bytes([0x83, 0x02])
+    assert handle_pdu(_read(3, RESULT_BLOCK_START, RESULT_BLOCK_COUNT + 1), img)[0] == bytes([0x83, 0x02])
+    assert handle_pdu(_read(3, RESULT_BLOCK_START, RESULT_BLOCK_COUNT), img)[2] is None
     assert handle_pdu(_read(3, 0, 0), img)[0] == bytes([0x83, 0x03])
     assert handle_pdu(_read(3, 0, 126), img)[0] == bytes([0x83, 0x03])
     assert handle_pdu(_read(4, 0, 1), img)[0] == bytes([0x84, 0x02])

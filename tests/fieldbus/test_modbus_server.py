@@ -22,9 +22,9 @@ from edge.fieldbus.base import (
 )
 from edge.fieldbus.config import ModbusSection
 from edge.fieldbus.modbus_server import ModbusServer
-from edge.fieldbus.registers import value_from_words
+from edge.fieldbus.registers import RESULT_BLOCK_COUNT, RESULT_BLOCK_START, value_from_words
 from edge.packml import Command, State
-from tests.fieldbus.helpers import result
+from tests.fieldbus.helpers import QUALITY, result
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(30)]
 
@@ -87,6 +87,29 @@ async def test_plc_reads_result_and_handshake_over_loopback(
             ResultAcknowledged(1, "modbus"),
             ResultAcknowledged(2, "modbus"),
         ]
+    finally:
+        plc.close()
+
+
+async def test_plc_reads_uncertainty_and_evidence_with_the_result_in_one_request(
+    served: tuple[ModbusServer, list[FieldbusEvent]],
+) -> None:
+    server, _ = served
+    plc = await _client(server.port)
+    try:
+        await server.show_result(result(1, length_mm=612.3, quality=QUALITY))
+        rr = await plc.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT)
+        assert not rr.isError()
+        regs = rr.registers
+        assert (regs[5], regs[8]) == (1, 6123)
+        assert regs[21:27] == [12, 8, 35, 1, 1, 2]  # L/W/H sigma in 0.1 mm; seen_face, seen_face, free_space
+        # A PLC programmed for the old 0..20 block reads exactly what it read before.
+        assert (await plc.read_holding_registers(0, count=21)).registers == regs[:21]
+        # The next result has no quality: its sigma and evidence registers read 0, not the last ones.
+        await plc.write_register(101, 1)
+        await server.show_result(result(2, length_mm=500.0))
+        regs = (await plc.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT)).registers
+        assert (regs[5], regs[21:27]) == (2, [0] * 6)
     finally:
         plc.close()
 

@@ -19,7 +19,7 @@ from edge.fieldbus.config import OpcUaSection, OpcUaUser
 from edge.fieldbus.opcua_server import OpcUaServer, unece_unit_id
 from edge.fieldbus.passwords import hash_password
 from edge.packml import Command, State
-from tests.fieldbus.helpers import result
+from tests.fieldbus.helpers import QUALITY, result
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(60)]
 
@@ -120,6 +120,51 @@ async def test_read_published_status_and_result(running: Running) -> None:
         assert await (await rig.get_child([f"{ns}:Angle"])).read_value() == -60.0
 
 
+async def test_each_dimension_has_its_uncertainty_and_evidence_beside_it(running: Running) -> None:
+    async with _client(running.url) as c:
+        ns, station = await _station(c)
+        m = await station.get_child([f"{ns}:Measurement"])
+        names = [(await n.read_browse_name()).Name for n in await m.get_children()]
+        assert names[:10] == [
+            "Length", "LengthUncertainty", "LengthEvidence", "Width", "WidthUncertainty", "WidthEvidence",
+            "Height", "HeightUncertainty", "HeightEvidence", "Volume",
+        ]  # fmt: skip
+        for dim in ("Length", "Width", "Height"):
+            sigma = await m.get_child([f"{ns}:{dim}Uncertainty"])
+            assert await sigma.read_data_type_as_variant_type() == ua.VariantType.Double
+            eu = await (await sigma.get_child(["0:EngineeringUnits"])).read_value()
+            assert (eu.UnitId, eu.DisplayName.Text) == (unece_unit_id("MMT"), "mm")
+            evidence = await m.get_child([f"{ns}:{dim}Evidence"])
+            assert await evidence.read_data_type_as_variant_type() == ua.VariantType.String
+
+
+async def _quality_nodes(c: Client) -> dict[str, object]:
+    ns, station = await _station(c)
+    m = await station.get_child([f"{ns}:Measurement"])
+    names = [f"{d}{kind}" for d in ("Length", "Width", "Height") for kind in ("Uncertainty", "Evidence")]
+    return {n: await (await m.get_child([f"{ns}:{n}"])).read_value() for n in (*names, "Sequence")}
+
+
+async def test_read_published_uncertainty_and_evidence(running: Running) -> None:
+    await running.server.show_result(result(40, quality=QUALITY))
+    async with _client(running.url, "viewer", "view-pw") as c:
+        assert await _quality_nodes(c) == {
+            "LengthUncertainty": 1.2, "LengthEvidence": "seen_face",
+            "WidthUncertainty": 0.8, "WidthEvidence": "seen_face",
+            "HeightUncertainty": 3.46, "HeightEvidence": "free_space",
+            "Sequence": 40,
+        }  # fmt: skip
+    # A result without quality clears them: 0 and "" (not known), never the last bag's values.
+    await running.server.show_result(result(41))
+    async with _client(running.url, "viewer", "view-pw") as c:
+        assert await _quality_nodes(c) == {
+            "LengthUncertainty": 0.0, "LengthEvidence": "",
+            "WidthUncertainty": 0.0, "WidthEvidence": "",
+            "HeightUncertainty": 0.0, "HeightEvidence": "",
+            "Sequence": 41,
+        }  # fmt: skip
+
+
 async def test_subscriber_sees_new_result_within_100_ms(running: Running) -> None:
     received: asyncio.Queue[tuple[int, float]] = asyncio.Queue()
 
@@ -181,6 +226,12 @@ async def test_nobody_writes_measurement_nodes(running: Running) -> None:
             length = await station.get_child([f"{ns}:Measurement", f"{ns}:Length"])
             with pytest.raises((ua.uaerrors.BadUserAccessDenied, ua.uaerrors.BadNotWritable)):
                 await length.write_value(ua.DataValue(ua.Variant(1.0, ua.VariantType.Double)))
+            sigma = await station.get_child([f"{ns}:Measurement", f"{ns}:LengthUncertainty"])
+            with pytest.raises((ua.uaerrors.BadUserAccessDenied, ua.uaerrors.BadNotWritable)):
+                await sigma.write_value(ua.DataValue(ua.Variant(0.1, ua.VariantType.Double)))
+            evidence = await station.get_child([f"{ns}:Measurement", f"{ns}:LengthEvidence"])
+            with pytest.raises((ua.uaerrors.BadUserAccessDenied, ua.uaerrors.BadNotWritable)):
+                await evidence.write_value(ua.DataValue(ua.Variant("seen_face", ua.VariantType.String)))
 
 
 async def test_wrong_password_and_admin_by_name_are_refused(running: Running) -> None:

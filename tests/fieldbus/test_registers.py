@@ -10,12 +10,19 @@ from edge.cli import app
 from edge.fieldbus.base import FieldbusValueError
 from edge.fieldbus.registers import (
     BY_NAME,
+    HANDSHAKE_DIAGRAM,
+    MBPOLL_SNIPPET,
     REGISTERS,
+    RESULT_BLOCK_COUNT,
+    RESULT_BLOCK_START,
     encode,
     render_doc,
+    result_values,
     value_from_words,
     words_from_32,
 )
+from edge.results import DimensionQuality, Evidence, Quality, ReasonCode
+from tests.fieldbus.helpers import QUALITY, result
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "register-map.md"
 KEYS = ["name", "table", "address", "type", "scale", "unit", "access", "word_order", "description"]
@@ -95,3 +102,68 @@ def test_encode_refuses_values_that_do_not_fit() -> None:
         encode(BY_NAME["length_01mm"], 7000.0, "ABCD")
     with pytest.raises(FieldbusValueError, match="does not fit a uint32"):
         words_from_32(-1, "uint32", "ABCD")
+
+
+#: Every address a PLC program may already read or write: these never move.
+PINNED = {
+    "heartbeat": 0, "packml_state": 1, "unit_mode": 2, "status_bits": 3, "fault_code": 4, "sequence": 5,
+    "result_status": 6, "reason_code": 7, "length_01mm": 8, "width_01mm": 9, "height_01mm": 10,
+    "length_mm": 11, "width_mm": 13, "height_mm": 15, "volume_l": 17, "cycle_time_ms": 19,
+    "length_sigma_01mm": 21, "width_sigma_01mm": 22, "height_sigma_01mm": 23,
+    "length_evidence": 24, "width_evidence": 25, "height_evidence": 26,
+    "command": 100, "ack_sequence": 101, "plc_heartbeat": 102, "plc_conveyor_running": 103,
+}  # fmt: skip
+
+
+def test_no_existing_address_moves_and_the_quality_registers_close_the_result_block() -> None:
+    assert {n: BY_NAME[n].address for n in PINNED} == PINNED
+    assert (RESULT_BLOCK_START, RESULT_BLOCK_COUNT) == (0, 27)
+    for d in ("length", "width", "height"):
+        sigma, evidence = BY_NAME[f"{d}_sigma_01mm"], BY_NAME[f"{d}_evidence"]
+        assert (sigma.table, sigma.type, sigma.scale, sigma.unit, sigma.access) == (
+            "holding", "uint16", 10, "mm", "r",
+        )  # fmt: skip
+        assert sigma.description == f"{d.title()} 1-sigma uncertainty in 0.1 mm steps, 0 when not known"
+        assert (evidence.table, evidence.type, evidence.scale, evidence.unit, evidence.access) == (
+            "holding", "uint16", 1, "", "r",
+        )  # fmt: skip
+        assert evidence.description == f"What the {d} rests on: 0 none, 1 seen_face, 2 free_space, 3 model"
+
+
+def test_code_lists_are_built_from_the_enums() -> None:
+    assert BY_NAME["reason_code"].description == "Why not OK: " + ", ".join(
+        f"{r.value} {r.slug}" for r in ReasonCode
+    )
+    assert BY_NAME["reason_code"].description.endswith("11 aborted, 12 low_confidence")
+    assert all(f"{e.value} {e.slug}" in BY_NAME["length_evidence"].description for e in Evidence)
+
+
+def test_quality_values_fill_the_registers_and_clip_a_huge_uncertainty() -> None:
+    values = result_values(result(1, quality=QUALITY))
+    assert {k: v for k, v in values.items() if "sigma" in k or "evidence" in k} == {
+        "length_sigma_01mm": 1.2, "width_sigma_01mm": 0.8, "height_sigma_01mm": 3.46,
+        "length_evidence": 1, "width_evidence": 1, "height_evidence": 2,
+    }  # fmt: skip
+    assert encode(BY_NAME["height_sigma_01mm"], values["height_sigma_01mm"], "ABCD") == [35]  # 0.1 mm steps
+    huge = Quality(QUALITY.length, DimensionQuality(Evidence.MODEL, 1e9), QUALITY.height)
+    values = result_values(result(2, quality=huge))
+    assert values["width_sigma_01mm"] == 6553.5
+    assert encode(BY_NAME["width_sigma_01mm"], values["width_sigma_01mm"], "ABCD") == [65535]
+    assert values["width_evidence"] == 3
+
+
+def test_a_result_without_quality_reads_zeros() -> None:
+    values = result_values(result(1))
+    for d in ("length", "width", "height"):
+        assert (values[f"{d}_sigma_01mm"], values[f"{d}_evidence"]) == (0, 0)
+    assert set(values) == {r.name for r in REGISTERS if r.table == "holding" and r.access == "r"} - {
+        "heartbeat", "packml_state", "unit_mode", "status_bits", "fault_code",
+    }  # fmt: skip
+
+
+def test_handshake_and_mbpoll_text_follow_the_block_size() -> None:
+    assert "(FC3, 0..26)" in HANDSHAKE_DIAGRAM
+    assert "# Holding registers 0..26," in MBPOLL_SNIPPET
+    assert "-r 0 -c 27 " in MBPOLL_SNIPPET
+    assert "registers 21..26:\nmbpoll -m tcp -a 1 -t 4 -0 -r 21 -c 6 " in MBPOLL_SNIPPET
+    assert "0..20" not in render_doc() and "-c 21 " not in render_doc()
