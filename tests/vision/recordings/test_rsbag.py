@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +18,10 @@ from edge.vision.recordings.importer import ImportRequest, import_capture
 from edge.vision.sim import random_scene, simulate_capture
 from tests.vision.recordings.realsense_files import record_db3, to_units, write_ros1_bag
 
-pytest.importorskip("pyrealsense2")
+if os.environ.get("EDGE_REQUIRE_REALSENSE") == "1":
+    import pyrealsense2  # noqa: F401  (CI: the dev extra installs it; a broken SDK must fail, not skip)
+else:
+    pytest.importorskip("pyrealsense2")
 
 UNITS_M = 0.0001
 # The driver scales by the recording's depth units, stored as a float32 (9.9999997e-05).
