@@ -10,7 +10,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any
+from typing import Any, Self
 
 
 class ResultStatus(IntEnum):
@@ -22,7 +22,28 @@ class ResultStatus(IntEnum):
     FAILED = 3  # could not be measured at all (capture, motion or software fault)
 
 
-class ReasonCode(IntEnum):
+class _Slugged(IntEnum):
+    """An enum whose lower-case names are the strings used in JSON (``bag_partial``, ``seen_face``)."""
+
+    @property
+    def slug(self) -> str:
+        """The lower-case code used in JSON output (e.g. ``bag_partial``)."""
+        return self.name.lower()
+
+    @classmethod
+    def from_slug(cls, slug: str) -> Self:
+        try:
+            return cls[slug.upper()]
+        except KeyError:
+            raise ValueError(f"unknown {cls._kind()} {slug!r}") from None
+
+    @classmethod
+    def _kind(cls) -> str:
+        """What a member is called in error messages."""
+        return "code"
+
+
+class ReasonCode(_Slugged):
     """Why a result is not OK.  Names are the strings used in JSON; values go on the wire."""
 
     NONE = 0
@@ -39,20 +60,12 @@ class ReasonCode(IntEnum):
     ABORTED = 11
     LOW_CONFIDENCE = 12  # measured, but a dimension's uncertainty is over vision.max_uncertainty_mm
 
-    @property
-    def slug(self) -> str:
-        """The lower-case code used in JSON output (e.g. ``bag_partial``)."""
-        return self.name.lower()
-
     @classmethod
-    def from_slug(cls, slug: str) -> ReasonCode:
-        try:
-            return cls[slug.upper()]
-        except KeyError:
-            raise ValueError(f"unknown reason code {slug!r}") from None
+    def _kind(cls) -> str:
+        return "reason code"
 
 
-class Evidence(IntEnum):
+class Evidence(_Slugged):
     """What one dimension was measured from (the value is its register code), strongest first.
 
     A dimension is as strong as the weaker of its two ends.
@@ -63,16 +76,9 @@ class Evidence(IntEnum):
     FREE_SPACE = 2  # an end was not seen; it lies between the last surface seen and the belt seen beyond it
     MODEL = 3  # an end was not seen and nothing close bounds it: the shoulder model's extrapolation
 
-    @property
-    def slug(self) -> str:
-        return self.name.lower()
-
     @classmethod
-    def from_slug(cls, slug: str) -> Evidence:
-        try:
-            return cls[slug.upper()]
-        except KeyError:
-            raise ValueError(f"unknown evidence kind {slug!r}") from None
+    def _kind(cls) -> str:
+        return "evidence kind"
 
 
 DIMENSIONS = ("length", "width", "height")

@@ -83,9 +83,17 @@ def _num(value: Any, where: str, *, positive: bool = False) -> float:
     return float(value)
 
 
-def _parse_intrinsics(raw: Any, src: str) -> Intrinsics:
+def parse_intrinsics(raw: Any, src: str) -> Intrinsics:
+    """Intrinsics from a JSON object; RealSense's ``ppx``/``ppy`` are accepted for ``cx``/``cy``.
+
+    Raises `CaptureError` naming ``src`` and the key that is wrong.
+    """
     if not isinstance(raw, dict):
         raise CaptureError(f"{src}: 'intrinsics' must be an object, got {type(raw).__name__}")
+    raw = dict(raw)
+    for ours, theirs in (("cx", "ppx"), ("cy", "ppy")):
+        if ours not in raw and theirs in raw:
+            raw[ours] = raw[theirs]
     missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in raw]
     if missing:
         raise CaptureError(f"{src}: intrinsics is missing {', '.join(missing)}")
@@ -103,7 +111,11 @@ def _parse_intrinsics(raw: Any, src: str) -> Intrinsics:
     )
 
 
-def _read_depth_png(path: Path, intr: Intrinsics, depth_scale: float) -> NDArray[np.float32]:
+def decode_depth_png(path: Path, intr: Intrinsics) -> NDArray[np.uint16]:
+    """A 16-bit single-channel depth PNG of the intrinsics' size, as integer units.
+
+    Raises `CaptureError` naming the file and what is wrong with it.
+    """
     if not path.is_file():
         raise CaptureError(f"{path}: depth image not found")
     data = np.fromfile(path, dtype=np.uint8)
@@ -120,7 +132,11 @@ def _read_depth_png(path: Path, intr: Intrinsics, depth_scale: float) -> NDArray
         raise CaptureError(
             f"{path}: depth is {img.shape[1]}×{img.shape[0]}, intrinsics say {intr.width}×{intr.height}"
         )
-    return (img.astype(np.float32) * np.float32(depth_scale)).astype(np.float32)
+    return np.asarray(img, dtype=np.uint16)
+
+
+def _read_depth_png(path: Path, intr: Intrinsics, depth_scale: float) -> NDArray[np.float32]:
+    return (decode_depth_png(path, intr).astype(np.float32) * np.float32(depth_scale)).astype(np.float32)
 
 
 def _parse_pose(raw: Any, where: str) -> Mat4:
@@ -157,7 +173,7 @@ def read_capture(directory: str | Path) -> Capture:
     fmt = doc.get("format")
     if fmt != FORMAT:
         raise CaptureError(f"{manifest}: unknown format {fmt!r} (this reader understands {FORMAT!r})")
-    intr = _parse_intrinsics(doc.get("intrinsics"), str(manifest))
+    intr = parse_intrinsics(doc.get("intrinsics"), str(manifest))
     depth_scale = _num(doc.get("depth_scale", 0.001), f"{manifest}: depth_scale", positive=True)
     frames_raw = doc.get("frames")
     if not isinstance(frames_raw, list) or not frames_raw:

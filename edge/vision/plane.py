@@ -55,6 +55,24 @@ def fit_plane_lsq(pts: NDArray[np.float64], max_points: int = 20000) -> tuple[ND
     return n, float(-n @ c)
 
 
+def _sample(pts: NDArray[np.float64], max_sample: int, rng: np.random.Generator) -> NDArray[np.float64]:
+    return pts if pts.shape[0] <= max_sample else pts[rng.choice(pts.shape[0], max_sample, replace=False)]
+
+
+def _candidates(
+    sample: NDArray[np.float64], iterations: int, rng: np.random.Generator
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """RANSAC's candidate planes through random point triples: unit normals (where the triple is not
+    degenerate, ``ok``), and a point of each."""
+    idx = rng.integers(0, sample.shape[0], size=(iterations, 3))
+    a, b, c = sample[idx[:, 0]], sample[idx[:, 1]], sample[idx[:, 2]]
+    n = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-9
+    n[ok] /= norm[ok, None]
+    return n, a, ok
+
+
 def ransac_plane(
     pts: NDArray[np.float64],
     tolerance_m: float,
@@ -66,13 +84,8 @@ def ransac_plane(
     """The dominant near-horizontal plane in ``pts``."""
     if pts.shape[0] < 50:
         raise PipelineError(f"belt plane: only {pts.shape[0]} candidate points (need 50)")
-    sample = pts if pts.shape[0] <= max_sample else pts[rng.choice(pts.shape[0], max_sample, replace=False)]
-    idx = rng.integers(0, sample.shape[0], size=(iterations, 3))
-    a, b, c = sample[idx[:, 0]], sample[idx[:, 1]], sample[idx[:, 2]]
-    n = np.cross(b - a, c - a)
-    norm = np.linalg.norm(n, axis=1)
-    ok = norm > 1e-9
-    n[ok] /= norm[ok, None]
+    sample = _sample(pts, max_sample, rng)
+    n, a, ok = _candidates(sample, iterations, rng)
     n[n[:, 2] < 0] *= -1
     ok &= n[:, 2] > math.cos(math.radians(max_tilt_deg))
     if not ok.any():
@@ -111,15 +124,11 @@ def dominant_plane(
     `segment_plane` runs threads and does not)."""
     if pts.shape[0] < 50:
         raise PipelineError(f"plane: only {pts.shape[0]} points (need 50)")
-    sample = pts if pts.shape[0] <= max_sample else pts[rng.choice(pts.shape[0], max_sample, replace=False)]
-    idx = rng.integers(0, sample.shape[0], size=(iterations, 3))
-    a, b, c = sample[idx[:, 0]], sample[idx[:, 1]], sample[idx[:, 2]]
-    n = np.cross(b - a, c - a)
-    norm = np.linalg.norm(n, axis=1)
-    ok = norm > 1e-12
+    sample = _sample(pts, max_sample, rng)
+    n, a, ok = _candidates(sample, iterations, rng)
     if not ok.any():
         raise PipelineError("plane: the points are collinear")
-    n, a = n[ok] / norm[ok, None], a[ok]
+    n, a = n[ok], a[ok]
     d = -np.sum(n * a, axis=1)
     counts = np.zeros(n.shape[0], np.int64)
     for start in range(0, n.shape[0], 100):  # in blocks: a sample × iterations matrix can be large

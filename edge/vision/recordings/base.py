@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.errors import CaptureError
-from edge.vision.capture import Intrinsics
+from edge.vision.capture import Intrinsics, parse_intrinsics
 
 #: Camera axes of a point cloud: OpenCV (x right, y down, z forward), OpenGL (x right, y up, z back,
 #: as Open3D's and many viewers' exports), or "auto" (OpenGL when most points have z < 0).
@@ -107,25 +107,10 @@ def read_intrinsics_json(path: str | Path) -> tuple[Intrinsics, float | None]:
     raw = doc.get("intrinsics", doc)
     if not isinstance(raw, dict):
         raise RecordingError(f"{p}: 'intrinsics' must be an object")
-    raw = dict(raw)
-    for ours, theirs in (("cx", "ppx"), ("cy", "ppy")):
-        if ours not in raw and theirs in raw:
-            raw[ours] = raw[theirs]
-    missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in raw]
-    if missing:
-        raise RecordingError(f"{p}: intrinsics is missing {', '.join(missing)}")
-    for k in ("width", "height"):
-        v = raw[k]
-        if isinstance(v, bool) or not isinstance(v, int) or not 16 <= v <= 4096:
-            raise RecordingError(f"{p}: {k} must be an integer 16..4096, got {v!r}")
-    intr = Intrinsics(
-        width=int(raw["width"]),
-        height=int(raw["height"]),
-        fx=_number(raw, "fx", str(p), positive=True),
-        fy=_number(raw, "fy", str(p), positive=True),
-        cx=_number(raw, "cx", str(p)),
-        cy=_number(raw, "cy", str(p)),
-    )
+    try:
+        intr = parse_intrinsics(raw, str(p))
+    except CaptureError as exc:
+        raise RecordingError(str(exc)) from None
     scale = doc.get("depth_scale")
     depth_scale = None if scale is None else _number(doc, "depth_scale", str(p), positive=True)
     return intr, depth_scale
