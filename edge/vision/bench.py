@@ -441,6 +441,18 @@ def _with_overrides(cfg: StationConfig, overrides: dict[str, Any]) -> StationCon
     return config_from_dict(data, source="clouds.json station_config")
 
 
+def real_station_config(root: Path = REALDATA_DIR, cfg: StationConfig | None = None) -> StationConfig:
+    """``cfg`` (default: the defaults) with the overrides `clouds.json` gives for the real clouds."""
+    manifest_path = root / "clouds.json"
+    try:
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        from edge.errors import EdgeError
+
+        raise EdgeError(f"{manifest_path}: cannot read the real clouds' manifest ({exc})") from None
+    return _with_overrides(cfg or StationConfig(), manifest.get("station_config", {}))
+
+
 def bench_real(root: Path = REALDATA_DIR, cfg: StationConfig | None = None) -> dict[str, Any]:
     """Import every real cloud `clouds.json` lists, measure it with the config there (on top of
     ``cfg``) and with ``cfg`` alone, and compare with the top-face reference (box_reference.py).
@@ -458,7 +470,7 @@ def bench_real(root: Path = REALDATA_DIR, cfg: StationConfig | None = None) -> d
         manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise EdgeError(f"{manifest_path}: cannot read the real clouds' manifest ({exc})") from None
-    station = _with_overrides(cfg, manifest.get("station_config", {}))
+    station = real_station_config(root, cfg)
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for c in manifest["clouds"]:

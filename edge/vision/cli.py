@@ -387,7 +387,14 @@ def capture_import(
     ] = None,
     centre: Annotated[
         str,
-        typer.Option("--centre", help="Where a floor-placed view's station centre goes: object or axis."),
+        typer.Option(
+            "--centre",
+            help=(
+                "Where a floor-placed view's station centre goes: object (the largest object in view), "
+                "nearest (the object nearest the view's middle) or axis (where the optical axis meets "
+                "the floor)."
+            ),
+        ),
     ] = "object",
     as_json: Annotated[bool, typer.Option("--json", help="Print what was written as JSON.")] = False,
 ) -> None:
@@ -399,8 +406,8 @@ def capture_import(
     configure_logging("warning", "json")
     if axes not in ("auto", "opencv", "opengl"):
         raise _fail(f"--axes {axes!r}: expected auto, opencv or opengl")
-    if centre not in ("object", "axis"):
-        raise _fail(f"--centre {centre!r}: expected object or axis")
+    if centre not in ("object", "nearest", "axis"):
+        raise _fail(f"--centre {centre!r}: expected object, nearest or axis")
     if pose is not None and angles is not None:
         raise _fail("--pose and --angles both place the views; give one")
     try:

@@ -134,6 +134,7 @@ def test_capture_import_bad_input_exits_2_naming_the_problem(tmp_path: Path) -> 
         (["capture", "import", x, *out], "x.ply: no points"),
         (["capture", "import", str(tmp_path / "nope.ply"), *out], "nope.ply: recording not found"),
         (["capture", "import", x, *out, "--axes", "up"], "--axes 'up'"),
+        (["capture", "import", x, *out, "--centre", "biggest"], "--centre 'biggest': expected"),
         (["capture", "import", x, *out, "--angles", "0", "--pose", str(tmp_path / "p.json")],
          "--pose and --angles both place the views"),
         (["capture", "import", str(tmp_path / "d.png"), *out, "--intrinsics", str(tmp_path / "none.json")],

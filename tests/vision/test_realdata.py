@@ -59,8 +59,8 @@ def test_no_real_cloud_gives_a_wrong_ok_result_with_either_config() -> None:
     assert summary["wrong_ok"] == 0
     assert summary["whole_measured"] == summary["whole"] == 4
     for r in summary["rows"]:
-        if r["default"]["status"] != "ok":
-            assert r["default"]["reason"] in ("low_confidence", "too_few_points", "size_out_of_limits")
+        if r["whole"] and r["default"]["status"] != "ok":
+            assert r["default"]["reason"] == "low_confidence", r["name"]
 
 
 def test_the_reference_is_reproducible(tmp_path: Path) -> None:
@@ -72,3 +72,31 @@ def test_the_reference_is_reproducible(tmp_path: Path) -> None:
         ref = top_face_reference(world_points(cap)).as_json()
         for k in ("length_mm", "width_mm", "height_mm"):
             assert ref[k] == pytest.approx(REFERENCE[c["name"]][k], abs=0.5), (c["name"], k)
+
+
+def test_the_cut_off_box_is_rejected_as_bag_partial() -> None:
+    for c in MANIFEST["clouds"]:
+        if not c["whole"]:
+            for config in ("configured", "default"):
+                assert rows()[c["name"]][config]["reason"] == "bag_partial", (c["name"], config)
+
+
+def test_the_small_object_beside_the_cut_box_is_not_published_either(tmp_path: Path) -> None:
+    # Placed under the object nearest the view's middle instead of the largest one in view, example_3
+    # shows a whole object under the station's size limits: rejected, whatever the point count.
+    from edge.config import config_from_dict
+    from edge.vision.bench import real_station_config
+    from edge.vision.pipeline import measure_capture
+
+    cap = import_capture(
+        ImportRequest([REALDATA_DIR / "example_3.ply"], tmp_path / "near", centre="nearest")
+    ).capture
+    assert "nearest" in cap.extra["imported"]["station_centre"]
+    cfg = real_station_config()
+    m = measure_capture(cap, cfg)
+    assert (m.status, m.reason.slug) == ("rejected", "too_few_points")
+    data = cfg.model_dump(mode="json")
+    data["vision"]["min_bag_points"] = 100
+    few = config_from_dict(data, source="test")
+    m = measure_capture(cap, few)
+    assert (m.status, m.reason.slug) == ("rejected", "size_out_of_limits")

@@ -3,7 +3,9 @@
 A recording made away from the station has no rig pose.  The floor (or belt) the object stands on
 gives the world's Z (its normal, towards the camera) and height zero; world X is the camera's X laid
 onto the floor, as on the rig, where camera X is the rail axis; the origin, the station centre, is
-put under the object nearest the image centre (or where the optical axis meets the floor).
+put under an object standing on the floor (or where the optical axis meets the floor): by default the
+largest one in view, since that is what a station looking at this scene would have under it; a smaller
+object nearer the middle does not hide a bigger one cut off at the image edge.
 """
 
 from __future__ import annotations
@@ -21,7 +23,9 @@ from edge.vision.plane import dominant_plane
 from edge.vision.pose import Mat4
 from edge.vision.recordings.base import RecordingError
 
-StationCentre = Literal["object", "axis"]
+#: object: under the largest object in view; nearest: under the object nearest where the camera looks;
+#: axis: where the optical axis meets the floor.
+StationCentre = Literal["object", "nearest", "axis"]
 
 OBJECT_MIN_HEIGHT_M = 0.02
 OBJECT_CELL_M = 0.01
@@ -150,13 +154,14 @@ def object_centre(
     floor: FloorPlane,
     near_cam: NDArray[np.float64],
     *,
-    search_radius_m: float = 1.0,
+    search_radius_m: float | None = None,
     pick: Literal["largest", "nearest"] = "largest",
 ) -> NDArray[np.float64] | None:
     """The floor point under the middle of an object standing on the floor, or None.
 
     Objects are what stands clearly above the floor's own noise (4 × its RMS, at least 3 cm), in
-    connected 1 cm cells of at least 50 points, within ``search_radius_m`` of ``near_cam``.
+    connected 1 cm cells of at least 50 points, within ``search_radius_m`` of ``near_cam`` (None:
+    anywhere in view).
     ``largest`` takes the one with the most volume (texture and seams on a stereo floor read as thin
     low streaks, a box as a block); ``nearest`` the one closest to ``near_cam``.
     """
@@ -169,10 +174,11 @@ def object_centre(
         return None
     xy = above @ axes[:2].T
     ref_xy = near_cam @ axes[:2].T
-    keep = np.linalg.norm(xy - ref_xy, axis=1) < search_radius_m + 0.5
-    above, h_above, xy = above[keep], h_above[keep], xy[keep]
-    if above.shape[0] < OBJECT_MIN_POINTS:
-        return None
+    if search_radius_m is not None:
+        keep = np.linalg.norm(xy - ref_xy, axis=1) < search_radius_m + 0.5
+        above, h_above, xy = above[keep], h_above[keep], xy[keep]
+        if above.shape[0] < OBJECT_MIN_POINTS:
+            return None
     lo = xy.min(axis=0)
     idx = np.floor((xy - lo) / OBJECT_CELL_M).astype(np.int64)
     shape = (int(idx[:, 1].max()) + 1, int(idx[:, 0].max()) + 1)
@@ -188,7 +194,7 @@ def object_centre(
             continue
         centre_xy = 0.5 * (xy[member].min(axis=0) + xy[member].max(axis=0))
         dist = float(np.linalg.norm(centre_xy - ref_xy))
-        if dist > search_radius_m:
+        if search_radius_m is not None and dist > search_radius_m:
             continue
         cells = np.unique(idx[member, 1] * shape[1] + idx[member, 0])
         cell_h = np.zeros(shape[0] * shape[1])
@@ -217,16 +223,23 @@ def pose_from_floor(
 ) -> tuple[Mat4, FloorPlane, str]:
     """Camera-to-world pose with the floor as the belt (z = 0), the floor it used, and how the centre
     was chosen.  The floor is refitted around the station centre (`floor_near`) before the pose is made."""
-    how = "under the largest object near where the camera looks"
+    on_object = centre in ("object", "nearest")
+    how = (
+        "under the largest object in view"
+        if centre == "object"
+        else "under the object nearest the view's middle"
+    )
     aim = _axis_hit(floor) if floor.normal[2] < -0.05 else -floor.d * np.asarray(floor.normal)
-    origin = object_centre(points_cam, floor, aim) if centre == "object" else None
+    origin = None
+    if on_object:
+        origin = object_centre(points_cam, floor, aim, pick="largest" if centre == "object" else "nearest")
     if origin is None:
         origin = _axis_hit(floor)
         how = "where the optical axis meets the floor" + (
-            " (no object stands on the floor)" if centre == "object" else ""
+            " (no object stands on the floor)" if on_object else ""
         )
     local = floor_near(points_cam, floor, origin, station_radius_m)
-    if centre == "object":
+    if on_object:
         again = object_centre(points_cam, local, origin, search_radius_m=0.3, pick="nearest")
         origin = again if again is not None else origin
     else:

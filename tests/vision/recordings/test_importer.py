@@ -272,3 +272,33 @@ def test_a_placed_view_puts_the_box_at_the_station_centre(tmp_path: Path) -> Non
     top = world[world[:, 2] > 0.06]
     assert np.hypot(*np.median(top[:, :2], axis=0)) < 0.02  # the box's middle, not the optical axis
     assert abs(float(np.median(world[world[:, 2] < 0.02, 2]))) < 0.002  # the floor at z = 0
+
+
+def _floor_with_two_objects() -> np.ndarray:
+    """A camera 1.2 m above a floor (camera frame): a small block in the middle, a large one off to a side."""
+    g = np.arange(-1.2, 1.2, 0.01)
+    x, y = np.meshgrid(g, g)
+    floor = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 1.2)])
+    s = np.arange(-0.05, 0.05, 0.01)
+    sx, sy = np.meshgrid(s, s)
+    small = np.column_stack([sx.ravel(), sy.ravel(), np.full(sx.size, 1.2 - 0.08)])
+    b = np.arange(-0.15, 0.15, 0.01)
+    bx, by = np.meshgrid(b, b)
+    large = np.column_stack([bx.ravel() + 0.8, by.ravel() + 0.6, np.full(bx.size, 1.2 - 0.2)])
+    return np.vstack([floor, small, large])
+
+
+def test_the_station_centre_goes_under_the_largest_object_or_the_nearest_one() -> None:
+    from edge.vision.recordings.station_frame import FloorPlane, object_centre
+
+    pts = _floor_with_two_objects()
+    floor = FloorPlane(normal=(0.0, 0.0, -1.0), d=1.2, rms_m=0.002, inliers=pts.shape[0])
+    aim = np.array([0.0, 0.0, 1.2])
+    largest = object_centre(pts, floor, aim)
+    nearest = object_centre(pts, floor, aim, pick="nearest")
+    assert largest is not None and nearest is not None
+    assert np.allclose(largest[:2], [0.795, 0.595], atol=0.02)  # a bigger object off the middle wins
+    assert np.allclose(nearest[:2], [-0.005, -0.005], atol=0.02)
+    assert largest[2] == pytest.approx(1.2) and nearest[2] == pytest.approx(1.2)  # on the floor
+    near_only = object_centre(pts, floor, aim, search_radius_m=0.5)
+    assert near_only is not None and np.allclose(near_only[:2], nearest[:2])  # the far one is out of reach
