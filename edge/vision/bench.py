@@ -233,6 +233,39 @@ def _meets(stats: dict[str, Any]) -> bool:
     )
 
 
+#: `[vision] max_uncertainty_mm` values the bench reports the yield/accuracy trade-off for (None: no gate).
+GATE_SWEEP_MM: tuple[float | None, ...] = (3.0, 4.0, 5.0, 6.0, 8.0, 10.0, None)
+
+
+def gate_sweep(measurable: list[CaseResult]) -> list[dict[str, Any]]:
+    """What each `max_uncertainty_mm` in `GATE_SWEEP_MM` would publish from these results: the yield
+    and the residuals of the bags it lets through (only results with an estimate can pass a gate)."""
+    gated = [
+        r
+        for r in measurable
+        if r.quality is not None
+        and r.estimate
+        and (r.status == "ok" or r.reason == ReasonCode.LOW_CONFIDENCE.slug)
+    ]
+    rows = []
+    for limit in GATE_SWEEP_MM:
+        passed = [
+            r
+            for r in gated
+            if limit is None or all(getattr(r.quality, d).uncertainty_mm <= limit for d in DIMS)
+        ]
+        row: dict[str, Any] = {
+            "max_uncertainty_mm": limit,
+            "published": len(passed),
+            "yield": len(passed) / len(measurable) if measurable else 0.0,
+        }
+        for d in DIMS:
+            st = dimension_stats([(float(r.truth[f"{d}_mm"]), r.estimate[d]) for r in passed])
+            row[d] = {k: st[k] for k in ("rmse_mm", "max_residual_mm")} if st["n"] else {}
+        rows.append(row)
+    return rows
+
+
 def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[str, Any]:
     """Figures on the bags published ok: overall, per orientation, per range band and per evidence
     kind; how well the uncertainty is calibrated (on every bag with one, gated or not); the yield."""
@@ -318,6 +351,7 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
         "calibration": calibration,
         "calibration_published": calibration_published,
         "calibration_meets_target": calibrated,
+        "gate_sweep": gate_sweep(measurable),
         "paper": PAPER,
         "target": TARGET,
         "meets_target": bool(ok)
@@ -335,6 +369,11 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
                 "radius_m": round(float(r.truth["radius_m"]), 3),
                 **{f"true_{d}_mm": round(float(r.truth[f"{d}_mm"]), 2) for d in DIMS},
                 **{f"{d}_mm": round(r.measured[d], 2) for d in r.measured},
+                **(
+                    {f"estimate_{d}_mm": round(r.estimate[d], 2) for d in r.estimate}
+                    if r.estimate and not r.measured
+                    else {}
+                ),
                 **(r.quality.as_json() if r.quality is not None else {}),
             }
             for r in results

@@ -262,6 +262,20 @@ def bench_accuracy_cmd(
                 f"{100 * p['within_2_sigma']:.0f} %" if p.get("n") else "",
             )  # fmt: skip
     con.print(cal)
+    gate = Table(title="[vision] max_uncertainty_mm: what each limit would publish from these bags")
+    for col in ("limit mm", "published", "yield", "L RMSE / max mm", "W RMSE / max mm", "H RMSE / max mm"):
+        gate.add_column(col)
+    for g in summary["gate_sweep"]:
+        gate.add_row(
+            "none" if g["max_uncertainty_mm"] is None else f"{g['max_uncertainty_mm']:g}",
+            str(g["published"]),
+            f"{100 * g['yield']:.0f} %",
+            *(
+                f"{g[d]['rmse_mm']:.2f} / {g[d]['max_residual_mm']:.2f}" if g[d] else "-"
+                for d in ("length", "width", "height")
+            ),
+        )
+    con.print(gate)
     con.print(
         f"measurable {summary['measured_ok']}/{summary['measurable']} published ok "
         f"({100 * summary['yield']:.0f} %), {len(summary['low_confidence'])} rejected as low_confidence; "
