@@ -19,7 +19,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edge.vision.detector.dataset import HELDOUT_SEED, label_boxes_to_array, scene_angles_deg
+from edge.vision.detector.dataset import (
+    HELDOUT_SEED,
+    label_boxes_to_array,
+    scene_angles_deg,
+    scene_variant,
+    variant_rng,
+    with_variant,
+)
 from edge.vision.detector.infer import DetectorROI, nchwc_path
 from edge.vision.detector.metrics import mean_ap
 from edge.vision.detector.spec import CLASSES, depth_to_input
@@ -34,15 +41,27 @@ class HeldoutView:
     angle_deg: float
 
 
-def render_heldout(n_images: int, seed: int = HELDOUT_SEED, cut_fraction: float = 0.3) -> list[HeldoutView]:
-    """``n_images`` simulated views drawn like the training data, from their own seed."""
+def render_heldout(
+    n_images: int,
+    seed: int = HELDOUT_SEED,
+    cut_fraction: float = 0.3,
+    artefact_fraction: float = 0.0,
+    wide_fraction: float = 0.0,
+) -> list[HeldoutView]:
+    """``n_images`` simulated views drawn like the training data, from their own seed.
+
+    With ``artefact_fraction`` (``wide_fraction``) of the scenes given real stereo artefacts (a 16:9
+    camera) as `edge.vision.detector.dataset.render_sim_dataset` draws them.  Artefacts alone leave
+    the scenes as they are, so ``artefact_fraction=1`` is the standard set with artefacts added."""
     from edge.vision.sim import random_scene, render_views  # type: ignore[import-untyped,unused-ignore]
 
     rng = np.random.default_rng(seed)
+    variants = variant_rng(seed)
     views: list[HeldoutView] = []
     while len(views) < n_images:
         cut: bool | None = True if rng.random() < cut_fraction else None
         spec = random_scene(rng, cut=cut)
+        spec = with_variant(spec, *scene_variant(variants, artefact_fraction, wide_fraction))
         for v in render_views(spec, rng, angles_deg=scene_angles_deg(rng, cut)):
             if len(views) < n_images:
                 views.append(HeldoutView(v.depth_m, label_boxes_to_array(v.boxes), float(v.angle_deg)))
@@ -100,9 +119,11 @@ def bench_detector(
     runs: int = 200,
     with_torch: bool = True,
     checkpoint: Path | None = None,
+    artefact_fraction: float = 0.0,
+    wide_fraction: float = 0.0,
 ) -> dict[str, Any]:
     """The figures `edge bench detector` reports (JSON-ready)."""
-    views = render_heldout(n_images, seed)
+    views = render_heldout(n_images, seed, artefact_fraction=artefact_fraction, wide_fraction=wide_fraction)
     truths = [v.boxes for v in views]
     frame = views[0].depth_m
     tensor = depth_to_input(frame, detector.spec.input_size_px)
@@ -141,6 +162,8 @@ def bench_detector(
             c: int(sum(int(np.sum(t[:, 0] == i)) for t in truths)) for i, c in enumerate(CLASSES)
         },
         "heldout_seed": seed,
+        "heldout_artefact_fraction": artefact_fraction,
+        "heldout_wide_fraction": wide_fraction,
         "ort_ms_median": round(ort_ms, 3),
         "detect_ms_median": round(detect_ms, 3),
         "threads": detector.threads,

@@ -63,6 +63,13 @@ def train_detector_cmd(
     init: Annotated[
         Path | None, typer.Option("--init", help="Start from this checkpoint's weights and anchors.")
     ] = None,
+    init_onnx: Annotated[
+        Path | None,
+        typer.Option(
+            "--init-onnx",
+            help="Start from this plain ONNX export's weights and anchors (e.g. the shipped model).",
+        ),
+    ] = None,
     lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (AdamW).")] = 3e-3,
     hflip: Annotated[
         float,
@@ -91,6 +98,7 @@ def train_detector_cmd(
         threads=threads,
         batch_size=batch,
         init_checkpoint=str(init) if init is not None else None,
+        init_onnx=str(init_onnx) if init_onnx is not None else None,
         lr=lr,
         hflip=hflip,
         patience=patience,
@@ -132,6 +140,15 @@ def train_dataset_cmd(
     images: Annotated[int, typer.Option("--images", help="Views to render.")] = 3200,
     seed: Annotated[int, typer.Option("--seed", help="Scene seed; another seed gives other scenes.")] = 0,
     split: Annotated[str, typer.Option("--split", help="train or val.")] = "train",
+    artefacts: Annotated[
+        float,
+        typer.Option(
+            "--artefacts", help="Fraction of scenes with real stereo artefacts (holes, streaks...)."
+        ),
+    ] = 0.0,
+    wide: Annotated[
+        float, typer.Option("--wide", help="Fraction of scenes seen by a 16:9 camera (848×480, 424×240).")
+    ] = 0.0,
 ) -> None:
     """Render labelled views from the simulated station into a dataset (no torch needed).
 
@@ -141,7 +158,9 @@ def train_dataset_cmd(
     from edge.vision.detector.dataset import render_sim_dataset
 
     try:
-        samples = render_sim_dataset(out, images, seed=seed, split=split)
+        samples = render_sim_dataset(
+            out, images, seed=seed, split=split, artefact_fraction=artefacts, wide_fraction=wide
+        )
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     boxes = sum(len(smp.boxes) for smp in samples)
@@ -246,6 +265,16 @@ def bench_detector(
     checkpoint: Annotated[
         Path | None, typer.Option("--checkpoint", help="Trained torch checkpoint for the torch timing.")
     ] = None,
+    artefacts: Annotated[
+        float,
+        typer.Option(
+            "--artefacts",
+            help="Fraction of held-out scenes with real stereo artefacts (1: every standard scene).",
+        ),
+    ] = 0.0,
+    wide: Annotated[
+        float, typer.Option("--wide", help="Fraction of held-out scenes seen by a 16:9 camera (letterboxed).")
+    ] = 0.0,
     graph: GraphOption = "auto",
 ) -> None:
     """Detector mAP@0.5 on held-out rendered views and median latency in ONNX Runtime vs torch eager.
@@ -257,7 +286,17 @@ def bench_detector(
 
     detector = _load_detector(model, threads, graph=graph)
     try:
-        result = run_bench(detector, n_images=images, seed=seed, runs=runs, checkpoint=checkpoint)
+        if not (0.0 <= artefacts <= 1.0 and 0.0 <= wide <= 1.0):
+            raise _fail(f"--artefacts and --wide are fractions in [0, 1], got {artefacts} and {wide}")
+        result = run_bench(
+            detector,
+            n_images=images,
+            seed=seed,
+            runs=runs,
+            checkpoint=checkpoint,
+            artefact_fraction=artefacts,
+            wide_fraction=wide,
+        )
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     if as_json:

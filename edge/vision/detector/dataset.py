@@ -13,9 +13,9 @@ renders (from `edge detect --snapshot` or `colorize_depth`) into the same folder
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import cv2
 import numpy as np
@@ -23,8 +23,12 @@ from numpy.typing import NDArray
 
 from edge.errors import EdgeError
 from edge.log import get_logger
+from edge.vision.capture import Intrinsics
 from edge.vision.detector.spec import CLASSES
 from edge.vision.render import colorize_depth
+
+if TYPE_CHECKING:
+    from edge.vision.sim import SensorArtefacts
 
 log = get_logger("vision.detector.dataset")
 
@@ -35,6 +39,12 @@ MAX_RANDOM_ANGLE_DEG = 80.0
 MIN_BOX_PX = 2.0
 # The scenes `edge bench detector` measures mAP on; no training or validation data may come from it.
 HELDOUT_SEED = 424_242
+# 16:9 depth streams (a D4xx's 848×480 and 424×240; real clouds re-gridded into images are ~16:9 too):
+# the letterboxed views the detector must also take.  ~90° across, as those modes are.
+WIDE_VIEWS: tuple[Intrinsics, ...] = (
+    Intrinsics(width=848, height=480, fx=424.0, fy=424.0, cx=423.5, cy=239.5),
+    Intrinsics(width=424, height=240, fx=212.0, fy=212.0, cx=211.5, cy=119.5),
+)
 
 
 class DatasetError(EdgeError, ValueError):
@@ -202,8 +212,44 @@ def scene_angles_deg(rng: np.random.Generator, cut: bool | None) -> list[float]:
     return [standard, other]
 
 
+def variant_rng(seed: int) -> np.random.Generator:
+    """The generator that picks each scene's artefacts and camera: not the scene stream's, so a dataset
+    or held-out set without variants has exactly the scenes it had before variants existed."""
+    return np.random.default_rng([seed, 7])
+
+
+def scene_variant(
+    rng: np.random.Generator, artefact_fraction: float, wide_fraction: float
+) -> tuple[SensorArtefacts | None, Intrinsics | None]:
+    """One scene's real stereo artefacts (or none) and 16:9 camera (or None: the station's 640×480).
+
+    Draws the same amount from ``rng`` whatever it picks, so the variants of later scenes do not
+    depend on the fractions' outcomes."""
+    from edge.vision.sim import random_artefacts  # type: ignore[import-untyped,unused-ignore]
+
+    pick_art, pick_wide = rng.random(2)
+    artefacts = random_artefacts(rng)
+    wide = WIDE_VIEWS[int(rng.integers(0, len(WIDE_VIEWS)))]
+    return (
+        artefacts if pick_art < artefact_fraction else None,
+        wide if pick_wide < wide_fraction else None,
+    )
+
+
+def with_variant(spec: Any, artefacts: SensorArtefacts | None, intrinsics: Intrinsics | None) -> Any:
+    """``spec`` (a `SceneSpec`) with the variant's artefacts and camera."""
+    spec = replace(spec, artefacts=artefacts)
+    return spec if intrinsics is None else replace(spec, intrinsics=intrinsics)
+
+
 def render_sim_dataset(
-    root: str | Path, n_images: int, seed: int, split: str, cut_fraction: float = 0.3
+    root: str | Path,
+    n_images: int,
+    seed: int,
+    split: str,
+    cut_fraction: float = 0.3,
+    artefact_fraction: float = 0.0,
+    wide_fraction: float = 0.0,
 ) -> list[Sample]:
     """Render ``n_images`` labelled views of random simulated scenes into one split of ``root``.
 
@@ -212,6 +258,11 @@ def render_sim_dataset(
     simulator's (`edge.vision.sim`): each box spans the bag's pixels that carry depth, and a bag is
     `bag_partial` when the image edge cuts it or it runs into the left stereo no-data band; the
     held-out set of `edge bench detector` is labelled by the same rule.
+
+    ``artefact_fraction`` of the scenes get real stereo artefacts (`edge.vision.sim.random_artefacts`:
+    holes on print, edge streaks, floor relief, sparse data) and ``wide_fraction`` a 16:9 camera
+    (`WIDE_VIEWS`, letterboxed for the network); both are drawn from `variant_rng`, so with neither
+    the dataset is the one this seed always gave.  Their images are named ``..._a`` and ``..._w``.
     """
     from edge.vision.sim import random_scene, render_views  # type: ignore[import-untyped,unused-ignore]
 
@@ -226,23 +277,30 @@ def render_sim_dataset(
         )
     if split not in SPLITS:
         raise DatasetError(f"split must be one of {SPLITS}, got {split!r}")
+    for name, fraction in (("artefact fraction", artefact_fraction), ("wide fraction", wide_fraction)):
+        if not 0.0 <= fraction <= 1.0:
+            raise DatasetError(f"{name} must be in [0, 1], got {fraction}")
     root = Path(root)
     if (root / "classes.txt").is_file():
         read_classes(root)  # adding to an existing dataset: its classes must be the detector's
     write_dataset_meta(root)
     rng = np.random.default_rng(seed)
+    variants = variant_rng(seed)
     samples: list[Sample] = []
     scene = 0
     while len(samples) < n_images:
         cut: bool | None = True if rng.random() < cut_fraction else None
         spec = random_scene(rng, cut=cut)
+        artefacts, wide = scene_variant(variants, artefact_fraction, wide_fraction)
+        spec = with_variant(spec, artefacts, wide)
+        tag = ("_a" if artefacts is not None else "") + ("_w" if wide is not None else "")
         views = render_views(spec, rng, angles_deg=scene_angles_deg(rng, cut))
         for k, view in enumerate(views):
             if len(samples) >= n_images:
                 break
             rgb = colorize_depth(view.depth_m)
             boxes = label_boxes_to_array(view.boxes)
-            name = f"s{seed}_{scene:05d}_{k}_{view.angle_deg:+06.1f}"  # k: two views may share an angle
+            name = f"s{seed}_{scene:05d}_{k}_{view.angle_deg:+06.1f}{tag}"  # k: two views may share an angle
             path = write_sample(root, split, name, rgb, boxes)
             samples.append(
                 Sample(image_path=path, width_px=rgb.shape[1], height_px=rgb.shape[0], boxes=boxes)

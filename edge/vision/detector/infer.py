@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import platform
 import threading
 from dataclasses import dataclass
@@ -29,7 +30,7 @@ from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.vision.capture import Intrinsics
 from edge.vision.config import DetectorGraph
-from edge.vision.detector.spec import depth_to_input, rgb_to_input
+from edge.vision.detector.spec import Letterbox, depth_to_input, letterbox_for, rgb_to_input
 from edge.vision.frames import PixelBox
 from edge.vision.pose import Mat4
 
@@ -40,7 +41,6 @@ METADATA_KEY = "edge_detector"
 SOURCE_KEY = "edge_detector_plain_sha256"  # in an NCHWc graph: the plain file it was built with
 GRAPH_CHOICES: tuple[str, ...] = get_args(DetectorGraph)
 BLOCKED_KERNEL_MACHINES = frozenset({"x86_64", "amd64"})
-ASPECT_TOLERANCE = 0.01  # relative width/height mismatch still taken as the training view's aspect
 
 
 class DetectorModelError(EdgeError, RuntimeError):
@@ -83,6 +83,11 @@ class ModelSpec:
     anchors_px: NDArray[np.float32]  # (levels, anchors, 2) as w, h in input pixels
     image_width_px: int
     image_height_px: int
+
+    @property
+    def training_aspect(self) -> tuple[int, int]:
+        """The training views' (width, height): other aspect ratios are letterboxed to it."""
+        return (self.image_width_px, self.image_height_px)
 
     @property
     def anchors_per_level(self) -> int:
@@ -226,8 +231,13 @@ def postprocess(
     nms_iou: float,
     max_detections: int = 20,
     max_candidates: int = 300,
+    letterbox: Letterbox | None = None,
 ) -> list[Detection]:
-    """Decode, threshold, NMS, and map boxes from the square input back to the (H, W) image."""
+    """Decode, threshold, NMS, and map boxes from the square input back to the (H, W) image.
+
+    The input was the image letterboxed to the model's training aspect ratio (`letterbox_for`, unless
+    ``letterbox`` says otherwise): the boxes are scaled back and the padding taken off, then clipped
+    to the image."""
     boxes, scores, ids = decode_outputs(outputs, spec)
     mask = scores >= score_threshold
     boxes, scores, ids = boxes[mask], scores[mask], ids[mask]
@@ -237,10 +247,9 @@ def postprocess(
         top = np.argsort(-scores, kind="stable")[:max_candidates]
         boxes, scores, ids = boxes[top], scores[top], ids[top]
     h, w = image_shape
-    scale = np.array([w, h, w, h], dtype=np.float32) / np.float32(spec.input_size_px)
-    boxes = boxes * scale
-    boxes[:, 0::2] = np.clip(boxes[:, 0::2], 0.0, float(w))
-    boxes[:, 1::2] = np.clip(boxes[:, 1::2], 0.0, float(h))
+    if letterbox is None:
+        letterbox = letterbox_for(w, h, spec.training_aspect)
+    boxes = letterbox.boxes_from_input(boxes, spec.input_size_px)
     keep = nms(boxes, scores, ids, nms_iou)[:max_detections]
     return [
         Detection(
@@ -402,20 +411,21 @@ class DetectorROI:
         return str(inputs[0].name)
 
     def check_resolution(self, width_px: int, height_px: int) -> None:
-        """Refuse depth images the model was not trained for, naming both resolutions.
+        """Refuse depth images too small for the model, naming both resolutions.
 
-        The network sees a plain resize of the whole view, so a view with the training view's
-        aspect ratio (the same field of view at another resolution, such as 320×240 for 640×480)
-        gives it the same picture; another aspect ratio (848×480, 1280×720) would stretch every bag
-        differently from training, and a view under a quarter of the training width has lost the
-        detail the boxes need.
+        Any aspect ratio is taken: a view of another ratio than the training views' (848×480,
+        1280×720) is letterboxed to it (`edge.vision.detector.spec`), so no bag is stretched.  A view
+        whose letterboxed frame is under a quarter of the training views' size has lost the detail the
+        boxes need.
         """
         tw, th = self.spec.image_width_px, self.spec.image_height_px
-        same_aspect = abs(width_px * th - height_px * tw) <= ASPECT_TOLERANCE * tw * height_px
-        if not same_aspect or width_px * 4 < tw:
+        frame = letterbox_for(width_px, height_px, self.spec.training_aspect)
+        if width_px < 1 or height_px < 1 or frame.frame_width_px * 4 < tw:
+            g = math.gcd(tw, th)
             raise DetectorInputError(
                 f"depth image is {width_px}×{height_px}; the detector {self.model_path.name} was trained on "
-                f"{tw}×{th} views and takes that aspect ratio at {tw // 4}×{th // 4} or more "
+                f"{tw}×{th} views and takes views of {tw // 4}×{th // 4} or more, another aspect ratio "
+                f"padded to {tw // g}:{th // g} first "
                 f'(set the camera to {tw}×{th}, or vision.roi = "geometric")'
             )
 
@@ -438,16 +448,16 @@ class DetectorROI:
         return [np.asarray(o) for o in self._session.run(None, {self._input_name: tensor})]
 
     def detect(self, depth_m: NDArray[np.floating]) -> list[Detection]:
-        """Every bag box in a depth image (metres, 0 = no data), best score first."""
+        """Every bag box in a depth image (metres, 0 = no data, any aspect ratio), best score first."""
         depth = self._check_depth(depth_m)
-        outputs = self.run_raw(depth_to_input(depth, self.spec.input_size_px))
+        outputs = self.run_raw(depth_to_input(depth, self.spec.input_size_px, self.spec.training_aspect))
         return postprocess(outputs, self.spec, depth.shape[:2], self.score_threshold, self.nms_iou)
 
     def detect_rgb(self, rgb: NDArray[np.uint8]) -> list[Detection]:
         """Every bag box in an already colour-rendered image (H×W×3 RGB), best score first."""
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise DetectorInputError(f"rendered image must be H×W×3 uint8, got {rgb.shape} {rgb.dtype}")
-        outputs = self.run_raw(rgb_to_input(rgb, self.spec.input_size_px))
+        outputs = self.run_raw(rgb_to_input(rgb, self.spec.input_size_px, self.spec.training_aspect))
         return postprocess(
             outputs, self.spec, (rgb.shape[0], rgb.shape[1]), self.score_threshold, self.nms_iou
         )

@@ -1,6 +1,15 @@
-"""What training and inference must agree on: classes, input size, strides, and the input rendering."""
+"""What training and inference must agree on: classes, input size, strides, and the input rendering.
+
+The network sees the station's colour render of a depth image, letterboxed: a view of another
+aspect ratio than the training views' (640×480, 4:3) is padded with the "no data" colour (black) to
+that aspect ratio, centred, before the plain resize to the square input, so a bag keeps the shape it
+had in training.  A view of the training aspect ratio is not padded at all.  `Letterbox` says where
+the view sits in the padded frame, and maps boxes between the view's pixels and the input's.
+"""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -14,15 +23,103 @@ STRIDES: tuple[int, ...] = (16, 32)
 ANCHORS_PER_LEVEL = 3
 IMAGE_WIDTH_PX = 640
 IMAGE_HEIGHT_PX = 480
+TRAINING_ASPECT: tuple[int, int] = (IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX)
+ASPECT_TOLERANCE = 0.01  # relative width/height mismatch still taken as the training views' aspect
 
 
-def rgb_to_input(rgb: NDArray[np.uint8], size_px: int = INPUT_SIZE_PX) -> NDArray[np.float32]:
-    """Plain-resize an H×W×3 RGB render to the square network input, scaled to 0..1, as 1×3×S×S."""
-    resized = cv2.resize(rgb, (size_px, size_px), interpolation=cv2.INTER_AREA)
+@dataclass(frozen=True)
+class Letterbox:
+    """A view of ``width_px``×``height_px`` placed at (``pad_left_px``, ``pad_top_px``) in a frame of
+    ``frame_width_px``×``frame_height_px`` that has the training aspect ratio."""
+
+    width_px: int
+    height_px: int
+    pad_left_px: int
+    pad_top_px: int
+    frame_width_px: int
+    frame_height_px: int
+
+    @property
+    def padded(self) -> bool:
+        return (self.frame_width_px, self.frame_height_px) != (self.width_px, self.height_px)
+
+    def boxes_from_input(self, boxes: NDArray[np.float32], size_px: int) -> NDArray[np.float32]:
+        """(N, 4) x0, y0, x1, y1 boxes in input pixels as boxes in the view's pixels, clipped to it."""
+        scale = np.array(
+            [self.frame_width_px, self.frame_height_px, self.frame_width_px, self.frame_height_px],
+            dtype=np.float32,
+        ) / np.float32(size_px)
+        out = boxes * scale
+        if self.padded:
+            out = out - np.array([self.pad_left_px, self.pad_top_px] * 2, np.float32)
+        out[:, 0::2] = np.clip(out[:, 0::2], 0.0, float(self.width_px))
+        out[:, 1::2] = np.clip(out[:, 1::2], 0.0, float(self.height_px))
+        return out
+
+    def boxes_to_input(self, boxes: NDArray[np.float32], size_px: int) -> NDArray[np.float32]:
+        """(N, 4) x0, y0, x1, y1 boxes in the view's pixels as boxes in input pixels."""
+        shifted = boxes + np.array([self.pad_left_px, self.pad_top_px] * 2, np.float32)
+        scale = np.float32(size_px) / np.array(
+            [self.frame_width_px, self.frame_height_px, self.frame_width_px, self.frame_height_px],
+            dtype=np.float32,
+        )
+        return (shifted * scale).astype(np.float32)
+
+
+def letterbox_for(width_px: int, height_px: int, aspect: tuple[int, int] = TRAINING_ASPECT) -> Letterbox:
+    """Where a ``width_px``×``height_px`` view sits, centred, in the smallest frame of the ``aspect``
+    ratio (width, height) that holds it.  A view within `ASPECT_TOLERANCE` of that ratio (640×480,
+    320×240, 1280×960) fills its frame: it is resized as it is, as before letterboxing."""
+    aw, ah = aspect
+    if abs(width_px * ah - height_px * aw) <= ASPECT_TOLERANCE * aw * height_px:
+        frame_w, frame_h = width_px, height_px
+    elif width_px * ah > height_px * aw:  # wider than the training views: pad above and below
+        frame_w, frame_h = width_px, round(width_px * ah / aw)
+    else:  # narrower: pad left and right
+        frame_w, frame_h = round(height_px * aw / ah), height_px
+    return Letterbox(
+        width_px=width_px,
+        height_px=height_px,
+        pad_left_px=(frame_w - width_px) // 2,
+        pad_top_px=(frame_h - height_px) // 2,
+        frame_width_px=frame_w,
+        frame_height_px=frame_h,
+    )
+
+
+def letterbox_rgb(
+    rgb: NDArray[np.uint8], size_px: int = INPUT_SIZE_PX, aspect: tuple[int, int] = TRAINING_ASPECT
+) -> NDArray[np.uint8]:
+    """An H×W×3 render padded with black to the ``aspect`` ratio and plain-resized to S×S×3."""
+    lb = letterbox_for(rgb.shape[1], rgb.shape[0], aspect)
+    frame: NDArray[np.uint8] = rgb
+    if lb.padded:
+        frame = np.asarray(
+            cv2.copyMakeBorder(
+                rgb,
+                lb.pad_top_px,
+                lb.frame_height_px - lb.height_px - lb.pad_top_px,
+                lb.pad_left_px,
+                lb.frame_width_px - lb.width_px - lb.pad_left_px,
+                cv2.BORDER_CONSTANT,
+                value=(0, 0, 0),
+            ),
+            np.uint8,
+        )
+    return np.asarray(cv2.resize(frame, (size_px, size_px), interpolation=cv2.INTER_AREA), np.uint8)
+
+
+def rgb_to_input(
+    rgb: NDArray[np.uint8], size_px: int = INPUT_SIZE_PX, aspect: tuple[int, int] = TRAINING_ASPECT
+) -> NDArray[np.float32]:
+    """The square network input for an H×W×3 RGB render (`letterbox_rgb`), scaled to 0..1, as 1×3×S×S."""
+    resized = letterbox_rgb(rgb, size_px, aspect)
     chw = resized.transpose(2, 0, 1).astype(np.float32) * np.float32(1.0 / 255.0)
     return np.ascontiguousarray(chw[None])
 
 
-def depth_to_input(depth_m: NDArray[np.floating], size_px: int = INPUT_SIZE_PX) -> NDArray[np.float32]:
-    """The detector's input for a depth image: the station's colour render, resized (see rgb_to_input)."""
-    return rgb_to_input(colorize_depth(depth_m), size_px)
+def depth_to_input(
+    depth_m: NDArray[np.floating], size_px: int = INPUT_SIZE_PX, aspect: tuple[int, int] = TRAINING_ASPECT
+) -> NDArray[np.float32]:
+    """The detector's input for a depth image: the station's colour render, letterboxed (rgb_to_input)."""
+    return rgb_to_input(colorize_depth(depth_m), size_px, aspect)

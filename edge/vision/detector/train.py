@@ -18,8 +18,8 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -41,6 +41,8 @@ from edge.vision.detector.spec import (
     IMAGE_WIDTH_PX,
     INPUT_SIZE_PX,
     STRIDES,
+    letterbox_for,
+    letterbox_rgb,
 )
 
 log = get_logger("vision.detector.train")
@@ -49,6 +51,7 @@ ANCHOR_RATIO_LIMIT = 4.0
 LEVEL_OBJ_BALANCE = (1.0, 0.4)
 BOX_GAIN, OBJ_GAIN, CLS_GAIN = 0.05, 1.0, 0.25
 MAP_SCORE_THRESHOLD = 0.001
+SQUARE_INPUT = letterbox_for(INPUT_SIZE_PX, INPUT_SIZE_PX, (INPUT_SIZE_PX, INPUT_SIZE_PX))
 
 
 class TrainingError(EdgeError, ValueError):
@@ -70,6 +73,8 @@ class TrainConfig:
     threads: int = 2
     dataset: str | None = None  # an existing YOLO dataset root (train/ and val/) instead of rendering
     init_checkpoint: str | None = None  # start from these weights (and their anchors) instead of scratch
+    # Or from a plain ONNX export (the shipped model): converted back to torch weights (convert.py).
+    init_onnx: str | None = None
     ema_decay: float = 0.998
     # Off by default: the D435i is not left-right symmetric (the no-data band and the stereo shadows
     # are always on the left), so a mirrored view is one the station never sees.
@@ -89,6 +94,8 @@ class TrainConfig:
             raise TrainingError(f"horizontal flip probability must be in [0, 1], got {self.hflip}")
         if self.patience is not None and self.patience < 1:
             raise TrainingError(f"patience must be at least 1 epoch, got {self.patience}")
+        if self.init_checkpoint is not None and self.init_onnx is not None:
+            raise TrainingError("start from a checkpoint or from an ONNX file, not both")
 
 
 @dataclass
@@ -108,16 +115,19 @@ class TrainResult:
 
 
 def to_input_arrays(samples: Sequence[Sample]) -> tuple[NDArray[np.uint8], list[NDArray[np.float32]]]:
-    """Images resized to the network input (N, S, S, 3) and their boxes scaled to input pixels."""
+    """Images as the network input (N, S, S, 3) and their boxes in input pixels.
+
+    The same letterbox as inference (`edge.vision.detector.spec`): a view of another aspect ratio
+    than 640×480 is padded with black to it before the resize, and its boxes move with it."""
     s = INPUT_SIZE_PX
     images = np.empty((len(samples), s, s, 3), dtype=np.uint8)
     targets = []
     for i, smp in enumerate(samples):
-        images[i] = cv2.resize(load_rgb(smp.image_path), (s, s), interpolation=cv2.INTER_AREA)
-        scale = np.array(
-            [1.0, s / smp.width_px, s / smp.height_px, s / smp.width_px, s / smp.height_px], np.float32
-        )
-        targets.append(smp.boxes * scale)
+        images[i] = letterbox_rgb(load_rgb(smp.image_path), s)
+        lb = letterbox_for(smp.width_px, smp.height_px)
+        boxes = smp.boxes.copy()
+        boxes[:, 1:5] = lb.boxes_to_input(smp.boxes[:, 1:5], s)
+        targets.append(boxes)
     return images, targets
 
 
@@ -291,6 +301,7 @@ def predict_arrays(
                     (INPUT_SIZE_PX, INPUT_SIZE_PX),
                     MAP_SCORE_THRESHOLD,
                     0.45,
+                    letterbox=SQUARE_INPUT,  # already the network input: nothing to take off
                 )
                 preds.append(
                     np.asarray(
@@ -329,6 +340,25 @@ def _lr_at(progress: float, step: int, base: float, warmup: int) -> float:
     return base * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress))))
 
 
+BN_CALIBRATION_IMAGES = 512
+
+
+def _init_from_onnx(path: Path, train_imgs: NDArray[np.uint8], val_imgs: NDArray[np.uint8]) -> dict[str, Any]:
+    """The state to start from for a plain ONNX export: its weights, BatchNorms calibrated on training
+    images (`calibrate_batchnorm`), checked against ONNX Runtime on validation images."""
+    from edge.vision.detector.convert import calibrate_batchnorm, check_against_onnx, onnx_to_model
+
+    if not path.is_file():
+        raise TrainingError(f"{path}: initial ONNX model not found")
+    model, anchors_px = onnx_to_model(path)
+    pick = np.random.default_rng(0).permutation(len(train_imgs))[:BN_CALIBRATION_IMAGES]
+    calibrate_batchnorm(model, train_imgs[np.sort(pick)])
+    probe = val_imgs[:4].transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
+    worst = check_against_onnx(model, path, np.ascontiguousarray(probe))
+    log.info("init_from_onnx", model=str(path), max_abs_diff=float(f"{worst:.2e}"))
+    return {"model": model.state_dict(), "anchors_px": np.asarray(anchors_px).tolist()}
+
+
 RESERVE_S = 120.0  # kept back from a time budget for the last validation, export and model card
 
 
@@ -358,7 +388,11 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
             f"the training split has {len(wh)} boxes; at least {2 * ANCHORS_PER_LEVEL} are needed"
         )
     init_state = None
-    if cfg.init_checkpoint is not None:
+    if cfg.init_onnx is not None:
+        init_state = _init_from_onnx(Path(cfg.init_onnx), train_imgs, val_imgs)
+        anchors_px = np.asarray(init_state["anchors_px"], np.float32)
+        anchors_flat = anchors_px.reshape(-1, 2)
+    elif cfg.init_checkpoint is not None:
         init_path = Path(cfg.init_checkpoint)
         if not init_path.is_file():
             raise TrainingError(f"{init_path}: initial checkpoint not found")
@@ -523,8 +557,9 @@ def write_model_card(
         f"- Parameters: {result.params:,}",
         f"- Classes: {', '.join(CLASSES)} (`bag_partial`: a bag cut by an image edge or running into "
         "the stereo no-data band)",
-        f"- Input: 1×3×{INPUT_SIZE_PX}×{INPUT_SIZE_PX} RGB in 0..1, the 640×480 `colorize_depth` render "
-        "plain-resized (INTER_AREA); outputs: one activated NHWC map per stride "
+        f"- Input: 1×3×{INPUT_SIZE_PX}×{INPUT_SIZE_PX} RGB in 0..1, the `colorize_depth` render letterboxed "
+        "to 4:3 with black (a 640×480 view is not padded) and resized (INTER_AREA); outputs: one "
+        "activated NHWC map per stride "
         f"{', '.join(str(s) for s in STRIDES)}",
         f"- Anchors (w, h in input px, k-means on the training boxes, mean best IoU {anchor_fit:.3f}): "
         f"{result.anchors_px}",
@@ -552,7 +587,7 @@ def write_model_card(
         f"torch {torch.__version__}",
         f"- Best epoch on validation: {result.best_epoch}"
         + (f" (stopped after {cfg.patience} epochs without a better one)" if result.stopped_early else ""),
-        f"- Started from: {cfg.init_checkpoint or 'random initialisation (seeded)'}",
+        f"- Started from: {cfg.init_checkpoint or cfg.init_onnx or 'random initialisation (seeded)'}",
         f"- Time budget: {f'{budget_min:.0f} min (schedule annealed by time)' if budget_min else 'none'}",
         "",
         "## Metrics",
@@ -575,8 +610,8 @@ def write_model_card(
         "## Limits",
         "- Trained on simulated D435i depth only; real captures differ in noise and surroundings. "
         "Label real renders in the same YOLO layout and retrain with `edge train detector --dataset DIR`.",
-        f"- Takes views of the {IMAGE_WIDTH_PX}×{IMAGE_HEIGHT_PX} aspect ratio only (320×240 too; "
-        "not 848×480 or 1280×720); the RealSense driver streams 640×480.",
+        f"- Views of another aspect ratio than {IMAGE_WIDTH_PX}×{IMAGE_HEIGHT_PX} (848×480, real clouds "
+        "re-gridded at ~16:9) are letterboxed: padded with black to 4:3, as in training.",
         "",
         "Reproduce: `edge train detector "
         f"--images {cfg.images} --val-images {cfg.val_images} --epochs {cfg.epochs} --seed {cfg.seed}"
@@ -586,6 +621,7 @@ def write_model_card(
         f"{f' --max-minutes {budget_min:.0f}' if budget_min else ''}"
         f"{f' --patience {cfg.patience}' if cfg.patience else ''}"
         f"{f' --init {cfg.init_checkpoint}' if cfg.init_checkpoint else ''}"
+        f"{f' --init-onnx {cfg.init_onnx}' if cfg.init_onnx else ''}"
         f"{f' --dataset {cfg.dataset}' if cfg.dataset else ''}`",
         "",
     ]

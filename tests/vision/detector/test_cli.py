@@ -80,6 +80,29 @@ def test_bench_detector_json_keys() -> None:
         assert doc["torch_ms_median"] > 0
 
 
+def test_bench_detector_measures_a_held_out_set_with_artefacts() -> None:
+    args = [
+        "bench",
+        "detector",
+        "--json",
+        "--images",
+        "2",
+        "--runs",
+        "2",
+        "--threads",
+        "1",
+        "--graph",
+        "plain",
+    ]
+    result = runner.invoke(app, [*args, "--artefacts", "1"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert doc["heldout_artefact_fraction"] == 1.0 and doc["heldout_wide_fraction"] == 0.0
+    result = runner.invoke(app, [*args, "--wide", "2"])
+    assert result.exit_code == 2
+    assert "--artefacts and --wide are fractions in [0, 1], got 0.0 and 2.0" in result.output
+
+
 def test_bench_and_detect_take_the_graph(capture_dir: Path) -> None:
     result = runner.invoke(
         app,
@@ -106,9 +129,38 @@ def test_train_dataset_renders_and_adds_seeds_to_one_root(tmp_path: Path) -> Non
     assert sum(len(smp.boxes) for smp in samples) >= 4  # every scene has the station bag
 
 
+def test_train_dataset_renders_artefact_and_16_9_variants(tmp_path: Path) -> None:
+    from edge.vision.detector.dataset import WIDE_VIEWS, read_split
+
+    root = tmp_path / "ds"
+    args = ["train", "dataset", "--out", str(root), "--images", "4", "--seed", "3"]
+    r = runner.invoke(app, [*args, "--artefacts", "1", "--wide", "1"])
+    assert r.exit_code == 0, r.output
+    samples = read_split(root, "train")
+    assert all(smp.image_path.stem.endswith("_a_w") for smp in samples)
+    assert {(smp.width_px, smp.height_px) for smp in samples} <= {(v.width, v.height) for v in WIDE_VIEWS}
+    for smp in samples:
+        assert np.all(smp.boxes[:, 3] <= smp.width_px + 1e-3) and np.all(
+            smp.boxes[:, 4] <= smp.height_px + 1e-3
+        )
+    # Without variants the seed renders the scenes (and names) it always did; artefacts alone keep
+    # the scenes and add the faults.
+    names = {}
+    for extra in ([], ["--artefacts", "1"]):
+        out = tmp_path / f"run{len(extra)}"
+        r = runner.invoke(
+            app, ["train", "dataset", "--out", str(out), "--images", "2", "--seed", "3", *extra]
+        )
+        assert r.exit_code == 0, r.output
+        names[len(extra)] = [smp.image_path.name for smp in read_split(out, "train")]
+    assert names[0] == ["s3_00000_0_+000.0.png", "s3_00000_1_+041.4.png"]
+    assert names[2] == ["s3_00000_0_+000.0_a.png", "s3_00000_1_+041.4_a.png"]
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
+        (["--artefacts", "1.5"], "artefact fraction must be in [0, 1], got 1.5"),
         (["--seed", "424242"], "seed 424242 is the held-out seed of `edge bench detector`"),
         (["--seed", "-1"], "seed must be non-negative, got -1"),
         (["--images", "0"], "number of images must be at least 1, got 0"),

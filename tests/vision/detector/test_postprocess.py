@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -13,6 +14,7 @@ from edge.vision.detector.infer import (
     nms,
     postprocess,
 )
+from edge.vision.detector.spec import Letterbox, letterbox_for, rgb_to_input
 
 ANCHORS = np.array([[[20, 30], [40, 40], [60, 50]], [[100, 80], [150, 120], [200, 160]]], np.float32)
 SPEC = ModelSpec(
@@ -129,3 +131,52 @@ def test_model_spec_round_trips_through_json_and_rejects_bad_tables() -> None:
     bad = SPEC.to_json().replace('"strides": [16, 32]', '"strides": [16]')
     with pytest.raises(DetectorModelError, match="one \\(anchors, 2\\) table per stride"):
         ModelSpec.from_json(bad, "m.onnx")
+
+
+def one_box_outputs() -> list[np.ndarray]:
+    """One confident `bag` at input centre (168, 168), 20×30 input px (see the 640×480 case above)."""
+    outs = empty_outputs()
+    outs[0][0, 10, 10, 0:4] = [0.5, 0.5, 0.5, 0.5]
+    outs[0][0, 10, 10, 12] = 0.95
+    outs[0][0, 10, 10, 15:17] = [0.9, 0.1]
+    return outs
+
+
+def test_a_16_9_view_is_letterboxed_and_its_boxes_come_back_in_its_own_pixels() -> None:
+    # 848×480 sits in an 848×636 frame of 4:3, 78 rows of padding above (and below) it.
+    lb = letterbox_for(848, 480)
+    assert (lb.pad_left_px, lb.pad_top_px, lb.frame_width_px, lb.frame_height_px) == (0, 78, 848, 636)
+    (d,) = postprocess(one_box_outputs(), SPEC, (480, 848), score_threshold=0.3, nms_iou=0.45)
+    # Scaled as a 640×480 view is (its frame has the training aspect), then the padding taken off.
+    sx, sy = 848 / 352, 636 / 352
+    assert (d.x0, d.y0, d.x1, d.y1) == pytest.approx(
+        (158 * sx, 153 * sy - 78, 178 * sx, 183 * sy - 78), abs=1e-3
+    )
+    # A portrait view is padded left and right instead.
+    assert letterbox_for(480, 640) == Letterbox(480, 640, 186, 0, 853, 640)
+
+
+@pytest.mark.parametrize("size", [(640, 480), (320, 240), (1280, 960), (642, 480)])
+def test_a_4_3_view_is_not_padded_and_maps_as_a_plain_resize(size: tuple[int, int]) -> None:
+    w, h = size
+    assert not letterbox_for(w, h).padded
+    rgb = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    plain = cv2.resize(rgb, (352, 352), interpolation=cv2.INTER_AREA)  # the input before letterboxing
+    old = plain.transpose(2, 0, 1).astype(np.float32) * np.float32(1.0 / 255.0)
+    np.testing.assert_array_equal(rgb_to_input(rgb)[0], old)
+    (d,) = postprocess(one_box_outputs(), SPEC, (h, w), score_threshold=0.3, nms_iou=0.45)
+    scale = np.array([w, h, w, h], np.float32) / np.float32(352)
+    expected = np.array([158, 153, 178, 183], np.float32) * scale
+    assert (d.x0, d.y0, d.x1, d.y1) == tuple(float(v) for v in expected)
+
+
+def test_letterboxed_input_pads_with_the_no_data_colour() -> None:
+    rgb = np.full((177, 314, 3), 200, np.uint8)  # a re-gridded real cloud's size
+    x = rgb_to_input(rgb)[0]
+    lb = letterbox_for(314, 177)
+    top_rows = int(lb.pad_top_px * 352 / lb.frame_height_px) - 1
+    assert np.all(x[:, :top_rows] == 0.0) and np.all(x[:, -top_rows:] == 0.0)
+    assert np.allclose(x[:, 176], 200 / 255.0)
+    boxes = np.array([[10.0, 20.0, 100.0, 150.0]], np.float32)
+    back = lb.boxes_from_input(lb.boxes_to_input(boxes, 352), 352)
+    np.testing.assert_allclose(back, boxes, atol=1e-3)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -178,6 +179,38 @@ def test_a_half_resolution_view_finds_the_bag_as_well(detector: DetectorROI, see
     assert best_iou(np.ascontiguousarray(view.depth_m[::2, ::2]), 2.0) >= 0.85
 
 
+@pytest.mark.parametrize("seed", [31, 33])
+def test_a_16_9_view_gives_its_boxes_in_its_own_pixels(detector: DetectorROI, seed: int) -> None:
+    # The middle 640×360 of a station view: letterboxed back to 4:3, the network sees the bag as it
+    # was, and the boxes come back in the crop's own pixels (60 rows above it cut off).
+    rng = np.random.default_rng(seed)
+    view = render_views(random_scene(rng, cut=False), rng, angles_deg=[0.0])[0]
+    truth, _ = station_bag_box(view.boxes)
+    assert truth[1] >= 60 and truth[3] <= 420
+    crop = np.ascontiguousarray(view.depth_m[60:420])
+    found = [[d.x0, d.y0, d.x1, d.y1] for d in detector.detect(crop) if d.label == "bag"]
+    assert found, f"no bag in the 16:9 crop (seed {seed})"
+    assert box_iou(truth - [0, 60, 0, 60], np.array(found, np.float64)).max() >= 0.85
+    for d in detector.detect(crop):
+        assert 0 <= d.x0 < d.x1 <= 640 and 0 <= d.y0 < d.y1 <= 360
+
+
+def test_a_4_3_view_gives_what_it_gave_before_letterboxing(detector: DetectorROI) -> None:
+    # Before letterboxing the input was a plain resize and the boxes a plain scale back.
+    from edge.vision.detector.infer import postprocess
+    from edge.vision.render import colorize_depth
+
+    rng = np.random.default_rng(34)
+    view = render_views(random_scene(rng, cut=False), rng, angles_deg=[0.0])[0]
+    for depth in (view.depth_m, np.ascontiguousarray(view.depth_m[::2, ::2])):
+        resized = cv2.resize(colorize_depth(depth), (352, 352), interpolation=cv2.INTER_AREA)
+        x = np.ascontiguousarray(resized.transpose(2, 0, 1).astype(np.float32)[None] * np.float32(1 / 255))
+        outs = detector.run_raw(x)
+        h, w = depth.shape
+        dets = postprocess(outs, detector.spec, (h, w), detector.score_threshold, detector.nms_iou)
+        assert detector.detect(depth) == dets and dets
+
+
 def test_an_empty_belt_has_no_bag(detector: DetectorROI) -> None:
     assert detector.detect(np.zeros((480, 640), np.float32)) == []
 
@@ -186,12 +219,13 @@ def test_an_empty_belt_has_no_bag(detector: DetectorROI) -> None:
     ("depth", "message"),
     [
         (
-            np.zeros((480, 848), np.float32),
-            r"depth image is 848×480; the detector bag_yolofastestv2.onnx was trained on 640×480 views "
-            r"and takes that aspect ratio at 160×120 or more \(set the camera to 640×480, "
-            r'or vision.roi = "geometric"\)',
+            np.zeros((90, 120), np.float32),
+            r"depth image is 120×90; the detector bag_yolofastestv2.onnx was trained on 640×480 views "
+            r"and takes views of 160×120 or more, another aspect ratio padded to 4:3 first "
+            r'\(set the camera to 640×480, or vision.roi = "geometric"\)',
         ),
-        (np.zeros((90, 120), np.float32), r"depth image is 120×90; .* at 160×120 or more"),
+        (np.zeros((90, 159), np.float32), r"depth image is 159×90; .* views of 160×120 or more"),
+        (np.zeros((119, 60), np.float32), r"depth image is 60×119; .* views of 160×120 or more"),
         (np.zeros((480, 640, 3), np.float32), r"depth image must be 2-D \(H, W\), got shape \(480, 640, 3\)"),
         (np.zeros((480, 640), np.uint16), r"depth image has dtype uint16; the detector expects float metres"),
         (
