@@ -139,8 +139,10 @@ def join_fragments(
                 continue
             if float(belt_seen[gap].mean()) >= 0.2:
                 continue
-            h_a = np.nanmedian(cell_height[masks[a] & grown[b]])
-            h_b = np.nanmedian(cell_height[masks[b] & grown[a]])
+            h_a = _finite_median(cell_height[masks[a] & grown[b]])
+            h_b = _finite_median(cell_height[masks[b] & grown[a]])
+            if h_a is None or h_b is None:  # a side with no height where they meet: no evidence to join
+                continue
             if abs(h_a - h_b) <= max(0.015, 0.15 * max(h_a, h_b)):
                 parent[root(b)] = root(a)
     if all(root(i) == i for i in range(n)):
@@ -148,6 +150,12 @@ def join_fragments(
     lut = np.array([root(i) for i in range(n)], np.int32)
     out: NDArray[np.int32] = lut[labels]
     return out
+
+
+def _finite_median(values: NDArray[np.floating]) -> float | None:
+    """The median of the finite values, or None when there are none (no NaN-slice warning)."""
+    finite = values[np.isfinite(values)]
+    return float(np.median(finite)) if finite.size else None
 
 
 def segment_bag(

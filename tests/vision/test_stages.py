@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -23,7 +24,14 @@ from edge.vision.fuse import level_view
 from edge.vision.plane import BeltPlane, ransac_plane
 from edge.vision.pose import rig_camera_to_world, rotation_about_axis, transform_points
 from edge.vision.render import colorize_depth
-from edge.vision.segment import Grid, height_map, point_spacing_m, segment_bag, segmentation_grid
+from edge.vision.segment import (
+    Grid,
+    height_map,
+    join_fragments,
+    point_spacing_m,
+    segment_bag,
+    segmentation_grid,
+)
 
 INTR = Intrinsics(64, 48, 40.0, 40.0, 31.5, 23.5)
 
@@ -257,6 +265,24 @@ def test_fragments_split_by_a_hole_are_one_object_and_neighbours_are_not() -> No
     lower = [halves[0], box_points(0.06, 0.0, 0.1, 0.1, 0.06)]
     steps = np.vstack([*lower, belt_points([(-0.12, 0.12, -0.06, 0.06)])])
     assert segment_bag(steps, steps[:, 2], GRID, 0.012).reason == ReasonCode.MULTIPLE_OBJECTS
+
+
+def test_fragments_with_no_height_beside_the_gap_stay_apart_without_a_warning() -> None:
+    # Two fragments one unseen cell apart; one of them has no finite height where they meet (every
+    # cell NaN): there is no evidence they are one object, and no NaN-slice warning either.
+    labels = np.zeros((10, 40), np.int32)
+    labels[2:8, 1:5] = 1
+    labels[2:8, 6:10] = 2
+    height = np.full(labels.shape, np.nan)
+    height[labels == 1] = 0.1
+    belt_seen = np.zeros(labels.shape, bool)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = join_fragments(labels, 3, belt_seen, height, max_gap_cells=2, min_cells=4)
+    assert set(np.unique(out)) == {0, 1, 2}
+    height[labels == 2] = 0.1
+    joined = join_fragments(labels, 3, belt_seen, height, max_gap_cells=2, min_cells=4)
+    assert set(np.unique(joined)) == {0, 1}
 
 
 def test_sparse_points_segment_on_a_coarser_grid() -> None:
