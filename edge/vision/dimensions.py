@@ -233,6 +233,138 @@ def _weaker(a: Evidence, b: Evidence) -> Evidence:
     return a if a.value >= b.value else b
 
 
+@dataclass(frozen=True)
+class _Footprint:
+    """The footprint rectangle's frame, and every point's place in it."""
+
+    centre: NDArray[np.float64]
+    theta: float  # angle of the u axis from world X, rad
+    ax: NDArray[np.float64]  # u axis (unit, xy)
+    ay: NDArray[np.float64]  # v axis
+    pu: NDArray[np.float64]  # each point along u, m from the centre
+    pv: NDArray[np.float64]
+    q_u: NDArray[np.float64]  # 1st and 99th percentiles of pu
+    q_v: NDArray[np.float64]
+
+
+def _footprint(bag_xyz: NDArray[np.float64], grid: Grid, hmap: NDArray[np.float64]) -> _Footprint:
+    rows, cols = np.nonzero(np.isfinite(hmap))
+    centre, theta = _axis_frame(grid.centres(rows, cols))
+    ax = np.array([math.cos(theta), math.sin(theta)])
+    ay = np.array([-math.sin(theta), math.cos(theta)])
+    rel = bag_xyz[:, :2] - centre
+    pu, pv = rel @ ax, rel @ ay
+    return _Footprint(
+        centre, theta, ax, ay, pu, pv, np.percentile(pu, [1.0, 99.0]), np.percentile(pv, [1.0, 99.0])
+    )
+
+
+def _near_free_space(free: list[FreeSpace], fp: _Footprint) -> list[FreeSpace]:
+    """Each view's belt cropped to what the sides' bounds can reach (20 cm past the footprint)."""
+    reach_u = max(abs(fp.q_u[0]), abs(fp.q_u[1])) + 0.2
+    reach_v = max(abs(fp.q_v[0]), abs(fp.q_v[1])) + 0.2
+    cropped = []
+    for fs in free:
+        r = fs.belt_xy_m - fp.centre
+        near = (np.abs(r @ fp.ax) < reach_u) & (np.abs(r @ fp.ay) < reach_v)
+        h_near = fs.belt_h_m[near] if fs.belt_h_m is not None else None
+        cropped.append(replace(fs, belt_xy_m=fs.belt_xy_m[near], belt_h_m=h_near))
+    return cropped
+
+
+@dataclass(frozen=True)
+class _PointNoise:
+    """Each point's 1-σ depth noise along its ray, and its share along u, v and height."""
+
+    along_u: NDArray[np.float64]
+    along_v: NDArray[np.float64]
+    height: NDArray[np.float64]
+
+
+def _side_estimates(
+    fp: _Footprint,
+    bag_h: NDArray[np.float64],
+    noise: _PointNoise,
+    top_m: float,
+    free: list[FreeSpace],
+    *,
+    spacing_m: float,
+    shape: BagShapeKind,
+    use_shoulder_model: bool,
+) -> list[SideEstimate]:
+    """The four sides (-u, +u, -v, +v), each from the core strip of points along it (the middle
+    60 %, away from the rounded corners) and what the views saw past it."""
+    # `across` is the position across the strip, -1..1.
+    across_v = (fp.pv - fp.q_v.mean()) / (CORE_STRIP * (fp.q_v[1] - fp.q_v[0]))
+    across_u = (fp.pu - fp.q_u.mean()) / (CORE_STRIP * (fp.q_u[1] - fp.q_u[0]))
+    core_v = np.abs(across_v) < 1.0
+    core_u = np.abs(across_u) < 1.0
+    strips = (
+        (-fp.pu, core_v, across_v, -fp.ax, fp.ay, fp.q_v, noise.along_u),
+        (fp.pu, core_v, across_v, fp.ax, fp.ay, fp.q_v, noise.along_u),
+        (-fp.pv, core_u, across_u, -fp.ay, fp.ax, fp.q_u, noise.along_v),
+        (fp.pv, core_u, across_u, fp.ay, fp.ax, fp.q_u, noise.along_v),
+    )
+    cameras = np.concatenate([fs.imagers_m for fs in free]) if free else np.zeros((0, 3))
+    sides: list[SideEstimate] = []
+    for along, core, across, d_axis, d_across, q, noise_axis in strips:
+        a, hh = along[core], bag_h[core]
+        c_side = fp.centre + d_across * float(np.mean(q))
+        bound = None
+        if free:
+            rim = (
+                float(np.percentile(a[hh >= 0.9 * top_m], 99.0))
+                if np.any(hh >= 0.9 * top_m)
+                else float(a.max())
+            )
+            bound = free_space_bound_m(
+                free, c_side, d_axis, d_across, rim, 0.12 * float(q[1] - q[0]), BULGE_REL * top_m
+            )
+        at = c_side + d_axis * float(np.percentile(a, 99.0))
+        incidence = (
+            best_incidence_deg(cameras, np.array([at[0], at[1], BULGE_REL * top_m]), np.array([*d_axis, 0.0]))
+            if cameras.size
+            else 90.0
+        )
+        sides.append(
+            estimate_side(
+                a,
+                hh,
+                noise_axis[core],
+                noise.height[core],
+                top_m,
+                spacing_m,
+                bound,
+                shape,
+                use_shoulder_model,
+                incidence,
+                across[core],
+            )
+        )
+    return sides
+
+
+def _belt_offset(free: list[FreeSpace], fp: _Footprint, half: tuple[float, float]) -> tuple[float, float]:
+    """The belt's level around the bag against the fitted plane, and its 1-σ (`belt_offset_m`)."""
+    levelled = [fs for fs in free if fs.belt_h_m is not None]
+    belt_xy = np.concatenate([fs.belt_xy_m for fs in levelled]) if levelled else None
+    belt_h = np.concatenate([fs.belt_h_m for fs in levelled if fs.belt_h_m is not None]) if levelled else None
+    return belt_offset_m(belt_xy, belt_h, fp.centre, fp.ax, fp.ay, half)
+
+
+def _rectangle(
+    mid: NDArray[np.float64], theta: float, length_mm: float, width_mm: float
+) -> tuple[tuple[float, float], ...]:
+    """The corners of a length × width rectangle at ``mid``, its length along ``theta``."""
+    a2 = np.array([math.cos(theta), math.sin(theta)])
+    b2 = np.array([-math.sin(theta), math.cos(theta)])
+    hl, hw = length_mm / 2000.0, width_mm / 2000.0
+    return tuple(
+        (float(p[0]), float(p[1]))
+        for p in (mid + sx * hl * a2 + sy * hw * b2 for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1)))
+    )
+
+
 def measure_dimensions(
     bag_xyz: NDArray[np.float64],
     bag_h: NDArray[np.float64],
@@ -256,116 +388,53 @@ def measure_dimensions(
         rays = np.tile([0.0, 0.0, -1.0], (bag_h.shape[0], 1))
     sigma_h_all = sigma_pt * np.abs(rays[:, 2])
     hmap, _ = height_map(bag_xyz[:, :2], bag_h, grid)
-    filled = np.isfinite(hmap)
-    rows, cols = np.nonzero(filled)
-    cells_xy = grid.centres(rows, cols)
-    centre, theta = _axis_frame(cells_xy)
-    ax = np.array([math.cos(theta), math.sin(theta)])
-    ay = np.array([-math.sin(theta), math.cos(theta)])
-    rel = bag_xyz[:, :2] - centre
-    pu, pv = rel @ ax, rel @ ay
+    fp = _footprint(bag_xyz, grid, hmap)
     top = top_height(bag_xyz[:, :2], bag_h, sigma_h_all, hmap, shape)
-    top_m = top.height_m
-    q_u = np.percentile(pu, [1.0, 99.0])
-    q_v = np.percentile(pv, [1.0, 99.0])
-    # Each side's core strip: the middle 60 % of it, away from the rounded corners; `across` is the
-    # position across the strip, -1..1.
-    across_v = (pv - q_v.mean()) / (CORE_STRIP * (q_v[1] - q_v[0]))
-    across_u = (pu - q_u.mean()) / (CORE_STRIP * (q_u[1] - q_u[0]))
-    core_v = np.abs(across_v) < 1.0
-    core_u = np.abs(across_u) < 1.0
-    strips = (
-        (-pu, core_v, across_v, -ax, ay, q_v),
-        (pu, core_v, across_v, ax, ay, q_v),
-        (-pv, core_u, across_u, -ay, ax, q_u),
-        (pv, core_u, across_u, ay, ax, q_u),
-    )
-    sides: list[SideEstimate] = []
-    cameras = np.concatenate([fs.imagers_m for fs in free]) if free else np.zeros((0, 3))
-    if free:  # only the belt within reach of the sides' bounds (15 cm past them) matters
-        reach_u = max(abs(q_u[0]), abs(q_u[1])) + 0.2
-        reach_v = max(abs(q_v[0]), abs(q_v[1])) + 0.2
-        cropped = []
-        for fs in free:
-            r = fs.belt_xy_m - centre
-            near = (np.abs(r @ ax) < reach_u) & (np.abs(r @ ay) < reach_v)
-            h_near = fs.belt_h_m[near] if fs.belt_h_m is not None else None
-            cropped.append(replace(fs, belt_xy_m=fs.belt_xy_m[near], belt_h_m=h_near))
-        free = cropped
+    free = _near_free_space(free, fp) if free else []
     # Each point's depth noise along the footprint axes (the noise lies along its ray).
-    noise_u = sigma_pt * np.abs(rays[:, 0] * ax[0] + rays[:, 1] * ax[1])
-    noise_v = sigma_pt * np.abs(rays[:, 0] * ay[0] + rays[:, 1] * ay[1])
-    for (along, core, across, d_axis, d_across, q), noise_axis in zip(
-        strips, (noise_u, noise_u, noise_v, noise_v), strict=True
-    ):
-        a, hh = along[core], bag_h[core]
-        sa = noise_axis[core]
-        sh = sigma_h_all[core]
-        bound = None
-        if free:
-            c_side = centre + d_across * float(np.mean(q))
-            rim = (
-                float(np.percentile(a[hh >= 0.9 * top_m], 99.0))
-                if np.any(hh >= 0.9 * top_m)
-                else float(a.max())
-            )
-            bound = free_space_bound_m(
-                free, c_side, d_axis, d_across, rim, 0.12 * float(q[1] - q[0]), BULGE_REL * top_m
-            )
-        c_side = centre + d_across * float(np.mean(q))
-        at = c_side + d_axis * float(np.percentile(a, 99.0))
-        incidence = (
-            best_incidence_deg(cameras, np.array([at[0], at[1], BULGE_REL * top_m]), np.array([*d_axis, 0.0]))
-            if cameras.size
-            else 90.0
-        )
-        sides.append(
-            estimate_side(
-                a, hh, sa, sh, top_m, spacing_m, bound, shape, use_shoulder_model, incidence, across[core]
-            )
-        )
+    noise = _PointNoise(
+        along_u=sigma_pt * np.abs(rays[:, 0] * fp.ax[0] + rays[:, 1] * fp.ax[1]),
+        along_v=sigma_pt * np.abs(rays[:, 0] * fp.ay[0] + rays[:, 1] * fp.ay[1]),
+        height=sigma_h_all,
+    )
+    sides = _side_estimates(
+        fp,
+        bag_h,
+        noise,
+        top.height_m,
+        free,
+        spacing_m=spacing_m,
+        shape=shape,
+        use_shoulder_model=use_shoulder_model,
+    )
     lo_u, hi_u = -sides[0].position_m, sides[1].position_m
     lo_v, hi_v = -sides[2].position_m, sides[3].position_m
     length = (hi_u - lo_u) * 1000.0
     width = (hi_v - lo_v) * 1000.0
-    exts = [max(0.0, (s.position_m - s.last_seen_m) * 1000.0) for s in sides]
     q_len = DimensionQuality(
         _weaker(sides[0].evidence, sides[1].evidence), dimension_sigma_m(sides[0], sides[1]) * 1000.0
     )
     q_wid = DimensionQuality(
         _weaker(sides[2].evidence, sides[3].evidence), dimension_sigma_m(sides[2], sides[3]) * 1000.0
     )
-    mid = centre + ax * (0.5 * (lo_u + hi_u)) + ay * (0.5 * (lo_v + hi_v))
-    if width > length:
+    mid = fp.centre + fp.ax * (0.5 * (lo_u + hi_u)) + fp.ay * (0.5 * (lo_v + hi_v))
+    theta = fp.theta
+    if width > length:  # the length is the longer side
         length, width = width, length
         theta += math.pi / 2
-        exts = [exts[2], exts[3], exts[0], exts[1]]
         q_len, q_wid = q_wid, q_len
         sides = [sides[2], sides[3], sides[0], sides[1]]
-    levelled = [fs for fs in free or [] if fs.belt_h_m is not None]
-    belt_xy = np.concatenate([fs.belt_xy_m for fs in levelled]) if levelled else None
-    belt_h = np.concatenate([fs.belt_h_m for fs in levelled if fs.belt_h_m is not None]) if levelled else None
-    half = ((hi_u - lo_u) / 2, (hi_v - lo_v) / 2)
-    offset, offset_sigma = belt_offset_m(belt_xy, belt_h, centre, ax, ay, half)
-    height_m = top_m - offset
+    exts = [max(0.0, (s.position_m - s.last_seen_m) * 1000.0) for s in sides]
+    offset, offset_sigma = _belt_offset(free, fp, ((hi_u - lo_u) / 2, (hi_v - lo_v) / 2))
     q_h = DimensionQuality(Evidence.SEEN_FACE, math.hypot(top.sigma_m, offset_sigma) * 1000.0)
-    yaw = (math.degrees(theta) + 90.0) % 180.0 - 90.0
-    volume_l = height_map_volume_l(hmap - offset, grid.cell_m)
-    a2 = np.array([math.cos(theta), math.sin(theta)])
-    b2 = np.array([-math.sin(theta), math.cos(theta)])
-    hl, hw = length / 2000.0, width / 2000.0
-    corners = tuple(
-        (float(p[0]), float(p[1]))
-        for p in (mid + sx * hl * a2 + sy * hw * b2 for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1)))
-    )
     return BagDimensions(
         length_mm=float(length),
         width_mm=float(width),
-        height_mm=height_m * 1000.0,
-        volume_l=volume_l,
-        yaw_deg=float(yaw),
+        height_mm=(top.height_m - offset) * 1000.0,
+        volume_l=height_map_volume_l(hmap - offset, grid.cell_m),
+        yaw_deg=float((math.degrees(theta) + 90.0) % 180.0 - 90.0),
         centre_xy_m=(float(mid[0]), float(mid[1])),
-        corners_xy_m=corners,
+        corners_xy_m=_rectangle(mid, theta, length, width),
         extensions_mm=(exts[0], exts[1], exts[2], exts[3]),
         quality=Quality(q_len, q_wid, q_h),
         sides=tuple(sides),

@@ -12,6 +12,7 @@ from edge.results import ReasonCode
 
 SPANNING = 0.95  # an object spanning this much of the station along the belt is a guard or frame
 STATION_RADIUS_M = 0.05  # an object covering a cell this close to the station centre is "at the station"
+_K3 = np.ones((3, 3), np.uint8)
 
 
 @dataclass(frozen=True)
@@ -158,6 +159,61 @@ def _finite_median(values: NDArray[np.floating]) -> float | None:
     return float(np.median(finite)) if finite.size else None
 
 
+def _object_labels(
+    points: NDArray[np.float64],
+    height_m: NDArray[np.float64],
+    grid: Grid,
+    cells: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]],
+    sel: NDArray[np.bool_],
+    belt_band: float,
+    max_gap_m: float,
+) -> NDArray[np.int32]:
+    """Connected components of the occupied cells (0: empty), fragments of one object joined."""
+    row, col, inside = cells
+    occupied = _occupancy(row, col, sel, grid)
+    belt_seen = _occupancy(row, col, inside & (np.abs(height_m) < belt_band), grid).astype(bool)
+    # Close pinholes, then open away thin strings (flying pixels, noise) that would bridge objects:
+    # strings up to ~10 mm, or a cell on a coarse (sparse-data) grid.
+    closed = cv2.morphologyEx(occupied, cv2.MORPH_CLOSE, _K3)
+    open_px = max(3, round(0.010 / grid.cell_m) // 2 * 2 + 1)
+    opened = cv2.morphologyEx(closed, cv2.MORPH_OPEN, np.ones((open_px, open_px), np.uint8))
+    n, labels_raw = cv2.connectedComponents(opened, connectivity=8)
+    labels: NDArray[np.int32] = np.asarray(labels_raw, np.int32)
+    return join_fragments(
+        labels, n, belt_seen, cell_max_height(points[sel, :2], height_m[sel], grid),
+        max(1, round(max_gap_m / grid.cell_m)), _min_cells(grid),
+    )  # fmt: skip
+
+
+def _min_cells(grid: Grid) -> int:
+    """The fewest cells an object covers: 3 × 3 cm."""
+    return int((0.03 / grid.cell_m) ** 2)
+
+
+def _objects(labels: NDArray[np.int32], grid: Grid) -> tuple[list[int], list[int]]:
+    """The labels of the objects (large enough, not spanning the station along the belt: guards and
+    frames are not objects), and of those at the station centre."""
+    rows, cols = grid.shape
+    rr, cc = np.mgrid[0:rows, 0:cols]
+    centre_xy = grid.centres(rr.reshape(-1), cc.reshape(-1)).reshape(rows, cols, 2)
+    near_centre = np.hypot(centre_xy[..., 0], centre_xy[..., 1]) < STATION_RADIUS_M
+    min_cells = _min_cells(grid)
+    kept: list[int] = []
+    at_station: list[int] = []
+    for lab in np.unique(labels):
+        if lab == 0:
+            continue
+        member = labels == lab
+        if int(member.sum()) < min_cells:
+            continue
+        if np.nonzero(member.any(axis=0))[0].size >= SPANNING * cols:
+            continue
+        kept.append(int(lab))
+        if np.any(near_centre & member):
+            at_station.append(int(lab))
+    return kept, at_station
+
+
 def segment_bag(
     points: NDArray[np.float64],
     height_m: NDArray[np.float64],
@@ -172,48 +228,12 @@ def segment_bag(
     ``belt_band_m`` of the belt (default: half of ``min_height_m``) are where the belt was seen, which is
     what keeps two objects apart when fragments of one are joined (`join_fragments`).
     """
-    obj = height_m > min_height_m
     row, col, inside = grid.cells(points[:, :2])
-    sel = obj & inside
-    rows, cols = grid.shape
-    occupied = _occupancy(row, col, sel, grid)
+    sel = (height_m > min_height_m) & inside
     belt_band = 0.5 * min_height_m if belt_band_m is None else belt_band_m
-    belt_seen = _occupancy(row, col, inside & (np.abs(height_m) < belt_band), grid).astype(bool)
-    k = np.ones((3, 3), np.uint8)
-    # Close pinholes, then open away thin strings (flying pixels, noise) that would bridge objects:
-    # strings up to ~10 mm, or a cell on a coarse (sparse-data) grid.
-    closed = cv2.morphologyEx(occupied, cv2.MORPH_CLOSE, k)
-    open_px = max(3, round(0.010 / grid.cell_m) // 2 * 2 + 1)
-    opened = cv2.morphologyEx(closed, cv2.MORPH_OPEN, np.ones((open_px, open_px), np.uint8))
-    n, labels_raw = cv2.connectedComponents(opened, connectivity=8)
-    labels: NDArray[np.int32] = np.asarray(labels_raw, np.int32)
-    min_cells = int((0.03 / grid.cell_m) ** 2)
-    labels = join_fragments(
-        labels, n, belt_seen, cell_max_height(points[sel, :2], height_m[sel], grid),
-        max(1, round(max_gap_m / grid.cell_m)), min_cells,
-    )  # fmt: skip
-    rr, cc = np.mgrid[0:rows, 0:cols]
-    centre_xy = grid.centres(rr.reshape(-1), cc.reshape(-1)).reshape(rows, cols, 2)
-    near_centre = np.hypot(centre_xy[..., 0], centre_xy[..., 1]) < STATION_RADIUS_M
-    at_station: list[int] = []
-    objects = 0
-    kept: list[int] = []
-    for lab in np.unique(labels):
-        if lab == 0:
-            continue
-        member = labels == lab
-        area = int(member.sum())
-        if area < min_cells:
-            continue
-        c_idx = np.nonzero(member.any(axis=0))[0]
-        if (
-            c_idx.size >= SPANNING * cols
-        ):  # spans the whole station along the belt: a guard or frame, not a bag
-            continue
-        objects += 1
-        kept.append(int(lab))
-        if np.any(near_centre & member):
-            at_station.append(int(lab))
+    labels = _object_labels(points, height_m, grid, (row, col, inside), sel, belt_band, max_gap_m)
+    kept, at_station = _objects(labels, grid)
+    objects = len(kept)
     if not at_station:
         msg = (
             "nothing stands on the belt at the station"
@@ -234,15 +254,15 @@ def segment_bag(
             ReasonCode.MULTIPLE_OBJECTS,
             f"{len(at_station)} separate objects at the station",
         )
-    lab = at_station[0]
-    footprint = labels == lab
+    footprint = labels == at_station[0]
+    rows, cols = grid.shape
     r_idx = np.nonzero(footprint.any(axis=1))[0]
     c_idx = np.nonzero(footprint.any(axis=0))[0]
     if c_idx[0] == 0 or r_idx[0] == 0 or c_idx[-1] >= cols - 1 or r_idx[-1] >= rows - 1:
         return Segmentation(
             None, footprint, objects, ReasonCode.BAG_PARTIAL, "the bag reaches the edge of the station region"
         )
-    grown = cv2.dilate(footprint.astype(np.uint8), k).astype(bool)
+    grown = cv2.dilate(footprint.astype(np.uint8), _K3).astype(bool)
     bag = np.zeros(points.shape[0], bool)
     bag[sel] = grown[row[sel], col[sel]]
     return Segmentation(bag, footprint, objects)

@@ -56,6 +56,15 @@ from edge.vision.scene import (
     reference_truth_mm,
     surroundings_meshes,
 )
+from edge.vision.sim_artefacts import (
+    SensorArtefacts,
+    artefact_view_rng,
+    edge_streaks,
+    floor_relief_depth,
+    print_mask,
+    random_artefacts,
+    sparse_sieve,
+)
 
 BASELINE_M = 0.050
 SUBPIXEL_RMS = 0.08
@@ -90,69 +99,6 @@ class LabelBox:
     y0: float
     x1: float
     y1: float
-
-
-@dataclass(frozen=True)
-class SensorArtefacts:
-    """Real stereo faults to add to a scene's views (module docstring); each is off at its default.
-
-    ``seed`` seeds every random draw the artefacts make: the print layout on each bag and the floor's
-    relief (the same in every view of the scene, as they are on the real objects) and per view, with
-    the view's pose, the pixels they hit.
-    """
-
-    seed: int = 0
-    # Dark print: patches per bag (on its top or sides); the fraction of their pixels with no depth;
-    # the spread along the ray of the rest (a sparse speckle of wrong matches).
-    print_patches: int = 0
-    print_dropout: float = 0.8
-    print_speckle_mm: float = 15.0
-    # Edge streaks: how far from a depth edge (px, about half a matching window) pixels are smeared
-    # along their rays toward the other surface, and the chance of it next to the edge.
-    edge_streak_px: int = 0
-    edge_streak_prob: float = 0.6
-    # Relief of the belt and floor (RMS height, mm): at the station centre, and from 1.5 m out.
-    floor_near_mm: float = 0.0
-    floor_far_mm: float = 0.0
-    # Fraction of pixels kept in a regular-ish sieve (1: every pixel, as the camera gives them).
-    fill_fraction: float = 1.0
-
-    def __post_init__(self) -> None:
-        checks = [
-            ("seed", self.seed >= 0, "must be non-negative"),
-            ("print_patches", 0 <= self.print_patches <= 16, "must be 0..16"),
-            ("print_dropout", 0.0 <= self.print_dropout <= 1.0, "must be in [0, 1]"),
-            ("print_speckle_mm", 0.0 <= self.print_speckle_mm <= 200.0, "must be in [0, 200]"),
-            ("edge_streak_px", 0 <= self.edge_streak_px <= 16, "must be 0..16"),
-            ("edge_streak_prob", 0.0 <= self.edge_streak_prob <= 1.0, "must be in [0, 1]"),
-            ("floor_near_mm", 0.0 <= self.floor_near_mm <= 50.0, "must be in [0, 50]"),
-            ("floor_far_mm", 0.0 <= self.floor_far_mm <= 200.0, "must be in [0, 200]"),
-            ("fill_fraction", 0.05 <= self.fill_fraction <= 1.0, "must be in [0.05, 1]"),
-        ]
-        for name, ok, rule in checks:
-            if not ok:
-                raise ValueError(f"sensor artefact {name} = {getattr(self, name)!r} {rule}")
-
-
-def random_artefacts(rng: np.random.Generator) -> SensorArtefacts:
-    """A random set of real stereo faults: each artefact on or off by chance, at least one on.
-
-    Pass a generator of its own (not the scene's), so that the scene stream stays what it was."""
-    seed = int(rng.integers(0, 2**31 - 1))
-    on = rng.random(4) < np.array([0.6, 0.6, 0.6, 0.35])
-    if not on.any():
-        on[int(rng.integers(0, 3))] = True
-    return SensorArtefacts(
-        seed=seed,
-        print_patches=int(rng.integers(1, 5)) if on[0] else 0,
-        print_dropout=float(rng.uniform(0.55, 0.97)),
-        print_speckle_mm=float(rng.uniform(5.0, 30.0)),
-        edge_streak_px=int(rng.integers(2, 7)) if on[1] else 0,
-        edge_streak_prob=float(rng.uniform(0.4, 0.9)),
-        floor_near_mm=float(rng.uniform(1.0, 5.0)) if on[2] else 0.0,
-        floor_far_mm=float(rng.uniform(10.0, 40.0)) if on[2] else 0.0,
-        fill_fraction=float(rng.uniform(0.3, 0.45)) if on[3] else 1.0,
-    )
 
 
 @dataclass(frozen=True)
@@ -367,16 +313,25 @@ def _correlated_noise(
     return np.asarray(cv2.resize(blurred, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC), np.float32)
 
 
-def _render_one(
-    sc: _Scene, spec: SceneSpec, angle_deg: float, error_deg: float, rng: np.random.Generator
-) -> SimView:
-    intr = spec.intrinsics
-    true_pose = rig_camera_to_world(angle_deg + error_deg, spec.radius_m, spec.axis_height_m)
-    recorded = rig_camera_to_world(angle_deg, spec.radius_m, spec.axis_height_m)
+@dataclass
+class _Hits:
+    """What the left imager's rays hit, per pixel."""
+
+    t: NDArray[np.float64]  # distance along the ray (0 where nothing was hit)
+    gid: NDArray[np.int64]  # geometry id
+    normals: NDArray[np.float64]
+    finite: NDArray[np.bool_]  # something was hit
+    z: NDArray[np.float64]  # true depth
+    pts_w: NDArray[np.float64]  # the hit points, world frame
+    dirs_w: NDArray[np.float64]  # unit rays, world frame
+    unit_cam_z: NDArray[np.float64]  # the rays' z component in the camera frame
+
+
+def _cast(sc: _Scene, intr: Intrinsics, pose: Mat4) -> _Hits:
     dirs_cam = _pixel_rays(intr)
     norm = np.linalg.norm(dirs_cam, axis=-1, keepdims=True)
     unit_cam = dirs_cam / norm
-    rot, origin = true_pose[:3, :3], true_pose[:3, 3]
+    rot, origin = pose[:3, :3], pose[:3, 3]
     dirs_w = unit_cam @ rot.T
     rays = np.concatenate([np.broadcast_to(origin, dirs_w.shape), dirs_w], axis=-1).astype(np.float32)
     hit = sc.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
@@ -385,19 +340,36 @@ def _render_one(
     normals = hit["primitive_normals"].numpy().astype(np.float64)
     finite = np.isfinite(t)
     t = np.where(finite, t, 0.0)
-    z = t * unit_cam[..., 2]
-    valid = finite & (z > MIN_RANGE_M) & (z < MAX_RANGE_M)
+    return _Hits(
+        t,
+        gid,
+        normals,
+        finite,
+        t * unit_cam[..., 2],
+        origin + dirs_w * t[..., None],
+        dirs_w,
+        unit_cam[..., 2],
+    )
 
+
+def _stereo_valid(
+    sc: _Scene,
+    intr: Intrinsics,
+    pose: Mat4,
+    hits: _Hits,
+    cos_inc: NDArray[np.float64],
+    rng: np.random.Generator,
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Which pixels have depth (range, incidence, stereo shadow, the left band), and the left band."""
+    z = hits.z
+    valid = hits.finite & (z > MIN_RANGE_M) & (z < MAX_RANGE_M)
     # Incidence: no data near grazing, a soft fall-off before the hard limit.
-    cos_inc = np.abs(np.sum(normals * dirs_w, axis=-1))
     inc_deg = np.degrees(np.arccos(np.clip(cos_inc, 0.0, 1.0)))
     p_lost = np.clip((inc_deg - (GRAZING_LIMIT_DEG - 8.0)) / 8.0, 0.0, 1.0)
     valid &= rng.random(z.shape) >= p_lost
-
     # Stereo: the right imager sits B along camera +X; it must see the point too.
-    pts_w = origin + dirs_w * t[..., None]
-    right = origin + rot[:, 0] * BASELINE_M
-    to_pt = pts_w - right
+    right = pose[:3, 3] + pose[:3, 0] * BASELINE_M
+    to_pt = hits.pts_w - right
     dist = np.linalg.norm(to_pt, axis=-1)
     sel = valid.reshape(-1)
     rr = np.concatenate(
@@ -410,18 +382,23 @@ def _render_one(
         shadow[sel] = t_r < dist.reshape(-1)[sel] - 0.004
     valid &= ~shadow.reshape(z.shape)
     u_right = np.arange(intr.width)[None, :] - intr.fx * BASELINE_M / np.maximum(z, 1e-6)
-    in_band = finite & (u_right < 0.0)  # the left band the right imager does not overlap
-    valid &= ~in_band
+    in_band = hits.finite & (u_right < 0.0)  # the left band the right imager does not overlap
+    return valid & ~in_band, in_band
 
-    art = spec.artefacts
-    if art is not None and (art.floor_near_mm > 0.0 or art.floor_far_mm > 0.0):
-        z = _floor_relief_depth(sc, art, gid, finite, t, pts_w, dirs_w, normals, unit_cam[..., 2], z)
 
+def _sensor_depth(
+    spec: SceneSpec,
+    z: NDArray[np.float64],
+    valid: NDArray[np.bool_],
+    cos_inc: NDArray[np.float64],
+    rng: np.random.Generator,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """The camera's depth and validity: noise, flying pixels, dropouts and holes."""
+    intr = spec.intrinsics
     # Noise in disparity, mapped to depth: white + spatially correlated, worse on slanted surfaces.
     sigma = z**2 * SUBPIXEL_RMS / (intr.fx * BASELINE_M) / np.sqrt(np.clip(cos_inc, 0.25, 1.0))
     noise = 0.75 * rng.standard_normal(z.shape) + 0.66 * _correlated_noise(rng, z.shape, 6.0)
     depth = z * (1.0 + spec.depth_scale_error) + sigma * noise
-
     # Flying pixels: at depth steps, some pixels land between foreground and background.
     zf = np.where(valid, z, 0.0).astype(np.float32)
     zmax = cv2.dilate(zf, np.ones((3, 3), np.uint8))
@@ -430,211 +407,51 @@ def _render_one(
     fly = step & (rng.random(z.shape) < 0.35)
     mix = rng.random(z.shape)
     depth = np.where(fly, zmin + mix * (zmax - zmin), depth)
-
     # Dropouts: sparse pixels and a few small holes.
-    valid &= rng.random(z.shape) >= 0.004
+    valid = valid & (rng.random(z.shape) >= 0.004)
     holes = np.zeros(z.shape, np.uint8)
     for _ in range(int(rng.integers(2, 9))):
         cx, cy = int(rng.integers(0, intr.width)), int(rng.integers(0, intr.height))
         cv2.circle(holes, (cx, cy), int(rng.integers(2, 9)), 1, -1)
-    valid &= holes == 0
+    return depth, valid & (holes == 0)
 
-    art_rng = _artefact_view_rng(art, angle_deg, error_deg) if art is not None else None
+
+def _render_one(
+    sc: _Scene, spec: SceneSpec, angle_deg: float, error_deg: float, rng: np.random.Generator
+) -> SimView:
+    intr = spec.intrinsics
+    true_pose = rig_camera_to_world(angle_deg + error_deg, spec.radius_m, spec.axis_height_m)
+    recorded = rig_camera_to_world(angle_deg, spec.radius_m, spec.axis_height_m)
+    hits = _cast(sc, intr, true_pose)
+    cos_inc = np.abs(np.sum(hits.normals * hits.dirs_w, axis=-1))
+    valid, in_band = _stereo_valid(sc, intr, true_pose, hits, cos_inc, rng)
+    z = hits.z
+    art = spec.artefacts
+    if art is not None and (art.floor_near_mm > 0.0 or art.floor_far_mm > 0.0):
+        z = floor_relief_depth(
+            sc.bag_ids, art, hits.gid, hits.finite, hits.t, hits.pts_w, hits.dirs_w, hits.normals,
+            hits.unit_cam_z, z,
+        )  # fmt: skip
+    depth, valid = _sensor_depth(spec, z, valid, cos_inc, rng)
+    art_rng = artefact_view_rng(art, angle_deg, error_deg) if art is not None else None
     if art is not None and art_rng is not None:
         if art.edge_streak_px > 0:
-            depth = _edge_streaks(depth, valid, z, art, art_rng)
+            depth = edge_streaks(depth, valid, z, art, art_rng)
         if art.print_patches > 0:
-            ink = _print_mask(spec, sc, art, gid, finite, pts_w, dirs_w, normals)
+            bags = (spec.bag, *spec.surroundings.neighbours)
+            ink = print_mask(
+                bags, sc.bag_ids, art, hits.gid, hits.finite, hits.pts_w, hits.dirs_w, hits.normals
+            )
             lost = ink & (art_rng.random(z.shape) < art.print_dropout)
             speckle = art_rng.standard_normal(z.shape) * (art.print_speckle_mm / 1000.0)
             depth = np.where(ink, depth + speckle, depth)
             valid &= ~lost
-
     depth_m = np.where(valid, np.round(depth * 1000.0) / 1000.0, 0.0).astype(np.float32)
-    boxes = _label_boxes(sc, gid, finite, depth_m > 0, in_band, true_pose, intr)
+    boxes = _label_boxes(sc, hits.gid, hits.finite, depth_m > 0, in_band, true_pose, intr)
     if art is not None and art_rng is not None and art.fill_fraction < 1.0:
         # After the labels: a sieve thins what the image shows without moving the bag's extent in it.
-        depth_m = np.where(_sparse_sieve(z.shape, art.fill_fraction, art_rng), depth_m, 0.0).astype(
-            np.float32
-        )
+        depth_m = np.where(sparse_sieve(z.shape, art.fill_fraction, art_rng), depth_m, 0.0).astype(np.float32)
     return SimView(angle_deg, depth_m, intr, boxes, recorded, true_pose)
-
-
-def _artefact_view_rng(art: SensorArtefacts, angle_deg: float, error_deg: float) -> np.random.Generator:
-    """The artefacts' generator for one view: their seed and the view's true pose, not the scene's rng."""
-    pose_key = (round((angle_deg + 360.0) * 1e3), round((error_deg + 360.0) * 1e6))
-    return np.random.default_rng([art.seed, 3, *pose_key])
-
-
-def _facing(normals: NDArray[np.float64], dirs: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The surface normals turned toward the camera (a mesh's winding does not say which side is out)."""
-    sign = -np.sign(np.sum(normals * dirs, axis=-1, keepdims=True))
-    return normals * np.where(sign == 0.0, 1.0, sign)
-
-
-def _floor_relief_m(
-    art: SensorArtefacts, x: NDArray[np.float64], y: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """Height (m) of the belt and floor above their nominal planes at world (x, y).
-
-    A sum of a few long plane waves (0.3-1.6 m) with unit RMS, scaled from ``floor_near_mm`` at the
-    station centre to ``floor_far_mm`` 1.5 m out and beyond (a sagging far floor)."""
-    rng = np.random.default_rng([art.seed, 2])
-    waves = 5
-    field = np.zeros_like(x)
-    for _ in range(waves):
-        wavelength = rng.uniform(0.3, 1.6)
-        theta, phase = rng.uniform(0.0, 2.0 * math.pi, 2)
-        field += np.sin(2.0 * math.pi * (x * math.cos(theta) + y * math.sin(theta)) / wavelength + phase)
-    field *= math.sqrt(2.0 / waves)
-    reach = np.minimum(1.0, (x**2 + y**2) / 1.5**2)
-    return (art.floor_near_mm + (art.floor_far_mm - art.floor_near_mm) * reach) * field / 1000.0
-
-
-def _floor_relief_depth(
-    sc: _Scene,
-    art: SensorArtefacts,
-    gid: NDArray[np.int64],
-    finite: NDArray[np.bool_],
-    t: NDArray[np.float64],
-    pts_w: NDArray[np.float64],
-    dirs_w: NDArray[np.float64],
-    normals: NDArray[np.float64],
-    unit_cam_z: NDArray[np.float64],
-    z: NDArray[np.float64],
-) -> NDArray[np.float64]:
-    """Depth with every upward surface that is not a bag (belt, guard tops, floor) raised by its relief.
-
-    A surface raised by h meets the ray a distance h / d_z earlier (d_z < 0 looking down); at grazing
-    rays that would run away, so the shift is held to ±0.15 m."""
-    up = finite & (_facing(normals, dirs_w)[..., 2] > 0.7) & ~np.isin(gid, sc.bag_ids)
-    if not up.any():
-        return z
-    h = _floor_relief_m(art, pts_w[up, 0], pts_w[up, 1])
-    dz = np.minimum(dirs_w[up, 2], -1e-3)
-    out = z.copy()
-    out[up] = (t[up] + np.clip(h / dz, -0.15, 0.15)) * unit_cam_z[up]
-    return out
-
-
-def _edge_streaks(
-    depth: NDArray[np.float64],
-    valid: NDArray[np.bool_],
-    z: NDArray[np.float64],
-    art: SensorArtefacts,
-    rng: np.random.Generator,
-) -> NDArray[np.float64]:
-    """Depth with pixels near depth edges smeared along their rays between the two surfaces.
-
-    The chance falls from ``edge_streak_prob`` at the edge to 0 at ``edge_streak_px`` from it."""
-    r = art.edge_streak_px
-    zf = np.where(valid, z, 0.0).astype(np.float32)
-    far_fill = np.where(valid, zf, 99.0).astype(np.float32)
-    k3 = np.ones((3, 3), np.uint8)
-    step = valid & ((cv2.dilate(zf, k3) - cv2.erode(far_fill, k3)) > 0.03)
-    if not step.any():
-        return depth
-    dist = cv2.distanceTransform((~step).astype(np.uint8), cv2.DIST_L2, 3)
-    window = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-    zmax, zmin = cv2.dilate(zf, window), cv2.erode(far_fill, window)
-    near = valid & (dist <= r) & ((zmax - zmin) > 0.03)
-    p = art.edge_streak_prob * np.clip(1.0 - dist / (r + 1.0), 0.0, 1.0)
-    streak = near & (rng.random(z.shape) < p)
-    mix = rng.random(z.shape)
-    return np.where(streak, zmin + mix * (zmax - zmin), depth)
-
-
-@dataclass(frozen=True)
-class _PrintPatch:
-    """A printed label on one face of a bag, in the face's coordinates normalised to the bag's extents.
-
-    ``face``: 0 top (coordinates: along, across), 1/2 the ±across sides (along, height), 3/4 the ±along
-    ends (across, height).  ``ink`` is the label's pattern of dark cells (text, logos) over its area."""
-
-    face: int
-    centre: tuple[float, float]
-    half: tuple[float, float]
-    ink: NDArray[np.bool_]
-
-
-def _print_layout(art: SensorArtefacts, bag_index: int) -> list[_PrintPatch]:
-    """The print on one bag: the same in every view of the scene (it is on the bag)."""
-    rng = np.random.default_rng([art.seed, 1, bag_index])
-    patches = []
-    for _ in range(art.print_patches):
-        face = 0 if rng.random() < 0.45 else int(rng.integers(1, 5))
-        if face == 0:
-            centre = (float(rng.uniform(-0.5, 0.5)), float(rng.uniform(-0.5, 0.5)))
-            half = (float(rng.uniform(0.15, 0.45)), float(rng.uniform(0.15, 0.45)))
-        else:
-            centre = (float(rng.uniform(-0.5, 0.5)), float(rng.uniform(0.3, 0.7)))
-            half = (float(rng.uniform(0.15, 0.5)), float(rng.uniform(0.1, 0.3)))
-        ink = rng.random((int(rng.integers(1, 6)), int(rng.integers(1, 6)))) < rng.uniform(0.6, 0.95)
-        ink.flat[int(rng.integers(0, ink.size))] = True
-        patches.append(_PrintPatch(face, centre, half, ink))
-    return patches
-
-
-def _print_mask(
-    spec: SceneSpec,
-    sc: _Scene,
-    art: SensorArtefacts,
-    gid: NDArray[np.int64],
-    finite: NDArray[np.bool_],
-    pts_w: NDArray[np.float64],
-    dirs_w: NDArray[np.float64],
-    normals: NDArray[np.float64],
-) -> NDArray[np.bool_]:
-    """Pixels that see dark print on any bag."""
-    ink_px = np.zeros(gid.shape, bool)
-    facing = _facing(normals, dirs_w)
-    for i, (shape, bag_id) in enumerate(
-        zip((spec.bag, *spec.surroundings.neighbours), sc.bag_ids, strict=True)
-    ):
-        sel = finite & (gid == bag_id)
-        if not sel.any():
-            continue
-        yaw = math.radians(shape.yaw_deg)
-        c, s = math.cos(yaw), math.sin(yaw)
-        p = pts_w[sel] * 1000.0 - [shape.offset_x_mm, shape.offset_y_mm, 0.0]
-        n = facing[sel]
-        along = (p[:, 0] * c + p[:, 1] * s) / (shape.length_mm / 2.0)
-        across = (-p[:, 0] * s + p[:, 1] * c) / (shape.width_mm / 2.0)
-        height = p[:, 2] / shape.height_mm
-        n_along, n_across = n[:, 0] * c + n[:, 1] * s, -n[:, 0] * s + n[:, 1] * c
-        top = n[:, 2] > 0.6
-        side = ~top & (np.abs(n_across) >= np.abs(n_along))
-        end = ~top & ~side
-        faces = [
-            (top, along, across),
-            (side & (n_across > 0), along, height),
-            (side & (n_across < 0), along, height),
-            (end & (n_along > 0), across, height),
-            (end & (n_along < 0), across, height),
-        ]
-        hit = np.zeros(len(p), bool)
-        for patch in _print_layout(art, i):
-            on, a, b = faces[patch.face]
-            fa = (a - patch.centre[0] + patch.half[0]) / (2.0 * patch.half[0])
-            fb = (b - patch.centre[1] + patch.half[1]) / (2.0 * patch.half[1])
-            inside = on & (fa >= 0.0) & (fa < 1.0) & (fb >= 0.0) & (fb < 1.0)
-            ga = np.clip((fa[inside] * patch.ink.shape[0]).astype(int), 0, patch.ink.shape[0] - 1)
-            gb = np.clip((fb[inside] * patch.ink.shape[1]).astype(int), 0, patch.ink.shape[1] - 1)
-            hit[np.flatnonzero(inside)[patch.ink[ga, gb]]] = True
-        ink_px[sel] = hit
-    return ink_px
-
-
-def _sparse_sieve(shape: tuple[int, ...], fill: float, rng: np.random.Generator) -> NDArray[np.bool_]:
-    """Pixels a voxel-thinned, re-gridded cloud still fills: ``fill`` of them, on a jittered lattice."""
-    h, w = shape[0], shape[1]
-    period_u, period_v = rng.uniform(2.0, 3.5, 2)
-    phase_u, phase_v = rng.uniform(0.0, 2.0 * math.pi, 2)
-    lattice = (
-        np.cos(2.0 * math.pi * np.arange(h) / period_v + phase_v)[:, None]
-        * np.cos(2.0 * math.pi * np.arange(w) / period_u + phase_u)[None, :]
-    )
-    return rng.random((h, w)) < np.clip(fill * (1.0 + 0.8 * lattice), 0.0, 1.0)
 
 
 def _label_boxes(
