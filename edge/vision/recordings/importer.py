@@ -94,61 +94,79 @@ def _check_views(views: list[RecordedView]) -> None:
             )
 
 
+@dataclass
+class _Placement:
+    """Where the views go: a pose (or None: the rig model's) and a rail angle each, how it was found,
+    and the capture's extra keys it adds."""
+
+    poses: list[Mat4 | None]
+    angles: list[float]
+    how: dict[str, Any]
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+def _place_by_floor(view: RecordedView, req: ImportRequest) -> _Placement:
+    """One view placed by the floor: the empty-floor recording's, or the view's own dominant plane."""
+    pts = depth_points(view.depth_m, view.intrinsics)
+    if req.floor is not None:
+        floor_view = read_view(req.floor, req.options)
+        floor = fit_floor(depth_points(floor_view.depth_m, floor_view.intrinsics), where=str(req.floor))
+        floor_src = f"the empty-floor recording {req.floor}"
+    else:
+        floor = fit_floor(pts, where=view.source)
+        floor_src = "the view's own dominant plane"
+    pose, floor, centre = pose_from_floor(floor, pts, view.intrinsics, req.centre)
+    return _Placement(
+        [pose],
+        [round(rail_angle_deg(pose), 2)],
+        {
+            "pose": f"from the floor: {floor_src}",
+            "floor_rms_mm": round(floor.rms_m * 1000.0, 2),  # of the floor around the station centre
+            "camera_height_m": round(floor.d, 4),
+            "station_centre": centre,
+        },
+        {CAPTURE_KEY: round(noise_mm_at_1m(pts, floor), 2)},
+    )
+
+
+def _placement(views: list[RecordedView], req: ImportRequest) -> _Placement:
+    """The given poses, the given rail angles, or (one view) the floor; checked."""
+    n = len(views)
+    if req.poses is not None:
+        if len(req.poses) != n:
+            raise RecordingError(f"{len(req.poses)} pose(s) given for {n} view(s)")
+        out = _Placement(list(req.poses), [round(rail_angle_deg(m), 2) for m in req.poses], {"pose": "given"})
+    elif req.angles_deg is not None:
+        if len(req.angles_deg) != n:
+            raise RecordingError(f"{len(req.angles_deg)} rail angle(s) given for {n} view(s)")
+        out = _Placement(
+            [None] * n, list(req.angles_deg), {"pose": "the station's rig model at the given rail angles"}
+        )
+    elif n != 1:
+        raise RecordingError(
+            f"{n} views and no poses: several views need --pose (a JSON list of 4×4 matrices) "
+            "or --angles (the station's rig model); a single view can be placed by its floor"
+        )
+    else:
+        out = _place_by_floor(views[0], req)
+    for a in out.angles:
+        if not -90.0 <= a <= 90.0:
+            raise RecordingError(
+                f"a view's rail angle {a:g} deg is outside -90..90 (is the camera upside down?)"
+            )
+    if len(set(out.angles)) != n:
+        same = ", ".join(f"{a:g}" for a in out.angles)
+        raise RecordingError(f"two views have the same rail angle ({same})")
+    return out
+
+
 def import_capture(req: ImportRequest) -> ImportResult:
     """Read every source, place it, and write the capture to ``req.out``."""
     if not req.sources:
         raise RecordingError("nothing to import: give at least one recording")
     views = [read_view(p, req.options) for p in req.sources]
     _check_views(views)
-    n = len(views)
-    poses: list[Mat4 | None]
-    angles: list[float]
-    placement: dict[str, Any]
-    noise_extra: dict[str, float] = {}
-    if req.poses is not None:
-        if len(req.poses) != n:
-            raise RecordingError(f"{len(req.poses)} pose(s) given for {n} view(s)")
-        poses = list(req.poses)
-        angles = [round(rail_angle_deg(m), 2) for m in req.poses]
-        placement = {"pose": "given"}
-    elif req.angles_deg is not None:
-        if len(req.angles_deg) != n:
-            raise RecordingError(f"{len(req.angles_deg)} rail angle(s) given for {n} view(s)")
-        poses = [None] * n
-        angles = list(req.angles_deg)
-        placement = {"pose": "the station's rig model at the given rail angles"}
-    else:
-        if n != 1:
-            raise RecordingError(
-                f"{n} views and no poses: several views need --pose (a JSON list of 4×4 matrices) "
-                "or --angles (the station's rig model); a single view can be placed by its floor"
-            )
-        view = views[0]
-        pts = depth_points(view.depth_m, view.intrinsics)
-        if req.floor is not None:
-            floor_view = read_view(req.floor, req.options)
-            floor = fit_floor(depth_points(floor_view.depth_m, floor_view.intrinsics), where=str(req.floor))
-            floor_src = f"the empty-floor recording {req.floor}"
-        else:
-            floor = fit_floor(pts, where=view.source)
-            floor_src = "the view's own dominant plane"
-        pose, floor, how = pose_from_floor(floor, pts, view.intrinsics, req.centre)
-        poses = [pose]
-        angles = [round(rail_angle_deg(pose), 2)]
-        noise_extra[CAPTURE_KEY] = round(noise_mm_at_1m(pts, floor), 2)
-        placement = {
-            "pose": f"from the floor: {floor_src}",
-            "floor_rms_mm": round(floor.rms_m * 1000.0, 2),  # of the floor around the station centre
-            "camera_height_m": round(floor.d, 4),
-            "station_centre": how,
-        }
-    for a in angles:
-        if not -90.0 <= a <= 90.0:
-            raise RecordingError(
-                f"a view's rail angle {a:g} deg is outside -90..90 (is the camera upside down?)"
-            )
-    if len(set(angles)) != n:
-        raise RecordingError(f"two views have the same rail angle ({', '.join(f'{a:g}' for a in angles)})")
+    placed = _placement(views, req)
     far = max(float(v.depth_m.max()) for v in views)
     scale = PRECISE_DEPTH_SCALE if far < MAX_PRECISE_DEPTH_M else 0.001
     frames = [
@@ -160,21 +178,21 @@ def import_capture(req: ImportRequest) -> ImportResult:
             color=v.color,
             name=f"depth_{i}.png",
         )
-        for i, (v, pose, a) in enumerate(zip(views, poses, angles, strict=True))
+        for i, (v, pose, a) in enumerate(zip(views, placed.poses, placed.angles, strict=True))
     ]
     provenance = {
-        **placement,
+        **placed.how,
         "views": [
             {"source": v.source, "frames_averaged": v.frames_averaged, "notes": list(v.notes)} for v in views
         ],
     }
     capture = Capture(
-        views[0].intrinsics, frames, depth_scale=scale, extra={**noise_extra, "imported": provenance}
+        views[0].intrinsics, frames, depth_scale=scale, extra={**placed.extra, "imported": provenance}
     )
     try:
         d = write_capture(req.out, capture)
     except OSError as exc:
         raise RecordingError(f"{req.out}: cannot write the capture ({exc})") from None
-    log.info("capture_imported", directory=str(d), views=n, pose=placement["pose"])
+    log.info("capture_imported", directory=str(d), views=len(views), pose=placed.how["pose"])
     capture.path = d
     return ImportResult(d, capture, provenance)

@@ -149,6 +149,42 @@ def _axis_hit(floor: FloorPlane) -> NDArray[np.float64]:
     return np.array([0.0, 0.0, -floor.d / nz])
 
 
+def _pick_object(
+    xy: NDArray[np.float64],
+    h: NDArray[np.float64],
+    ref_xy: NDArray[np.float64],
+    search_radius_m: float | None,
+    pick: Literal["largest", "nearest"],
+) -> NDArray[np.float64] | None:
+    """The footprint centre of the object `object_centre` picks among the points above the floor
+    (floor-plane ``xy``, heights ``h``), or None."""
+    lo = xy.min(axis=0)
+    idx = np.floor((xy - lo) / OBJECT_CELL_M).astype(np.int64)
+    shape = (int(idx[:, 1].max()) + 1, int(idx[:, 0].max()) + 1)
+    grid = np.zeros(shape, np.uint8)
+    grid[idx[:, 1], idx[:, 0]] = 1
+    closed = np.asarray(cv2.morphologyEx(grid, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)), np.uint8)
+    n, labels = cv2.connectedComponents(closed, connectivity=8)
+    lab = labels[idx[:, 1], idx[:, 0]]
+    best: tuple[float, NDArray[np.float64]] | None = None
+    for k in range(1, n):
+        member = lab == k
+        if int(member.sum()) < OBJECT_MIN_POINTS:
+            continue
+        centre_xy = 0.5 * (xy[member].min(axis=0) + xy[member].max(axis=0))
+        dist = float(np.linalg.norm(centre_xy - ref_xy))
+        if search_radius_m is not None and dist > search_radius_m:
+            continue
+        cells = np.unique(idx[member, 1] * shape[1] + idx[member, 0])
+        cell_h = np.zeros(shape[0] * shape[1])
+        np.maximum.at(cell_h, idx[member, 1] * shape[1] + idx[member, 0], h[member])
+        volume = float(cell_h[cells].sum())
+        score = -volume if pick == "largest" else dist
+        if best is None or score < best[0]:
+            best = (score, centre_xy)
+    return None if best is None else best[1]
+
+
 def object_centre(
     points_cam: NDArray[np.float64],
     floor: FloorPlane,
@@ -179,33 +215,10 @@ def object_centre(
         above, h_above, xy = above[keep], h_above[keep], xy[keep]
         if above.shape[0] < OBJECT_MIN_POINTS:
             return None
-    lo = xy.min(axis=0)
-    idx = np.floor((xy - lo) / OBJECT_CELL_M).astype(np.int64)
-    shape = (int(idx[:, 1].max()) + 1, int(idx[:, 0].max()) + 1)
-    grid = np.zeros(shape, np.uint8)
-    grid[idx[:, 1], idx[:, 0]] = 1
-    closed = np.asarray(cv2.morphologyEx(grid, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)), np.uint8)
-    n, labels = cv2.connectedComponents(closed, connectivity=8)
-    lab = labels[idx[:, 1], idx[:, 0]]
-    best: tuple[float, NDArray[np.float64]] | None = None
-    for k in range(1, n):
-        member = lab == k
-        if int(member.sum()) < OBJECT_MIN_POINTS:
-            continue
-        centre_xy = 0.5 * (xy[member].min(axis=0) + xy[member].max(axis=0))
-        dist = float(np.linalg.norm(centre_xy - ref_xy))
-        if search_radius_m is not None and dist > search_radius_m:
-            continue
-        cells = np.unique(idx[member, 1] * shape[1] + idx[member, 0])
-        cell_h = np.zeros(shape[0] * shape[1])
-        np.maximum.at(cell_h, idx[member, 1] * shape[1] + idx[member, 0], h_above[member])
-        volume = float(cell_h[cells].sum())
-        score = -volume if pick == "largest" else dist
-        if best is None or score < best[0]:
-            best = (score, centre_xy)
+    best = _pick_object(xy, h_above, ref_xy, search_radius_m, pick)
     if best is None:
         return None
-    centre_xy = best[1]
+    centre_xy = best
     foot = -floor.d * np.asarray(floor.normal)  # the floor point nearest the camera
     foot_xy = foot @ axes[:2].T
     out: NDArray[np.float64] = (
