@@ -362,6 +362,105 @@ def _init_from_onnx(path: Path, train_imgs: NDArray[np.uint8], val_imgs: NDArray
 RESERVE_S = 120.0  # kept back from a time budget for the last validation, export and model card
 
 
+def _anchors(
+    cfg: TrainConfig, wh: NDArray[np.float32], train_imgs: NDArray[np.uint8], val_imgs: NDArray[np.uint8]
+) -> tuple[dict[str, Any] | None, NDArray[np.float32], NDArray[np.float32]]:
+    """The initial state (an ONNX model or a checkpoint to fine-tune; None: from scratch), and the
+    anchors per level and flat: the initial model's, else k-means over the training boxes."""
+    init_state: dict[str, Any] | None = None
+    if cfg.init_onnx is not None:
+        init_state = _init_from_onnx(Path(cfg.init_onnx), train_imgs, val_imgs)
+    elif cfg.init_checkpoint is not None:
+        init_path = Path(cfg.init_checkpoint)
+        if not init_path.is_file():
+            raise TrainingError(f"{init_path}: initial checkpoint not found")
+        init_state = torch.load(init_path, weights_only=True)
+    if init_state is not None:
+        anchors_px = np.asarray(init_state["anchors_px"], np.float32)
+        return init_state, anchors_px, anchors_px.reshape(-1, 2)
+    anchors_flat = kmeans_anchors(wh, 2 * ANCHORS_PER_LEVEL, np.random.default_rng(cfg.seed))
+    return None, split_levels(anchors_flat, len(STRIDES)), anchors_flat
+
+
+def _optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW, with weight decay on the convolution weights only."""
+    decay: list[nn.Parameter] = []
+    no_decay: list[nn.Parameter] = []
+    for name, p in model.named_parameters():
+        (decay if p.ndim == 4 and not name.endswith("bias") else no_decay).append(p)
+    return torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=cfg.lr,
+    )
+
+
+@dataclass
+class _Schedule:
+    """Where the run is: steps taken of ``total_steps``, or (time-budgeted) time spent of the budget,
+    whichever is further along."""
+
+    total_steps: int
+    warmup: int
+    budget_s: float | None
+    start: float = field(default_factory=time.perf_counter)
+    step: int = 0
+
+    def progress(self) -> float:
+        by_steps = self.step / self.total_steps
+        if self.budget_s is None:
+            return by_steps
+        return max(by_steps, (time.perf_counter() - self.start) / self.budget_s)
+
+    @property
+    def out_of_time(self) -> bool:
+        return self.budget_s is not None and self.progress() >= 1.0
+
+
+@dataclass
+class _Run:
+    """One training run's moving parts."""
+
+    cfg: TrainConfig
+    model: YoloFastestV2
+    ema: ModelEMA
+    opt: torch.optim.AdamW
+    anchors_t: Tensor
+    schedule: _Schedule
+    rng: np.random.Generator
+
+
+def _train_epoch(
+    run: _Run, imgs: NDArray[np.uint8], tgts: list[NDArray[np.float32]], steps_per_epoch: int
+) -> tuple[dict[str, float], int, bool]:
+    """One pass over a shuffled, flipped training split: the summed losses, the steps taken, and
+    whether the time budget ran out during it."""
+    cfg, sch = run.cfg, run.schedule
+    run.model.train()
+    order = run.rng.permutation(len(imgs))
+    flips = run.rng.random(len(imgs)) < cfg.hflip
+    sums = {"loss": 0.0, "box": 0.0, "obj": 0.0, "cls": 0.0}
+    steps_done = 0
+    for k in range(steps_per_epoch):
+        if sch.out_of_time:
+            return sums, steps_done, True
+        idx = order[k * cfg.batch_size : (k + 1) * cfg.batch_size]
+        x, tgt = make_batch(imgs, tgts, idx, flips[idx])
+        for group in run.opt.param_groups:
+            group["lr"] = _lr_at(sch.progress(), sch.step, cfg.lr, sch.warmup)
+        loss, parts = yolo_loss(run.model(x), tgt, run.anchors_t)
+        run.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(run.model.parameters(), 10.0)
+        run.opt.step()
+        run.ema.update(run.model)
+        sch.step += 1
+        steps_done += 1
+        sums["loss"] += float(loss.detach())
+        for key, val in parts.items():
+            sums[key] += val
+    return sums, steps_done, False
+
+
 def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainResult:
     """Render (or read) the data, fit anchors, train, keep the best epoch on val, export and describe it.
 
@@ -387,90 +486,46 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
         raise TrainingError(
             f"the training split has {len(wh)} boxes; at least {2 * ANCHORS_PER_LEVEL} are needed"
         )
-    init_state = None
-    if cfg.init_onnx is not None:
-        init_state = _init_from_onnx(Path(cfg.init_onnx), train_imgs, val_imgs)
-        anchors_px = np.asarray(init_state["anchors_px"], np.float32)
-        anchors_flat = anchors_px.reshape(-1, 2)
-    elif cfg.init_checkpoint is not None:
-        init_path = Path(cfg.init_checkpoint)
-        if not init_path.is_file():
-            raise TrainingError(f"{init_path}: initial checkpoint not found")
-        init_state = torch.load(init_path, weights_only=True)
-        anchors_px = np.asarray(init_state["anchors_px"], np.float32)
-        anchors_flat = anchors_px.reshape(-1, 2)
-    else:
-        anchors_flat = kmeans_anchors(wh, 2 * ANCHORS_PER_LEVEL, np.random.default_rng(cfg.seed))
-        anchors_px = split_levels(anchors_flat, len(STRIDES))
+    init_state, anchors_px, anchors_flat = _anchors(cfg, wh, train_imgs, val_imgs)
     anchor_fit = mean_best_iou(wh, anchors_flat)
     log.info("anchors", anchors_px=np.round(anchors_px, 1).tolist(), mean_best_iou=round(anchor_fit, 3))
-    anchors_t = torch.from_numpy(anchors_px.copy())
 
     model = YoloFastestV2()
     if init_state is not None:
         model.load_state_dict(init_state["model"])
-    ema = ModelEMA(model, cfg.ema_decay)
-    decay: list[nn.Parameter] = []
-    no_decay: list[nn.Parameter] = []
-    for name, p in model.named_parameters():
-        (decay if p.ndim == 4 and not name.endswith("bias") else no_decay).append(p)
-    opt = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=cfg.lr,
-    )
     steps_per_epoch = max(1, len(train_imgs) // cfg.batch_size)
     total_steps = steps_per_epoch * cfg.epochs
-    warmup = min(200 if init_state is None else 30, total_steps // 10 + 1)
+    loop_start = time.perf_counter()
+    run = _Run(
+        cfg,
+        model,
+        ModelEMA(model, cfg.ema_decay),
+        _optimizer(model, cfg),
+        torch.from_numpy(anchors_px.copy()),
+        _Schedule(
+            total_steps,
+            min(200 if init_state is None else 30, total_steps // 10 + 1),
+            None if deadline_s is None else max(60.0, deadline_s - (loop_start - started) - RESERVE_S),
+            loop_start,
+        ),
+        rng,
+    )
     best_map, best_epoch, best_ap = -1.0, 0, {}
     history: list[dict[str, float]] = []
     ckpt_path = out / "checkpoint.pt"
-    step = 0
     epochs_run = 0
-    loop_start = time.perf_counter()
-    loop_budget_s = None if deadline_s is None else max(60.0, deadline_s - (loop_start - started) - RESERVE_S)
-    out_of_time = False
     stopped_early = False
-
-    def progress() -> float:
-        by_steps = step / total_steps
-        if loop_budget_s is None:
-            return by_steps
-        return max(by_steps, (time.perf_counter() - loop_start) / loop_budget_s)
-
     for epoch in range(1, cfg.epochs + 1):
         epoch_start = time.perf_counter()
-        model.train()
-        order = rng.permutation(len(train_imgs))
-        flips = rng.random(len(train_imgs)) < cfg.hflip
-        sums = {"loss": 0.0, "box": 0.0, "obj": 0.0, "cls": 0.0}
-        steps_done = 0
-        for k in range(steps_per_epoch):
-            if loop_budget_s is not None and progress() >= 1.0:
-                out_of_time = True
-                break
-            idx = order[k * cfg.batch_size : (k + 1) * cfg.batch_size]
-            x, tgt = make_batch(train_imgs, train_tgts, idx, flips[idx])
-            for group in opt.param_groups:
-                group["lr"] = _lr_at(progress(), step, cfg.lr, warmup)
-            loss, parts = yolo_loss(model(x), tgt, anchors_t)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-            opt.step()
-            ema.update(model)
-            step += 1
-            steps_done += 1
-            sums["loss"] += float(loss.detach())
-            for key, val in parts.items():
-                sums[key] += val
+        sums, steps_done, out_of_time = _train_epoch(run, train_imgs, train_tgts, steps_per_epoch)
         epochs_run = epoch
-        preds = predict_arrays(ema.ema, val_imgs, anchors_px)
+        preds = predict_arrays(run.ema.ema, val_imgs, anchors_px)
         val_map, val_ap = mean_ap(preds, val_tgts, CLASSES)
         row = {k: round(v / max(1, steps_done), 5) for k, v in sums.items()}
         row.update(
             epoch=epoch,
             steps=steps_done,
-            lr=round(opt.param_groups[0]["lr"], 6),
+            lr=round(run.opt.param_groups[0]["lr"], 6),
             val_map50=round(val_map, 5),
             seconds=round(time.perf_counter() - epoch_start, 1),
         )
@@ -480,7 +535,7 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
             best_map, best_epoch, best_ap = val_map, epoch, val_ap
             torch.save(
                 {
-                    "model": ema.ema.state_dict(),
+                    "model": run.ema.ema.state_dict(),
                     "anchors_px": anchors_px.tolist(),
                     "epoch": epoch,
                     "val_map50": val_map,
@@ -489,7 +544,9 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
                 ckpt_path,
             )
         if out_of_time:
-            log.warning("time_budget_stop", epoch=epoch, of=cfg.epochs, steps=step, of_steps=total_steps)
+            log.warning(
+                "time_budget_stop", epoch=epoch, of=cfg.epochs, steps=run.schedule.step, of_steps=total_steps
+            )
             break
         if cfg.patience is not None and epoch - best_epoch >= cfg.patience:
             log.info("early_stop", epoch=epoch, best_epoch=best_epoch, best_val_map50=round(best_map, 5))
@@ -499,10 +556,9 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
 
     best = YoloFastestV2()
     best.load_state_dict(torch.load(ckpt_path, weights_only=True)["model"])
-    onnx_path = export_onnx(best, anchors_px, out / "bag_yolofastestv2.onnx")
     result = TrainResult(
         checkpoint=ckpt_path,
-        onnx_path=onnx_path,
+        onnx_path=export_onnx(best, anchors_px, out / "bag_yolofastestv2.onnx"),
         model_card=out / "MODEL_CARD.md",
         val_map50=best_map,
         val_ap=best_ap,
