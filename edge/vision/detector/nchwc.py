@@ -213,12 +213,8 @@ def _unit_stride1(g: _Builder, x: Feature, unit: ShuffleV2Block) -> Feature:
     return Feature(g.node("Add", [shortcut, out]), c, np.concatenate([kept, branch]))
 
 
-def build_nchwc_graph(model: YoloFastestV2, template: onnx.ModelProto) -> onnx.ModelProto:
-    """The NCHWc graph of ``model`` (in inference mode), with ``template``'s inputs, outputs and metadata.
-
-    ``template`` is the plain export of the same model; the two take and give identical tensors.
-    """
-    g = _Builder()
+def _backbone(g: _Builder, model: YoloFastestV2) -> tuple[Feature, Feature]:
+    """The ShuffleNetV2 backbone from the "images" input: its stride-16 and stride-32 features."""
     bb = model.backbone
     w, b = fold_batchnorm(bb.first_conv[0], bb.first_conv[1])
     stem = w.shape[0]
@@ -233,8 +229,11 @@ def build_nchwc_graph(model: YoloFastestV2, template: onnx.ModelProto) -> onnx.M
             assert isinstance(unit, ShuffleV2Block)
             feat = (_unit_stride2 if unit.branch_proj is not None else _unit_stride1)(g, feat, unit)
         stage_out.append(feat)
-    c16, c32 = stage_out[1], stage_out[2]
+    return stage_out[1], stage_out[2]
 
+
+def _fpn(g: _Builder, model: YoloFastestV2, c16: Feature, c32: Feature) -> tuple[str, str]:
+    """The feature pyramid: the stride-16 and stride-32 maps the heads read."""
     fpn = model.fpn
     w, b = fold_batchnorm(fpn.conv1x1_32[0], fpn.conv1x1_32[1])
     s32 = g.conv(c32.name, place(w, c32.perm, c32.width, 1), b, relu=True)
@@ -249,6 +248,11 @@ def build_nchwc_graph(model: YoloFastestV2, template: onnx.ModelProto) -> onnx.M
     w, b = fold_batchnorm(fpn.conv1x1_16[0], fpn.conv1x1_16[1])
     logical = np.concatenate([c32.perm, c32.width + c16.perm])  # torch concatenates upsampled c32, then c16
     s16 = g.conv(cat, place(w, logical, c32.width + c16.width, 1), b, relu=True)
+    return s16, s32
+
+
+def _heads(g: _Builder, model: YoloFastestV2, s16: str, s32: str, outputs: list[str]) -> None:
+    """Each level's box, objectness and class outputs, NHWC, under the plain export's output names."""
 
     def head(x: str, layers: nn.Sequential) -> str:
         w, b = fold_batchnorm(layers[0], layers[1])
@@ -256,7 +260,7 @@ def build_nchwc_graph(model: YoloFastestV2, template: onnx.ModelProto) -> onnx.M
         w, b = fold_batchnorm(layers[3], layers[4])
         return g.conv(x, w, b)
 
-    outputs = [o.name for o in template.graph.output]
+    fpn = model.fpn
     levels = ((s16, fpn.cls_head_16, fpn.reg_head_16), (s32, fpn.cls_head_32, fpn.reg_head_32))
     for (feature, cls_layers, reg_layers), out_name in zip(levels, outputs, strict=True):
         cls_feat, reg_feat = head(feature, cls_layers), head(feature, reg_layers)
@@ -266,6 +270,16 @@ def build_nchwc_graph(model: YoloFastestV2, template: onnx.ModelProto) -> onnx.M
         nchw = g.node("Concat", [reg, obj, cls], axis=1)
         g.node("Transpose", [nchw], out_name, perm=[0, 2, 3, 1])
 
+
+def build_nchwc_graph(model: YoloFastestV2, template: onnx.ModelProto) -> onnx.ModelProto:
+    """The NCHWc graph of ``model`` (in inference mode), with ``template``'s inputs, outputs and metadata.
+
+    ``template`` is the plain export of the same model; the two take and give identical tensors.
+    """
+    g = _Builder()
+    c16, c32 = _backbone(g, model)
+    s16, s32 = _fpn(g, model, c16, c32)
+    _heads(g, model, s16, s32, [o.name for o in template.graph.output])
     graph = helper.make_graph(
         g.nodes,
         "bag_detector_nchwc",
