@@ -589,20 +589,10 @@ def box_counts(targets: Sequence[NDArray[np.float32]]) -> dict[str, int]:
     return {name: int(np.sum(ids == c)) for c, name in enumerate(CLASSES)}
 
 
-def write_model_card(
-    result: TrainResult,
-    budget_min: float | None,
-    cfg: TrainConfig,
-    data_source: str,
-    counts: tuple[dict[str, int], dict[str, int]],
-    n_images: tuple[int, int],
-    anchor_fit: float,
-) -> Path:
-    """A Markdown description of the trained model: data, training, metrics, provenance."""
+def _card_model(result: TrainResult, anchor_fit: float) -> list[str]:
+    """The model card's head: the file, its input and outputs, the anchors."""
     size_kb = result.onnx_path.stat().st_size / 1024
-    ap = ", ".join(f"{k} {v:.4f}" for k, v in result.val_ap.items())
-    machine = f"{platform.machine()} × {os.cpu_count()} CPUs"
-    lines = [
+    return [
         "# Bag detector: Yolo-FastestV2 on colour-rendered depth",
         "",
         f"- Date: {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')}",
@@ -620,6 +610,17 @@ def write_model_card(
         f"- Anchors (w, h in input px, k-means on the training boxes, mean best IoU {anchor_fit:.3f}): "
         f"{result.anchors_px}",
         "",
+    ]
+
+
+def _card_data(
+    cfg: TrainConfig,
+    data_source: str,
+    counts: tuple[dict[str, int], dict[str, int]],
+    n_images: tuple[int, int],
+) -> list[str]:
+    """What the model was trained and validated on."""
+    return [
         "## Data",
         f"- Source: {data_source}",
         f"- Train: {n_images[0]} images (seed {cfg.seed}), boxes {counts[0]}",
@@ -635,6 +636,13 @@ def write_model_card(
         "- Labels: each box spans the bag's pixels that carry depth; `bag_partial` when the bag is cut "
         "by the image edge or runs into the left band where the stereo pair has no depth",
         "",
+    ]
+
+
+def _card_training(result: TrainResult, cfg: TrainConfig, budget_min: float | None) -> list[str]:
+    """How it was trained."""
+    machine = f"{platform.machine()} × {os.cpu_count()} CPUs"
+    return [
         "## Training",
         f"- {result.epochs_run} of {cfg.epochs} epochs planned, batch {cfg.batch_size}, AdamW lr {cfg.lr} "
         f"(cosine, warm-up), weight decay {cfg.weight_decay}, EMA {cfg.ema_decay}, "
@@ -646,6 +654,13 @@ def write_model_card(
         f"- Started from: {cfg.init_checkpoint or cfg.init_onnx or 'random initialisation (seeded)'}",
         f"- Time budget: {f'{budget_min:.0f} min (schedule annealed by time)' if budget_min else 'none'}",
         "",
+    ]
+
+
+def _card_metrics(result: TrainResult) -> list[str]:
+    """Validation mAP, and the loss and mAP of every epoch."""
+    ap = ", ".join(f"{k} {v:.4f}" for k, v in result.val_ap.items())
+    lines = [
         "## Metrics",
         f"- Validation mAP@0.5: {result.val_map50:.4f} (per class: {ap})",
         "- Held-out figures (a test set rendered from another seed, never trained on): "
@@ -661,7 +676,12 @@ def write_model_card(
             f"| {int(row['epoch'])} | {row['loss']:.4f} | {row['box']:.4f} | {row['obj']:.4f} "
             f"| {row['cls']:.4f} | {row['val_map50']:.4f} | {row['seconds']:.0f} |"
         )
-    lines += [
+    return lines
+
+
+def _card_limits(cfg: TrainConfig, budget_min: float | None) -> list[str]:
+    """What the model does not know, and the command that trains it again."""
+    return [
         "",
         "## Limits",
         "- Trained on simulated D435i depth only; real captures differ in noise and surroundings. "
@@ -680,6 +700,25 @@ def write_model_card(
         f"{f' --init-onnx {cfg.init_onnx}' if cfg.init_onnx else ''}"
         f"{f' --dataset {cfg.dataset}' if cfg.dataset else ''}`",
         "",
+    ]
+
+
+def write_model_card(
+    result: TrainResult,
+    budget_min: float | None,
+    cfg: TrainConfig,
+    data_source: str,
+    counts: tuple[dict[str, int], dict[str, int]],
+    n_images: tuple[int, int],
+    anchor_fit: float,
+) -> Path:
+    """A Markdown description of the trained model: data, training, metrics, provenance."""
+    lines = [
+        *_card_model(result, anchor_fit),
+        *_card_data(cfg, data_source, counts, n_images),
+        *_card_training(result, cfg, budget_min),
+        *_card_metrics(result),
+        *_card_limits(cfg, budget_min),
     ]
     result.model_card.write_text("\n".join(lines))
     return result.model_card
