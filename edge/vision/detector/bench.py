@@ -111,26 +111,18 @@ def torch_eager_ms(
     return ms, weights
 
 
-def bench_detector(
+def _by_graph(
     detector: DetectorROI,
-    *,
-    n_images: int = 300,
-    seed: int = HELDOUT_SEED,
-    runs: int = 200,
-    with_torch: bool = True,
-    checkpoint: Path | None = None,
-    artefact_fraction: float = 0.0,
-    wide_fraction: float = 0.0,
-) -> dict[str, Any]:
-    """The figures `edge bench detector` reports (JSON-ready)."""
-    views = render_heldout(n_images, seed, artefact_fraction=artefact_fraction, wide_fraction=wide_fraction)
-    truths = [v.boxes for v in views]
-    frame = views[0].depth_m
-    tensor = depth_to_input(frame, detector.spec.input_size_px)
+    views: list[HeldoutView],
+    truths: list[NDArray[np.float32]],
+    tensor: NDArray[np.float32],
+    runs: int,
+) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
+    """mAP@0.5 and the network's median ms for each graph of the model (the station's first, then the
+    other if its file is there), and the station's graph's AP per class."""
     map_by_graph: dict[str, float] = {}
     ms_by_graph: dict[str, float] = {}
     per_class: dict[str, float] = {}
-    # The station's graph first; then the model's other graph, if its file is there.
     for graph in dict.fromkeys((detector.graph, "plain", "nchwc")):
         if graph == "nchwc" and not nchwc_path(detector.model_path).is_file():
             continue
@@ -149,6 +141,26 @@ def bench_detector(
         if graph == detector.graph:
             per_class = classes_ap
         ms_by_graph[graph] = _network_ms(detector if graph == detector.graph else low, tensor, runs)
+    return map_by_graph, ms_by_graph, per_class
+
+
+def bench_detector(
+    detector: DetectorROI,
+    *,
+    n_images: int = 300,
+    seed: int = HELDOUT_SEED,
+    runs: int = 200,
+    with_torch: bool = True,
+    checkpoint: Path | None = None,
+    artefact_fraction: float = 0.0,
+    wide_fraction: float = 0.0,
+) -> dict[str, Any]:
+    """The figures `edge bench detector` reports (JSON-ready)."""
+    views = render_heldout(n_images, seed, artefact_fraction=artefact_fraction, wide_fraction=wide_fraction)
+    truths = [v.boxes for v in views]
+    frame = views[0].depth_m
+    tensor = depth_to_input(frame, detector.spec.input_size_px)
+    map_by_graph, ms_by_graph, per_class = _by_graph(detector, views, truths, tensor, runs)
     ort_ms = ms_by_graph[detector.graph]
     detect_ms = median_ms(lambda: detector.detect(frame), runs)
     result: dict[str, Any] = {

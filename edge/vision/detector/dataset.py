@@ -242,6 +242,26 @@ def with_variant(spec: Any, artefacts: SensorArtefacts | None, intrinsics: Intri
     return spec if intrinsics is None else replace(spec, intrinsics=intrinsics)
 
 
+def _check_render_request(
+    n_images: int, seed: int, split: str, artefact_fraction: float, wide_fraction: float
+) -> None:
+    """Refuse a render request `render_sim_dataset` cannot honour, naming the value."""
+    if n_images < 1:
+        raise DatasetError(f"number of images must be at least 1, got {n_images}")
+    if seed < 0:
+        raise DatasetError(f"seed must be non-negative, got {seed}")
+    if seed == HELDOUT_SEED:
+        raise DatasetError(
+            f"seed {seed} is the held-out seed of `edge bench detector`; "
+            "rendering data from it would train on the test set"
+        )
+    if split not in SPLITS:
+        raise DatasetError(f"split must be one of {SPLITS}, got {split!r}")
+    for name, fraction in (("artefact fraction", artefact_fraction), ("wide fraction", wide_fraction)):
+        if not 0.0 <= fraction <= 1.0:
+            raise DatasetError(f"{name} must be in [0, 1], got {fraction}")
+
+
 def render_sim_dataset(
     root: str | Path,
     n_images: int,
@@ -266,20 +286,7 @@ def render_sim_dataset(
     """
     from edge.vision.sim import random_scene, render_views  # type: ignore[import-untyped,unused-ignore]
 
-    if n_images < 1:
-        raise DatasetError(f"number of images must be at least 1, got {n_images}")
-    if seed < 0:
-        raise DatasetError(f"seed must be non-negative, got {seed}")
-    if seed == HELDOUT_SEED:
-        raise DatasetError(
-            f"seed {seed} is the held-out seed of `edge bench detector`; "
-            "rendering data from it would train on the test set"
-        )
-    if split not in SPLITS:
-        raise DatasetError(f"split must be one of {SPLITS}, got {split!r}")
-    for name, fraction in (("artefact fraction", artefact_fraction), ("wide fraction", wide_fraction)):
-        if not 0.0 <= fraction <= 1.0:
-            raise DatasetError(f"{name} must be in [0, 1], got {fraction}")
+    _check_render_request(n_images, seed, split, artefact_fraction, wide_fraction)
     root = Path(root)
     if (root / "classes.txt").is_file():
         read_classes(root)  # adding to an existing dataset: its classes must be the detector's
