@@ -274,74 +274,82 @@ def _near_free_space(free: list[FreeSpace], fp: _Footprint) -> list[FreeSpace]:
 
 @dataclass(frozen=True)
 class _PointNoise:
-    """Each point's 1-σ depth noise along its ray, and its share along u, v and height."""
+    """Each point's 1-σ depth noise along the footprint's u and v axes (the noise lies along its ray)."""
 
     along_u: NDArray[np.float64]
     along_v: NDArray[np.float64]
-    height: NDArray[np.float64]
 
 
-def _side_estimates(
-    fp: _Footprint,
-    bag_h: NDArray[np.float64],
-    noise: _PointNoise,
-    top_m: float,
-    free: list[FreeSpace],
-    *,
-    spacing_m: float,
-    shape: BagShapeKind,
-    use_shoulder_model: bool,
-) -> list[SideEstimate]:
-    """The four sides (-u, +u, -v, +v), each from the core strip of points along it (the middle
-    60 %, away from the rounded corners) and what the views saw past it."""
-    # `across` is the position across the strip, -1..1.
+@dataclass(frozen=True)
+class _Strip:
+    """One side's core strip: the points' positions along the side's outward axis, which of them are
+    in the strip and where across it (-1..1), the axis and the one across it, the percentiles across,
+    and the points' noise along the axis."""
+
+    along: NDArray[np.float64]
+    core: NDArray[np.bool_]
+    across: NDArray[np.float64]
+    d_axis: NDArray[np.float64]
+    d_across: NDArray[np.float64]
+    q: NDArray[np.float64]
+    noise_axis: NDArray[np.float64]
+
+
+def _strips(fp: _Footprint, noise: _PointNoise) -> tuple[_Strip, ...]:
+    """The four sides' core strips (-u, +u, -v, +v): the middle 60 % of each side, away from the
+    rounded corners."""
     across_v = (fp.pv - fp.q_v.mean()) / (CORE_STRIP * (fp.q_v[1] - fp.q_v[0]))
     across_u = (fp.pu - fp.q_u.mean()) / (CORE_STRIP * (fp.q_u[1] - fp.q_u[0]))
     core_v = np.abs(across_v) < 1.0
     core_u = np.abs(across_u) < 1.0
-    strips = (
-        (-fp.pu, core_v, across_v, -fp.ax, fp.ay, fp.q_v, noise.along_u),
-        (fp.pu, core_v, across_v, fp.ax, fp.ay, fp.q_v, noise.along_u),
-        (-fp.pv, core_u, across_u, -fp.ay, fp.ax, fp.q_u, noise.along_v),
-        (fp.pv, core_u, across_u, fp.ay, fp.ax, fp.q_u, noise.along_v),
+    return (
+        _Strip(-fp.pu, core_v, across_v, -fp.ax, fp.ay, fp.q_v, noise.along_u),
+        _Strip(fp.pu, core_v, across_v, fp.ax, fp.ay, fp.q_v, noise.along_u),
+        _Strip(-fp.pv, core_u, across_u, -fp.ay, fp.ax, fp.q_u, noise.along_v),
+        _Strip(fp.pv, core_u, across_u, fp.ay, fp.ax, fp.q_u, noise.along_v),
     )
-    cameras = np.concatenate([fs.imagers_m for fs in free]) if free else np.zeros((0, 3))
-    sides: list[SideEstimate] = []
-    for along, core, across, d_axis, d_across, q, noise_axis in strips:
-        a, hh = along[core], bag_h[core]
-        c_side = fp.centre + d_across * float(np.mean(q))
-        bound = None
-        if free:
-            rim = (
-                float(np.percentile(a[hh >= 0.9 * top_m], 99.0))
-                if np.any(hh >= 0.9 * top_m)
-                else float(a.max())
-            )
-            bound = free_space_bound_m(
-                free, c_side, d_axis, d_across, rim, 0.12 * float(q[1] - q[0]), BULGE_REL * top_m
-            )
-        at = c_side + d_axis * float(np.percentile(a, 99.0))
-        incidence = (
-            best_incidence_deg(cameras, np.array([at[0], at[1], BULGE_REL * top_m]), np.array([*d_axis, 0.0]))
-            if cameras.size
-            else 90.0
+
+
+@dataclass(frozen=True)
+class _SideContext:
+    """What every side's estimate shares."""
+
+    centre: NDArray[np.float64]
+    bag_h: NDArray[np.float64]
+    noise_h: NDArray[np.float64]
+    top_m: float
+    free: list[FreeSpace]
+    cameras: NDArray[np.float64]
+    spacing_m: float
+    shape: BagShapeKind
+    use_shoulder_model: bool
+
+
+def _side_estimate(st: _Strip, ctx: _SideContext) -> SideEstimate:
+    """One side placed from its strip's points and what the views saw past it (`estimate_side`)."""
+    a, hh = st.along[st.core], ctx.bag_h[st.core]
+    top_m = ctx.top_m
+    c_side = ctx.centre + st.d_across * float(np.mean(st.q))
+    bound = None
+    if ctx.free:
+        rim = (
+            float(np.percentile(a[hh >= 0.9 * top_m], 99.0)) if np.any(hh >= 0.9 * top_m) else float(a.max())
         )
-        sides.append(
-            estimate_side(
-                a,
-                hh,
-                noise_axis[core],
-                noise.height[core],
-                top_m,
-                spacing_m,
-                bound,
-                shape,
-                use_shoulder_model,
-                incidence,
-                across[core],
-            )
+        bound = free_space_bound_m(
+            ctx.free, c_side, st.d_axis, st.d_across, rim, 0.12 * float(st.q[1] - st.q[0]), BULGE_REL * top_m
         )
-    return sides
+    at = c_side + st.d_axis * float(np.percentile(a, 99.0))
+    incidence = (
+        best_incidence_deg(
+            ctx.cameras, np.array([at[0], at[1], BULGE_REL * top_m]), np.array([*st.d_axis, 0.0])
+        )
+        if ctx.cameras.size
+        else 90.0
+    )
+    return estimate_side(
+        a, hh, st.noise_axis[st.core], ctx.noise_h[st.core], top_m, ctx.spacing_m, bound, ctx.shape,
+        ctx.use_shoulder_model, incidence, st.across[st.core],
+    )  # fmt: skip
 
 
 def _belt_offset(free: list[FreeSpace], fp: _Footprint, half: tuple[float, float]) -> tuple[float, float]:
@@ -363,6 +371,43 @@ def _rectangle(
         (float(p[0]), float(p[1]))
         for p in (mid + sx * hl * a2 + sy * hw * b2 for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1)))
     )
+
+
+@dataclass(frozen=True)
+class _Extents:
+    """Length and width from the four sides (length the longer), the length axis, the sides in
+    -L, +L, -W, +W order, each dimension's quality, the rectangle's middle and half-extents along u, v."""
+
+    length_mm: float
+    width_mm: float
+    theta: float
+    sides: list[SideEstimate]
+    q_length: DimensionQuality
+    q_width: DimensionQuality
+    mid: NDArray[np.float64]
+    half_m: tuple[float, float]
+
+
+def _extents(fp: _Footprint, sides: list[SideEstimate]) -> _Extents:
+    """The rectangle the four sides (-u, +u, -v, +v) make, turned so that its length is the longer side."""
+    lo_u, hi_u = -sides[0].position_m, sides[1].position_m
+    lo_v, hi_v = -sides[2].position_m, sides[3].position_m
+    length = (hi_u - lo_u) * 1000.0
+    width = (hi_v - lo_v) * 1000.0
+    q_len = DimensionQuality(
+        _weaker(sides[0].evidence, sides[1].evidence), dimension_sigma_m(sides[0], sides[1]) * 1000.0
+    )
+    q_wid = DimensionQuality(
+        _weaker(sides[2].evidence, sides[3].evidence), dimension_sigma_m(sides[2], sides[3]) * 1000.0
+    )
+    mid = fp.centre + fp.ax * (0.5 * (lo_u + hi_u)) + fp.ay * (0.5 * (lo_v + hi_v))
+    theta = fp.theta
+    if width > length:  # the length is the longer side
+        length, width = width, length
+        theta += math.pi / 2
+        q_len, q_wid = q_wid, q_len
+        sides = [sides[2], sides[3], sides[0], sides[1]]
+    return _Extents(length, width, theta, sides, q_len, q_wid, mid, ((hi_u - lo_u) / 2, (hi_v - lo_v) / 2))
 
 
 def measure_dimensions(
@@ -391,51 +436,35 @@ def measure_dimensions(
     fp = _footprint(bag_xyz, grid, hmap)
     top = top_height(bag_xyz[:, :2], bag_h, sigma_h_all, hmap, shape)
     free = _near_free_space(free, fp) if free else []
-    # Each point's depth noise along the footprint axes (the noise lies along its ray).
     noise = _PointNoise(
         along_u=sigma_pt * np.abs(rays[:, 0] * fp.ax[0] + rays[:, 1] * fp.ax[1]),
         along_v=sigma_pt * np.abs(rays[:, 0] * fp.ay[0] + rays[:, 1] * fp.ay[1]),
-        height=sigma_h_all,
     )
-    sides = _side_estimates(
-        fp,
+    ctx = _SideContext(
+        fp.centre,
         bag_h,
-        noise,
+        sigma_h_all,
         top.height_m,
         free,
-        spacing_m=spacing_m,
-        shape=shape,
-        use_shoulder_model=use_shoulder_model,
+        np.concatenate([fs.imagers_m for fs in free]) if free else np.zeros((0, 3)),
+        spacing_m,
+        shape,
+        use_shoulder_model,
     )
-    lo_u, hi_u = -sides[0].position_m, sides[1].position_m
-    lo_v, hi_v = -sides[2].position_m, sides[3].position_m
-    length = (hi_u - lo_u) * 1000.0
-    width = (hi_v - lo_v) * 1000.0
-    q_len = DimensionQuality(
-        _weaker(sides[0].evidence, sides[1].evidence), dimension_sigma_m(sides[0], sides[1]) * 1000.0
-    )
-    q_wid = DimensionQuality(
-        _weaker(sides[2].evidence, sides[3].evidence), dimension_sigma_m(sides[2], sides[3]) * 1000.0
-    )
-    mid = fp.centre + fp.ax * (0.5 * (lo_u + hi_u)) + fp.ay * (0.5 * (lo_v + hi_v))
-    theta = fp.theta
-    if width > length:  # the length is the longer side
-        length, width = width, length
-        theta += math.pi / 2
-        q_len, q_wid = q_wid, q_len
-        sides = [sides[2], sides[3], sides[0], sides[1]]
-    exts = [max(0.0, (s.position_m - s.last_seen_m) * 1000.0) for s in sides]
-    offset, offset_sigma = _belt_offset(free, fp, ((hi_u - lo_u) / 2, (hi_v - lo_v) / 2))
+    sides = [_side_estimate(st, ctx) for st in _strips(fp, noise)]
+    ext = _extents(fp, sides)
+    exts = [max(0.0, (s.position_m - s.last_seen_m) * 1000.0) for s in ext.sides]
+    offset, offset_sigma = _belt_offset(free, fp, ext.half_m)
     q_h = DimensionQuality(Evidence.SEEN_FACE, math.hypot(top.sigma_m, offset_sigma) * 1000.0)
     return BagDimensions(
-        length_mm=float(length),
-        width_mm=float(width),
+        length_mm=float(ext.length_mm),
+        width_mm=float(ext.width_mm),
         height_mm=(top.height_m - offset) * 1000.0,
         volume_l=height_map_volume_l(hmap - offset, grid.cell_m),
-        yaw_deg=float((math.degrees(theta) + 90.0) % 180.0 - 90.0),
-        centre_xy_m=(float(mid[0]), float(mid[1])),
-        corners_xy_m=_rectangle(mid, theta, length, width),
+        yaw_deg=float((math.degrees(ext.theta) + 90.0) % 180.0 - 90.0),
+        centre_xy_m=(float(ext.mid[0]), float(ext.mid[1])),
+        corners_xy_m=_rectangle(ext.mid, ext.theta, ext.length_mm, ext.width_mm),
         extensions_mm=(exts[0], exts[1], exts[2], exts[3]),
-        quality=Quality(q_len, q_wid, q_h),
-        sides=tuple(sides),
+        quality=Quality(ext.q_length, ext.q_width, q_h),
+        sides=tuple(ext.sides),
     )

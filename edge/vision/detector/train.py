@@ -461,6 +461,84 @@ def _train_epoch(
     return sums, steps_done, False
 
 
+def _save_checkpoint(
+    run: _Run, anchors_px: NDArray[np.float32], epoch: int, val_map: float, path: Path
+) -> None:
+    """The EMA model of this epoch, with what `edge train detector --init` and export need."""
+    torch.save(
+        {
+            "model": run.ema.ema.state_dict(),
+            "anchors_px": anchors_px.tolist(),
+            "epoch": epoch,
+            "val_map50": val_map,
+            "config": asdict(run.cfg),
+        },
+        path,
+    )
+
+
+@dataclass
+class _Fit:
+    """What the epochs gave: the best validation mAP, its epoch and per-class AP, and the history."""
+
+    best_map: float
+    best_epoch: int
+    best_ap: dict[str, float]
+    history: list[dict[str, float]]
+    epochs_run: int
+    stopped_early: bool
+
+
+def _fit(
+    run: _Run,
+    train: tuple[NDArray[np.uint8], list[NDArray[np.float32]]],
+    val: tuple[NDArray[np.uint8], list[NDArray[np.float32]]],
+    anchors_px: NDArray[np.float32],
+    ckpt_path: Path,
+    steps_per_epoch: int,
+) -> _Fit:
+    """Train epoch by epoch, validate the EMA model after each and keep the best one in ``ckpt_path``;
+    stop at the planned epochs, the time budget, or ``patience`` epochs without a better one."""
+    best_ap: dict[str, float] = {}
+    best_map, best_epoch = -1.0, 0
+    history: list[dict[str, float]] = []
+    epochs_run = 0
+    stopped_early = False
+    for epoch in range(1, run.cfg.epochs + 1):
+        epoch_start = time.perf_counter()
+        sums, steps_done, out_of_time = _train_epoch(run, train[0], train[1], steps_per_epoch)
+        epochs_run = epoch
+        preds = predict_arrays(run.ema.ema, val[0], anchors_px)
+        val_map, val_ap = mean_ap(preds, val[1], CLASSES)
+        row = {k: round(v / max(1, steps_done), 5) for k, v in sums.items()}
+        row.update(
+            epoch=epoch,
+            steps=steps_done,
+            lr=round(run.opt.param_groups[0]["lr"], 6),
+            val_map50=round(val_map, 5),
+            seconds=round(time.perf_counter() - epoch_start, 1),
+        )
+        history.append(row)
+        log.info("epoch", **row, **{f"ap_{k}": round(v, 4) for k, v in val_ap.items()})
+        if val_map > best_map:
+            best_map, best_epoch, best_ap = val_map, epoch, val_ap
+            _save_checkpoint(run, anchors_px, epoch, val_map, ckpt_path)
+        if out_of_time:
+            log.warning(
+                "time_budget_stop",
+                epoch=epoch,
+                of=run.cfg.epochs,
+                steps=run.schedule.step,
+                of_steps=run.schedule.total_steps,
+            )
+            break
+        if run.cfg.patience is not None and epoch - best_epoch >= run.cfg.patience:
+            log.info("early_stop", epoch=epoch, best_epoch=best_epoch, best_val_map50=round(best_map, 5))
+            stopped_early = True
+            break
+    return _Fit(best_map, best_epoch, best_ap, history, epochs_run, stopped_early)
+
+
 def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainResult:
     """Render (or read) the data, fit anchors, train, keep the best epoch on val, export and describe it.
 
@@ -510,48 +588,8 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
         ),
         rng,
     )
-    best_map, best_epoch, best_ap = -1.0, 0, {}
-    history: list[dict[str, float]] = []
     ckpt_path = out / "checkpoint.pt"
-    epochs_run = 0
-    stopped_early = False
-    for epoch in range(1, cfg.epochs + 1):
-        epoch_start = time.perf_counter()
-        sums, steps_done, out_of_time = _train_epoch(run, train_imgs, train_tgts, steps_per_epoch)
-        epochs_run = epoch
-        preds = predict_arrays(run.ema.ema, val_imgs, anchors_px)
-        val_map, val_ap = mean_ap(preds, val_tgts, CLASSES)
-        row = {k: round(v / max(1, steps_done), 5) for k, v in sums.items()}
-        row.update(
-            epoch=epoch,
-            steps=steps_done,
-            lr=round(run.opt.param_groups[0]["lr"], 6),
-            val_map50=round(val_map, 5),
-            seconds=round(time.perf_counter() - epoch_start, 1),
-        )
-        history.append(row)
-        log.info("epoch", **row, **{f"ap_{k}": round(v, 4) for k, v in val_ap.items()})
-        if val_map > best_map:
-            best_map, best_epoch, best_ap = val_map, epoch, val_ap
-            torch.save(
-                {
-                    "model": run.ema.ema.state_dict(),
-                    "anchors_px": anchors_px.tolist(),
-                    "epoch": epoch,
-                    "val_map50": val_map,
-                    "config": asdict(cfg),
-                },
-                ckpt_path,
-            )
-        if out_of_time:
-            log.warning(
-                "time_budget_stop", epoch=epoch, of=cfg.epochs, steps=run.schedule.step, of_steps=total_steps
-            )
-            break
-        if cfg.patience is not None and epoch - best_epoch >= cfg.patience:
-            log.info("early_stop", epoch=epoch, best_epoch=best_epoch, best_val_map50=round(best_map, 5))
-            stopped_early = True
-            break
+    fit = _fit(run, (train_imgs, train_tgts), (val_imgs, val_tgts), anchors_px, ckpt_path, steps_per_epoch)
     train_seconds = time.perf_counter() - started
 
     best = YoloFastestV2()
@@ -560,15 +598,15 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
         checkpoint=ckpt_path,
         onnx_path=export_onnx(best, anchors_px, out / "bag_yolofastestv2.onnx"),
         model_card=out / "MODEL_CARD.md",
-        val_map50=best_map,
-        val_ap=best_ap,
-        best_epoch=best_epoch,
-        epochs_run=epochs_run,
+        val_map50=fit.best_map,
+        val_ap=fit.best_ap,
+        best_epoch=fit.best_epoch,
+        epochs_run=fit.epochs_run,
         train_seconds=train_seconds,
         params=count_parameters(best),
         anchors_px=np.round(anchors_px.astype(np.float64), 1).tolist(),
-        history=history,
-        stopped_early=stopped_early,
+        history=fit.history,
+        stopped_early=fit.stopped_early,
     )
     write_model_card(
         result,
@@ -579,7 +617,7 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
         (len(train_samples), len(val_samples)),
         anchor_fit,
     )
-    (out / "history.json").write_text(json.dumps(history, indent=1))
+    (out / "history.json").write_text(json.dumps(fit.history, indent=1))
     return result
 
 
