@@ -8,14 +8,13 @@ package and are collected here.
 from __future__ import annotations
 
 import json
-import math
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from edge.config_base import Section, unit
+from edge.config_base import Section
 from edge.controller.config import CycleSection, JournalSection, SimStationSection
 from edge.errors import ConfigError
 from edge.fieldbus.config import GpioSection, ModbusSection, OpcUaSection
@@ -23,7 +22,7 @@ from edge.maintenance.config import ControlSection
 from edge.motion.config import MotionSection
 from edge.safety.config import SafetySection
 from edge.vision.camera.config import CameraSection
-from edge.vision.config import VisionSection
+from edge.vision.config import MeasureSettings, RigSection, VisionSection
 
 
 class StationSection(Section):
@@ -33,36 +32,6 @@ class StationSection(Section):
     state_dir: str = Field(
         "state", min_length=1, description="Directory for the journal, calibration, certificates"
     )
-
-
-class RigSection(Section):
-    radius_m: float = Field(0.75, gt=0.2, le=3.0, json_schema_extra=unit("m"), description="Rail radius")
-    axis_height_m: float = Field(
-        0.0, ge=-0.5, le=2.0, json_schema_extra=unit("m"), description="Rotation axis height above the belt"
-    )
-    angles_deg: list[float] = Field(
-        default_factory=lambda: [-60.0, 0.0, 60.0], min_length=1, max_length=9, description="Capture angles"
-    )
-    angle_offsets_deg: dict[str, float] = Field(
-        default_factory=dict, description="Per-angle calibration offsets, keyed by the nominal angle"
-    )
-
-    @field_validator("angles_deg")
-    @classmethod
-    def _angles_in_range(cls, v: list[float]) -> list[float]:
-        for a in v:
-            if not (-90.0 <= a <= 90.0) or not math.isfinite(a):
-                raise ValueError(f"angle {a} deg is outside -90..90 deg")
-        if len(set(v)) != len(v):
-            raise ValueError("angles must be distinct")
-        return sorted(v)
-
-    def offset_for(self, angle_deg: float) -> float:
-        """The calibrated offset for a nominal angle (0 when uncalibrated)."""
-        for key, off in self.angle_offsets_deg.items():
-            if abs(float(key) - angle_deg) < 1e-6:
-                return off
-        return 0.0
 
 
 class LoggingSection(Section):
@@ -225,6 +194,11 @@ def config_from_dict(data: dict[str, Any], source: str = "<config>") -> StationC
         return StationConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, source)) from None
+
+
+def measure_settings(cfg: StationConfig) -> MeasureSettings:
+    """The sections the measurement pipeline reads, for `edge.vision.pipeline.measure_capture`."""
+    return MeasureSettings(vision=cfg.vision, rig=cfg.rig)
 
 
 def _toml_value(v: Any) -> str:

@@ -19,7 +19,7 @@ import numpy as np
 
 from edge.calibration.rig import angle_key, observe_capture, solve_rig
 from edge.calibration.scale import AXES, ReferenceSize, error_stats, solve_scale
-from edge.config import StationConfig, config_from_dict
+from edge.config import StationConfig, config_from_dict, measure_settings
 from edge.vision.config import ScaleSection
 from edge.vision.pipeline import apply_scale, measure_capture
 from edge.vision.scene import ReferenceBox
@@ -45,7 +45,7 @@ def _identity(items: Iterable[T]) -> Iterator[T]:
 
 
 def _dims_errors(cap: Any, cfg: StationConfig, truth: dict[str, float]) -> list[float] | None:
-    m = measure_capture(cap, cfg)
+    m = measure_capture(cap, measure_settings(cfg))
     if m.status != "ok" or m.dims is None:
         return None
     d = m.dims
@@ -217,7 +217,7 @@ def bench_scale(
         spec = replace(spec, depth_scale_error=err)
         truth = scene_truth(spec)
         truths[err] = (truth["length_mm"], truth["width_mm"], truth["height_mm"])
-        m = measure_capture(simulate_capture(spec, rng), raw_cfg)
+        m = measure_capture(simulate_capture(spec, rng), measure_settings(raw_cfg))
         if m.status == "ok" and m.dims is not None:
             results[err].append((f"c{i}", [m.dims.length_mm, m.dims.width_mm, m.dims.height_mm]))
     for err in depth_errors:

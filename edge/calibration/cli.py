@@ -115,6 +115,7 @@ def calibrate_scale(
     from edge.calibration.report import scale_report
     from edge.calibration.scale import AXES, parse_reference, solve_scale
     from edge.calibration.store import save_calibration
+    from edge.config import measure_settings
     from edge.vision.capture import read_capture
     from edge.vision.config import ScaleSection
     from edge.vision.pipeline import measure_capture
@@ -127,11 +128,11 @@ def calibrate_scale(
         raw = cfg.model_copy(
             update={"vision": cfg.vision.model_copy(update={"scale": ScaleSection.model_validate({})})}
         )
-        roi = make_roi(raw)
+        roi = make_roi(raw.vision)
         measured: list[tuple[str, float, float, float]] = []
         skipped: list[str] = []
         for c in _progress(captures, "measuring the reference"):
-            m = measure_capture(read_capture(c), raw, roi)
+            m = measure_capture(read_capture(c), measure_settings(raw), roi)
             if m.status == "ok" and m.dims is not None:
                 measured.append((str(c), m.dims.length_mm, m.dims.width_mm, m.dims.height_mm))
             else:

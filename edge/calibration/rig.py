@@ -24,10 +24,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.calibration.views import frame_points
-from edge.config import RigSection
 from edge.errors import CalibrationError, PipelineError
 from edge.vision.capture import Capture
-from edge.vision.config import VisionSection
+from edge.vision.config import RigSection, VisionSection
 from edge.vision.plane import fit_plane_lsq, ransac_plane
 from edge.vision.pose import rig_camera_to_world
 

@@ -23,11 +23,12 @@ from collections.abc import Awaitable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from edge.config import StationConfig
+from edge.config import StationConfig, measure_settings
 from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.results import Quality, ReasonCode, ResultStatus
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics
+from edge.vision.config import MeasureSettings
 
 log = get_logger("measure")
 
@@ -57,7 +58,7 @@ class MeasureOutcome:
     quality: Quality | None = None
 
 
-_worker_cfg: StationConfig | None = None
+_worker_cfg: MeasureSettings | None = None
 _worker_roi: object | None = None
 _worker_error: EdgeError | None = None  # why the ROI stage would not load; `_warm` reports it
 
@@ -68,9 +69,9 @@ def _init_worker(cfg: StationConfig) -> None:
     from edge.vision.roi import make_roi
 
     configure_logging("warning", "json")  # the station logs the outcome; the worker stays quiet
-    _worker_cfg, _worker_roi, _worker_error = cfg, None, None
+    _worker_cfg, _worker_roi, _worker_error = measure_settings(cfg), None, None
     try:
-        _worker_roi = make_roi(cfg)
+        _worker_roi = make_roi(cfg.vision)
     except EdgeError as exc:  # raised from an initializer it would only break the pool, unnamed
         _worker_error = exc
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from edge.config import StationConfig
+from edge.config import StationConfig, measure_settings
 from edge.results import Evidence, Quality, ReasonCode
 from edge.vision.pipeline import measure_capture
 from edge.vision.scene import BagShape
@@ -174,7 +174,7 @@ def run_case(case: Case, angles_deg: tuple[float, ...], cfg: StationConfig) -> C
     spec = random_scene(rng, cut=case.cut, bag=bag, angles_deg=angles_deg, radius_m=radius)
     capture = simulate_capture(spec, rng)
     truth = scene_truth(spec)
-    m = measure_capture(capture, cfg)
+    m = measure_capture(capture, measure_settings(cfg))
     res = CaseResult(
         case,
         m.status,
@@ -403,11 +403,12 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
     rng = np.random.default_rng(seed)
     spec = random_scene(rng, cut=False)
     capture = simulate_capture(spec, rng)
-    measure_capture(capture, cfg)  # warm-up: imports, allocator, caches
+    settings = measure_settings(cfg)
+    measure_capture(capture, settings)  # warm-up: imports, allocator, caches
     per_stage: dict[str, list[float]] = {}
     for _ in range(runs):
         t0 = time.perf_counter()
-        m = measure_capture(capture, cfg)
+        m = measure_capture(capture, settings)
         wall = (time.perf_counter() - t0) * 1000.0
         for k, v in m.timings_ms.items():
             per_stage.setdefault(k, []).append(v)
@@ -518,7 +519,7 @@ def bench_real(root: Path = REALDATA_DIR, cfg: StationConfig | None = None) -> d
             ref = top_face_reference(world_points(imported.capture))
             row: dict[str, Any] = {"name": c["name"], "whole": bool(c["whole"]), "reference": ref.as_json()}
             for label, conf in (("configured", station), ("default", cfg)):
-                m = measure_capture(imported.capture, conf)
+                m = measure_capture(imported.capture, measure_settings(conf))
                 out: dict[str, Any] = {
                     "status": m.status,
                     "reason": m.reason.slug if m.status != "ok" else "",

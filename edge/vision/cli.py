@@ -109,7 +109,7 @@ def measure(
 ) -> None:
     """Measure captures: length, width, height, volume and yaw, or why not."""
     from edge.calibration.store import apply_calibration
-    from edge.config import load_config
+    from edge.config import load_config, measure_settings
     from edge.log import configure_logging
     from edge.results import ReasonCode
     from edge.vision.capture import Capture, read_capture
@@ -120,9 +120,10 @@ def measure(
     try:
         cfg = apply_calibration(load_config(config))
         configure_logging(cfg.logging.level if cfg.logging.level != "info" else "warning", "json")
-        roi = make_roi(cfg)
+        roi = make_roi(cfg.vision)
     except EdgeError as exc:
         raise _fail(str(exc)) from None
+    settings = measure_settings(cfg)
     rows: list[dict[str, Any]] = []
     mesh_done = snap_done = False
     for c in captures:
@@ -132,7 +133,7 @@ def measure(
         except EdgeError as exc:
             m = Measurement(str(c), "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
         else:
-            m = measure_capture(cap, cfg, roi)
+            m = measure_capture(cap, settings, roi)
         m.capture = str(c)
         out = m.as_json()
         try:

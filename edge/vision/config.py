@@ -1,10 +1,12 @@
-"""The `[vision]` config section: the measurement pipeline's knobs."""
+"""The `[vision]` and `[rig]` config sections, and `MeasureSettings`: all the measurement pipeline reads."""
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from edge.config_base import Section, unit
 
@@ -141,3 +143,41 @@ class VisionSection(Section):
     limits: LimitsSection = Field(default_factory=LimitsSection)
     detector: DetectorSection = Field(default_factory=DetectorSection)
     scale: ScaleSection = Field(default_factory=lambda: ScaleSection.model_validate({}))
+
+
+class RigSection(Section):
+    radius_m: float = Field(0.75, gt=0.2, le=3.0, json_schema_extra=unit("m"), description="Rail radius")
+    axis_height_m: float = Field(
+        0.0, ge=-0.5, le=2.0, json_schema_extra=unit("m"), description="Rotation axis height above the belt"
+    )
+    angles_deg: list[float] = Field(
+        default_factory=lambda: [-60.0, 0.0, 60.0], min_length=1, max_length=9, description="Capture angles"
+    )
+    angle_offsets_deg: dict[str, float] = Field(
+        default_factory=dict, description="Per-angle calibration offsets, keyed by the nominal angle"
+    )
+
+    @field_validator("angles_deg")
+    @classmethod
+    def _angles_in_range(cls, v: list[float]) -> list[float]:
+        for a in v:
+            if not (-90.0 <= a <= 90.0) or not math.isfinite(a):
+                raise ValueError(f"angle {a} deg is outside -90..90 deg")
+        if len(set(v)) != len(v):
+            raise ValueError("angles must be distinct")
+        return sorted(v)
+
+    def offset_for(self, angle_deg: float) -> float:
+        """The calibrated offset for a nominal angle (0 when uncalibrated)."""
+        for key, off in self.angle_offsets_deg.items():
+            if abs(float(key) - angle_deg) < 1e-6:
+                return off
+        return 0.0
+
+
+@dataclass(frozen=True)
+class MeasureSettings:
+    """The sections the measurement pipeline reads, and no more (`edge.config.measure_settings`)."""
+
+    vision: VisionSection
+    rig: RigSection

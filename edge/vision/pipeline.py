@@ -15,11 +15,10 @@ from typing import Any, Literal
 import numpy as np
 import structlog
 
-from edge.config import RigSection, StationConfig
 from edge.errors import EdgeError
 from edge.results import Evidence, Quality, ReasonCode
 from edge.vision.capture import Capture, CaptureFrame
-from edge.vision.config import ScaleSection
+from edge.vision.config import MeasureSettings, RigSection, ScaleSection, VisionSection
 from edge.vision.dimensions import BagDimensions, FreeSpace, measure_dimensions
 from edge.vision.frames import (
     GeometricRoi,
@@ -190,18 +189,18 @@ def _cut_by_image_edge(view: ViewPoints, bag_sel: np.ndarray, width: int, height
     return int(touching.sum()) >= max(3, int(np.ceil(BAND_CUT_ROWS * rows.size)))
 
 
-def measure_capture(capture: Capture, cfg: StationConfig, roi: RoiStage | None = None) -> Measurement:
+def measure_capture(capture: Capture, settings: MeasureSettings, roi: RoiStage | None = None) -> Measurement:
     """Measure one capture.  Never raises for bad content: that becomes an `error`/`rejected` result.
 
-    ``roi`` defaults to the stage the config selects (`vision.roi`)."""
+    ``roi`` defaults to the stage the settings select (`vision.roi`)."""
     cid = capture.capture_id
     if roi is None:  # a model that will not load is a configuration error, not a bad capture: it raises
         from edge.vision.roi import make_roi
 
-        roi = make_roi(cfg)
+        roi = make_roi(settings.vision)
     with structlog.contextvars.bound_contextvars(capture_id=cid):
         try:
-            m = _measure(capture, cfg, roi)
+            m = _measure(capture, settings, roi)
         except EdgeError as exc:
             m = Measurement(cid, "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
         _log_outcome(m)
@@ -236,11 +235,10 @@ class PreparedView:
     timings_ms: dict[str, float]
 
 
-def _stages(cfg: StationConfig, roi_stage: RoiStage | None) -> tuple[RoiStage, RoiStage | None]:
+def _stages(vc: VisionSection, roi_stage: RoiStage | None) -> tuple[RoiStage, RoiStage | None]:
     """(ROI stage for deprojection, detector or None).  A detector finds the bag; the station volume
     is still deprojected, since levelling and free space need the belt around the bag.  A geometric
     stage given in its place simply replaces it."""
-    vc = cfg.vision
     station_roi = GeometricRoi(
         vc.station_half_length_m, vc.station_half_width_m, vc.limits.max_height_mm / 1000
     )
@@ -263,7 +261,7 @@ def prepare_view(
     frame: CaptureFrame,
     index: int,
     intr: Any,
-    cfg: StationConfig,
+    settings: MeasureSettings,
     roi_stage: RoiStage | None,
     axis_height_m: float,
     noise: DepthNoise | None = None,
@@ -273,11 +271,11 @@ def prepare_view(
 
     ``noise`` is the capture's depth noise (default: the config's camera); ``detect`` runs the
     detector on this view (only the top view's verdict is used, see `top_view_angle_deg`)."""
-    vc = cfg.vision
+    vc = settings.vision
     noise = noise or depth_noise(vc.depth_noise_mm_at_1m)
     timer = _Timer()
-    roi, detector = _stages(cfg, roi_stage)
-    pose = frame_pose(frame, cfg.rig)
+    roi, detector = _stages(vc, roi_stage)
+    pose = frame_pose(frame, settings.rig)
     with timer.stage("validate"):
         validate_frame(frame, intr)
         depth = drop_flying_pixels(frame.depth_m)
@@ -311,30 +309,32 @@ def belt_tolerance_m(configured_m: float, sigma_m: float) -> float:
     return max(configured_m, 2.5 * sigma_m)
 
 
-def _measure(capture: Capture, cfg: StationConfig, roi_stage: RoiStage | None) -> Measurement:
+def _measure(capture: Capture, settings: MeasureSettings, roi_stage: RoiStage | None) -> Measurement:
     t_all = time.perf_counter()
-    axis_h = capture_axis_height_m(capture.frames, cfg.rig)
-    noise = depth_noise(cfg.vision.depth_noise_mm_at_1m, capture.extra)
+    axis_h = capture_axis_height_m(capture.frames, settings.rig)
+    noise = depth_noise(settings.vision.depth_noise_mm_at_1m, capture.extra)
     top_angle = top_view_angle_deg([fr.angle_deg for fr in capture.frames])
     prepared = [
-        prepare_view(fr, i, capture.intrinsics, cfg, roi_stage, axis_h, noise, fr.angle_deg == top_angle)
+        prepare_view(fr, i, capture.intrinsics, settings, roi_stage, axis_h, noise, fr.angle_deg == top_angle)
         for i, fr in enumerate(capture.frames)
     ]
-    return finish(capture.capture_id, capture.intrinsics, prepared, cfg, roi_stage, t_all=t_all, noise=noise)
+    return finish(
+        capture.capture_id, capture.intrinsics, prepared, settings, roi_stage, t_all=t_all, noise=noise
+    )
 
 
 def finish_measurement(
     capture_id: str,
     intr: Any,
     prepared: list[PreparedView],
-    cfg: StationConfig,
+    settings: MeasureSettings,
     roi_stage: RoiStage | None,
 ) -> Measurement:
     """Fuse views prepared one by one (`prepare_view`) into a `Measurement`; never raises for bad
     content, like `measure_capture`."""
     with structlog.contextvars.bound_contextvars(capture_id=capture_id):
         try:
-            m = finish(capture_id, intr, prepared, cfg, roi_stage)
+            m = finish(capture_id, intr, prepared, settings, roi_stage)
         except EdgeError as exc:
             m = Measurement(capture_id, "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
         _log_outcome(m)
@@ -345,14 +345,14 @@ def finish(
     cid: str,
     intr: Any,
     prepared: list[PreparedView],
-    cfg: StationConfig,
+    settings: MeasureSettings,
     roi_stage: RoiStage | None,
     t_all: float | None = None,
     noise: DepthNoise | None = None,
 ) -> Measurement:
     """Everything after the per-view stages: detector gating, fusion, belt plane, segmentation,
     dimensions and limits.  ``total`` is the per-view stages' time plus this function's."""
-    vc = cfg.vision
+    vc = settings.vision
     noise = noise or depth_noise(vc.depth_noise_mm_at_1m)
     t_finish = time.perf_counter()
     timer = _Timer()
@@ -360,7 +360,7 @@ def finish(
         for k, v in p.timings_ms.items():
             timer.ms[k] = timer.ms.get(k, 0.0) + v
     prepared_ms = sum(sum(p.timings_ms.values()) for p in prepared)
-    _, detector = _stages(cfg, roi_stage)
+    _, detector = _stages(vc, roi_stage)
     kept = [p for p in prepared if p.view is not None]
     views: list[ViewPoints] = [p.view for p in kept if p.view is not None]
     detections: list[list[PixelBox]] = [p.detections or [] for p in kept]

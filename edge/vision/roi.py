@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from edge.config import StationConfig
+from edge.vision.config import VisionSection
 from edge.vision.frames import GeometricRoi, RoiStage
 
 
-def make_roi(cfg: StationConfig) -> RoiStage:
+def make_roi(vc: VisionSection) -> RoiStage:
     """The configured ROI stage: the shipped (or configured) detector, or the geometric station volume."""
-    vc = cfg.vision
     if vc.roi == "detector":
         from edge.vision.detector.infer import detector_from_config
 

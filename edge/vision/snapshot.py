@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from edge.config import RigSection
 from edge.errors import EdgeError
 from edge.vision.capture import Capture
+from edge.vision.config import RigSection
 from edge.vision.frames import RoiStage
 from edge.vision.pipeline import Measurement, frame_pose
 from edge.vision.render import colorize_depth

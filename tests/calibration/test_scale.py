@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from edge.calibration.scale import ReferenceSize, parse_reference, solve_scale
-from edge.config import StationConfig
+from edge.config import StationConfig, measure_settings
 from edge.errors import CalibrationError
 from edge.vision.capture import read_capture
 from edge.vision.config import ScaleSection
@@ -59,7 +59,7 @@ def test_pipeline_applies_the_configured_scale(
 ) -> None:
     cap = read_capture(reference_bag_captures[0][0])
     base = StationConfig()
-    raw = measure_capture(cap, base)
+    raw = measure_capture(cap, measure_settings(base))
     scaled_cfg = base.model_copy(
         update={
             "vision": base.vision.model_copy(
@@ -67,7 +67,7 @@ def test_pipeline_applies_the_configured_scale(
             )
         }
     )
-    scaled = measure_capture(cap, scaled_cfg)
+    scaled = measure_capture(cap, measure_settings(scaled_cfg))
     assert raw.dims is not None and scaled.dims is not None
     assert scaled.dims.length_mm == pytest.approx(raw.dims.length_mm * 1.1)
     assert scaled.dims.width_mm == pytest.approx(raw.dims.width_mm * 0.9)

@@ -8,7 +8,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from edge.config import StationConfig
+from edge.config import StationConfig, measure_settings
 from edge.controller.measure import MeasureError, MeasureWorker
 from edge.results import DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
 from edge.vision.capture import Capture, read_capture
@@ -28,7 +28,7 @@ def _cfg() -> StationConfig:
 @pytest.mark.parametrize("kind", ["thread", "process"])
 async def test_views_prepared_during_motion_measure_like_the_whole_capture(kind: str) -> None:
     cfg, cap = _cfg(), read_capture(FIXTURE)
-    whole = measure_capture(cap, cfg)
+    whole = measure_capture(cap, measure_settings(cfg))
     assert whole.status == "ok" and whole.dims is not None
     worker = MeasureWorker(cfg, kind)  # type: ignore[arg-type]
     await worker.start()

@@ -12,7 +12,7 @@ import pytest
 from asyncua import Client
 from pymodbus.client import AsyncModbusTcpClient
 
-from edge.config import StationConfig
+from edge.config import StationConfig, measure_settings
 from edge.controller.fault_plan import parse_faults
 from edge.controller.journal import JournalDb, wire_sequence
 from edge.controller.sim_station import SimulatedStation
@@ -167,5 +167,5 @@ async def test_the_station_keeps_the_last_captures_and_those_of_bags_not_measure
     assert sorted(p.name for p in (tmp_path / "captures-rejected").iterdir()) == not_ok[-2:]
     # A kept capture replays to the result the station journalled for it.
     last_rejected = next(r for r in reversed(records) if r.status != "ok")
-    replay = measure_capture(read_capture(tmp_path / "captures-rejected" / not_ok[-1]), cfg)
+    replay = measure_capture(read_capture(tmp_path / "captures-rejected" / not_ok[-1]), measure_settings(cfg))
     assert (replay.status, replay.reason.slug) == (last_rejected.status, last_rejected.reason)

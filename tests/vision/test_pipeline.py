@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import structlog
 
-from edge.config import StationConfig
+from edge.config import StationConfig, measure_settings
 from edge.results import Evidence, ReasonCode
 from edge.vision.capture import Capture, CaptureFrame, read_capture
 from edge.vision.frames import PixelBox
@@ -34,7 +34,7 @@ def test_rendered_bags_measure_within_tolerance(
     size: tuple[float, float, float], yaw: float, seed: int
 ) -> None:
     _, capture, truth = rendered(*size, yaw, seed=seed)
-    m = measure_capture(capture, UNGATED)
+    m = measure_capture(capture, measure_settings(UNGATED))
     assert m.status == "ok", m.message
     assert m.dims is not None and m.dims.quality is not None
     for name, q in m.dims.quality:
@@ -60,7 +60,7 @@ def test_rendered_bags_measure_within_tolerance(
 
 def test_rail_angle_errors_are_found_per_view() -> None:
     spec, capture, _ = rendered(240.0, 180.0, 100.0, 20.0, seed=21)
-    m = measure_capture(capture, CFG)
+    m = measure_capture(capture, measure_settings(CFG))
     assert m.status == "ok"
     found = [c.roll_deg for c in m.corrections]
     # The sim rotates the camera by +e on the rail; levelling rotates the view back by −e.
@@ -71,7 +71,7 @@ def test_the_committed_fixture_measures_close_to_its_truth() -> None:
     import json
 
     truth = json.loads((FIXTURES / "capture-320" / "truth.json").read_text())
-    m = measure_capture(read_capture(FIXTURES / "capture-320"), CFG)
+    m = measure_capture(read_capture(FIXTURES / "capture-320"), measure_settings(CFG))
     assert m.status == "ok" and m.dims is not None
     assert m.dims.length_mm == pytest.approx(truth["length_mm"], abs=8.0)
     assert m.dims.width_mm == pytest.approx(truth["width_mm"], abs=8.0)
@@ -80,14 +80,14 @@ def test_the_committed_fixture_measures_close_to_its_truth() -> None:
 
 def test_measurement_is_deterministic() -> None:
     _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
-    a, b = measure_capture(capture, CFG), measure_capture(capture, CFG)
+    a, b = measure_capture(capture, measure_settings(CFG)), measure_capture(capture, measure_settings(CFG))
     assert a.dims == b.dims
 
 
 @pytest.mark.parametrize("seed", [31, 32, 33])
 def test_cut_off_bags_are_rejected(seed: int) -> None:
     _, capture, _ = rendered(0, 0, 0, 0, seed=seed, cut=True)
-    m = measure_capture(capture, CFG)
+    m = measure_capture(capture, measure_settings(CFG))
     assert m.status == "rejected"
     assert m.reason == ReasonCode.BAG_PARTIAL
 
@@ -116,7 +116,7 @@ def test_an_empty_belt_is_no_bag(roi: str, verdict: str | None) -> None:
     _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
     cfg = StationConfig()
     cfg.vision.roi = roi  # type: ignore[assignment]
-    m = measure_capture(_empty_belt(capture), cfg)
+    m = measure_capture(_empty_belt(capture), measure_settings(cfg))
     assert (m.status, m.reason) == ("rejected", ReasonCode.NO_BAG)
     assert m.message == "nothing stands on the belt at the station"
     assert m.detector_verdict == verdict
@@ -127,7 +127,7 @@ def test_size_limits_reject_instead_of_publishing() -> None:
     _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
     cfg = StationConfig()
     cfg.vision.limits.max_length_mm = 200.0
-    m = measure_capture(capture, cfg)
+    m = measure_capture(capture, measure_settings(cfg))
     assert (m.status, m.reason) == ("rejected", ReasonCode.SIZE_OUT_OF_LIMITS)
     assert m.message.startswith("length ") and m.message.endswith("is outside the configured 100..200 mm")
 
@@ -136,7 +136,7 @@ def test_too_few_points_is_a_rejection() -> None:
     _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
     cfg = StationConfig()
     cfg.vision.min_bag_points = 1_000_000
-    m = measure_capture(capture, cfg)
+    m = measure_capture(capture, measure_settings(cfg))
     assert (m.status, m.reason) == ("rejected", ReasonCode.TOO_FEW_POINTS)
 
 
@@ -147,7 +147,7 @@ def test_bad_frame_content_becomes_an_error_result_not_an_exception() -> None:
         [CaptureFrame(f.angle_deg, f.depth_m.copy(), f.camera_to_world, name=f.name) for f in capture.frames],
     )
     broken.frames[1].depth_m[10, 10] = np.nan
-    m = measure_capture(broken, CFG)
+    m = measure_capture(broken, measure_settings(CFG))
     assert m.status == "error" and m.reason == ReasonCode.BAD_CAPTURE
     assert "depth_0.png" in m.message and "NaN" in m.message
 
@@ -159,7 +159,7 @@ def test_frames_without_poses_use_the_rig_model_from_config() -> None:
     )
     cfg = UNGATED.model_copy(deep=True)
     cfg.rig.radius_m, cfg.rig.axis_height_m = spec.radius_m, spec.axis_height_m
-    m = measure_capture(bare, cfg)
+    m = measure_capture(bare, measure_settings(cfg))
     assert m.status == "ok" and m.dims is not None
     assert m.dims.length_mm == pytest.approx(truth["length_mm"], abs=8.0)
 
@@ -179,7 +179,7 @@ def test_each_measurement_logs_with_its_capture_id() -> None:
         wrapper_class=structlog.make_filtering_bound_logger(0),
     )
     try:
-        measure_capture(capture, CFG)
+        measure_capture(capture, measure_settings(CFG))
     finally:
         structlog.configure(**old)
     assert any(e["event"] == "measured" and e.get("capture_id") == "capture" for e in cap.entries)
@@ -212,8 +212,8 @@ def _true_boxes(spec: object) -> list[list[PixelBox]]:
 
 def test_detector_roi_measures_like_the_geometric_one() -> None:
     spec, capture, _ = rendered(240.0, 180.0, 100.0, 30.0, seed=16)
-    geometric = measure_capture(capture, CFG)
-    detected = measure_capture(capture, CFG, ScriptedDetector(_true_boxes(spec)))
+    geometric = measure_capture(capture, measure_settings(CFG))
+    detected = measure_capture(capture, measure_settings(CFG), ScriptedDetector(_true_boxes(spec)))
     assert detected.status == "ok" and geometric.dims is not None and detected.dims is not None
     assert detected.dims.length_mm == pytest.approx(geometric.dims.length_mm, abs=1.5)
     assert detected.dims.width_mm == pytest.approx(geometric.dims.width_mm, abs=1.5)
@@ -225,7 +225,7 @@ def test_detector_boxes_short_of_the_bag_do_not_change_its_size() -> None:
     # 475). Trimming the bag to them once turned 616 x 312 mm into a 46 mm width; the boxes gate the
     # capture and the bag is measured from the 3-D segmentation alone.
     spec, capture, _ = rendered(240.0, 180.0, 100.0, 30.0, seed=16)
-    geometric = measure_capture(capture, CFG)
+    geometric = measure_capture(capture, measure_settings(CFG))
     short, split = [], []
     for view in _true_boxes(spec):
         b = view[0]
@@ -238,7 +238,7 @@ def test_detector_boxes_short_of_the_bag_do_not_change_its_size() -> None:
             ]
         )
     for boxes in (short, split):
-        detected = measure_capture(capture, CFG, ScriptedDetector(boxes))
+        detected = measure_capture(capture, measure_settings(CFG), ScriptedDetector(boxes))
         assert detected.status == "ok" and detected.dims is not None and geometric.dims is not None
         assert detected.dims.length_mm == geometric.dims.length_mm
         assert detected.dims.width_mm == geometric.dims.width_mm
@@ -248,7 +248,7 @@ def test_detector_boxes_short_of_the_bag_do_not_change_its_size() -> None:
 def test_the_detector_runs_on_the_top_view_only() -> None:
     spec, capture, _ = rendered(240.0, 180.0, 100.0, 30.0, seed=16)
     detector = ScriptedDetector(_true_boxes(spec))
-    m = measure_capture(capture, CFG, detector)
+    m = measure_capture(capture, measure_settings(CFG), detector)
     assert detector.calls == [0]  # only the view nearest straight down has a verdict that is used
     assert (m.detector_verdict, m.detector_agrees) == ("bag", True)
     assert m.as_json()["detector"] == {"verdict": "bag", "agrees": True}
@@ -259,11 +259,11 @@ def test_the_detector_is_a_second_opinion_never_the_judge() -> None:
     # does not reject it: the disagreement is recorded and logged (docs/detector.md, "In the pipeline").
     spec, capture, _ = rendered(240.0, 180.0, 100.0, 30.0, seed=16)
     boxes = _true_boxes(spec)
-    geometric = measure_capture(capture, UNGATED)
+    geometric = measure_capture(capture, measure_settings(UNGATED))
     partial = [[PixelBox(b.x0, b.y0, b.x1, b.y1, "bag_partial") for b in v] for v in boxes]
     for scripted, verdict in (([boxes[0], [], boxes[2]], "no_bag"), (partial, "bag_partial")):
         with structlog.testing.capture_logs() as logs:
-            m = measure_capture(capture, UNGATED, ScriptedDetector(scripted))
+            m = measure_capture(capture, measure_settings(UNGATED), ScriptedDetector(scripted))
         assert m.status == "ok" and m.dims == geometric.dims
         assert (m.detector_verdict, m.detector_agrees) == (verdict, False)
         assert {"event": "detector_disagrees", "detector": verdict, "geometry": "bag"}.items() <= next(
@@ -274,7 +274,7 @@ def test_the_detector_is_a_second_opinion_never_the_judge() -> None:
 def test_a_cut_bag_is_rejected_by_the_geometry_whatever_the_detector_says() -> None:
     _, capture, _ = rendered(0, 0, 0, 0, seed=31, cut=True)
     whole = [[PixelBox(0, 0, 640, 480, "bag")]] * 3
-    m = measure_capture(capture, CFG, ScriptedDetector(whole))
+    m = measure_capture(capture, measure_settings(CFG), ScriptedDetector(whole))
     assert (m.status, m.reason) == ("rejected", ReasonCode.BAG_PARTIAL)
     assert (m.detector_verdict, m.detector_agrees) == ("bag", False)
 
@@ -283,13 +283,13 @@ def test_the_shipped_detector_is_the_default_roi_and_geometric_stays_selectable(
     from edge.vision.roi import make_roi
 
     cfg = StationConfig()
-    assert make_roi(cfg).name == "detector"
+    assert make_roi(cfg.vision).name == "detector"
     cfg.vision.roi = "geometric"
-    assert make_roi(cfg).name == "geometric"
+    assert make_roi(cfg.vision).name == "geometric"
     cfg.vision.roi = "detector"
-    roi = make_roi(cfg)
+    roi = make_roi(cfg.vision)
     _, capture, truth = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
-    m = measure_capture(capture, cfg, roi)
+    m = measure_capture(capture, measure_settings(cfg), roi)
     assert m.status == "ok" and m.dims is not None
     assert m.dims.length_mm == pytest.approx(truth["length_mm"], abs=8.0)
 
@@ -298,7 +298,7 @@ def test_a_single_view_capture_is_measured_and_says_what_lacked_evidence() -> No
     # Only the top view: the ends along the rail axis are seen at grazing angles, or not at all.
     _, capture, truth = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
     top = Capture(capture.intrinsics, [f for f in capture.frames if f.angle_deg == 0.0])
-    m = measure_capture(top, UNGATED)
+    m = measure_capture(top, measure_settings(UNGATED))
     assert m.status == "ok" and m.dims is not None and m.dims.quality is not None
     out = m.as_json()
     assert out["evidence"]["height"] == "seen_face"
@@ -312,7 +312,7 @@ def test_a_single_view_capture_is_measured_and_says_what_lacked_evidence() -> No
 def test_a_dimension_known_too_loosely_is_rejected_naming_it() -> None:
     _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
     cfg = StationConfig.model_validate({"vision": {"max_uncertainty_mm": 0.2}})
-    m = measure_capture(capture, cfg)
+    m = measure_capture(capture, measure_settings(cfg))
     assert (m.status, m.reason) == ("rejected", ReasonCode.LOW_CONFIDENCE)
     assert m.dims is not None and m.dims.quality is not None
     worst = next(n for n, q in m.dims.quality if q.uncertainty_mm > 0.2)
@@ -327,7 +327,7 @@ def test_scale_factors_scale_the_uncertainty_too() -> None:
     from edge.vision.pipeline import apply_scale
 
     _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
-    m = measure_capture(capture, UNGATED)
+    m = measure_capture(capture, measure_settings(UNGATED))
     assert m.dims is not None and m.dims.quality is not None
     scaled = apply_scale(m.dims, ScaleSection(length=1.1, width=1.0, height=0.9))
     assert scaled.quality is not None

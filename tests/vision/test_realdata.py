@@ -84,7 +84,7 @@ def test_the_cut_off_box_is_rejected_as_bag_partial() -> None:
 def test_the_small_object_beside_the_cut_box_is_not_published_either(tmp_path: Path) -> None:
     # Placed under the object nearest the view's middle instead of the largest one in view, example_3
     # shows a whole object under the station's size limits: rejected, whatever the point count.
-    from edge.config import config_from_dict
+    from edge.config import config_from_dict, measure_settings
     from edge.vision.bench import real_station_config
     from edge.vision.pipeline import measure_capture
 
@@ -93,10 +93,10 @@ def test_the_small_object_beside_the_cut_box_is_not_published_either(tmp_path: P
     ).capture
     assert "nearest" in cap.extra["imported"]["station_centre"]
     cfg = real_station_config()
-    m = measure_capture(cap, cfg)
+    m = measure_capture(cap, measure_settings(cfg))
     assert (m.status, m.reason.slug) == ("rejected", "too_few_points")
     data = cfg.model_dump(mode="json")
     data["vision"]["min_bag_points"] = 100
     few = config_from_dict(data, source="test")
-    m = measure_capture(cap, few)
+    m = measure_capture(cap, measure_settings(few))
     assert (m.status, m.reason.slug) == ("rejected", "size_out_of_limits")

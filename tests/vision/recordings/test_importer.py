@@ -13,7 +13,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from edge.config import StationConfig
+from edge.config import StationConfig, measure_settings
 from edge.errors import CaptureError
 from edge.vision.capture import Capture, Intrinsics, read_capture
 from edge.vision.pipeline import measure_capture
@@ -57,7 +57,7 @@ def test_a_point_cloud_is_placed_by_its_floor_and_measures_the_box(tmp_path: Pat
     assert back.frames[0].color is not None  # the cloud's colours travel, for people
     assert result.provenance["pose"] == "from the floor: the view's own dominant plane"
     assert 0.0 < back.extra["depth_noise_mm_at_1m"] < 20.0  # read off the floor
-    m = measure_capture(back, RIGID)
+    m = measure_capture(back, measure_settings(RIGID))
     assert m.status == "ok", m.message
     assert m.dims is not None
     assert m.dims.length_mm == pytest.approx(300.0, abs=6.0)
@@ -127,7 +127,7 @@ def test_several_views_with_given_poses(tmp_path: Path) -> None:
     )
     back = read_capture(import_capture(req).directory)
     assert [f.angle_deg for f in back.frames] == pytest.approx([-60.0, 0.0, 60.0], abs=0.01)
-    m = measure_capture(back, RIGID)
+    m = measure_capture(back, measure_settings(RIGID))
     assert m.status == "ok" and m.dims is not None
     assert m.dims.length_mm == pytest.approx(300.0, abs=5.0) and m.dims.width_mm == pytest.approx(
         200.0, abs=5.0
