@@ -78,8 +78,8 @@ def calibrate_plane(
         rng = np.random.default_rng(cfg.vision.seed)
         views = []
         for c in _progress(captures, "reading empty-belt captures"):
-            views.extend(belt_views(read_capture(c), cfg, rng))
-        cal = solve_plane(views, cfg, rng)
+            views.extend(belt_views(read_capture(c), cfg.rig, cfg.vision, rng))
+        cal = solve_plane(views, cfg.vision, rng)
         doc = {**cal.as_json(), "captures": [str(c) for c in captures]}
         path = save_calibration(sd, "plane", doc)
         png = plane_report(path.with_suffix(".png"), views, cal)

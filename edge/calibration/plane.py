@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edge.config import StationConfig
 from edge.errors import CalibrationError, PipelineError
 from edge.vision.capture import Capture, CaptureFrame
+from edge.vision.config import RigSection, VisionSection
 from edge.vision.frames import PixelBox, deproject, drop_flying_pixels, validate_frame
 from edge.vision.fuse import level_view
 from edge.vision.pipeline import frame_pose, rail_axis_height_m
@@ -64,12 +64,13 @@ class PlaneCalibration:
         }
 
 
-def belt_views(capture: Capture, cfg: StationConfig, rng: np.random.Generator) -> list[BeltView]:
+def belt_views(
+    capture: Capture, rig: RigSection, vc: VisionSection, rng: np.random.Generator
+) -> list[BeltView]:
     """The station's belt points of every view, posed and levelled as the pipeline would."""
-    vc = cfg.vision
     intr = capture.intrinsics
-    poses = [frame_pose(fr, cfg.rig) for fr in capture.frames]
-    axis_h = rail_axis_height_m(poses, cfg.rig.axis_height_m)
+    poses = [frame_pose(fr, rig) for fr in capture.frames]
+    axis_h = rail_axis_height_m(poses, rig.axis_height_m)
     out = []
     for fr, pose in zip(capture.frames, poses, strict=True):
         validate_frame(fr, intr)
@@ -96,11 +97,10 @@ def belt_views(capture: Capture, cfg: StationConfig, rng: np.random.Generator) -
     return out
 
 
-def solve_plane(views: list[BeltView], cfg: StationConfig, rng: np.random.Generator) -> PlaneCalibration:
+def solve_plane(views: list[BeltView], vc: VisionSection, rng: np.random.Generator) -> PlaneCalibration:
     """The belt plane through every view's belt points, refusing a belt that is not empty."""
     if not views:
         raise CalibrationError("plane calibration: no views")
-    vc = cfg.vision
     pts = np.concatenate([v.world for v in views])
     near = pts[np.abs(pts[:, 2]) < vc.belt_search_band_m]
     if near.shape[0] > MAX_FIT_POINTS:
