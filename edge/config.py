@@ -12,8 +12,10 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
+import structlog
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
+from edge.calibration.store import calibration_dir, calibration_updates
 from edge.config_base import Section
 from edge.controller.config import CycleSection, JournalSection, SimStationSection
 from edge.errors import ConfigError
@@ -23,6 +25,9 @@ from edge.motion.config import MotionSection
 from edge.safety.config import SafetySection
 from edge.vision.camera.config import CameraSection
 from edge.vision.config import MeasureSettings, RigSection, VisionSection
+
+# Folding calibration in is the calibration store's job seen from the whole config: log it as such.
+_calibration_log = structlog.get_logger(component="calibration.store")
 
 
 class StationSection(Section):
@@ -194,6 +199,24 @@ def config_from_dict(data: dict[str, Any], source: str = "<config>") -> StationC
         return StationConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, source)) from None
+
+
+def apply_calibration(cfg: StationConfig, state_dir: str | Path | None = None) -> StationConfig:
+    """``cfg`` with the newest rig, plane and scale calibrations folded in (validated like the TOML).
+
+    Calibration wins over the file's values for the keys it measures (`calibration_updates`).  A
+    station without calibration files runs on its configuration alone.
+    """
+    sd = Path(state_dir) if state_dir is not None else Path(cfg.station.state_dir)
+    data = cfg.model_dump()
+    updates, applied = calibration_updates(sd)
+    if not applied:
+        return cfg
+    for section, values in updates.items():
+        data[section].update(values)
+    out = config_from_dict(data, source=f"calibration in {calibration_dir(sd)}")
+    _calibration_log.info("calibration applied", files=applied)
+    return out
 
 
 def measure_settings(cfg: StationConfig) -> MeasureSettings:

@@ -16,7 +16,6 @@ from typing import Any, Literal
 
 import structlog
 
-from edge.config import StationConfig
 from edge.errors import CalibrationError
 
 log = structlog.get_logger(component="calibration.store")
@@ -100,36 +99,29 @@ def latest_calibration(state_dir: str | Path, kind: Kind) -> dict[str, Any] | No
     return doc
 
 
-def apply_calibration(cfg: StationConfig, state_dir: str | Path | None = None) -> StationConfig:
-    """``cfg`` with the newest rig, plane and scale calibrations folded in (validated like the TOML).
+def calibration_updates(state_dir: str | Path) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """The newest rig, plane and scale calibrations as new values for config keys, by section
+    (``{"rig": {...}, "vision": {...}}``), with the files they came from (none: no calibration).
 
-    Calibration wins over the file's values for the keys it measures: rig radius, axis height and
-    angle offsets; the belt plane coefficients (used when ``vision.belt_plane = "calibrated"``); and
-    ``vision.scale``.  A station without calibration files runs on its configuration alone.
+    Calibration measures the rig radius, axis height and angle offsets; the belt plane coefficients
+    (used when ``vision.belt_plane = "calibrated"``); and ``vision.scale``.
     """
-    from edge.config import config_from_dict
-
-    sd = Path(state_dir) if state_dir is not None else Path(cfg.station.state_dir)
-    data = cfg.model_dump()
+    updates: dict[str, dict[str, Any]] = {}
     applied: list[str] = []
-    rig = latest_calibration(sd, "rig")
+    rig = latest_calibration(state_dir, "rig")
     if rig is not None:
-        data["rig"].update(
+        updates.setdefault("rig", {}).update(
             radius_m=rig["radius_m"],
             axis_height_m=rig["axis_height_m"],
             angle_offsets_deg=rig["angle_offsets_deg"],
         )
         applied.append(rig["path"])
-    plane = latest_calibration(sd, "plane")
+    plane = latest_calibration(state_dir, "plane")
     if plane is not None:
-        data["vision"]["belt_plane_coeffs"] = plane["coeffs"]
+        updates.setdefault("vision", {})["belt_plane_coeffs"] = plane["coeffs"]
         applied.append(plane["path"])
-    scale = latest_calibration(sd, "scale")
+    scale = latest_calibration(state_dir, "scale")
     if scale is not None:
-        data["vision"]["scale"] = scale["factors"]
+        updates.setdefault("vision", {})["scale"] = scale["factors"]
         applied.append(scale["path"])
-    if not applied:
-        return cfg
-    out = config_from_dict(data, source=f"calibration in {calibration_dir(sd)}")
-    log.info("calibration applied", files=applied)
-    return out
+    return updates, applied

@@ -51,7 +51,7 @@ def hardware_config(
     state_dir: Path | None = None,
 ) -> StationConfig:
     """``cfg`` with the command line's overrides and the newest calibration files folded in."""
-    from edge.calibration.store import apply_calibration
+    from edge.config import apply_calibration
 
     update: dict[str, Any] = {}
     if modbus_port is not None:

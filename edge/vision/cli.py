@@ -108,8 +108,7 @@ def measure(
     ] = None,
 ) -> None:
     """Measure captures: length, width, height, volume and yaw, or why not."""
-    from edge.calibration.store import apply_calibration
-    from edge.config import load_config, measure_settings
+    from edge.config import apply_calibration, load_config, measure_settings
     from edge.log import configure_logging
     from edge.results import ReasonCode
     from edge.vision.capture import Capture, read_capture

@@ -6,13 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from edge.calibration.store import (
-    apply_calibration,
-    calibration_files,
-    latest_calibration,
-    save_calibration,
-)
-from edge.config import StationConfig, config_from_dict
+from edge.calibration.store import calibration_files, latest_calibration, save_calibration
+from edge.config import StationConfig, apply_calibration, config_from_dict
 from edge.errors import CalibrationError
 
 T0 = datetime(2026, 12, 13, 8, 0, 0, tzinfo=UTC)
