@@ -19,7 +19,7 @@ from edge.calibration.store import calibration_dir, calibration_updates
 from edge.config_base import Section
 from edge.controller.config import CycleSection, JournalSection, SimStationSection
 from edge.errors import ConfigError
-from edge.fieldbus.config import GpioSection, ModbusSection, OpcUaSection
+from edge.fieldbus.config import FieldbusSettings, GpioSection, ModbusSection, OpcUaSection
 from edge.maintenance.config import ControlSection
 from edge.motion.config import MotionSection
 from edge.safety.config import SafetySection
@@ -222,6 +222,17 @@ def apply_calibration(cfg: StationConfig, state_dir: str | Path | None = None) -
 def measure_settings(cfg: StationConfig) -> MeasureSettings:
     """The sections the measurement pipeline reads, for `edge.vision.pipeline.measure_capture`."""
     return MeasureSettings(vision=cfg.vision, rig=cfg.rig)
+
+
+def fieldbus_settings(cfg: StationConfig) -> FieldbusSettings:
+    """The sections the fieldbus endpoints read, for `edge.fieldbus.factory.build_hub`."""
+    return FieldbusSettings(
+        modbus=cfg.modbus,
+        opcua=cfg.opcua,
+        gpio=cfg.gpio,
+        station_name=cfg.station.name,
+        state_dir=Path(cfg.station.state_dir),
+    )
 
 
 def _toml_value(v: Any) -> str:

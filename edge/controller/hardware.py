@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from edge.clock import Clock, MonotonicClock
-from edge.config import StationConfig
+from edge.config import StationConfig, fieldbus_settings
 from edge.controller.journal import Journal
 from edge.controller.measure import MeasureWorker
 from edge.controller.station import Station, catch_stop_signals, release_stop_signals
@@ -150,7 +150,7 @@ class HardwareStation:
                 cfg.camera, angle_deg=lambda: rail.position_deg, **self._camera_parts
             )
             self._opened("camera", camera.aclose)
-            hub = build_hub(cfg, sim=False, pin_factory=pins)
+            hub = build_hub(fieldbus_settings(cfg), sim=False, pin_factory=pins)
             station = Station(
                 cfg,
                 clock=self.clock,

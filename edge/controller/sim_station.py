@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from edge.clock import Clock, MonotonicClock, VirtualClock, hold_time
-from edge.config import StationConfig
+from edge.config import StationConfig, fieldbus_settings
 from edge.controller import sequencer as sq
 from edge.controller.fault_plan import NO_FAULTS, FaultName, FaultPlan
 from edge.controller.journal import Journal, JournalDb, Record
@@ -361,7 +361,8 @@ class SimulatedStation:
         scale = cfg.motion.sim.time_scale if time_scale is None else time_scale
         if not math.isfinite(scale) or scale < 0:
             raise EdgeError(f"--time-scale {scale}: must be a finite number >= 0")
-        cfg = sim_config(cfg)
+        fb = sim_config(fieldbus_settings(cfg))
+        cfg = cfg.model_copy(update={"modbus": fb.modbus, "opcua": fb.opcua, "gpio": fb.gpio})
         modbus = cfg.modbus.model_copy(update={"mode": "server", "port": _pick_port(modbus_port, 5020)})
         opcua = cfg.opcua.model_copy(update={"port": _pick_port(opcua_port, 4840), "anonymous": "read"})
         motion = cfg.motion.model_copy(
@@ -424,7 +425,7 @@ class SimulatedStation:
         self.camera = SimDepthCamera(
             self.conveyor.prepared, true_angle, clock=self.clock, seed=self.seed + 11
         )
-        self.hub = build_hub(cfg, sim=True, pin_factory=pins)
+        self.hub = build_hub(fieldbus_settings(cfg), sim=True, pin_factory=pins)
         self.journal = Journal(self.state_dir / cfg.journal.file)
         self.observer = _Faults(self, self.plan)
         self.station = Station(

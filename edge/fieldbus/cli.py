@@ -118,18 +118,20 @@ def serve(
     """
     import asyncio
     import contextlib
+    from dataclasses import replace
 
-    from edge.config import load_config
+    from edge.config import fieldbus_settings, load_config
     from edge.fieldbus.factory import build_hub, sim_config
 
     try:
         cfg = load_config(config)
+        settings = fieldbus_settings(cfg)
         if sim:
-            cfg = sim_config(cfg)
+            settings = sim_config(settings)
         if modbus_port is not None:
-            cfg = cfg.model_copy(update={"modbus": cfg.modbus.model_copy(update={"port": modbus_port})})
+            settings = replace(settings, modbus=settings.modbus.model_copy(update={"port": modbus_port}))
         if opcua_port is not None:
-            cfg = cfg.model_copy(update={"opcua": cfg.opcua.model_copy(update={"port": opcua_port})})
+            settings = replace(settings, opcua=settings.opcua.model_copy(update={"port": opcua_port}))
     except EdgeError as exc:
         raise _fail(str(exc)) from None
 
@@ -138,7 +140,7 @@ def serve(
     configure_logging(cfg.logging.level, cfg.logging.format)
 
     async def run() -> None:
-        hub = build_hub(cfg, sim=sim)
+        hub = build_hub(settings, sim=sim)
         async with hub:
             for ep in hub.endpoints:
                 typer.echo(f"started: {ep!r}")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import ipaddress
 import re
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
@@ -217,3 +219,15 @@ class GpioSection(Section):
         if dup:
             raise ValueError(f"pin(s) used by more than one input: {', '.join(sorted(dup))}")
         return self
+
+
+@dataclass(frozen=True)
+class FieldbusSettings:
+    """The sections the fieldbus endpoints read, with the station's name and state directory (the
+    OPC UA server's folder and certificates); `edge.config.fieldbus_settings` builds it."""
+
+    modbus: ModbusSection
+    opcua: OpcUaSection
+    gpio: GpioSection
+    station_name: str
+    state_dir: Path

@@ -5,7 +5,7 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from edge.cli import app
-from edge.config import config_from_dict
+from edge.config import config_from_dict, fieldbus_settings
 from edge.fieldbus.factory import build_endpoints, sim_config
 from edge.fieldbus.gpio import GpioInputs
 from edge.fieldbus.modbus_client import ModbusClient
@@ -15,18 +15,18 @@ from edge.fieldbus.opcua_server import OpcUaServer
 
 def test_endpoints_follow_config() -> None:
     cfg = config_from_dict({"modbus": {"mode": "client"}, "opcua": {"enabled": False}})
-    kinds = [type(e) for e in build_endpoints(cfg)]
+    kinds = [type(e) for e in build_endpoints(fieldbus_settings(cfg))]
     assert kinds == [ModbusClient, GpioInputs]
     cfg = config_from_dict({"gpio": {"arrival": None, "estop_aux": None, "guard": None, "home": None}})
-    assert [type(e) for e in build_endpoints(cfg)] == [ModbusServer, OpcUaServer]
+    assert [type(e) for e in build_endpoints(fieldbus_settings(cfg))] == [ModbusServer, OpcUaServer]
     cfg = config_from_dict({"modbus": {"mode": "off"}, "opcua": {"enabled": False}, "gpio": {"home": None,
                             "arrival": None, "estop_aux": None, "guard": None}})  # fmt: skip
-    assert build_endpoints(cfg) == []
+    assert build_endpoints(fieldbus_settings(cfg)) == []
 
 
 def test_sim_config_is_loopback_mock_pins_and_permissive_only_there() -> None:
     cfg = config_from_dict({"modbus": {"bind_host": "0.0.0.0"}, "opcua": {"bind_host": "0.0.0.0"}})
-    sim = sim_config(cfg)
+    sim = sim_config(fieldbus_settings(cfg))
     assert (sim.modbus.bind_host, sim.opcua.bind_host) == ("127.0.0.1", "127.0.0.1")
     assert sim.opcua.allow_none_policy and sim.opcua.auto_trust_clients
     assert sim.gpio.pin_factory == "mock"
