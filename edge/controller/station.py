@@ -360,7 +360,7 @@ class Station:
         """Serve the technician's CLI on the local socket; a station that cannot still measures bags."""
         from edge.controller.control import StationControl
 
-        server = ControlServer.from_config(StationControl(self), self.cfg)
+        server = ControlServer.from_config(StationControl(self), self.cfg.control, self.cfg.station.state_dir)
         try:
             await server.start()
         except (OSError, EdgeError) as exc:

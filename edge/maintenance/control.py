@@ -26,14 +26,12 @@ import stat
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import Any, Protocol
 
 import structlog
 
 from edge.errors import EdgeError
-
-if TYPE_CHECKING:
-    from edge.config import StationConfig
+from edge.maintenance.config import ControlSection
 
 log = structlog.get_logger(component="maintenance.control")
 
@@ -215,12 +213,12 @@ class ControlServer:
         self._server: asyncio.Server | None = None
 
     @classmethod
-    def from_config(cls, handler: ControlHandler, cfg: StationConfig) -> ControlServer:
-        """The server the `[control]` section describes (socket, group, request size)."""
-        c = cfg.control
+    def from_config(cls, handler: ControlHandler, c: ControlSection, state_dir: str) -> ControlServer:
+        """The server the `[control]` section describes (socket, group, request size); the socket
+        defaults to one in ``state_dir`` (`station.state_dir`)."""
         return cls(
             handler,
-            socket_path_for(c.socket_path, cfg.station.state_dir),
+            socket_path_for(c.socket_path, state_dir),
             group=c.group,
             max_line_bytes=c.max_request_bytes,
         )

@@ -223,7 +223,7 @@ async def test_server_from_config(tmp_path: Path) -> None:
     cfg = config_from_dict(
         {"station": {"state_dir": str(tmp_path)}, "control": {"group": group, "max_request_bytes": 512}}
     )
-    async with ControlServer.from_config(FakeController(), cfg) as server:
+    async with ControlServer.from_config(FakeController(), cfg.control, cfg.station.state_dir) as server:
         assert server.path == tmp_path / "control.sock"
         assert server.group == group and server.max_line_bytes == 512
         assert (await ControlClient(server.path).call("status"))["state"] == "Idle"
