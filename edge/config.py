@@ -8,22 +8,26 @@ package and are collected here.
 from __future__ import annotations
 
 import json
-import math
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
+import structlog
+from pydantic import BaseModel, Field, ValidationError, model_validator
 
-from edge.config_base import Section, unit
+from edge.calibration.store import calibration_dir, calibration_updates
+from edge.config_base import Section
 from edge.controller.config import CycleSection, JournalSection, SimStationSection
 from edge.errors import ConfigError
-from edge.fieldbus.config import GpioSection, ModbusSection, OpcUaSection
+from edge.fieldbus.config import FieldbusSettings, GpioSection, ModbusSection, OpcUaSection
 from edge.maintenance.config import ControlSection
 from edge.motion.config import MotionSection
 from edge.safety.config import SafetySection
 from edge.vision.camera.config import CameraSection
-from edge.vision.config import VisionSection
+from edge.vision.config import MeasureSettings, RigSection, VisionSection
+
+# Folding calibration in is the calibration store's job seen from the whole config: log it as such.
+_calibration_log = structlog.get_logger(component="calibration.store")
 
 
 class StationSection(Section):
@@ -33,36 +37,6 @@ class StationSection(Section):
     state_dir: str = Field(
         "state", min_length=1, description="Directory for the journal, calibration, certificates"
     )
-
-
-class RigSection(Section):
-    radius_m: float = Field(0.75, gt=0.2, le=3.0, json_schema_extra=unit("m"), description="Rail radius")
-    axis_height_m: float = Field(
-        0.0, ge=-0.5, le=2.0, json_schema_extra=unit("m"), description="Rotation axis height above the belt"
-    )
-    angles_deg: list[float] = Field(
-        default_factory=lambda: [-60.0, 0.0, 60.0], min_length=1, max_length=9, description="Capture angles"
-    )
-    angle_offsets_deg: dict[str, float] = Field(
-        default_factory=dict, description="Per-angle calibration offsets, keyed by the nominal angle"
-    )
-
-    @field_validator("angles_deg")
-    @classmethod
-    def _angles_in_range(cls, v: list[float]) -> list[float]:
-        for a in v:
-            if not (-90.0 <= a <= 90.0) or not math.isfinite(a):
-                raise ValueError(f"angle {a} deg is outside -90..90 deg")
-        if len(set(v)) != len(v):
-            raise ValueError("angles must be distinct")
-        return sorted(v)
-
-    def offset_for(self, angle_deg: float) -> float:
-        """The calibrated offset for a nominal angle (0 when uncalibrated)."""
-        for key, off in self.angle_offsets_deg.items():
-            if abs(float(key) - angle_deg) < 1e-6:
-                return off
-        return 0.0
 
 
 class LoggingSection(Section):
@@ -225,6 +199,40 @@ def config_from_dict(data: dict[str, Any], source: str = "<config>") -> StationC
         return StationConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, source)) from None
+
+
+def apply_calibration(cfg: StationConfig, state_dir: str | Path | None = None) -> StationConfig:
+    """``cfg`` with the newest rig, plane and scale calibrations folded in (validated like the TOML).
+
+    Calibration wins over the file's values for the keys it measures (`calibration_updates`).  A
+    station without calibration files runs on its configuration alone.
+    """
+    sd = Path(state_dir) if state_dir is not None else Path(cfg.station.state_dir)
+    data = cfg.model_dump()
+    updates, applied = calibration_updates(sd)
+    if not applied:
+        return cfg
+    for section, values in updates.items():
+        data[section].update(values)
+    out = config_from_dict(data, source=f"calibration in {calibration_dir(sd)}")
+    _calibration_log.info("calibration applied", files=applied)
+    return out
+
+
+def measure_settings(cfg: StationConfig) -> MeasureSettings:
+    """The sections the measurement pipeline reads, for `edge.vision.pipeline.measure_capture`."""
+    return MeasureSettings(vision=cfg.vision, rig=cfg.rig)
+
+
+def fieldbus_settings(cfg: StationConfig) -> FieldbusSettings:
+    """The sections the fieldbus endpoints read, for `edge.fieldbus.factory.build_hub`."""
+    return FieldbusSettings(
+        modbus=cfg.modbus,
+        opcua=cfg.opcua,
+        gpio=cfg.gpio,
+        station_name=cfg.station.name,
+        state_dir=Path(cfg.station.state_dir),
+    )
 
 
 def _toml_value(v: Any) -> str:
