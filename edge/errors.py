@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from edge.faults import FaultCode
+
 
 class EdgeError(Exception):
     """Base of every error the station raises on purpose; the CLI prints these without a traceback."""
@@ -21,3 +23,19 @@ class PipelineError(EdgeError, RuntimeError):
 
 class CalibrationError(EdgeError, ValueError):
     """Calibration input cannot give a trustworthy result (wrong scene, too few views, implausible fit)."""
+
+
+class MotionError(EdgeError, RuntimeError):
+    """Base of motion failures that happen at run time."""
+
+
+class MotionRefused(MotionError):
+    """The motion gate (the interlocks) refused or ended a motion.
+
+    Here rather than in `edge.motion.errors` because the interlocks (`edge.safety`) raise it too.
+    """
+
+    def __init__(self, message: str, code: FaultCode, cause: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.cause = cause

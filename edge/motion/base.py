@@ -52,6 +52,7 @@ from edge.motion.errors import (
 )
 from edge.motion.profile import move_time_s, stopping_distance
 from edge.packml import MoveKind
+from edge.typing import MotionGate
 
 __all__ = [
     "Axis",
@@ -138,18 +139,6 @@ class AxisDriver(Protocol):
 
     async def aclose(self) -> None:
         """De-energise the motor, then release the hardware; always de-energises."""
-        ...
-
-
-class MotionGate(Protocol):
-    """The interlocks as the axis sees them (implemented by `edge.safety.SafetySupervisor`)."""
-
-    def require_start(self, axis: str, kind: MoveKind) -> None:
-        """Raise `MotionRefused` unless this motion may start now."""
-        ...
-
-    def require_continue(self, axis: str, kind: MoveKind) -> None:
-        """Raise `MotionRefused` (and latch a fault) if a permissive dropped during this motion."""
         ...
 
 

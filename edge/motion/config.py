@@ -13,9 +13,9 @@ from pydantic import Field, model_validator
 
 from edge.config_base import Section, unit
 from edge.motion.base import AxisTuning
+from edge.typing import PinName
 
 DriverName = Literal["sim", "gpio-stepper", "plc-axis"]
-PinName = int | str  # gpiozero accepts 17, "GPIO17", "BCM17", "BOARD11"
 
 
 class RailSection(Section):

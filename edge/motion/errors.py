@@ -1,13 +1,13 @@
-"""Motion errors, kept free of I/O so the pure interlock logic can raise them too."""
+"""Motion errors, free of I/O.  `MotionError` and `MotionRefused` live in `edge.errors` (the
+interlocks in `edge.safety` raise them too, without importing motion); they are named here as well
+because they are part of motion's error family."""
 
 from __future__ import annotations
 
-from edge.errors import EdgeError
+from edge.errors import EdgeError, MotionError, MotionRefused
 from edge.faults import FaultCode
 
-
-class MotionError(EdgeError, RuntimeError):
-    """Base of motion failures that happen at run time."""
+__all__ = ["AxisFault", "DriveError", "MotionError", "MotionRefused", "MotionStopped", "MoveRejected"]
 
 
 class AxisFault(MotionError):
@@ -16,15 +16,6 @@ class AxisFault(MotionError):
     def __init__(self, axis: str, code: FaultCode, cause: str) -> None:
         super().__init__(f"{axis} axis fault {int(code)} ({code.name}): {cause}")
         self.axis = axis
-        self.code = code
-        self.cause = cause
-
-
-class MotionRefused(MotionError):
-    """The motion gate (the interlocks) refused or ended a motion."""
-
-    def __init__(self, message: str, code: FaultCode, cause: str) -> None:
-        super().__init__(message)
         self.code = code
         self.cause = cause
 

@@ -18,7 +18,7 @@ from typing import Annotated, Literal
 from pydantic import Field
 
 from edge.config_base import Section, unit
-from edge.motion.config import PinName
+from edge.typing import PinName
 
 
 class GpioSource(Section):

@@ -19,8 +19,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
 
+from edge.errors import MotionRefused
 from edge.faults import FaultCode
-from edge.motion.errors import MotionRefused
 from edge.packml import MoveKind
 
 

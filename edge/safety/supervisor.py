@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from edge.clock import Clock
 from edge.faults import FaultCode
 from edge.log import get_logger
-from edge.motion.base import Rig
 from edge.packml import MoveKind
 from edge.safety.interlock import (
     INPUT_PERMISSIVES,
@@ -32,6 +31,7 @@ from edge.safety.interlock import (
     Reading,
 )
 from edge.safety.permissives import PermissiveSource, RigHomedPermissive
+from edge.typing import GuardedRig
 
 log = get_logger("safety")
 
@@ -50,7 +50,7 @@ class SafetyStatus:
 
 
 class SafetySupervisor:
-    """Watches the permissives and stops the rig; implements `edge.motion.base.MotionGate`."""
+    """Watches the permissives and stops the rig; implements `edge.typing.MotionGate`."""
 
     def __init__(
         self,
@@ -67,11 +67,11 @@ class SafetySupervisor:
         self._clock = clock
         self._poll_s = poll_s
         self.interlock = interlock or Interlock()
-        self._rig: Rig | None = None
+        self._rig: GuardedRig | None = None
         self._kinds: dict[str, MoveKind] = {}
         self._last: dict[Permissive, bool] = {}
 
-    def attach(self, rig: Rig) -> None:
+    def attach(self, rig: GuardedRig) -> None:
         """Watch (and stop) this rig; its axes also give the rig-homed permissive."""
         self._rig = rig
         self._sources.setdefault(Permissive.RIG_HOMED, RigHomedPermissive(lambda: rig.homed))
