@@ -18,7 +18,9 @@ from pydantic import BaseModel, Field, ValidationError, field_validator, model_v
 from edge.config_base import Section, unit
 from edge.controller.config import CycleSection, JournalSection, SimStationSection
 from edge.errors import ConfigError
-from edge.fieldbus.config import GpioSection, ModbusSection, OpcUaSection
+from edge.fieldbus.config import ModbusSection, OpcUaSection
+from edge.gpio.base import check_one_owner
+from edge.gpio.config import GpioSection
 from edge.maintenance.config import ControlSection
 from edge.motion.config import MotionSection
 from edge.safety.config import SafetySection
@@ -90,53 +92,12 @@ class StationConfig(Section):
 
     @model_validator(mode="after")
     def _one_owner_per_pin(self) -> StationConfig:
-        owners: dict[str, str] = {}
-        for key, pin in self.gpio_pins():
-            bcm = bcm_pin(pin)
-            if bcm in owners:
-                raise ValueError(
-                    f"pin {pin!r} is used by both {owners[bcm]} and {key}; each pin can have one "
-                    "owner (disable the [gpio] input with enabled = false, or move one to another pin)"
-                )
-            owners[bcm] = key
+        check_one_owner(self.gpio_pins())
         return self
 
     def gpio_pins(self) -> list[tuple[str, int | str]]:
         """Every Pi pin this config claims, as (config key, pin)."""
-        pins: list[tuple[str, int | str]] = [(f"gpio.{n}", s.pin) for n, s in self.gpio.wired().items()]
-        for perm in ("estop_healthy", "guard_closed", "conveyor_stopped", "plc_heartbeat_fresh"):
-            src = getattr(self.safety, perm)
-            if getattr(src, "source", None) == "gpio":
-                pins.append((f"safety.{perm}", src.pin))
-        if self.motion.driver == "gpio-stepper":
-            g = self.motion.gpio_stepper
-            for name in ("step_pin", "dir_pin", "enable_pin", "home_pin", "limit_min_pin", "limit_max_pin"):
-                pins.append((f"motion.gpio_stepper.{name}", getattr(g, name)))
-        return pins
-
-
-# The Raspberry Pi 40-pin header: physical (BOARD) pin -> BCM GPIO number.
-_BOARD_TO_BCM = {
-    3: 2, 5: 3, 7: 4, 8: 14, 10: 15, 11: 17, 12: 18, 13: 27, 15: 22, 16: 23, 18: 24, 19: 10, 21: 9,
-    22: 25, 23: 11, 24: 8, 26: 7, 27: 0, 28: 1, 29: 5, 31: 6, 32: 12, 33: 13, 35: 19, 36: 16, 37: 26,
-    38: 20, 40: 21,
-}  # fmt: skip
-
-
-def bcm_pin(pin: int | str) -> str:
-    """A pin as gpiozero names it (17, "GPIO17", "BCM17", "BOARD11", "J8:11") in one spelling, so
-    two keys naming the same wire are recognised; names this cannot map are compared as written."""
-    if isinstance(pin, int):
-        return f"GPIO{pin}"
-    text = pin.strip().upper()
-    for prefix in ("GPIO", "BCM"):
-        if text.startswith(prefix) and text[len(prefix) :].isdigit():
-            return f"GPIO{int(text[len(prefix) :])}"
-    for prefix in ("BOARD", "J8:"):
-        if text.startswith(prefix) and text[len(prefix) :].isdigit():
-            n = int(text[len(prefix) :])
-            return f"GPIO{_BOARD_TO_BCM[n]}" if n in _BOARD_TO_BCM else text
-    return f"GPIO{int(text)}" if text.isdigit() else text
+        return self.gpio.claimed_pins() + self.safety.claimed_pins() + self.motion.claimed_pins()
 
 
 def _field_meta(model: type[BaseModel], loc: tuple[int | str, ...]) -> tuple[str | None, str | None]:

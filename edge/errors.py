@@ -39,3 +39,10 @@ class MotionRefused(MotionError):
         super().__init__(message)
         self.code = code
         self.cause = cause
+
+
+class FieldbusError(EdgeError, ConnectionError):
+    """A fieldbus endpoint could not start, talk to its peer, or stop.
+
+    Here rather than in `edge.fieldbus.base` because the GPIO room (`edge.gpio`) raises it too.
+    """

@@ -33,7 +33,7 @@ from edge.controller.measure import MeasureWorker
 from edge.controller.station import Station, catch_stop_signals, release_stop_signals
 from edge.errors import EdgeError
 from edge.fieldbus.factory import build_hub
-from edge.fieldbus.gpio import make_pin_factory
+from edge.gpio.factory import make_pin_factory
 from edge.log import get_logger
 from edge.maintenance.sdnotify import SdNotifier, watchdog_interval_s, watchdog_loop
 from edge.safety.signals import SignalTable

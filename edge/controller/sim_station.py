@@ -36,9 +36,9 @@ from edge.controller.measure import MeasureWorker
 from edge.controller.station import CycleReport, Station, catch_stop_signals, release_stop_signals
 from edge.errors import EdgeError
 from edge.fieldbus.factory import build_hub, sim_config
-from edge.fieldbus.gpio import make_pin_factory
 from edge.fieldbus.registers import BY_NAME, StatusBit
 from edge.fieldbus.sim import SimulatedPlc
+from edge.gpio.factory import make_pin_factory
 from edge.log import get_logger
 from edge.motion.drivers import open_rig
 from edge.motion.sim import SimAxisDriver, SimFault

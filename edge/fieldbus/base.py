@@ -16,6 +16,7 @@ from datetime import UTC, datetime
 from typing import Protocol, runtime_checkable
 
 from edge.errors import EdgeError
+from edge.errors import FieldbusError as FieldbusError  # defined there: edge.gpio raises it too
 from edge.log import get_logger
 from edge.packml import Command, State, UnitMode
 from edge.results import Evidence, Quality, ReasonCode, ResultStatus
@@ -24,10 +25,6 @@ log = get_logger("fieldbus")
 
 SEQUENCE_MAX = 65535  # sequences live in one uint16 register; 0 means "no result yet"
 DIMENSION_MAX_MM = 6553.5  # the largest value the uint16 0.1 mm registers can carry
-
-
-class FieldbusError(EdgeError, ConnectionError):
-    """A fieldbus endpoint could not start, talk to its peer, or stop."""
 
 
 class FieldbusValueError(EdgeError, ValueError):

@@ -12,42 +12,12 @@ import asyncio
 from typing import Any
 
 from edge.fieldbus.base import BagArrived, EventSink, FieldbusError, InputChanged, Result, StationStatus
-from edge.fieldbus.config import GpioInputSection, GpioSection
+from edge.gpio.base import INPUT_MEANING, PinFactory
+from edge.gpio.config import GpioInputSection, GpioSection
+from edge.gpio.factory import make_pin_factory
 from edge.log import get_logger
 
 log = get_logger("fieldbus.gpio")
-
-#: What "active" means for each input (for logs, docs and whoever wires the controller).
-INPUT_MEANING = {
-    "arrival": "photo-eye beam broken: a bag is in the station",
-    "estop_aux": "safety relay energised: e-stop circuit healthy",
-    "guard": "guard door closed",
-    "home": "rail at its home switch",
-}
-
-
-def make_pin_factory(name: str) -> Any:
-    """The gpiozero pin factory called ``name``, imported only when asked for (a laptop has no lgpio)."""
-    try:
-        if name == "mock":
-            from gpiozero.pins.mock import MockFactory
-
-            return MockFactory()
-        if name == "lgpio":
-            from gpiozero.pins.lgpio import LGPIOFactory
-
-            return LGPIOFactory()
-        if name == "rpigpio":
-            from gpiozero.pins.rpigpio import RPiGPIOFactory
-
-            return RPiGPIOFactory()
-    except ImportError as exc:
-        raise FieldbusError(
-            f"gpio.pin_factory {name!r} needs a library that is not installed: {exc}"
-        ) from exc
-    except Exception as exc:  # e.g. lgpio present but no /dev/gpiochip: not a Pi
-        raise FieldbusError(f"gpio.pin_factory {name!r} cannot start on this machine: {exc}") from exc
-    raise FieldbusError(f"gpio.pin_factory {name!r} is not one of mock, lgpio, rpigpio")
 
 
 class GpioInputs:
@@ -56,7 +26,7 @@ class GpioInputs:
 
     name = "gpio"
 
-    def __init__(self, cfg: GpioSection, *, pin_factory: Any = None) -> None:
+    def __init__(self, cfg: GpioSection, *, pin_factory: PinFactory | None = None) -> None:
         self.cfg = cfg
         self._factory = pin_factory
         self._devices: dict[str, Any] = {}

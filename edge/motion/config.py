@@ -239,3 +239,11 @@ class MotionSection(Section):
                 "the gpio-stepper driver drives the rail only; disable [motion.lift] or use plc-axis"
             )
         return self
+
+    def claimed_pins(self) -> list[tuple[str, PinName]]:
+        """The Pi pins the chosen driver drives or reads, as (config key, pin)."""
+        if self.driver != "gpio-stepper":
+            return []
+        g = self.gpio_stepper
+        names = ("step_pin", "dir_pin", "enable_pin", "home_pin", "limit_min_pin", "limit_max_pin")
+        return [(f"motion.gpio_stepper.{name}", getattr(g, name)) for name in names]

@@ -118,9 +118,11 @@ async def open_rig(
 
 def _default_pin_factory() -> Any:
     """gpiozero's lgpio back-end, the one a Raspberry Pi 4/5 uses."""
-    try:
-        from gpiozero.pins.lgpio import LGPIOFactory
+    from edge.gpio.base import GpioError
+    from edge.gpio.factory import make_pin_factory
 
-        return LGPIOFactory()
-    except Exception as exc:  # ImportError without lgpio, or an lgpio error off a Pi
-        raise ConfigError(f'motion.driver = "gpio-stepper": cannot open the Pi\'s GPIO ({exc})') from exc
+    try:
+        return make_pin_factory("lgpio")
+    except GpioError as exc:  # no lgpio, or an lgpio error off a Pi: name the library's own words
+        cause = exc.__cause__ or exc
+        raise ConfigError(f'motion.driver = "gpio-stepper": cannot open the Pi\'s GPIO ({cause})') from exc

@@ -65,3 +65,12 @@ class SafetySection(Section):
     plc_heartbeat_fresh: HeartbeatInput = Field(
         default_factory=lambda: HeartbeatSource(source="heartbeat", signal="plc.heartbeat", timeout_s=1.0)
     )
+
+    def claimed_pins(self) -> list[tuple[str, PinName]]:
+        """The Pi pins the ``gpio`` sources read, as (config key, pin)."""
+        pins: list[tuple[str, PinName]] = []
+        for perm in ("estop_healthy", "guard_closed", "conveyor_stopped", "plc_heartbeat_fresh"):
+            src = getattr(self, perm)
+            if isinstance(src, GpioSource):
+                pins.append((f"safety.{perm}", src.pin))
+        return pins

@@ -11,12 +11,13 @@ import pytest
 from gpiozero.pins.mock import MockFactory
 
 from edge.fieldbus.base import FieldbusEndpoint, StationStatus
-from edge.fieldbus.config import GpioSection, ModbusSection, OpcUaSection
+from edge.fieldbus.config import ModbusSection, OpcUaSection
 from edge.fieldbus.gpio import GpioInputs
 from edge.fieldbus.modbus_client import ModbusClient
 from edge.fieldbus.modbus_server import ModbusServer
 from edge.fieldbus.opcua_server import OpcUaServer
 from edge.fieldbus.sim import MemoryEndpoint
+from edge.gpio.config import GpioSection
 from edge.packml import State
 from tests.fieldbus.helpers import result
 from tests.fieldbus.test_modbus_client import ScriptedPlc, VirtualSleep

@@ -7,8 +7,8 @@ import pytest
 from gpiozero.pins.mock import MockFactory
 
 from edge.fieldbus.base import BagArrived, FieldbusError, FieldbusEvent, InputChanged
-from edge.fieldbus.config import GpioInputSection, GpioSection
-from edge.fieldbus.gpio import GpioInputs, make_pin_factory
+from edge.fieldbus.gpio import GpioInputs
+from edge.gpio.config import GpioSection
 
 pytestmark = pytest.mark.anyio
 
@@ -81,20 +81,3 @@ async def test_bad_pin_is_wrapped_with_input_name(factory: MockFactory) -> None:
                                      "guard": None, "home": None})  # fmt: skip
     with pytest.raises(FieldbusError, match=r"gpio\.arrival: cannot use pin GPIO99"):
         await GpioInputs(cfg, pin_factory=factory).start(lambda e: None)
-
-
-def test_config_rejects_ambiguous_active_state_and_shared_pins() -> None:
-    from pydantic import ValidationError
-
-    with pytest.raises(ValidationError, match="pull none needs active_high"):
-        GpioInputSection.model_validate({"pin": "GPIO5", "pull": "none"})
-    with pytest.raises(ValidationError, match="active_high is implied by pull up"):
-        GpioInputSection.model_validate({"pin": "GPIO5", "pull": "up", "active_high": True})
-    with pytest.raises(ValidationError, match="pin\\(s\\) used by more than one input: GPIO5"):
-        GpioSection.model_validate({"arrival": {"pin": "GPIO5"}, "guard": {"pin": "GPIO5"}})
-
-
-def test_pin_factory_by_name() -> None:
-    assert type(make_pin_factory("mock")).__name__ == "MockFactory"
-    with pytest.raises(FieldbusError, match="'nonsense' is not one of mock, lgpio, rpigpio"):
-        make_pin_factory("nonsense")
