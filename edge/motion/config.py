@@ -7,15 +7,14 @@ its own sub-table.  ``[motion.rail]`` (degrees) and ``[motion.lift]`` (millimetr
 
 from __future__ import annotations
 
-from typing import Literal, Self
+from typing import TYPE_CHECKING, Literal, Self
 
 from pydantic import Field, model_validator
 
 from edge.config_base import Section, unit
 from edge.motion.base import AxisTuning
+from edge.motion.registry import AxisDriverSpec, driver_table
 from edge.typing import PinName
-
-DriverName = Literal["sim", "gpio-stepper", "plc-axis"]
 
 
 class RailSection(Section):
@@ -222,28 +221,66 @@ class PlcAxisSection(Section):
     lift_counts_per_mm: int = Field(default=10, ge=1, le=1000, description="Register counts per millimetre")
 
 
+AXIS_DRIVERS = driver_table(
+    AxisDriverSpec(
+        "sim", SimSection, "sim", "edge.motion.sim:open_sim_drivers", drives_lift=True, simulated=True
+    ),
+    AxisDriverSpec(
+        "gpio-stepper",
+        GpioStepperSection,
+        "gpio_stepper",
+        "edge.motion.gpio_stepper:open_gpio_stepper",
+        drives_lift=False,
+        pin_fields=("step_pin", "dir_pin", "enable_pin", "home_pin", "limit_min_pin", "limit_max_pin"),
+    ),
+    AxisDriverSpec(
+        "plc-axis", PlcAxisSection, "plc_axis", "edge.motion.plc_axis:open_plc_axis", drives_lift=True
+    ),
+)
+"""Every axis driver ``[motion] driver`` may name (see `edge.motion.registry`)."""
+
+if TYPE_CHECKING:
+    DriverName = str
+else:  # the registry's names, validated (and listed in the example config) by pydantic
+    DriverName = Literal[tuple(AXIS_DRIVERS)]
+
+
+def _quoted(names: list[str]) -> str:
+    quoted = [f'"{n}"' for n in names]
+    return quoted[0] if len(quoted) == 1 else f"{', '.join(quoted[:-1])} or {quoted[-1]}"
+
+
 class MotionSection(Section):
     """The `[motion]` section."""
 
-    driver: DriverName = Field(default="sim", description='The back-end: "sim", "gpio-stepper" or "plc-axis"')
+    driver: DriverName = Field(default="sim", description=f"The back-end: {_quoted(list(AXIS_DRIVERS))}")
     rail: RailSection = Field(default_factory=lambda: RailSection())
     lift: LiftSection = Field(default_factory=lambda: LiftSection())
     sim: SimSection = Field(default_factory=lambda: SimSection())
     gpio_stepper: GpioStepperSection = Field(default_factory=lambda: GpioStepperSection())
     plc_axis: PlcAxisSection = Field(default_factory=lambda: PlcAxisSection())
 
+    @property
+    def driver_spec(self) -> AxisDriverSpec:
+        """The registry entry of the chosen driver."""
+        return AXIS_DRIVERS[self.driver]
+
+    def driver_section(self) -> Section:
+        """The chosen driver's own sub-table (``[motion.sim]``, ``[motion.gpio_stepper]``, ...)."""
+        section: Section = getattr(self, self.driver_spec.section)
+        return section
+
     @model_validator(mode="after")
     def _driver_supports_axes(self) -> Self:
-        if self.driver == "gpio-stepper" and self.lift.enabled:
+        spec = self.driver_spec
+        if self.lift.enabled and not spec.drives_lift:
+            lifts = " or ".join(s.name for s in AXIS_DRIVERS.values() if s.drives_lift and not s.simulated)
             raise ValueError(
-                "the gpio-stepper driver drives the rail only; disable [motion.lift] or use plc-axis"
+                f"the {spec.name} driver drives the rail only; disable [motion.lift] or use {lifts}"
             )
         return self
 
     def claimed_pins(self) -> list[tuple[str, PinName]]:
         """The Pi pins the chosen driver drives or reads, as (config key, pin)."""
-        if self.driver != "gpio-stepper":
-            return []
-        g = self.gpio_stepper
-        names = ("step_pin", "dir_pin", "enable_pin", "home_pin", "limit_min_pin", "limit_max_pin")
-        return [(f"motion.gpio_stepper.{name}", getattr(g, name)) for name in names]
+        spec, section = self.driver_spec, self.driver_section()
+        return [(f"motion.{spec.section}.{name}", getattr(section, name)) for name in spec.pin_fields]

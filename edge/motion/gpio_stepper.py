@@ -19,7 +19,7 @@ controller generate the pulses (the ``plc-axis`` driver).
 from __future__ import annotations
 
 import asyncio
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from edge.clock import Clock
 from edge.errors import ConfigError
@@ -28,6 +28,12 @@ from edge.motion.base import DriveStatus
 from edge.motion.config import GpioStepperSection, RailSection
 from edge.motion.errors import DriveError
 from edge.motion.profile import BrakeProfile, TrapezoidProfile
+from edge.typing import PinFactory
+
+if TYPE_CHECKING:
+    from edge.motion.base import AxisDriver
+    from edge.motion.config import MotionSection
+    from edge.motion.registry import DriverParts
 
 log = get_logger("motion.gpio_stepper")
 
@@ -37,7 +43,9 @@ class GpioStepperDriver:
 
     native_homing = False
 
-    def __init__(self, cfg: GpioStepperSection, rail: RailSection, *, clock: Clock, pin_factory: Any) -> None:
+    def __init__(
+        self, cfg: GpioStepperSection, rail: RailSection, *, clock: Clock, pin_factory: PinFactory | None
+    ) -> None:
         from gpiozero import DigitalInputDevice, DigitalOutputDevice
         from gpiozero.exc import GPIOZeroError
 
@@ -243,3 +251,22 @@ def _current_task() -> asyncio.Task[Any] | None:
         return asyncio.current_task()
     except RuntimeError:
         return None
+
+
+async def open_gpio_stepper(cfg: MotionSection, parts: DriverParts) -> tuple[AxisDriver, AxisDriver | None]:
+    """The ``gpio-stepper`` entry of the axis-driver registry: the rail only, on the injected pin
+    factory or, without one, the Pi's own (lgpio)."""
+    pin_factory = parts.pin_factory if parts.pin_factory is not None else _pi_pin_factory()
+    return GpioStepperDriver(cfg.gpio_stepper, cfg.rail, clock=parts.clock, pin_factory=pin_factory), None
+
+
+def _pi_pin_factory() -> PinFactory:
+    """gpiozero's lgpio back-end, the one a Raspberry Pi 4/5 uses."""
+    from edge.gpio.base import GpioError
+    from edge.gpio.factory import make_pin_factory
+
+    try:
+        return make_pin_factory("lgpio")
+    except GpioError as exc:  # no lgpio, or an lgpio error off a Pi: name the library's own words
+        cause = exc.__cause__ or exc
+        raise ConfigError(f'motion.driver = "gpio-stepper": cannot open the Pi\'s GPIO ({cause})') from exc

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from enum import IntFlag
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from edge.clock import Clock
 from edge.errors import ConfigError
@@ -39,6 +39,11 @@ from edge.log import get_logger
 from edge.motion.base import DriveStatus
 from edge.motion.config import PlcAxisSection
 from edge.motion.errors import DriveError
+
+if TYPE_CHECKING:
+    from edge.motion.base import AxisDriver
+    from edge.motion.config import MotionSection
+    from edge.motion.registry import DriverParts
 
 log = get_logger("motion.plc_axis")
 
@@ -266,3 +271,37 @@ async def open_modbus_registers(cfg: PlcAxisSection) -> PymodbusRegisters:
         raise DriveError(f"plc-axis: cannot connect to the PLC at {where}")
     log.info("plc_connected", where=where, device_id=cfg.device_id)
     return PymodbusRegisters(client, device_id=cfg.device_id, where=where)
+
+
+async def open_plc_axis(cfg: MotionSection, parts: DriverParts) -> tuple[AxisDriver, AxisDriver | None]:
+    """The ``plc-axis`` entry of the axis-driver registry: rail and (when enabled) lift blocks on one
+    register connection, the injected one or a Modbus TCP client opened here (and closed with the rail)."""
+    p, clock = cfg.plc_axis, parts.clock
+    owns = parts.registers is None
+    regs: RegisterAccess = await open_modbus_registers(p) if parts.registers is None else parts.registers
+    try:
+        rail = PlcAxisDriver(
+            "rail",
+            regs,
+            clock=clock,
+            base_register=p.rail_base_register,
+            counts_per_unit=p.rail_counts_per_deg,
+            span=(cfg.rail.soft_min_deg, cfg.rail.soft_max_deg),
+            owns=owns,
+        )
+        if not cfg.lift.enabled:
+            return rail, None
+        lift = PlcAxisDriver(
+            "lift",
+            regs,
+            clock=clock,
+            base_register=p.lift_base_register,
+            counts_per_unit=p.lift_counts_per_mm,
+            span=(cfg.lift.soft_min_mm, cfg.lift.soft_max_mm),
+            owns=False,
+        )
+    except ConfigError:
+        if owns:
+            await regs.aclose()
+        raise
+    return rail, lift

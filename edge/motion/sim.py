@@ -23,11 +23,17 @@ import math
 import random
 from dataclasses import dataclass
 from enum import Enum
+from typing import TYPE_CHECKING
 
 from edge.clock import Clock
 from edge.errors import ConfigError
 from edge.motion.base import DriveError, DriveStatus
 from edge.motion.profile import BrakeProfile, TrapezoidProfile
+
+if TYPE_CHECKING:
+    from edge.motion.base import AxisDriver
+    from edge.motion.config import MotionSection
+    from edge.motion.registry import DriverParts
 
 
 class SimFault(Enum):
@@ -217,3 +223,37 @@ class SimAxisDriver:
         seg = self._segment
         assert seg is not None
         return seg.at(seg.duration)[0]
+
+
+async def open_sim_drivers(cfg: MotionSection, parts: DriverParts) -> tuple[AxisDriver, AxisDriver | None]:
+    """The ``sim`` entry of the axis-driver registry: simulated rail and (when enabled) lift."""
+    s, clock = cfg.sim, parts.clock
+    rail = SimAxisDriver(
+        "rail",
+        clock=clock,
+        home_switch_at=cfg.rail.home_switch_deg,
+        home_direction=cfg.rail.home_direction,
+        limit_min_at=min(cfg.rail.soft_min_deg, cfg.rail.home_switch_deg) - s.limit_margin_deg,
+        limit_max_at=cfg.rail.soft_max_deg + s.limit_margin_deg,
+        start_position=s.start_deg,
+        position_noise=s.position_noise_deg,
+        overshoot=s.overshoot_deg,
+        ring_time_constant_s=s.ring_time_constant_s,
+        seed=s.seed,
+    )
+    if not cfg.lift.enabled:
+        return rail, None
+    lift = SimAxisDriver(
+        "lift",
+        clock=clock,
+        home_switch_at=cfg.lift.home_switch_mm,
+        home_direction=cfg.lift.home_direction,
+        limit_min_at=min(cfg.lift.soft_min_mm, cfg.lift.home_switch_mm) - s.lift_limit_margin_mm,
+        limit_max_at=cfg.lift.soft_max_mm + s.lift_limit_margin_mm,
+        start_position=s.lift_start_mm,
+        position_noise=s.lift_position_noise_mm,
+        overshoot=s.lift_overshoot_mm,
+        ring_time_constant_s=s.ring_time_constant_s,
+        seed=s.seed + 1,
+    )
+    return rail, lift

@@ -8,18 +8,17 @@ those signals on a station without hardware, and `build_supervisor` assembles it
 
 from __future__ import annotations
 
-from typing import Any
-
 from edge.clock import Clock
 from edge.safety.config import GpioSource, HeartbeatSource, SafetySection, SignalSource
 from edge.safety.interlock import Permissive
 from edge.safety.permissives import GpioPermissive, HeartbeatPermissive, PermissiveSource, SignalPermissive
 from edge.safety.signals import SignalReader
 from edge.safety.supervisor import SafetySupervisor
+from edge.typing import PinFactory
 
 
 def build_supervisor(
-    cfg: SafetySection, *, clock: Clock, signals: SignalReader, pin_factory: Any = None
+    cfg: SafetySection, *, clock: Clock, signals: SignalReader, pin_factory: PinFactory | None = None
 ) -> SafetySupervisor:
     """A supervisor reading each permissive from its configured source (attach the rig afterwards)."""
     sources: dict[Permissive, PermissiveSource] = {}

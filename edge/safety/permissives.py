@@ -7,11 +7,12 @@ not hold" with the reason, never raises, so a broken input can only stop motion.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Protocol
 
 from edge.errors import ConfigError
 from edge.safety.interlock import Reading
 from edge.safety.signals import SignalReader
+from edge.typing import PinFactory, PinName
 
 
 class PermissiveSource(Protocol):
@@ -32,9 +33,9 @@ class GpioPermissive:
     def __init__(
         self,
         label: str,
-        pin: int | str,
+        pin: PinName,
         *,
-        pin_factory: Any,
+        pin_factory: PinFactory | None,
         pull_up: bool | None = True,
         active_state: bool | None = None,
         holds_when_active: bool = True,
