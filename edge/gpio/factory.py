@@ -3,9 +3,8 @@
 
 from __future__ import annotations
 
-import importlib
-
 from edge.gpio.base import GpioError, PinFactory
+from edge.registry import load
 
 #: name -> "module:class" of the gpiozero factory; ``mock`` is the simulated back-end (`edge.gpio.sim`).
 PIN_FACTORIES: dict[str, str] = {
@@ -20,9 +19,8 @@ def make_pin_factory(name: str) -> PinFactory:
     target = PIN_FACTORIES.get(name)
     if target is None:
         raise GpioError(f"gpio.pin_factory {name!r} is not one of {', '.join(PIN_FACTORIES)}")
-    module_name, _, attr = target.partition(":")
     try:
-        factory: PinFactory = getattr(importlib.import_module(module_name), attr)()
+        factory: PinFactory = load(target)()
     except ImportError as exc:
         raise GpioError(f"gpio.pin_factory {name!r} needs a library that is not installed: {exc}") from exc
     except Exception as exc:  # e.g. lgpio present but no /dev/gpiochip: not a Pi

@@ -9,12 +9,12 @@ imported only when chosen, so a laptop running ``driver = "sim"`` never imports 
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 from edge.clock import Clock
 from edge.config_base import Section
+from edge.registry import by_name, load
 from edge.typing import PinFactory
 
 if TYPE_CHECKING:
@@ -61,16 +61,10 @@ class AxisDriverSpec:
     """The fields of its sub-table that name Pi pins (claimed for the one-owner-per-pin rule)."""
 
     def load_opener(self) -> AxisDriverOpener:
-        module_name, _, attr = self.opener.partition(":")
-        opener: AxisDriverOpener = getattr(importlib.import_module(module_name), attr)
+        opener: AxisDriverOpener = load(self.opener)
         return opener
 
 
 def driver_table(*specs: AxisDriverSpec) -> dict[str, AxisDriverSpec]:
     """The registry, keyed by name; a name given twice is a programming error."""
-    table: dict[str, AxisDriverSpec] = {}
-    for spec in specs:
-        if spec.name in table:
-            raise ValueError(f"axis driver {spec.name!r} is registered twice")
-        table[spec.name] = spec
-    return table
+    return by_name(*specs, what="axis driver")

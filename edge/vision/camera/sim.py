@@ -89,3 +89,26 @@ class SimDepthCamera:
 
     async def aclose(self) -> None:
         self._closed = True
+
+
+async def open_sim_camera(
+    *,
+    scene: Callable[[], PreparedScene | None] | None = None,
+    clock: Clock | None = None,
+    angle_deg: Callable[[], float] | None = None,
+    true_angle_deg: Callable[[], float] | None = None,
+    seed: int = 0,
+    frame_period_s: float = 1 / 30,
+) -> SimDepthCamera:
+    """The ``sim`` entry of the camera registry: the simulated plant injects its ``scene`` and
+    ``clock``; the camera renders from ``true_angle_deg`` (the rail plus the rig's angle error) or,
+    without it, from the rail's reported ``angle_deg``."""
+    if scene is None or clock is None:
+        raise CameraError(
+            'camera.driver = "sim" renders the simulated plant: give it the plant\'s scene and clock '
+            "(edge run --sim does)"
+        )
+    angle = true_angle_deg if true_angle_deg is not None else angle_deg
+    if angle is None:
+        raise CameraError('camera.driver = "sim" needs the rail\'s angle (angle_deg or true_angle_deg)')
+    return SimDepthCamera(scene, angle, clock=clock, seed=seed, frame_period_s=frame_period_s)
