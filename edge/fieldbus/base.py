@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import AsyncIterator, Callable, Mapping
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Protocol, runtime_checkable
@@ -271,18 +271,19 @@ class FieldbusHub:
     async def publish_result(self, result: Result) -> None:
         """Show the result on every endpoint; one refusing it (e.g. a full handshake queue) does not
         keep it from the others, and the first refusal is raised afterwards."""
-        await self._each("show_result", result)
+        await self._each("show_result", lambda ep: ep.show_result(result))
 
     async def set_status(self, status: StationStatus) -> None:
-        await self._each("show_status", status)
+        await self._each("show_status", lambda ep: ep.show_status(status))
 
-    async def _each(self, method: str, arg: Result | StationStatus) -> None:
+    async def _each(self, call: str, send: Callable[[FieldbusEndpoint], Awaitable[None]]) -> None:
+        """``send`` to every started endpoint (``call`` names it in the log); raise the first refusal."""
         first: Exception | None = None
         for ep in self._started:
             try:
-                await getattr(ep, method)(arg)
+                await send(ep)
             except Exception as exc:
-                log.error("fieldbus_endpoint_refused", endpoint=ep.name, call=method, error=str(exc))
+                log.error("fieldbus_endpoint_refused", endpoint=ep.name, call=call, error=str(exc))
                 first = first or exc
         if first is not None:
             raise first
