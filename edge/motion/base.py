@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
 from enum import Enum
 from typing import NoReturn, ParamSpec, Protocol, TypeVar
@@ -52,6 +52,7 @@ from edge.motion.errors import (
 )
 from edge.motion.profile import move_time_s, stopping_distance
 from edge.packml import MoveKind
+from edge.typing import MotionGate
 
 __all__ = [
     "Axis",
@@ -75,6 +76,16 @@ log = get_logger("motion")
 
 _P = ParamSpec("_P")
 _T = TypeVar("_T")
+
+
+class RegisterAccess(Protocol):
+    """Holding-register access to one Modbus device; errors are raised as `DriveError`."""
+
+    async def read_holding(self, address: int, count: int) -> list[int]: ...
+
+    async def write_holding(self, address: int, values: Sequence[int]) -> None: ...
+
+    async def aclose(self) -> None: ...
 
 
 class AxisState(Enum):
@@ -138,18 +149,6 @@ class AxisDriver(Protocol):
 
     async def aclose(self) -> None:
         """De-energise the motor, then release the hardware; always de-energises."""
-        ...
-
-
-class MotionGate(Protocol):
-    """The interlocks as the axis sees them (implemented by `edge.safety.SafetySupervisor`)."""
-
-    def require_start(self, axis: str, kind: MoveKind) -> None:
-        """Raise `MotionRefused` unless this motion may start now."""
-        ...
-
-    def require_continue(self, axis: str, kind: MoveKind) -> None:
-        """Raise `MotionRefused` (and latch a fault) if a permissive dropped during this motion."""
         ...
 
 
