@@ -198,6 +198,45 @@ MODE_CHANGE_STATES: frozenset[State] = frozenset({State.STOPPED, State.IDLE, Sta
 """States in which the unit mode may be changed (never while an acting state runs)."""
 
 
+class Work(Enum):
+    """What the station does in an acting state before reporting it complete."""
+
+    NOTHING = "nothing"
+    RESET_AND_HOME = "reset_and_home"  # clear the interlock latch (refused while its cause holds), home
+    STOP_RIG = "stop_rig"  # stop the rig, then let the bag under way finish
+    TRIP_RIG = "trip_rig"  # stop and de-energise every axis at once
+    CLEAR_LATCH = "clear_latch"  # reset the interlock latch; never moves
+    FINISH_CYCLE = "finish_cycle"  # let the bag under way finish
+
+
+ACTING_WORK: Mapping[State, Work] = {
+    State.RESETTING: Work.RESET_AND_HOME,
+    State.STARTING: Work.NOTHING,
+    State.STOPPING: Work.STOP_RIG,
+    State.ABORTING: Work.TRIP_RIG,
+    State.CLEARING: Work.CLEAR_LATCH,
+    State.HOLDING: Work.FINISH_CYCLE,
+    State.SUSPENDING: Work.FINISH_CYCLE,
+    State.UNHOLDING: Work.NOTHING,
+    State.UNSUSPENDING: Work.NOTHING,
+    State.COMPLETING: Work.FINISH_CYCLE,
+}
+"""The work of every acting state but Execute (whose work is the cycle itself)."""
+
+FAULT_ABORT_EXEMPT: frozenset[State] = frozenset({State.ABORTING, State.ABORTED, State.CLEARING})
+"""States a latched interlock fault does not abort: already aborting, or clearing the fault."""
+
+
+def aborts_on_fault(state: State) -> bool:
+    """Whether a latched interlock fault turns into Abort in ``state``."""
+    return state not in FAULT_ABORT_EXEMPT
+
+
+def on_work_failed(state: State) -> Command | None:
+    """The command to apply when an acting state's work fails (Abort; nothing more once aborting)."""
+    return None if state is State.ABORTING else Command.ABORT
+
+
 @dataclass(frozen=True)
 class Transition:
     """One step the machine took."""

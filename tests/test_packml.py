@@ -204,3 +204,23 @@ def test_any_trigger_sequence_follows_the_table_or_leaves_the_state_unchanged(
             assert not legal and m.state is before
         else:
             assert legal and t.target is TRANSITIONS[(before, trig)] and m.state is t.target  # type: ignore[index]
+
+
+def test_every_acting_state_but_execute_has_its_work() -> None:
+    assert set(packml.ACTING_WORK) == ACTING_STATES - {State.EXECUTE}
+    assert packml.ACTING_WORK[State.RESETTING] is packml.Work.RESET_AND_HOME
+    assert packml.ACTING_WORK[State.ABORTING] is packml.Work.TRIP_RIG
+
+
+def test_a_latched_fault_aborts_every_state_but_the_abort_family() -> None:
+    exempt = {s for s in State if not packml.aborts_on_fault(s)}
+    assert exempt == {State.ABORTING, State.ABORTED, State.CLEARING}
+    for s in State:  # whatever it aborts, Abort is legal there
+        if packml.aborts_on_fault(s):
+            assert (s, Command.ABORT) in TRANSITIONS
+
+
+def test_failed_work_aborts_unless_already_aborting() -> None:
+    assert packml.on_work_failed(State.RESETTING) is Command.ABORT
+    assert packml.on_work_failed(State.CLEARING) is Command.ABORT
+    assert packml.on_work_failed(State.ABORTING) is None

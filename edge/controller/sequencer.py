@@ -13,16 +13,25 @@ cycle (faults included) is tested without sockets or clocks.  The cycle::
 A `StepFailed` from any step before Measuring ends the bag as FAILED with its reason: the rig parks
 first when it still may move (``can_park``), and the result is journalled and published like any
 other, so the PLC always hears about the bag.
+
+The shell's own decisions are pure functions here too: `check_permissives` (may this bag be
+measured at all), `check_conveyor` (has the PLC confirmed the belt stopped), `check_cycle_move`
+(the Execute guard on every cycle move) and `step_failed` with its table `FAILURE_REASONS` (the one
+exception -> reason-code mapping).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
 
-from edge.errors import EdgeError
+from edge.errors import CaptureError, EdgeError
+from edge.motion.errors import AxisFault, MotionError, MotionRefused, MotionStopped, MoveRejected
+from edge.packml import IllegalMove, MoveKind, State, UnitMode, check_move
 from edge.results import ReasonCode, ResultStatus
+from edge.safety.interlock import Permissive, Reading
+from edge.vision.camera.base import CameraError, CameraTimeout
 
 
 class Phase(Enum):
@@ -384,3 +393,95 @@ class CycleSequencer:
             raise SequencerError(f"ack for sequence {event.sequence} while waiting for {self.sequence}")
         status, reason = self.outcome
         return [CycleDone(self.sequence, status, reason)]
+
+
+# --- the shell's decisions -------------------------------------------------------------------------
+
+FAILURE_REASONS: tuple[tuple[type[Exception], ReasonCode, ReasonCode], ...] = (
+    # (exception, reason, reason while an interlock fault is latched); the first matching row wins
+    (AxisFault, ReasonCode.MOTION_FAULT, ReasonCode.MOTION_FAULT),
+    (MotionRefused, ReasonCode.ABORTED, ReasonCode.INTERLOCK),
+    (MotionStopped, ReasonCode.ABORTED, ReasonCode.INTERLOCK),
+    (MoveRejected, ReasonCode.MOTION_FAULT, ReasonCode.MOTION_FAULT),
+    (IllegalMove, ReasonCode.MOTION_FAULT, ReasonCode.MOTION_FAULT),
+    (MotionError, ReasonCode.MOTION_FAULT, ReasonCode.MOTION_FAULT),
+    (CameraTimeout, ReasonCode.CAMERA_TIMEOUT, ReasonCode.CAMERA_TIMEOUT),
+    (CameraError, ReasonCode.BAD_CAPTURE, ReasonCode.BAD_CAPTURE),
+    (CaptureError, ReasonCode.BAD_CAPTURE, ReasonCode.BAD_CAPTURE),
+)
+"""Why a cycle step failed, by the exception it raised: a stop or refusal is the interlock's doing
+while a fault is latched, and an abort (Stop, Abort, shutting down) otherwise."""
+
+STEP_ERRORS: tuple[type[Exception], ...] = tuple(row[0] for row in FAILURE_REASONS)
+"""The exceptions a cycle step turns into a failed bag; anything else is a bug and ends the run."""
+
+
+def failure_reason(exc: Exception, *, latched: bool) -> ReasonCode:
+    """The reason code for a step that raised ``exc`` (one of `STEP_ERRORS`)."""
+    for kind, reason, reason_latched in FAILURE_REASONS:
+        if isinstance(exc, kind):
+            return reason_latched if latched else reason
+    raise TypeError(f"{type(exc).__name__} is not a cycle step failure (see FAILURE_REASONS)")
+
+
+def step_failed(exc: Exception, *, latched: bool, can_park: bool, context: str = "") -> StepFailed:
+    """``exc`` as the `StepFailed` event the sequencer takes (``context`` prefixes the message)."""
+    return StepFailed(failure_reason(exc, latched=latched), f"{context}{exc}", can_park=can_park)
+
+
+def describe_missing(missing: Iterable[tuple[Permissive, str]]) -> str:
+    """The permissives that do not hold, as one line (``guard_closed does not hold (open)``)."""
+    return "; ".join(f"{p.value} does not hold ({d})" for p, d in missing)
+
+
+CYCLE_CHECKS_LATER: frozenset[Permissive] = frozenset({Permissive.CONVEYOR_STOPPED, Permissive.RIG_HOMED})
+"""Capture permissives the cycle does not require on arrival: it waits for the conveyor to stop and
+homes the rig itself."""
+
+
+def check_permissives(
+    state: State, mode: UnitMode, missing: Sequence[tuple[Permissive, str]], *, rig_homed: bool
+) -> PermissivesHeld | StepFailed:
+    """Answer `CheckPermissives`: measure a bag only in Execute in Production, with the interlocks
+    made (``missing``: what the capture motion lacks now)."""
+    if state is not State.EXECUTE or mode is not UnitMode.PRODUCTION:
+        return StepFailed(
+            ReasonCode.ABORTED,
+            f"bag arrived while the station is in {state.name.title()} "
+            f"({mode.name.title()} mode); it was not measured",
+            can_park=False,
+        )
+    open_now = [(p, d) for p, d in missing if p not in CYCLE_CHECKS_LATER]
+    if open_now:
+        return StepFailed(
+            ReasonCode.INTERLOCK, f"interlocks open: {describe_missing(open_now)}", can_park=False
+        )
+    return PermissivesHeld(rig_homed=rig_homed)
+
+
+def check_conveyor(
+    reading: Reading | None, state: State, *, timed_out: bool, timeout_s: float
+) -> ConveyorStopped | StepFailed | None:
+    """One look while waiting for the conveyor: stopped, give up, or ``None`` (keep waiting)."""
+    if reading is not None and reading.holds:
+        return ConveyorStopped()
+    if state is not State.EXECUTE:
+        return StepFailed(ReasonCode.ABORTED, f"station left Execute ({state.name.title()})", can_park=False)
+    if timed_out:
+        detail = reading.detail if reading else "no reading"
+        return StepFailed(
+            ReasonCode.INTERLOCK,
+            f"the PLC did not confirm the conveyor stopped within {timeout_s:g} s ({detail})",
+            can_park=False,
+        )
+    return None
+
+
+def check_cycle_move(mode: UnitMode, state: State, kind: MoveKind, *, closing: bool) -> None:
+    """Raise `IllegalMove` unless a cycle may move the rig now: never while the station shuts down;
+    capture moves only in Execute; and whatever the unit mode allows (`edge.packml.check_move`)."""
+    if closing:
+        raise IllegalMove("the station is shutting down: no new motion")
+    if kind is MoveKind.CAPTURE and state is not State.EXECUTE:
+        raise IllegalMove(f"capture moves need state Execute, the station is in {state.name.title()}")
+    check_move(mode, state, kind)

@@ -5,7 +5,13 @@ from __future__ import annotations
 import pytest
 
 from edge.controller import sequencer as sq
+from edge.errors import CaptureError
+from edge.faults import FaultCode
+from edge.motion.errors import AxisFault, MotionError, MotionRefused, MotionStopped, MoveRejected
+from edge.packml import IllegalMove, MoveKind, State, UnitMode
 from edge.results import ReasonCode, ResultStatus
+from edge.safety.interlock import Permissive, Reading
+from edge.vision.camera.base import CameraError, CameraTimeout
 
 ANGLES = (-60.0, 0.0, 60.0)
 
@@ -154,3 +160,98 @@ def test_every_table_rule_has_a_handler_and_no_phase_is_a_dead_end() -> None:
 def test_no_angles_is_an_error() -> None:
     with pytest.raises(ValueError, match="at least one capture angle"):
         sq.CycleSequencer(())
+
+
+# --- the shell's decisions, pure -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("exc", "free", "latched"),
+    [
+        (
+            AxisFault("rail", FaultCode.AXIS_DRIVE_FAULT, "drive fault"),
+            ReasonCode.MOTION_FAULT,
+            ReasonCode.MOTION_FAULT,
+        ),
+        (MotionRefused("refused", FaultCode.GUARD_OPEN, "guard"), ReasonCode.ABORTED, ReasonCode.INTERLOCK),
+        (MotionStopped("stopped"), ReasonCode.ABORTED, ReasonCode.INTERLOCK),
+        (MoveRejected("out of range"), ReasonCode.MOTION_FAULT, ReasonCode.MOTION_FAULT),
+        (IllegalMove("not in this state"), ReasonCode.MOTION_FAULT, ReasonCode.MOTION_FAULT),
+        (MotionError("other"), ReasonCode.MOTION_FAULT, ReasonCode.MOTION_FAULT),
+        (CameraTimeout("no frame in 2 s"), ReasonCode.CAMERA_TIMEOUT, ReasonCode.CAMERA_TIMEOUT),
+        (CameraError("unplugged"), ReasonCode.BAD_CAPTURE, ReasonCode.BAD_CAPTURE),
+        (CaptureError("depth contains NaN"), ReasonCode.BAD_CAPTURE, ReasonCode.BAD_CAPTURE),
+    ],
+)
+def test_one_table_maps_each_step_error_to_its_reason(
+    exc: Exception, free: ReasonCode, latched: ReasonCode
+) -> None:
+    assert sq.failure_reason(exc, latched=False) is free
+    assert sq.failure_reason(exc, latched=True) is latched
+    assert isinstance(exc, sq.STEP_ERRORS)
+
+
+def test_step_failed_keeps_the_message_and_refuses_other_errors() -> None:
+    ev = sq.step_failed(CameraTimeout("no frame"), latched=False, can_park=True, context="view at -60 deg: ")
+    assert ev == sq.StepFailed(ReasonCode.CAMERA_TIMEOUT, "view at -60 deg: no frame", can_park=True)
+    with pytest.raises(TypeError, match="KeyError is not a cycle step failure"):
+        sq.failure_reason(KeyError("x"), latched=False)
+
+
+def test_a_bag_is_measured_only_in_execute_in_production() -> None:
+    ev = sq.check_permissives(State.IDLE, UnitMode.PRODUCTION, [], rig_homed=True)
+    assert ev == sq.StepFailed(
+        ReasonCode.ABORTED,
+        "bag arrived while the station is in Idle (Production mode); it was not measured",
+        can_park=False,
+    )
+    ev = sq.check_permissives(State.EXECUTE, UnitMode.MAINTENANCE, [], rig_homed=True)
+    assert isinstance(ev, sq.StepFailed) and "(Maintenance mode)" in ev.message
+    assert sq.check_permissives(
+        State.EXECUTE, UnitMode.PRODUCTION, [], rig_homed=False
+    ) == sq.PermissivesHeld(rig_homed=False)
+
+
+def test_permissives_name_what_is_open_except_what_the_cycle_does_itself() -> None:
+    later = [(Permissive.CONVEYOR_STOPPED, "running"), (Permissive.RIG_HOMED, "not homed")]
+    assert sq.check_permissives(
+        State.EXECUTE, UnitMode.PRODUCTION, later, rig_homed=False
+    ) == sq.PermissivesHeld(rig_homed=False)
+    ev = sq.check_permissives(
+        State.EXECUTE, UnitMode.PRODUCTION, [*later, (Permissive.GUARD_CLOSED, "open")], rig_homed=True
+    )
+    assert ev == sq.StepFailed(
+        ReasonCode.INTERLOCK, "interlocks open: guard_closed does not hold (open)", can_park=False
+    )
+
+
+def test_the_conveyor_wait_stops_on_a_stop_a_state_change_or_the_timeout() -> None:
+    running = Reading(False, "plc.conveyor_running = 1")
+    check = sq.check_conveyor
+    assert (
+        check(Reading(True, "stopped"), State.EXECUTE, timed_out=True, timeout_s=10) == sq.ConveyorStopped()
+    )
+    assert check(running, State.EXECUTE, timed_out=False, timeout_s=10) is None
+    assert check(running, State.HOLDING, timed_out=False, timeout_s=10) == sq.StepFailed(
+        ReasonCode.ABORTED, "station left Execute (Holding)", can_park=False
+    )
+    assert check(None, State.EXECUTE, timed_out=True, timeout_s=2.5) == sq.StepFailed(
+        ReasonCode.INTERLOCK,
+        "the PLC did not confirm the conveyor stopped within 2.5 s (no reading)",
+        can_park=False,
+    )
+
+
+def test_cycle_moves_need_execute_and_never_run_while_closing() -> None:
+    prod, ex = UnitMode.PRODUCTION, State.EXECUTE
+    sq.check_cycle_move(prod, ex, MoveKind.CAPTURE, closing=False)
+    with pytest.raises(IllegalMove, match="the station is shutting down: no new motion"):
+        sq.check_cycle_move(prod, ex, MoveKind.CAPTURE, closing=True)
+    with pytest.raises(IllegalMove, match="capture moves need state Execute, the station is in Holding"):
+        sq.check_cycle_move(prod, State.HOLDING, MoveKind.CAPTURE, closing=False)
+    # homing in a cycle: only what the unit mode allows (Production homes only in Resetting)
+    with pytest.raises(
+        IllegalMove, match="home moves are not allowed in state Execute in unit mode Production"
+    ):
+        sq.check_cycle_move(prod, ex, MoveKind.HOME, closing=False)
+    sq.check_cycle_move(UnitMode.MAINTENANCE, ex, MoveKind.HOME, closing=False)
