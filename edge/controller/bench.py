@@ -119,11 +119,11 @@ def bench_modbus(
         stop.set()
         proc.join(timeout=10)
     # The worker is busy while it prepares each view (during motion) and while it fuses them.
-    windows = [r.measure_wall for r in sim.station.reports if r.measure_wall is not None]
+    windows = [r.measure_wall for r in sim.station.cycle.reports if r.measure_wall is not None]
     windows += list(sim.station.measurer.busy_windows)
     # Start-up (the OPC UA server generating its key, the worker importing open3d) is not the
     # steady state a PLC lives with: count from the first bag's arrival on.
-    first = min((r.real_wall_start for r in sim.station.reports), default=0.0)
+    first = min((r.real_wall_start for r in sim.station.cycle.reports), default=0.0)
     samples = [(t, ms) for t, ms in samples if t >= first]
     lat = [ms for _, ms in samples]
     during = [ms for t, ms in samples if any(a <= t <= b for a, b in windows)]

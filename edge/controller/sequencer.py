@@ -1,8 +1,9 @@
 """One bag's cycle as a pure state machine: events in, commands out, transitions in one table.
 
-The asyncio shell (`edge.controller.station`) executes each command and feeds back the event that
-reports how it went; the sequencer does no I/O, no waiting and no logging, so every path through a
-cycle (faults included) is tested without sockets or clocks.  The cycle::
+The asyncio shell (`edge.controller.cycle`, run by `edge.controller.station`) executes each command
+and feeds back the event that reports how it went; the sequencer does no I/O, no waiting and no
+logging, so every path through a cycle (faults included) is tested without sockets or clocks.  The
+cycle::
 
     Ready --BagArrived--> Journalling arrival (a sequence number is taken at once, so a bag that
         arrives always ends with exactly one final record, even across a crash)

@@ -30,10 +30,11 @@ import numpy as np
 from edge.clock import Clock, MonotonicClock, VirtualClock, hold_time
 from edge.config import StationConfig
 from edge.controller import sequencer as sq
+from edge.controller.cycle import CycleReport
 from edge.controller.fault_plan import NO_FAULTS, FaultName, FaultPlan
 from edge.controller.journal import Journal, JournalDb, Record
 from edge.controller.measure import MeasureWorker
-from edge.controller.station import CycleReport, Station, catch_stop_signals, release_stop_signals
+from edge.controller.station import Station, catch_stop_signals, release_stop_signals
 from edge.errors import EdgeError
 from edge.fieldbus.factory import build_hub, sim_config
 from edge.fieldbus.gpio import make_pin_factory
@@ -406,7 +407,10 @@ class SimulatedStation:
     def state_dir(self) -> Path:
         return Path(self.cfg.station.state_dir)
 
-    async def _assemble(self) -> None:
+    async def assemble(self) -> Station:
+        """Build the station on the simulated plant, starting nothing (no sockets, no tasks).
+
+        `run` starts what this builds; tests drive the parts themselves (the plant, the station)."""
         cfg = self.cfg
         pins = make_pin_factory("mock")
         self.supervisor = build_supervisor(
@@ -439,6 +443,7 @@ class SimulatedStation:
             measurer=self.measurer,
             observer=self.observer,
         )
+        return self.station
 
     @property
     def modbus_port(self) -> int:
@@ -474,7 +479,7 @@ class SimulatedStation:
         await self.measurer.start()  # first: a missing or corrupt model stops here, naming the file
         try:
             self.state_dir.mkdir(parents=True, exist_ok=True)
-            await self._assemble()
+            await self.assemble()
         except BaseException:
             await self.measurer.aclose()
             raise

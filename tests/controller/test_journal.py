@@ -3,7 +3,6 @@ publish, unacknowledged results published again in order after a restart."""
 
 from __future__ import annotations
 
-import asyncio
 import json
 import sqlite3
 from pathlib import Path
@@ -12,21 +11,17 @@ import pytest
 from typer.testing import CliRunner
 
 from edge.cli import app
-from edge.clock import VirtualClock
 from edge.controller.cli import EVIDENCE_ABBREVIATIONS, dimension_cells, evidence_cell
 from edge.controller.journal import (
     HISTORY_KEYS,
     MIGRATIONS,
     SCHEMA_VERSION,
-    Journal,
     JournalDb,
     JournalError,
     Outcome,
     wire_sequence,
 )
-from edge.controller.station import ResultPublisher, to_result
-from edge.fieldbus.base import ResultAcknowledged
-from edge.fieldbus.sim import MemoryFieldbus
+from edge.controller.publisher import to_result
 from edge.results import DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
 
 OK = Outcome(
@@ -127,76 +122,6 @@ def test_a_corrupt_journal_file_is_a_clear_error(tmp_path: Path) -> None:
         JournalError, match=r"j.sqlite3: not a usable journal database \(file is not a database\)"
     ):
         JournalDb(bad)
-
-
-async def _publisher(tmp_path: Path) -> tuple[Journal, MemoryFieldbus, ResultPublisher, asyncio.Task[None]]:
-    journal = Journal(tmp_path / "j.sqlite3")
-    await journal.open()
-    bus = MemoryFieldbus()
-    pub = ResultPublisher(journal, bus, VirtualClock())
-    await pub.load()
-    return journal, bus, pub, asyncio.ensure_future(pub.run())
-
-
-async def _settle() -> None:
-    for _ in range(50):
-        await asyncio.sleep(0)
-    await asyncio.sleep(0.05)
-
-
-@pytest.mark.anyio
-async def test_unacknowledged_results_are_published_again_in_order_after_a_restart(tmp_path: Path) -> None:
-    # Run 1: three results journalled; the PLC acknowledges only the first before the crash.
-    db = JournalDb(tmp_path / "j.sqlite3")
-    seqs = [db.record_arrival() for _ in range(3)]
-    for s in seqs:
-        db.finalise(s, OK)
-    db.mark_acked(seqs[0])
-    db._db.close()
-
-    journal, bus, pub, task = await _publisher(tmp_path)
-    try:
-        await _settle()
-        assert [r.sequence for r in bus.results] == [seqs[1]]  # one shown at a time, oldest first
-        bus.inject(ResultAcknowledged(wire_sequence(seqs[1]), "test"))
-        pub.ack(wire_sequence(seqs[1]))
-        await _settle()
-        assert [r.sequence for r in bus.results] == [seqs[1], seqs[2]]
-        bus.inject(ResultAcknowledged(wire_sequence(seqs[2]), "test"))
-        pub.ack(wire_sequence(seqs[2]))
-        await _settle()
-        assert await journal.unacked() == [] and pub.pending == 0
-        records = await journal.history()
-        assert all(r.published_at and r.acked for r in records[1:])
-    finally:
-        task.cancel()
-        await journal.aclose()
-
-
-@pytest.mark.anyio
-async def test_a_crash_between_journal_and_publish_still_publishes_the_result(tmp_path: Path) -> None:
-    db = JournalDb(tmp_path / "j.sqlite3")
-    s = db.record_arrival()
-    db.finalise(s, Outcome(ResultStatus.REJECTED, ReasonCode.BAG_PARTIAL, "cut off at the image edge"))
-    db._db.close()  # died before the publisher saw it
-
-    journal, bus, pub, task = await _publisher(tmp_path)
-    try:
-        await _settle()
-        assert len(bus.results) == 1
-        shown = bus.results[0]
-        assert (
-            shown.sequence == s
-            and shown.status is ResultStatus.REJECTED
-            and shown.reason is ReasonCode.BAG_PARTIAL
-        )
-        assert (await journal.get(s)).published_at is not None  # type: ignore[union-attr]
-        pub.ack(12345)  # a stale ack changes nothing
-        await _settle()
-        assert pub.pending == 1
-    finally:
-        task.cancel()
-        await journal.aclose()
 
 
 def _journal_with_records(tmp_path: Path) -> Path:

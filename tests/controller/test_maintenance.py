@@ -6,14 +6,17 @@ from __future__ import annotations
 import asyncio
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from edge.config import StationConfig
+from edge.controller.errors import StationError
+from edge.controller.maintenance import maintenance_refusal, parse_unit_mode
 from edge.controller.sim_station import SimulatedStation
-from edge.controller.station import StationError
 from edge.fieldbus.base import PeerHeartbeat, PeerSignal
-from edge.packml import Command, State, UnitMode
+from edge.packml import Command, MoveKind, State, UnitMode
+from edge.safety.interlock import Permissive
 from edge.vision.capture import read_capture
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]
@@ -24,7 +27,7 @@ async def sim(tmp_path: Path) -> AsyncIterator[SimulatedStation]:
     s = SimulatedStation(
         StationConfig(), bags=None, time_scale=0.0, state_dir=tmp_path, measure_worker="thread"
     )
-    await s._assemble()  # the real station on the simulated plant; no sockets (the hub is not started)
+    await s.assemble()  # the real station on the simulated plant; no sockets (the hub is not started)
     s.plant.publish()
     tasks = [asyncio.ensure_future(s.plant.run())]
 
@@ -58,13 +61,13 @@ async def _until(sim: SimulatedStation, state: State) -> None:
 async def test_moves_need_maintenance_mode_and_the_interlocks(sim: SimulatedStation, tmp_path: Path) -> None:
     st = sim.station
     with pytest.raises(StationError, match="jog needs unit mode Maintenance"):
-        await st.jog(-30.0)
-    st.set_unit_mode("maintenance")
+        await st.maintenance.jog(-30.0)
+    st.maintenance.set_unit_mode("maintenance")
     assert await st.command(Command.RESET)
     await _until(sim, State.IDLE)  # Resetting homed the rig
     assert st.rig.homed
 
-    assert await st.jog(-30.0) == pytest.approx(-30.0, abs=0.3)
+    assert await st.maintenance.jog(-30.0) == pytest.approx(-30.0, abs=0.3)
     status = st.status()
     assert status["state"] == "Idle" and status["unit_mode"] == "Maintenance" and status["rig"]["homed"]
     assert status["interlocks"]["guard_closed"] and status["fault"] is None
@@ -72,19 +75,19 @@ async def test_moves_need_maintenance_mode_and_the_interlocks(sim: SimulatedStat
     sim.plant.guard_closed = False
     await sim.clock.sleep(0.2)
     with pytest.raises(StationError, match=r"jog refused: guard_closed does not hold"):
-        await st.jog(10.0)
+        await st.maintenance.jog(10.0)
     assert st.rig.rail.position_deg == pytest.approx(-30.0, abs=0.3)  # nothing moved
     sim.plant.guard_closed = True
     await sim.clock.sleep(0.2)
 
     await sim.conveyor.next_bag()
-    out = await st.capture(tmp_path / "cap")
+    out = await st.maintenance.capture(tmp_path / "cap")
     cap = read_capture(out)
     assert [f.angle_deg for f in cap.frames] == [-60.0, 0.0, 60.0]
     assert all(f.camera_to_world is not None for f in cap.frames)
 
     with pytest.raises(StationError, match="unit mode 'turbo' is not one of"):
-        st.set_unit_mode("turbo")
+        st.maintenance.set_unit_mode("turbo")
     assert st.machine.mode is UnitMode.MAINTENANCE
 
 
@@ -93,10 +96,10 @@ async def test_reset_reports_the_fault_it_cleared(sim: SimulatedStation) -> None
     sim.plant.estop_healthy = False
     await sim.clock.sleep(0.2)
     with pytest.raises(StationError, match="reset refused: estop_healthy does not hold"):
-        await st.reset()
+        await st.maintenance.reset()
     sim.plant.estop_healthy = True
     await sim.clock.sleep(0.2)
-    cleared = await st.reset()
+    cleared = await st.maintenance.reset()
     assert cleared is not None and "ESTOP_CHAIN_OPEN" in cleared
     assert st.status()["fault"] is None
 
@@ -141,3 +144,49 @@ async def test_the_cli_reaches_the_station_over_its_control_socket(sim: Simulate
         await client.call("jog", angle_deg=-20.0)
     await client.call("set_unit_mode", mode="maintenance")
     assert sim.station.machine.mode is UnitMode.MAINTENANCE
+
+
+# -- the decision, pure ---------------------------------------------------------------------------
+
+
+def _refusal(
+    mode: UnitMode, state: State, kind: MoveKind, busy: bool = False, missing: Any = ()
+) -> str | None:
+    return maintenance_refusal(mode, state, kind, busy=busy, missing=lambda: list(missing))
+
+
+def test_maintenance_moves_need_the_mode_an_idle_rig_the_state_and_the_interlocks() -> None:
+    M, P = UnitMode.MAINTENANCE, UnitMode.PRODUCTION
+    assert _refusal(M, State.IDLE, MoveKind.JOG) is None
+    assert (
+        _refusal(P, State.IDLE, MoveKind.JOG)
+        == "jog needs unit mode Maintenance (the station is in Production)"
+    )
+    assert _refusal(M, State.IDLE, MoveKind.HOME, busy=True) == "home refused: the rig is busy"
+    assert _refusal(M, State.STOPPED, MoveKind.JOG) == (
+        "jog moves are not allowed in state Stopped in unit mode Maintenance (allowed in: Idle, Execute)"
+    )
+    open_guard = [(Permissive.GUARD_CLOSED, "open"), (Permissive.ESTOP_HEALTHY, "chain open")]
+    assert _refusal(M, State.IDLE, MoveKind.JOG, missing=open_guard) == (
+        "jog refused: guard_closed does not hold (open); estop_healthy does not hold (chain open)"
+    )
+
+
+def test_the_interlocks_are_read_only_when_everything_else_allows_the_move() -> None:
+    asked: list[int] = []
+
+    def missing() -> list[tuple[Permissive, str]]:
+        asked.append(1)
+        return []
+
+    assert maintenance_refusal(UnitMode.PRODUCTION, State.IDLE, MoveKind.JOG, busy=False, missing=missing)
+    assert asked == []
+
+
+def test_unit_modes_by_name_or_number() -> None:
+    assert parse_unit_mode("Maintenance") is UnitMode.MAINTENANCE
+    assert parse_unit_mode(3) == 3  # numbers are checked by the PackML machine
+    with pytest.raises(
+        StationError, match=r"^unit mode 'turbo' is not one of production, maintenance, manual$"
+    ):
+        parse_unit_mode("turbo")

@@ -1,0 +1,171 @@
+"""PackML in the station: commands applied in order, and each acting state's work carried out.
+
+What each acting state does is the table `edge.packml.ACTING_WORK`; here is only how (home the rig,
+stop it, trip it, reset the interlock latch, wait for the bag under way).  A work that fails aborts
+(`edge.packml.on_work_failed`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import Awaitable, Callable
+
+from edge.clock import Clock
+from edge.controller.sequencer import CycleSequencer
+from edge.faults import FaultCode
+from edge.log import get_logger
+from edge.motion.base import Rig
+from edge.motion.errors import MotionRefused
+from edge.packml import (
+    ACTING_WORK,
+    Command,
+    IllegalCommand,
+    MoveKind,
+    PackMLMachine,
+    State,
+    Work,
+    check_move,
+    on_work_failed,
+)
+from edge.safety.supervisor import SafetySupervisor
+
+log = get_logger("station")
+
+
+async def trip_rig(rig: Rig, why: str) -> None:
+    """Halt and de-energise every axis at once (each one even if another's trip fails)."""
+    for axis in rig.axes:
+        try:
+            await axis.trip(FaultCode.NONE, why)
+        except Exception as exc:  # every axis gets its stop even if one fails
+            log.error("rig_stop_failed", axis=axis.name, error=str(exc))
+
+
+class PackMLRunner:
+    """Feeds commands to the pure `PackMLMachine` and runs the acting states' work."""
+
+    def __init__(
+        self,
+        *,
+        machine: PackMLMachine,
+        sequencer: CycleSequencer,
+        supervisor: SafetySupervisor,
+        rig: Rig,
+        clock: Clock,
+    ) -> None:
+        self.machine = machine
+        self.sequencer = sequencer
+        self.supervisor = supervisor
+        self.rig = rig
+        self.clock = clock
+        self._commands: asyncio.Queue[tuple[Command, str]] = asyncio.Queue()
+        self.acting: asyncio.Task[None] | None = None
+
+    def __repr__(self) -> str:
+        return f"<PackMLRunner {self.machine!r} queued={self._commands.qsize()}>"
+
+    def submit(self, cmd: Command, source: str) -> None:
+        """Queue a command from the buses; `run` applies them in order."""
+        self._commands.put_nowait((cmd, source))
+
+    async def run(self) -> None:
+        while True:
+            cmd, source = await self._commands.get()
+            self.apply(cmd, source)
+
+    def apply(self, cmd: Command, source: str) -> bool:
+        """Apply ``cmd`` now and start the work of the state it leads to; returns whether it was legal."""
+        before = self.machine.state
+        try:
+            tr = self.machine.command(cmd)
+        except IllegalCommand as exc:
+            log.warning("command_refused", command=cmd.name, source=source, reason=str(exc))
+            return False
+        log.info("packml_state", state=tr.target.name, previous=before.name, command=cmd.name, source=source)
+        self._enter(tr.target)
+        return True
+
+    def _enter(self, state: State) -> None:
+        work = ACTING_WORK.get(state)
+        if work is None:  # a wait state, or Execute (whose work is the cycle)
+            return
+        previous = self.acting
+        self.acting = asyncio.ensure_future(self._act(state, self._work()[work], previous))
+        self.acting.set_name(f"packml {state.name.lower()}")
+
+    async def _act(
+        self, state: State, work: Callable[[], Awaitable[bool]], previous: asyncio.Task[None] | None
+    ) -> None:
+        if previous is not None and not previous.done():
+            previous.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await previous
+        try:
+            done = await work()
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            log.error("packml_work_failed", state=state.name, error=f"{type(exc).__name__}: {exc}")
+            done = False
+        if self.machine.state is not state:
+            return
+        if done:
+            tr = self.machine.state_complete()
+            log.info("packml_state", state=tr.target.name, previous=state.name, command="StateComplete")
+            self._enter(tr.target)
+        elif (then := on_work_failed(state)) is not None:
+            self.apply(then, "station")
+
+    def _work(self) -> dict[Work, Callable[[], Awaitable[bool]]]:
+        """How the shell does each kind of acting-state work (`edge.packml.ACTING_WORK`)."""
+        return {
+            Work.NOTHING: self._nothing,
+            Work.RESET_AND_HOME: self._resetting,
+            Work.STOP_RIG: self._stopping,
+            Work.TRIP_RIG: self._aborting,
+            Work.CLEAR_LATCH: self._clearing,
+            Work.FINISH_CYCLE: self._until_cycle_idle,
+        }
+
+    async def _nothing(self) -> bool:
+        return True
+
+    async def _resetting(self) -> bool:
+        """Reset: clear the latch (refused while its cause is present), then home the rig."""
+        try:
+            await self.supervisor.reset()
+        except MotionRefused as exc:
+            log.warning("reset_refused", reason=str(exc))
+            return False
+        check_move(self.machine.mode, self.machine.state, MoveKind.HOME)
+        log.info("homing_for_reset")
+        await self.rig.rail.home()
+        if self.rig.lift is not None:
+            await self.rig.lift.home()
+        return True
+
+    async def _stopping(self) -> bool:
+        await self.rig.stop()
+        await self._until_cycle_idle()
+        return True
+
+    async def _aborting(self) -> bool:
+        await trip_rig(self.rig, "PackML Abort")
+        return True
+
+    async def _clearing(self) -> bool:
+        try:
+            await self.supervisor.reset()
+        except MotionRefused as exc:
+            log.warning("clear_refused", reason=str(exc))
+            return False
+        return True
+
+    async def _until_cycle_idle(self) -> bool:
+        while self.sequencer.busy:
+            await self.clock.sleep(0.05)
+        return True
+
+
+__all__ = ["PackMLRunner", "trip_rig"]
