@@ -16,15 +16,11 @@ import edge
 EDGE = Path(edge.__file__).parent
 
 #: The rooms; each one's CLI and bench are doors (CLI commands) and may know `StationConfig`.
-SUBSYSTEMS = ("vision", "fieldbus", "motion", "safety", "calibration", "maintenance")
+SUBSYSTEMS = ("vision", "fieldbus", "gpio", "motion", "safety", "calibration", "maintenance")
 DOORS = ("cli.py", "bench.py")
 
 #: Circles another change of issue 14 removes; that change deletes its entry here.
-KNOWN_CYCLES: dict[frozenset[str], str] = {
-    # Station starts the control channel with a lazy import of StationControl, which drives the
-    # Station; carving up edge/controller/station.py (issue 14 item 1) removes it.
-    frozenset({"edge.controller.control", "edge.controller.station"}): "issue 14 item 1",
-}
+KNOWN_CYCLES: dict[frozenset[str], str] = {}  # none: a cycle a change cannot avoid is listed here, with why
 
 
 @dataclass(frozen=True)
