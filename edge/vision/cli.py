@@ -202,7 +202,8 @@ def bench_accuracy_cmd(
     and per evidence kind; how well the uncertainty is calibrated; and the real clouds."""
     from edge.config import load_config
     from edge.log import configure_logging
-    from edge.vision.bench import PAPER, REALDATA_DIR, TARGET, bench_accuracy, bench_real, format_accuracy
+    from edge.vision.bench import PAPER, TARGET, bench_accuracy, format_accuracy
+    from edge.vision.bench_real import REALDATA_DIR, bench_real
 
     layout = _parse_angles(angles)
     try:

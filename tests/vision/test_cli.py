@@ -101,7 +101,7 @@ def test_bench_accuracy_json_on_a_tiny_set() -> None:
 
 
 def test_capture_import_of_a_real_cloud_then_measure(tmp_path: Path) -> None:
-    from edge.vision.bench import REALDATA_DIR
+    from edge.vision.bench_real import REALDATA_DIR
 
     out = tmp_path / "box"
     r = runner.invoke(

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from edge.vision.bench import REAL_TOLERANCE, REALDATA_DIR, bench_real
+from edge.vision.bench_real import REAL_TOLERANCE, REALDATA_DIR, bench_real
 from edge.vision.box_reference import top_face_reference, world_points
 from edge.vision.recordings.importer import ImportRequest, import_capture
 
@@ -85,7 +85,7 @@ def test_the_small_object_beside_the_cut_box_is_not_published_either(tmp_path: P
     # Placed under the object nearest the view's middle instead of the largest one in view, example_3
     # shows a whole object under the station's size limits: rejected, whatever the point count.
     from edge.config import config_from_dict, measure_settings
-    from edge.vision.bench import real_station_config
+    from edge.vision.bench_real import real_station_config
     from edge.vision.pipeline import measure_capture
 
     cap = import_capture(
