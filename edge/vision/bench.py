@@ -264,24 +264,23 @@ def gate_sweep(measurable: list[CaseResult]) -> list[dict[str, Any]]:
     return rows
 
 
-def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[str, Any]:
-    """Figures on the bags published ok: overall, per orientation, per range band and per evidence
-    kind; how well the uncertainty is calibrated (on every bag with one, gated or not); the yield."""
-    measurable = [r for r in results if not r.case.cut]
-    cut = [r for r in results if r.case.cut]
-    ok = [r for r in measurable if r.status == "ok"]
+def _per_dim(rs: list[CaseResult]) -> dict[str, Any]:
+    return {d: dimension_stats([(float(r.truth[f"{d}_mm"]), r.measured[d]) for r in rs]) for d in DIMS}
+
+
+def _groups(ok: list[CaseResult]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Figures overall and per orientation; and per range band."""
     groups: dict[str, list[CaseResult]] = {"all": ok}
     for r in ok:
         groups.setdefault(orientation_of(float(r.truth["yaw_deg"])), []).append(r)
     bands: dict[str, list[CaseResult]] = {band_of(lo): [] for lo, _ in RANGE_BANDS_M}
     for r in ok:
         bands.setdefault(band_of(float(r.truth["radius_m"])), []).append(r)
+    return {g: _per_dim(rs) for g, rs in groups.items()}, {b: _per_dim(rs) for b, rs in bands.items() if rs}
 
-    def per_dim(rs: list[CaseResult]) -> dict[str, Any]:
-        return {d: dimension_stats([(float(r.truth[f"{d}_mm"]), r.measured[d]) for r in rs]) for d in DIMS}
 
-    stats = {g: per_dim(rs) for g, rs in groups.items()}
-    band_stats = {b: per_dim(rs) for b, rs in bands.items() if rs}
+def _by_evidence(ok: list[CaseResult]) -> dict[str, dict[str, Any]]:
+    """Figures per evidence kind of each dimension."""
     by_evidence: dict[str, dict[str, Any]] = {}
     for kind in (Evidence.SEEN_FACE, Evidence.FREE_SPACE, Evidence.MODEL):
         cell: dict[str, Any] = {}
@@ -295,28 +294,52 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
                 cell[d] = dimension_stats(pairs)
         if cell:
             by_evidence[kind.slug] = cell
-    # Calibration: every bag measured, published or rejected as low_confidence (the gate must not hide
-    # how good the uncertainty is).
-    calibration = {
-        d: calibration_stats(
-            [
-                (r.estimate[d] - float(r.truth[f"{d}_mm"]), getattr(r.quality, d).uncertainty_mm)
-                for r in measurable
-                if r.quality is not None and r.estimate
-            ]
-        )
-        for d in DIMS
+    return by_evidence
+
+
+def _calibration(rs: list[CaseResult], published: bool) -> dict[str, dict[str, float]]:
+    """Residuals within 1σ and 2σ of the σ published with them: of the published sizes, or (not
+    ``published``) of every estimate, gated or not (the gate must not hide how good σ is)."""
+    out = {}
+    for d in DIMS:
+        rows = [
+            (
+                (r.measured if published else r.estimate)[d] - float(r.truth[f"{d}_mm"]),
+                getattr(r.quality, d).uncertainty_mm,
+            )
+            for r in rs
+            if r.quality is not None and (published or r.estimate)
+        ]
+        out[d] = calibration_stats(rows)
+    return out
+
+
+def _case_row(r: CaseResult) -> dict[str, Any]:
+    return {
+        "name": r.case.name,
+        "status": r.status,
+        "reason": r.reason,
+        "orientation": orientation_of(float(r.truth["yaw_deg"])),
+        "radius_m": round(float(r.truth["radius_m"]), 3),
+        **{f"true_{d}_mm": round(float(r.truth[f"{d}_mm"]), 2) for d in DIMS},
+        **{f"{d}_mm": round(r.measured[d], 2) for d in r.measured},
+        **(
+            {f"estimate_{d}_mm": round(r.estimate[d], 2) for d in r.estimate}
+            if r.estimate and not r.measured
+            else {}
+        ),
+        **(r.quality.as_json() if r.quality is not None else {}),
     }
-    calibration_published = {
-        d: calibration_stats(
-            [
-                (r.measured[d] - float(r.truth[f"{d}_mm"]), getattr(r.quality, d).uncertainty_mm)
-                for r in ok
-                if r.quality is not None
-            ]
-        )
-        for d in DIMS
-    }
+
+
+def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[str, Any]:
+    """Figures on the bags published ok: overall, per orientation, per range band and per evidence
+    kind; how well the uncertainty is calibrated (on every bag with one, gated or not); the yield."""
+    measurable = [r for r in results if not r.case.cut]
+    cut = [r for r in results if r.case.cut]
+    ok = [r for r in measurable if r.status == "ok"]
+    stats, band_stats = _groups(ok)
+    calibration = _calibration(measurable, published=False)
     calibrated = all(
         c.get("n", 0) > 0
         and TARGET_WITHIN_1_SIGMA[0] <= c["within_1_sigma"] <= TARGET_WITHIN_1_SIGMA[1]
@@ -345,9 +368,9 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
         "stats": stats,
         "bands": band_stats,
         "bands_meet_target": bands_met,
-        "by_evidence": by_evidence,
+        "by_evidence": _by_evidence(ok),
         "calibration": calibration,
-        "calibration_published": calibration_published,
+        "calibration_published": _calibration(ok, published=True),
         "calibration_meets_target": calibrated,
         "gate_sweep": gate_sweep(measurable),
         "paper": PAPER,
@@ -358,24 +381,7 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
         and not wrongly_rejected
         and not cut_accepted,
         "median_ms_total": statistics.median(r.total_ms for r in results) if results else 0.0,
-        "per_case": [
-            {
-                "name": r.case.name,
-                "status": r.status,
-                "reason": r.reason,
-                "orientation": orientation_of(float(r.truth["yaw_deg"])),
-                "radius_m": round(float(r.truth["radius_m"]), 3),
-                **{f"true_{d}_mm": round(float(r.truth[f"{d}_mm"]), 2) for d in DIMS},
-                **{f"{d}_mm": round(r.measured[d], 2) for d in r.measured},
-                **(
-                    {f"estimate_{d}_mm": round(r.estimate[d], 2) for d in r.estimate}
-                    if r.estimate and not r.measured
-                    else {}
-                ),
-                **(r.quality.as_json() if r.quality is not None else {}),
-            }
-            for r in results
-        ],
+        "per_case": [_case_row(r) for r in results],
     }
 
 
