@@ -12,7 +12,7 @@ from edge.config import StationConfig, measure_settings
 from edge.controller.measure import MeasureError, MeasureWorker
 from edge.results import DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
 from edge.vision.capture import Capture, read_capture
-from edge.vision.detector.infer import DetectorModelError
+from edge.vision.detector.decode import DetectorModelError
 from edge.vision.pipeline import measure_capture
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]

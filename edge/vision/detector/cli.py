@@ -13,7 +13,8 @@ import typer
 
 from edge.errors import EdgeError
 from edge.log import configure_logging
-from edge.vision.detector.infer import Detection, DetectorROI
+from edge.vision.detector.decode import Detection
+from edge.vision.detector.infer import DetectorROI
 from edge.vision.render import colorize_depth
 
 BOX_COLOURS_BGR = {"bag": (255, 255, 255), "bag_partial": (0, 0, 255)}

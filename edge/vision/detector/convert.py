@@ -29,7 +29,7 @@ from onnx import numpy_helper
 from torch import nn
 
 from edge.errors import EdgeError
-from edge.vision.detector.infer import METADATA_KEY, ModelSpec
+from edge.vision.detector.decode import METADATA_KEY, ModelSpec
 from edge.vision.detector.model import YoloFastestV2
 
 CONVERT_TOLERANCE = 1e-4  # largest difference from ONNX Runtime allowed in any activated output (0..1)

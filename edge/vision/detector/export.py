@@ -18,7 +18,8 @@ import torch
 from numpy.typing import NDArray
 
 from edge.errors import EdgeError
-from edge.vision.detector.infer import DEFAULT_MODEL_NAME, METADATA_KEY, SOURCE_KEY, ModelSpec, nchwc_path
+from edge.vision.detector.decode import METADATA_KEY, ModelSpec
+from edge.vision.detector.infer import DEFAULT_MODEL_NAME, SOURCE_KEY, nchwc_path
 from edge.vision.detector.model import YoloFastestV2
 from edge.vision.detector.nchwc import build_nchwc_graph
 from edge.vision.detector.spec import CLASSES, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX, INPUT_SIZE_PX, STRIDES

@@ -14,11 +14,9 @@ multiply-adds on zeros make it the slower of the two).
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import platform
 import threading
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -30,238 +28,27 @@ from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.vision.capture import Intrinsics
 from edge.vision.config import DetectorGraph
-from edge.vision.detector.spec import Letterbox, depth_to_input, letterbox_for, rgb_to_input
+from edge.vision.detector.decode import (
+    METADATA_KEY,
+    Detection,
+    DetectorModelError,
+    ModelSpec,
+    postprocess,
+)
+from edge.vision.detector.spec import depth_to_input, letterbox_for, rgb_to_input
 from edge.vision.frames import PixelBox
 from edge.vision.pose import Mat4
 
 log = get_logger("vision.detector")
 
 DEFAULT_MODEL_NAME = "bag_yolofastestv2.onnx"
-METADATA_KEY = "edge_detector"
 SOURCE_KEY = "edge_detector_plain_sha256"  # in an NCHWc graph: the plain file it was built with
 GRAPH_CHOICES: tuple[str, ...] = get_args(DetectorGraph)
 BLOCKED_KERNEL_MACHINES = frozenset({"x86_64", "amd64"})
 
 
-class DetectorModelError(EdgeError, RuntimeError):
-    """The detector's model file is missing, corrupt or does not match what inference expects."""
-
-
 class DetectorInputError(EdgeError, ValueError):
     """A depth image handed to the detector is unusable."""
-
-
-@dataclass(frozen=True)
-class Detection:
-    """One detected box in image pixels (x right, y down, x1/y1 exclusive edges) with its score."""
-
-    label: str
-    score: float
-    x0: float
-    y0: float
-    x1: float
-    y1: float
-
-    def as_dict(self) -> dict[str, float | str]:
-        return {
-            "label": self.label,
-            "score": round(self.score, 4),
-            "x0": round(self.x0, 1),
-            "y0": round(self.y0, 1),
-            "x1": round(self.x1, 1),
-            "y1": round(self.y1, 1),
-        }
-
-
-@dataclass(frozen=True)
-class ModelSpec:
-    """What decoding a model's output needs; read from the ONNX metadata."""
-
-    classes: tuple[str, ...]
-    input_size_px: int
-    strides: tuple[int, ...]
-    anchors_px: NDArray[np.float32]  # (levels, anchors, 2) as w, h in input pixels
-    image_width_px: int
-    image_height_px: int
-
-    @property
-    def training_aspect(self) -> tuple[int, int]:
-        """The training views' (width, height): other aspect ratios are letterboxed to it."""
-        return (self.image_width_px, self.image_height_px)
-
-    @property
-    def anchors_per_level(self) -> int:
-        return int(self.anchors_px.shape[1])
-
-    def output_channels(self) -> int:
-        return 5 * self.anchors_per_level + len(self.classes)
-
-    def to_json(self) -> str:
-        return json.dumps(
-            {
-                "classes": list(self.classes),
-                "input_size_px": self.input_size_px,
-                "strides": list(self.strides),
-                "anchors_px": np.round(self.anchors_px.astype(np.float64), 3).tolist(),
-                "image_width_px": self.image_width_px,
-                "image_height_px": self.image_height_px,
-            }
-        )
-
-    @classmethod
-    def from_json(cls, text: str, where: str) -> ModelSpec:
-        try:
-            raw = json.loads(text)
-            classes = tuple(str(c) for c in raw["classes"])
-            strides = tuple(int(s) for s in raw["strides"])
-            anchors = np.asarray(raw["anchors_px"], dtype=np.float32)
-            spec = cls(
-                classes=classes,
-                input_size_px=int(raw["input_size_px"]),
-                strides=strides,
-                anchors_px=anchors,
-                image_width_px=int(raw["image_width_px"]),
-                image_height_px=int(raw["image_height_px"]),
-            )
-        except (ValueError, KeyError, TypeError) as exc:
-            raise DetectorModelError(f"{where}: metadata {METADATA_KEY!r} is malformed ({exc})") from None
-        if not classes or anchors.ndim != 3 or anchors.shape[0] != len(strides) or anchors.shape[2] != 2:
-            raise DetectorModelError(
-                f"{where}: metadata {METADATA_KEY!r} needs one (anchors, 2) table per stride, "
-                f"got anchors of shape {anchors.shape} for strides {strides}"
-            )
-        if np.any(anchors <= 0) or any(spec.input_size_px % s for s in strides):
-            raise DetectorModelError(
-                f"{where}: metadata {METADATA_KEY!r} has non-positive anchors or bad strides"
-            )
-        return spec
-
-
-def _decode_level(
-    out: NDArray[np.float32], anchors_px: NDArray[np.float32], stride: int, num_classes: int
-) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
-    """Boxes (x0, y0, x1, y1 in input px), scores and class ids of every anchor of one level.
-
-    ``out`` is one activated NHWC map (H, W, 4·A + A + C): per anchor tx, ty, tw, th in 0..1, then
-    A objectness values, then C class probabilities shared by the cell's anchors.
-    """
-    h, w, _ = out.shape
-    a = anchors_px.shape[0]
-    reg = out[:, :, : 4 * a].reshape(h, w, a, 4)
-    obj = out[:, :, 4 * a : 5 * a]
-    cls = out[:, :, 5 * a : 5 * a + num_classes]
-    gy, gx = np.meshgrid(np.arange(h, dtype=np.float32), np.arange(w, dtype=np.float32), indexing="ij")
-    cx = (reg[..., 0] * 2.0 - 0.5 + gx[..., None]) * stride
-    cy = (reg[..., 1] * 2.0 - 0.5 + gy[..., None]) * stride
-    bw = (reg[..., 2] * 2.0) ** 2 * anchors_px[:, 0]
-    bh = (reg[..., 3] * 2.0) ** 2 * anchors_px[:, 1]
-    class_id = np.argmax(cls, axis=-1)
-    class_prob = np.take_along_axis(cls, class_id[..., None], axis=-1)
-    scores = obj * class_prob  # (h, w, a)
-    boxes = np.stack((cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2), axis=-1)
-    ids = np.broadcast_to(class_id[..., None], (h, w, a))
-    return (
-        boxes.reshape(-1, 4).astype(np.float32),
-        scores.reshape(-1).astype(np.float32),
-        ids.reshape(-1).astype(np.int64),
-    )
-
-
-def decode_outputs(
-    outputs: list[NDArray[np.float32]], spec: ModelSpec
-) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
-    """Decode every level's map (batch 1, any order: matched to strides by grid size) into candidates."""
-    by_grid: dict[int, NDArray[np.float32]] = {}
-    for out in outputs:
-        arr = out[0] if out.ndim == 4 else out
-        by_grid[int(arr.shape[0])] = arr
-    all_boxes, all_scores, all_ids = [], [], []
-    for level, stride in enumerate(spec.strides):
-        grid = spec.input_size_px // stride
-        if grid not in by_grid:
-            raise DetectorModelError(f"no output with a {grid}×{grid} grid for stride {stride}")
-        b, s, i = _decode_level(by_grid[grid], spec.anchors_px[level], stride, len(spec.classes))
-        all_boxes.append(b)
-        all_scores.append(s)
-        all_ids.append(i)
-    return (
-        np.concatenate(all_boxes).astype(np.float32),
-        np.concatenate(all_scores).astype(np.float32),
-        np.concatenate(all_ids),
-    )
-
-
-def box_iou(box: NDArray[np.floating], boxes: NDArray[np.floating]) -> NDArray[np.float64]:
-    """IoU of one x0,y0,x1,y1 box against an (N, 4) array of them."""
-    ix0 = np.maximum(box[0], boxes[:, 0])
-    iy0 = np.maximum(box[1], boxes[:, 1])
-    ix1 = np.minimum(box[2], boxes[:, 2])
-    iy1 = np.minimum(box[3], boxes[:, 3])
-    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    union = area + areas - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0).astype(np.float64)
-
-
-def nms(
-    boxes: NDArray[np.floating],
-    scores: NDArray[np.floating],
-    class_ids: NDArray[np.integer],
-    iou_threshold: float,
-) -> NDArray[np.int64]:
-    """Class-aware greedy non-maximum suppression; indices of the kept boxes, best score first."""
-    order = np.argsort(-np.asarray(scores), kind="stable")
-    keep: list[int] = []
-    while order.size:
-        i = int(order[0])
-        keep.append(i)
-        rest = order[1:]
-        same = class_ids[rest] == class_ids[i]
-        overlap = box_iou(boxes[i], boxes[rest]) > iou_threshold
-        order = rest[~(same & overlap)]
-    return np.asarray(keep, dtype=np.int64)
-
-
-def postprocess(
-    outputs: list[NDArray[np.float32]],
-    spec: ModelSpec,
-    image_shape: tuple[int, int],
-    score_threshold: float,
-    nms_iou: float,
-    max_detections: int = 20,
-    max_candidates: int = 300,
-    letterbox: Letterbox | None = None,
-) -> list[Detection]:
-    """Decode, threshold, NMS, and map boxes from the square input back to the (H, W) image.
-
-    The input was the image letterboxed to the model's training aspect ratio (`letterbox_for`, unless
-    ``letterbox`` says otherwise): the boxes are scaled back and the padding taken off, then clipped
-    to the image."""
-    boxes, scores, ids = decode_outputs(outputs, spec)
-    mask = scores >= score_threshold
-    boxes, scores, ids = boxes[mask], scores[mask], ids[mask]
-    if scores.size == 0:
-        return []
-    if scores.size > max_candidates:  # bounds NMS time when a low threshold lets most anchors through
-        top = np.argsort(-scores, kind="stable")[:max_candidates]
-        boxes, scores, ids = boxes[top], scores[top], ids[top]
-    h, w = image_shape
-    if letterbox is None:
-        letterbox = letterbox_for(w, h, spec.training_aspect)
-    boxes = letterbox.boxes_from_input(boxes, spec.input_size_px)
-    keep = nms(boxes, scores, ids, nms_iou)[:max_detections]
-    return [
-        Detection(
-            label=spec.classes[int(ids[k])],
-            score=float(scores[k]),
-            x0=float(boxes[k, 0]),
-            y0=float(boxes[k, 1]),
-            x1=float(boxes[k, 2]),
-            y1=float(boxes[k, 3]),
-        )
-        for k in keep
-    ]
 
 
 _SESSIONS: dict[tuple[str, int, int, int], Any] = {}

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from edge.vision.detector.infer import box_iou
+from edge.vision.detector.decode import box_iou
 
 
 def average_precision(recall: NDArray[np.floating], precision: NDArray[np.floating]) -> float:

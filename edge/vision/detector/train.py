@@ -30,8 +30,9 @@ from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.vision.detector.anchors import kmeans_anchors, mean_best_iou, split_levels
 from edge.vision.detector.dataset import Sample, load_rgb, read_split, render_sim_dataset
+from edge.vision.detector.decode import postprocess
 from edge.vision.detector.export import export_onnx, model_spec
-from edge.vision.detector.infer import nchwc_path, postprocess
+from edge.vision.detector.infer import nchwc_path
 from edge.vision.detector.metrics import mean_ap
 from edge.vision.detector.model import YoloFastestV2, count_parameters
 from edge.vision.detector.spec import (

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from edge.vision.detector.infer import (
+from edge.vision.detector.decode import (
     DetectorModelError,
     ModelSpec,
     box_iou,

@@ -10,11 +10,10 @@ import numpy as np
 import pytest
 
 from edge.vision.config import DetectorSection
+from edge.vision.detector.decode import DetectorModelError, box_iou
 from edge.vision.detector.infer import (
     DetectorInputError,
-    DetectorModelError,
     DetectorROI,
-    box_iou,
     default_model_path,
     detector_from_config,
     load_default_detector,
@@ -197,7 +196,7 @@ def test_a_16_9_view_gives_its_boxes_in_its_own_pixels(detector: DetectorROI, se
 
 def test_a_4_3_view_gives_what_it_gave_before_letterboxing(detector: DetectorROI) -> None:
     # Before letterboxing the input was a plain resize and the boxes a plain scale back.
-    from edge.vision.detector.infer import postprocess
+    from edge.vision.detector.decode import postprocess
     from edge.vision.render import colorize_depth
 
     rng = np.random.default_rng(34)
