@@ -17,7 +17,7 @@ EDGE = Path(edge.__file__).parent
 
 #: The rooms; each one's CLI and bench are doors (CLI commands) and may know `StationConfig`.
 SUBSYSTEMS = ("vision", "fieldbus", "gpio", "motion", "safety", "calibration", "maintenance")
-DOORS = ("cli.py", "bench.py")
+DOORS = ("cli.py", "bench.py", "bench_real.py")
 
 #: Circles another change of issue 14 removes; that change deletes its entry here.
 KNOWN_CYCLES: dict[frozenset[str], str] = {}  # none: a cycle a change cannot avoid is listed here, with why

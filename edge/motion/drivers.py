@@ -20,7 +20,7 @@ from edge.motion.registry import DriverParts
 from edge.typing import MotionGate, PinFactory
 
 if TYPE_CHECKING:
-    from edge.motion.base import RegisterAccess
+    from edge.motion.driver import RegisterAccess
 
 
 def clock_for(cfg: MotionSection) -> Clock:

@@ -24,15 +24,15 @@ from typing import TYPE_CHECKING, Any
 from edge.clock import Clock
 from edge.errors import ConfigError
 from edge.log import get_logger
-from edge.motion.base import DriveStatus
 from edge.motion.config import GpioStepperSection, RailSection
+from edge.motion.driver import DriveStatus
 from edge.motion.errors import DriveError
 from edge.motion.profile import BrakeProfile, TrapezoidProfile
 from edge.typing import PinFactory
 
 if TYPE_CHECKING:
-    from edge.motion.base import AxisDriver
     from edge.motion.config import MotionSection
+    from edge.motion.driver import AxisDriver
     from edge.motion.registry import DriverParts
 
 log = get_logger("motion.gpio_stepper")

@@ -36,13 +36,13 @@ from typing import TYPE_CHECKING, Any
 from edge.clock import Clock
 from edge.errors import ConfigError
 from edge.log import get_logger
-from edge.motion.base import DriveStatus, RegisterAccess
 from edge.motion.config import PlcAxisSection
+from edge.motion.driver import DriveStatus, RegisterAccess
 from edge.motion.errors import DriveError
 
 if TYPE_CHECKING:
-    from edge.motion.base import AxisDriver
     from edge.motion.config import MotionSection
+    from edge.motion.driver import AxisDriver
     from edge.motion.registry import DriverParts
 
 log = get_logger("motion.plc_axis")

@@ -18,7 +18,7 @@ from edge.registry import by_name, load
 from edge.typing import PinFactory
 
 if TYPE_CHECKING:
-    from edge.motion.base import AxisDriver, RegisterAccess
+    from edge.motion.driver import AxisDriver, RegisterAccess
 
 
 @dataclass(frozen=True)

@@ -27,12 +27,13 @@ from typing import TYPE_CHECKING
 
 from edge.clock import Clock
 from edge.errors import ConfigError
-from edge.motion.base import DriveError, DriveStatus
+from edge.motion.driver import DriveStatus
+from edge.motion.errors import DriveError
 from edge.motion.profile import BrakeProfile, TrapezoidProfile
 
 if TYPE_CHECKING:
-    from edge.motion.base import AxisDriver
     from edge.motion.config import MotionSection
+    from edge.motion.driver import AxisDriver
     from edge.motion.registry import DriverParts
 
 
