@@ -202,8 +202,9 @@ def bench_accuracy_cmd(
     and per evidence kind; how well the uncertainty is calibrated; and the real clouds."""
     from edge.config import load_config
     from edge.log import configure_logging
-    from edge.vision.bench import PAPER, TARGET, bench_accuracy, format_accuracy
+    from edge.vision.bench import bench_accuracy
     from edge.vision.bench_real import REALDATA_DIR, bench_real
+    from edge.vision.bench_report import print_accuracy
 
     layout = _parse_angles(angles)
     try:
@@ -232,104 +233,7 @@ def bench_accuracy_cmd(
     if as_json:
         typer.echo(json.dumps(summary))
         return
-    con = Console()
-    table = Table(title=f"accuracy, angles {','.join(f'{a:g}' for a in layout)} (bags published ok)")
-    for col in (
-        "group",
-        "dim",
-        "n",
-        "acc %",
-        "RMSE mm",
-        "max mm",
-        "bias mm",
-        "R²",
-        "paper acc %",
-        "paper RMSE",
-    ):
-        table.add_column(col)
-    for row in format_accuracy(summary):
-        table.add_row(*row)
-    con.print(table)
-    cal = Table(title="uncertainty: residuals within 1σ / 2σ (every bag measured; published ok)")
-    for col in ("dim", "n", "within 1σ", "within 2σ", "median σ mm", "published: 1σ", "2σ"):
-        cal.add_column(col)
-    for d, c in summary["calibration"].items():
-        p = summary["calibration_published"][d]
-        if c.get("n"):
-            cal.add_row(
-                d, str(c["n"]), f"{100 * c['within_1_sigma']:.0f} %", f"{100 * c['within_2_sigma']:.0f} %",
-                f"{c['median_sigma_mm']:.2f}",
-                f"{100 * p['within_1_sigma']:.0f} %" if p.get("n") else "",
-                f"{100 * p['within_2_sigma']:.0f} %" if p.get("n") else "",
-            )  # fmt: skip
-    con.print(cal)
-    gate = Table(title="[vision] max_uncertainty_mm: what each limit would publish from these bags")
-    for col in ("limit mm", "published", "yield", "L RMSE / max mm", "W RMSE / max mm", "H RMSE / max mm"):
-        gate.add_column(col)
-    for g in summary["gate_sweep"]:
-        gate.add_row(
-            "none" if g["max_uncertainty_mm"] is None else f"{g['max_uncertainty_mm']:g}",
-            str(g["published"]),
-            f"{100 * g['yield']:.0f} %",
-            *(
-                f"{g[d]['rmse_mm']:.2f} / {g[d]['max_residual_mm']:.2f}" if g[d] else "-"
-                for d in ("length", "width", "height")
-            ),
-        )
-    con.print(gate)
-    con.print(
-        f"measurable {summary['measured_ok']}/{summary['measurable']} published ok "
-        f"({100 * summary['yield']:.0f} %), {len(summary['low_confidence'])} rejected as low_confidence; "
-        f"wrongly rejected: {summary['wrongly_rejected'] or 'none'}; cut-off rejected "
-        f"{summary['cut_off_rejected']}/{summary['cut_off']}; "
-        f"median {summary['median_ms_total']:.0f} ms per capture"
-    )
-    w1 = TARGET["within_1_sigma"]
-    con.print(
-        f"target per band: accuracy ≥ {TARGET['accuracy_pct']} %, "
-        f"RMSE ≤ {TARGET['rmse_mm']['length']:g} mm, "
-        f"max ≤ {'/'.join(f'{v:g}' for v in TARGET['max_residual_mm'].values())} mm; uncertainty "
-        f"{100 * w1[0]:.0f}-{100 * w1[1]:.0f} % within 1σ, "
-        f"≥ {100 * TARGET['within_2_sigma']:.0f} % within 2σ → "
-        f"{'MET' if summary['meets_target'] else 'NOT MET'} "
-        f"(bands {summary['bands_meet_target']}, calibration {summary['calibration_meets_target']}); "
-        f"paper max residual {PAPER['max_residual_mm']}"
-    )
-    real_summary = summary.get("real")
-    if real_summary:
-        rt = Table(title=f"real clouds ({real_summary['root']}), configured {real_summary['station_config']}")
-        for col in (
-            "cloud",
-            "whole",
-            "status",
-            "L mm (ref)",
-            "W mm (ref)",
-            "H mm (ref)",
-            "dev L/W %, H mm",
-            "±σ mm",
-            "default config",
-        ):
-            rt.add_column(col)
-        for r in real_summary["rows"]:
-            c, ref = r["configured"], r["reference"]
-            if c["status"] == "ok":
-                cells = [f"{c[f'{d}_mm']:.1f} ({ref[f'{d}_mm']:.1f})" for d in ("length", "width", "height")]
-                dev = c["deviation"]
-                devs = f"{dev['length_pct']:+.1f} / {dev['width_pct']:+.1f}, {dev['height_mm']:+.1f}"
-            else:
-                cells = ["", "", ""]
-                devs = f"{c['reason']}: {c.get('message', '')}"[:60]
-            sig = "/".join(f"{v:.1f}" for v in c.get("uncertainty_mm", {}).values())
-            default = r["default"]["status"] + (
-                f" {r['default']['reason']}" if r["default"]["reason"] else ""
-            )
-            rt.add_row(r["name"], "yes" if r["whole"] else "no", c["status"], *cells, devs, sig, default)
-        con.print(rt)
-        con.print(
-            f"real clouds: {real_summary['whole_measured']}/{real_summary['whole']} whole boxes measured, "
-            f"{real_summary['not_whole_rejected']}/{real_summary['not_whole']} cut rejected, "
-            f"wrong ok results: {real_summary['wrong_ok']}"
-        )
+    print_accuracy(Console(), summary, layout)
 
 
 def bench_pipeline_cmd(
