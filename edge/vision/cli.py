@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -13,6 +13,9 @@ from rich.progress import track
 from rich.table import Table
 
 from edge.errors import EdgeError
+
+if TYPE_CHECKING:
+    from edge.vision.recordings.importer import ImportResult
 
 
 def _fail(message: str) -> typer.Exit:
@@ -264,57 +267,69 @@ def bench_pipeline_cmd(
     Console().print(table)
 
 
+_SourcesArg = Annotated[
+    list[Path],
+    typer.Argument(
+        help="Recordings, one view each: .ply/.pcd point clouds, .png uint16 depth (with --intrinsics), "
+        ".db3/.bag RealSense recordings."
+    ),
+]
+_ImportOut = Annotated[
+    Path, typer.Option("--out", help="Directory to write the capture into (edge-capture/1).")
+]
+_FloorOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--floor", help="A recording of the empty floor (belt) from the same camera: places the view."
+    ),
+]
+_IntrinsicsOpt = Annotated[
+    Path | None,
+    typer.Option("--intrinsics", help="JSON: width, height, fx, fy, cx (ppx), cy (ppy)[, depth_scale]."),
+]
+_AxesOpt = Annotated[
+    str, typer.Option("--axes", help="A cloud's camera axes: auto, opencv (z forward) or opengl (z back).")
+]
+_DepthScaleOpt = Annotated[
+    float | None,
+    typer.Option("--depth-scale", help="Metres per unit of a depth PNG (default 0.001).", min=1e-7),
+]
+_FramesOpt = Annotated[
+    int, typer.Option("--frames", help="RealSense: per-pixel median of this many frames.", min=1, max=300)
+]
+_PoseOpt = Annotated[
+    Path | None, typer.Option("--pose", help="JSON: a 4×4 camera_to_world matrix, or a list, one per view.")
+]
+_ImportAnglesOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--angles", help="Rail angles of the views, e.g. -60,0,60: measured with the station rig config."
+    ),
+]
+_CentreOpt = Annotated[
+    str,
+    typer.Option(
+        "--centre",
+        help=(
+            "Where a floor-placed view's station centre goes: object (the largest object in view), "
+            "nearest (the object nearest the view's middle) or axis (where the optical axis meets "
+            "the floor)."
+        ),
+    ),
+]
+
+
 def capture_import(
-    sources: Annotated[
-        list[Path],
-        typer.Argument(
-            help="Recordings, one view each: .ply/.pcd point clouds, .png uint16 depth (with --intrinsics), "
-            ".db3/.bag RealSense recordings."
-        ),
-    ],
-    out: Annotated[Path, typer.Option("--out", help="Directory to write the capture into (edge-capture/1).")],
-    floor: Annotated[
-        Path | None,
-        typer.Option(
-            "--floor", help="A recording of the empty floor (belt) from the same camera: places the view."
-        ),
-    ] = None,
-    intrinsics: Annotated[
-        Path | None,
-        typer.Option("--intrinsics", help="JSON: width, height, fx, fy, cx (ppx), cy (ppy)[, depth_scale]."),
-    ] = None,
-    axes: Annotated[
-        str,
-        typer.Option("--axes", help="A cloud's camera axes: auto, opencv (z forward) or opengl (z back)."),
-    ] = "auto",
-    depth_scale: Annotated[
-        float | None,
-        typer.Option("--depth-scale", help="Metres per unit of a depth PNG (default 0.001).", min=1e-7),
-    ] = None,
-    frames: Annotated[
-        int, typer.Option("--frames", help="RealSense: per-pixel median of this many frames.", min=1, max=300)
-    ] = 15,
-    pose: Annotated[
-        Path | None,
-        typer.Option("--pose", help="JSON: a 4×4 camera_to_world matrix, or a list, one per view."),
-    ] = None,
-    angles: Annotated[
-        str | None,
-        typer.Option(
-            "--angles", help="Rail angles of the views, e.g. -60,0,60: measured with the station rig config."
-        ),
-    ] = None,
-    centre: Annotated[
-        str,
-        typer.Option(
-            "--centre",
-            help=(
-                "Where a floor-placed view's station centre goes: object (the largest object in view), "
-                "nearest (the object nearest the view's middle) or axis (where the optical axis meets "
-                "the floor)."
-            ),
-        ),
-    ] = "object",
+    sources: _SourcesArg,
+    out: _ImportOut,
+    floor: _FloorOpt = None,
+    intrinsics: _IntrinsicsOpt = None,
+    axes: _AxesOpt = "auto",
+    depth_scale: _DepthScaleOpt = None,
+    frames: _FramesOpt = 15,
+    pose: _PoseOpt = None,
+    angles: _ImportAnglesOpt = None,
+    centre: _CentreOpt = "object",
     as_json: Annotated[bool, typer.Option("--json", help="Print what was written as JSON.")] = False,
 ) -> None:
     """Import real recordings as a capture `edge measure` and the replay camera read."""
@@ -349,6 +364,10 @@ def capture_import(
         result = import_capture(req)
     except EdgeError as exc:
         raise _fail(str(exc)) from None
+    _print_import(result, as_json)
+
+
+def _print_import(result: ImportResult, as_json: bool) -> None:
     cap = result.capture
     i = cap.intrinsics
     summary = {
