@@ -56,6 +56,102 @@ def _dims_errors(cap: Any, cfg: StationConfig, truth: dict[str, float]) -> list[
     ]
 
 
+def _reference_observations(
+    rng: np.random.Generator,
+    rig_true: tuple[float, float, tuple[float, ...]],
+    captures: int,
+    configured: StationConfig,
+) -> list[Any]:
+    """``captures`` of the reference box at random places on the rig as built, observed as the
+    configured rig sees them."""
+    radius, axis, injected = rig_true
+    obs = []
+    for _ in range(captures):
+        box = ReferenceBox(
+            300.0,
+            200.0,
+            100.0,
+            yaw_deg=float(rng.uniform(-45, 45)),
+            offset_x_mm=float(rng.uniform(-50, 50)),
+            offset_y_mm=float(rng.uniform(-40, 40)),
+        )
+        spec = reference_scene(box, radius_m=radius, axis_height_m=axis, angle_errors_deg=injected)
+        obs.append(
+            observe_capture(simulate_capture(spec, rng, with_pose=False), configured.rig, configured.vision)
+        )
+    return obs
+
+
+def _trial_row(t: int, rig_true: tuple[float, float, tuple[float, ...]], cal: Any) -> dict[str, Any]:
+    radius, axis, injected = rig_true
+    offset_err = {
+        angle_key(a): cal.angle_offsets_deg[angle_key(a)] - e for a, e in zip(ANGLES, injected, strict=True)
+    }
+    return {
+        "trial": t,
+        "injected_offsets_deg": {angle_key(a): round(e, 4) for a, e in zip(ANGLES, injected, strict=True)},
+        "recovered_offsets_deg": {k: round(v, 4) for k, v in cal.angle_offsets_deg.items()},
+        "offset_error_deg": {k: round(v, 4) for k, v in offset_err.items()},
+        "radius_true_mm": round(radius * 1000, 2),
+        "radius_error_mm": round((cal.radius_m - radius) * 1000, 3),
+        "axis_true_mm": round(axis * 1000, 2),
+        "axis_error_mm": round((cal.axis_height_m - axis) * 1000, 3),
+        "residuals": {k: round(v, 3) for k, v in cal.residuals.items()},
+    }
+
+
+def _validate(
+    rng: np.random.Generator,
+    rig_true: tuple[float, float, tuple[float, ...]],
+    configs: dict[str, StationConfig],
+    bags: int,
+    meas: dict[str, list[list[float]]],
+    failed: dict[str, int],
+) -> None:
+    """Measure ``bags`` random bags on the rig as built with each config, levelled and not; add the
+    errors to ``meas`` (or count a failure)."""
+    radius, axis, injected = rig_true
+    for _ in range(bags):
+        spec = random_scene(
+            rng,
+            cut=False,
+            bag=replace(random_bag(rng, warehouse=False), yaw_deg=float(rng.uniform(-90, 90))),
+        )
+        # The rail repeats its stops to a few hundredths of a degree around the systematic error.
+        spec = replace(
+            spec,
+            radius_m=radius,
+            axis_height_m=axis,
+            angle_errors_deg=tuple(e + float(rng.normal(0, 0.03)) for e in injected),
+        )
+        truth = scene_truth(spec)
+        cap = simulate_capture(spec, rng, with_pose=False)
+        for name, cfg in configs.items():
+            for suffix, refine in (("", True), ("_no_refine", False)):
+                run_cfg = cfg.model_copy(
+                    update={"vision": cfg.vision.model_copy(update={"refine_views": refine})}
+                )
+                err = _dims_errors(cap, run_cfg, truth)
+                if err is None:
+                    failed[name + suffix] += 1
+                else:
+                    meas[name + suffix].append(err)
+
+
+def _measurement_summary(meas: dict[str, list[list[float]]], failed: dict[str, int]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, v in meas.items():
+        row: dict[str, Any] = {"n": len(v), "not_ok": failed[name]}
+        if v:
+            e = np.array(v)
+            row.update(
+                {f"{a}_rmse_mm": round(float(np.sqrt(np.mean(e[:, i] ** 2))), 2) for i, a in enumerate(AXES)}
+            )
+            row.update({f"{a}_max_mm": round(float(np.max(np.abs(e[:, i]))), 2) for i, a in enumerate(AXES)})
+        out[name] = row
+    return out
+
+
 def bench_rig(
     trials: int = 5,
     seed: int = 7,
@@ -80,43 +176,9 @@ def bench_rig(
         rng = np.random.default_rng(seed * 1000 + t)
         radius = CONFIGURED_RADIUS_M + float(rng.uniform(-0.03, 0.03))
         axis = CONFIGURED_AXIS_M + float(rng.uniform(-0.02, 0.02))
-        injected = tuple(float(rng.uniform(-1.5, 1.5)) for _ in ANGLES)
-        obs = []
-        for _ in range(captures):
-            box = ReferenceBox(
-                300.0,
-                200.0,
-                100.0,
-                yaw_deg=float(rng.uniform(-45, 45)),
-                offset_x_mm=float(rng.uniform(-50, 50)),
-                offset_y_mm=float(rng.uniform(-40, 40)),
-            )
-            spec = reference_scene(box, radius_m=radius, axis_height_m=axis, angle_errors_deg=injected)
-            obs.append(
-                observe_capture(
-                    simulate_capture(spec, rng, with_pose=False), configured.rig, configured.vision
-                )
-            )
-        cal = solve_rig(obs)
-        offset_err = {
-            angle_key(a): cal.angle_offsets_deg[angle_key(a)] - e
-            for a, e in zip(ANGLES, injected, strict=True)
-        }
-        rows.append(
-            {
-                "trial": t,
-                "injected_offsets_deg": {
-                    angle_key(a): round(e, 4) for a, e in zip(ANGLES, injected, strict=True)
-                },
-                "recovered_offsets_deg": {k: round(v, 4) for k, v in cal.angle_offsets_deg.items()},
-                "offset_error_deg": {k: round(v, 4) for k, v in offset_err.items()},
-                "radius_true_mm": round(radius * 1000, 2),
-                "radius_error_mm": round((cal.radius_m - radius) * 1000, 3),
-                "axis_true_mm": round(axis * 1000, 2),
-                "axis_error_mm": round((cal.axis_height_m - axis) * 1000, 3),
-                "residuals": {k: round(v, 3) for k, v in cal.residuals.items()},
-            }
-        )
+        rig_true = (radius, axis, tuple(float(rng.uniform(-1.5, 1.5)) for _ in ANGLES))
+        cal = solve_rig(_reference_observations(rng, rig_true, captures, configured))
+        rows.append(_trial_row(t, rig_true, cal))
         calibrated = config_from_dict(
             {
                 "rig": {
@@ -126,33 +188,11 @@ def bench_rig(
                 }
             }
         )
-        for _ in range(validation_bags):
-            spec = random_scene(
-                rng,
-                cut=False,
-                bag=replace(random_bag(rng, warehouse=False), yaw_deg=float(rng.uniform(-90, 90))),
-            )
-            # The rail repeats its stops to a few hundredths of a degree around the systematic error.
-            spec = replace(
-                spec,
-                radius_m=radius,
-                axis_height_m=axis,
-                angle_errors_deg=tuple(e + float(rng.normal(0, 0.03)) for e in injected),
-            )
-            truth = scene_truth(spec)
-            cap = simulate_capture(spec, rng, with_pose=False)
-            for name, cfg in (("configured", configured), ("calibrated", calibrated)):
-                for suffix, refine in (("", True), ("_no_refine", False)):
-                    run_cfg = cfg.model_copy(
-                        update={"vision": cfg.vision.model_copy(update={"refine_views": refine})}
-                    )
-                    err = _dims_errors(cap, run_cfg, truth)
-                    if err is None:
-                        failed[name + suffix] += 1
-                    else:
-                        meas[name + suffix].append(err)
+        _validate(
+            rng, rig_true, {"configured": configured, "calibrated": calibrated}, validation_bags, meas, failed
+        )
     all_off = np.array([list(r["offset_error_deg"].values()) for r in rows])
-    summary = {
+    return {
         "trials": trials,
         "captures_per_trial": captures,
         "offset_error_deg": {
@@ -161,32 +201,9 @@ def bench_rig(
         },
         "radius_error_mm": {"max_abs": round(max(abs(r["radius_error_mm"]) for r in rows), 3)},
         "axis_error_mm": {"max_abs": round(max(abs(r["axis_error_mm"]) for r in rows), 3)},
-        "measurement": {
-            name: {
-                "n": len(v),
-                "not_ok": failed[name],
-                **(
-                    {
-                        f"{a}_rmse_mm": round(float(np.sqrt(np.mean(np.array(v)[:, i] ** 2))), 2)
-                        for i, a in enumerate(AXES)
-                    }
-                    if v
-                    else {}
-                ),
-                **(
-                    {
-                        f"{a}_max_mm": round(float(np.max(np.abs(np.array(v)[:, i]))), 2)
-                        for i, a in enumerate(AXES)
-                    }
-                    if v
-                    else {}
-                ),
-            }
-            for name, v in meas.items()
-        },
+        "measurement": _measurement_summary(meas, failed),
         "rows": rows,
     }
-    return summary
 
 
 def bench_scale(
