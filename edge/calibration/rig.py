@@ -190,19 +190,11 @@ def observe_capture(
     return CaptureObservation(capture.capture_id, views)
 
 
-def solve_rig(observations: list[CaptureObservation]) -> RigCalibration:
-    """Radius, axis height and per-angle offsets that best explain every observed view."""
-    if not observations:
-        raise CalibrationError("rig calibration: no captures")
-    views = [v for o in observations for v in o.views]
-    nominal = sorted({v.nominal_deg for v in views})
-    cosines = {round(math.cos(math.radians(v.angle_deg)), 3) for v in views}
-    if len(nominal) < 2 or len(cosines) < 2:
-        raise CalibrationError(
-            "rig calibration needs views at two or more rail angles with different tilts "
-            "(e.g. -60, 0, 60 deg); "
-            f"got {', '.join(f'{a:g}' for a in nominal)} deg"
-        )
+def _system(
+    observations: list[CaptureObservation],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.str_]]:
+    """The weighted least-squares system in (R, h, y_rel per capture): each view gives a belt row
+    (h + R cos θ = distance to the belt) and a top row (R sin θ + y_rel = the box's world Y)."""
     n_cap = len(observations)
     rows: list[NDArray[np.float64]] = []
     rhs: list[float] = []
@@ -211,44 +203,42 @@ def solve_rig(observations: list[CaptureObservation]) -> RigCalibration:
         for v in obs.views:
             t = math.radians(v.angle_deg)
             row = np.zeros(2 + n_cap)
-            row[0], row[1] = math.cos(t), 1.0  # h + R cos θ = distance to the belt
+            row[0], row[1] = math.cos(t), 1.0
             rows.append(row * BELT_WEIGHT)
             rhs.append(v.belt_distance_m * BELT_WEIGHT)
             kinds.append("belt")
             row = np.zeros(2 + n_cap)
-            row[0], row[2 + ci] = math.sin(t), -1.0  # R sin θ + y_rel = the box's world Y
+            row[0], row[2 + ci] = math.sin(t), -1.0
             rows.append(row * TOP_WEIGHT)
             rhs.append(-v.top_y_rel_m * TOP_WEIGHT)
             kinds.append("top")
-    a, b = np.array(rows), np.array(rhs)
-    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
-    radius, axis_h = float(sol[0]), float(sol[1])
-    if not (0.1 < radius < 5.0) or not math.isfinite(axis_h):
-        raise CalibrationError(
-            f"rig calibration: implausible fit (radius {radius:.3f} m, axis height {axis_h:.3f} m)"
-        )
-    kinds_a = np.array(kinds)
-    res_mm = (a @ sol - b) * 1000.0 / np.where(kinds_a == "belt", BELT_WEIGHT, TOP_WEIGHT)
-    offsets: dict[str, float] = {}
-    spread: dict[str, float] = {}
-    for ang in nominal:
-        offs = np.array([v.angle_deg - v.nominal_deg for v in views if v.nominal_deg == ang])
-        offsets[angle_key(ang)] = float(offs.mean())
-        spread[angle_key(ang)] = float(offs.std(ddof=1)) if offs.size > 1 else 0.0
+    return np.array(rows), np.array(rhs), np.array(kinds)
+
+
+def _residuals(
+    observations: list[CaptureObservation],
+    res_mm: NDArray[np.float64],
+    kinds: NDArray[np.str_],
+    spread: dict[str, float],
+) -> dict[str, float]:
+    views = [v for o in observations for v in o.views]
     heights = [np.ptp([v.top_height_mm for v in o.views]) for o in observations]
     xs = [np.ptp([v.top_x_m for v in o.views]) * 1000.0 for o in observations]
-    residuals = {
-        "belt_distance_rms_mm": float(np.sqrt(np.mean(res_mm[kinds_a == "belt"] ** 2))),
-        "belt_distance_max_mm": float(np.max(np.abs(res_mm[kinds_a == "belt"]))),
-        "top_y_rms_mm": float(np.sqrt(np.mean(res_mm[kinds_a == "top"] ** 2))),
-        "top_y_max_mm": float(np.max(np.abs(res_mm[kinds_a == "top"]))),
+    return {
+        "belt_distance_rms_mm": float(np.sqrt(np.mean(res_mm[kinds == "belt"] ** 2))),
+        "belt_distance_max_mm": float(np.max(np.abs(res_mm[kinds == "belt"]))),
+        "top_y_rms_mm": float(np.sqrt(np.mean(res_mm[kinds == "top"] ** 2))),
+        "top_y_max_mm": float(np.max(np.abs(res_mm[kinds == "top"]))),
         "top_height_spread_max_mm": float(max(heights)),
         "top_x_spread_max_mm": float(max(xs)),
         "belt_plane_rms_mm": float(np.mean([v.belt_rms_mm for v in views])),
         "camera_tilt_x_max_deg": float(max(abs(v.tilt_x_deg) for v in views)),
         "offset_spread_max_deg": float(max(spread.values())),
     }
-    per_view = [
+
+
+def _per_view(observations: list[CaptureObservation]) -> list[dict[str, Any]]:
+    return [
         {
             "capture": o.capture,
             "nominal_deg": v.nominal_deg,
@@ -262,6 +252,43 @@ def solve_rig(observations: list[CaptureObservation]) -> RigCalibration:
         for o in observations
         for v in o.views
     ]
+
+
+def solve_rig(observations: list[CaptureObservation]) -> RigCalibration:
+    """Radius, axis height and per-angle offsets that best explain every observed view."""
+    if not observations:
+        raise CalibrationError("rig calibration: no captures")
+    views = [v for o in observations for v in o.views]
+    nominal = sorted({v.nominal_deg for v in views})
+    cosines = {round(math.cos(math.radians(v.angle_deg)), 3) for v in views}
+    if len(nominal) < 2 or len(cosines) < 2:
+        raise CalibrationError(
+            "rig calibration needs views at two or more rail angles with different tilts "
+            "(e.g. -60, 0, 60 deg); "
+            f"got {', '.join(f'{a:g}' for a in nominal)} deg"
+        )
+    a, b, kinds = _system(observations)
+    sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+    radius, axis_h = float(sol[0]), float(sol[1])
+    if not (0.1 < radius < 5.0) or not math.isfinite(axis_h):
+        raise CalibrationError(
+            f"rig calibration: implausible fit (radius {radius:.3f} m, axis height {axis_h:.3f} m)"
+        )
+    res_mm = (a @ sol - b) * 1000.0 / np.where(kinds == "belt", BELT_WEIGHT, TOP_WEIGHT)
+    offsets: dict[str, float] = {}
+    spread: dict[str, float] = {}
+    for ang in nominal:
+        offs = np.array([v.angle_deg - v.nominal_deg for v in views if v.nominal_deg == ang])
+        offsets[angle_key(ang)] = float(offs.mean())
+        spread[angle_key(ang)] = float(offs.std(ddof=1)) if offs.size > 1 else 0.0
+    residuals = _residuals(observations, res_mm, kinds, spread)
     return RigCalibration(
-        radius, axis_h, offsets, spread, residuals, n_cap, [float(y) for y in sol[2:]], per_view
+        radius,
+        axis_h,
+        offsets,
+        spread,
+        residuals,
+        len(observations),
+        [float(y) for y in sol[2:]],
+        _per_view(observations),
     )
