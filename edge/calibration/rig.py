@@ -110,6 +110,36 @@ def area_centroid(
     return x0 + (float(cols.mean()) - 0.5) * cell_m, y0 + (float(rows.mean()) - 0.5) * cell_m
 
 
+def _reference_top(
+    height: NDArray[np.float64],
+    w: NDArray[np.float64],
+    in_station: NDArray[np.bool_],
+    vision: VisionSection,
+    where: str,
+) -> tuple[float, NDArray[np.bool_]]:
+    """The reference box's flat top: its height above the belt and its points.  The box is looked for
+    at the station centre, away from the side guards; the flat top is the most populated height
+    (sides and shoulders spread over many heights)."""
+    above = in_station & (height > MIN_TOP_ABOVE_BELT_M)
+    central = (np.abs(w[:, 0]) < 0.5 * vision.station_half_length_m) & (
+        np.abs(w[:, 1]) < 0.5 * vision.station_half_width_m
+    )
+    if int((above & central).sum()) < MIN_TOP_POINTS:
+        raise CalibrationError(
+            f"{where}: no reference object on the belt (put the box at the station centre)"
+        )
+    hc = height[above & central]
+    hist, edges = np.histogram(hc, bins=np.arange(MIN_TOP_ABOVE_BELT_M, float(hc.max()) + 0.004, 0.002))
+    peak = 0.5 * (edges[int(np.argmax(hist))] + edges[int(np.argmax(hist)) + 1])
+    top_h = float(np.median(hc[np.abs(hc - peak) < 2.0 * TOP_BAND_M]))
+    top = above & (np.abs(height - top_h) < TOP_BAND_M)
+    if int(top.sum()) < MIN_TOP_POINTS:
+        raise CalibrationError(
+            f"{where}: the reference object has no flat top ({int(top.sum())} points on it)"
+        )
+    return top_h, top
+
+
 def observe_view(
     capture: Capture, index: int, rig: RigSection, vision: VisionSection, rng: np.random.Generator
 ) -> ViewObservation:
@@ -144,25 +174,7 @@ def observe_view(
     tilt = math.degrees(math.asin(float(np.clip(n[0], -1.0, 1.0))))
 
     height = pts.cam @ n + d
-    above = in_station & (height > MIN_TOP_ABOVE_BELT_M)
-    # The box is looked for at the station centre, away from the side guards.
-    central = (np.abs(w[:, 0]) < 0.5 * vision.station_half_length_m) & (
-        np.abs(w[:, 1]) < 0.5 * vision.station_half_width_m
-    )
-    if int((above & central).sum()) < MIN_TOP_POINTS:
-        raise CalibrationError(
-            f"{where}: no reference object on the belt (put the box at the station centre)"
-        )
-    # The flat top is the most populated height; sides and shoulders spread over many heights.
-    hc = height[above & central]
-    hist, edges = np.histogram(hc, bins=np.arange(MIN_TOP_ABOVE_BELT_M, float(hc.max()) + 0.004, 0.002))
-    peak = 0.5 * (edges[int(np.argmax(hist))] + edges[int(np.argmax(hist)) + 1])
-    top_h = float(np.median(hc[np.abs(hc - peak) < 2.0 * TOP_BAND_M]))
-    top = above & (np.abs(height - top_h) < TOP_BAND_M)
-    if int(top.sum()) < MIN_TOP_POINTS:
-        raise CalibrationError(
-            f"{where}: the reference object has no flat top ({int(top.sum())} points on it)"
-        )
+    top_h, top = _reference_top(height, w, in_station, vision, where)
     t = math.radians(angle)
     c = pts.cam[top]
     y_rel = -math.cos(t) * c[:, 1] - math.sin(t) * c[:, 2]
