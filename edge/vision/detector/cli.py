@@ -43,45 +43,72 @@ def _load_detector(
         raise _fail(str(exc)) from None
 
 
+_OutOpt = Annotated[
+    Path, typer.Option("--out", help="Directory for the dataset, checkpoint, ONNX and model card.")
+]
+_DatasetOpt = Annotated[
+    Path | None,
+    typer.Option("--dataset", help="Train on this YOLO dataset root instead of rendering one."),
+]
+_MaxMinutesOpt = Annotated[
+    float | None,
+    typer.Option("--max-minutes", help="Time budget: the schedule anneals and training stops within it."),
+]
+_InitOpt = Annotated[
+    Path | None, typer.Option("--init", help="Start from this checkpoint's weights and anchors.")
+]
+_InitOnnxOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--init-onnx",
+        help="Start from this plain ONNX export's weights and anchors (e.g. the shipped model).",
+    ),
+]
+_HflipOpt = Annotated[
+    float,
+    typer.Option(
+        "--hflip", help="Probability of a horizontal flip per image (0: the sensor is not symmetric)."
+    ),
+]
+_PatienceOpt = Annotated[
+    int | None,
+    typer.Option("--patience", help="Stop after this many epochs without a better validation mAP."),
+]
+_SnapshotOpt = Annotated[
+    Path | None, typer.Option("--snapshot", help="Write the renders with their boxes to this PNG.")
+]
+_ModelOpt = Annotated[Path | None, typer.Option("--model", help="ONNX model (default: the shipped one).")]
+_SeedOpt = Annotated[int, typer.Option("--seed", help="Held-out scene seed (never used by training).")]
+_CheckpointOpt = Annotated[
+    Path | None, typer.Option("--checkpoint", help="Trained torch checkpoint for the torch timing.")
+]
+_ArtefactsOpt = Annotated[
+    float,
+    typer.Option(
+        "--artefacts",
+        help="Fraction of held-out scenes with real stereo artefacts (1: every standard scene).",
+    ),
+]
+_WideOpt = Annotated[
+    float, typer.Option("--wide", help="Fraction of held-out scenes seen by a 16:9 camera (letterboxed).")
+]
+
+
 def train_detector_cmd(
-    out: Annotated[
-        Path, typer.Option("--out", help="Directory for the dataset, checkpoint, ONNX and model card.")
-    ] = Path("out/detector"),
+    out: _OutOpt = Path("out/detector"),
     images: Annotated[int, typer.Option("--images", help="Training images to render.")] = 3200,
     val_images: Annotated[int, typer.Option("--val-images", help="Validation images to render.")] = 300,
     epochs: Annotated[int, typer.Option("--epochs", help="Passes over the training images.")] = 16,
     seed: Annotated[int, typer.Option("--seed", help="Seed for scenes, weights and batches.")] = 0,
-    dataset: Annotated[
-        Path | None,
-        typer.Option("--dataset", help="Train on this YOLO dataset root instead of rendering one."),
-    ] = None,
+    dataset: _DatasetOpt = None,
     threads: Annotated[int, typer.Option("--threads", help="torch CPU threads.")] = 2,
     batch: Annotated[int, typer.Option("--batch", help="Batch size.")] = 32,
-    max_minutes: Annotated[
-        float | None,
-        typer.Option("--max-minutes", help="Time budget: the schedule anneals and training stops within it."),
-    ] = None,
-    init: Annotated[
-        Path | None, typer.Option("--init", help="Start from this checkpoint's weights and anchors.")
-    ] = None,
-    init_onnx: Annotated[
-        Path | None,
-        typer.Option(
-            "--init-onnx",
-            help="Start from this plain ONNX export's weights and anchors (e.g. the shipped model).",
-        ),
-    ] = None,
+    max_minutes: _MaxMinutesOpt = None,
+    init: _InitOpt = None,
+    init_onnx: _InitOnnxOpt = None,
     lr: Annotated[float, typer.Option("--lr", help="Peak learning rate (AdamW).")] = 3e-3,
-    hflip: Annotated[
-        float,
-        typer.Option(
-            "--hflip", help="Probability of a horizontal flip per image (0: the sensor is not symmetric)."
-        ),
-    ] = 0.0,
-    patience: Annotated[
-        int | None,
-        typer.Option("--patience", help="Stop after this many epochs without a better validation mAP."),
-    ] = None,
+    hflip: _HflipOpt = 0.0,
+    patience: _PatienceOpt = None,
 ) -> None:
     """Train the bag detector on CPU (needs the `train` extra: torch, onnx)."""
     configure_logging("info")  # progress per epoch, on stderr
@@ -189,12 +216,8 @@ def _snapshot_path(snapshot: Path, capture_id: str, many: bool) -> Path:
 def detect_cmd(
     captures: Annotated[list[Path], typer.Argument(help="Capture directories (edge-capture/1).")],
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document.")] = False,
-    snapshot: Annotated[
-        Path | None, typer.Option("--snapshot", help="Write the renders with their boxes to this PNG.")
-    ] = None,
-    model: Annotated[
-        Path | None, typer.Option("--model", help="ONNX model (default: the shipped one).")
-    ] = None,
+    snapshot: _SnapshotOpt = None,
+    model: _ModelOpt = None,
     threads: Annotated[int, typer.Option("--threads", help="ONNX Runtime threads.")] = 1,
     score_threshold: Annotated[float, typer.Option("--score-threshold", help="Minimum box score.")] = 0.3,
     graph: GraphOption = "auto",
@@ -255,27 +278,13 @@ def detect_cmd(
 def bench_detector(
     as_json: Annotated[bool, typer.Option("--json", help="Print the figures as JSON.")] = False,
     images: Annotated[int, typer.Option("--images", help="Held-out views to render for mAP.")] = 300,
-    seed: Annotated[
-        int, typer.Option("--seed", help="Held-out scene seed (never used by training).")
-    ] = 424_242,
+    seed: _SeedOpt = 424_242,
     runs: Annotated[int, typer.Option("--runs", help="Timed runs per latency figure.")] = 200,
     threads: Annotated[int, typer.Option("--threads", help="Threads for ONNX Runtime and torch.")] = 2,
-    model: Annotated[
-        Path | None, typer.Option("--model", help="ONNX model (default: the shipped one).")
-    ] = None,
-    checkpoint: Annotated[
-        Path | None, typer.Option("--checkpoint", help="Trained torch checkpoint for the torch timing.")
-    ] = None,
-    artefacts: Annotated[
-        float,
-        typer.Option(
-            "--artefacts",
-            help="Fraction of held-out scenes with real stereo artefacts (1: every standard scene).",
-        ),
-    ] = 0.0,
-    wide: Annotated[
-        float, typer.Option("--wide", help="Fraction of held-out scenes seen by a 16:9 camera (letterboxed).")
-    ] = 0.0,
+    model: _ModelOpt = None,
+    checkpoint: _CheckpointOpt = None,
+    artefacts: _ArtefactsOpt = 0.0,
+    wide: _WideOpt = 0.0,
     graph: GraphOption = "auto",
 ) -> None:
     """Detector mAP@0.5 on held-out rendered views and median latency in ONNX Runtime vs torch eager.
