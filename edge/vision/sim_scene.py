@@ -91,6 +91,55 @@ def _fov_half_extent_m(spec: SceneSpec, height_m: float) -> tuple[float, float]:
     return z * (intr.width / 2.0) / intr.fx, z * (intr.height / 2.0) / intr.fy
 
 
+def _half_extents_m(shape: BagShape) -> tuple[float, float]:
+    """Half the footprint's extent along X and Y at its yaw, m."""
+    yaw = math.radians(shape.yaw_deg)
+    ex = 0.5 * (abs(math.cos(yaw)) * shape.length_mm + abs(math.sin(yaw)) * shape.width_mm) / 1000.0
+    ey = 0.5 * (abs(math.sin(yaw)) * shape.length_mm + abs(math.cos(yaw)) * shape.width_mm) / 1000.0
+    return ex, ey
+
+
+def _placed(
+    base: BagShape, cut: bool, fov_half_m: tuple[float, float], belt_w: float, rng: np.random.Generator
+) -> tuple[BagShape, float]:
+    """The bag off-centre but (unless ``cut``) fully inside the top view and between the guards; the
+    belt widened where a bag cut across the belt needs it."""
+    fx, fy = fov_half_m
+    ex, ey = _half_extents_m(base)
+    room_y = max(0.0, min(fy - ey - 0.03, belt_w / 2.0 - ey - 0.03))
+    room_x = max(0.0, fx - ex - 0.05)
+    if cut:
+        if rng.random() < 0.7:
+            off_x = float(rng.choice([-1.0, 1.0])) * (fx - ex + rng.uniform(0.12, 0.4) * 2.0 * ex)
+            off_y = float(rng.uniform(-room_y, room_y)) * 0.5
+        else:
+            off_x = float(rng.uniform(-room_x, room_x)) * 0.5
+            off_y = float(rng.choice([-1.0, 1.0])) * (fy - ey + rng.uniform(0.15, 0.4) * 2.0 * ey)
+            belt_w = max(belt_w, 2.0 * (abs(off_y) + ey) + 0.1)
+    else:
+        off_x = float(rng.uniform(-1.0, 1.0)) * min(room_x, 0.08)
+        off_y = float(rng.uniform(-1.0, 1.0)) * min(room_y, 0.06)
+    return replace(base, offset_x_mm=off_x * 1000.0, offset_y_mm=off_y * 1000.0), belt_w
+
+
+def _neighbours(base: BagShape, cut: bool, rng: np.random.Generator) -> list[BagShape]:
+    """Up to one bag on each side along the belt; a bag pushed off the station has its neighbour on
+    the far side, not at the centre."""
+    neighbours: list[BagShape] = []
+    for side in (-1.0, 1.0):
+        toward_centre = cut and side * base.offset_x_mm < 0
+        if rng.random() < 0.45 and not toward_centre:
+            nb = random_bag(rng, warehouse=base.length_mm > 320.0)
+            nb = replace(nb, yaw_deg=float(rng.uniform(-15.0, 15.0)) + float(rng.choice([0.0, 90.0])))
+            gap = rng.uniform(0.04, 0.25)
+            n_ex = _half_extents_m(nb)[0]
+            b_ex = _half_extents_m(base)[0]
+            x = base.offset_x_mm / 1000.0 + side * (b_ex + gap + n_ex)
+            y = float(rng.uniform(-0.05, 0.05))
+            neighbours.append(replace(nb, offset_x_mm=x * 1000.0, offset_y_mm=y * 1000.0))
+    return neighbours
+
+
 def random_scene(
     rng: np.random.Generator,
     *,
@@ -119,39 +168,8 @@ def random_scene(
     spec0 = SceneSpec(bag=base, radius_m=radius, axis_height_m=axis_h, angles_deg=angles_deg)
     fx, fy = _fov_half_extent_m(spec0, base.height_mm / 1000.0)
     if bag is None:
-        # Off-centre, but (unless cut) fully inside the top view and between the guards.
-        yaw = math.radians(base.yaw_deg)
-        ex = 0.5 * (abs(math.cos(yaw)) * base.length_mm + abs(math.sin(yaw)) * base.width_mm) / 1000.0
-        ey = 0.5 * (abs(math.sin(yaw)) * base.length_mm + abs(math.cos(yaw)) * base.width_mm) / 1000.0
-        room_y = max(0.0, min(fy - ey - 0.03, belt_w / 2.0 - ey - 0.03))
-        room_x = max(0.0, fx - ex - 0.05)
-        if cut:
-            if rng.random() < 0.7:
-                off_x = float(rng.choice([-1.0, 1.0])) * (fx - ex + rng.uniform(0.12, 0.4) * 2.0 * ex)
-                off_y = float(rng.uniform(-room_y, room_y)) * 0.5
-            else:
-                off_x = float(rng.uniform(-room_x, room_x)) * 0.5
-                off_y = float(rng.choice([-1.0, 1.0])) * (fy - ey + rng.uniform(0.15, 0.4) * 2.0 * ey)
-                belt_w = max(belt_w, 2.0 * (abs(off_y) + ey) + 0.1)
-        else:
-            off_x = float(rng.uniform(-1.0, 1.0)) * min(room_x, 0.08)
-            off_y = float(rng.uniform(-1.0, 1.0)) * min(room_y, 0.06)
-        base = replace(base, offset_x_mm=off_x * 1000.0, offset_y_mm=off_y * 1000.0)
-    neighbours: list[BagShape] = []
-    for side in (-1.0, 1.0):
-        # A bag pushed off the station has its neighbour on the far side, not at the centre.
-        toward_centre = cut and side * base.offset_x_mm < 0
-        if rng.random() < 0.45 and not toward_centre:
-            nb = random_bag(rng, warehouse=base.length_mm > 320.0)
-            nb = replace(nb, yaw_deg=float(rng.uniform(-15.0, 15.0)) + float(rng.choice([0.0, 90.0])))
-            gap = rng.uniform(0.04, 0.25)
-            yaw = math.radians(nb.yaw_deg)
-            n_ex = 0.5 * (abs(math.cos(yaw)) * nb.length_mm + abs(math.sin(yaw)) * nb.width_mm) / 1000.0
-            yb = math.radians(base.yaw_deg)
-            b_ex = 0.5 * (abs(math.cos(yb)) * base.length_mm + abs(math.sin(yb)) * base.width_mm) / 1000.0
-            x = base.offset_x_mm / 1000.0 + side * (b_ex + gap + n_ex)
-            y = float(rng.uniform(-0.05, 0.05))
-            neighbours.append(replace(nb, offset_x_mm=x * 1000.0, offset_y_mm=y * 1000.0))
+        base, belt_w = _placed(base, cut, (fx, fy), belt_w, rng)
+    neighbours = _neighbours(base, cut, rng)
     surroundings = Surroundings(
         belt_width_m=belt_w,
         guard_height_m=float(rng.uniform(0.04, 0.16)),

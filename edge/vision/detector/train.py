@@ -540,6 +540,38 @@ def _fit(
     return _Fit(best_map, best_epoch, best_ap, history, epochs_run, stopped_early)
 
 
+def _new_run(
+    cfg: TrainConfig,
+    init_state: dict[str, Any] | None,
+    anchors_px: NDArray[np.float32],
+    steps_per_epoch: int,
+    deadline_s: float | None,
+    started: float,
+    rng: np.random.Generator,
+) -> _Run:
+    """The model (from ``init_state`` when fine-tuning), its EMA, the optimiser and the schedule; a
+    time budget leaves `RESERVE_S` for the last validation, export and model card."""
+    model = YoloFastestV2()
+    if init_state is not None:
+        model.load_state_dict(init_state["model"])
+    total_steps = steps_per_epoch * cfg.epochs
+    loop_start = time.perf_counter()
+    return _Run(
+        cfg,
+        model,
+        ModelEMA(model, cfg.ema_decay),
+        _optimizer(model, cfg),
+        torch.from_numpy(anchors_px.copy()),
+        _Schedule(
+            total_steps,
+            min(200 if init_state is None else 30, total_steps // 10 + 1),
+            None if deadline_s is None else max(60.0, deadline_s - (loop_start - started) - RESERVE_S),
+            loop_start,
+        ),
+        rng,
+    )
+
+
 def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainResult:
     """Render (or read) the data, fit anchors, train, keep the best epoch on val, export and describe it.
 
@@ -569,26 +601,8 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
     anchor_fit = mean_best_iou(wh, anchors_flat)
     log.info("anchors", anchors_px=np.round(anchors_px, 1).tolist(), mean_best_iou=round(anchor_fit, 3))
 
-    model = YoloFastestV2()
-    if init_state is not None:
-        model.load_state_dict(init_state["model"])
     steps_per_epoch = max(1, len(train_imgs) // cfg.batch_size)
-    total_steps = steps_per_epoch * cfg.epochs
-    loop_start = time.perf_counter()
-    run = _Run(
-        cfg,
-        model,
-        ModelEMA(model, cfg.ema_decay),
-        _optimizer(model, cfg),
-        torch.from_numpy(anchors_px.copy()),
-        _Schedule(
-            total_steps,
-            min(200 if init_state is None else 30, total_steps // 10 + 1),
-            None if deadline_s is None else max(60.0, deadline_s - (loop_start - started) - RESERVE_S),
-            loop_start,
-        ),
-        rng,
-    )
+    run = _new_run(cfg, init_state, anchors_px, steps_per_epoch, deadline_s, started, rng)
     ckpt_path = out / "checkpoint.pt"
     fit = _fit(run, (train_imgs, train_tgts), (val_imgs, val_tgts), anchors_px, ckpt_path, steps_per_epoch)
     train_seconds = time.perf_counter() - started
