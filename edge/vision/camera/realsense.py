@@ -180,34 +180,7 @@ class RealSenseCamera:
                 raise
             raise CameraError(f"{self.name}: {self._playback_problem(exc)}") from None
         try:
-            device = profile.get_device()
-            if playback:
-                # Every recorded frame, in order, as fast as they are read (real time drops frames).
-                self._playback = device.as_playback()
-                self._playback.set_real_time(False)
-            sensor = device.first_depth_sensor()
-            # A recording's options are read-only: it keeps the preset and depth units it was made with.
-            if not playback and sensor.supports(rs.option.visual_preset):
-                sensor.set_option(
-                    rs.option.visual_preset, float(getattr(rs.rs400_visual_preset, self.preset))
-                )
-            if not playback and self.depth_units_m is not None and sensor.supports(rs.option.depth_units):
-                sensor.set_option(rs.option.depth_units, self.depth_units_m)
-            self._depth_scale = float(sensor.get_depth_scale())
-            intr = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
-            self._intrinsics = Intrinsics(
-                width=int(intr.width),
-                height=int(intr.height),
-                fx=float(intr.fx),
-                fy=float(intr.fy),
-                cx=float(intr.ppx),
-                cy=float(intr.ppy),
-            )
-            if playback:
-                self.width, self.height = self._intrinsics.width, self._intrinsics.height
-            else:
-                for _ in range(self.warmup_frames):
-                    pipe.wait_for_frames(5000)
+            intrinsics = self._configure(pipe, profile, playback)
         except Exception as exc:
             self._stop_pipe(pipe)
             self._playback = None
@@ -224,8 +197,42 @@ class RealSenseCamera:
             playback=str(self.playback_file) if playback else None,
             preset=None if playback else self.preset,
             depth_scale=self._depth_scale,
-            fx=self._intrinsics.fx,
+            fx=intrinsics.fx,
         )
+
+    def _configure(self, pipe: Any, profile: Any, playback: bool) -> Intrinsics:
+        """Set up the started pipeline: the device's options (live only: a recording's are read-only
+        and keep the preset and depth units it was made with), depth scale and intrinsics, and the
+        warm-up frames; a playback reads every recorded frame in order, as fast as they are read."""
+        rs = self._rs
+        device = profile.get_device()
+        if playback:
+            # Every recorded frame, in order, as fast as they are read (real time drops frames).
+            self._playback = device.as_playback()
+            self._playback.set_real_time(False)
+        sensor = device.first_depth_sensor()
+        # A recording's options are read-only: it keeps the preset and depth units it was made with.
+        if not playback and sensor.supports(rs.option.visual_preset):
+            sensor.set_option(rs.option.visual_preset, float(getattr(rs.rs400_visual_preset, self.preset)))
+        if not playback and self.depth_units_m is not None and sensor.supports(rs.option.depth_units):
+            sensor.set_option(rs.option.depth_units, self.depth_units_m)
+        self._depth_scale = float(sensor.get_depth_scale())
+        intr = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
+        intrinsics = Intrinsics(
+            width=int(intr.width),
+            height=int(intr.height),
+            fx=float(intr.fx),
+            fy=float(intr.fy),
+            cx=float(intr.ppx),
+            cy=float(intr.ppy),
+        )
+        self._intrinsics = intrinsics
+        if playback:
+            self.width, self.height = intrinsics.width, intrinsics.height
+        else:
+            for _ in range(self.warmup_frames):
+                pipe.wait_for_frames(5000)
+        return intrinsics
 
     def _playback_problem(self, exc: RuntimeError) -> str:
         """Why the SDK would not play the recording: what the file holds, or the SDK's own reason."""
