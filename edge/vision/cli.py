@@ -33,30 +33,48 @@ def _parse_angles(text: str) -> tuple[float, ...]:
     return angles
 
 
+_LengthOpt = Annotated[float | None, typer.Option("--length", help="Bag length, mm.", min=50, max=2000)]
+_HeightOpt = Annotated[float | None, typer.Option("--height", help="Bag height, mm.", min=20, max=1000)]
+_YawOpt = Annotated[
+    float | None, typer.Option("--yaw", help="Yaw of the length axis from X, deg.", min=-180, max=180)
+]
+_OffsetXOpt = Annotated[
+    float | None, typer.Option("--offset-x", help="Offset along X, mm.", min=-1000, max=1000)
+]
+_OffsetYOpt = Annotated[
+    float | None, typer.Option("--offset-y", help="Offset along Y, mm.", min=-1000, max=1000)
+]
+_RadiusOpt = Annotated[float | None, typer.Option("--radius", help="Rail radius, m.", min=0.25, max=3.0)]
+_AxisHeightOpt = Annotated[
+    float | None, typer.Option("--axis-height", help="Rail axis height, m.", min=-0.5, max=2.0)
+]
+_AnglesOpt = Annotated[str, typer.Option("--angles", help="Shooting layout, comma-separated degrees.")]
+_CountOpt = Annotated[
+    int, typer.Option("--count", help="Random bags besides the paper's 21.", min=0, max=1000)
+]
+_BandsOpt = Annotated[
+    int,
+    typer.Option(
+        "--bands", help="Bags per rail-radius band (0.5-0.75, 0.75-1.0, 1.0-1.2 m).", min=0, max=500
+    ),
+]
+_CutOpt = Annotated[int, typer.Option("--cut", help="Cut-off bags that must be rejected.", min=0, max=200)]
+_RealOpt = Annotated[
+    Path | None,
+    typer.Option("--real", help="Directory of real clouds with clouds.json (default: the repository's)."),
+]
+
+
 def sim_scene(
     out: Annotated[Path, typer.Option("--out", help="Directory to write the capture into.")],
-    length: Annotated[
-        float | None, typer.Option("--length", help="Bag length, mm.", min=50, max=2000)
-    ] = None,
+    length: _LengthOpt = None,
     width: Annotated[float | None, typer.Option("--width", help="Bag width, mm.", min=50, max=2000)] = None,
-    height: Annotated[
-        float | None, typer.Option("--height", help="Bag height, mm.", min=20, max=1000)
-    ] = None,
-    yaw: Annotated[
-        float | None, typer.Option("--yaw", help="Yaw of the length axis from X, deg.", min=-180, max=180)
-    ] = None,
-    offset_x: Annotated[
-        float | None, typer.Option("--offset-x", help="Offset along X, mm.", min=-1000, max=1000)
-    ] = None,
-    offset_y: Annotated[
-        float | None, typer.Option("--offset-y", help="Offset along Y, mm.", min=-1000, max=1000)
-    ] = None,
-    radius: Annotated[
-        float | None, typer.Option("--radius", help="Rail radius, m.", min=0.25, max=3.0)
-    ] = None,
-    axis_height: Annotated[
-        float | None, typer.Option("--axis-height", help="Rail axis height, m.", min=-0.5, max=2.0)
-    ] = None,
+    height: _HeightOpt = None,
+    yaw: _YawOpt = None,
+    offset_x: _OffsetXOpt = None,
+    offset_y: _OffsetYOpt = None,
+    radius: _RadiusOpt = None,
+    axis_height: _AxisHeightOpt = None,
     seed: Annotated[int, typer.Option("--seed", help="Random seed (scene and sensor noise).")] = 0,
     cut: Annotated[bool, typer.Option("--cut", help="Put the bag partly out of the top view.")] = False,
 ) -> None:
@@ -178,26 +196,12 @@ def measure(
 
 def bench_accuracy_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
-    angles: Annotated[
-        str, typer.Option("--angles", help="Shooting layout, comma-separated degrees.")
-    ] = "-60,0,60",
-    count: Annotated[
-        int, typer.Option("--count", help="Random bags besides the paper's 21.", min=0, max=1000)
-    ] = 40,
-    bands: Annotated[
-        int,
-        typer.Option(
-            "--bands", help="Bags per rail-radius band (0.5-0.75, 0.75-1.0, 1.0-1.2 m).", min=0, max=500
-        ),
-    ] = 30,
-    cut: Annotated[
-        int, typer.Option("--cut", help="Cut-off bags that must be rejected.", min=0, max=200)
-    ] = 8,
+    angles: _AnglesOpt = "-60,0,60",
+    count: _CountOpt = 40,
+    bands: _BandsOpt = 30,
+    cut: _CutOpt = 8,
     seed: Annotated[int, typer.Option("--seed")] = 2024,
-    real: Annotated[
-        Path | None,
-        typer.Option("--real", help="Directory of real clouds with clouds.json (default: the repository's)."),
-    ] = None,
+    real: _RealOpt = None,
     no_real: Annotated[bool, typer.Option("--no-real", help="Skip the real clouds.")] = False,
     config: Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")] = None,
 ) -> None:
