@@ -59,28 +59,12 @@ def run(
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     if not sim:
-        for name, given in (
-            ("--bags", bags is not None),
-            ("--time-scale", time_scale is not None),
-            ("--faults", faults is not None),
-            ("--seed", seed != 0),
-        ):
-            if given:
-                raise _fail(f"{name} is for the simulated station; add --sim, or leave it out")
-        for name, port in (("--modbus-port", modbus_port), ("--opcua-port", opcua_port)):
-            if port is not None and not 0 <= port <= 65535:
-                raise _fail(f"{name} {port}: not a TCP port (0..65535)")
+        _check_hardware_options(bags=bags, time_scale=time_scale, faults=faults, seed=seed)
+        _check_ports(modbus_port, opcua_port)
         configure_logging(cfg.logging.level, cfg.logging.format)
         raise typer.Exit(_run_hardware(cfg, modbus_port, opcua_port, state_dir))
-    if bags is not None and bags < 1:
-        raise _fail(f"--bags {bags}: must be at least 1")
-    if time_scale is not None and not 0 <= time_scale <= 100:
-        raise _fail(f"--time-scale {time_scale}: must be between 0 and 100")
-    if seed < 0:
-        raise _fail(f"--seed {seed}: must be >= 0")
-    for name, port in (("--modbus-port", modbus_port), ("--opcua-port", opcua_port)):
-        if port is not None and not 0 <= port <= 65535:
-            raise _fail(f"{name} {port}: not a TCP port (0..65535)")
+    _check_sim_options(bags=bags, time_scale=time_scale, seed=seed)
+    _check_ports(modbus_port, opcua_port)
     tty = sys.stderr.isatty()
     configure_logging("warning" if tty else cfg.logging.level, cfg.logging.format)
     summary = _run_sim(cfg, bags, plan, seed, time_scale, modbus_port, opcua_port, state_dir, progress=tty)
@@ -88,6 +72,35 @@ def run(
         print_table(summary)
     code = 0 if summary.journal_counts.get("pending", 0) == 0 else 1
     raise typer.Exit(code)
+
+
+def _check_hardware_options(
+    *, bags: int | None, time_scale: float | None, faults: str | None, seed: int
+) -> None:
+    """The simulator's options have no meaning on the hardware path: refuse them by name."""
+    for name, given in (
+        ("--bags", bags is not None),
+        ("--time-scale", time_scale is not None),
+        ("--faults", faults is not None),
+        ("--seed", seed != 0),
+    ):
+        if given:
+            raise _fail(f"{name} is for the simulated station; add --sim, or leave it out")
+
+
+def _check_sim_options(*, bags: int | None, time_scale: float | None, seed: int) -> None:
+    if bags is not None and bags < 1:
+        raise _fail(f"--bags {bags}: must be at least 1")
+    if time_scale is not None and not 0 <= time_scale <= 100:
+        raise _fail(f"--time-scale {time_scale}: must be between 0 and 100")
+    if seed < 0:
+        raise _fail(f"--seed {seed}: must be >= 0")
+
+
+def _check_ports(modbus_port: int | None, opcua_port: int | None) -> None:
+    for name, port in (("--modbus-port", modbus_port), ("--opcua-port", opcua_port)):
+        if port is not None and not 0 <= port <= 65535:
+            raise _fail(f"{name} {port}: not a TCP port (0..65535)")
 
 
 def _run_hardware(cfg: Any, modbus_port: int | None, opcua_port: int | None, state_dir: Path | None) -> int:

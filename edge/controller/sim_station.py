@@ -1,24 +1,28 @@
 """The simulated station: the real controller, fieldbus and pipeline around a simulated plant.
 
-Everything the controller talks to is the product code it uses on a real station (the Modbus
-server, the OPC UA server, the safety supervisor, the rail axis, the measurement worker, the
-journal); only the plant behind it is simulated:
+It is the hardware path (`edge.controller.assembly.assemble`, calibration included) with
+``driver = "sim"`` in every hardware room: the rail on the simulated drive (``[motion]``), the
+simulated D435i rendering the bag on the belt from where the rail truly is (``[camera]``),
+gpiozero's MockFactory pins (``[gpio] pin_factory = "mock"``), and the fieldbus on loopback.  Around
+it, the simulated plant's actors (`edge.controller.sim_plant`):
 
 * `LinePlc`: the warehouse PLC, a real Modbus client over loopback (`SimulatedPlc`) that scans,
   acknowledges results and beats its heartbeat, runs the line (conveyor in, stop, trigger) and
   plays the operator: Reset and Start after power-on, and after a fault the release of the e-stop,
   Clear, Reset, Start, as a person at the panel would after ``[sim] operator_delay_s``.
 * `SimulatedConveyor`: random bags (`edge.vision.sim.random_scene`), framed by this station's rig.
-* the rail on the simulated drive, with a fixed unknown angle error per capture angle;
-* the simulated depth camera rendering the bag on the belt from where the rail really is;
-* the e-stop, guard and conveyor signals (`SimulatedPlantIO`), and gpiozero's MockFactory pins.
+* `RigAngleError`: the rail's fixed unknown angle error per capture angle, which the camera sees.
+* the e-stop, guard and conveyor signals (`SimulatedPlantIO`).
 
-Faults (`--faults`, `edge.controller.fault_plan`) are injected through the `StationObserver` hooks.
+`SimulatedStation` is the `Plant` it passes to the assembly.  Faults (`--faults`,
+`edge.controller.fault_plan`) are injected through the `StationObserver` hooks, reaching the rail
+and the camera only through their documented handles (`sim_drive`, `sim_camera`).
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
@@ -27,208 +31,30 @@ from typing import Any
 
 import numpy as np
 
-from edge.clock import Clock, MonotonicClock, VirtualClock, hold_time
+from edge.clock import Clock, MonotonicClock, VirtualClock
 from edge.config import StationConfig, fieldbus_settings
+from edge.controller import assembly
 from edge.controller import sequencer as sq
+from edge.controller.assembly import StopSignals
 from edge.controller.cycle import CycleReport
 from edge.controller.fault_plan import NO_FAULTS, FaultName, FaultPlan
-from edge.controller.journal import Journal, JournalDb, Record
-from edge.controller.measure import MeasureWorker
-from edge.controller.station import Station, catch_stop_signals, release_stop_signals
+from edge.controller.journal import JournalDb, Record
+from edge.controller.sim_plant import LinePlc, PlantSignals, RigAngleError, SimulatedConveyor
+from edge.controller.station import Station
 from edge.errors import EdgeError
-from edge.fieldbus.factory import build_hub, sim_config
-from edge.fieldbus.registers import BY_NAME, StatusBit
-from edge.fieldbus.sim import SimulatedPlc
-from edge.gpio.factory import make_pin_factory
+from edge.fieldbus.factory import sim_config
+from edge.fieldbus.registers import StatusBit
 from edge.log import get_logger
-from edge.motion.drivers import open_rig
-from edge.motion.sim import SimAxisDriver, SimFault
-from edge.packml import Command, State
+from edge.motion.base import Rig
+from edge.motion.sim import SimFault, sim_drive
+from edge.packml import State
 from edge.results import Quality
-from edge.safety import build_supervisor
 from edge.safety.config import HeartbeatSource, SignalSource
-from edge.safety.signals import SignalTable, SignalValue
+from edge.safety.signals import SignalTable
 from edge.safety.sim import SimulatedPlantIO
-from edge.vision.camera.sim import SimDepthCamera
-from edge.vision.sim import PreparedScene, SceneSpec, prepare_scene, random_scene, scene_truth
+from edge.vision.camera.sim import sim_camera
 
 log = get_logger("sim")
-
-
-class _PlantSignals:
-    """The plant's writes into the signal table, minus the PLC's: on the simulated station the
-    heartbeat and the conveyor state arrive the real way, over Modbus from `LinePlc` (registers
-    102..103), so a PLC outage makes them stale."""
-
-    def __init__(self, table: SignalTable, skip: set[str]) -> None:
-        self._table = table
-        self._skip = skip
-
-    def set(self, name: str, value: SignalValue, now_s: float) -> None:
-        if name not in self._skip:
-            self._table.set(name, value, now_s)
-
-    def get(self, name: str) -> Any:
-        return self._table.get(name)
-
-
-class RigAngleError:
-    """The rail's mechanical angle error: fixed per station, smooth in angle, unknown to the pose."""
-
-    def __init__(self, rng: np.random.Generator, max_deg: float) -> None:
-        # Errors at -60, 0, +60 deg, interpolated by the parabola through them.
-        self._e = [float(rng.uniform(-max_deg, max_deg)) for _ in range(3)]
-
-    def __call__(self, angle_deg: float) -> float:
-        x = angle_deg / 60.0
-        em, e0, ep = self._e
-        return e0 + 0.5 * (ep - em) * x + 0.5 * (ep + em - 2 * e0) * x * x
-
-
-@dataclass
-class SimBag:
-    number: int
-    spec: SceneSpec
-    prepared: PreparedScene
-    truth: dict[str, Any]
-
-
-class SimulatedConveyor:
-    """Brings random bags to the station; the bag at the station is what the camera renders."""
-
-    def __init__(self, cfg: StationConfig, seed: int) -> None:
-        self._cfg = cfg
-        self._rng = np.random.default_rng(seed)
-        self.at_station: SimBag | None = None
-        self.delivered = 0
-
-    def prepared(self) -> PreparedScene | None:
-        return self.at_station.prepared if self.at_station is not None else None
-
-    async def next_bag(self) -> SimBag:
-        """Place the next random bag at the station (built in a thread: ray-casting scenes take time)."""
-        cut = bool(self._rng.random() < self._cfg.sim.cut_fraction)
-        rig = self._cfg.rig
-        spec = random_scene(
-            self._rng,
-            cut=cut,
-            angles_deg=tuple(rig.angles_deg),
-            max_angle_error_deg=0.0,
-            radius_m=rig.radius_m,
-            axis_height_m=rig.axis_height_m,
-        )
-        prepared = await asyncio.to_thread(prepare_scene, spec)
-        self.delivered += 1
-        bag = SimBag(self.delivered, spec, prepared, scene_truth(spec))
-        bag.truth["cut"] = cut
-        self.at_station = bag
-        return bag
-
-
-class LinePlc(SimulatedPlc):
-    """The warehouse PLC and its operator (see the module docstring)."""
-
-    def __init__(self, host: str, port: int, *, station: SimulatedStation) -> None:
-        cfg = station.cfg
-        super().__init__(
-            host,
-            port,
-            word_order=cfg.modbus.word_order,
-            poll_interval_s=cfg.sim.plc_poll_s,
-            sleep=station.clock.sleep,
-            conveyor_running=lambda: station.plant.conveyor_running,
-        )
-        self.sim = station
-        self.clock = station.clock
-        self.online = True
-        self.state = State.STOPPED
-        self.status_bits = 0
-        self._last_command: tuple[State, float] | None = None
-        self._closing = False
-
-    async def aclose(self) -> None:
-        # pymodbus can swallow a cancellation that lands inside a request, so the loop also has a
-        # flag, and the cancel is repeated until the task has really ended.
-        self._closing = True
-        task = self._task
-        while task is not None and not task.done():
-            task.cancel()
-            await asyncio.wait({task}, timeout=0.2)
-        self._task = None
-        await super().aclose()
-
-    async def _run(self) -> None:
-        while not self._closing:
-            if self.online:
-                with hold_time(self.clock):
-                    try:
-                        await self.poll_once()
-                        rr = await self._client.read_holding_registers(0, count=4)
-                    except Exception as exc:  # pymodbus raises its own types for a dropped link
-                        log.warning("sim_plc_poll_failed", error=f"{type(exc).__name__}: {exc}")
-                    else:
-                        if not rr.isError():
-                            self.state = State(rr.registers[BY_NAME["packml_state"].address])
-                            self.status_bits = rr.registers[BY_NAME["status_bits"].address]
-                    await self._operate()
-            await self._sleep(self.poll_interval_s)
-
-    def bit(self, bit: int) -> bool:
-        return bool(self.status_bits >> bit & 1)
-
-    async def _operate(self) -> None:
-        """The operator at the panel: bring the station to Execute, recover it after a fault."""
-        cmd = {
-            State.STOPPED: Command.RESET,
-            State.IDLE: Command.START,
-            State.COMPLETE: Command.RESET,
-            State.ABORTED: Command.CLEAR,
-        }.get(self.state)
-        if cmd is None:
-            return
-        now = self.clock.now()
-        if self.state is State.ABORTED:
-            plant = self.sim.plant
-            if self._last_command is None or self._last_command[0] is not State.ABORTED:
-                self._last_command = (State.ABORTED, now)  # the operator walks over...
-                return
-            if now - self._last_command[1] < self.sim.cfg.sim.operator_delay_s:
-                return
-            if not plant.estop_healthy:
-                plant.estop_healthy = True
-                log.info("sim_operator", action="e-stop released")
-                self._last_command = (State.ABORTED, now - self.sim.cfg.sim.operator_delay_s + 0.5)
-                return
-        elif (
-            self._last_command is not None
-            and self._last_command[0] is self.state
-            and now - self._last_command[1] < 2.0
-        ):
-            return  # sent already; give the station its time
-        log.info("sim_operator", action=cmd.name.lower(), state=self.state.name)
-        await self.send_command(cmd)
-        self._last_command = (self.state, now)
-
-    async def go_offline(self, seconds: float) -> None:
-        """The PLC drops off the network (cable, switch, PLC in STOP) and comes back."""
-        log.warning("sim_plc_offline", seconds=seconds)
-        self.online = False
-        if self._client is not None:
-            self._client.close()
-        await self.clock.sleep(seconds)
-        from pymodbus.client import AsyncModbusTcpClient
-
-        self._client = AsyncModbusTcpClient(
-            self.host, port=self.port, timeout=2, retries=0, reconnect_delay=0
-        )
-        with hold_time(self.clock):
-            ok = await self._client.connect()
-        log.info("sim_plc_online", connected=ok)
-        self.online = True
-
-    async def trigger_bag(self) -> None:
-        with hold_time(self.clock):
-            await self.trigger()
 
 
 class _Faults:
@@ -257,29 +83,28 @@ class _Faults:
         faults = self.plan.at(bag)
         if not faults:
             return
-        first_move = isinstance(command, sq.MoveTo) and command.angle_deg == self.sim.cfg.rig.angles_deg[0]
+        first_angle_deg = self.sim.station.cfg.rig.angles_deg[0]
+        first_move = isinstance(command, sq.MoveTo) and command.angle_deg == first_angle_deg
         if FaultName.ESTOP in faults and first_move:
             self._note(bag, "estop")
             self._later(self._press_estop())
         if FaultName.STALL in faults and first_move:
             self._note(bag, "stall")
-            driver = self.sim.station.rig.rail.driver
-            assert isinstance(driver, SimAxisDriver)
-            driver.inject(SimFault.STALL, after=5.0)
+            sim_drive(self.sim.station.rig.rail).inject(SimFault.STALL, after=5.0)
         if (
             FaultName.CAMERA_TIMEOUT in faults
             and isinstance(command, sq.Capture)
             and not self._noted(bag, "camera-timeout")
         ):
             self._note(bag, "camera-timeout")
-            self.sim.camera.fail_for(self.sim.cfg.sim.camera_outage_s)
+            sim_camera(self.sim.station.camera).fail_for(self.sim.cfg.sim.camera_outage_s)
         if (
             FaultName.BAD_FRAME in faults
             and isinstance(command, sq.Capture)
             and not self._noted(bag, "bad-frame")
         ):
             self._note(bag, "bad-frame")
-            self.sim.camera.corrupt_next()
+            sim_camera(self.sim.station.camera).corrupt_next()
         if FaultName.PLC_DISCONNECT in faults and isinstance(command, sq.Publish):
             self._note(bag, "plc-disconnect")
             self._later(self.sim.plc.go_offline(self.sim.cfg.sim.plc_outage_s))
@@ -341,8 +166,43 @@ def _pick_port(requested: int | None, default: int) -> int:
     return default if requested is None else requested
 
 
+def simulated_config(
+    cfg: StationConfig,
+    *,
+    time_scale: float,
+    seed: int,
+    modbus_port: int | None = None,
+    opcua_port: int | None = None,
+    state_dir: Path | None = None,
+    measure_worker: str | None = None,
+) -> StationConfig:
+    """``cfg`` on the simulated plant: ``driver = "sim"`` in every hardware room (motion, camera,
+    ``pin_factory = "mock"``), the fieldbus on loopback (Modbus 5020, OPC UA 4840 unless given)."""
+    fb = sim_config(fieldbus_settings(cfg))
+    modbus = fb.modbus.model_copy(update={"mode": "server", "port": _pick_port(modbus_port, 5020)})
+    opcua = fb.opcua.model_copy(update={"port": _pick_port(opcua_port, 4840), "anonymous": "read"})
+    motion = cfg.motion.model_copy(
+        update={
+            "driver": "sim",
+            "sim": cfg.motion.sim.model_copy(update={"time_scale": time_scale, "seed": seed}),
+        }
+    )
+    station = cfg.station.model_copy(update={"state_dir": str(state_dir)} if state_dir else {})
+    cycle = (
+        cfg.cycle
+        if measure_worker is None
+        else cfg.cycle.model_copy(update={"measure_worker": measure_worker})
+    )
+    update = {"modbus": modbus, "opcua": opcua, "gpio": fb.gpio, "motion": motion, "station": station}
+    camera = cfg.camera.model_copy(update={"driver": "sim"})
+    return cfg.model_copy(update={**update, "camera": camera, "cycle": cycle})
+
+
 class SimulatedStation:
-    """Assemble, run and tear down the simulated station."""
+    """Assemble, run and tear down the simulated station: the `Plant` it passes to `assemble`."""
+
+    simulated = True
+    pin_factory = None  # [gpio] pin_factory = "mock": the assembly opens it, as on a real station
 
     def __init__(
         self,
@@ -362,33 +222,16 @@ class SimulatedStation:
         scale = cfg.motion.sim.time_scale if time_scale is None else time_scale
         if not math.isfinite(scale) or scale < 0:
             raise EdgeError(f"--time-scale {scale}: must be a finite number >= 0")
-        fb = sim_config(fieldbus_settings(cfg))
-        cfg = cfg.model_copy(update={"modbus": fb.modbus, "opcua": fb.opcua, "gpio": fb.gpio})
-        modbus = cfg.modbus.model_copy(update={"mode": "server", "port": _pick_port(modbus_port, 5020)})
-        opcua = cfg.opcua.model_copy(update={"port": _pick_port(opcua_port, 4840), "anonymous": "read"})
-        motion = cfg.motion.model_copy(
-            update={
-                "driver": "sim",
-                "sim": cfg.motion.sim.model_copy(update={"time_scale": scale, "seed": seed}),
-            }
-        )
-        station_sec = cfg.station.model_copy(update={"state_dir": str(state_dir)} if state_dir else {})
-        cycle = (
-            cfg.cycle
-            if measure_worker is None
-            else cfg.cycle.model_copy(update={"measure_worker": measure_worker})
-        )
-        self.cfg: StationConfig = cfg.model_copy(
-            update={
-                "modbus": modbus,
-                "opcua": opcua,
-                "motion": motion,
-                "station": station_sec,
-                "cycle": cycle,
-            }
+        self.cfg = simulated_config(
+            cfg,
+            time_scale=scale,
+            seed=seed,
+            modbus_port=modbus_port,
+            opcua_port=opcua_port,
+            state_dir=state_dir,
+            measure_worker=measure_worker,
         )
         self.bags = bags
-        self.plan = faults
         self.seed = seed
         self.clock: Clock = MonotonicClock() if scale == 1.0 else VirtualClock(time_scale=scale)
         self.signals = SignalTable()
@@ -397,54 +240,50 @@ class SimulatedStation:
             for src in (self.cfg.safety.plc_heartbeat_fresh, self.cfg.safety.conveyor_stopped)
             if isinstance(src, HeartbeatSource | SignalSource) and src.signal.startswith("plc.")
         }
-        self.plant = SimulatedPlantIO(self.cfg.safety, _PlantSignals(self.signals, skip), clock=self.clock)  # type: ignore[arg-type]
+        self.plant = SimulatedPlantIO(self.cfg.safety, PlantSignals(self.signals, skip), clock=self.clock)  # type: ignore[arg-type]
         self.conveyor = SimulatedConveyor(self.cfg, seed)
         self.angle_error = RigAngleError(np.random.default_rng(seed + 7), self.cfg.sim.max_angle_error_deg)
-        self._stop = asyncio.Event()
-        self.stopped_by_signal = False
-        self.measurer = MeasureWorker(self.cfg, self.cfg.cycle.measure_worker)  # started by `run`, first
+        self.observer = _Faults(self, faults)
+        self._stop = StopSignals()
+        self._parts = contextlib.AsyncExitStack()
+        self._plant_task: asyncio.Task[None] | None = None
 
     @property
     def state_dir(self) -> Path:
         return Path(self.cfg.station.state_dir)
 
-    async def assemble(self) -> Station:
-        """Build the station on the simulated plant, starting nothing (no sockets, no tasks).
+    @property
+    def stopped_by_signal(self) -> bool:
+        return self._stop.by_signal
 
-        `run` starts what this builds; tests drive the parts themselves (the plant, the station)."""
-        cfg = self.cfg
-        pins = make_pin_factory("mock")
-        self.supervisor = build_supervisor(
-            cfg.safety, clock=self.clock, signals=self.signals, pin_factory=pins
-        )
-        self.rig = await open_rig(cfg.motion, clock=self.clock, gate=self.supervisor, pin_factory=pins)
-        self.supervisor.attach(self.rig)
-        rail = self.rig.rail
+    def camera_parts(self, rig: Rig) -> dict[str, Any]:
+        """The simulated camera renders the bag at the station from where the rail truly is."""
+        drive = sim_drive(rig.rail)
 
         def true_angle() -> float:
-            driver = rail.driver
-            pos = driver.true_position if isinstance(driver, SimAxisDriver) else rail.position_deg
+            pos = drive.true_position
             return pos + self.angle_error(pos)
 
-        self.camera = SimDepthCamera(
-            self.conveyor.prepared, true_angle, clock=self.clock, seed=self.seed + 11
-        )
-        self.hub = build_hub(fieldbus_settings(cfg), sim=True, pin_factory=pins)
-        self.journal = Journal(self.state_dir / cfg.journal.file)
-        self.observer = _Faults(self, self.plan)
-        self.station = Station(
-            cfg,
-            clock=self.clock,
-            fieldbus=self.hub,
-            rig=self.rig,
-            supervisor=self.supervisor,
-            signals=self.signals,
-            camera=self.camera,
-            journal=self.journal,
-            measurer=self.measurer,
-            observer=self.observer,
-        )
+        return {
+            "scene": self.conveyor.prepared,
+            "clock": self.clock,
+            "true_angle_deg": true_angle,
+            "seed": self.seed + 11,
+        }
+
+    async def assemble(self) -> Station:
+        """Build the station on the simulated plant, starting neither its fieldbus nor its tasks (no
+        sockets; the worker is started).  `aclose` closes it; tests drive the parts themselves."""
+        self._use(await self._parts.enter_async_context(assembly.assemble(self.cfg, self)))
         return self.station
+
+    async def aclose(self) -> None:
+        """Close what `assemble` opened, newest first."""
+        await self._parts.aclose()
+
+    def _use(self, parts: assembly.Assembly) -> None:
+        self.station = parts.station
+        self.hub = parts.hub
 
     @property
     def modbus_port(self) -> int:
@@ -465,7 +304,7 @@ class SimulatedStation:
         return None
 
     def request_stop(self) -> None:
-        self._stop.set()
+        self._stop.request()
 
     async def run(
         self,
@@ -477,58 +316,54 @@ class SimulatedStation:
 
         ``on_done`` runs after the last bag, while every server still answers (tests read the
         registers and the OPC UA nodes there)."""
-        await self.measurer.start()  # first: a missing or corrupt model stops here, naming the file
-        try:
-            self.state_dir.mkdir(parents=True, exist_ok=True)
-            await self.assemble()
-        except BaseException:
-            await self.measurer.aclose()
-            raise
-        plant_task: asyncio.Task[None] | None = None
-        line_task: asyncio.Task[None] | None = None
-        started = False
-        loop = asyncio.get_running_loop()
-        catch_stop_signals(loop, self._on_signal)
-        try:
-            self.plant.publish()  # the e-stop and guard are read before the supervisor's first poll
-            plant_task = asyncio.ensure_future(self.plant.run())
-            await self.hub.start()
-            await self.station.start()
-            started = True
-            self.plc = LinePlc("127.0.0.1", self.modbus_port, station=self)
-            await self.plc.start()
-            line_task = asyncio.ensure_future(self._line(on_progress))
-            await self._until_done(line_task)
-            if on_done is not None and self.station.failure is None:
-                await on_done()
-        finally:
-            release_stop_signals(loop)
-            if line_task is not None:
-                line_task.cancel()
-                await asyncio.gather(line_task, return_exceptions=True)
-            await self.observer.aclose()
-            if hasattr(self, "plc"):
-                await self.plc.aclose()
-            summary_rows = self._rows() if started else []
-            if started:
-                await self.station.aclose()
-            else:
-                await self.rig.aclose()
-                self.supervisor.close()
-                await self.measurer.aclose()
-            await self.hub.aclose()
-            if plant_task is not None:
-                plant_task.cancel()
-                await asyncio.gather(plant_task, return_exceptions=True)
-        # Read back what the run left in the journal (without recovering: a bag cut short by a
-        # signal stays pending, for the next start to finalise and publish).
+        self._stop.catch()
+        async with contextlib.AsyncExitStack() as stack:
+            stack.callback(self._stop.release)  # if the start fails (the line releases it first)
+            await self._open(stack)
+            async with contextlib.AsyncExitStack() as line:
+                line_task = await self._open_line(line, on_progress)
+                await self._stop.until_stopped(self.station, line_task)
+                if on_done is not None and self.station.failure is None:
+                    await on_done()
+            rows = self._rows()  # after the line, before the station closes
+        return self._summary(rows)
+
+    async def _open(self, stack: contextlib.AsyncExitStack) -> None:
+        """The station assembled around the plant, the plant's I/O running, and the station started."""
+        stack.push_async_callback(self._stop_plant)  # last to go: the plant outlives the station
+        parts = await stack.enter_async_context(assembly.assemble(self.cfg, self))
+        self._use(parts)
+        self.plant.publish()  # the e-stop and guard are read before the supervisor's first poll
+        self._plant_task = asyncio.ensure_future(self.plant.run())
+        await parts.start()
+
+    async def _stop_plant(self) -> None:
+        if self._plant_task is not None:
+            self._plant_task.cancel()
+            await asyncio.gather(self._plant_task, return_exceptions=True)
+
+    async def _open_line(
+        self, line: contextlib.AsyncExitStack, on_progress: Callable[[int], None] | None
+    ) -> asyncio.Task[None]:
+        """The PLC and the conveyor; closed newest first: the signals, the line, the faults, the PLC."""
+        self.plc = LinePlc("127.0.0.1", self.modbus_port, cfg=self.cfg, clock=self.clock, plant=self.plant)
+        await self.plc.start()
+        line.push_async_callback(self.plc.aclose)
+        line.push_async_callback(self.observer.aclose)
+        task = asyncio.ensure_future(self._line(on_progress))
+        line.push_async_callback(_cancelled, task)
+        line.callback(self._stop.release)  # first: a second Ctrl-C interrupts the shutdown
+        return task
+
+    def _summary(self, rows: list[BagRow]) -> RunSummary:
+        """What the run left in the journal, read back (without recovering: a bag cut short by a
+        signal stays pending, for the next start to finalise and publish)."""
         db = JournalDb(self.state_dir / self.cfg.journal.file)
         try:
             journal_counts = db.counts()
             acked = {r.sequence for r in db.history() if r.acked}
         finally:
             db.close()
-        rows = summary_rows
         for row in rows:
             row.acked = row.sequence in acked
         if self.station.failure is not None:
@@ -543,26 +378,6 @@ class SimulatedStation:
             self.state_dir,
             self.stopped_by_signal,
         )
-
-    def _on_signal(self) -> None:
-        log.info("signal_received", action="stopping")
-        self.stopped_by_signal = True
-        self._stop.set()
-
-    async def _until_done(self, line_task: asyncio.Task[None]) -> None:
-        stop = asyncio.ensure_future(self._stop.wait())
-        failed = asyncio.ensure_future(self.station.failed.wait())
-        try:
-            while True:
-                done, _ = await asyncio.wait({stop, failed, line_task}, return_when=asyncio.FIRST_COMPLETED)
-                if stop in done or failed in done:
-                    return
-                if line_task in done:
-                    line_task.result()  # raises if the line failed
-                    return
-        finally:
-            stop.cancel()
-            failed.cancel()
 
     async def _line(self, on_progress: Callable[[int], None] | None) -> None:
         """The conveyor and the PLC's line logic: one bag at a time, each after the last was acked."""
@@ -639,3 +454,8 @@ class SimulatedStation:
                 )
             )
         return rows
+
+
+async def _cancelled(task: asyncio.Task[None]) -> None:
+    task.cancel()
+    await asyncio.gather(task, return_exceptions=True)

@@ -23,8 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import signal
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable
 from pathlib import Path
 from typing import Any
 
@@ -65,22 +64,6 @@ from edge.safety.supervisor import SafetySupervisor
 from edge.vision.camera.base import DepthCamera
 
 log = get_logger("station")
-
-
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-def catch_stop_signals(loop: asyncio.AbstractEventLoop, handler: Callable[[], None]) -> None:
-    """SIGINT/SIGTERM call ``handler`` on the loop (where signals can be handled at all)."""
-    for sig in STOP_SIGNALS:
-        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-            loop.add_signal_handler(sig, handler)
-
-
-def release_stop_signals(loop: asyncio.AbstractEventLoop) -> None:
-    for sig in STOP_SIGNALS:
-        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-            loop.remove_signal_handler(sig)
 
 
 class Station:
@@ -318,4 +301,4 @@ class Station:
             await self.clock.sleep(self.cfg.cycle.status_period_s)
 
 
-__all__ = ["Station", "catch_stop_signals", "release_stop_signals"]
+__all__ = ["Station"]

@@ -210,6 +210,7 @@ class Axis:
         self._stop_requested = False
         self._stop_reason = ""
         self._busy = False
+        self._closed = False
         self._log = log.bind(axis=name)
 
     # -- what the controller reads --------------------------------------------------------------
@@ -339,7 +340,11 @@ class Axis:
         return st.position
 
     async def aclose(self) -> None:
-        """Stop and de-energise; the drive is de-energised even if the graceful stop fails."""
+        """Stop and de-energise; the drive is de-energised even if the graceful stop fails.  Safe to
+        call twice (the station closes its rig, and so does the assembly's exit stack)."""
+        if self._closed:
+            return
+        self._closed = True
         self._request_stop("axis closing")
         try:
             await self._driver.halt()

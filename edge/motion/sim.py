@@ -31,7 +31,7 @@ from edge.motion.base import DriveError, DriveStatus
 from edge.motion.profile import BrakeProfile, TrapezoidProfile
 
 if TYPE_CHECKING:
-    from edge.motion.base import AxisDriver
+    from edge.motion.base import Axis, AxisDriver
     from edge.motion.config import MotionSection
     from edge.motion.registry import DriverParts
 
@@ -257,3 +257,16 @@ async def open_sim_drivers(cfg: MotionSection, parts: DriverParts) -> tuple[Axis
         seed=s.seed + 1,
     )
     return rail, lift
+
+
+def sim_drive(axis: Axis) -> SimAxisDriver:
+    """The simulated drive behind ``axis``: the simulated plant's handle on the mechanism (where it
+    truly is, `SimAxisDriver.true_position`, and the faults it can `SimAxisDriver.inject`).
+    `ConfigError` naming the axis when it runs on a real drive (only ``driver = "sim"`` has one)."""
+    driver = axis.driver
+    if not isinstance(driver, SimAxisDriver):
+        raise ConfigError(
+            f'{axis.name}: the simulated plant needs the simulated drive (motion.driver = "sim"), '
+            f"not {type(driver).__name__}"
+        )
+    return driver

@@ -245,7 +245,7 @@ async def test_a_part_that_cannot_start_stops_the_start_and_closes_the_others(
     )
     station = await hw2.assemble()
     await station.aclose()
-    await hw2._close_opened()
+    await hw2.aclose()
 
 
 async def test_corrupt_detector_model_is_a_start_up_error_naming_the_file(

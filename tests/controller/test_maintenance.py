@@ -44,7 +44,7 @@ async def sim(tmp_path: Path) -> AsyncIterator[SimulatedStation]:
     try:
         yield s
     finally:
-        await s.station.aclose()
+        await s.aclose()  # the station first, then what the assembly opened for it
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)

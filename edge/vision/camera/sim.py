@@ -16,7 +16,7 @@ from collections.abc import Callable
 import numpy as np
 
 from edge.clock import Clock, hold_time
-from edge.vision.camera.base import CameraError, CameraTimeout, DepthImage
+from edge.vision.camera.base import CameraError, CameraTimeout, DepthCamera, DepthImage
 from edge.vision.capture import D435I_640x480, Intrinsics
 from edge.vision.sim import PreparedScene, render_view
 
@@ -112,3 +112,15 @@ async def open_sim_camera(
     if angle is None:
         raise CameraError('camera.driver = "sim" needs the rail\'s angle (angle_deg or true_angle_deg)')
     return SimDepthCamera(scene, angle, clock=clock, seed=seed, frame_period_s=frame_period_s)
+
+
+def sim_camera(camera: DepthCamera) -> SimDepthCamera:
+    """The simulated camera behind ``camera``: the simulated plant's handle for its faults
+    (`SimDepthCamera.fail_for`, `SimDepthCamera.corrupt_next`).  `CameraError` when it is a real one
+    (only ``camera.driver = "sim"`` has one)."""
+    if not isinstance(camera, SimDepthCamera):
+        raise CameraError(
+            'the simulated plant needs the simulated camera (camera.driver = "sim"), '
+            f"not {type(camera).__name__}"
+        )
+    return camera

@@ -1,0 +1,205 @@
+"""The simulated plant's actors around the station (`edge.controller.sim_station`): the warehouse
+PLC and its operator (`LinePlc`), the conveyor bringing random bags (`SimulatedConveyor`), the rig's
+unknown mechanical angle error (`RigAngleError`), and the plant's writes into the signal table.
+
+None of them is a driver: the station reaches the plant through its own rooms' ``sim`` drivers
+(motion, camera, pins) and the fieldbus, exactly as it reaches a real one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from edge.clock import Clock, hold_time
+from edge.config import StationConfig
+from edge.fieldbus.registers import BY_NAME
+from edge.fieldbus.sim import SimulatedPlc
+from edge.log import get_logger
+from edge.packml import Command, State
+from edge.safety.signals import SignalTable, SignalValue
+from edge.safety.sim import SimulatedPlantIO
+from edge.vision.sim import PreparedScene, SceneSpec, prepare_scene, random_scene, scene_truth
+
+log = get_logger("sim")
+
+
+class PlantSignals:
+    """The plant's writes into the signal table, minus the PLC's: on the simulated station the
+    heartbeat and the conveyor state arrive the real way, over Modbus from `LinePlc` (registers
+    102..103), so a PLC outage makes them stale."""
+
+    def __init__(self, table: SignalTable, skip: set[str]) -> None:
+        self._table = table
+        self._skip = skip
+
+    def set(self, name: str, value: SignalValue, now_s: float) -> None:
+        if name not in self._skip:
+            self._table.set(name, value, now_s)
+
+    def get(self, name: str) -> Any:
+        return self._table.get(name)
+
+
+class RigAngleError:
+    """The rail's mechanical angle error: fixed per station, smooth in angle, unknown to the pose."""
+
+    def __init__(self, rng: np.random.Generator, max_deg: float) -> None:
+        # Errors at -60, 0, +60 deg, interpolated by the parabola through them.
+        self._e = [float(rng.uniform(-max_deg, max_deg)) for _ in range(3)]
+
+    def __call__(self, angle_deg: float) -> float:
+        x = angle_deg / 60.0
+        em, e0, ep = self._e
+        return e0 + 0.5 * (ep - em) * x + 0.5 * (ep + em - 2 * e0) * x * x
+
+
+@dataclass
+class SimBag:
+    number: int
+    spec: SceneSpec
+    prepared: PreparedScene
+    truth: dict[str, Any]
+
+
+class SimulatedConveyor:
+    """Brings random bags to the station; the bag at the station is what the camera renders."""
+
+    def __init__(self, cfg: StationConfig, seed: int) -> None:
+        self._cfg = cfg
+        self._rng = np.random.default_rng(seed)
+        self.at_station: SimBag | None = None
+        self.delivered = 0
+
+    def prepared(self) -> PreparedScene | None:
+        return self.at_station.prepared if self.at_station is not None else None
+
+    async def next_bag(self) -> SimBag:
+        """Place the next random bag at the station (built in a thread: ray-casting scenes take time)."""
+        cut = bool(self._rng.random() < self._cfg.sim.cut_fraction)
+        rig = self._cfg.rig
+        spec = random_scene(
+            self._rng,
+            cut=cut,
+            angles_deg=tuple(rig.angles_deg),
+            max_angle_error_deg=0.0,
+            radius_m=rig.radius_m,
+            axis_height_m=rig.axis_height_m,
+        )
+        prepared = await asyncio.to_thread(prepare_scene, spec)
+        self.delivered += 1
+        bag = SimBag(self.delivered, spec, prepared, scene_truth(spec))
+        bag.truth["cut"] = cut
+        self.at_station = bag
+        return bag
+
+
+class LinePlc(SimulatedPlc):
+    """The warehouse PLC and its operator (see the module docstring)."""
+
+    def __init__(
+        self, host: str, port: int, *, cfg: StationConfig, clock: Clock, plant: SimulatedPlantIO
+    ) -> None:
+        super().__init__(
+            host,
+            port,
+            word_order=cfg.modbus.word_order,
+            poll_interval_s=cfg.sim.plc_poll_s,
+            sleep=clock.sleep,
+            conveyor_running=lambda: plant.conveyor_running,
+        )
+        self.clock = clock
+        self.plant = plant
+        self.operator_delay_s = cfg.sim.operator_delay_s
+        self.online = True
+        self.state = State.STOPPED
+        self.status_bits = 0
+        self._last_command: tuple[State, float] | None = None
+        self._closing = False
+
+    async def aclose(self) -> None:
+        # pymodbus can swallow a cancellation that lands inside a request, so the loop also has a
+        # flag, and the cancel is repeated until the task has really ended.
+        self._closing = True
+        task = self._task
+        while task is not None and not task.done():
+            task.cancel()
+            await asyncio.wait({task}, timeout=0.2)
+        self._task = None
+        await super().aclose()
+
+    async def _run(self) -> None:
+        while not self._closing:
+            if self.online:
+                with hold_time(self.clock):
+                    try:
+                        await self.poll_once()
+                        rr = await self._client.read_holding_registers(0, count=4)
+                    except Exception as exc:  # pymodbus raises its own types for a dropped link
+                        log.warning("sim_plc_poll_failed", error=f"{type(exc).__name__}: {exc}")
+                    else:
+                        if not rr.isError():
+                            self.state = State(rr.registers[BY_NAME["packml_state"].address])
+                            self.status_bits = rr.registers[BY_NAME["status_bits"].address]
+                    await self._operate()
+            await self._sleep(self.poll_interval_s)
+
+    def bit(self, bit: int) -> bool:
+        return bool(self.status_bits >> bit & 1)
+
+    async def _operate(self) -> None:
+        """The operator at the panel: bring the station to Execute, recover it after a fault."""
+        cmd = {
+            State.STOPPED: Command.RESET,
+            State.IDLE: Command.START,
+            State.COMPLETE: Command.RESET,
+            State.ABORTED: Command.CLEAR,
+        }.get(self.state)
+        if cmd is None:
+            return
+        now = self.clock.now()
+        if self.state is State.ABORTED:
+            plant = self.plant
+            if self._last_command is None or self._last_command[0] is not State.ABORTED:
+                self._last_command = (State.ABORTED, now)  # the operator walks over...
+                return
+            if now - self._last_command[1] < self.operator_delay_s:
+                return
+            if not plant.estop_healthy:
+                plant.estop_healthy = True
+                log.info("sim_operator", action="e-stop released")
+                self._last_command = (State.ABORTED, now - self.operator_delay_s + 0.5)
+                return
+        elif (
+            self._last_command is not None
+            and self._last_command[0] is self.state
+            and now - self._last_command[1] < 2.0
+        ):
+            return  # sent already; give the station its time
+        log.info("sim_operator", action=cmd.name.lower(), state=self.state.name)
+        await self.send_command(cmd)
+        self._last_command = (self.state, now)
+
+    async def go_offline(self, seconds: float) -> None:
+        """The PLC drops off the network (cable, switch, PLC in STOP) and comes back."""
+        log.warning("sim_plc_offline", seconds=seconds)
+        self.online = False
+        if self._client is not None:
+            self._client.close()
+        await self.clock.sleep(seconds)
+        from pymodbus.client import AsyncModbusTcpClient
+
+        self._client = AsyncModbusTcpClient(
+            self.host, port=self.port, timeout=2, retries=0, reconnect_delay=0
+        )
+        with hold_time(self.clock):
+            ok = await self._client.connect()
+        log.info("sim_plc_online", connected=ok)
+        self.online = True
+
+    async def trigger_bag(self) -> None:
+        with hold_time(self.clock):
+            await self.trigger()
