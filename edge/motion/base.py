@@ -356,7 +356,7 @@ class Axis:
 
     @property
     def driver(self) -> AxisDriver:
-        """The back-end (read-only use: a simulated station injects its faults through it)."""
+        """The back-end (read-only use; `edge.motion.sim.sim_drive` hands the simulated plant its drive)."""
         return self._driver
 
     def __repr__(self) -> str:
