@@ -99,6 +99,7 @@ class Axis:
         self._stop_requested = False
         self._stop_reason = ""
         self._busy = False
+        self._closed = False
         self._log = log.bind(axis=name)
 
     # -- what the controller reads --------------------------------------------------------------
@@ -228,7 +229,11 @@ class Axis:
         return st.position
 
     async def aclose(self) -> None:
-        """Stop and de-energise; the drive is de-energised even if the graceful stop fails."""
+        """Stop and de-energise; the drive is de-energised even if the graceful stop fails.  Safe to
+        call twice (the station closes its rig, and so does the assembly's exit stack)."""
+        if self._closed:
+            return
+        self._closed = True
         self._request_stop("axis closing")
         try:
             await self._driver.halt()
@@ -240,7 +245,7 @@ class Axis:
 
     @property
     def driver(self) -> AxisDriver:
-        """The back-end (read-only use: a simulated station injects its faults through it)."""
+        """The back-end (read-only use; `edge.motion.sim.sim_drive` hands the simulated plant its drive)."""
         return self._driver
 
     def __repr__(self) -> str:
