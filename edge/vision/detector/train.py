@@ -572,6 +572,28 @@ def _new_run(
     )
 
 
+def _exported(
+    fit: _Fit, anchors_px: NDArray[np.float32], ckpt_path: Path, out: Path, train_seconds: float
+) -> TrainResult:
+    """The best checkpoint exported to ONNX, and what the run gave."""
+    best = YoloFastestV2()
+    best.load_state_dict(torch.load(ckpt_path, weights_only=True)["model"])
+    return TrainResult(
+        checkpoint=ckpt_path,
+        onnx_path=export_onnx(best, anchors_px, out / "bag_yolofastestv2.onnx"),
+        model_card=out / "MODEL_CARD.md",
+        val_map50=fit.best_map,
+        val_ap=fit.best_ap,
+        best_epoch=fit.best_epoch,
+        epochs_run=fit.epochs_run,
+        train_seconds=train_seconds,
+        params=count_parameters(best),
+        anchors_px=np.round(anchors_px.astype(np.float64), 1).tolist(),
+        history=fit.history,
+        stopped_early=fit.stopped_early,
+    )
+
+
 def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainResult:
     """Render (or read) the data, fit anchors, train, keep the best epoch on val, export and describe it.
 
@@ -607,22 +629,7 @@ def train_detector(cfg: TrainConfig, deadline_s: float | None = None) -> TrainRe
     fit = _fit(run, (train_imgs, train_tgts), (val_imgs, val_tgts), anchors_px, ckpt_path, steps_per_epoch)
     train_seconds = time.perf_counter() - started
 
-    best = YoloFastestV2()
-    best.load_state_dict(torch.load(ckpt_path, weights_only=True)["model"])
-    result = TrainResult(
-        checkpoint=ckpt_path,
-        onnx_path=export_onnx(best, anchors_px, out / "bag_yolofastestv2.onnx"),
-        model_card=out / "MODEL_CARD.md",
-        val_map50=fit.best_map,
-        val_ap=fit.best_ap,
-        best_epoch=fit.best_epoch,
-        epochs_run=fit.epochs_run,
-        train_seconds=train_seconds,
-        params=count_parameters(best),
-        anchors_px=np.round(anchors_px.astype(np.float64), 1).tolist(),
-        history=fit.history,
-        stopped_early=fit.stopped_early,
-    )
+    result = _exported(fit, anchors_px, ckpt_path, out, train_seconds)
     write_model_card(
         result,
         deadline_s / 60.0 if deadline_s is not None else None,
