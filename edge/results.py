@@ -1,7 +1,8 @@
 """What a measurement ends as, in words and in the numbers the PLC and SCADA read.
 
 Shared by the vision pipeline (which decides), the journal (which records) and the fieldbus (which
-publishes), so a reason code means the same thing everywhere.
+publishes), so a status or reason code means the same thing everywhere: one bag's result is one
+`BagResult` from the pipeline to the registers.
 """
 
 from __future__ import annotations
@@ -9,17 +10,8 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
-from enum import IntEnum
-from typing import Any, Self
-
-
-class ResultStatus(IntEnum):
-    """Final status of one bag's measurement (register value in parentheses is the enum value)."""
-
-    NONE = 0  # no result yet
-    OK = 1
-    REJECTED = 2  # measured but not trustworthy: a quality gate refused it
-    FAILED = 3  # could not be measured at all (capture, motion or software fault)
+from enum import IntEnum, StrEnum
+from typing import Any, Protocol, Self
 
 
 class _Slugged(IntEnum):
@@ -41,6 +33,36 @@ class _Slugged(IntEnum):
     def _kind(cls) -> str:
         """What a member is called in error messages."""
         return "code"
+
+
+class ResultStatus(StrEnum):
+    """Final status of one bag's measurement.  Its value is its one spelling (``ok``, ``rejected``,
+    ``failed``) in JSON, the journal and the logs; `code` is the number the registers carry."""
+
+    NONE = "none"  # no result yet (the registers' "nothing shown"); never a bag's final status
+    OK = "ok"
+    REJECTED = "rejected"  # measured but not trustworthy: a quality gate refused it
+    FAILED = "failed"  # could not be measured at all (capture, motion or software fault)
+
+    @property
+    def slug(self) -> str:
+        """The string used in JSON and the journal (the value), as `ReasonCode.slug` is."""
+        return self.value
+
+    @property
+    def code(self) -> int:
+        """The register / OPC UA value: 0 none, 1 ok, 2 rejected, 3 failed."""
+        return _STATUS_CODES[self]
+
+    @classmethod
+    def from_slug(cls, slug: str) -> ResultStatus:
+        try:
+            return cls(slug)
+        except ValueError:
+            raise ValueError(f"unknown result status {slug!r}") from None
+
+
+_STATUS_CODES = {ResultStatus.NONE: 0, ResultStatus.OK: 1, ResultStatus.REJECTED: 2, ResultStatus.FAILED: 3}
 
 
 class ReasonCode(_Slugged):
@@ -121,3 +143,71 @@ class Quality:
             for name in DIMENSIONS
         ]
         return cls(*parts)
+
+
+@dataclass(frozen=True)
+class BagResult:
+    """What one bag ended as: made by the pipeline (or the sequencer, for a bag it could not
+    measure), finalised in the journal and published on every bus.
+
+    Dimensions are those of an ok result (None otherwise); the quality is also a rejection's that
+    measured the bag (low_confidence, size_out_of_limits), so it says which dimension fell short."""
+
+    status: ResultStatus
+    reason: ReasonCode = ReasonCode.NONE
+    message: str = ""
+    length_mm: float | None = None
+    width_mm: float | None = None
+    height_mm: float | None = None
+    volume_l: float | None = None  # under the bag's height map, when the pipeline measured it
+    cycle_time_ms: int | None = 0  # from arrival to the journal; None for a bag recovered after a stop
+    capture_id: str | None = None
+    quality: Quality | None = None
+
+    def __post_init__(self) -> None:
+        if self.status is ResultStatus.NONE:
+            raise ValueError(f"a final record is ok, rejected or failed, not {self.status.name}")
+        dims = (self.length_mm, self.width_mm, self.height_mm)
+        if self.status is ResultStatus.OK and any(d is None for d in dims):
+            raise ValueError("an ok result needs length, width and height")
+        if self.status is ResultStatus.OK and self.reason is not ReasonCode.NONE:
+            raise ValueError(f"an OK result carries no reason code, got {self.reason.slug}")
+        if self.status is not ResultStatus.OK and self.reason is ReasonCode.NONE:
+            raise ValueError(f"a {self.status.slug} result needs a reason")
+
+
+class MeasuredSize(Protocol):
+    """What a result takes from the pipeline's dimensions (`edge.vision.dimensions.BagDimensions`)."""
+
+    @property
+    def length_mm(self) -> float: ...
+    @property
+    def width_mm(self) -> float: ...
+    @property
+    def height_mm(self) -> float: ...
+    @property
+    def volume_l(self) -> float: ...
+    @property
+    def quality(self) -> Quality | None: ...
+
+
+def measured_result(
+    status: ResultStatus, reason: ReasonCode, message: str, size: MeasuredSize | None, capture_id: str
+) -> BagResult:
+    """The result of one measurement: the dimensions of an ok one, the quality of any that has it;
+    a refusal without a reason is a ``pipeline_error`` (the pipeline always names one)."""
+    quality = size.quality if size is not None else None
+    if status is ResultStatus.OK and size is not None:
+        return BagResult(
+            status,
+            length_mm=size.length_mm,
+            width_mm=size.width_mm,
+            height_mm=size.height_mm,
+            volume_l=size.volume_l,
+            capture_id=capture_id,
+            quality=quality,
+        )
+    if status is ResultStatus.OK:
+        status, message = ResultStatus.FAILED, message or "the pipeline reported ok without dimensions"
+    why = reason if reason is not ReasonCode.NONE else ReasonCode.PIPELINE_ERROR
+    return BagResult(status, why, message, capture_id=capture_id, quality=quality)

@@ -20,6 +20,7 @@ import numpy as np
 from edge.calibration.rig import angle_key, observe_capture, solve_rig
 from edge.calibration.scale import AXES, ReferenceSize, error_stats, solve_scale
 from edge.config import StationConfig, config_from_dict, measure_settings
+from edge.results import ResultStatus
 from edge.vision.config import ScaleSection
 from edge.vision.pipeline import apply_scale, measure_capture
 from edge.vision.scene import ReferenceBox
@@ -46,7 +47,7 @@ def _identity(items: Iterable[T]) -> Iterator[T]:
 
 def _dims_errors(cap: Any, cfg: StationConfig, truth: dict[str, float]) -> list[float] | None:
     m = measure_capture(cap, measure_settings(cfg))
-    if m.status != "ok" or m.dims is None:
+    if m.status is not ResultStatus.OK or m.dims is None:
         return None
     d = m.dims
     return [
@@ -218,7 +219,7 @@ def bench_scale(
         truth = scene_truth(spec)
         truths[err] = (truth["length_mm"], truth["width_mm"], truth["height_mm"])
         m = measure_capture(simulate_capture(spec, rng), measure_settings(raw_cfg))
-        if m.status == "ok" and m.dims is not None:
+        if m.status is ResultStatus.OK and m.dims is not None:
             results[err].append((f"c{i}", [m.dims.length_mm, m.dims.width_mm, m.dims.height_mm]))
     for err in depth_errors:
         ref = ReferenceSize(*truths[err])

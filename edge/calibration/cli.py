@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.progress import track
 
 from edge.errors import EdgeError
+from edge.results import ResultStatus
 
 if TYPE_CHECKING:
     from edge.config import StationConfig
@@ -133,7 +134,7 @@ def calibrate_scale(
         skipped: list[str] = []
         for c in _progress(captures, "measuring the reference"):
             m = measure_capture(read_capture(c), measure_settings(raw), roi)
-            if m.status == "ok" and m.dims is not None:
+            if m.status is ResultStatus.OK and m.dims is not None:
                 measured.append((str(c), m.dims.length_mm, m.dims.width_mm, m.dims.height_mm))
             else:
                 skipped.append(f"{c}: {m.status} ({m.reason.slug}: {m.message})")

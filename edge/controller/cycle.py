@@ -21,14 +21,14 @@ from edge.clock import Clock, hold_time
 from edge.controller import sequencer as sq
 from edge.controller.config import CycleSection
 from edge.controller.heap import trim_heap
-from edge.controller.journal import Journal, Outcome, Record
-from edge.controller.measure import MeasureError, MeasureOutcome, MeasureWorker
+from edge.controller.journal import Journal, Record
+from edge.controller.measure import MeasureError, MeasureWorker, WorkerResult
 from edge.controller.publisher import ResultPublisher
 from edge.controller.views import ViewCapture
 from edge.log import get_logger
 from edge.motion.base import Rig
 from edge.packml import MoveKind, PackMLMachine
-from edge.results import ReasonCode, ResultStatus
+from edge.results import BagResult, ReasonCode, ResultStatus
 from edge.safety.interlock import Permissive
 from edge.safety.supervisor import SafetySupervisor
 from edge.vision.capture import Capture, CaptureFrame
@@ -56,7 +56,9 @@ class CycleReport:
     real_start: float = 0.0
     real_total_s: float = 0.0
     waits_s: dict[str, float] = field(default_factory=dict)  # motion, grab, conveyor, ack (real time)
-    measure: MeasureOutcome | None = None
+    result: BagResult | None = None  # as the journal finalised it (the one the buses are shown)
+    worker_ms: float = 0.0  # the measurement worker's time on the bag, views prepared in motion included
+    finish_ms: float = 0.0  # the part of it after the last view
     measure_wall: tuple[float, float] | None = None  # wall-clock span of the measurement (benchmarks)
     real_wall_start: float = field(default_factory=time.time)
 
@@ -70,10 +72,11 @@ def _r(value: float | None, ndigits: int) -> float | None:
     return None if value is None else round(value, ndigits)
 
 
-def journal_outcome(cmd: sq.JournalResult, measured: MeasureOutcome | None, cycle_time_ms: int) -> Outcome:
-    """What the journal records for a bag: the dimensions only when it measured ok."""
+def journal_outcome(cmd: sq.JournalResult, measured: BagResult | None, cycle_time_ms: int) -> BagResult:
+    """The result the journal finalises for a bag: the sequencer's verdict, with the measured
+    dimensions only when it is ok."""
     m = measured if cmd.status is ResultStatus.OK else None
-    return Outcome(
+    return BagResult(
         status=cmd.status,
         reason=cmd.reason,
         message=cmd.message,
@@ -122,6 +125,7 @@ class CycleRunner:
         self.reports: list[CycleReport] = []
         self._arrivals: asyncio.Queue[str] = asyncio.Queue()
         self._frames: list[CaptureFrame] = []
+        self._measured: BagResult | None = None  # this bag's measurement, until the journal has it
         self._report: CycleReport | None = None
         self._bag = 0
         self._arrival_s = 0.0
@@ -161,7 +165,7 @@ class CycleRunner:
     async def run_cycle(self, source: str) -> None:
         """One bag from its arrival to its acknowledged result."""
         self._bag += 1
-        self._frames = []
+        self._frames, self._measured = [], None
         self._arrival_s = self.clock.now()
         report = CycleReport(0, self._bag, started_s=self._arrival_s, real_start=time.perf_counter())
         self._report = report
@@ -296,18 +300,20 @@ class CycleRunner:
             with hold_time(self.clock):
                 outcome = await self.measurer.finish(f"bag-{self._bag}", capture, self.cfg.measure_timeout_s)
         except MeasureError as exc:
-            outcome = MeasureOutcome(ResultStatus.FAILED, ReasonCode.PIPELINE_ERROR, str(exc))
+            outcome = WorkerResult(ResultStatus.FAILED, ReasonCode.PIPELINE_ERROR, str(exc))
+        self._measured = outcome
         if self._report is not None:
-            self._report.measure = outcome
+            self._report.worker_ms, self._report.finish_ms = outcome.worker_ms, outcome.finish_ms
             self._report.measure_wall = (wall0, time.time())
         await self.views.retain(capture, self.state_dir, measured_ok=outcome.status is ResultStatus.OK)
         return sq.Measured(outcome.status, outcome.reason, outcome.message)
 
     async def _journal_result(self, cmd: sq.JournalResult) -> sq.Event:
-        measured = self._report.measure if self._report is not None else None
         cycle_time_ms = round((self.clock.now() - self._arrival_s) * 1000)
-        rec = await self.journal.finalise(cmd.sequence, journal_outcome(cmd, measured, cycle_time_ms))
+        rec = await self.journal.finalise(cmd.sequence, journal_outcome(cmd, self._measured, cycle_time_ms))
         self.last_result = rec
+        if self._report is not None:
+            self._report.result = rec.result
         quality = rec.quality.as_json() if rec.quality is not None else {}
         log.info(
             "result_journalled",

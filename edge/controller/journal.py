@@ -25,15 +25,14 @@ import concurrent.futures
 import contextlib
 import sqlite3
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
+from edge.controller.record import HISTORY_KEYS, Record, wire_sequence
 from edge.errors import EdgeError
-from edge.fieldbus.base import SEQUENCE_MAX
 from edge.log import get_logger
-from edge.results import DIMENSIONS, DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
+from edge.results import DIMENSIONS, BagResult, DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
 
 _T = TypeVar("_T")
 
@@ -84,146 +83,13 @@ MIGRATIONS: dict[int, tuple[str, ...]] = {
     1: tuple(f"ALTER TABLE results ADD COLUMN {name} {decl}" for name, decl in _QUALITY_COLUMNS),
 }
 
-STATUS_NAMES = {ResultStatus.OK: "ok", ResultStatus.REJECTED: "rejected", ResultStatus.FAILED: "failed"}
-STATUS_BY_NAME = {v: k for k, v in STATUS_NAMES.items()}
-
 
 class JournalError(EdgeError, RuntimeError):
     """The journal file cannot be opened or written, or a rule was about to be broken."""
 
 
-def wire_sequence(sequence: int) -> int:
-    """The journal sequence as the uint16 register carries it: 1..65535, never 0."""
-    if sequence < 1:
-        raise ValueError(f"journal sequence {sequence} must be >= 1")
-    return (sequence - 1) % SEQUENCE_MAX + 1
-
-
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
-
-
-@dataclass(frozen=True)
-class Record:
-    """One journal row."""
-
-    sequence: int
-    arrived_at: str
-    source: str
-    final: bool
-    finished_at: str | None
-    status: str | None
-    reason: str | None
-    message: str | None
-    length_mm: float | None
-    width_mm: float | None
-    height_mm: float | None
-    volume_l: float | None
-    cycle_time_ms: int | None
-    capture_id: str | None
-    published_at: str | None
-    acked_at: str | None
-    quality: Quality | None = None  # evidence and 1-sigma uncertainty per dimension, when measured
-
-    @property
-    def acked(self) -> bool:
-        return self.acked_at is not None
-
-    @property
-    def wire_sequence(self) -> int:
-        return wire_sequence(self.sequence)
-
-    def as_json(self) -> dict[str, Any]:
-        """The keys `edge history --json` prints."""
-        return {
-            "sequence": self.sequence,
-            "wire_sequence": self.wire_sequence,
-            "status": self.status if self.final else "pending",
-            "reason": self.reason,
-            "message": self.message or None,
-            "length_mm": self.length_mm,
-            "width_mm": self.width_mm,
-            "height_mm": self.height_mm,
-            "volume_l": self.volume_l,
-            "cycle_time_ms": self.cycle_time_ms,
-            "arrived_at": self.arrived_at,
-            "finished_at": self.finished_at,
-            "published_at": self.published_at,
-            "acked": self.acked,
-            "acked_at": self.acked_at,
-            "source": self.source,
-            "capture_id": self.capture_id,
-            **_quality_json(self.quality),
-        }
-
-    def as_row(self) -> dict[str, Any]:
-        """The flat row of `edge history --csv` (keys `HISTORY_KEYS`): `as_json` with the ``evidence``
-        and ``uncertainty_mm`` objects spread into one column per dimension (``length_evidence``...)."""
-        row: dict[str, Any] = {}
-        for key, value in self.as_json().items():
-            if key in _QUALITY_KEYS:
-                row.update({f"{d}_{key}": None if value is None else value[d] for d in DIMENSIONS})
-            else:
-                row[key] = value
-        return row
-
-
-_QUALITY_KEYS = ("evidence", "uncertainty_mm")  # the keys of `Quality.as_json`
-
-
-def _quality_json(quality: Quality | None) -> dict[str, Any]:
-    return quality.as_json() if quality is not None else dict.fromkeys(_QUALITY_KEYS)
-
-
-HISTORY_KEYS = (
-    "sequence",
-    "wire_sequence",
-    "status",
-    "reason",
-    "message",
-    "length_mm",
-    "width_mm",
-    "height_mm",
-    "volume_l",
-    "cycle_time_ms",
-    "arrived_at",
-    "finished_at",
-    "published_at",
-    "acked",
-    "acked_at",
-    "source",
-    "capture_id",
-    *(f"{d}_{key}" for key in _QUALITY_KEYS for d in DIMENSIONS),
-)
-"""The keys of `Record.as_row`, in order: the CSV columns of `edge history --csv` (those of
-`Record.as_json`, with its ``evidence`` and ``uncertainty_mm`` objects one column per dimension)."""
-
-
-@dataclass(frozen=True)
-class Outcome:
-    """What a bag ended as, for `JournalDb.finalise`."""
-
-    status: ResultStatus
-    reason: ReasonCode = ReasonCode.NONE
-    message: str = ""
-    length_mm: float | None = None
-    width_mm: float | None = None
-    height_mm: float | None = None
-    volume_l: float | None = None
-    cycle_time_ms: int = 0
-    capture_id: str | None = None
-    quality: Quality | None = None
-
-    def __post_init__(self) -> None:
-        if self.status not in STATUS_NAMES:
-            raise ValueError(f"a final record is ok, rejected or failed, not {self.status.name}")
-        dims = (self.length_mm, self.width_mm, self.height_mm)
-        if self.status is ResultStatus.OK and any(d is None for d in dims):
-            raise ValueError("an ok result needs length, width and height")
-        if self.status is ResultStatus.OK and self.reason is not ReasonCode.NONE:
-            raise ValueError(f"an ok result carries no reason, got {self.reason.slug}")
-        if self.status is not ResultStatus.OK and self.reason is ReasonCode.NONE:
-            raise ValueError(f"a {STATUS_NAMES[self.status]} result needs a reason")
 
 
 class JournalDb:
@@ -303,8 +169,9 @@ class JournalDb:
             assert cur.lastrowid is not None
             return int(cur.lastrowid)
 
-    def finalise(self, sequence: int, outcome: Outcome) -> Record:
-        """Make the bag's record final; a second final record for the same bag is refused."""
+    def finalise(self, sequence: int, result: BagResult) -> Record:
+        """Make the bag's record final with its result; a second final record for the same bag is
+        refused."""
         with self._write(f"finalise sequence {sequence}"), self._tx():
             cur = self._db.execute(
                 "UPDATE results SET final=1, finished_at=?, status=?, reason=?, message=?, length_mm=?, "
@@ -312,16 +179,16 @@ class JournalDb:
                 "WHERE sequence=? AND final=0",
                 (
                     _now(),
-                    STATUS_NAMES[outcome.status],
-                    None if outcome.reason is ReasonCode.NONE else outcome.reason.slug,
-                    outcome.message,
-                    outcome.length_mm,
-                    outcome.width_mm,
-                    outcome.height_mm,
-                    outcome.volume_l,
-                    outcome.cycle_time_ms,
-                    outcome.capture_id,
-                    *_quality_columns(outcome.quality),
+                    result.status.slug,
+                    None if result.reason is ReasonCode.NONE else result.reason.slug,
+                    result.message,
+                    result.length_mm,
+                    result.width_mm,
+                    result.height_mm,
+                    result.volume_l,
+                    result.cycle_time_ms,
+                    result.capture_id,
+                    *_quality_columns(result.quality),
                     sequence,
                 ),
             )
@@ -355,9 +222,15 @@ class JournalDb:
             rows = self._db.execute("SELECT sequence FROM results WHERE final=0 ORDER BY sequence").fetchall()
             for (seq,) in rows:
                 self._db.execute(
-                    "UPDATE results SET final=1, finished_at=?, status='failed', reason=?, message=? "
+                    "UPDATE results SET final=1, finished_at=?, status=?, reason=?, message=? "
                     "WHERE sequence=? AND final=0",
-                    (_now(), ReasonCode.ABORTED.slug, "the station stopped during this bag's cycle", seq),
+                    (
+                        _now(),
+                        ResultStatus.FAILED.slug,
+                        ReasonCode.ABORTED.slug,
+                        "the station stopped during this bag's cycle",
+                        seq,
+                    ),
                 )
         return [int(r[0]) for r in rows]
 
@@ -444,21 +317,31 @@ def _record(row: sqlite3.Row, path: Path) -> Record:
         sequence=int(row["sequence"]),
         arrived_at=row["arrived_at"],
         source=row["source"],
-        final=bool(row["final"]),
         finished_at=row["finished_at"],
-        status=row["status"],
-        reason=row["reason"],
-        message=row["message"],
-        length_mm=row["length_mm"],
-        width_mm=row["width_mm"],
-        height_mm=row["height_mm"],
-        volume_l=row["volume_l"],
-        cycle_time_ms=row["cycle_time_ms"],
-        capture_id=row["capture_id"],
         published_at=row["published_at"],
         acked_at=row["acked_at"],
-        quality=_quality(row, path),
+        result=_result(row, path) if row["final"] else None,
     )
+
+
+def _result(row: sqlite3.Row, path: Path) -> BagResult:
+    """A final row's result; a `JournalError` naming the sequence if it holds one no release writes."""
+    quality = _quality(row, path)
+    try:
+        return BagResult(
+            ResultStatus.from_slug(str(row["status"])),
+            ReasonCode.from_slug(row["reason"]) if row["reason"] else ReasonCode.NONE,
+            row["message"] or "",
+            length_mm=row["length_mm"],
+            width_mm=row["width_mm"],
+            height_mm=row["height_mm"],
+            volume_l=row["volume_l"],
+            cycle_time_ms=row["cycle_time_ms"],
+            capture_id=row["capture_id"],
+            quality=quality,
+        )
+    except ValueError as exc:
+        raise JournalError(f"{path}: sequence {row['sequence']} has a bad result: {exc}") from None
 
 
 class Journal:
@@ -487,8 +370,8 @@ class Journal:
     async def record_arrival(self, source: str = "") -> int:
         return await self._run(self.db.record_arrival, source)
 
-    async def finalise(self, sequence: int, outcome: Outcome) -> Record:
-        return await self._run(self.db.finalise, sequence, outcome)
+    async def finalise(self, sequence: int, result: BagResult) -> Record:
+        return await self._run(self.db.finalise, sequence, result)
 
     async def mark_published(self, sequence: int) -> None:
         await self._run(self.db.mark_published, sequence)
@@ -514,3 +397,15 @@ class Journal:
         if db is not None:
             await self._run(db.close)
         self._pool.shutdown(wait=True)
+
+
+__all__ = [
+    "HISTORY_KEYS",
+    "MIGRATIONS",
+    "SCHEMA_VERSION",
+    "Journal",
+    "JournalDb",
+    "JournalError",
+    "Record",
+    "wire_sequence",
+]

@@ -20,19 +20,20 @@ import multiprocessing
 import time
 from collections import deque
 from collections.abc import Awaitable
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING, Literal
 
 from edge.config import StationConfig, measure_settings
 from edge.errors import EdgeError
 from edge.log import get_logger
-from edge.results import Quality, ReasonCode, ResultStatus
+from edge.results import BagResult
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics
 from edge.vision.config import MeasureSettings
 
-log = get_logger("measure")
+if TYPE_CHECKING:
+    from edge.vision.pipeline import Measurement
 
-_STATUS = {"ok": ResultStatus.OK, "rejected": ResultStatus.REJECTED, "error": ResultStatus.FAILED}
+log = get_logger("measure")
 
 
 class MeasureError(EdgeError, RuntimeError):
@@ -40,22 +41,13 @@ class MeasureError(EdgeError, RuntimeError):
 
 
 @dataclass(frozen=True)
-class MeasureOutcome:
-    """What the station needs from a `Measurement` (small, so it crosses the process boundary cheaply)."""
+class WorkerResult(BagResult):
+    """A `Measurement`'s `BagResult` with the worker's time on it: what crosses the process boundary
+    (small, so cheaply), and the benchmarks' measure and finish times."""
 
-    status: ResultStatus
-    reason: ReasonCode
-    message: str
-    length_mm: float | None = None
-    width_mm: float | None = None
-    height_mm: float | None = None
-    volume_l: float | None = None
-    timings_ms: dict[str, float] = field(default_factory=dict)
+    timings_ms: dict[str, float] = field(default_factory=dict, compare=False)
     worker_ms: float = 0.0  # all the worker's time on this bag, views prepared during motion included
     finish_ms: float = 0.0  # the part after the last view was captured
-    # Evidence and 1-sigma uncertainty per dimension: for ok results, and for rejections that
-    # measured the bag (low_confidence, size_out_of_limits); None otherwise.
-    quality: Quality | None = None
 
 
 _worker_cfg: MeasureSettings | None = None
@@ -131,7 +123,7 @@ def add_view_in_worker(
     return True, wall0, time.time()
 
 
-def finish_in_worker(key: str, count: int, capture_id: str, intrinsics: Intrinsics) -> MeasureOutcome | None:
+def finish_in_worker(key: str, count: int, capture_id: str, intrinsics: Intrinsics) -> WorkerResult | None:
     """Fuse the bag's prepared views 0..count-1, or None if any is missing."""
     from edge.vision.pipeline import finish_measurement
 
@@ -146,8 +138,8 @@ def finish_in_worker(key: str, count: int, capture_id: str, intrinsics: Intrinsi
     return _outcome(m, bag.worker_ms + finish_ms, finish_ms)
 
 
-def measure_in_worker(capture: Capture) -> MeasureOutcome:
-    """The worker's job: one capture in, a `MeasureOutcome` out (never raises for bad content)."""
+def measure_in_worker(capture: Capture) -> WorkerResult:
+    """The worker's job: one capture in, its `WorkerResult` out (never raises for bad content)."""
     from edge.vision.pipeline import measure_capture
 
     assert _worker_cfg is not None, "worker not initialised"
@@ -157,37 +149,14 @@ def measure_in_worker(capture: Capture) -> MeasureOutcome:
     return _outcome(m, ms, ms)
 
 
-def _outcome(m: Any, worker_ms: float, finish_ms: float) -> MeasureOutcome:
+def _outcome(m: Measurement, worker_ms: float, finish_ms: float) -> WorkerResult:
+    """The measurement's `BagResult` with the worker's time on it."""
     from edge.controller.heap import trim_heap
 
     trim_heap()
-    status = _STATUS[m.status]
-    quality = m.dims.quality if m.dims is not None else None
-    if status is ResultStatus.OK and m.dims is not None:
-        d = m.dims
-        return MeasureOutcome(
-            status,
-            ReasonCode.NONE,
-            "",
-            d.length_mm,
-            d.width_mm,
-            d.height_mm,
-            d.volume_l,
-            m.timings_ms,
-            worker_ms,
-            finish_ms,
-            quality,
-        )
-    reason = m.reason if m.reason is not ReasonCode.NONE else ReasonCode.PIPELINE_ERROR
-    return MeasureOutcome(
-        status,
-        reason,
-        m.message,
-        timings_ms=m.timings_ms,
-        worker_ms=worker_ms,
-        finish_ms=finish_ms,
-        quality=quality,
-    )
+    result = m.result
+    parts = {f.name: getattr(result, f.name) for f in fields(BagResult)}
+    return WorkerResult(**parts, timings_ms=m.timings_ms, worker_ms=worker_ms, finish_ms=finish_ms)
 
 
 class MeasureWorker:
@@ -233,7 +202,7 @@ class MeasureWorker:
                 f"the measurement worker ({self.kind}) did not start; its error is logged above"
             ) from None
 
-    async def measure(self, capture: Capture, timeout_s: float) -> MeasureOutcome:
+    async def measure(self, capture: Capture, timeout_s: float) -> WorkerResult:
         if self._pool is None:
             raise MeasureError("the measurement worker is not running")
         loop = asyncio.get_running_loop()
@@ -241,9 +210,7 @@ class MeasureWorker:
         assert outcome is not None
         return outcome
 
-    async def _guarded(
-        self, work: Awaitable[MeasureOutcome | None], timeout_s: float
-    ) -> MeasureOutcome | None:
+    async def _guarded(self, work: Awaitable[WorkerResult | None], timeout_s: float) -> WorkerResult | None:
         """``work`` within the timeout; a crashed worker is replaced so the next bag is measured again."""
         try:
             return await asyncio.wait_for(work, timeout_s)
@@ -268,14 +235,14 @@ class MeasureWorker:
         fut = loop.run_in_executor(self._pool, add_view_in_worker, key, index, frame, intrinsics)
         self._pending.append(fut)
 
-    async def finish(self, key: str, capture: Capture, timeout_s: float) -> MeasureOutcome:
+    async def finish(self, key: str, capture: Capture, timeout_s: float) -> WorkerResult:
         """The bag's result from its prepared views; the whole capture is measured if any is missing."""
         if self._pool is None:
             raise MeasureError("the measurement worker is not running")
         pending, self._pending = self._pending, []
         loop = asyncio.get_running_loop()
 
-        async def fused() -> MeasureOutcome | None:
+        async def fused() -> WorkerResult | None:
             done = await asyncio.gather(*pending, return_exceptions=True)
             for r in done:
                 if isinstance(r, tuple):

@@ -1,28 +1,30 @@
 """What the station shows on the buses: journalled results, one at a time, and its status.
 
-`ResultPublisher` shows the oldest unacknowledged journalled result until the PLC acknowledges it,
-then the next (after a restart, the unacknowledged ones from before); a result is final in the
-journal before it is shown.  `to_result` and `bus_status` turn a journal record and the station's
-parts into what the buses carry.
+`ResultPublisher` feeds journalled results to the pure `Handshake`, which alone decides what is
+shown: the oldest unacknowledged result until the PLC acknowledges it, then the next (after a
+restart, the unacknowledged ones from before).  The publisher only carries out what it decides: it
+puts the shown result on the fieldbus (a result is final in the journal before it is shown) and
+records the acknowledgement in the journal.  `to_result` and `bus_status` turn a journal record and
+the station's parts into what the buses carry.
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
-from collections import deque
+from dataclasses import replace
 from datetime import UTC, datetime
 
 from edge.clock import Clock
 from edge.controller.errors import StationError
-from edge.controller.journal import STATUS_BY_NAME, Journal, Record
+from edge.controller.journal import Journal, Record
 from edge.errors import EdgeError
 from edge.faults import FaultCode
-from edge.fieldbus.base import Fieldbus, Result, StationStatus
+from edge.fieldbus.base import SEQUENCE_MAX, Fieldbus, Result, StationStatus
+from edge.fieldbus.handshake import Ack, Handshake, Ignored, Publish
 from edge.log import get_logger
 from edge.motion.base import Rig
 from edge.packml import State, UnitMode
-from edge.results import ReasonCode
 from edge.safety.interlock import Permissive
 from edge.safety.supervisor import SafetyStatus
 
@@ -30,45 +32,68 @@ log = get_logger("station")
 
 
 class ResultPublisher:
-    """Shows journalled results on the fieldbus one at a time, oldest unacknowledged first."""
+    """Shows journalled results on the fieldbus as its `Handshake` decides, oldest unacknowledged first."""
 
     def __init__(self, journal: Journal, fieldbus: Fieldbus, clock: Clock, retry_s: float = 1.0) -> None:
         self._journal = journal
         self._fieldbus = fieldbus
         self._clock = clock
         self._retry_s = retry_s
-        self._queue: deque[Record] = deque()
+        # Every wire sequence but the shown one may wait: the journal, not a queue bound, holds them.
+        self._handshake = Handshake(max_queued=SEQUENCE_MAX - 1)
+        self._records: dict[int, Record] = {}  # wire sequence -> record, until its ack is journalled
+        self._on_bus: Result | None = None  # the handshake's shown result, once the fieldbus has it
         self._wake = asyncio.Event()
-        self._acks: asyncio.Queue[int] = asyncio.Queue()
         self._acked_waiters: dict[int, asyncio.Future[None]] = {}
-        self.shown: Record | None = None
         self.republished = 0
 
     def __repr__(self) -> str:
-        return f"<ResultPublisher shown={self.shown.sequence if self.shown else 0} queued={len(self._queue)}>"
+        shown = self.shown
+        return f"<ResultPublisher shown={shown.sequence if shown else 0} unacknowledged={self.pending}>"
 
     @property
     def pending(self) -> int:
-        return len(self._queue)
+        """Results published and not yet acknowledged in the journal."""
+        return len(self._records)
+
+    @property
+    def shown(self) -> Record | None:
+        """The record on the fieldbus that waits for its acknowledgement."""
+        on_bus = self._on_bus
+        if on_bus is None or self._showing() is not on_bus:
+            return None
+        return self._records[on_bus.sequence]
 
     async def load(self) -> None:
         """The unacknowledged results from the journal (after a restart): published first, in order."""
-        for rec in await self._journal.unacked():
-            self._queue.append(rec)
-        self.republished = len(self._queue)
-        if self._queue:
-            log.info("republishing_unacknowledged", count=len(self._queue), first=self._queue[0].sequence)
-        self._wake.set()
+        unacked = await self._journal.unacked()
+        for rec in unacked:
+            self._feed(rec)
+        self.republished = len(unacked)
+        if unacked:
+            log.info("republishing_unacknowledged", count=len(unacked), first=unacked[0].sequence)
 
     async def enqueue(self, sequence: int) -> None:
         rec = await self._journal.get(sequence)
         if rec is None or not rec.final:
             raise StationError(f"sequence {sequence} is not final in the journal; it cannot be published")
-        self._queue.append(rec)
+        self._feed(rec)
+
+    def _feed(self, rec: Record) -> None:
+        result = to_result(rec)
+        self._handshake.handle(Publish(result))
+        self._records[result.sequence] = rec
         self._wake.set()
 
     def ack(self, wire_seq: int) -> None:
-        self._acks.put_nowait(wire_seq)
+        """The PLC acknowledged ``wire_seq``: the handshake decides whether that is the shown result."""
+        if self.shown is None:
+            log.debug("ack_ignored", wire_sequence=wire_seq, why="no result on the fieldbus waits for one")
+            return
+        action = self._handshake.handle(Ack(wire_seq))
+        if isinstance(action, Ignored):
+            log.debug("ack_ignored", wire_sequence=wire_seq, why=action.why)
+            return
         self._wake.set()
 
     def wait_acked(self, sequence: int) -> asyncio.Future[None]:
@@ -80,61 +105,63 @@ class ResultPublisher:
 
     async def run(self) -> None:
         while True:
-            await self._drain_acks()
-            if self._queue and self.shown is None:
-                head = self._queue[0]
-                try:
-                    await self._fieldbus.publish_result(to_result(head))
-                except EdgeError as exc:
-                    log.error("publish_failed", sequence=head.sequence, error=str(exc))
-                    await self._clock.sleep(self._retry_s)
-                    continue
-                self.shown = head
-                await self._journal.mark_published(head.sequence)
-                log.info(
-                    "result_published",
-                    sequence=head.sequence,
-                    wire_sequence=head.wire_sequence,
-                    status=head.status,
-                    queued=len(self._queue) - 1,
-                )
             self._wake.clear()
-            if self._acks.empty():
+            await self._journal_ack()
+            if not await self._show():
+                await self._clock.sleep(self._retry_s)
+                continue
+            if not self._wake.is_set():
                 await self._wake.wait()
 
-    async def _drain_acks(self) -> None:
-        while not self._acks.empty():
-            wire = self._acks.get_nowait()
-            head = self.shown
-            if head is None or head.wire_sequence != wire:
-                log.debug("ack_ignored", wire_sequence=wire, shown=head.sequence if head else None)
-                continue
-            await self._journal.mark_acked(head.sequence)
-            self._queue.popleft()
-            self.shown = None
-            log.info("result_acknowledged", sequence=head.sequence)
-            fut = self._acked_waiters.pop(head.sequence, None)
-            if fut is not None and not fut.done():
-                fut.set_result(None)
+    def _showing(self) -> Result | None:
+        hs = self._handshake
+        return hs.shown if hs.result_valid else None
+
+    async def _journal_ack(self) -> None:
+        """Record the acknowledgement of the result on the bus once the handshake has moved past it."""
+        on_bus = self._on_bus
+        if on_bus is None or self._showing() is on_bus:
+            return
+        rec = self._records[on_bus.sequence]
+        await self._journal.mark_acked(rec.sequence)
+        del self._records[on_bus.sequence]
+        self._on_bus = None
+        log.info("result_acknowledged", sequence=rec.sequence)
+        fut = self._acked_waiters.pop(rec.sequence, None)
+        if fut is not None and not fut.done():
+            fut.set_result(None)
+
+    async def _show(self) -> bool:
+        """Put the handshake's shown result on the fieldbus; False if it would not take it."""
+        result = self._showing()
+        if result is None or result is self._on_bus:
+            return True
+        rec = self._records[result.sequence]
+        try:
+            await self._fieldbus.publish_result(result)
+        except EdgeError as exc:
+            log.error("publish_failed", sequence=rec.sequence, error=str(exc))
+            return False
+        self._on_bus = result
+        await self._journal.mark_published(rec.sequence)
+        log.info(
+            "result_published",
+            sequence=rec.sequence,
+            wire_sequence=result.sequence,
+            status=result.status.slug,
+            queued=len(self._handshake.queued),
+        )
+        return True
 
 
 def to_result(rec: Record) -> Result:
-    """A journal record as the buses carry it."""
-    status = STATUS_BY_NAME[rec.status or "failed"]
-    reason = ReasonCode.from_slug(rec.reason) if rec.reason else ReasonCode.NONE
+    """A final journal record as the buses carry it: its result under its wire sequence."""
+    if rec.result is None:
+        raise StationError(f"sequence {rec.sequence} is not final in the journal; it cannot be published")
+    cycle_ms = rec.result.cycle_time_ms
+    result = replace(rec.result, cycle_time_ms=min(cycle_ms, 0xFFFFFFFF)) if cycle_ms else rec.result
     ts = datetime.fromisoformat(rec.finished_at) if rec.finished_at else datetime.now(UTC)
-    return Result(
-        sequence=rec.wire_sequence,
-        status=status,
-        reason=reason,
-        length_mm=rec.length_mm or 0.0,
-        width_mm=rec.width_mm or 0.0,
-        height_mm=rec.height_mm or 0.0,
-        cycle_time_ms=min(int(rec.cycle_time_ms or 0), 0xFFFFFFFF),
-        timestamp=ts,
-        measured_volume_l=rec.volume_l,
-        quality=rec.quality,
-    )
+    return Result(rec.wire_sequence, result, ts)
 
 
 def _fault_text(code: FaultCode) -> str:

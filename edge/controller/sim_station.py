@@ -632,8 +632,8 @@ class SimulatedStation:
                     quality=rec.quality,
                     cycle_s=(rec.cycle_time_ms or 0) / 1000.0,
                     software_ms=rep.software_s * 1000.0,
-                    measure_ms=rep.measure.worker_ms if rep.measure else 0.0,
-                    finish_ms=rep.measure.finish_ms if rep.measure else 0.0,
+                    measure_ms=rep.worker_ms,
+                    finish_ms=rep.finish_ms,
                     faults=faults_by_bag.get(rep.bag, []),
                     acked=False,
                 )

@@ -19,7 +19,7 @@ from edge.errors import EdgeError
 from edge.errors import FieldbusError as FieldbusError  # defined there: edge.gpio raises it too
 from edge.log import get_logger
 from edge.packml import Command, State, UnitMode
-from edge.results import Evidence, Quality, ReasonCode, ResultStatus
+from edge.results import BagResult, Evidence, Quality, ReasonCode, ResultStatus
 
 log = get_logger("fieldbus")
 
@@ -38,20 +38,48 @@ def next_sequence(previous: int) -> int:
 
 @dataclass(frozen=True)
 class Result:
-    """One bag's measurement as the plant sees it."""
+    """One bag's result as the plant sees it: the journal's `BagResult` under its wire sequence.
+
+    The properties are what the registers and nodes carry: a dimension the result has not (a
+    rejection, a failure) reads 0.0."""
 
     sequence: int
-    status: ResultStatus
-    reason: ReasonCode
-    length_mm: float
-    width_mm: float
-    height_mm: float
-    cycle_time_ms: int
+    result: BagResult
     timestamp: datetime = field(default_factory=lambda: datetime.now(UTC))
-    measured_volume_l: float | None = None  # under the bag's height map, when the pipeline measured it
-    # Evidence and 1-sigma uncertainty of L, W, H: on ok results, and on rejections that measured the
-    # bag (a low_confidence one says which dimension was too uncertain); None when not known.
-    quality: Quality | None = None
+
+    @classmethod
+    def of(
+        cls,
+        sequence: int,
+        status: ResultStatus,
+        reason: ReasonCode,
+        length_mm: float,
+        width_mm: float,
+        height_mm: float,
+        cycle_time_ms: int,
+        *,
+        timestamp: datetime | None = None,
+        measured_volume_l: float | None = None,
+        quality: Quality | None = None,
+    ) -> Result:
+        """A result from the values the wire carries (a peer's or a tool's view); one that is not a
+        valid result is a `FieldbusValueError`, like one the wire cannot carry."""
+        try:
+            bag = BagResult(
+                status,
+                reason,
+                "",
+                length_mm,
+                width_mm,
+                height_mm,
+                measured_volume_l,
+                cycle_time_ms,
+                None,
+                quality,
+            )
+        except ValueError as exc:
+            raise FieldbusValueError(f"result {sequence}: {exc}") from None
+        return cls(sequence, bag, timestamp or datetime.now(UTC))
 
     def __post_init__(self) -> None:
         if not 1 <= self.sequence <= SEQUENCE_MAX:
@@ -64,8 +92,6 @@ class Result:
             raise FieldbusValueError(
                 f"result cycle_time_ms = {self.cycle_time_ms} is outside 0..4294967295 ms"
             )
-        if self.status is ResultStatus.OK and self.reason is not ReasonCode.NONE:
-            raise FieldbusValueError(f"an OK result carries no reason code, got {self.reason.slug}")
         if self.measured_volume_l is not None and not (
             math.isfinite(self.measured_volume_l) and self.measured_volume_l >= 0.0
         ):
@@ -74,6 +100,41 @@ class Result:
             raise FieldbusValueError("result timestamp must be timezone-aware (UTC)")
         if self.quality is not None:
             self._check_quality(self.quality)
+
+    @property
+    def status(self) -> ResultStatus:
+        return self.result.status
+
+    @property
+    def reason(self) -> ReasonCode:
+        return self.result.reason
+
+    @property
+    def length_mm(self) -> float:
+        return self.result.length_mm or 0.0
+
+    @property
+    def width_mm(self) -> float:
+        return self.result.width_mm or 0.0
+
+    @property
+    def height_mm(self) -> float:
+        return self.result.height_mm or 0.0
+
+    @property
+    def cycle_time_ms(self) -> int:
+        return self.result.cycle_time_ms or 0
+
+    @property
+    def measured_volume_l(self) -> float | None:
+        """The volume under the bag's height map, when the pipeline measured it."""
+        return self.result.volume_l
+
+    @property
+    def quality(self) -> Quality | None:
+        """Evidence and 1-sigma uncertainty of L, W, H: on ok results, and on rejections that
+        measured the bag (a low_confidence one says which dimension was too uncertain)."""
+        return self.result.quality
 
     @staticmethod
     def _check_quality(quality: Quality) -> None:

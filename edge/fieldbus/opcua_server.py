@@ -333,7 +333,7 @@ class OpcUaServer:
         await self._var(
             meas, "Measurement.Timestamp", datetime(1970, 1, 1, tzinfo=UTC), ua.VariantType.DateTime
         )
-        await self._var(meas, "Measurement.Status", int(ResultStatus.NONE), ua.VariantType.Int32)
+        await self._var(meas, "Measurement.Status", ResultStatus.NONE.code, ua.VariantType.Int32)
         await self._var(meas, "Measurement.ReasonCode", 0, ua.VariantType.Int32)
         state = await root.add_object(idx, "State")
         await self._var(state, "State.StateCurrent", int(State.STOPPED), ua.VariantType.Int32)
@@ -437,7 +437,7 @@ class OpcUaServer:
             await self._write(
                 f"Measurement.{dim.title()}Evidence", q.evidence.slug if q else "", ua.VariantType.String
             )
-        await self._write("Measurement.Status", int(result.status), ua.VariantType.Int32)
+        await self._write("Measurement.Status", result.status.code, ua.VariantType.Int32)
         await self._write("Measurement.ReasonCode", int(result.reason), ua.VariantType.Int32)
         await self._write("Measurement.Timestamp", result.timestamp, ua.VariantType.DateTime)
         key = {ResultStatus.OK: "measured", ResultStatus.REJECTED: "rejected", ResultStatus.FAILED: "failed"}

@@ -188,7 +188,7 @@ def result_values(result: Result) -> dict[str, int | float]:
     """The engineering values of a result, keyed by register name (before scaling)."""
     return {
         "sequence": result.sequence,
-        "result_status": int(result.status),
+        "result_status": result.status.code,
         "reason_code": int(result.reason),
         "length_01mm": result.length_mm,
         "width_01mm": result.width_mm,

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from edge.config import StationConfig, measure_settings
-from edge.results import Evidence, Quality, ReasonCode
+from edge.results import Evidence, Quality, ReasonCode, ResultStatus
 from edge.vision.pipeline import measure_capture
 from edge.vision.scene import BagShape
 from edge.vision.sim import radius_for, random_scene, scene_truth, shape_for, simulate_capture
@@ -130,7 +130,7 @@ def band_of(radius_m: float) -> str:
 @dataclass
 class CaseResult:
     case: Case
-    status: str
+    status: ResultStatus
     reason: str
     truth: dict[str, Any]
     measured: dict[str, float] = field(default_factory=dict)
@@ -178,14 +178,14 @@ def run_case(case: Case, angles_deg: tuple[float, ...], cfg: StationConfig) -> C
     res = CaseResult(
         case,
         m.status,
-        m.reason.slug if m.status != "ok" else "",
+        m.reason.slug if m.status is not ResultStatus.OK else "",
         truth,
         total_ms=m.timings_ms.get("total", 0.0),
     )
     if m.dims is not None:
         res.quality = m.dims.quality
         res.estimate = {"length": m.dims.length_mm, "width": m.dims.width_mm, "height": m.dims.height_mm}
-        if m.status == "ok":
+        if m.status is ResultStatus.OK:
             res.measured = dict(res.estimate)
     return res
 
@@ -245,7 +245,7 @@ def gate_sweep(measurable: list[CaseResult]) -> list[dict[str, Any]]:
         for r in measurable
         if r.quality is not None
         and r.estimate
-        and (r.status == "ok" or r.reason == ReasonCode.LOW_CONFIDENCE.slug)
+        and (r.status == ResultStatus.OK or r.reason == ReasonCode.LOW_CONFIDENCE.slug)
     ]
     rows = []
     for limit in GATE_SWEEP_MM:
@@ -271,7 +271,7 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
     kind; how well the uncertainty is calibrated (on every bag with one, gated or not); the yield."""
     measurable = [r for r in results if not r.case.cut]
     cut = [r for r in results if r.case.cut]
-    ok = [r for r in measurable if r.status == "ok"]
+    ok = [r for r in measurable if r.status == ResultStatus.OK]
     groups: dict[str, list[CaseResult]] = {"all": ok}
     for r in ok:
         groups.setdefault(orientation_of(float(r.truth["yaw_deg"])), []).append(r)
@@ -329,9 +329,9 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
     wrongly_rejected = [
         f"{r.case.name} ({r.reason})"
         for r in measurable
-        if r.status != "ok" and r.reason != ReasonCode.LOW_CONFIDENCE.slug
+        if r.status != ResultStatus.OK and r.reason != ReasonCode.LOW_CONFIDENCE.slug
     ]
-    cut_accepted = [r.case.name for r in cut if r.status == "ok"]
+    cut_accepted = [r.case.name for r in cut if r.status == ResultStatus.OK]
     bands_met = {b: _meets(st) for b, st in band_stats.items()}
     return {
         "angles_deg": list(angles_deg),
@@ -363,7 +363,7 @@ def summarise(results: list[CaseResult], angles_deg: tuple[float, ...]) -> dict[
         "per_case": [
             {
                 "name": r.case.name,
-                "status": r.status,
+                "status": str(r.status),
                 "reason": r.reason,
                 "orientation": orientation_of(float(r.truth["yaw_deg"])),
                 "radius_m": round(float(r.truth["radius_m"]), 3),
@@ -413,7 +413,7 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
         for k, v in m.timings_ms.items():
             per_stage.setdefault(k, []).append(v)
         per_stage.setdefault("wall", []).append(wall)
-    out: dict[str, Any] = {"runs": runs, "frames": len(capture.frames), "status": m.status}
+    out: dict[str, Any] = {"runs": runs, "frames": len(capture.frames), "status": m.status.slug}
     for stage, samples in per_stage.items():
         out[f"median_ms_{stage}"] = round(statistics.median(samples), 2)
     out["p90_ms_total"] = round(float(np.percentile(per_stage["total"], 90)), 2)
@@ -521,10 +521,10 @@ def bench_real(root: Path = REALDATA_DIR, cfg: StationConfig | None = None) -> d
             for label, conf in (("configured", station), ("default", cfg)):
                 m = measure_capture(imported.capture, measure_settings(conf))
                 out: dict[str, Any] = {
-                    "status": m.status,
-                    "reason": m.reason.slug if m.status != "ok" else "",
+                    "status": m.status.slug,
+                    "reason": m.reason.slug if m.status is not ResultStatus.OK else "",
                 }
-                if m.status == "ok" and m.dims is not None:
+                if m.status is ResultStatus.OK and m.dims is not None:
                     d = m.dims
                     dev = {
                         "length_pct": 100.0 * (d.length_mm - ref.length_mm) / ref.length_mm,

@@ -110,7 +110,7 @@ def measure(
     """Measure captures: length, width, height, volume and yaw, or why not."""
     from edge.config import apply_calibration, load_config, measure_settings
     from edge.log import configure_logging
-    from edge.results import ReasonCode
+    from edge.results import ReasonCode, ResultStatus
     from edge.vision.capture import Capture, read_capture
     from edge.vision.pipeline import Measurement, measure_capture
     from edge.vision.roi import make_roi
@@ -130,7 +130,7 @@ def measure(
         try:
             cap = read_capture(c)
         except EdgeError as exc:
-            m = Measurement(str(c), "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
+            m = Measurement(str(c), ResultStatus.FAILED, reason=ReasonCode.BAD_CAPTURE, message=str(exc))
         else:
             m = measure_capture(cap, settings, roi)
         m.capture = str(c)
@@ -139,7 +139,7 @@ def measure(
             if snapshot is not None and not snap_done and cap is not None:
                 write_snapshot(snapshot, cap, m, roi, cfg.rig)
                 snap_done = True
-            if mesh is not None and not mesh_done and m.status == "ok":
+            if mesh is not None and not mesh_done and m.status is ResultStatus.OK:
                 out["mesh"] = write_mesh(mesh, m, cfg.vision.alpha)
                 mesh_done = True
         except EdgeError as exc:

@@ -10,13 +10,13 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import structlog
 
 from edge.errors import EdgeError
-from edge.results import Evidence, Quality, ReasonCode
+from edge.results import BagResult, Evidence, Quality, ReasonCode, ResultStatus, measured_result
 from edge.vision.capture import Capture, CaptureFrame
 from edge.vision.config import MeasureSettings, RigSection, ScaleSection, VisionSection
 from edge.vision.dimensions import BagDimensions, FreeSpace, measure_dimensions
@@ -37,15 +37,14 @@ from edge.vision.segment import Grid, point_spacing_m, segment_bag, segmentation
 
 log = structlog.get_logger(component="vision.pipeline")
 
-Status = Literal["ok", "rejected", "error"]
-
 
 @dataclass
 class Measurement:
-    """One capture's outcome, as `edge measure --json` prints it."""
+    """One capture's outcome, as `edge measure --json` prints it: its `result` and the pipeline's
+    extras (the full dimensions, stage timings, view corrections, the detector's verdict, debug)."""
 
     capture: str
-    status: Status
+    status: ResultStatus
     dims: BagDimensions | None = None
     reason: ReasonCode = ReasonCode.NONE
     message: str = ""
@@ -59,8 +58,8 @@ class Measurement:
     debug: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def as_json(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"capture": self.capture, "status": self.status}
-        if self.status == "ok" and self.dims is not None:
+        out: dict[str, Any] = {"capture": self.capture, "status": self.status.slug}
+        if self.status is ResultStatus.OK and self.dims is not None:
             d = self.dims
             out.update(
                 length_mm=round(d.length_mm, 2),
@@ -82,6 +81,11 @@ class Measurement:
         if self.corrections:
             out["view_roll_deg"] = {f"{c.angle_deg:g}": round(c.roll_deg, 3) for c in self.corrections}
         return out
+
+    @property
+    def result(self) -> BagResult:
+        """The bag's result as the journal and the buses carry it."""
+        return measured_result(self.status, self.reason, self.message, self.dims, self.capture)
 
 
 class _Timer:
@@ -190,7 +194,7 @@ def _cut_by_image_edge(view: ViewPoints, bag_sel: np.ndarray, width: int, height
 
 
 def measure_capture(capture: Capture, settings: MeasureSettings, roi: RoiStage | None = None) -> Measurement:
-    """Measure one capture.  Never raises for bad content: that becomes an `error`/`rejected` result.
+    """Measure one capture.  Never raises for bad content: that becomes a `failed`/`rejected` result.
 
     ``roi`` defaults to the stage the settings select (`vision.roi`)."""
     cid = capture.capture_id
@@ -202,13 +206,13 @@ def measure_capture(capture: Capture, settings: MeasureSettings, roi: RoiStage |
         try:
             m = _measure(capture, settings, roi)
         except EdgeError as exc:
-            m = Measurement(cid, "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
+            m = Measurement(cid, ResultStatus.FAILED, reason=ReasonCode.BAD_CAPTURE, message=str(exc))
         _log_outcome(m)
         return m
 
 
 def _log_outcome(m: Measurement) -> None:
-    if m.status == "ok" and m.dims is not None:
+    if m.status is ResultStatus.OK and m.dims is not None:
         log.info(
             "measured",
             length_mm=round(m.dims.length_mm, 1),
@@ -217,7 +221,7 @@ def _log_outcome(m: Measurement) -> None:
             total_ms=round(m.timings_ms.get("total", 0.0), 1),
         )
     else:
-        log.info("not measured", status=m.status, reason=m.reason.slug, message=m.message)
+        log.info("not measured", status=m.status.slug, reason=m.reason.slug, message=m.message)
 
 
 @dataclass
@@ -336,7 +340,7 @@ def finish_measurement(
         try:
             m = finish(capture_id, intr, prepared, settings, roi_stage)
         except EdgeError as exc:
-            m = Measurement(capture_id, "error", reason=ReasonCode.BAD_CAPTURE, message=str(exc))
+            m = Measurement(capture_id, ResultStatus.FAILED, reason=ReasonCode.BAD_CAPTURE, message=str(exc))
         _log_outcome(m)
         return m
 
@@ -377,7 +381,7 @@ def finish(
 
     if not views:
         return _with_verdict(
-            Measurement(cid, "rejected", reason=ReasonCode.NO_BAG, message="no view shows a bag",
+            Measurement(cid, ResultStatus.REJECTED, reason=ReasonCode.NO_BAG, message="no view shows a bag",
                         timings_ms=totals(), corrections=corrections), None)  # fmt: skip
     top_index = int(np.argmin([abs(v.angle_deg) for v in views]))  # the view nearest straight down
     # The detector's verdict on the top view: a second opinion, never the judge (docs/detector.md).
@@ -390,7 +394,7 @@ def finish(
     def reject(reason: ReasonCode, message: str, **extra: Any) -> Measurement:
         m = Measurement(
             cid,
-            "rejected",
+            ResultStatus.REJECTED,
             reason=reason,
             message=message,
             timings_ms=totals(),
@@ -506,7 +510,9 @@ def finish(
                     bag_points=n_bag,
                 )
     m = _with_verdict(
-        Measurement(cid, "ok", dims=dims, timings_ms=totals(), corrections=corrections, bag_points=n_bag),
+        Measurement(
+            cid, ResultStatus.OK, dims=dims, timings_ms=totals(), corrections=corrections, bag_points=n_bag
+        ),
         verdict,
     )
     m.debug = {"cloud": cloud, "bag": bag, "height": height, "views": views, "grid": grid, "plane": plane}
@@ -537,7 +543,7 @@ def _with_verdict(m: Measurement, verdict: str | None) -> Measurement:
     if expected is not None:
         m.detector_agrees = verdict == expected
         if not m.detector_agrees:
-            log.warning("detector_disagrees", detector=verdict, geometry=expected, status=m.status)
+            log.warning("detector_disagrees", detector=verdict, geometry=expected, status=m.status.slug)
     return m
 
 

@@ -5,15 +5,14 @@ from __future__ import annotations
 
 from edge.controller import sequencer as sq
 from edge.controller.cycle import COUNTER_FOR, journal_outcome
-from edge.controller.measure import MeasureOutcome
-from edge.results import DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
+from edge.results import BagResult, DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
 
 QUALITY = Quality(
     DimensionQuality(Evidence.SEEN_FACE, 1.25),
     DimensionQuality(Evidence.FREE_SPACE, 2.5),
     DimensionQuality(Evidence.MODEL, 4.75),
 )
-MEASURED = MeasureOutcome(
+MEASURED = BagResult(
     ResultStatus.OK,
     ReasonCode.NONE,
     "",

@@ -18,13 +18,12 @@ from edge.controller.journal import (
     SCHEMA_VERSION,
     JournalDb,
     JournalError,
-    Outcome,
     wire_sequence,
 )
 from edge.controller.publisher import to_result
-from edge.results import DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
+from edge.results import BagResult, DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
 
-OK = Outcome(
+OK = BagResult(
     ResultStatus.OK, length_mm=300.0, width_mm=200.0, height_mm=100.0, volume_l=6.0, cycle_time_ms=9000
 )
 QUALITY = Quality(
@@ -32,7 +31,7 @@ QUALITY = Quality(
     DimensionQuality(Evidence.FREE_SPACE, 2.5),
     DimensionQuality(Evidence.MODEL, 4.75),
 )
-OK_Q = Outcome(
+OK_Q = BagResult(
     ResultStatus.OK,
     length_mm=300.0,
     width_mm=200.0,
@@ -52,7 +51,7 @@ def test_every_bag_gets_exactly_one_final_record(tmp_path: Path) -> None:
     with pytest.raises(
         JournalError, match=f"cannot finalise sequence {seq}: it already has its final record"
     ):
-        db.finalise(seq, Outcome(ResultStatus.FAILED, ReasonCode.ABORTED, "again"))
+        db.finalise(seq, BagResult(ResultStatus.FAILED, ReasonCode.ABORTED, "again"))
     with pytest.raises(JournalError, match="cannot finalise sequence 99: no such bag"):
         db.finalise(99, OK)
     assert db.get(seq).status == "ok"  # type: ignore[union-attr]
@@ -104,11 +103,11 @@ def test_acks_are_recorded_once(tmp_path: Path) -> None:
 
 def test_outcome_rules() -> None:
     with pytest.raises(ValueError, match="an ok result needs length, width and height"):
-        Outcome(ResultStatus.OK)
+        BagResult(ResultStatus.OK)
     with pytest.raises(ValueError, match="a failed result needs a reason"):
-        Outcome(ResultStatus.FAILED)
+        BagResult(ResultStatus.FAILED)
     with pytest.raises(ValueError, match="not NONE"):
-        Outcome(ResultStatus.NONE)
+        BagResult(ResultStatus.NONE)
 
 
 def test_wire_sequence_wraps_past_zero() -> None:
@@ -130,7 +129,7 @@ def _journal_with_records(tmp_path: Path) -> Path:
     db.finalise(a, OK_Q)
     db.mark_acked(a)
     b = db.record_arrival("modbus")
-    db.finalise(b, Outcome(ResultStatus.FAILED, ReasonCode.CAMERA_TIMEOUT, "no frame within 2 s"))
+    db.finalise(b, BagResult(ResultStatus.FAILED, ReasonCode.CAMERA_TIMEOUT, "no frame within 2 s"))
     db.close()
     return tmp_path
 
@@ -214,7 +213,7 @@ def test_rows_without_quality_read_as_none(tmp_path: Path) -> None:
     db = JournalDb(tmp_path / "j.sqlite3")
     ok, failed = db.record_arrival(), db.record_arrival()
     db.finalise(ok, OK)  # an ok result from a pipeline that reported no quality
-    db.finalise(failed, Outcome(ResultStatus.FAILED, ReasonCode.CAMERA_TIMEOUT, "no frame"))
+    db.finalise(failed, BagResult(ResultStatus.FAILED, ReasonCode.CAMERA_TIMEOUT, "no frame"))
     pending = db.record_arrival()
     for seq in (ok, failed, pending):
         rec = db.get(seq)
@@ -232,7 +231,7 @@ def test_a_low_confidence_rejection_keeps_the_quality_that_rejected_it(tmp_path:
     seq = db.record_arrival()
     rec = db.finalise(
         seq,
-        Outcome(
+        BagResult(
             ResultStatus.REJECTED, ReasonCode.LOW_CONFIDENCE, "height is known only to ±11.0 mm", quality=low
         ),
     )

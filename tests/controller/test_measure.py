@@ -10,7 +10,7 @@ import pytest
 
 from edge.config import StationConfig, measure_settings
 from edge.controller.measure import MeasureError, MeasureWorker
-from edge.results import DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
+from edge.results import DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus, measured_result
 from edge.vision.capture import Capture, read_capture
 from edge.vision.detector.infer import DetectorModelError
 from edge.vision.pipeline import measure_capture
@@ -52,7 +52,8 @@ async def test_views_prepared_during_motion_measure_like_the_whole_capture(kind:
 
 def _measurement(status: str, reason: ReasonCode, dims: object | None) -> SimpleNamespace:
     """A scripted `edge.vision.pipeline.Measurement`: only what `_outcome` reads."""
-    return SimpleNamespace(status=status, reason=reason, message="why", dims=dims, timings_ms={"fuse": 1.0})
+    result = measured_result(ResultStatus(status), reason, "why", dims, "c")  # as Measurement.result does
+    return SimpleNamespace(result=result, timings_ms={"fuse": 1.0})
 
 
 def test_the_outcome_carries_the_quality_of_ok_results_and_of_rejections_that_measured() -> None:

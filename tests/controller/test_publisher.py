@@ -10,16 +10,16 @@ import pytest
 
 from edge.clock import VirtualClock
 from edge.controller.errors import StationError
-from edge.controller.journal import Journal, JournalDb, Outcome, wire_sequence
+from edge.controller.journal import Journal, JournalDb, wire_sequence
 from edge.controller.publisher import ResultPublisher, bus_status, to_result
 from edge.fieldbus.base import ResultAcknowledged
 from edge.fieldbus.sim import MemoryFieldbus
 from edge.packml import State, UnitMode
-from edge.results import ReasonCode, ResultStatus
+from edge.results import BagResult, ReasonCode, ResultStatus
 from edge.safety.interlock import Permissive
 from edge.safety.supervisor import SafetyStatus
 
-OK = Outcome(
+OK = BagResult(
     ResultStatus.OK, length_mm=300.0, width_mm=200.0, height_mm=100.0, volume_l=6.0, cycle_time_ms=9000
 )
 
@@ -72,7 +72,7 @@ async def test_unacknowledged_results_are_published_again_in_order_after_a_resta
 async def test_a_crash_between_journal_and_publish_still_publishes_the_result(tmp_path: Path) -> None:
     db = JournalDb(tmp_path / "j.sqlite3")
     s = db.record_arrival()
-    db.finalise(s, Outcome(ResultStatus.REJECTED, ReasonCode.BAG_PARTIAL, "cut off at the image edge"))
+    db.finalise(s, BagResult(ResultStatus.REJECTED, ReasonCode.BAG_PARTIAL, "cut off at the image edge"))
     db._db.close()  # died before the publisher saw it
 
     journal, bus, pub, task = await _publisher(tmp_path)
@@ -114,7 +114,7 @@ def test_a_failed_record_is_shown_with_its_reason_and_no_dimensions(tmp_path: Pa
     db = JournalDb(tmp_path / "j.sqlite3")
     s = db.record_arrival("test")
     rec = db.finalise(
-        s, Outcome(ResultStatus.FAILED, ReasonCode.CAMERA_TIMEOUT, "no frame", cycle_time_ms=1234)
+        s, BagResult(ResultStatus.FAILED, ReasonCode.CAMERA_TIMEOUT, "no frame", cycle_time_ms=1234)
     )
     db.close()
     shown = to_result(rec)

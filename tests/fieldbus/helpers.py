@@ -22,7 +22,7 @@ def result(
     height_mm: float = 152.4,
     quality: Quality | None = None,
 ) -> Result:
-    return Result(
+    return Result.of(
         sequence=seq,
         status=ResultStatus.OK,
         reason=ReasonCode.NONE,

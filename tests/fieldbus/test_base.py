@@ -50,7 +50,7 @@ def test_result_rejects_unrepresentable_values(kwargs: dict[str, object], messag
     }  # fmt: skip
     base.update(kwargs)
     with pytest.raises(FieldbusValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
-        Result(**base)  # type: ignore[arg-type]
+        Result.of(**base)  # type: ignore[arg-type]
 
 
 def _tampered(name: str, field: str, value: object) -> Quality:
@@ -86,7 +86,7 @@ def _tampered(name: str, field: str, value: object) -> Quality:
 )
 def test_result_refuses_a_quality_it_cannot_publish(quality: object, message: str) -> None:
     with pytest.raises(FieldbusValueError) as err:
-        Result(1, ResultStatus.OK, ReasonCode.NONE, 600.0, 400.0, 150.0, 4000, quality=quality)  # type: ignore[arg-type]
+        Result.of(1, ResultStatus.OK, ReasonCode.NONE, 600.0, 400.0, 150.0, 4000, quality=quality)  # type: ignore[arg-type]
     assert str(err.value) == message
 
 
@@ -94,7 +94,9 @@ def test_a_result_carries_its_quality_also_when_rejected() -> None:
     assert result(1).quality is None
     assert result(1, quality=QUALITY).quality == QUALITY
     low = Quality(QUALITY.length, QUALITY.width, DimensionQuality(Evidence.MODEL, 12.5))
-    rejected = Result(2, ResultStatus.REJECTED, ReasonCode.LOW_CONFIDENCE, 0.0, 0.0, 0.0, 4000, quality=low)
+    rejected = Result.of(
+        2, ResultStatus.REJECTED, ReasonCode.LOW_CONFIDENCE, 0.0, 0.0, 0.0, 4000, quality=low
+    )
     assert rejected.quality is not None and rejected.quality.height.uncertainty_mm == 12.5
     with pytest.raises(ValueError, match=r"uncertainty -1.0 mm is not a non-negative number"):
         DimensionQuality(Evidence.SEEN_FACE, -1.0)  # what `_tampered` steps around
@@ -103,7 +105,7 @@ def test_a_result_carries_its_quality_also_when_rejected() -> None:
 def test_volume_is_litres_measured_when_known_else_the_bounding_box() -> None:
     r = result(1, 600.0, 400.0, 150.0)
     assert r.volume_l == pytest.approx(36.0)
-    measured = Result(r.sequence, r.status, r.reason, 600.0, 400.0, 150.0, 4000, measured_volume_l=29.5)
+    measured = Result.of(r.sequence, r.status, r.reason, 600.0, 400.0, 150.0, 4000, measured_volume_l=29.5)
     assert measured.volume_l == 29.5
 
 

@@ -52,7 +52,7 @@ def test_sim_scene_then_measure_json(tmp_path: Path) -> None:
     assert ok["status"] == "ok" and abs(ok["length_mm"] - truth["length_mm"]) < 8
     assert set(ok) >= {"length_mm", "width_mm", "height_mm", "volume_l", "yaw_deg", "timings_ms"}
     assert "reason" not in ok
-    assert bad["status"] == "error" and bad["reason"]["code"] == "bad_capture"
+    assert bad["status"] == "failed" and bad["reason"]["code"] == "bad_capture"
     assert "depth_0.png: not a readable PNG" in bad["reason"]["message"]
     assert "length_mm" not in bad
     assert missing["reason"]["message"].endswith("capture directory not found")

@@ -148,7 +148,7 @@ def test_bad_frame_content_becomes_an_error_result_not_an_exception() -> None:
     )
     broken.frames[1].depth_m[10, 10] = np.nan
     m = measure_capture(broken, measure_settings(CFG))
-    assert m.status == "error" and m.reason == ReasonCode.BAD_CAPTURE
+    assert m.status == "failed" and m.reason == ReasonCode.BAD_CAPTURE
     assert "depth_0.png" in m.message and "NaN" in m.message
 
 

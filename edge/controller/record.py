@@ -1,0 +1,151 @@
+"""One journal row as the station and `edge history` read it: a bag's sequence, its times and
+acknowledgement, and, once final, its one `BagResult`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from edge.fieldbus.base import SEQUENCE_MAX
+from edge.results import DIMENSIONS, BagResult, Quality, ReasonCode, ResultStatus
+
+
+def wire_sequence(sequence: int) -> int:
+    """The journal sequence as the uint16 register carries it: 1..65535, never 0."""
+    if sequence < 1:
+        raise ValueError(f"journal sequence {sequence} must be >= 1")
+    return (sequence - 1) % SEQUENCE_MAX + 1
+
+
+@dataclass(frozen=True)
+class Record:
+    """One journal row.  The result's parts read as the row's columns do (``status``, ``reason``:
+    their slugs; all None while the bag is pending)."""
+
+    sequence: int
+    arrived_at: str
+    source: str = ""
+    finished_at: str | None = None
+    published_at: str | None = None
+    acked_at: str | None = None
+    result: BagResult | None = None  # None while the bag's cycle runs
+
+    @property
+    def final(self) -> bool:
+        return self.result is not None
+
+    @property
+    def acked(self) -> bool:
+        return self.acked_at is not None
+
+    @property
+    def wire_sequence(self) -> int:
+        return wire_sequence(self.sequence)
+
+    @property
+    def status(self) -> ResultStatus | None:
+        return self.result.status if self.result else None
+
+    @property
+    def reason(self) -> str | None:
+        """The reason's slug; None for an ok or pending bag."""
+        r = self.result.reason if self.result else ReasonCode.NONE
+        return None if r is ReasonCode.NONE else r.slug
+
+    @property
+    def message(self) -> str | None:
+        return self.result.message if self.result else None
+
+    @property
+    def length_mm(self) -> float | None:
+        return self.result.length_mm if self.result else None
+
+    @property
+    def width_mm(self) -> float | None:
+        return self.result.width_mm if self.result else None
+
+    @property
+    def height_mm(self) -> float | None:
+        return self.result.height_mm if self.result else None
+
+    @property
+    def volume_l(self) -> float | None:
+        return self.result.volume_l if self.result else None
+
+    @property
+    def cycle_time_ms(self) -> int | None:
+        return self.result.cycle_time_ms if self.result else None
+
+    @property
+    def capture_id(self) -> str | None:
+        return self.result.capture_id if self.result else None
+
+    @property
+    def quality(self) -> Quality | None:
+        """Evidence and 1-sigma uncertainty per dimension, when measured."""
+        return self.result.quality if self.result else None
+
+    def as_json(self) -> dict[str, Any]:
+        """The keys `edge history --json` prints."""
+        return {
+            "sequence": self.sequence,
+            "wire_sequence": self.wire_sequence,
+            "status": self.status.slug if self.status else "pending",
+            "reason": self.reason,
+            "message": self.message or None,
+            "length_mm": self.length_mm,
+            "width_mm": self.width_mm,
+            "height_mm": self.height_mm,
+            "volume_l": self.volume_l,
+            "cycle_time_ms": self.cycle_time_ms,
+            "arrived_at": self.arrived_at,
+            "finished_at": self.finished_at,
+            "published_at": self.published_at,
+            "acked": self.acked,
+            "acked_at": self.acked_at,
+            "source": self.source,
+            "capture_id": self.capture_id,
+            **_quality_json(self.quality),
+        }
+
+    def as_row(self) -> dict[str, Any]:
+        """The flat row of `edge history --csv` (keys `HISTORY_KEYS`): `as_json` with the ``evidence``
+        and ``uncertainty_mm`` objects spread into one column per dimension (``length_evidence``...)."""
+        row: dict[str, Any] = {}
+        for key, value in self.as_json().items():
+            if key in _QUALITY_KEYS:
+                row.update({f"{d}_{key}": None if value is None else value[d] for d in DIMENSIONS})
+            else:
+                row[key] = value
+        return row
+
+
+_QUALITY_KEYS = ("evidence", "uncertainty_mm")  # the keys of `Quality.as_json`
+
+
+def _quality_json(quality: Quality | None) -> dict[str, Any]:
+    return quality.as_json() if quality is not None else dict.fromkeys(_QUALITY_KEYS)
+
+
+HISTORY_KEYS = (
+    "sequence",
+    "wire_sequence",
+    "status",
+    "reason",
+    "message",
+    "length_mm",
+    "width_mm",
+    "height_mm",
+    "volume_l",
+    "cycle_time_ms",
+    "arrived_at",
+    "finished_at",
+    "published_at",
+    "acked",
+    "acked_at",
+    "source",
+    "capture_id",
+    *(f"{d}_{key}" for key in _QUALITY_KEYS for d in DIMENSIONS),
+)
+"""The keys of `Record.as_row`, in order: the CSV columns of `edge history --csv` (those of
+`Record.as_json`, with its ``evidence`` and ``uncertainty_mm`` objects one column per dimension)."""
