@@ -298,15 +298,15 @@ class CycleRunner:
         wall0 = time.time()
         try:
             with hold_time(self.clock):
-                outcome = await self.measurer.finish(f"bag-{self._bag}", capture, self.cfg.measure_timeout_s)
+                measured = await self.measurer.finish(f"bag-{self._bag}", capture, self.cfg.measure_timeout_s)
         except MeasureError as exc:
-            outcome = WorkerResult(ResultStatus.FAILED, ReasonCode.PIPELINE_ERROR, str(exc))
-        self._measured = outcome
+            measured = WorkerResult(ResultStatus.FAILED, ReasonCode.PIPELINE_ERROR, str(exc))
+        self._measured = measured  # its dimensions reach the report through the journalled result
         if self._report is not None:
-            self._report.worker_ms, self._report.finish_ms = outcome.worker_ms, outcome.finish_ms
+            self._report.worker_ms, self._report.finish_ms = measured.worker_ms, measured.finish_ms
             self._report.measure_wall = (wall0, time.time())
-        await self.views.retain(capture, self.state_dir, measured_ok=outcome.status is ResultStatus.OK)
-        return sq.Measured(outcome.status, outcome.reason, outcome.message)
+        await self.views.retain(capture, self.state_dir, measured_ok=measured.status is ResultStatus.OK)
+        return sq.Measured(measured.status, measured.reason, measured.message)
 
     async def _journal_result(self, cmd: sq.JournalResult) -> sq.Event:
         cycle_time_ms = round((self.clock.now() - self._arrival_s) * 1000)

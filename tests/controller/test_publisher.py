@@ -12,7 +12,7 @@ from edge.clock import VirtualClock
 from edge.controller.errors import StationError
 from edge.controller.journal import Journal, JournalDb, wire_sequence
 from edge.controller.publisher import ResultPublisher, bus_status, to_result
-from edge.fieldbus.base import ResultAcknowledged
+from edge.fieldbus.base import FieldbusError, Result, ResultAcknowledged
 from edge.fieldbus.sim import MemoryFieldbus
 from edge.packml import State, UnitMode
 from edge.results import BagResult, ReasonCode, ResultStatus
@@ -153,3 +153,48 @@ def test_the_bus_status_is_ready_only_in_execute_with_no_bag_under_way() -> None
     assert not busy.ready and busy.busy
     held = bus_status(State.HELD, UnitMode.PRODUCTION, sup, rig, busy=False, idle=True)  # type: ignore[arg-type]
     assert not held.ready
+
+
+class _RefusingOnce(MemoryFieldbus):
+    """A fieldbus whose first publish fails, as a Modbus link that is down for a moment."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.refused = 0
+
+    async def publish_result(self, result: Result) -> None:
+        if not self.refused:
+            self.refused += 1
+            raise FieldbusError("link down")
+        await super().publish_result(result)
+
+
+@pytest.mark.anyio
+async def test_the_handshake_decides_and_an_ack_before_the_result_is_on_the_bus_changes_nothing(
+    tmp_path: Path,
+) -> None:
+    journal = Journal(tmp_path / "j.sqlite3")
+    await journal.open()
+    bus = _RefusingOnce()
+    pub = ResultPublisher(journal, bus, VirtualClock(), retry_s=0.5)
+    first, second = await journal.record_arrival(), await journal.record_arrival()
+    for s in (first, second):
+        await journal.finalise(s, OK)
+        await pub.enqueue(s)
+    pub.ack(wire_sequence(first))  # not on the bus yet (the link refused it): the PLC cannot have seen it
+    task = asyncio.ensure_future(pub.run())
+    try:
+        await _settle()
+        assert bus.refused == 1 and [r.sequence for r in bus.results] == [wire_sequence(first)]
+        assert pub.shown is not None and pub.shown.sequence == first and pub.pending == 2
+        pub.ack(wire_sequence(second))  # not the shown one: the handshake ignores it
+        await _settle()
+        assert pub.pending == 2 and not (await journal.get(first)).acked  # type: ignore[union-attr]
+        pub.ack(wire_sequence(first))
+        await pub.wait_acked(first)
+        await _settle()
+        assert [r.sequence for r in bus.results] == [wire_sequence(first), wire_sequence(second)]
+        assert (await journal.get(first)).acked and pub.pending == 1  # type: ignore[union-attr]
+    finally:
+        task.cancel()
+        await journal.aclose()
