@@ -31,7 +31,7 @@ from edge.vision.capture import Capture, CaptureFrame, Intrinsics
 from edge.vision.config import MeasureSettings
 
 if TYPE_CHECKING:
-    from edge.vision.pipeline import Measurement
+    from edge.vision.measurement import Measurement
 
 log = get_logger("measure")
 

@@ -112,7 +112,8 @@ def measure(
     from edge.log import configure_logging
     from edge.results import ReasonCode, ResultStatus
     from edge.vision.capture import Capture, read_capture
-    from edge.vision.pipeline import Measurement, measure_capture
+    from edge.vision.measurement import Measurement
+    from edge.vision.pipeline import measure_capture
     from edge.vision.roi import make_roi
     from edge.vision.snapshot import write_mesh, write_snapshot
 

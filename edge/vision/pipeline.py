@@ -9,17 +9,17 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 import structlog
 
 from edge.errors import EdgeError
-from edge.results import BagResult, Evidence, Quality, ReasonCode, ResultStatus, measured_result
+from edge.results import Quality, ReasonCode, ResultStatus
 from edge.vision.capture import Capture, CaptureFrame
 from edge.vision.config import MeasureSettings, RigSection, ScaleSection, VisionSection
-from edge.vision.dimensions import BagDimensions, FreeSpace, measure_dimensions
+from edge.vision.dimensions import BagDimensions, measure_dimensions
 from edge.vision.frames import (
     GeometricRoi,
     PixelBox,
@@ -29,63 +29,15 @@ from edge.vision.frames import (
     drop_flying_pixels,
     validate_frame,
 )
+from edge.vision.freespace import free_space, viewing_rays
 from edge.vision.fuse import FusedCloud, ViewCorrection, fuse, level_view
+from edge.vision.measurement import Measurement, log_outcome, with_verdict
 from edge.vision.noise import DepthNoise, depth_noise
 from edge.vision.plane import BeltPlane, ransac_plane
 from edge.vision.pose import Mat4, rig_camera_to_world, transform_points
 from edge.vision.segment import Grid, point_spacing_m, segment_bag, segmentation_grid
 
 log = structlog.get_logger(component="vision.pipeline")
-
-
-@dataclass
-class Measurement:
-    """One capture's outcome, as `edge measure --json` prints it: its `result` and the pipeline's
-    extras (the full dimensions, stage timings, view corrections, the detector's verdict, debug)."""
-
-    capture: str
-    status: ResultStatus
-    dims: BagDimensions | None = None
-    reason: ReasonCode = ReasonCode.NONE
-    message: str = ""
-    timings_ms: dict[str, float] = field(default_factory=dict)
-    corrections: list[ViewCorrection] = field(default_factory=list)
-    bag_points: int = 0
-    # The detector's verdict on the top view (bag, bag_partial, no_bag) and whether the geometry
-    # agreed; None without a detector.  The geometry decides (docs/detector.md, "In the pipeline").
-    detector_verdict: str | None = None
-    detector_agrees: bool | None = None
-    debug: dict[str, Any] = field(default_factory=dict, repr=False)
-
-    def as_json(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"capture": self.capture, "status": self.status.slug}
-        if self.status is ResultStatus.OK and self.dims is not None:
-            d = self.dims
-            out.update(
-                length_mm=round(d.length_mm, 2),
-                width_mm=round(d.width_mm, 2),
-                height_mm=round(d.height_mm, 2),
-                volume_l=round(d.volume_l, 3),
-                yaw_deg=round(d.yaw_deg, 2),
-            )
-        else:
-            out["reason"] = {"code": self.reason.slug, "message": self.message}
-        if self.dims is not None and self.dims.quality is not None:
-            out.update(self.dims.quality.as_json())
-            lacking = [n for n, q in self.dims.quality if q.evidence is not Evidence.SEEN_FACE]
-            if lacking:
-                out["lacking_evidence"] = lacking
-        if self.detector_verdict is not None:
-            out["detector"] = {"verdict": self.detector_verdict, "agrees": self.detector_agrees}
-        out["timings_ms"] = {k: round(v, 2) for k, v in self.timings_ms.items()}
-        if self.corrections:
-            out["view_roll_deg"] = {f"{c.angle_deg:g}": round(c.roll_deg, 3) for c in self.corrections}
-        return out
-
-    @property
-    def result(self) -> BagResult:
-        """The bag's result as the journal and the buses carry it."""
-        return measured_result(self.status, self.reason, self.message, self.dims, self.capture)
 
 
 class _Timer:
@@ -207,21 +159,8 @@ def measure_capture(capture: Capture, settings: MeasureSettings, roi: RoiStage |
             m = _measure(capture, settings, roi)
         except EdgeError as exc:
             m = Measurement(cid, ResultStatus.FAILED, reason=ReasonCode.BAD_CAPTURE, message=str(exc))
-        _log_outcome(m)
+        log_outcome(m)
         return m
-
-
-def _log_outcome(m: Measurement) -> None:
-    if m.status is ResultStatus.OK and m.dims is not None:
-        log.info(
-            "measured",
-            length_mm=round(m.dims.length_mm, 1),
-            width_mm=round(m.dims.width_mm, 1),
-            height_mm=round(m.dims.height_mm, 1),
-            total_ms=round(m.timings_ms.get("total", 0.0), 1),
-        )
-    else:
-        log.info("not measured", status=m.status.slug, reason=m.reason.slug, message=m.message)
 
 
 @dataclass
@@ -341,7 +280,7 @@ def finish_measurement(
             m = finish(capture_id, intr, prepared, settings, roi_stage)
         except EdgeError as exc:
             m = Measurement(capture_id, ResultStatus.FAILED, reason=ReasonCode.BAD_CAPTURE, message=str(exc))
-        _log_outcome(m)
+        log_outcome(m)
         return m
 
 
@@ -380,7 +319,7 @@ def finish(
         return out
 
     if not views:
-        return _with_verdict(
+        return with_verdict(
             Measurement(cid, ResultStatus.REJECTED, reason=ReasonCode.NO_BAG, message="no view shows a bag",
                         timings_ms=totals(), corrections=corrections), None)  # fmt: skip
     top_index = int(np.argmin([abs(v.angle_deg) for v in views]))  # the view nearest straight down
@@ -401,7 +340,7 @@ def finish(
             corrections=corrections,
             **extra,
         )
-        return _with_verdict(m, verdict)
+        return with_verdict(m, verdict)
 
     with timer.stage("fuse"):
         cloud: FusedCloud = fuse(views)
@@ -509,41 +448,13 @@ def finish(
                     dims=dims,
                     bag_points=n_bag,
                 )
-    m = _with_verdict(
+    m = with_verdict(
         Measurement(
             cid, ResultStatus.OK, dims=dims, timings_ms=totals(), corrections=corrections, bag_points=n_bag
         ),
         verdict,
     )
     m.debug = {"cloud": cloud, "bag": bag, "height": height, "views": views, "grid": grid, "plane": plane}
-    return m
-
-
-#: What the geometry's outcome says the detector should have seen in the top view.
-_EXPECTED_VERDICT: dict[ReasonCode, str] = {
-    ReasonCode.NONE: "bag",
-    ReasonCode.NO_BAG: "no_bag",
-    ReasonCode.BAG_PARTIAL: "bag_partial",
-}
-
-
-def _with_verdict(m: Measurement, verdict: str | None) -> Measurement:
-    """Record the detector's verdict beside the geometry's outcome, and log when they disagree.
-
-    Only outcomes the detector can judge are compared (a whole bag, none, a cut one); a rejection for
-    another reason (too few points, low confidence) says nothing either way."""
-    if verdict is None:
-        return m
-    m.detector_verdict = verdict
-    expected = _EXPECTED_VERDICT.get(
-        ReasonCode.NONE
-        if m.reason in (ReasonCode.LOW_CONFIDENCE, ReasonCode.SIZE_OUT_OF_LIMITS)
-        else m.reason
-    )
-    if expected is not None:
-        m.detector_agrees = verdict == expected
-        if not m.detector_agrees:
-            log.warning("detector_disagrees", detector=verdict, geometry=expected, status=m.status.slug)
     return m
 
 
@@ -567,37 +478,3 @@ def apply_scale(dims: BagDimensions, scale: ScaleSection) -> BagDimensions:
         volume_l=dims.volume_l * scale.length * scale.width * scale.height,
         quality=quality,
     )
-
-
-def viewing_rays(cloud: FusedCloud, views: list[ViewPoints], sel: np.ndarray) -> np.ndarray:
-    """Unit rays from each selected point's camera to the point (world frame)."""
-    origins = np.stack([v.camera_to_world[:3, 3] for v in views])[cloud.view_index[sel]]
-    d = cloud.points[sel] - origins
-    out: np.ndarray = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-    return out
-
-
-def free_space(
-    views: list[ViewPoints],
-    cloud: FusedCloud,
-    height: np.ndarray,
-    plane: BeltPlane,
-    baseline_m: float,
-    belt_band_m: float = 0.006,
-    noise: DepthNoise | None = None,
-) -> list[FreeSpace]:
-    """Per view, the belt it saw and where its imagers were, for the free-space bound on the bag's ends."""
-    out = []
-    # Every other belt point is plenty for a 1st-percentile bound, at half the cost.
-    belt_idx = np.flatnonzero(np.abs(height) < max(0.006, belt_band_m))[::2]
-    belt_view = cloud.view_index[belt_idx]
-    for i, view in enumerate(views):
-        idx = belt_idx[belt_view == i]
-        pose = view.camera_to_world
-        left = pose[:3, 3]
-        right = left + pose[:3, 0] * baseline_m
-        imagers = np.stack([left, right])
-        imagers[:, 2] = plane.height_m(imagers)
-        belt_sigma = noise.at_median_range(cloud.range_m[idx]) if noise is not None else 0.0
-        out.append(FreeSpace(cloud.points[idx, :2], imagers, belt_sigma, height[idx]))
-    return out

@@ -12,7 +12,8 @@ from edge.errors import EdgeError
 from edge.vision.capture import Capture
 from edge.vision.config import RigSection
 from edge.vision.frames import RoiStage
-from edge.vision.pipeline import Measurement, frame_pose
+from edge.vision.measurement import Measurement
+from edge.vision.pipeline import frame_pose
 from edge.vision.render import colorize_depth
 
 PANEL_W, PANEL_H = 400, 300

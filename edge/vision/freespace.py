@@ -1,0 +1,46 @@
+"""What each view saw of the belt beyond the bag: the inputs of the free-space bound on the ends of
+the bag no camera saw (`edge.vision.dimensions.FreeSpace`), and the rays to its points."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from edge.vision.dimensions import FreeSpace
+from edge.vision.frames import ViewPoints
+from edge.vision.fuse import FusedCloud
+from edge.vision.noise import DepthNoise
+from edge.vision.plane import BeltPlane
+
+
+def viewing_rays(cloud: FusedCloud, views: list[ViewPoints], sel: np.ndarray) -> np.ndarray:
+    """Unit rays from each selected point's camera to the point (world frame)."""
+    origins = np.stack([v.camera_to_world[:3, 3] for v in views])[cloud.view_index[sel]]
+    d = cloud.points[sel] - origins
+    out: np.ndarray = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    return out
+
+
+def free_space(
+    views: list[ViewPoints],
+    cloud: FusedCloud,
+    height: np.ndarray,
+    plane: BeltPlane,
+    baseline_m: float,
+    belt_band_m: float = 0.006,
+    noise: DepthNoise | None = None,
+) -> list[FreeSpace]:
+    """Per view, the belt it saw and where its imagers were, for the free-space bound on the bag's ends."""
+    out = []
+    # Every other belt point is plenty for a 1st-percentile bound, at half the cost.
+    belt_idx = np.flatnonzero(np.abs(height) < max(0.006, belt_band_m))[::2]
+    belt_view = cloud.view_index[belt_idx]
+    for i, view in enumerate(views):
+        idx = belt_idx[belt_view == i]
+        pose = view.camera_to_world
+        left = pose[:3, 3]
+        right = left + pose[:3, 0] * baseline_m
+        imagers = np.stack([left, right])
+        imagers[:, 2] = plane.height_m(imagers)
+        belt_sigma = noise.at_median_range(cloud.range_m[idx]) if noise is not None else 0.0
+        out.append(FreeSpace(cloud.points[idx, :2], imagers, belt_sigma, height[idx]))
+    return out
