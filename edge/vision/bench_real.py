@@ -15,6 +15,7 @@ from typing import Any
 
 from edge.config import StationConfig, config_from_dict, measure_settings
 from edge.errors import EdgeError
+from edge.results import ResultStatus
 from edge.vision.box_reference import BoxReference, top_face_reference, world_points
 from edge.vision.capture import Capture
 from edge.vision.pipeline import measure_capture
@@ -51,8 +52,11 @@ def _measured(capture: Capture, conf: StationConfig, ref: BoxReference, whole: b
     """One cloud measured with ``conf``: status, sizes against the reference, and whether it is a
     wrong ok (an ok for a box that is not whole, or outside `REAL_TOLERANCE`)."""
     m = measure_capture(capture, measure_settings(conf))
-    out: dict[str, Any] = {"status": m.status, "reason": m.reason.slug if m.status != "ok" else ""}
-    if m.status == "ok" and m.dims is not None:
+    out: dict[str, Any] = {
+        "status": str(m.status),
+        "reason": m.reason.slug if m.status is not ResultStatus.OK else "",
+    }
+    if m.status is ResultStatus.OK and m.dims is not None:
         d = m.dims
         dev = {
             "length_pct": 100.0 * (d.length_mm - ref.length_mm) / ref.length_mm,
