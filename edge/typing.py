@@ -75,7 +75,7 @@ class GuardedAxis(Protocol):
 
 
 class GuardedRig(Protocol):
-    """The rig as the safety supervisor watches it (implemented by `edge.motion.base.Rig`)."""
+    """The rig as the safety supervisor watches it (implemented by `edge.motion.rig.Rig`)."""
 
     @property
     def axes(self) -> Sequence[GuardedAxis]: ...

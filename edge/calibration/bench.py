@@ -22,7 +22,8 @@ from edge.calibration.scale import AXES, ReferenceSize, error_stats, solve_scale
 from edge.config import StationConfig, config_from_dict, measure_settings
 from edge.results import ResultStatus
 from edge.vision.config import ScaleSection
-from edge.vision.pipeline import apply_scale, measure_capture
+from edge.vision.fused import apply_scale
+from edge.vision.pipeline import measure_capture
 from edge.vision.scene import ReferenceBox
 from edge.vision.sim import (
     random_bag,

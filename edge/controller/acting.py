@@ -15,8 +15,8 @@ from edge.clock import Clock
 from edge.controller.sequencer import CycleSequencer
 from edge.faults import FaultCode
 from edge.log import get_logger
-from edge.motion.base import Rig
 from edge.motion.errors import MotionRefused
+from edge.motion.rig import Rig
 from edge.packml import (
     ACTING_WORK,
     Command,

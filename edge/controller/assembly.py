@@ -46,8 +46,8 @@ from edge.fieldbus.base import FieldbusHub
 from edge.fieldbus.factory import build_hub
 from edge.gpio.factory import make_pin_factory
 from edge.log import get_logger
-from edge.motion.base import Rig
 from edge.motion.drivers import open_rig
+from edge.motion.rig import Rig
 from edge.safety import build_supervisor
 from edge.safety.signals import SignalTable
 from edge.typing import PinFactory

@@ -152,6 +152,50 @@ def bench_modbus(
     }
 
 
+class _MemorySampler:
+    """Resident memory of the station and its worker during a soak: after bag 1, after the warm-up,
+    at the end, and every tenth of the run.  Sampled after the heap trim the station performs after
+    every cycle anyway, not before it."""
+
+    def __init__(self, bags: int) -> None:
+        self.bags = bags
+        self.warm = min(20, max(1, bags // 10))
+        self.every = max(1, bags // 10)
+        self.rss: dict[str, float] = {}
+        self.checkpoints: list[tuple[int, float, float]] = []
+
+    def sample(self, n: int) -> None:
+        trim_heap()
+        if n % self.every == 0 or n == self.bags:
+            self.checkpoints.append((n, round(_rss_mb(), 1), round(sum(_rss_mb(p) for p in _children()), 1)))
+        if n == 1:
+            self.rss["first"] = _rss_mb()
+        if n == self.warm:
+            self.rss["warm"] = _rss_mb()
+            self.rss["worker_warm"] = sum(_rss_mb(p) for p in _children())
+        if n == self.bags:
+            self.rss["end"] = _rss_mb()
+            self.rss["worker_end"] = sum(_rss_mb(p) for p in _children())
+
+    @property
+    def growth_mb(self) -> float:
+        return self.rss.get("end", float("nan")) - self.rss.get("warm", float("nan"))
+
+    def figures(self) -> dict[str, Any]:
+        def mb(key: str) -> float:
+            return round(self.rss.get(key, float("nan")), 1)
+
+        return {
+            "rss_mb_after_first_bag": mb("first"),
+            f"rss_mb_after_{self.warm}_bags": mb("warm"),
+            "rss_mb_end": mb("end"),
+            "rss_growth_mb_after_warmup": round(self.growth_mb, 1),
+            "worker_rss_mb_warm": mb("worker_warm"),
+            "worker_rss_mb_end": mb("worker_end"),
+            "rss_checkpoints_bag_main_worker_mb": self.checkpoints,
+        }
+
+
 def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -> dict[str, Any]:
     if bags < 1:
         raise EdgeError(f"--bags {bags}: must be at least 1")
@@ -159,27 +203,9 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
     state = Path(tempfile.mkdtemp(prefix="edge-bench-soak-"))
     sim = SimulatedStation(cfg, bags=bags, faults=plan, seed=seed, time_scale=0.0, modbus_port=_free_port(),
                            opcua_port=_free_port(), state_dir=state)  # fmt: skip
-    rss: dict[str, float] = {}
-    warm = min(20, max(1, bags // 10))
+    mem = _MemorySampler(bags)
     t0 = time.perf_counter()
-
-    checkpoints: list[tuple[int, float, float]] = []
-    every = max(1, bags // 10)
-
-    def progress(n: int) -> None:
-        trim_heap()  # what the station does after every cycle anyway; sampled after it, not before
-        if n % every == 0 or n == bags:
-            checkpoints.append((n, round(_rss_mb(), 1), round(sum(_rss_mb(p) for p in _children()), 1)))
-        if n == 1:
-            rss["first"] = _rss_mb()
-        if n == warm:
-            rss["warm"] = _rss_mb()
-            rss["worker_warm"] = sum(_rss_mb(p) for p in _children())
-        if n == bags:
-            rss["end"] = _rss_mb()
-            rss["worker_end"] = sum(_rss_mb(p) for p in _children())
-
-    summary = asyncio.run(sim.run(on_progress=progress))
+    summary = asyncio.run(sim.run(on_progress=mem.sample))
     wall = time.perf_counter() - t0
     db = JournalDb(state / cfg.journal.file)
     records = db.history()
@@ -190,7 +216,7 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
     lost = bags - sum(1 for r in records if r.final)
     duplicated = (len(seqs) - len(set(seqs))) + (len(received) - len(set(received)))
     unacked = sum(1 for r in records if not r.acked)
-    growth = rss.get("end", float("nan")) - rss.get("warm", float("nan"))
+    growth = mem.growth_mb
     statuses: dict[str, int] = {}
     for r in records:
         statuses[f"{r.status}/{r.reason or '-'}"] = statuses.get(f"{r.status}/{r.reason or '-'}", 0) + 1
@@ -204,13 +230,7 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
         "unacknowledged": unacked,
         "plc_received_in_order": received == expected_wire,
         "outcomes": statuses,
-        "rss_mb_after_first_bag": round(rss.get("first", float("nan")), 1),
-        f"rss_mb_after_{warm}_bags": round(rss.get("warm", float("nan")), 1),
-        "rss_mb_end": round(rss.get("end", float("nan")), 1),
-        "rss_growth_mb_after_warmup": round(growth, 1),
-        "worker_rss_mb_warm": round(rss.get("worker_warm", float("nan")), 1),
-        "worker_rss_mb_end": round(rss.get("worker_end", float("nan")), 1),
-        "rss_checkpoints_bag_main_worker_mb": checkpoints,
+        **mem.figures(),
         "wall_s": round(wall, 1),
         "state_dir": str(state),
         "passed": lost == 0 and duplicated == 0 and unacked == 0 and len(records) == bags and growth <= 20.0,

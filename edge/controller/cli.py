@@ -8,12 +8,15 @@ import json
 import sys
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from edge.errors import EdgeError
 from edge.results import Evidence, Quality, ReasonCode
+
+if TYPE_CHECKING:
+    from edge.controller.record import Record
 
 
 def _fail(message: str) -> typer.Exit:
@@ -273,6 +276,30 @@ def parse_since(text: str) -> datetime:
     return dt if dt.tzinfo is not None else dt.replace(tzinfo=UTC)
 
 
+def _print_history(path: Path, records: list[Record]) -> None:
+    """`edge history`'s table."""
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"journal {path} ({len(records)} records)")
+    cols = ("seq", "arrived (UTC)", "status", "reason", "L mm", "W mm", "H mm", "evidence L/W/H", "cycle s")
+    for col in (*cols, "acked"):
+        t.add_column(col)
+    for r in records:
+        j = r.as_json()
+        t.add_row(
+            str(r.sequence),
+            r.arrived_at[:23],
+            j["status"],
+            r.reason or "",
+            *dimension_cells((r.length_mm, r.width_mm, r.height_mm), r.quality),
+            evidence_cell(r.quality),
+            f"{(r.cycle_time_ms or 0) / 1000:.1f}",
+            "yes" if r.acked else "no",
+        )
+    Console().print(t)
+
+
 def history(
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per record per line.")] = False,
     as_csv: Annotated[bool, typer.Option("--csv", help="CSV with a header row, for a spreadsheet.")] = False,
@@ -314,26 +341,7 @@ def history(
         for r in records:
             w.writerow(r.as_row())
         return
-    from rich.console import Console
-    from rich.table import Table
-
-    t = Table(title=f"journal {path} ({len(records)} records)")
-    cols = ("seq", "arrived (UTC)", "status", "reason", "L mm", "W mm", "H mm", "evidence L/W/H", "cycle s")
-    for col in (*cols, "acked"):
-        t.add_column(col)
-    for r in records:
-        j = r.as_json()
-        t.add_row(
-            str(r.sequence),
-            r.arrived_at[:23],
-            j["status"],
-            r.reason or "",
-            *dimension_cells((r.length_mm, r.width_mm, r.height_mm), r.quality),
-            evidence_cell(r.quality),
-            f"{(r.cycle_time_ms or 0) / 1000:.1f}",
-            "yes" if r.acked else "no",
-        )
-    Console().print(t)
+    _print_history(path, records)
 
 
 def bench_modbus(

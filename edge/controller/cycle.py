@@ -26,7 +26,7 @@ from edge.controller.measure import MeasureError, MeasureWorker, WorkerResult
 from edge.controller.publisher import ResultPublisher
 from edge.controller.views import ViewCapture
 from edge.log import get_logger
-from edge.motion.base import Rig
+from edge.motion.rig import Rig
 from edge.packml import MoveKind, PackMLMachine
 from edge.results import BagResult, ReasonCode, ResultStatus
 from edge.safety.interlock import Permissive

@@ -19,8 +19,8 @@ from edge.controller.errors import StationError
 from edge.controller.sequencer import describe_missing
 from edge.controller.views import ViewCapture
 from edge.log import get_logger
-from edge.motion.base import Rig
 from edge.motion.errors import MotionError, MotionRefused, MoveRejected
+from edge.motion.rig import Rig
 from edge.packml import IllegalModeChange, IllegalMove, MoveKind, PackMLMachine, State, UnitMode, check_move
 from edge.safety.interlock import Permissive
 from edge.safety.supervisor import SafetySupervisor

@@ -23,7 +23,7 @@ from edge.faults import FaultCode
 from edge.fieldbus.base import SEQUENCE_MAX, Fieldbus, Result, StationStatus
 from edge.fieldbus.handshake import Ack, Handshake, Ignored, Publish
 from edge.log import get_logger
-from edge.motion.base import Rig
+from edge.motion.rig import Rig
 from edge.packml import State, UnitMode
 from edge.safety.interlock import Permissive
 from edge.safety.supervisor import SafetyStatus

@@ -45,7 +45,7 @@ from edge.errors import EdgeError
 from edge.fieldbus.factory import sim_config
 from edge.fieldbus.registers import StatusBit
 from edge.log import get_logger
-from edge.motion.base import Rig
+from edge.motion.rig import Rig
 from edge.motion.sim import SimFault, sim_drive
 from edge.packml import State
 from edge.results import Quality

@@ -52,7 +52,7 @@ from edge.fieldbus.base import (
 )
 from edge.log import get_logger
 from edge.maintenance.control import ControlServer
-from edge.motion.base import Rig
+from edge.motion.rig import Rig
 from edge.packml import (
     Command,
     PackMLMachine,

@@ -18,7 +18,7 @@ from edge.controller import sequencer as sq
 from edge.controller.config import CycleSection
 from edge.errors import CaptureError
 from edge.log import get_logger
-from edge.motion.base import RailAxis
+from edge.motion.rig import RailAxis
 from edge.results import ReasonCode
 from edge.vision.camera.base import CameraError, CameraTimeout, DepthCamera, DepthImage
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics, write_capture

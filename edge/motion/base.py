@@ -50,6 +50,7 @@ from edge.motion.errors import (
     MoveRejected,
 )
 from edge.motion.profile import stopping_distance
+from edge.motion.watch import MoveWatch, SettleWatch, drive_fault
 from edge.packml import MoveKind
 from edge.typing import MotionGate
 
@@ -61,15 +62,12 @@ __all__ = [
     "AxisTuning",
     "DriveError",
     "DriveStatus",
-    "LiftAxis",
     "MotionError",
     "MotionGate",
     "MotionRefused",
     "MotionStopped",
     "MoveRejected",
-    "RailAxis",
     "RegisterAccess",
-    "Rig",
 ]
 
 log = get_logger("motion")
@@ -294,40 +292,16 @@ class Axis:
         self._log.info("in_position", target=target, position=round(self._position, 3))
 
     async def _settle(self, target: float, kind: MoveKind) -> None:
-        """Wait until the position stays within tolerance for settle_s (bounded by the margin).
-
-        A drive that finished its profile but sits still outside the tolerance has stalled; one
-        that keeps moving around the target has failed to settle.
-        """
+        """Wait until the position stays within tolerance for settle_s (bounded by the margin;
+        `edge.motion.watch.SettleWatch` judges)."""
         tun = self.tuning
-        tol, settle_s = tun.in_position_tol, tun.settle_s
-        deadline = self._clock.now() + settle_s + tun.timeout_margin_s
-        within_since: float | None = None
-        recent: list[tuple[float, float]] = []
+        watch = SettleWatch(tun, self.unit, target, self._clock.now() + tun.settle_s + tun.timeout_margin_s)
         while True:
-            now = self._clock.now()
-            inside = abs(self._position - target) <= tol
-            if not inside:
-                within_since = None
-            elif within_since is None:
-                within_since = now
-            if within_since is not None and now - within_since >= settle_s:
+            verdict = watch.check(self._clock.now(), self._position)
+            if verdict is True:
                 return
-            recent = [(t, p) for t, p in recent if now - t <= tun.stall_window_s] + [(now, self._position)]
-            if now > deadline:
-                spread = max(p for _, p in recent) - min(p for _, p in recent)
-                off = abs(self._position - target)
-                if spread < tun.stall_min_progress:
-                    await self._fail(
-                        FaultCode.AXIS_STALL,
-                        f"drive stopped at {self._position:.3f} {self.unit}, {off:.3f} {self.unit} short of "
-                        f"the target {target:g} {self.unit}",
-                    )
-                await self._fail(
-                    FaultCode.AXIS_MOVE_TIMEOUT,
-                    f"did not settle within ±{tol:g} {self.unit} of {target:g} {self.unit} "
-                    f"for {settle_s:g} s (last {self._position:.3f} {self.unit})",
-                )
+            if verdict is not False:
+                await self._fail(*verdict)
             await self._clock.sleep(tun.poll_s)
             await self._poll_once(kind)
 
@@ -335,8 +309,7 @@ class Axis:
         self, kind: MoveKind, timeout_s: float, what: str, *, until_switch: bool | None = None
     ) -> DriveStatus:
         """Poll until the drive stops (or the home switch reads ``until_switch``); catch stall, timeout."""
-        t0 = self._clock.now()
-        progress_t, progress_pos = t0, self._position
+        watch = MoveWatch(self.tuning, self.unit, what, self._clock.now(), timeout_s, self._position)
         while True:
             await self._clock.sleep(self.tuning.poll_s)
             st = await self._poll_once(kind)
@@ -344,21 +317,9 @@ class Axis:
                 return st
             if not st.moving:
                 return st
-            now = self._clock.now()
-            if abs(st.position - progress_pos) >= self.tuning.stall_min_progress or math.isnan(progress_pos):
-                progress_t, progress_pos = now, st.position
-            elif now - progress_t > self.tuning.stall_window_s:
-                await self._fail(
-                    FaultCode.AXIS_STALL,
-                    f"{what}: position stuck at {st.position:.3f} {self.unit} for "
-                    f"{now - progress_t:.2f} s (less than {self.tuning.stall_min_progress:g} {self.unit})",
-                )
-            if now - t0 > timeout_s:
-                await self._fail(
-                    FaultCode.AXIS_MOVE_TIMEOUT,
-                    f"{what}: not done after {now - t0:.2f} s (limit {timeout_s:.2f} s), "
-                    f"at {st.position:.3f} {self.unit}",
-                )
+            verdict = watch.check(self._clock.now(), st.position)
+            if verdict is not None:
+                await self._fail(*verdict)
 
     async def _poll_once(self, kind: MoveKind) -> DriveStatus:
         """One supervision step: stop request, interlocks, then the drive's own state."""
@@ -373,23 +334,9 @@ class Axis:
             await self._halt_and_disable()
             raise MotionStopped(f"{self.name} axis stopped by interlock: {exc}") from exc
         st = await self._read_status()
-        if st.fault:
-            await self._fail(FaultCode.AXIS_DRIVE_FAULT, st.fault)
-        if st.limit_switch:
-            await self._fail(
-                FaultCode.AXIS_LIMIT_SWITCH, f"limit switch active at {st.position:.3f} {self.unit}"
-            )
-        if self._homed and not st.homed:
-            await self._fail(FaultCode.AXIS_LOST_HOME, "the drive reports its position reference lost")
-        # The home cam is active from its edge towards the homing end; seeing it on the other side of
-        # the edge means the position reference has slipped.
-        away = (st.position - self.tuning.home_switch_at) * -self.tuning.home_direction
-        if self._homed and st.home_switch and away > self.tuning.home_window:
-            await self._fail(
-                FaultCode.AXIS_LOST_HOME,
-                f"home switch active at {st.position:.3f} {self.unit}, {away:.3f} {self.unit} past its edge "
-                f"at {self.tuning.home_switch_at:g} {self.unit} (window {self.tuning.home_window:g})",
-            )
+        verdict = drive_fault(st, self.tuning, self._homed, self.unit)
+        if verdict is not None:
+            await self._fail(*verdict)
         return st
 
     async def _home_by_switch(self) -> None:
@@ -526,59 +473,3 @@ class _MotionScope:
             if exc_type is not None and not isinstance(exc, MotionError | MoveRejected):
                 # an unexpected error mid-motion: fail to motor off
                 await a._halt_and_disable()
-
-
-class RailAxis(Axis):
-    """The camera's angle on the circular rail, in degrees (0 = straight down at the belt)."""
-
-    unit = "deg"
-
-    @property
-    def position_deg(self) -> float:
-        return self.position
-
-
-class LiftAxis(Axis):
-    """The camera's height on the optional lift, in millimetres."""
-
-    unit = "mm"
-
-    @property
-    def position_mm(self) -> float:
-        return self.position
-
-
-class Rig:
-    """The camera rig: the rail axis and, when fitted, the lift; closing it de-energises both."""
-
-    def __init__(self, rail: RailAxis, lift: LiftAxis | None = None) -> None:
-        self.rail = rail
-        self.lift = lift
-
-    @property
-    def axes(self) -> tuple[Axis, ...]:
-        return (self.rail,) if self.lift is None else (self.rail, self.lift)
-
-    @property
-    def homed(self) -> bool:
-        return all(a.homed for a in self.axes)
-
-    @property
-    def moving(self) -> bool:
-        return any(a.moving for a in self.axes)
-
-    async def stop(self) -> None:
-        """Stop every axis (each one even if another's stop fails)."""
-        for a in self.axes:
-            await a.stop()
-
-    async def aclose(self) -> None:
-        """De-energise and release every axis; the rail is closed even if the lift's close fails."""
-        try:
-            if self.lift is not None:
-                await self.lift.aclose()
-        finally:
-            await self.rail.aclose()
-
-    def __repr__(self) -> str:
-        return f"Rig(rail={self.rail!r}, lift={self.lift!r})"

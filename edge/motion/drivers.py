@@ -14,9 +14,9 @@ from typing import TYPE_CHECKING
 
 from edge.clock import Clock, MonotonicClock, VirtualClock
 from edge.errors import ConfigError
-from edge.motion.base import LiftAxis, RailAxis, Rig
 from edge.motion.config import AXIS_DRIVERS, MotionSection
 from edge.motion.registry import DriverParts
+from edge.motion.rig import LiftAxis, RailAxis, Rig
 from edge.typing import MotionGate, PinFactory
 
 if TYPE_CHECKING:

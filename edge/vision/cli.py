@@ -117,6 +117,33 @@ def sim_scene(
     )
 
 
+def _print_measurements(rows: list[dict[str, Any]]) -> None:
+    """`edge measure`'s table: one row per capture, its sizes or why not."""
+    table = Table(title="edge measure")
+    for col in ("capture", "status", "L mm", "W mm", "H mm", "V l", "yaw°", "reason", "ms"):
+        table.add_column(col)
+    for r in rows:
+        ok = r["status"] == "ok"
+        table.add_row(
+            r["capture"],
+            r["status"],
+            *(
+                [
+                    f"{r['length_mm']:.1f}",
+                    f"{r['width_mm']:.1f}",
+                    f"{r['height_mm']:.1f}",
+                    f"{r['volume_l']:.2f}",
+                    f"{r['yaw_deg']:+.1f}",
+                    "",
+                ]
+                if ok
+                else ["", "", "", "", "", f"{r['reason']['code']}: {r['reason']['message']}"]
+            ),
+            f"{r['timings_ms'].get('total', 0):.0f}",
+        )
+    Console().print(table)
+
+
 def measure(
     captures: Annotated[list[Path], typer.Argument(help="Capture directories (edge-capture/1).")],
     config: Annotated[Path | None, typer.Option("--config", help="Station config (TOML).")] = None,
@@ -170,29 +197,7 @@ def measure(
         if as_json:
             typer.echo(json.dumps(out))
     if not as_json:
-        table = Table(title="edge measure")
-        for col in ("capture", "status", "L mm", "W mm", "H mm", "V l", "yaw°", "reason", "ms"):
-            table.add_column(col)
-        for r in rows:
-            ok = r["status"] == "ok"
-            table.add_row(
-                r["capture"],
-                r["status"],
-                *(
-                    [
-                        f"{r['length_mm']:.1f}",
-                        f"{r['width_mm']:.1f}",
-                        f"{r['height_mm']:.1f}",
-                        f"{r['volume_l']:.2f}",
-                        f"{r['yaw_deg']:+.1f}",
-                        "",
-                    ]
-                    if ok
-                    else ["", "", "", "", "", f"{r['reason']['code']}: {r['reason']['message']}"]
-                ),
-                f"{r['timings_ms'].get('total', 0):.0f}",
-            )
-        Console().print(table)
+        _print_measurements(rows)
 
 
 def bench_accuracy_cmd(

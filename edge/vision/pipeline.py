@@ -9,17 +9,18 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import structlog
+from numpy.typing import NDArray
 
 from edge.errors import EdgeError
-from edge.results import Quality, ReasonCode, ResultStatus
+from edge.results import ReasonCode, ResultStatus
 from edge.vision.capture import Capture, CaptureFrame
-from edge.vision.config import MeasureSettings, RigSection, ScaleSection, VisionSection
-from edge.vision.dimensions import BagDimensions, measure_dimensions
+from edge.vision.config import MeasureSettings, RigSection, VisionSection
+from edge.vision.dimensions import BagDimensions
 from edge.vision.frames import (
     GeometricRoi,
     PixelBox,
@@ -29,11 +30,19 @@ from edge.vision.frames import (
     drop_flying_pixels,
     validate_frame,
 )
-from edge.vision.freespace import free_space, viewing_rays
 from edge.vision.fuse import FusedCloud, ViewCorrection, fuse, level_view
+from edge.vision.fused import (
+    Belt,
+    Rejection,
+    bag_dimensions,
+    bag_refused,
+    belt_plane,
+    belt_tolerance_m,
+    gate,
+    misplaced,
+)
 from edge.vision.measurement import Measurement, log_outcome, with_verdict
 from edge.vision.noise import DepthNoise, depth_noise
-from edge.vision.plane import BeltPlane, ransac_plane
 from edge.vision.pose import Mat4, rig_camera_to_world, transform_points
 from edge.vision.segment import Grid, point_spacing_m, segment_bag, segmentation_grid
 
@@ -102,47 +111,6 @@ def _box_at_station(boxes: list[PixelBox], intr: Any, camera_to_world: Mat4) -> 
         return float(np.hypot(du, dv))
 
     return min(boxes, key=distance)
-
-
-DIMENSION_MAX_POINTS = 60_000  # bag points the dimension stage works on (a regular subsample beyond)
-REFERENCE_PIXELS = 640 * 480  # the view `vision.min_bag_points` is stated for
-
-
-def min_bag_points_for(min_bag_points: int, width: int, height: int) -> int:
-    """`vision.min_bag_points`, stated for a 640×480 view, scaled to a view of another resolution."""
-    return max(50, round(min_bag_points * width * height / REFERENCE_PIXELS))
-
-
-def robust_sigma(values: np.ndarray, max_samples: int = 20_000) -> float:
-    """1.4826 × the median absolute deviation: a standard deviation that outliers do not inflate
-    (on a regular subsample of ``max_samples`` when there are more)."""
-    if values.size < 10:
-        return 0.0
-    v = values[:: values.size // max_samples + 1]
-    return float(1.4826 * np.median(np.abs(v - np.median(v))))
-
-
-BAND_CUT_ROWS = 0.15  # of the bag's image rows: fewer touching the left no-data band is a hole, not a cut
-
-
-def _cut_by_image_edge(view: ViewPoints, bag_sel: np.ndarray, width: int, height: int, margin: int) -> bool:
-    """Whether the bag's pixels reach the image border, or run into the left no-data band.
-
-    The band test is per image row: the bag's leftmost pixel in that row sits at the row's first pixel
-    with data.  A D4xx's band does that over a stretch of rows; a hole or a stereo shadow that happens
-    to reach the image's left edge does it in a few, so it takes `BAND_CUT_ROWS` of the bag's rows."""
-    u, v = view.u[bag_sel], view.v[bag_sel]
-    if u.size == 0:
-        return False
-    if bool(
-        np.any(u < margin) | np.any(u >= width - margin) | np.any(v < margin) | np.any(v >= height - margin)
-    ):
-        return True
-    first_u = np.full(height, width, np.int64)
-    np.minimum.at(first_u, v, u)
-    rows = np.nonzero(first_u < width)[0]
-    touching = first_u[rows] < view.left_limit[rows] + margin
-    return int(touching.sum()) >= max(3, int(np.ceil(BAND_CUT_ROWS * rows.size)))
 
 
 def measure_capture(capture: Capture, settings: MeasureSettings, roi: RoiStage | None = None) -> Measurement:
@@ -247,11 +215,6 @@ def prepare_view(
     return PreparedView(frame.angle_deg, view, detections, correction, timer.ms)
 
 
-def belt_tolerance_m(configured_m: float, sigma_m: float) -> float:
-    """The belt's inlier band: the configured one, or 2.5 σ of the depth noise where the belt is seen."""
-    return max(configured_m, 2.5 * sigma_m)
-
-
 def _measure(capture: Capture, settings: MeasureSettings, roi_stage: RoiStage | None) -> Measurement:
     t_all = time.perf_counter()
     axis_h = capture_axis_height_m(capture.frames, settings.rig)
@@ -284,6 +247,67 @@ def finish_measurement(
         return m
 
 
+def _verdict(
+    detector: RoiStage | None, kept: list[PreparedView], top_index: int, top: ViewPoints, intr: Any
+) -> str | None:
+    """The detector's verdict on the top view: a second opinion, never the judge (docs/detector.md)."""
+    if detector is None or kept[top_index].detections is None:
+        return None
+    station_box = _box_at_station(kept[top_index].detections or [], intr, top.camera_to_world)
+    return "no_bag" if station_box is None else station_box.label
+
+
+@dataclass(frozen=True)
+class _Fused:
+    """What the stages on the fused cloud measured of a bag that passed every check."""
+
+    cloud: FusedCloud
+    belt: Belt
+    grid: Grid
+    bag: NDArray[np.bool_]
+    dims: BagDimensions
+
+
+def _measure_fused(
+    views: list[ViewPoints],
+    top: ViewPoints,
+    top_index: int,
+    intr: Any,
+    vc: VisionSection,
+    noise: DepthNoise,
+    timer: _Timer,
+) -> _Fused | Rejection:
+    """Fusion, belt plane, segmentation, the bag's checks, dimensions and gates, timed per stage."""
+    with timer.stage("fuse"):
+        cloud: FusedCloud = fuse(views)
+    with timer.stage("plane"):
+        belt = belt_plane(cloud, views, vc, noise, np.random.default_rng(vc.seed))
+    # Objects stand clear of the belt's own noise (and of what a floor that is not flat adds to it).
+    min_height = max(vc.min_object_height_m, 3.5 * belt.sigma_m)
+    grid = Grid(vc.station_half_length_m, vc.station_half_width_m, vc.grid_mm / 1000.0)
+    with timer.stage("segment"):
+        seg_grid = segmentation_grid(grid, point_spacing_m(cloud.points[belt.height > min_height, :2]))
+        seg = segment_bag(cloud.points, belt.height, seg_grid, min_height, belt_band_m=belt.band_m)
+    if seg.reason == ReasonCode.NO_BAG and seg.others:
+        off_centre = misplaced(seg, seg_grid.cell_m, grid, cloud, top, top_index, intr, vc)
+        if off_centre is not None:
+            return off_centre
+    if seg.reason != ReasonCode.NONE or seg.bag_mask is None:
+        return Rejection(seg.reason, seg.message)
+    # The detector's boxes gate the capture (above) but do not trim the bag: a box edge is where the
+    # detector found the bag, not a measurement, and a large bag's boxes fall short of its ends.
+    bag = seg.bag_mask
+    refused = bag_refused(bag, cloud, top, top_index, intr, vc)
+    if refused is not None:
+        return refused
+    with timer.stage("dimensions"):
+        dims = bag_dimensions(cloud, views, belt, bag, grid, vc, noise)
+    gated = gate(dims, vc, int(bag.sum()))
+    if gated is not None:
+        return gated
+    return _Fused(cloud, belt, grid, bag, dims)
+
+
 def finish(
     cid: str,
     intr: Any,
@@ -306,16 +330,12 @@ def finish(
     _, detector = _stages(vc, roi_stage)
     kept = [p for p in prepared if p.view is not None]
     views: list[ViewPoints] = [p.view for p in kept if p.view is not None]
-    detections: list[list[PixelBox]] = [p.detections or [] for p in kept]
     corrections: list[ViewCorrection] = [p.correction for p in kept if p.correction is not None]
-    rng = np.random.default_rng(vc.seed)
 
     def totals() -> dict[str, float]:
         out = dict(timer.ms)
-        if t_all is not None:
-            out["total"] = (time.perf_counter() - t_all) * 1000.0
-        else:
-            out["total"] = prepared_ms + (time.perf_counter() - t_finish) * 1000.0
+        end = (time.perf_counter() - t_all) * 1000.0 if t_all is not None else None
+        out["total"] = end if end is not None else prepared_ms + (time.perf_counter() - t_finish) * 1000.0
         return out
 
     if not views:
@@ -323,158 +343,22 @@ def finish(
             Measurement(cid, ResultStatus.REJECTED, reason=ReasonCode.NO_BAG, message="no view shows a bag",
                         timings_ms=totals(), corrections=corrections), None)  # fmt: skip
     top_index = int(np.argmin([abs(v.angle_deg) for v in views]))  # the view nearest straight down
-    # The detector's verdict on the top view: a second opinion, never the judge (docs/detector.md).
-    verdict: str | None = None
-    if detector is not None and kept[top_index].detections is not None:
-        top_view = views[top_index]
-        station_box = _box_at_station(detections[top_index], intr, top_view.camera_to_world)
-        verdict = "no_bag" if station_box is None else station_box.label
+    top = views[top_index]
+    verdict = _verdict(detector, kept, top_index, top, intr)
 
-    def reject(reason: ReasonCode, message: str, **extra: Any) -> Measurement:
+    def reject(r: Rejection) -> Measurement:
         m = Measurement(
-            cid,
-            ResultStatus.REJECTED,
-            reason=reason,
-            message=message,
-            timings_ms=totals(),
-            corrections=corrections,
-            **extra,
-        )
+            cid, ResultStatus.REJECTED, reason=r.reason, message=r.message, timings_ms=totals(),
+            corrections=corrections, **r.extra,
+        )  # fmt: skip
         return with_verdict(m, verdict)
 
-    with timer.stage("fuse"):
-        cloud: FusedCloud = fuse(views)
-    with timer.stage("plane"):
-        near = np.abs(cloud.points[:, 2]) < vc.belt_search_band_m
-        cam_z = np.concatenate([v.cam[:, 2] for v in views])
-        tolerance = belt_tolerance_m(vc.plane_tolerance_m, noise.at_median_range(cam_z[near]))
-        if vc.belt_plane == "calibrated" and vc.belt_plane_coeffs is not None:
-            plane = BeltPlane.from_coeffs(vc.belt_plane_coeffs)
-        else:
-            plane = ransac_plane(cloud.points[near], tolerance, rng)
-        height = plane.height_m(cloud.points)
-        belt_sigma = robust_sigma(height[near & (np.abs(height) < 3.0 * tolerance)])
-    # Objects stand clear of the belt's own noise (and of what a floor that is not flat adds to it).
-    min_height = max(vc.min_object_height_m, 3.5 * belt_sigma)
-    grid = Grid(vc.station_half_length_m, vc.station_half_width_m, vc.grid_mm / 1000.0)
-    with timer.stage("segment"):
-        above = height > min_height
-        seg_grid = segmentation_grid(grid, point_spacing_m(cloud.points[above, :2]))
-        seg = segment_bag(
-            cloud.points, height, seg_grid, min_height, belt_band_m=max(2.0 * belt_sigma, tolerance)
-        )
-    if seg.reason == ReasonCode.NO_BAG and seg.others:
-        # No bag covers the station centre, but one is cut by the edge of the top view: it is the
-        # bag under test, misplaced, rather than an empty station.
-        edge_band = 2.0 * seg_grid.cell_m
-        top = views[top_index]
-        for obj in seg.others:
-            xy = cloud.points[obj, :2]
-            off_region = bool(
-                np.any(np.abs(xy[:, 0]) > grid.half_length_m - edge_band)
-                | np.any(np.abs(xy[:, 1]) > grid.half_width_m - edge_band)
-            )
-            if off_region or _cut_by_image_edge(
-                top, obj[cloud.view_index == top_index], intr.width, intr.height, vc.edge_margin_px
-            ):
-                return reject(
-                    ReasonCode.BAG_PARTIAL,
-                    f"the bag is off the station centre and cut off at the edge of the "
-                    f"{top.angle_deg:g} deg view",
-                )
-    if seg.reason != ReasonCode.NONE or seg.bag_mask is None:
-        return reject(seg.reason, seg.message)
-    # The detector's boxes gate the capture (above) but do not trim the bag: a box edge is where the
-    # detector found the bag, not a measurement, and a large bag's boxes fall short of its ends.
-    bag = seg.bag_mask
-    n_bag = int(bag.sum())
-    view = views[top_index]
-    sel = bag[cloud.view_index == top_index]
-    if _cut_by_image_edge(view, sel, intr.width, intr.height, vc.edge_margin_px):
-        return reject(
-            ReasonCode.BAG_PARTIAL,
-            f"the bag is cut off at the edge of the {view.angle_deg:g} deg view",
-            bag_points=n_bag,
-        )
-    need = min_bag_points_for(vc.min_bag_points, intr.width, intr.height)
-    if n_bag < need:
-        return reject(
-            ReasonCode.TOO_FEW_POINTS,
-            f"{n_bag} points on the bag (need {need} at {intr.width}×{intr.height})",
-            bag_points=n_bag,
-        )
-    with timer.stage("dimensions"):
-        belt_band = max(2.0 * belt_sigma, tolerance)
-        free = free_space(views, cloud, height, plane, vc.stereo_baseline_m, belt_band, noise)
-        # Dense views put ~100 k points on a bag; the sides' statistics are noise-limited long before
-        # that, so a regular subsample measures alike at a fraction of the cost (sparse data: all).
-        idx = np.flatnonzero(bag)
-        spacing = point_spacing_m(cloud.points[idx, :2])
-        idx = idx[:: idx.size // DIMENSION_MAX_POINTS + 1]
-        dims = apply_scale(
-            measure_dimensions(
-                cloud.points[idx],
-                height[idx],
-                grid,
-                vc.shoulder_model,
-                free,
-                sigma_pt=noise.sigma_m(cloud.range_m[idx]),
-                rays=viewing_rays(cloud, views, idx),
-                spacing_m=spacing,
-                shape=vc.bag_shape,
-            ),
-            vc.scale,
-        )
-    lim = vc.limits
-    for name, val, lo, hi in (
-        ("length", dims.length_mm, lim.min_length_mm, lim.max_length_mm),
-        ("width", dims.width_mm, lim.min_width_mm, lim.max_width_mm),
-        ("height", dims.height_mm, lim.min_height_mm, lim.max_height_mm),
-    ):
-        if not lo <= val <= hi:
-            return reject(
-                ReasonCode.SIZE_OUT_OF_LIMITS,
-                f"{name} {val:.1f} mm is outside the configured {lo:g}..{hi:g} mm",
-                dims=dims,
-                bag_points=n_bag,
-            )
-    if dims.quality is not None:
-        for name, q in dims.quality:
-            if q.uncertainty_mm > vc.max_uncertainty_mm:
-                return reject(
-                    ReasonCode.LOW_CONFIDENCE,
-                    f"{name} is known only to ±{q.uncertainty_mm:.1f} mm (1 sigma, from {q.evidence.slug}); "
-                    f"the configured limit is {vc.max_uncertainty_mm:g} mm",
-                    dims=dims,
-                    bag_points=n_bag,
-                )
-    m = with_verdict(
-        Measurement(
-            cid, ResultStatus.OK, dims=dims, timings_ms=totals(), corrections=corrections, bag_points=n_bag
-        ),
-        verdict,
-    )
-    m.debug = {"cloud": cloud, "bag": bag, "height": height, "views": views, "grid": grid, "plane": plane}
+    got = _measure_fused(views, top, top_index, intr, vc, noise, timer)
+    if isinstance(got, Rejection):
+        return reject(got)
+    ok = Measurement(cid, ResultStatus.OK, dims=got.dims, timings_ms=totals(), corrections=corrections,
+                     bag_points=int(got.bag.sum()))  # fmt: skip
+    m = with_verdict(ok, verdict)
+    m.debug = dict(cloud=got.cloud, bag=got.bag, height=got.belt.height, views=views, grid=got.grid,
+                   plane=got.belt.plane)  # fmt: skip
     return m
-
-
-def apply_scale(dims: BagDimensions, scale: ScaleSection) -> BagDimensions:
-    """Dimensions with the calibrated per-axis factors applied (unchanged when uncalibrated)."""
-    if scale.is_identity:
-        return dims
-    quality = dims.quality
-    if quality is not None:
-        quality = Quality(
-            *(
-                replace(q, uncertainty_mm=q.uncertainty_mm * f)
-                for (_, q), f in zip(quality, (scale.length, scale.width, scale.height), strict=True)
-            )
-        )
-    return replace(
-        dims,
-        length_mm=dims.length_mm * scale.length,
-        width_mm=dims.width_mm * scale.width,
-        height_mm=dims.height_mm * scale.height,
-        volume_l=dims.volume_l * scale.length * scale.width * scale.height,
-        quality=quality,
-    )

@@ -10,7 +10,8 @@ from edge.config import StationConfig, measure_settings
 from edge.errors import CalibrationError
 from edge.vision.capture import read_capture
 from edge.vision.config import ScaleSection
-from edge.vision.pipeline import apply_scale, measure_capture
+from edge.vision.fused import apply_scale
+from edge.vision.pipeline import measure_capture
 
 
 @pytest.mark.parametrize(

@@ -15,8 +15,8 @@ from edge.config import StationConfig
 from edge.controller.assembly import HardwarePlant, StopSignals, assemble
 from edge.controller.sim_station import SimulatedStation
 from edge.errors import ConfigError
-from edge.motion.base import Rig
 from edge.motion.drivers import open_rig
+from edge.motion.rig import Rig
 from edge.motion.sim import SimAxisDriver, sim_drive
 from edge.packml import MoveKind
 from edge.safety import build_supervisor

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from edge.clock import VirtualClock
 from edge.faults import FaultCode
-from edge.motion.base import MotionRefused, RailAxis
+from edge.motion.base import MotionRefused
 from edge.motion.config import RailSection, SimSection
+from edge.motion.rig import RailAxis
 from edge.motion.sim import SimAxisDriver
 from edge.packml import MoveKind
 

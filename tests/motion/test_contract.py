@@ -10,10 +10,11 @@ import pytest
 from gpiozero.pins.mock import MockFactory
 
 from edge.clock import VirtualClock
-from edge.motion.base import AxisState, MotionRefused, MotionStopped, MoveRejected, RailAxis
+from edge.motion.base import AxisState, MotionRefused, MotionStopped, MoveRejected
 from edge.motion.config import RailSection, SimSection
 from edge.motion.gpio_stepper import GpioStepperDriver
 from edge.motion.plc_axis import PlcAxisDriver
+from edge.motion.rig import RailAxis
 from edge.packml import MoveKind
 from tests.motion.helpers import ScriptedGate, sim_rail
 from tests.motion.mock_rail import CFG, RAIL, MockRail

@@ -11,9 +11,10 @@ from gpiozero.pins.mock import MockFactory
 from edge.clock import VirtualClock
 from edge.errors import ConfigError
 from edge.faults import FaultCode
-from edge.motion.base import AxisFault, DriveError, MoveRejected, RailAxis
+from edge.motion.base import AxisFault, DriveError, MoveRejected
 from edge.motion.config import GpioStepperSection, RailSection
 from edge.motion.gpio_stepper import GpioStepperDriver
+from edge.motion.rig import RailAxis
 from tests.motion.helpers import ScriptedGate
 from tests.motion.mock_rail import CFG, RAIL, SPD, MockRail
 

@@ -13,11 +13,12 @@ from edge.clock import MonotonicClock, VirtualClock
 from edge.config import config_from_dict
 from edge.errors import ConfigError
 from edge.faults import FaultCode
-from edge.motion.base import AxisFault, MotionStopped, RailAxis
+from edge.motion.base import AxisFault, MotionStopped
 from edge.motion.config import RailSection
 from edge.motion.drivers import open_rig
 from edge.motion.errors import DriveError
 from edge.motion.plc_axis import ACTUAL, COMMAND, STATUS, TARGET, Cmd, PlcAxisDriver, from_int16, to_int16
+from edge.motion.rig import RailAxis
 from tests.motion.helpers import ScriptedGate
 from tests.motion.plc_emulator import PlcAxisProgram, ScriptedRegisters
 

@@ -15,8 +15,9 @@ from structlog.testing import capture_logs
 from edge.clock import VirtualClock
 from edge.config import config_from_dict
 from edge.faults import FaultCode
-from edge.motion.base import AxisState, MotionStopped, Rig
+from edge.motion.base import AxisState, MotionStopped
 from edge.motion.drivers import open_rig
+from edge.motion.rig import Rig
 from edge.motion.sim import SimAxisDriver, SimFault
 from edge.packml import MoveKind
 from edge.safety import build_supervisor

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from edge.vision.fused import belt_tolerance_m, robust_sigma
 from edge.vision.noise import CAPTURE_KEY, DepthNoise, depth_noise
-from edge.vision.pipeline import belt_tolerance_m, robust_sigma
 
 
 def test_noise_grows_with_the_square_of_the_range() -> None:

@@ -324,7 +324,7 @@ def test_a_dimension_known_too_loosely_is_rejected_naming_it() -> None:
 
 def test_scale_factors_scale_the_uncertainty_too() -> None:
     from edge.vision.config import ScaleSection
-    from edge.vision.pipeline import apply_scale
+    from edge.vision.fused import apply_scale
 
     _, capture, _ = rendered(240.0, 180.0, 100.0, 0.0, seed=11)
     m = measure_capture(capture, measure_settings(UNGATED))
@@ -337,7 +337,7 @@ def test_scale_factors_scale_the_uncertainty_too() -> None:
 
 
 def test_the_point_count_needed_follows_the_resolution() -> None:
-    from edge.vision.pipeline import min_bag_points_for
+    from edge.vision.fused import min_bag_points_for
 
     assert min_bag_points_for(3000, 640, 480) == 3000
     assert min_bag_points_for(3000, 320, 240) == 750
@@ -346,7 +346,7 @@ def test_the_point_count_needed_follows_the_resolution() -> None:
 
 def test_a_few_rows_reaching_the_left_band_are_a_hole_not_a_cut() -> None:
     from edge.vision.frames import ViewPoints
-    from edge.vision.pipeline import _cut_by_image_edge
+    from edge.vision.fused import cut_by_image_edge
 
     def view(rows_reaching_the_bag: int) -> ViewPoints:
         v, u = np.mgrid[100:200, 0:200]
@@ -369,5 +369,5 @@ def test_a_few_rows_reaching_the_left_band_are_a_hole_not_a_cut() -> None:
     bag = np.ones(100 * 200, bool)
     # The bag starts at column 60 in every row; the band ends at column 20 except where a shadow
     # reaches the bag in 4 rows (a hole), or in 40 rows (the band itself runs into the bag).
-    assert not _cut_by_image_edge(view(4), bag, 640, 480, 4)
-    assert _cut_by_image_edge(view(40), bag, 640, 480, 4)
+    assert not cut_by_image_edge(view(4), bag, 640, 480, 4)
+    assert cut_by_image_edge(view(40), bag, 640, 480, 4)
