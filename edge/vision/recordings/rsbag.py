@@ -20,8 +20,13 @@ KINDS = {".db3": "rosbag2 .db3", ".bag": "ROS1 .bag"}
 # Read as fast as the SDK decodes; these only bound a recording the SDK stops delivering.
 FRAME_TIMEOUT_S = 10.0
 GRAB_TIMEOUT_S = 120.0
-# A recording shorter than asked for is played again for what it holds; it must give that much again.
-MAX_PLAYS = 3
+# A recording shorter than asked for is counted by playing it through, and then played again for
+# what it holds.  The SDK's non-real-time playback now and then drops a frame on the way (seen as a
+# missing middle frame of a ROS1 .bag, in about one play of four), so a short recording is counted
+# over COUNT_PLAYS plays and the most frames any play gave is what it holds; a later play that drops
+# one is played again.
+COUNT_PLAYS = 3
+MAX_PLAYS = 8
 
 
 def read_realsense_view(path: Path, options: ReadOptions) -> RecordedView:
@@ -59,14 +64,16 @@ async def _grab(path: Path, frames: int, rs: Any) -> tuple[DepthImage, float]:
 
 async def _read(path: Path, wanted: int, rs: Any) -> RecordedView:
     take = wanted
+    counts: list[int] = []
     for _ in range(MAX_PLAYS):
         try:
             image, scale = await _grab(path, take, rs)
             break
         except RecordingEnded as end:
-            if end.frames == 0:
+            counts.append(end.frames)
+            if max(counts) == 0:
                 raise RecordingError(f"{path}: the recording holds no depth frame") from None
-            take = end.frames
+            take = wanted if len(counts) < COUNT_PLAYS else max(counts)
     else:
         raise RecordingError(f"{path}: the recording gave fewer frames each time it was played")
     version = getattr(rs, "__version__", "")
