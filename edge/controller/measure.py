@@ -50,18 +50,18 @@ class WorkerResult(BagResult):
     finish_ms: float = 0.0  # the part after the last view was captured
 
 
-_worker_cfg: MeasureSettings | None = None
+_worker_settings: MeasureSettings | None = None
 _worker_roi: object | None = None
 _worker_error: EdgeError | None = None  # why the ROI stage would not load; `_warm` reports it
 
 
 def _init_worker(cfg: StationConfig) -> None:
-    global _worker_cfg, _worker_roi, _worker_error
+    global _worker_settings, _worker_roi, _worker_error
     from edge.log import configure_logging
     from edge.vision.roi import make_roi
 
     configure_logging("warning", "json")  # the station logs the outcome; the worker stays quiet
-    _worker_cfg, _worker_roi, _worker_error = measure_settings(cfg), None, None
+    _worker_settings, _worker_roi, _worker_error = measure_settings(cfg), None, None
     try:
         _worker_roi = make_roi(cfg.vision)
     except EdgeError as exc:  # raised from an initializer it would only break the pool, unnamed
@@ -102,16 +102,16 @@ def add_view_in_worker(
 
     wall0 = time.time()
     bag = _worker_bag
-    if bag is None or bag.key != key or _worker_cfg is None:
+    if bag is None or bag.key != key or _worker_settings is None:
         return False, wall0, wall0
     t0 = time.perf_counter()
     try:
-        top = frame.angle_deg == top_view_angle_deg(_worker_cfg.rig.angles_deg)
+        top = frame.angle_deg == top_view_angle_deg(_worker_settings.rig.angles_deg)
         bag.views[index] = prepare_view(
             frame,
             index,
             intrinsics,
-            _worker_cfg,
+            _worker_settings,
             _worker_roi,  # type: ignore[arg-type]
             bag.axis_height_m,
             detect=top,
@@ -129,11 +129,11 @@ def finish_in_worker(key: str, count: int, capture_id: str, intrinsics: Intrinsi
 
     global _worker_bag
     bag, _worker_bag = _worker_bag, None
-    if bag is None or bag.key != key or sorted(bag.views) != list(range(count)) or _worker_cfg is None:
+    if bag is None or bag.key != key or sorted(bag.views) != list(range(count)) or _worker_settings is None:
         return None
     t0 = time.perf_counter()
     views = [bag.views[i] for i in range(count)]
-    m = finish_measurement(capture_id, intrinsics, views, _worker_cfg, _worker_roi)  # type: ignore[arg-type]
+    m = finish_measurement(capture_id, intrinsics, views, _worker_settings, _worker_roi)  # type: ignore[arg-type]
     finish_ms = (time.perf_counter() - t0) * 1000.0
     return _outcome(m, bag.worker_ms + finish_ms, finish_ms)
 
@@ -142,9 +142,9 @@ def measure_in_worker(capture: Capture) -> WorkerResult:
     """The worker's job: one capture in, its `WorkerResult` out (never raises for bad content)."""
     from edge.vision.pipeline import measure_capture
 
-    assert _worker_cfg is not None, "worker not initialised"
+    assert _worker_settings is not None, "worker not initialised"
     t0 = time.perf_counter()
-    m = measure_capture(capture, _worker_cfg, _worker_roi)  # type: ignore[arg-type]
+    m = measure_capture(capture, _worker_settings, _worker_roi)  # type: ignore[arg-type]
     ms = (time.perf_counter() - t0) * 1000.0
     return _outcome(m, ms, ms)
 

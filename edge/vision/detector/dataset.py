@@ -28,7 +28,7 @@ from edge.vision.detector.spec import CLASSES
 from edge.vision.render import colorize_depth
 
 if TYPE_CHECKING:
-    from edge.vision.sim import SensorArtefacts
+    from edge.vision.sim_artefacts import SensorArtefacts
 
 log = get_logger("vision.detector.dataset")
 
@@ -225,7 +225,7 @@ def scene_variant(
 
     Draws the same amount from ``rng`` whatever it picks, so the variants of later scenes do not
     depend on the fractions' outcomes."""
-    from edge.vision.sim import random_artefacts  # type: ignore[import-untyped,unused-ignore]
+    from edge.vision.sim_artefacts import random_artefacts
 
     pick_art, pick_wide = rng.random(2)
     artefacts = random_artefacts(rng)
@@ -279,7 +279,7 @@ def render_sim_dataset(
     `bag_partial` when the image edge cuts it or it runs into the left stereo no-data band; the
     held-out set of `edge bench detector` is labelled by the same rule.
 
-    ``artefact_fraction`` of the scenes get real stereo artefacts (`edge.vision.sim.random_artefacts`:
+    ``artefact_fraction`` of the scenes get real stereo artefacts (`sim_artefacts.random_artefacts`:
     holes on print, edge streaks, floor relief, sparse data) and ``wide_fraction`` a 16:9 camera
     (`WIDE_VIEWS`, letterboxed for the network); both are drawn from `variant_rng`, so with neither
     the dataset is the one this seed always gave.  Their images are named ``..._a`` and ``..._w``.
