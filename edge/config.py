@@ -20,6 +20,7 @@ from edge.config_base import Section
 from edge.controller.config import CycleSection, JournalSection, SimStationSection
 from edge.errors import ConfigError
 from edge.fieldbus.config import FieldbusSettings, ModbusSection, OpcUaSection
+from edge.fleet.config import SparkplugSection
 from edge.gpio.base import check_one_owner
 from edge.gpio.config import GpioSection
 from edge.maintenance.config import ControlSection
@@ -63,6 +64,7 @@ class StationConfig(Section):
     cycle: CycleSection = Field(default_factory=lambda: CycleSection.model_validate({}))
     journal: JournalSection = Field(default_factory=lambda: JournalSection.model_validate({}))
     sim: SimStationSection = Field(default_factory=lambda: SimStationSection.model_validate({}))
+    sparkplug: SparkplugSection = Field(default_factory=lambda: SparkplugSection.model_validate({}))
 
     @model_validator(mode="after")
     def _one_owner_per_pin(self) -> StationConfig:

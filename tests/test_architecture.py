@@ -16,7 +16,7 @@ import edge
 EDGE = Path(edge.__file__).parent
 
 #: The rooms; each one's CLI and bench are doors (CLI commands) and may know `StationConfig`.
-SUBSYSTEMS = ("vision", "fieldbus", "gpio", "motion", "safety", "calibration", "maintenance")
+SUBSYSTEMS = ("vision", "fieldbus", "gpio", "motion", "safety", "calibration", "maintenance", "fleet")
 DOORS = ("cli.py", "bench.py", "bench_real.py")
 
 #: Circles another change of issue 14 removes; that change deletes its entry here.

@@ -12,7 +12,8 @@ In order:
    the safety inputs, the stepper driver and the fieldbus inputs;
 5. the safety supervisor (``[safety]``); 6. the rig (``[motion] driver``, `open_rig`); 7. the
    camera (``[camera] driver``, `open_configured_camera`, given what the plant injects);
-8. the fieldbus hub (``[modbus]``, ``[opcua]``, ``[gpio]``); 9. the journal; 10. the `Station`.
+8. the fieldbus hub (``[modbus]``, ``[opcua]``, ``[gpio]``); 9. the journal, and the Sparkplug edge
+node over it when ``[sparkplug]`` is on (`edge.controller.fleet_link`); 10. the `Station`.
 
 `Assembly.start` then starts the hub and the station.  The simulator is no second path: it is
 ``driver = "sim"`` in every hardware room (motion, camera; ``pin_factory = "mock"``) and a `Plant`
@@ -38,6 +39,7 @@ from typing import Any, Protocol
 from edge.clock import Clock
 from edge.config import StationConfig, apply_calibration, fieldbus_settings
 from edge.controller.cycle import StationObserver
+from edge.controller.fleet_link import build_fleet_node
 from edge.controller.journal import Journal
 from edge.controller.measure import MeasureWorker
 from edge.controller.station import Station
@@ -163,6 +165,7 @@ async def assemble(cfg: StationConfig, plant: Plant) -> AsyncIterator[Assembly]:
         stack.push_async_callback(hub.aclose)  # closes only the endpoints that started
         journal = Journal(state_dir / cfg.journal.file)
         stack.push_async_callback(journal.aclose)
+        fleet = build_fleet_node(cfg, journal)
         station = Station(
             cfg,
             clock=clock,
@@ -174,6 +177,7 @@ async def assemble(cfg: StationConfig, plant: Plant) -> AsyncIterator[Assembly]:
             journal=journal,
             measurer=measurer,
             observer=plant.observer,
+            fleet=fleet,
         )
         stack.push_async_callback(station.aclose)  # first to close: it parks the rig, flushes the journal
         yield Assembly(cfg, station, hub)

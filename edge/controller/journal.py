@@ -10,6 +10,11 @@ Rules (each one a test in tests/controller/test_journal.py):
   if rows were deleted.  The PLC sees them modulo 65535 (`wire_sequence`; 0 means "no result").
 * A result is final in the journal (committed with ``synchronous=FULL``) before it is published;
   results not yet acknowledged are published again, oldest first, after a restart.
+* Each result records when the MQTT broker took it (``forwarded_at``, schema 3), for the
+  Sparkplug edge node's store-and-forward (`edge.fleet`): results the broker has not had are
+  forwarded, oldest first, whenever it can take them; the journal's ``journal_id`` (made once, kept
+  in ``meta``) says with the sequence which bag a fleet record holds, and ``sparkplug_bd_seq`` keeps
+  the edge node's birth/death sequence across restarts.
 * A journal written by an older release is migrated in place when it is opened (`MIGRATIONS`, in
   the same transaction that checks the schema), so an upgraded station keeps its history and its
   sequence numbers; a journal from a newer release is refused, never rewritten.
@@ -24,7 +29,8 @@ import asyncio
 import concurrent.futures
 import contextlib
 import sqlite3
-from collections.abc import Callable, Iterator
+import uuid
+from collections.abc import Callable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
@@ -38,7 +44,7 @@ _T = TypeVar("_T")
 
 log = get_logger("journal")
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 #: Per dimension, how it is known (schema 2): the `Evidence` slug and the 1-sigma uncertainty in mm,
 #: both NULL when the result carries no quality.  One list, for the new table and the migration.
@@ -70,10 +76,17 @@ CREATE TABLE IF NOT EXISTS results (
     capture_id    TEXT,
     published_at  TEXT,
     acked_at      TEXT,
-    {", ".join(f"{name} {decl}" for name, decl in _QUALITY_COLUMNS)}
+    {", ".join(f"{name} {decl}" for name, decl in _QUALITY_COLUMNS)},
+    forwarded_at  TEXT
 );
 CREATE INDEX IF NOT EXISTS results_unacked ON results (sequence) WHERE acked_at IS NULL;
 """
+
+#: Made after `_migrate`, which adds the column a schema-2 file lacks.
+_INDEXES = (
+    "CREATE INDEX IF NOT EXISTS results_unforwarded ON results (sequence) "
+    "WHERE final = 1 AND forwarded_at IS NULL",
+)
 
 _SET_QUALITY = ", ".join(f"{name}=?" for name, _ in _QUALITY_COLUMNS)
 
@@ -81,6 +94,8 @@ _SET_QUALITY = ", ".join(f"{name}=?" for name, _ in _QUALITY_COLUMNS)
 #: opens it.  A migration only adds (columns default to NULL): rows and sequences stay as they were.
 MIGRATIONS: dict[int, tuple[str, ...]] = {
     1: tuple(f"ALTER TABLE results ADD COLUMN {name} {decl}" for name, decl in _QUALITY_COLUMNS),
+    # Results journalled before the edge node existed have not been forwarded: it sends them too.
+    2: ("ALTER TABLE results ADD COLUMN forwarded_at TEXT",),
 }
 
 
@@ -117,6 +132,11 @@ class JournalDb:
                     self._db.execute("INSERT INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
                 else:
                     self._migrate(row[0])
+                for stmt in _INDEXES:
+                    self._db.execute(stmt)
+                self._db.execute(
+                    "INSERT OR IGNORE INTO meta VALUES ('journal_id', ?)", (uuid.uuid4().hex[:16],)
+                )
             self._db.execute("PRAGMA quick_check").fetchone()
         except sqlite3.DatabaseError as exc:
             self._db.close()
@@ -216,6 +236,27 @@ class JournalDb:
             )
             return cur.rowcount == 1
 
+    def mark_forwarded(self, sequences: Sequence[int]) -> int:
+        """The MQTT broker took these results (store-and-forward); returns how many were new."""
+        if not sequences:
+            return 0
+        with self._write("mark results forwarded"), self._tx():
+            now = _now()
+            cur = self._db.executemany(
+                "UPDATE results SET forwarded_at=? WHERE sequence=? AND final=1 AND forwarded_at IS NULL",
+                [(now, seq) for seq in sequences],
+            )
+            return int(cur.rowcount)
+
+    def next_bd_seq(self) -> int:
+        """The Sparkplug bdSeq of the next MQTT session (0..255, one up from the last, kept here so a
+        restarted station never reuses the one its stale NDEATH carries)."""
+        with self._write("advance the Sparkplug bdSeq"), self._tx():
+            row = self._db.execute("SELECT value FROM meta WHERE key='sparkplug_bd_seq'").fetchone()
+            nxt = 0 if row is None else (int(row[0]) + 1) % 256
+            self._db.execute("INSERT OR REPLACE INTO meta VALUES ('sparkplug_bd_seq', ?)", (str(nxt),))
+            return nxt
+
     def recover(self) -> list[int]:
         """At start-up: finalise bags whose cycle was cut short; returns their sequences."""
         with self._write("recover unfinished bags"), self._tx():
@@ -246,6 +287,34 @@ class JournalDb:
     def get(self, sequence: int) -> Record | None:
         row = self._db.execute("SELECT * FROM results WHERE sequence=?", (sequence,)).fetchone()
         return None if row is None else _record(row, self.path)
+
+    @property
+    def journal_id(self) -> str:
+        """This journal's id, made when it was created (or first opened by schema 3)."""
+        row = self._db.execute("SELECT value FROM meta WHERE key='journal_id'").fetchone()
+        return str(row[0])
+
+    def unforwarded(self, limit: int) -> list[Record]:
+        """Final results the broker has not taken, oldest first (at most ``limit``)."""
+        rows = self._db.execute(
+            "SELECT * FROM results WHERE final=1 AND forwarded_at IS NULL ORDER BY sequence LIMIT ?",
+            (limit,),
+        ).fetchall()
+        return [_record(r, self.path) for r in rows]
+
+    def last_forwarded(self, count: int) -> list[Record]:
+        """The ``count`` newest results the broker took, oldest first (re-sent at every birth)."""
+        rows = self._db.execute(
+            "SELECT * FROM results WHERE final=1 AND forwarded_at IS NOT NULL ORDER BY sequence DESC LIMIT ?",
+            (count,),
+        ).fetchall()
+        return [_record(r, self.path) for r in reversed(rows)]
+
+    def unforwarded_count(self) -> int:
+        row = self._db.execute(
+            "SELECT count(*) FROM results WHERE final=1 AND forwarded_at IS NULL"
+        ).fetchone()
+        return int(row[0])
 
     def unacked(self) -> list[Record]:
         """Final results the PLC has not acknowledged, oldest first (the publish queue)."""
@@ -320,6 +389,7 @@ def _record(row: sqlite3.Row, path: Path) -> Record:
         finished_at=row["finished_at"],
         published_at=row["published_at"],
         acked_at=row["acked_at"],
+        forwarded_at=row["forwarded_at"],
         result=_result(row, path) if row["final"] else None,
     )
 
@@ -351,6 +421,7 @@ class Journal:
         self.path = Path(path)
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal")
         self._db: JournalDb | None = None
+        self._final_listeners: list[Callable[[Record], None]] = []
 
     async def _run(self, fn: Callable[..., _T], *args: Any) -> _T:
         loop = asyncio.get_running_loop()
@@ -371,7 +442,14 @@ class Journal:
         return await self._run(self.db.record_arrival, source)
 
     async def finalise(self, sequence: int, result: BagResult) -> Record:
-        return await self._run(self.db.finalise, sequence, result)
+        rec = await self._run(self.db.finalise, sequence, result)
+        for listener in list(self._final_listeners):
+            listener(rec)
+        return rec
+
+    def on_final(self, listener: Callable[[Record], None]) -> None:
+        """Call ``listener`` (on the event loop, never blocking) with each record made final."""
+        self._final_listeners.append(listener)
 
     async def mark_published(self, sequence: int) -> None:
         await self._run(self.db.mark_published, sequence)
@@ -381,6 +459,24 @@ class Journal:
 
     async def unacked(self) -> list[Record]:
         return await self._run(self.db.unacked)
+
+    async def mark_forwarded(self, sequences: Sequence[int]) -> int:
+        return await self._run(self.db.mark_forwarded, list(sequences))
+
+    async def next_bd_seq(self) -> int:
+        return await self._run(self.db.next_bd_seq)
+
+    async def unforwarded(self, limit: int) -> list[Record]:
+        return await self._run(self.db.unforwarded, limit)
+
+    async def last_forwarded(self, count: int) -> list[Record]:
+        return await self._run(self.db.last_forwarded, count)
+
+    async def unforwarded_count(self) -> int:
+        return await self._run(self.db.unforwarded_count)
+
+    async def journal_id(self) -> str:
+        return await self._run(lambda: self.db.journal_id)
 
     async def get(self, sequence: int) -> Record | None:
         return await self._run(self.db.get, sequence)

@@ -76,8 +76,10 @@ class StationMaintenance:
         rig: Rig,
         views: ViewCapture,
         park_deg: float,
+        link: Callable[[], dict[str, Any]] | None = None,
     ) -> None:
         self.machine, self.cycle, self.supervisor = machine, cycle, supervisor
+        self._link = link  # the Sparkplug link's status, when [sparkplug] is on
         self.rig, self.views, self.park_deg = rig, views, park_deg
         self._busy = False
 
@@ -111,6 +113,7 @@ class StationMaintenance:
             "last_result": None if last is None else last.as_json(),
             "counters": dict(self.cycle.counters),
             "unacknowledged": self.cycle.publisher.pending,
+            "sparkplug": {"state": "disabled"} if self._link is None else self._link(),
         }
 
     def set_unit_mode(self, mode: UnitMode | int | str) -> None:

@@ -28,6 +28,7 @@ class Record:
     finished_at: str | None = None
     published_at: str | None = None
     acked_at: str | None = None
+    forwarded_at: str | None = None  # when the MQTT broker took it (Sparkplug store-and-forward)
     result: BagResult | None = None  # None while the bag's cycle runs
 
     @property

@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import Awaitable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -50,6 +51,7 @@ from edge.fieldbus.base import (
     ResultAcknowledged,
     StationStatus,
 )
+from edge.fleet.edge_node import SparkplugEdgeNode
 from edge.log import get_logger
 from edge.maintenance.control import ControlServer
 from edge.motion.rig import Rig
@@ -82,6 +84,7 @@ class Station:
         journal: Journal,
         measurer: MeasureWorker,
         observer: StationObserver | None = None,
+        fleet: SparkplugEdgeNode | None = None,
     ) -> None:
         self.cfg = cfg
         self.clock = clock
@@ -92,6 +95,8 @@ class Station:
         self.camera = camera
         self.journal = journal
         self.measurer = measurer
+        self.fleet = fleet
+        self._fleet_task: asyncio.Task[None] | None = None
         self.machine = PackMLMachine()
         self.sequencer = sq.CycleSequencer(cfg.rig.angles_deg)
         self.publisher = ResultPublisher(journal, fieldbus, clock)
@@ -139,6 +144,7 @@ class Station:
             rig=self.rig,
             views=views,
             park_deg=park_deg,
+            link=self.fleet.link_status if self.fleet is not None else None,
         )
         return cycle, maintenance
 
@@ -162,6 +168,10 @@ class Station:
         spawn(self.publisher.run(), "publisher")
         spawn(self.cycle.run(), "cycle")
         spawn(self._status_loop(), "status")
+        if self.fleet is not None:
+            # Not a station task: MQTT trouble is the fleet link's to log and retry, never a station fault.
+            self._fleet_task = asyncio.ensure_future(self.fleet.run())
+            self._fleet_task.set_name("station sparkplug")
         await self._open_control_channel()
         log.info(
             "station_started",
@@ -214,6 +224,7 @@ class Station:
             await self._control.aclose()
             self._control = None
         await trip_rig(self.rig, "station shutting down")
+        await self._stop_fleet()
         if self.sequencer.busy:
             # The stopped move (or the measurement under way) ends the bag; give it a moment to
             # journal its final record, so the bag is not left for the next start to recover.
@@ -234,6 +245,13 @@ class Station:
             await self.camera.aclose()
             await self.journal.aclose()
             log.info("station_stopped")
+
+    async def _stop_fleet(self) -> None:
+        """End the Sparkplug session cleanly (its NDEATH) before the journal closes."""
+        task, self._fleet_task = self._fleet_task, None
+        if task is not None:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
 
     async def _until_recorded(self) -> None:
         while self.sequencer.phase not in (sq.Phase.READY, sq.Phase.PUBLISHING, sq.Phase.WAIT_ACK):
@@ -277,13 +295,19 @@ class Station:
 
     def station_status(self) -> StationStatus:
         """The status the buses show now."""
-        return bus_status(
+        status = bus_status(
             self.machine.state,
             self.machine.mode,
             self.supervisor.status(),
             self.rig,
             busy=self.sequencer.busy,
             idle=self.cycle.idle,
+        )
+        if self.fleet is None:
+            return status
+        link = self.fleet.link_status()
+        return replace(
+            status, sparkplug_state=link["state"], sparkplug_backlog=min(link["backlog"], 0xFFFFFFFF)
         )
 
     async def _status_loop(self) -> None:
@@ -298,6 +322,8 @@ class Station:
             if status != self._last_status:
                 await self.fieldbus.set_status(status)
                 self._last_status = status
+                if self.fleet is not None:
+                    self.fleet.set_status(status)
             await self.clock.sleep(self.cfg.cycle.status_period_s)
 
 

@@ -175,6 +175,8 @@ class StationStatus:
     interlocks: Mapping[str, bool] = field(default_factory=lambda: dict.fromkeys(INTERLOCK_NAMES, False))
     rig_homed: bool = False
     rig_angle_deg: float = 0.0
+    sparkplug_state: str = "disabled"  # the fleet link (edge.fleet.node.Phase): on OPC UA, not Modbus
+    sparkplug_backlog: int = 0  # results the MQTT broker has not had yet
 
     def __post_init__(self) -> None:
         if not 0 <= self.fault_code <= 0xFFFF:

@@ -351,6 +351,9 @@ class OpcUaServer:
             datatype=_std(ua.ObjectIds.EUInformation),
         )  # fmt: skip
         await self._var(rig, "Rig.Homed", False, ua.VariantType.Boolean)
+        fleet = await root.add_object(idx, "Fleet")  # the Sparkplug B link ([sparkplug], docs/fleet.md)
+        await self._var(fleet, "Fleet.SparkplugState", "disabled", ua.VariantType.String)
+        await self._var(fleet, "Fleet.Backlog", 0, ua.VariantType.UInt32)
         stats = await root.add_object(idx, "Statistics")
         await self._var(stats, "Statistics.BagsMeasured", 0, ua.VariantType.UInt32)
         await self._var(stats, "Statistics.BagsRejected", 0, ua.VariantType.UInt32)
@@ -462,6 +465,8 @@ class OpcUaServer:
             await self._write(f"State.Interlocks.{_camel(name)}", on, ua.VariantType.Boolean)
         await self._write("Rig.Angle", status.rig_angle_deg, ua.VariantType.Double)
         await self._write("Rig.Homed", status.rig_homed, ua.VariantType.Boolean)
+        await self._write("Fleet.SparkplugState", status.sparkplug_state, ua.VariantType.String)
+        await self._write("Fleet.Backlog", status.sparkplug_backlog, ua.VariantType.UInt32)
 
     async def aclose(self) -> None:
         server, self._server = self._server, None

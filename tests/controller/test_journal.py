@@ -320,7 +320,7 @@ def test_a_version_1_journal_is_migrated_in_place_keeping_history_and_sequences(
             "component": "journal",
             "path": str(path),
             "from_schema": 1,
-            "to_schema": 2,
+            "to_schema": 3,
         }
     ]
     # History, acks and the publish queue are as they were; old rows have no quality.
@@ -339,7 +339,7 @@ def test_a_version_1_journal_is_migrated_in_place_keeping_history_and_sequences(
     assert seq == 5 and db.last_sequence() == 5
     assert db.finalise(seq, OK_Q).quality == QUALITY
     db.close()
-    assert _schema(path) == str(SCHEMA_VERSION) == "2"
+    assert _schema(path) == str(SCHEMA_VERSION) == "3"
     fresh = tmp_path / "fresh.sqlite3"
     JournalDb(fresh).close()
     assert _columns(path) == _columns(fresh), "a migrated journal has exactly a new one's columns"
@@ -371,7 +371,7 @@ def test_there_is_one_migration_for_every_older_schema() -> None:
     assert sorted(MIGRATIONS) == list(range(1, SCHEMA_VERSION))
 
 
-@pytest.mark.parametrize("found", ["3", "17", "0", "two"])
+@pytest.mark.parametrize("found", ["4", "17", "0", "two"])
 def test_a_journal_of_an_unknown_schema_is_refused_untouched(tmp_path: Path, found: str) -> None:
     path = tmp_path / "j.sqlite3"
     JournalDb(path).close()
@@ -381,7 +381,7 @@ def test_a_journal_of_an_unknown_schema_is_refused_untouched(tmp_path: Path, fou
     raw.close()
     with pytest.raises(JournalError) as err:
         JournalDb(path)
-    assert str(err.value) == f"{path}: journal schema {found} is not the supported 2"
+    assert str(err.value) == f"{path}: journal schema {found} is not the supported 3"
     assert _schema(path) == found
 
 
