@@ -72,7 +72,7 @@ class SparkplugEdgeNode:
     def __init__(self, settings: SparkplugSettings, store: ResultStore) -> None:
         self.settings = settings
         self.store = store
-        self.node = EdgeNode(settings, store.journal_id)
+        self.node = EdgeNode(settings, journal_id="")  # the journal's id once it is open (`run`)
         self._kick = asyncio.Event()
         self._inbox: list[tuple[str, bytes]] = []
         self._counts: list[ResultStatus] = []
@@ -126,6 +126,7 @@ class SparkplugEdgeNode:
 
     async def run(self) -> None:
         """Connect, serve, reconnect: forever, until cancelled; never raises anything else."""
+        self.node.journal_id = self.store.journal_id
         self.node.set_counters(await self._guard(self.store.counters(), Counters()))
         self.backlog = await self._guard(self.store.unforwarded_count(), 0)
         delay = self.settings.reconnect_initial_s
@@ -229,7 +230,14 @@ class SparkplugEdgeNode:
             if self.node.phase is Phase.ONLINE and (self._dirty or self._resend_due):
                 await self._forward(client)
                 continue
-            await self._kick.wait()
+            due = self.node.angle_due_ms
+            if due is None:
+                await self._kick.wait()
+                continue
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._kick.wait(), max(0.0, (due - wall_ms()) / 1000))
+            if not self._kick.is_set() and self._status is not None:
+                await self._do(client, self.node.status(self._status, wall_ms()))
 
     async def _do(self, client: aiomqtt.Client, actions: list[Action]) -> None:
         for action in actions:

@@ -32,8 +32,10 @@ from edge.results import ResultStatus
 
 log = get_logger("fleet.node")
 
-#: The rig's angle is sent again when it moved this far (the status loop sees every step).
+#: The rig's angle alone is sent again once it moved this far, at most once per `ANGLE_PERIOD_MS`
+#: (the status loop sees every step of a move; a historian needs the rest positions, not each step).
 ANGLE_DEADBAND_DEG = 1.0
+ANGLE_PERIOD_MS = 1000
 
 
 class Phase(StrEnum):
@@ -82,6 +84,8 @@ class EdgeNode:
         self._sent_counters: dict[mx.MetricDef, Value] | None = None
         self._sent_rig: dict[mx.MetricDef, Value] | None = None
         self._sent_angle = 0.0
+        self._angle_sent_ms = 0
+        self.angle_due_ms: int | None = None  # when a held-back angle is due (call `status` again then)
         self.born_at_ms: int | None = None
         self.births = 0
         self.refused_commands = 0
@@ -245,12 +249,15 @@ class EdgeNode:
             out.append(self._data(MessageType.NDATA, node, now_ms, "status"))
         rig = mx.rig_values(status)
         sent = self._sent_rig or {}
-        moved = abs(status.rig_angle_deg - self._sent_angle)
+        moved = abs(status.rig_angle_deg - self._sent_angle) >= ANGLE_DEADBAND_DEG
+        due = now_ms - self._angle_sent_ms >= ANGLE_PERIOD_MS
         significant = {d: v for d, v in rig.items() if d is not mx.RIG_ANGLE}
-        if moved >= ANGLE_DEADBAND_DEG or any(sent.get(d) != v for d, v in significant.items()):
+        self.angle_due_ms = self._angle_sent_ms + ANGLE_PERIOD_MS if moved and not due else None
+        if (moved and due) or any(sent.get(d) != v for d, v in significant.items()):
             metrics = mx.changed(rig, self._sent_rig, now_ms)
             if metrics:
-                self._sent_rig, self._sent_angle = rig, status.rig_angle_deg
+                self._sent_rig, self._sent_angle, self._angle_sent_ms = rig, status.rig_angle_deg, now_ms
+                self.angle_due_ms = None
                 out.append(self._data(MessageType.DDATA, metrics, now_ms, "rig"))
         return out
 
@@ -275,4 +282,4 @@ class EdgeNode:
         return self._data(MessageType.NDATA, metrics, now_ms, f"bag {report.sequence}")
 
 
-__all__ = ["ANGLE_DEADBAND_DEG", "Action", "Disconnect", "EdgeNode", "Out", "Phase"]
+__all__ = ["ANGLE_DEADBAND_DEG", "ANGLE_PERIOD_MS", "Action", "Disconnect", "EdgeNode", "Out", "Phase"]
