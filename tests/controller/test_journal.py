@@ -458,3 +458,51 @@ def test_the_history_table_shows_value_uncertainty_and_evidence(tmp_path: Path) 
     res = CliRunner().invoke(app, ["history", "--state-dir", str(state)], env={"COLUMNS": "200"})
     assert res.exit_code == 0, res.output
     assert "300.0 ±1.2" in res.output and "face/free/model" in res.output and "evidence L/W/H" in res.output
+
+
+def test_store_and_forward_marks_what_the_broker_took_and_survives_a_reopen(tmp_path: Path) -> None:
+    path = tmp_path / "j.sqlite3"
+    db = JournalDb(path)
+    journal_id = db.journal_id
+    assert len(journal_id) == 16
+    for _ in range(5):
+        db.finalise(db.record_arrival(), OK_Q)
+    db.record_arrival()  # pending: never forwarded until final
+    assert [r.sequence for r in db.unforwarded(10)] == [1, 2, 3, 4, 5] and db.unforwarded_count() == 5
+    assert [r.sequence for r in db.unforwarded(2)] == [1, 2]
+    assert db.mark_forwarded([1, 2, 3]) == 3 and db.mark_forwarded([3]) == 0, "a second mark is no change"
+    assert db.mark_forwarded([6]) == 0, "a pending bag cannot be forwarded"
+    assert [r.sequence for r in db.last_forwarded(2)] == [2, 3]
+    assert db.get(1).forwarded_at is not None  # type: ignore[union-attr]
+    assert [db.next_bd_seq() for _ in range(3)] == [0, 1, 2]
+    db.close()
+    db = JournalDb(path)
+    assert db.journal_id == journal_id, "the id is made once"
+    assert [r.sequence for r in db.unforwarded(10)] == [4, 5]
+    assert db.next_bd_seq() == 3, "a restarted station never reuses a bdSeq"
+    db.close()
+
+
+def test_bd_seq_wraps_at_255(tmp_path: Path) -> None:
+    db = JournalDb(tmp_path / "j.sqlite3")
+    seqs = [db.next_bd_seq() for _ in range(258)]
+    assert seqs[255:] == [255, 0, 1]
+    db.close()
+
+
+def test_a_schema_2_journal_is_migrated_and_forwards_its_history(tmp_path: Path) -> None:
+    path = tmp_path / "j.sqlite3"
+    db = JournalDb(path)
+    db.finalise(db.record_arrival(), OK_Q)
+    db.close()
+    raw = sqlite3.connect(path)
+    raw.execute("DROP INDEX results_unforwarded")
+    raw.execute("ALTER TABLE results DROP COLUMN forwarded_at")
+    raw.execute("DELETE FROM meta WHERE key='journal_id'")
+    raw.execute("UPDATE meta SET value='2' WHERE key='schema'")
+    raw.commit()
+    raw.close()
+    db = JournalDb(path)
+    assert _schema(path) == "3" and [r.sequence for r in db.unforwarded(10)] == [1]
+    assert len(db.journal_id) == 16
+    db.close()
