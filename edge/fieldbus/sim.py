@@ -31,7 +31,10 @@ from edge.fieldbus.registers import (
     WordOrder,
     value_from_words,
 )
+from edge.log import get_logger
 from edge.packml import Command
+
+log = get_logger("fieldbus.sim")
 
 
 class MemoryFieldbus:
@@ -178,6 +181,15 @@ class SimulatedPlc:
                     )
                     values[reg.name] = raw / reg.scale if reg.scale != 1 else raw
             self.received.append(values)
+            # What the PLC read, as a line a test or an integrator can set beside the journal.
+            log.info(
+                "sim_plc_result",
+                sequence=seq,
+                status=int(values.get("result_status", 0)),
+                length_mm=values.get("length_mm"),
+                width_mm=values.get("width_mm"),
+                height_mm=values.get("height_mm"),
+            )
             await self._write("ack_sequence", seq)
         self.heartbeat = (self.heartbeat + 1) & 0xFFFF
         if self.conveyor_running is None:
