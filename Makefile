@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint typecheck check syslibs clean
+.PHONY: install demo test lint typecheck check syslibs testlibs clean
 
 install: $(STAMP)
 
@@ -20,10 +20,14 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
-demo: $(STAMP)
+# The MQTT broker the fleet tests and the demo start (installed when root, else says what to run).
+testlibs:
+	@sh deploy/testlibs.sh
+
+demo: $(STAMP) testlibs
 	$(VENV)/bin/edge run --sim --bags 5 --time-scale 0 --state-dir state/demo
 
-test: $(STAMP)
+test: $(STAMP) testlibs
 	$(PY) -m pytest
 
 lint: $(STAMP)
