@@ -49,6 +49,8 @@ _SALT_BYTES = 12
 _START_TIMEOUT_S = 10.0
 _STOP_TIMEOUT_S = 10.0
 _LOG_TAIL_LINES = 8
+#: Said at every start as root (deliberate here: see ``user root`` in the conf); left out of errors.
+_ROOT_WARNING = "should not be run as root"
 
 
 class BrokerError(EdgeError, RuntimeError):
@@ -367,7 +369,8 @@ class Mosquitto:
                     text = f.read().decode("utf-8", "replace")
             except OSError:
                 continue
-            out += [line for line in text.splitlines() if line.strip()][-lines:]
+            kept = [line for line in text.splitlines() if line.strip() and _ROOT_WARNING not in line]
+            out += kept[-lines:]
         return " | ".join(out) if out else "(nothing logged)"
 
     def start(self) -> None:
