@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import multiprocessing
 import os
 import socket
@@ -95,11 +96,42 @@ def _children() -> list[int]:
 
 
 def bench_modbus(
-    cfg: StationConfig, *, bags: int, interval_ms: float, worker: str, time_scale: float
+    cfg: StationConfig,
+    *,
+    bags: int,
+    interval_ms: float,
+    worker: str,
+    time_scale: float,
+    sparkplug: bool = False,
 ) -> dict[str, Any]:
+    """Modbus latency while bags are measured; ``sparkplug``: with the Sparkplug edge node on, to a
+    Mosquitto started for the run (no primary host, so every result goes out live)."""
     if bags < 1 or not interval_ms > 0:
         raise EdgeError("--bags must be >= 1 and --interval-ms > 0")
     state = Path(tempfile.mkdtemp(prefix="edge-bench-modbus-"))
+    with contextlib.ExitStack() as stack:
+        if sparkplug:
+            from edge.fleet.mosquitto import Mosquitto
+
+            broker = stack.enter_context(Mosquitto(state / "broker"))
+            section = cfg.sparkplug.model_copy(update={"enabled": True, "broker": broker.url})
+            cfg = cfg.model_copy(update={"sparkplug": section})
+        out = _bench_modbus(
+            cfg, state, bags=bags, interval_ms=interval_ms, worker=worker, time_scale=time_scale
+        )
+        if sparkplug:
+            fleet = out.pop("_fleet")
+            out.update(
+                sparkplug=True, sparkplug_forwarded=fleet["forwarded"], sparkplug_backlog=fleet["backlog"]
+            )
+        else:
+            out.pop("_fleet")
+        return out
+
+
+def _bench_modbus(
+    cfg: StationConfig, state: Path, *, bags: int, interval_ms: float, worker: str, time_scale: float
+) -> dict[str, Any]:
     port = _free_port()
     sim = SimulatedStation(cfg, bags=bags, seed=1, time_scale=time_scale, modbus_port=port,
                            opcua_port=_free_port(), state_dir=state, measure_worker=worker)  # fmt: skip
@@ -127,6 +159,7 @@ def bench_modbus(
     samples = [(t, ms) for t, ms in samples if t >= first]
     lat = [ms for _, ms in samples]
     during = [ms for t, ms in samples if any(a <= t <= b for a, b in windows)]
+    fleet = sim.station.fleet.link_status() if sim.station.fleet is not None else None
     soft = [r.software_ms for r in summary.rows]
     meas = [r.measure_ms for r in summary.rows if r.measure_ms > 0]
     fin = [r.finish_ms for r in summary.rows if r.measure_ms > 0]
@@ -149,6 +182,7 @@ def bench_modbus(
         "software_ms_excluding_measure_median": round(
             statistics.median([r.software_ms - r.finish_ms for r in summary.rows]), 1
         ),
+        "_fleet": fleet,
     }
 
 

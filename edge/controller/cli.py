@@ -351,6 +351,12 @@ def bench_modbus(
         str, typer.Option("--worker", help="Measurement worker: process or thread.")
     ] = "process",
     time_scale: Annotated[float, typer.Option("--time-scale", help="Simulated time scale.")] = 0.0,
+    sparkplug: Annotated[
+        bool,
+        typer.Option(
+            "--sparkplug", help="With the Sparkplug edge node on, to a Mosquitto started for the run."
+        ),
+    ] = False,
     as_json: Annotated[bool, typer.Option("--json")] = False,
     config: Annotated[Path | None, typer.Option("--config", "-c")] = None,
 ) -> None:
@@ -367,7 +373,9 @@ def bench_modbus(
     try:
         cfg = load_config(config)
         configure_logging("error", "json")
-        out = run_bench(cfg, bags=bags, interval_ms=interval_ms, worker=worker, time_scale=time_scale)
+        out = run_bench(
+            cfg, bags=bags, interval_ms=interval_ms, worker=worker, time_scale=time_scale, sparkplug=sparkplug
+        )
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     typer.echo(json.dumps(out) if as_json else "\n".join(f"{k}: {v}" for k, v in out.items()))
