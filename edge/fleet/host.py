@@ -82,18 +82,8 @@ class FleetBag:
         return (self.group_id, self.edge_node_id, self.journal, self.sequence)
 
     def result(self) -> tuple[object, ...]:
-        """What a copy of the bag must agree on: status, reason, dimensions and their uncertainties."""
-        return (
-            self.status,
-            self.reason,
-            self.length_mm,
-            self.width_mm,
-            self.height_mm,
-            self.volume_l,
-            self.length_uncertainty_mm,
-            self.width_uncertainty_mm,
-            self.height_uncertainty_mm,
-        )
+        """What every copy of the bag must agree on (`RESULT_FIELDS`)."""
+        return tuple(getattr(self, f) for f in RESULT_FIELDS)
 
     def as_json(self) -> dict[str, str | int | float | bool | None]:
         """The bag as one flat object (the CSV columns, `BAG_COLUMNS`, in order)."""
@@ -119,6 +109,19 @@ class FleetBag:
             "bd_seq": self.bd_seq,
         }
 
+
+#: The result of a bag: status, reason, dimensions and their uncertainties.
+RESULT_FIELDS: tuple[str, ...] = (
+    "status",
+    "reason",
+    "length_mm",
+    "width_mm",
+    "height_mm",
+    "volume_l",
+    "length_uncertainty_mm",
+    "width_uncertainty_mm",
+    "height_uncertainty_mm",
+)
 
 BAG_COLUMNS: tuple[str, ...] = (
     "group_id",
@@ -602,6 +605,7 @@ class FleetHost:
 
 __all__ = [
     "BAG_COLUMNS",
+    "RESULT_FIELDS",
     "Action",
     "FleetBag",
     "FleetHost",
