@@ -85,8 +85,8 @@ def test_the_key_is_group_node_journal_and_sequence(tmp_path: Path) -> None:
             (GROUP, NODE, JOURNAL, 2),
         ]
         assert [b.key for b in record.bags(group="b", node=NODE)] == [("b", NODE, JOURNAL, 1)]
-        (summary, *_rest) = record.summary()
-        assert (summary.group_id, summary.edge_node_id, summary.bags, summary.journals) == (GROUP, NODE, 3, 2)
+        summary = [(s.group_id, s.edge_node_id, s.bags, s.journals, s.ok) for s in record.summary()]
+        assert summary == [("b", NODE, 1, 1, 1), (GROUP, "station-0", 1, 1, 1), (GROUP, NODE, 3, 2, 3)]
 
 
 def test_csv_export_has_a_header_and_one_row_per_bag(tmp_path: Path) -> None:
