@@ -15,7 +15,9 @@ Rules (Sparkplug B 3.0, each one a test in tests/fleet/test_host.py):
   restarts at every birth.  A gap or an out-of-order ``seq`` is logged and a rebirth requested; the
   message itself is still used (a bag names itself, so keeping it is safe).
 * Data from a node whose birth the host has not seen (or after its death), and an alias its birth
-  did not declare, ask for a rebirth: the host cannot read the message without one.
+  did not declare, ask for a rebirth: the host cannot read the message without one.  A bag in such
+  a message is still recorded, read with the station's published aliases (`PUBLISHED_ALIASES`): a
+  host that restarts gets the bags its persistent session queued before any birth comes again.
 * A bag is an NDATA holding ``Bag/Sequence``; it is keyed by (group, node, journal, sequence), and
   every copy of it is passed on as `RecordBag` (the record keeps the first).  The per-node counts
   (bags, historical, bag rate) count a bag once, however often it comes; historical values never
@@ -251,6 +253,11 @@ class _Node:
         return {"group_id": self.group_id, "edge_node_id": self.edge_node_id}
 
 
+#: The station's node aliases (`edge.fleet.metrics`: published, never reused).  A bag from a node whose
+#: birth this host has not seen (queued for it by the broker while it was away, or sent after a birth
+#: it missed) is read with these; everything else waits for the rebirth the host asks for.
+PUBLISHED_ALIASES: Mapping[int, str] = {d.alias: d.name for d in m.NODE_METRICS}
+
 #: Node metrics the host keeps as the station's current values.
 _STATION_NAMES = frozenset(d.name for d in (*m.STATUS_METRICS, *m.COUNTER_METRICS, m.STATE, m.MODE))
 
@@ -443,7 +450,14 @@ class FleetHost:
     def _data(self, node: _Node, t: Topic, p: Payload, received_ms: int) -> list[Action]:
         device = None if t.device_id is None else node.devices.get(t.device_id)
         if not node.online or (t.device_id is not None and (device is None or not device.online)):
-            return self._unborn(node, t)
+            actions = self._unborn(node, t)
+            if t.device_id is None:
+                # A bag names itself: read it by the published aliases rather than lose it.
+                named = m.resolve(p.metrics, PUBLISHED_ALIASES)
+                seq_metric = named.get(m.BAG_SEQUENCE.name)
+                if seq_metric is not None and seq_metric.value is not None:
+                    actions += self._bag(node, t, p, named, received_ms)
+            return actions
         actions = self._check_seq(node, t, p)
         aliases = node.aliases if device is None else device.aliases
         unknown = sorted({x.alias for x in p.metrics if x.name is None and x.alias not in aliases}, key=str)
@@ -605,6 +619,7 @@ class FleetHost:
 
 __all__ = [
     "BAG_COLUMNS",
+    "PUBLISHED_ALIASES",
     "RESULT_FIELDS",
     "Action",
     "FleetBag",

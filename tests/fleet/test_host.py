@@ -143,14 +143,27 @@ def test_a_seq_gap_is_logged_and_asks_for_a_rebirth_but_keeps_the_bag() -> None:
 
 def test_data_before_any_birth_asks_for_a_rebirth_and_logs_once() -> None:
     host, node = FleetHost(), FakeNode()
-    first = feed(host, node.bag(report(1)))
+    first = feed(host, node.status_change(state=State.HELD))
     assert events(first) == ["fleet_data_before_birth"]
     assert rebirths(first) == [RequestRebirth(GROUP, NODE, "NDATA before its birth")]
-    assert bags(first) == []
-    second = feed(host, node.bag(report(2)))
+    second = feed(host, node.status_change(state=State.EXECUTE))
     assert events(second) == [] and len(rebirths(second)) == 1  # asked again; the shell limits the rate
+    r = host.node(GROUP, NODE)
+    assert r is not None and not r.online and r.state is None  # status waits for the birth
     assert events(feed(host, node.nbirth())) == ["fleet_node_birth"]
-    assert bags(feed(host, node.bag(report(3)))) != []
+    r = host.node(GROUP, NODE)
+    assert r is not None and r.online and r.state == "Execute"
+
+
+def test_a_bag_before_any_birth_is_read_with_the_published_aliases() -> None:
+    # A restarted host: the broker delivers what its persistent session queued, births long gone.
+    host, node = FleetHost(), FakeNode(bd_seq=5)
+    actions = feed(host, node.bag(report(12)), received_ms=T0_MS + 20_000)
+    assert rebirths(actions) == [RequestRebirth(GROUP, NODE, "NDATA before its birth")]
+    (bag,) = bags(actions)
+    assert (bag.journal, bag.sequence, bag.length_mm, bag.bd_seq) == (JOURNAL, 12, 1200.0, None)
+    r = host.node(GROUP, NODE)
+    assert r is not None and r.bags == 1 and r.last_bag == bag and not r.online
 
 
 def test_device_data_before_its_birth_asks_for_a_rebirth() -> None:
@@ -170,7 +183,8 @@ def test_death_ends_the_birth_with_its_bd_seq_and_a_stale_death_is_ignored() -> 
     assert r is not None and not r.online and not r.rig_online
     assert events(feed(host, node.ndeath())) == ["fleet_stale_death"]  # a second copy changes nothing
     after = feed(host, node.bag(report(9)))
-    assert rebirths(after) == [RequestRebirth(GROUP, NODE, "NDATA after its death")] and bags(after) == []
+    assert rebirths(after) == [RequestRebirth(GROUP, NODE, "NDATA after its death")]
+    assert [b.sequence for b in bags(after)] == [9]  # the bag is kept all the same
 
 
 def test_a_late_will_of_the_old_session_does_not_end_the_new_birth() -> None:
