@@ -76,6 +76,7 @@ def _register_subcommands() -> None:
     from edge.calibration import cli as calibration_cli
     from edge.controller import cli as controller_cli
     from edge.fieldbus import cli as fieldbus_cli
+    from edge.fleet import cli as fleet_cli
     from edge.maintenance import cli as maintenance_cli
     from edge.motion import cli as motion_cli
     from edge.safety import cli as safety_cli
@@ -90,6 +91,7 @@ def _register_subcommands() -> None:
     calibration_cli.register(app, bench_app)
     maintenance_cli.register(app, capture_app)
     controller_cli.register(app, bench_app)
+    fleet_cli.register(app, bench_app)
 
 
 _register_subcommands()
