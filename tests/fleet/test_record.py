@@ -5,15 +5,25 @@ from __future__ import annotations
 import csv
 import io
 import sqlite3
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import structlog
 from structlog.testing import capture_logs
 
 from edge.fleet.host import BAG_COLUMNS, FleetBag
 from edge.fleet.record import FleetRecord, FleetRecordError
 from tests.fleet.sparkplug_node import GROUP, JOURNAL, NODE, T0_MS
+
+
+@pytest.fixture(autouse=True)
+def _fresh_structlog() -> Iterator[None]:
+    """Other tests (the CLI's root callback) leave structlog at warning; capture_logs needs info."""
+    structlog.reset_defaults()
+    yield
+    structlog.reset_defaults()
 
 
 def bag(sequence: int, **changes: object) -> FleetBag:
