@@ -79,7 +79,8 @@ class WatchCounters:
 
 
 class FleetWatch:
-    """The primary host on a broker.  ``await run()`` until `stop()`.
+    """The primary host on a broker.  ``await run()`` until `stop()`; one run per instance (a stop
+    asked before `run` starts is kept).
 
     ``on_bag`` is called with each bag once the record has it (bag.received_ms is when its message
     arrived); ``clock_ms`` gives epoch milliseconds (receive times, STATE timestamps)."""
