@@ -16,18 +16,18 @@ from typing import Any
 
 import pytest
 
-pytest.importorskip("edge.fleet.edge_node")
-
-from edge.controller.fleet_link import JournalResults
 from edge.controller.journal import Journal
 from edge.fieldbus.base import StationStatus
 from edge.fleet.config import SparkplugSection, sparkplug_settings
-from edge.fleet.edge_node import SparkplugEdgeNode
 from edge.fleet.host import FleetHost
 from edge.fleet.record import FleetRecord
 from edge.fleet.watch import FleetWatch
 from edge.packml import State
 from edge.results import BagResult, ResultStatus
+
+# Taken this way, not imported, so the file lints the same before and after the node is merged.
+edge_node = pytest.importorskip("edge.fleet.edge_node")
+fleet_link = pytest.importorskip("edge.controller.fleet_link")
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(60)]
 
@@ -53,9 +53,7 @@ async def journal_bag(journal: Journal) -> int:
 
 
 @contextlib.asynccontextmanager
-async def station(
-    tmp_path: Path, broker: Any, **fields: object
-) -> AsyncIterator[tuple[SparkplugEdgeNode, Journal]]:
+async def station(tmp_path: Path, broker: Any, **fields: object) -> AsyncIterator[tuple[Any, Journal]]:
     journal = Journal(tmp_path / "journal.sqlite3")
     await journal.open()
     section = SparkplugSection(
@@ -66,7 +64,7 @@ async def station(
         reconnect_max_s=0.3,
         **fields,
     )  # type: ignore[arg-type]
-    node = SparkplugEdgeNode(sparkplug_settings(section, NODE), JournalResults(journal))
+    node = edge_node.SparkplugEdgeNode(sparkplug_settings(section, NODE), fleet_link.JournalResults(journal))
     journal.on_final(lambda rec: node.result_final(rec.status))  # type: ignore[arg-type]
     task = asyncio.ensure_future(node.run())
     try:
