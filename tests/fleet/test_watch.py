@@ -9,13 +9,11 @@ import asyncio
 import contextlib
 import json
 import os
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 
 import aiomqtt
@@ -23,6 +21,7 @@ import pytest
 
 from edge.fleet.config import parse_broker
 from edge.fleet.host import FleetBag, FleetHost
+from edge.fleet.mosquitto import Mosquitto
 from edge.fleet.payload import decode
 from edge.fleet.record import FleetRecord, FleetRecordError
 from edge.fleet.topics import HostState, MessageType, state_topic
@@ -30,75 +29,12 @@ from edge.fleet.watch import FleetWatch, backoff
 from tests.fleet.sparkplug_node import FakeNode, Message, report
 
 ROOT = Path(__file__).resolve().parents[2]
-MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
 HOST_ID = "fleet-test"
 
 
 @pytest.fixture
 def anyio_backend() -> str:
     return "asyncio"
-
-
-# -- a private broker (the shared `broker` fixture of tests/fleet/conftest.py can replace it) --------
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-class _Broker:
-    def __init__(self, workdir: Path) -> None:
-        self.port = _free_port()
-        self.conf = workdir / "mosquitto.conf"
-        self.conf.write_text(f"listener {self.port} 127.0.0.1\nallow_anonymous true\npersistence false\n")
-        self.log = workdir / "mosquitto.log"
-        self.proc: subprocess.Popen[bytes] | None = None
-
-    @property
-    def url(self) -> str:
-        return f"mqtt://127.0.0.1:{self.port}"
-
-    def start(self) -> None:
-        with self.log.open("ab") as log:
-            self.proc = subprocess.Popen([MOSQUITTO, "-c", str(self.conf)], stdout=log, stderr=log)
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"mosquitto exited: {self.log.read_text()}")
-            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", self.port), 0.2):
-                return
-            time.sleep(0.02)
-        raise RuntimeError(f"mosquitto did not listen on {self.port}")
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            self.proc.wait(10)
-        self.proc = None
-
-    def kill(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
-        self.proc = None
-
-    def restart(self) -> None:
-        self.stop()
-        self.start()
-
-
-@pytest.fixture
-def _mosquitto(tmp_path: Path) -> Iterator[_Broker]:
-    if not Path(MOSQUITTO).is_file():
-        pytest.skip("mosquitto is not installed (apt-get install mosquitto)")
-    broker = _Broker(tmp_path)
-    broker.start()
-    try:
-        yield broker
-    finally:
-        broker.stop()
 
 
 # -- helpers ------------------------------------------------------------------------------------------
@@ -112,7 +48,7 @@ async def until(cond: Callable[[], bool], timeout_s: float = 10.0, what: str = "
         await asyncio.sleep(0.02)
 
 
-def client(broker: _Broker, identifier: str, **kw: object) -> aiomqtt.Client:
+def client(broker: Mosquitto, identifier: str, **kw: object) -> aiomqtt.Client:
     return aiomqtt.Client(
         "127.0.0.1",
         broker.port,
@@ -127,7 +63,7 @@ async def send(c: aiomqtt.Client, *messages: Message) -> None:
         await c.publish(topic, payload, qos=1)
 
 
-async def retained_state(broker: _Broker, host_id: str = HOST_ID) -> tuple[HostState, bool] | None:
+async def retained_state(broker: Mosquitto, host_id: str = HOST_ID) -> tuple[HostState, bool] | None:
     """The STATE a new subscriber gets (and whether it came retained), or None within 0.5 s."""
     async with client(broker, f"peek-{time.monotonic_ns()}") as c:
         await c.subscribe(state_topic(host_id), qos=1)
@@ -150,7 +86,7 @@ class Running:
 
 @contextlib.asynccontextmanager
 async def watching(
-    broker: _Broker, record: FleetRecord, *, host: FleetHost | None = None, stop: bool = True
+    broker: Mosquitto, record: FleetRecord, *, host: FleetHost | None = None, stop: bool = True
 ) -> AsyncIterator[Running]:
     seen: list[tuple[FleetBag, bool]] = []
     watch = FleetWatch(
@@ -189,29 +125,29 @@ def test_backoff_doubles_from_half_a_second_to_ten() -> None:
 
 @pytest.mark.anyio
 async def test_state_is_online_retained_after_connect_and_offline_after_a_clean_stop(
-    _mosquitto: _Broker, tmp_path: Path
+    broker: Mosquitto, tmp_path: Path
 ) -> None:
     with FleetRecord(tmp_path / "fleet.sqlite") as record:
-        async with watching(_mosquitto, record) as running:
-            got = await retained_state(_mosquitto)
+        async with watching(broker, record) as running:
+            got = await retained_state(broker)
             assert got is not None
             online, retained = got
             assert online.online and retained
             assert abs(online.timestamp_ms - time.time() * 1000) < 10_000
         assert running.task.done() and running.task.exception() is None
-    got = await retained_state(_mosquitto)
+    got = await retained_state(broker)
     assert got is not None
     assert got == (HostState(False, online.timestamp_ms), True)  # the same T as its birth
 
 
 @pytest.mark.anyio
 async def test_bags_are_recorded_once_when_sent_twice_and_after_a_replay(
-    _mosquitto: _Broker, tmp_path: Path
+    broker: Mosquitto, tmp_path: Path
 ) -> None:
     node = FakeNode()
     with FleetRecord(tmp_path / "fleet.sqlite") as record:
-        async with client(_mosquitto, "node-station-1") as n:
-            async with watching(_mosquitto, record) as running:
+        async with client(broker, "node-station-1") as n:
+            async with watching(broker, record) as running:
                 bag2 = node.bag(report(2))
                 await send(
                     n, node.nbirth(), node.dbirth(), node.bag(report(1)), bag2, bag2
@@ -225,7 +161,7 @@ async def test_bags_are_recorded_once_when_sent_twice_and_after_a_replay(
             # The node reconnects: a new birth, and its last bags again from store-and-forward.
             node.bd_seq += 1
             await send(n, node.nbirth(), *(node.bag(report(s), historical=True) for s in (2, 3, 4)))
-            async with watching(_mosquitto, record, host=FleetHost()) as again:  # as if restarted
+            async with watching(broker, record, host=FleetHost()) as again:  # as if restarted
                 await until(lambda: again.watch.counters.bags == 5, what="the queued bags")
                 c = again.watch.counters
                 assert (c.bags_new, c.duplicates) == (2, 3)
@@ -236,7 +172,7 @@ async def test_bags_are_recorded_once_when_sent_twice_and_after_a_replay(
 
 @pytest.mark.anyio
 async def test_a_seq_gap_publishes_one_rebirth_command_per_interval(
-    _mosquitto: _Broker, tmp_path: Path
+    broker: Mosquitto, tmp_path: Path
 ) -> None:
     node = FakeNode()
     commands: list[bytes] = []
@@ -247,7 +183,7 @@ async def test_a_seq_gap_publishes_one_rebirth_command_per_interval(
             commands.append(msg.payload)
 
     with FleetRecord(tmp_path / "fleet.sqlite") as record:
-        async with client(_mosquitto, "node-station-1") as n, watching(_mosquitto, record) as running:
+        async with client(broker, "node-station-1") as n, watching(broker, record) as running:
             await n.subscribe(node.topic(MessageType.NCMD), qos=1)
             listener = asyncio.create_task(listen(n))
             await send(n, node.nbirth(), node.bag(report(1)), node.bag(report(2), seq=9))
@@ -263,23 +199,23 @@ async def test_a_seq_gap_publishes_one_rebirth_command_per_interval(
 
 
 @pytest.mark.anyio
-async def test_the_host_reconnects_after_the_broker_restarts(_mosquitto: _Broker, tmp_path: Path) -> None:
+async def test_the_host_reconnects_after_the_broker_restarts(broker: Mosquitto, tmp_path: Path) -> None:
     node = FakeNode()
     with FleetRecord(tmp_path / "fleet.sqlite") as record:
-        async with watching(_mosquitto, record) as running:
-            first = await retained_state(_mosquitto)
-            _mosquitto.restart()  # no persistence: sessions and retained messages are gone
+        async with watching(broker, record) as running:
+            first = await retained_state(broker)
+            broker.restart()  # no persistence: sessions and retained messages are gone
             await until(lambda: running.watch.counters.reconnects == 1 and running.watch.online.is_set())
-            second = await retained_state(_mosquitto)
+            second = await retained_state(broker)
             assert first is not None and second is not None and second[0].online
             assert second[0].timestamp_ms > first[0].timestamp_ms  # a new T for the new connection
-            async with client(_mosquitto, "node-station-1") as n:
+            async with client(broker, "node-station-1") as n:
                 await send(n, node.nbirth(), node.bag(report(1)))
                 await until(lambda: running.watch.counters.bags_new == 1, what="the bag after the restart")
 
 
 @pytest.mark.anyio
-async def test_a_bag_the_record_could_not_take_comes_again(_mosquitto: _Broker, tmp_path: Path) -> None:
+async def test_a_bag_the_record_could_not_take_comes_again(broker: Mosquitto, tmp_path: Path) -> None:
     class FullDisk(FleetRecord):
         def add(self, bag: FleetBag) -> bool:
             if bag.sequence == 2:
@@ -288,17 +224,17 @@ async def test_a_bag_the_record_could_not_take_comes_again(_mosquitto: _Broker, 
 
     node = FakeNode()
     path = tmp_path / "fleet.sqlite"
-    async with client(_mosquitto, "node-station-1") as n:
+    async with client(broker, "node-station-1") as n:
         with FullDisk(path) as full:
-            async with watching(_mosquitto, full, stop=False) as running:
+            async with watching(broker, full, stop=False) as running:
                 await send(n, node.nbirth(), node.bag(report(1)), node.bag(report(2)), node.bag(report(3)))
                 with pytest.raises(FleetRecordError, match="disk is full"):
                     await asyncio.wait_for(running.task, 10)
             assert keys(full) == [(node.journal, 1, False)]
-        got = await retained_state(_mosquitto)
+        got = await retained_state(broker)
         assert got is not None and not got[0].online  # it said goodbye
         with FleetRecord(path) as record:
-            async with watching(_mosquitto, record) as again:
+            async with watching(broker, record) as again:
                 await until(lambda: again.watch.counters.bags_new == 2, what="bags 2 and 3 again")
             assert [b.sequence for b in record.bags()] == [1, 2, 3]
 
@@ -306,7 +242,7 @@ async def test_a_bag_the_record_could_not_take_comes_again(_mosquitto: _Broker, 
 # -- the command, in a process of its own -------------------------------------------------------------
 
 
-def _start_cli(broker: _Broker, tmp_path: Path, *args: str) -> subprocess.Popen[str]:
+def _start_cli(broker: Mosquitto, tmp_path: Path, *args: str) -> subprocess.Popen[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-m", "edge", "fleet", "watch", "--broker", broker.url, "--host-id", HOST_ID]
     return subprocess.Popen(
@@ -318,7 +254,7 @@ def _start_cli(broker: _Broker, tmp_path: Path, *args: str) -> subprocess.Popen[
     )
 
 
-async def _wait_online(broker: _Broker, proc: subprocess.Popen[str]) -> HostState:
+async def _wait_online(broker: Mosquitto, proc: subprocess.Popen[str]) -> HostState:
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.communicate()
@@ -330,20 +266,18 @@ async def _wait_online(broker: _Broker, proc: subprocess.Popen[str]) -> HostStat
 
 
 @pytest.mark.anyio
-async def test_killed_watch_leaves_its_will_and_prints_json_lines(
-    _mosquitto: _Broker, tmp_path: Path
-) -> None:
-    proc = _start_cli(_mosquitto, tmp_path, "--json-lines")
+async def test_killed_watch_leaves_its_will_and_prints_json_lines(broker: Mosquitto, tmp_path: Path) -> None:
+    proc = _start_cli(broker, tmp_path, "--json-lines")
     try:
-        online = await _wait_online(_mosquitto, proc)
+        online = await _wait_online(broker, proc)
         node = FakeNode()
-        async with client(_mosquitto, "node-station-1") as n:
+        async with client(broker, "node-station-1") as n:
             await send(n, node.nbirth(), node.bag(report(1)), node.bag(report(1)), node.bag(report(2)))
         assert proc.stdout is not None
         lines = [await asyncio.to_thread(proc.stdout.readline) for _ in range(2)]
         assert [json.loads(line)["sequence"] for line in lines] == [1, 2]  # the copy is not printed
         assert json.loads(lines[0])["edge_node_id"] == node.node
-        async with client(_mosquitto, "observer") as obs:
+        async with client(broker, "observer") as obs:
             await obs.subscribe(state_topic(HOST_ID), qos=1)
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
@@ -354,7 +288,7 @@ async def test_killed_watch_leaves_its_will_and_prints_json_lines(
                     if not state.online:
                         break
         assert state == HostState(False, online.timestamp_ms)  # the will, with its birth's T
-        assert await retained_state(_mosquitto) == (state, True)
+        assert await retained_state(broker) == (state, True)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -362,25 +296,25 @@ async def test_killed_watch_leaves_its_will_and_prints_json_lines(
 
 
 @pytest.mark.anyio
-async def test_sigterm_stops_the_watch_cleanly(_mosquitto: _Broker, tmp_path: Path) -> None:
-    proc = _start_cli(_mosquitto, tmp_path)
+async def test_sigterm_stops_the_watch_cleanly(broker: Mosquitto, tmp_path: Path) -> None:
+    proc = _start_cli(broker, tmp_path)
     try:
-        online = await _wait_online(_mosquitto, proc)
+        online = await _wait_online(broker, proc)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=20)
         assert proc.returncode == 0, err
-        assert f"{_mosquitto.url} not connected: " in out  # the closing plain lines (stdout is no TTY)
+        assert f"{broker.url} not connected: " in out  # the closing plain lines (stdout is no TTY)
         assert '"event": "fleet_host_offline"' in err
-        assert await retained_state(_mosquitto) == (HostState(False, online.timestamp_ms), True)
+        assert await retained_state(broker) == (HostState(False, online.timestamp_ms), True)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
 
 
-def test_once_idle_exits_when_nothing_comes(_mosquitto: _Broker, tmp_path: Path) -> None:
+def test_once_idle_exits_when_nothing_comes(broker: Mosquitto, tmp_path: Path) -> None:
     t0 = time.monotonic()
-    proc = _start_cli(_mosquitto, tmp_path, "--once-idle", "0.5", "--json-lines")
+    proc = _start_cli(broker, tmp_path, "--once-idle", "0.5", "--json-lines")
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     assert out == "" and '"event": "fleet_idle"' in err

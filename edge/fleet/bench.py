@@ -1,0 +1,240 @@
+"""`edge bench fleet`: N stations' edge nodes, one Mosquitto, one primary host.
+
+The stations are the real edge-node code (`SparkplugEdgeNode` over a real SQLite `Journal`, via the
+station's own `JournalResults`), without the rig, the camera and the measurement: N of them run as
+tasks in one child process, each journalling a synthetic result every ``1/rate`` seconds (starts
+staggered) and changing its status with it, as a station does at the end of a cycle.  The host is
+the real `FleetWatch` in this process, recording into a real `FleetRecord`.
+
+Reported: result-to-host latency (from the moment the journal made the result final, as the bag's
+``Bag/Finished At`` says, to the host receiving it; one clock, one machine), messages per second
+through the broker as the host received them, the child's CPU per station, and lost/duplicated
+against the journals.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import multiprocessing
+import resource
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from edge.errors import EdgeError
+from edge.fleet.config import SparkplugSection, parse_broker, sparkplug_settings
+from edge.fleet.host import FleetBag
+from edge.fleet.mosquitto import Mosquitto
+from edge.fleet.record import FleetRecord
+from edge.fleet.watch import FleetWatch
+from edge.log import get_logger
+
+log = get_logger("fleet.bench")
+
+HOST_ID = "bench-host"
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    s = sorted(values)
+    return round(s[min(len(s) - 1, round(q / 100 * (len(s) - 1)))], 2)
+
+
+async def _stations(
+    broker_url: str, workdir: str, stations: int, bags: int, rate_hz: float
+) -> dict[str, Any]:
+    from edge.controller.fleet_link import JournalResults
+    from edge.controller.journal import Journal
+    from edge.fieldbus.base import StationStatus
+    from edge.fleet.edge_node import SparkplugEdgeNode
+    from edge.packml import State
+    from edge.results import BagResult, ResultStatus
+
+    nodes: list[SparkplugEdgeNode] = []
+    journals: list[Journal] = []
+    for i in range(stations):
+        journal = Journal(Path(workdir) / f"station-{i:03d}" / "journal.sqlite3")
+        await journal.open()
+        section = SparkplugSection(
+            enabled=True, broker=broker_url, group_id="bench", primary_host_id=HOST_ID, reconnect_max_s=1.0
+        )
+        node = SparkplugEdgeNode(sparkplug_settings(section, f"station-{i:03d}"), JournalResults(journal))
+        journal.on_final(_counter_for(node))
+        nodes.append(node)
+        journals.append(journal)
+    tasks = [asyncio.ensure_future(n.run()) for n in nodes]
+    deadline = time.monotonic() + 30
+    while not all(n.link_status()["state"] == "online" for n in nodes):
+        if time.monotonic() > deadline:
+            raise EdgeError("bench: the stations did not come online within 30 s (is the host up?)")
+        await asyncio.sleep(0.05)
+    cpu0 = _cpu_s()
+    t0 = time.monotonic()
+
+    async def station(i: int) -> None:
+        await asyncio.sleep(i / stations / rate_hz)
+        for b in range(bags):
+            busy = StationStatus(state=State.EXECUTE, busy=True)
+            nodes[i].set_status(busy)
+            seq = await journals[i].record_arrival("bench")
+            result = BagResult(
+                ResultStatus.OK,
+                length_mm=600.0 + b % 7,
+                width_mm=400.0 + i % 5,
+                height_mm=200.0,
+                volume_l=48.0,
+                cycle_time_ms=12000,
+            )
+            await journals[i].finalise(seq, result)
+            nodes[i].set_status(StationStatus(state=State.EXECUTE, ready=True))
+            await asyncio.sleep(1.0 / rate_hz)
+
+    await asyncio.gather(*(station(i) for i in range(stations)))
+    while any(n.backlog for n in nodes):
+        await asyncio.sleep(0.05)
+    wall = time.monotonic() - t0
+    cpu = _cpu_s() - cpu0
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    sent = {
+        f"station-{i:03d}": [r.sequence for r in await j.history() if r.final] for i, j in enumerate(journals)
+    }
+    ids = {f"station-{i:03d}": j.db.journal_id for i, j in enumerate(journals)}
+    for j in journals:
+        await j.aclose()
+    return {"cpu_s": cpu, "wall_s": wall, "sent": sent, "journal_ids": ids}
+
+
+def _counter_for(node: Any) -> Any:
+    """The journal listener that tells ``node`` of each final result (as the station wires it)."""
+
+    def listener(rec: Any) -> None:
+        if rec.status is not None:
+            node.result_final(rec.status)
+
+    return listener
+
+
+def _cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
+def _station_process(
+    broker_url: str, workdir: str, stations: int, bags: int, rate_hz: float, out: Any
+) -> None:
+    from edge.log import configure_logging
+
+    configure_logging("error", "json")
+    try:
+        out.put(asyncio.run(_stations(broker_url, workdir, stations, bags, rate_hz)))
+    except Exception as exc:
+        out.put({"error": f"{type(exc).__name__}: {exc}"})
+
+
+def _host(broker_url: str, record: FleetRecord, latencies: list[float]) -> FleetWatch:
+    """The primary host, noting each live bag's latency as the record takes it."""
+
+    def on_bag(bag: FleetBag, new: bool) -> None:
+        if new and not bag.historical:
+            latencies.append(bag.received_ms - bag.finished_at_ms)
+
+    return FleetWatch(parse_broker(broker_url), HOST_ID, record, on_bag=on_bag)
+
+
+def bench_fleet(
+    *, stations: int, bags: int, rate_hz: float = 1.0, broker_url: str | None = None, timeout_s: float = 600.0
+) -> dict[str, Any]:
+    if stations < 1 or bags < 1 or not rate_hz > 0:
+        raise EdgeError("--stations and --bags must be >= 1 and --rate > 0")
+    work = Path(tempfile.mkdtemp(prefix="edge-bench-fleet-"))
+    broker = None
+    if broker_url is None:
+        broker = Mosquitto(work / "broker")
+        broker.start()
+        broker_url = broker.url
+    try:
+        return asyncio.run(_run(work, broker_url, stations, bags, rate_hz, timeout_s))
+    finally:
+        if broker is not None:
+            broker.stop()
+
+
+async def _run(
+    work: Path, broker_url: str, stations: int, bags: int, rate_hz: float, timeout_s: float
+) -> dict[str, Any]:
+    record = FleetRecord(work / "fleet.sqlite")
+    latencies: list[float] = []
+    watch = _host(broker_url, record, latencies)
+    host_task = asyncio.ensure_future(watch.run())
+    await asyncio.wait_for(watch.online.wait(), 15)
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(
+        target=_station_process,
+        args=(broker_url, str(work / "stations"), stations, bags, rate_hz, queue),
+        daemon=True,
+    )
+    host_cpu0 = _cpu_s()
+    proc.start()
+    m0: int | None = None
+    t_first = t_last = 0.0
+    loop = asyncio.get_running_loop()
+    out: dict[str, Any] = {}
+    deadline = time.monotonic() + timeout_s
+    result_future = loop.run_in_executor(None, queue.get)
+    while not result_future.done():
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise EdgeError(f"bench: the stations did not finish within {timeout_s:.0f} s")
+        if latencies and m0 is None:
+            m0, t_first = watch.counters.messages, time.monotonic()
+        await asyncio.sleep(0.05)
+    out = result_future.result()
+    proc.join(timeout=10)
+    if "error" in out:
+        raise EdgeError(f"bench stations failed: {out['error']}")
+    # Wait for the host to have every bag (it may be a little behind the stations' last PUBACK).
+    want = sum(len(v) for v in out["sent"].values())
+    while watch.counters.bags_new < want and time.monotonic() < deadline:
+        await asyncio.sleep(0.05)
+    t_last = time.monotonic()
+    messages = watch.counters.messages - (m0 or 0)
+    host_cpu = _cpu_s() - host_cpu0
+    watch.stop()
+    await asyncio.gather(host_task, return_exceptions=True)
+    rows = [(b.edge_node_id, b.sequence) for b in record.bags()]
+    recorded = set(rows)
+    expected = {(node, seq) for node, seqs in out["sent"].items() for seq in seqs}
+    record.close()
+    wall = out["wall_s"]
+    return {
+        "stations": stations,
+        "bags_per_station": bags,
+        "rate_per_station_hz": rate_hz,
+        "bags_expected": len(expected),
+        "bags_recorded": len(recorded),
+        "lost": len(expected - recorded),
+        "duplicated": len(rows) - len(recorded),
+        "copies_received_and_dropped": watch.counters.duplicates,
+        "latency_ms_median": _pct(latencies, 50),
+        "latency_ms_p99": _pct(latencies, 99),
+        "latency_ms_max": round(max(latencies), 2) if latencies else None,
+        "latency_samples": len(latencies),
+        "messages_per_s": round(messages / max(1e-9, t_last - t_first), 1),
+        "station_cpu_percent_per_station": round(100.0 * out["cpu_s"] / wall / stations, 3),
+        "stations_process_cpu_percent": round(100.0 * out["cpu_s"] / wall, 1),
+        "host_cpu_percent": round(100.0 * host_cpu / max(1e-9, t_last - t_first), 1),
+        "wall_s": round(wall, 1),
+    }
+
+
+def main_json(**kwargs: Any) -> str:
+    return json.dumps(bench_fleet(**kwargs))
+
+
+__all__ = ["bench_fleet"]
