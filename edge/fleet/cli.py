@@ -326,8 +326,34 @@ def status(
     Console(width=None if sys.stdout.isatty() else 160).print(table)
 
 
+def bench_fleet(
+    stations: Annotated[int, typer.Option("--stations", help="Simulated stations (edge nodes).", min=1)] = 10,
+    bags: Annotated[int, typer.Option("--bags", help="Bags per station.", min=1)] = 20,
+    rate: Annotated[float, typer.Option("--rate", help="Bags per second per station.")] = 1.0,
+    broker: Annotated[
+        str | None,
+        typer.Option("--broker", help="Use this broker (default: a Mosquitto started for the run)."),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """N stations' edge nodes, one broker, one primary host: result-to-host latency, messages per
+    second, CPU per station, lost and duplicated."""
+    from edge.fleet.bench import bench_fleet as run_bench
+    from edge.log import configure_logging
+
+    configure_logging("error", "json")
+    if not rate > 0:
+        raise _fail(f"--rate {rate}: must be > 0")
+    try:
+        out = run_bench(stations=stations, bags=bags, rate_hz=rate, broker_url=broker)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    typer.echo(json.dumps(out) if as_json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+
+
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
-    """Add `edge fleet ...`; ``bench_app`` is for a later `edge bench fleet`."""
+    """Add `edge fleet ...` and `edge bench fleet`."""
+    bench_app.command("fleet")(bench_fleet)
     fleet_app.command("watch")(watch)
     fleet_app.command("export")(export)
     fleet_app.command("status")(status)
