@@ -224,12 +224,12 @@ class Station:
             await self._control.aclose()
             self._control = None
         await trip_rig(self.rig, "station shutting down")
-        await self._stop_fleet()
         if self.sequencer.busy:
             # The stopped move (or the measurement under way) ends the bag; give it a moment to
             # journal its final record, so the bag is not left for the next start to recover.
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._until_recorded(), grace_s)
+        await self._stop_fleet(grace_s)
         for t in self._tasks:
             t.cancel()
         acting = self.packml.acting
@@ -246,10 +246,15 @@ class Station:
             await self.journal.aclose()
             log.info("station_stopped")
 
-    async def _stop_fleet(self) -> None:
-        """End the Sparkplug session cleanly (its NDEATH) before the journal closes."""
+    async def _stop_fleet(self, grace_s: float) -> None:
+        """End the Sparkplug session cleanly before the journal closes: what the journal holds is
+        forwarded first (for up to ``grace_s``; the rest goes at the next start), then the NDEATH."""
         task, self._fleet_task = self._fleet_task, None
-        if task is not None:
+        if task is not None and self.fleet is not None:
+            if not await self.fleet.flush(grace_s):
+                log.warning(
+                    "sparkplug_backlog_at_stop", backlog=self.fleet.backlog, action="sent at the next start"
+                )
             task.cancel()
             await asyncio.gather(task, return_exceptions=True)
 

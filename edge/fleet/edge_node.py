@@ -122,6 +122,18 @@ class SparkplugEdgeNode:
             "last_error": self.last_error,
         }
 
+    async def flush(self, timeout_s: float) -> bool:
+        """Before a clean stop: give an online node up to ``timeout_s`` to forward what the journal
+        holds (the last bag of a run goes out before the NDEATH); False if some is left (it goes at
+        the next start)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while self.node.phase is Phase.ONLINE and (self._dirty or self._counts or self.backlog):
+            if loop.time() >= deadline:
+                return False
+            await asyncio.sleep(0.02)
+        return self.backlog == 0
+
     # -- the session loop ---------------------------------------------------------------------------
 
     async def run(self) -> None:
