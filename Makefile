@@ -25,7 +25,7 @@ testlibs:
 	@sh deploy/testlibs.sh
 
 demo: $(STAMP) testlibs
-	$(VENV)/bin/edge run --sim --bags 5 --time-scale 0 --state-dir state/demo
+	$(VENV)/bin/edge run --sim --bags 5 --time-scale 0 --state-dir state/demo --fleet
 
 test: $(STAMP) testlibs
 	$(PY) -m pytest

@@ -47,6 +47,13 @@ def run(
     state_dir: Annotated[
         Path | None, typer.Option("--state-dir", help="Journal, certificates (default: config).")
     ] = None,
+    fleet: Annotated[
+        bool,
+        typer.Option(
+            "--fleet",
+            help="Sim: also run a Mosquitto and the fleet's primary host, [sparkplug] on (needs mosquitto).",
+        ),
+    ] = False,
 ) -> None:
     """Run the station: wait for bags, measure them, publish to the PLC and SCADA."""
     from edge.controller.heap import limit_arenas
@@ -62,7 +69,7 @@ def run(
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     if not sim:
-        _check_hardware_options(bags=bags, time_scale=time_scale, faults=faults, seed=seed)
+        _check_hardware_options(bags=bags, time_scale=time_scale, faults=faults, seed=seed, fleet=fleet)
         _check_ports(modbus_port, opcua_port)
         configure_logging(cfg.logging.level, cfg.logging.format)
         raise typer.Exit(_run_hardware(cfg, modbus_port, opcua_port, state_dir))
@@ -70,7 +77,9 @@ def run(
     _check_ports(modbus_port, opcua_port)
     tty = sys.stderr.isatty()
     configure_logging("warning" if tty else cfg.logging.level, cfg.logging.format)
-    summary = _run_sim(cfg, bags, plan, seed, time_scale, modbus_port, opcua_port, state_dir, progress=tty)
+    summary = _run_sim(
+        cfg, bags, plan, seed, time_scale, modbus_port, opcua_port, state_dir, progress=tty, fleet=fleet
+    )
     if bags is not None:
         print_table(summary)
     code = 0 if summary.journal_counts.get("pending", 0) == 0 else 1
@@ -78,7 +87,7 @@ def run(
 
 
 def _check_hardware_options(
-    *, bags: int | None, time_scale: float | None, faults: str | None, seed: int
+    *, bags: int | None, time_scale: float | None, faults: str | None, seed: int, fleet: bool
 ) -> None:
     """The simulator's options have no meaning on the hardware path: refuse them by name."""
     for name, given in (
@@ -86,6 +95,7 @@ def _check_hardware_options(
         ("--time-scale", time_scale is not None),
         ("--faults", faults is not None),
         ("--seed", seed != 0),
+        ("--fleet", fleet),
     ):
         if given:
             raise _fail(f"{name} is for the simulated station; add --sim, or leave it out")
@@ -136,9 +146,14 @@ def _run_sim(
     state_dir: Path | None,
     *,
     progress: bool,
+    fleet: bool = False,
 ) -> Any:
     from edge.controller.sim_station import SimulatedStation
 
+    if fleet:
+        return _run_sim_with_fleet(
+            cfg, bags, plan, seed, time_scale, modbus_port, opcua_port, state_dir, progress=progress
+        )
     try:
         sim = SimulatedStation(
             cfg,
@@ -169,6 +184,57 @@ def _run_sim(
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     except KeyboardInterrupt:  # a second Ctrl-C during shutdown
+        raise typer.Exit(130) from None
+
+
+def _run_sim_with_fleet(
+    cfg: Any,
+    bags: int | None,
+    plan: Any,
+    seed: int,
+    time_scale: float | None,
+    modbus_port: int | None,
+    opcua_port: int | None,
+    state_dir: Path | None,
+    *,
+    progress: bool,
+) -> Any:
+    """The simulated station beside a Mosquitto and the fleet host (`edge.fleet.demo`)."""
+    from edge.controller.sim_station import SimulatedStation
+    from edge.fleet.demo import demo_fleet
+
+    root = Path(state_dir if state_dir is not None else cfg.station.state_dir)
+
+    async def main() -> Any:
+        async with demo_fleet(root) as fleet:
+            run_cfg = cfg
+            if fleet is not None:
+                run_cfg = cfg.model_copy(update={"sparkplug": fleet.section(cfg.sparkplug)})
+            sim = SimulatedStation(
+                run_cfg, bags=bags, faults=plan, seed=seed, time_scale=time_scale,
+                modbus_port=modbus_port, opcua_port=opcua_port, state_dir=state_dir,
+            )  # fmt: skip
+            summary = await sim.run()
+            if fleet is None:
+                typer.echo(
+                    "fleet: skipped (mosquitto is not installed: sudo apt-get install mosquitto)", err=True
+                )
+                return summary
+            node = run_cfg.sparkplug.edge_node_id or run_cfg.station.name
+            final = len(summary.rows)
+            got = await fleet.settle(node, final)
+            typer.echo(
+                f"fleet: the primary host recorded {got} new results for this run's {final} from "
+                f"{run_cfg.sparkplug.group_id}/{node} over Sparkplug B ({fleet.broker.url}); "
+                f"edge fleet export --db {fleet.record_path}"
+            )
+            return summary
+
+    try:
+        return asyncio.run(main())
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    except KeyboardInterrupt:
         raise typer.Exit(130) from None
 
 
