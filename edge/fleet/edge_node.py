@@ -217,13 +217,11 @@ class SparkplugEdgeNode:
                 await asyncio.gather(reader, actor, return_exceptions=True)
 
     async def _say_goodbye(self, client: aiomqtt.Client) -> None:
-        """A clean stop: NDEATH first (a clean DISCONNECT does not send the will)."""
-        if self.node.phase is not Phase.ONLINE:
-            return
+        """A clean stop: the rig's DDEATH and the NDEATH (a clean DISCONNECT does not send the will)."""
         with contextlib.suppress(MqttError, asyncio.TimeoutError, OSError):
-            out = self.node.death(wall_ms())
-            await asyncio.wait_for(client.publish(out.topic, out.payload, qos=1), 1.0)
-            log.info("sparkplug_death_sent", bd_seq=self.node.bd_seq)
+            for out in self.node.goodbye(wall_ms()):
+                await asyncio.wait_for(client.publish(out.topic, out.payload, qos=1), 1.0)
+                log.info("sparkplug_death_sent", message=out.what, bd_seq=self.node.bd_seq)
 
     async def _read(self, client: aiomqtt.Client) -> None:
         async for message in client.messages:

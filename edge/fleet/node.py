@@ -137,6 +137,16 @@ class EdgeNode:
         """The NDEATH to publish before a clean disconnect (the will is not sent then)."""
         return Out(self._topic(MessageType.NDEATH), self._death(now_ms), what="NDEATH")
 
+    def goodbye(self, now_ms: int) -> list[Out]:
+        """A clean stop: the rig's DDEATH (it is being closed), then the NDEATH (a clean DISCONNECT
+        does not send the will); nothing when the node is not born."""
+        if self.phase is not Phase.ONLINE:
+            return []
+        ddeath = Out(
+            self._topic(MessageType.DDEATH), encode(Payload(now_ms, [], self._next_seq())), what="DDEATH"
+        )
+        return [ddeath, self.death(now_ms)]
+
     def _next_seq(self) -> int:
         seq = self._seq
         self._seq = (self._seq + 1) % 256

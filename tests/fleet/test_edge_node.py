@@ -224,6 +224,7 @@ async def test_a_clean_stop_sends_the_ndeath(tmp_path: Path, broker: Mosquitto) 
         async with edge_node(tmp_path, broker):
             await until(lambda: "DBIRTH" in seen.types())
         await until(lambda: "NDEATH" in seen.types())
+        assert seen.types()[-2:] == ["DDEATH", "NDEATH"]
 
 
 async def test_over_tls_with_a_password(tmp_path: Path, tls_broker: Mosquitto) -> None:

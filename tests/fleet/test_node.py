@@ -187,3 +187,14 @@ def test_counters_counted_offline_ride_in_the_next_birth() -> None:
     assert (values["Bags/Ok"], values["Bags/Failed"], values["Bags/Rejected"]) == (11, 1, 0)
     (data,) = outs(n.count(ResultStatus.REJECTED, 3))
     assert {m.alias: m.value for m in decode(data.payload).metrics} == {mx.BAGS_REJECTED.alias: 1}
+
+
+def test_a_clean_stop_is_the_rigs_ddeath_then_the_ndeath() -> None:
+    n = node()
+    assert n.goodbye(0) == [], "nothing to say before a birth"
+    n.will(4, 0)
+    n.connected(0)
+    ddeath, ndeath = n.goodbye(5)
+    assert ddeath.topic == "spBv1.0/plant/DDEATH/line-1/Rig" and decode(ddeath.payload).seq == 2
+    assert ndeath.topic == "spBv1.0/plant/NDEATH/line-1"
+    assert {m.name: m.value for m in decode(ndeath.payload).metrics} == {"bdSeq": 4}
