@@ -81,7 +81,9 @@ BAG_VOLUME = MetricDef("Bag/Volume", 37, DataType.DOUBLE, "L")
 BAG_LENGTH_SIGMA = MetricDef("Bag/Length Uncertainty", 38, DataType.DOUBLE, "mm", "1-sigma")
 BAG_WIDTH_SIGMA = MetricDef("Bag/Width Uncertainty", 39, DataType.DOUBLE, "mm", "1-sigma")
 BAG_HEIGHT_SIGMA = MetricDef("Bag/Height Uncertainty", 40, DataType.DOUBLE, "mm", "1-sigma")
-BAG_CYCLE = MetricDef("Bag/Cycle Time", 41, DataType.UINT32, "ms", "Arrival to journal")
+# UInt64, not UInt32: where a UInt32 goes (int_value, as the spec says, or long_value, as Tahu's own
+# libraries and Ignition do) is a known split (eclipse-sparkplug/sparkplug#102); UInt64 has one place.
+BAG_CYCLE = MetricDef("Bag/Cycle Time", 41, DataType.UINT64, "ms", "Arrival to journal")
 BAG_FINISHED = MetricDef("Bag/Finished At", 42, DataType.DATETIME, description="When the result became final")
 
 RIG_HOMED = MetricDef("Homed", 100, DataType.BOOLEAN)
