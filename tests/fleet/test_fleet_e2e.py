@@ -201,7 +201,8 @@ def test_three_stations_lose_nothing_through_broker_host_and_station_faults(tmp_
         for s in stations:
             s.signal(signal.SIGTERM)
         for s in stations:
-            assert s.wait(90) == 0, s.stderr()[-3000:]
+            # 1: a bag the stop cut short stays pending, for the next start to finalise (docs/station.md).
+            assert s.wait(90) in (0, 1), s.stderr()[-3000:]
         # Every final result of every journal reaches the host.
         finals: dict[str, dict[int, Any]] = {}
         for s in stations:
