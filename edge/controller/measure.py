@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import multiprocessing
+import os
 import time
 from collections import deque
 from collections.abc import Awaitable
@@ -55,10 +57,39 @@ _worker_roi: object | None = None
 _worker_error: EdgeError | None = None  # why the ROI stage would not load; `_warm` reports it
 
 
-def _init_worker(cfg: StationConfig) -> None:
+def die_with_parent(parent_pid: int) -> None:
+    """End this (worker) process when ``parent_pid`` dies, even by SIGKILL: the kernel's parent-death
+    signal on Linux, and a thread watching the parent elsewhere (and for a parent that died before the
+    signal was armed).  Without it a station killed -9 leaves its ~170 MB worker behind for good."""
+    import os
+    import signal
+    import sys
+    import threading
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(3)
+
+    if os.getppid() != parent_pid:
+        os._exit(3)
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def _init_worker(cfg: StationConfig, parent_pid: int | None = None) -> None:
     global _worker_settings, _worker_roi, _worker_error
     from edge.log import configure_logging
     from edge.vision.roi import make_roi
+
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
 
     configure_logging("warning", "json")  # the station logs the outcome; the worker stays quiet
     _worker_settings, _worker_roi, _worker_error = measure_settings(cfg), None, None
@@ -184,7 +215,7 @@ class MeasureWorker:
             # spawn, not fork: the parent runs an event loop and library threads a fork would copy.
             ctx = multiprocessing.get_context("spawn")
             self._pool = concurrent.futures.ProcessPoolExecutor(
-                max_workers=1, mp_context=ctx, initializer=_init_worker, initargs=(self.cfg,)
+                max_workers=1, mp_context=ctx, initializer=_init_worker, initargs=(self.cfg, os.getpid())
             )
         else:
             _init_worker(self.cfg)

@@ -135,3 +135,49 @@ async def test_starting_a_running_worker_does_nothing() -> None:
         assert worker._pool is pool
     finally:
         await worker.aclose()
+
+
+_STATION_THAT_DIES = """
+import asyncio
+from edge.config import StationConfig
+from edge.controller.measure import MeasureWorker
+
+async def main():
+    worker = MeasureWorker(StationConfig(), "process")
+    await worker.start()
+    print(*worker._pool._processes, flush=True)
+    await asyncio.sleep(120)
+
+asyncio.run(main())
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")  # a zombie nobody reaps (pid 1 in a container) is dead
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_the_worker_process_dies_with_a_station_killed_minus_9() -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    station = subprocess.Popen([sys.executable, "-c", _STATION_THAT_DIES], stdout=subprocess.PIPE, text=True)
+    try:
+        assert station.stdout is not None
+        worker = int(station.stdout.readline().split()[0])
+        assert _alive(worker)
+        os.kill(station.pid, signal.SIGKILL)
+        station.wait(10)
+        deadline = time.monotonic() + 5.0
+        while _alive(worker) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _alive(worker), "a killed station left its measurement worker running"
+    finally:
+        station.kill()
