@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import csv
 import json
 import sys
@@ -148,36 +149,38 @@ def _run_sim(
     progress: bool,
     fleet: bool = False,
 ) -> Any:
+    """The simulated station; with ``fleet``, beside a Mosquitto and the fleet host (`edge.fleet.demo`)."""
     from edge.controller.sim_station import SimulatedStation
 
-    if fleet:
-        return _run_sim_with_fleet(
-            cfg, bags, plan, seed, time_scale, modbus_port, opcua_port, state_dir, progress=progress
-        )
-    try:
-        sim = SimulatedStation(
-            cfg,
-            bags=bags,
-            faults=plan,
-            seed=seed,
-            time_scale=time_scale,
-            modbus_port=modbus_port,
-            opcua_port=opcua_port,
-            state_dir=state_dir,
-        )
-    except EdgeError as exc:
-        raise _fail(str(exc)) from None
-
     async def main() -> Any:
-        if not progress:
-            return await sim.run()
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        async with contextlib.AsyncExitStack() as stack:
+            run_cfg, demo = cfg, None
+            if fleet:
+                from edge.fleet.demo import demo_fleet
 
-        with Progress(
-            TextColumn("[bold]bags"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True
-        ) as bar:
-            task = bar.add_task("bags", total=bags)
-            return await sim.run(on_progress=lambda n: bar.update(task, completed=n))
+                root = Path(state_dir if state_dir is not None else cfg.station.state_dir)
+                demo = await stack.enter_async_context(demo_fleet(root))
+                if demo is None:
+                    typer.echo(
+                        "fleet: skipped (mosquitto is not installed: sudo apt-get install mosquitto)",
+                        err=True,
+                    )
+                else:
+                    run_cfg = cfg.model_copy(update={"sparkplug": demo.section(cfg.sparkplug)})
+            sim = SimulatedStation(
+                run_cfg, bags=bags, faults=plan, seed=seed, time_scale=time_scale,
+                modbus_port=modbus_port, opcua_port=opcua_port, state_dir=state_dir,
+            )  # fmt: skip
+            summary = await _run_with_progress(sim, bags, progress)
+            if demo is not None:
+                node = run_cfg.sparkplug.edge_node_id or run_cfg.station.name
+                got = await demo.settle(node, len(summary.rows))
+                typer.echo(
+                    f"fleet: the primary host recorded {got} new results for this run's {len(summary.rows)} "
+                    f"from {run_cfg.sparkplug.group_id}/{node} over Sparkplug B ({demo.broker.url}); "
+                    f"edge fleet export --db {demo.record_path}"
+                )
+            return summary
 
     try:
         return asyncio.run(main())
@@ -187,55 +190,16 @@ def _run_sim(
         raise typer.Exit(130) from None
 
 
-def _run_sim_with_fleet(
-    cfg: Any,
-    bags: int | None,
-    plan: Any,
-    seed: int,
-    time_scale: float | None,
-    modbus_port: int | None,
-    opcua_port: int | None,
-    state_dir: Path | None,
-    *,
-    progress: bool,
-) -> Any:
-    """The simulated station beside a Mosquitto and the fleet host (`edge.fleet.demo`)."""
-    from edge.controller.sim_station import SimulatedStation
-    from edge.fleet.demo import demo_fleet
+async def _run_with_progress(sim: Any, bags: int | None, progress: bool) -> Any:
+    if not progress:
+        return await sim.run()
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    root = Path(state_dir if state_dir is not None else cfg.station.state_dir)
-
-    async def main() -> Any:
-        async with demo_fleet(root) as fleet:
-            run_cfg = cfg
-            if fleet is not None:
-                run_cfg = cfg.model_copy(update={"sparkplug": fleet.section(cfg.sparkplug)})
-            sim = SimulatedStation(
-                run_cfg, bags=bags, faults=plan, seed=seed, time_scale=time_scale,
-                modbus_port=modbus_port, opcua_port=opcua_port, state_dir=state_dir,
-            )  # fmt: skip
-            summary = await sim.run()
-            if fleet is None:
-                typer.echo(
-                    "fleet: skipped (mosquitto is not installed: sudo apt-get install mosquitto)", err=True
-                )
-                return summary
-            node = run_cfg.sparkplug.edge_node_id or run_cfg.station.name
-            final = len(summary.rows)
-            got = await fleet.settle(node, final)
-            typer.echo(
-                f"fleet: the primary host recorded {got} new results for this run's {final} from "
-                f"{run_cfg.sparkplug.group_id}/{node} over Sparkplug B ({fleet.broker.url}); "
-                f"edge fleet export --db {fleet.record_path}"
-            )
-            return summary
-
-    try:
-        return asyncio.run(main())
-    except EdgeError as exc:
-        raise _fail(str(exc)) from None
-    except KeyboardInterrupt:
-        raise typer.Exit(130) from None
+    with Progress(
+        TextColumn("[bold]bags"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True
+    ) as bar:
+        task = bar.add_task("bags", total=bags)
+        return await sim.run(on_progress=lambda n: bar.update(task, completed=n))
 
 
 #: How the tables abbreviate an `Evidence` (the JSON and CSV carry the full slug).

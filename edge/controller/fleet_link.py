@@ -52,6 +52,16 @@ class JournalResults:
         return BagReport(self.journal_id, rec.sequence, finished, rec.result)
 
 
+def feed_from(journal: Journal, node: SparkplugEdgeNode) -> None:
+    """Tell ``node`` of every result ``journal`` makes final (it counts and forwards them)."""
+
+    def listener(rec: Record) -> None:
+        if rec.status is not None:
+            node.result_final(rec.status)
+
+    journal.on_final(listener)
+
+
 def build_fleet_node(cfg: StationConfig, journal: Journal) -> SparkplugEdgeNode | None:
     """The Sparkplug edge node ``[sparkplug]`` describes, or None when it is off; a `ConfigError`
     names a password file or CA that cannot be read."""
@@ -59,8 +69,8 @@ def build_fleet_node(cfg: StationConfig, journal: Journal) -> SparkplugEdgeNode 
         return None
     settings = sparkplug_settings(cfg.sparkplug, cfg.station.name)
     node = SparkplugEdgeNode(settings, JournalResults(journal))
-    journal.on_final(lambda rec: node.result_final(rec.status) if rec.status is not None else None)
+    feed_from(journal, node)
     return node
 
 
-__all__ = ["JournalResults", "build_fleet_node"]
+__all__ = ["JournalResults", "build_fleet_node", "feed_from"]

@@ -46,7 +46,7 @@ def _pct(values: list[float], q: float) -> float | None:
 async def _stations(
     broker_url: str, workdir: str, stations: int, bags: int, rate_hz: float
 ) -> dict[str, Any]:
-    from edge.controller.fleet_link import JournalResults
+    from edge.controller.fleet_link import JournalResults, feed_from
     from edge.controller.journal import Journal
     from edge.fieldbus.base import StationStatus
     from edge.fleet.edge_node import SparkplugEdgeNode
@@ -62,7 +62,7 @@ async def _stations(
             enabled=True, broker=broker_url, group_id="bench", primary_host_id=HOST_ID, reconnect_max_s=1.0
         )
         node = SparkplugEdgeNode(sparkplug_settings(section, f"station-{i:03d}"), JournalResults(journal))
-        journal.on_final(_counter_for(node))
+        feed_from(journal, node)
         nodes.append(node)
         journals.append(journal)
     tasks = [asyncio.ensure_future(n.run()) for n in nodes]
@@ -107,16 +107,6 @@ async def _stations(
     for j in journals:
         await j.aclose()
     return {"cpu_s": cpu, "wall_s": wall, "sent": sent, "journal_ids": ids}
-
-
-def _counter_for(node: Any) -> Any:
-    """The journal listener that tells ``node`` of each final result (as the station wires it)."""
-
-    def listener(rec: Any) -> None:
-        if rec.status is not None:
-            node.result_final(rec.status)
-
-    return listener
 
 
 def _cpu_s() -> float:

@@ -6,31 +6,24 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 
-from edge.controller.fleet_link import JournalResults
 from edge.controller.journal import Journal
 from edge.fieldbus.base import StationStatus
 from edge.fleet import metrics as mx
-from edge.fleet.config import SparkplugSection, sparkplug_settings
-from edge.fleet.edge_node import SparkplugEdgeNode
 from edge.fleet.mosquitto import Mosquitto
 from edge.fleet.mqtt import open_client
 from edge.fleet.payload import DataType, Metric, Payload, decode, encode
 from edge.fleet.topics import HostState, Topic, state_topic
 from edge.packml import State
-from edge.results import BagResult, ResultStatus
 from tests.fleet.conftest import STATION_PASSWORD, STATION_USER
+from tests.fleet.nodes import journal_bag, running_node, until
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(60)]
-
-OK = BagResult(
-    ResultStatus.OK, length_mm=600.5, width_mm=400.25, height_mm=200.0, volume_l=48.0, cycle_time_ms=12000
-)
 
 
 @dataclass
@@ -78,60 +71,21 @@ async def subscriber(broker: Mosquitto) -> AsyncIterator[Seen]:
             await asyncio.gather(task, return_exceptions=True)
 
 
-async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError("timed out waiting")
-        await asyncio.sleep(0.02)
-
-
-@contextlib.asynccontextmanager
-async def edge_node(
-    tmp_path: Path, broker: Mosquitto, **fields: object
-) -> AsyncIterator[tuple[SparkplugEdgeNode, Journal]]:
-    journal = Journal(tmp_path / "journal.sqlite3")
-    await journal.open()
-    section = SparkplugSection(
-        enabled=True,
-        broker=broker.url,
-        group_id="plant",
-        reconnect_initial_s=0.1,
-        reconnect_max_s=0.3,
-        **fields,
-    )  # type: ignore[arg-type]
-    node = SparkplugEdgeNode(sparkplug_settings(section, "line-1"), JournalResults(journal))
-    journal.on_final(lambda rec: node.result_final(rec.status))  # type: ignore[arg-type]
-    task = asyncio.ensure_future(node.run())
-    try:
-        yield node, journal
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
-        await journal.aclose()
-
-
-async def bag(journal: Journal) -> int:
-    seq = await journal.record_arrival("test")
-    await journal.finalise(seq, OK)
-    return seq
-
-
 async def test_results_journalled_before_the_link_go_as_historical_then_new_ones_live(
     tmp_path: Path, broker: Mosquitto
 ) -> None:
     journal = Journal(tmp_path / "journal.sqlite3")
     await journal.open()
     for _ in range(5):
-        await bag(journal)
+        await journal_bag(journal)
     await journal.aclose()
-    async with subscriber(broker) as seen, edge_node(tmp_path, broker) as (node, journal):
+    async with subscriber(broker) as seen, running_node(tmp_path, broker) as (node, journal):
         await until(lambda: len(seen.bags()) == 5)
         assert seen.types()[:2] == ["NBIRTH", "DBIRTH"]
         assert seen.bags() == [(s, True) for s in range(1, 6)]
         await until(lambda: node.backlog == 0)
         assert await journal.unforwarded_count() == 0
-        seq = await bag(journal)
+        seq = await journal_bag(journal)
         await until(lambda: (seq, False) in seen.bags())
         _t, p = next(
             (t, p) for t, p in reversed(seen.messages) if isinstance(p, Payload) and len(p.metrics) > 5
@@ -147,14 +101,14 @@ async def test_results_journalled_before_the_link_go_as_historical_then_new_ones
 async def test_a_broker_outage_holds_results_in_the_journal_and_loses_none(
     tmp_path: Path, broker: Mosquitto
 ) -> None:
-    async with edge_node(tmp_path, broker) as (node, journal):
+    async with running_node(tmp_path, broker) as (node, journal):
         await until(lambda: node.link_status()["state"] == "online")
-        first = await bag(journal)
+        first = await journal_bag(journal)
         await until(lambda: node.backlog == 0)
         broker.kill()
         await until(lambda: node.link_status()["state"] == "offline")
         t0 = time.perf_counter()
-        held = [await bag(journal) for _ in range(4)]
+        held = [await journal_bag(journal) for _ in range(4)]
         node.set_status(StationStatus(state=State.EXECUTE))
         assert time.perf_counter() - t0 < 1.0, "the station does not wait for MQTT"
         status = node.link_status()
@@ -173,10 +127,10 @@ async def test_nothing_is_born_while_the_primary_host_is_offline(tmp_path: Path,
     settings = broker.broker_settings()
     async with (
         subscriber(broker) as seen,
-        edge_node(tmp_path, broker, primary_host_id="scada") as (node, journal),
+        running_node(tmp_path, broker, primary_host_id="scada") as (node, journal),
     ):
         await until(lambda: node.link_status()["state"] == "waiting_host")
-        await bag(journal)
+        await journal_bag(journal)
         await asyncio.sleep(0.3)
         assert seen.types() == [] and node.backlog == 1
         async with open_client(settings, identifier="scada", keepalive_s=10) as host:
@@ -188,7 +142,7 @@ async def test_nothing_is_born_while_the_primary_host_is_offline(tmp_path: Path,
             await host.publish(state_topic("scada"), HostState(False, ts).encode(), qos=1, retain=True)
             await until(lambda: "NDEATH" in seen.types())
             await until(lambda: node.link_status()["state"] == "waiting_host")
-            held = await bag(journal)
+            held = await journal_bag(journal)
             await asyncio.sleep(0.3)
             assert held not in {s for s, _ in seen.bags()}
             await host.publish(state_topic("scada"), HostState(True, ts + 1).encode(), qos=1, retain=True)
@@ -197,7 +151,7 @@ async def test_nothing_is_born_while_the_primary_host_is_offline(tmp_path: Path,
 
 
 async def test_rebirth_is_honoured_and_other_commands_refused(tmp_path: Path, broker: Mosquitto) -> None:
-    async with subscriber(broker) as seen, edge_node(tmp_path, broker) as (node, _):
+    async with subscriber(broker) as seen, running_node(tmp_path, broker) as (node, _):
         await until(lambda: seen.types()[:2] == ["NBIRTH", "DBIRTH"])
         async with open_client(broker.broker_settings(), identifier="cmd", keepalive_s=10) as c:
             ncmd = "spBv1.0/plant/NCMD/line-1"
@@ -221,7 +175,7 @@ async def test_rebirth_is_honoured_and_other_commands_refused(tmp_path: Path, br
 
 async def test_a_clean_stop_sends_the_ndeath(tmp_path: Path, broker: Mosquitto) -> None:
     async with subscriber(broker) as seen:
-        async with edge_node(tmp_path, broker):
+        async with running_node(tmp_path, broker):
             await until(lambda: "DBIRTH" in seen.types())
         await until(lambda: "NDEATH" in seen.types())
         assert seen.types()[-2:] == ["DDEATH", "NDEATH"]
@@ -230,16 +184,16 @@ async def test_a_clean_stop_sends_the_ndeath(tmp_path: Path, broker: Mosquitto) 
 async def test_over_tls_with_a_password(tmp_path: Path, tls_broker: Mosquitto) -> None:
     assert tls_broker.tls is not None
     ca = str(tls_broker.tls.ca_cert)
-    async with edge_node(
+    async with running_node(
         tmp_path, tls_broker, ca_file=ca, username=STATION_USER, password=STATION_PASSWORD
     ) as (
         node,
         journal,
     ):
         await until(lambda: node.link_status()["state"] == "online")
-        await bag(journal)
+        await journal_bag(journal)
         await until(lambda: node.forwarded == 1)
-    async with edge_node(
+    async with running_node(
         tmp_path / "wrong", tls_broker, ca_file=ca, username=STATION_USER, password="wrong"
     ) as (
         node,
