@@ -39,6 +39,7 @@ from edge.controller.record import HISTORY_KEYS, Record, wire_sequence
 from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.results import DIMENSIONS, BagResult, DimensionQuality, Evidence, Quality, ReasonCode, ResultStatus
+from edge.storage import open_durable, transaction
 
 _T = TypeVar("_T")
 
@@ -112,16 +113,8 @@ class JournalDb:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        self._db = open_durable(self.path, JournalError, "journal", kind="journal database")
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
-        except (OSError, sqlite3.Error) as exc:
-            raise JournalError(f"{self.path}: cannot open the journal ({exc})") from None
-        try:
-            self._db.row_factory = sqlite3.Row
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.execute("PRAGMA busy_timeout=5000")
             with self._tx():
                 # On an existing file the tables keep their columns; `_migrate` adds what is missing.
                 for stmt in _SCHEMA.strip().split(";"):
@@ -165,15 +158,8 @@ class JournalDb:
         self._db.execute("UPDATE meta SET value=? WHERE key='schema'", (str(SCHEMA_VERSION),))
         log.info("journal_migrated", path=str(self.path), from_schema=version, to_schema=SCHEMA_VERSION)
 
-    @contextlib.contextmanager
-    def _tx(self) -> Iterator[None]:
-        self._db.execute("BEGIN IMMEDIATE")
-        try:
-            yield
-        except BaseException:
-            self._db.execute("ROLLBACK")
-            raise
-        self._db.execute("COMMIT")
+    def _tx(self) -> contextlib.AbstractContextManager[None]:
+        return transaction(self._db)
 
     def close(self) -> None:
         with contextlib.suppress(sqlite3.Error):

@@ -25,6 +25,7 @@ from typing import TextIO
 from edge.errors import EdgeError
 from edge.fleet.host import BAG_COLUMNS, RESULT_FIELDS, FleetBag
 from edge.log import get_logger
+from edge.storage import open_durable, transaction
 
 log = get_logger("fleet.record")
 
@@ -94,17 +95,8 @@ class FleetRecord:
         self.differing = 0  # ... of which with another result than the recorded one
         if not create and not self.path.is_file():
             raise FleetRecordError(f"{self.path}: no fleet record here (is --db right?)")
+        self._db = open_durable(self.path, FleetRecordError, "fleet record", create=create)
         try:
-            if create:
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
-        except (OSError, sqlite3.Error) as exc:
-            raise FleetRecordError(f"{self.path}: cannot open the fleet record ({exc})") from None
-        try:
-            self._db.row_factory = sqlite3.Row
-            self._db.execute("PRAGMA busy_timeout=5000")
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
             with self._tx():
                 self._check_or_create()
             self._db.execute("PRAGMA quick_check").fetchone()
@@ -140,15 +132,8 @@ class FleetRecord:
                 f"{self.path}: fleet record schema {meta.get('schema')} is not the supported {SCHEMA_VERSION}"
             )
 
-    @contextlib.contextmanager
-    def _tx(self) -> Iterator[None]:
-        self._db.execute("BEGIN IMMEDIATE")
-        try:
-            yield
-        except BaseException:
-            self._db.execute("ROLLBACK")
-            raise
-        self._db.execute("COMMIT")
+    def _tx(self) -> contextlib.AbstractContextManager[None]:
+        return transaction(self._db)
 
     @contextlib.contextmanager
     def _sql(self, what: str) -> Iterator[None]:
