@@ -15,11 +15,12 @@ against the journals.
 from __future__ import annotations
 
 import asyncio
-import json
 import multiprocessing
+import os
 import resource
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,19 +44,14 @@ def _pct(values: list[float], q: float) -> float | None:
     return round(s[min(len(s) - 1, round(q / 100 * (len(s) - 1)))], 2)
 
 
-async def _stations(
-    broker_url: str, workdir: str, stations: int, bags: int, rate_hz: float
-) -> dict[str, Any]:
+async def _open_stations(broker_url: str, workdir: str, count: int) -> tuple[list[Any], list[Any]]:
+    """``count`` edge nodes, each over its own journal, wired as the station wires them."""
     from edge.controller.fleet_link import JournalResults, feed_from
     from edge.controller.journal import Journal
-    from edge.fieldbus.base import StationStatus
     from edge.fleet.edge_node import SparkplugEdgeNode
-    from edge.packml import State
-    from edge.results import BagResult, ResultStatus
 
-    nodes: list[SparkplugEdgeNode] = []
-    journals: list[Journal] = []
-    for i in range(stations):
+    nodes, journals = [], []
+    for i in range(count):
         journal = Journal(Path(workdir) / f"station-{i:03d}" / "journal.sqlite3")
         await journal.open()
         section = SparkplugSection(
@@ -65,48 +61,62 @@ async def _stations(
         feed_from(journal, node)
         nodes.append(node)
         journals.append(journal)
+    return nodes, journals
+
+
+async def _line(node: Any, journal: Any, index: int, count: int, bags: int, rate_hz: float) -> None:
+    """One station's bags: busy, a result journalled, ready again, every ``1/rate_hz`` s (staggered)."""
+    from edge.fieldbus.base import StationStatus
+    from edge.packml import State
+    from edge.results import BagResult, ResultStatus
+
+    await asyncio.sleep(index / count / rate_hz)
+    for b in range(bags):
+        node.set_status(StationStatus(state=State.EXECUTE, busy=True))
+        seq = await journal.record_arrival("bench")
+        result = BagResult(ResultStatus.OK, length_mm=600.0 + b % 7, width_mm=400.0 + index % 5,
+                           height_mm=200.0, volume_l=48.0, cycle_time_ms=12000)  # fmt: skip
+        await journal.finalise(seq, result)
+        node.set_status(StationStatus(state=State.EXECUTE, ready=True))
+        await asyncio.sleep(1.0 / rate_hz)
+
+
+async def _stations(broker_url: str, workdir: str, count: int, bags: int, rate_hz: float) -> dict[str, Any]:
+    """The child process's work: the stations online, their bags made and forwarded; what was sent."""
+    nodes, journals = await _open_stations(broker_url, workdir, count)
     tasks = [asyncio.ensure_future(n.run()) for n in nodes]
     deadline = time.monotonic() + 30
     while not all(n.link_status()["state"] == "online" for n in nodes):
         if time.monotonic() > deadline:
             raise EdgeError("bench: the stations did not come online within 30 s (is the host up?)")
         await asyncio.sleep(0.05)
-    cpu0 = _cpu_s()
-    t0 = time.monotonic()
-
-    async def station(i: int) -> None:
-        await asyncio.sleep(i / stations / rate_hz)
-        for b in range(bags):
-            busy = StationStatus(state=State.EXECUTE, busy=True)
-            nodes[i].set_status(busy)
-            seq = await journals[i].record_arrival("bench")
-            result = BagResult(
-                ResultStatus.OK,
-                length_mm=600.0 + b % 7,
-                width_mm=400.0 + i % 5,
-                height_mm=200.0,
-                volume_l=48.0,
-                cycle_time_ms=12000,
-            )
-            await journals[i].finalise(seq, result)
-            nodes[i].set_status(StationStatus(state=State.EXECUTE, ready=True))
-            await asyncio.sleep(1.0 / rate_hz)
-
-    await asyncio.gather(*(station(i) for i in range(stations)))
+    cpu0, t0 = _cpu_s(), time.monotonic()
+    await asyncio.gather(
+        *(_line(n, j, i, count, bags, rate_hz) for i, (n, j) in enumerate(zip(nodes, journals, strict=True)))
+    )
     while any(n.backlog for n in nodes):
         await asyncio.sleep(0.05)
-    wall = time.monotonic() - t0
-    cpu = _cpu_s() - cpu0
+    wall, cpu = time.monotonic() - t0, _cpu_s() - cpu0
     for t in tasks:
         t.cancel()
     await asyncio.gather(*tasks, return_exceptions=True)
     sent = {
         f"station-{i:03d}": [r.sequence for r in await j.history() if r.final] for i, j in enumerate(journals)
     }
-    ids = {f"station-{i:03d}": j.db.journal_id for i, j in enumerate(journals)}
     for j in journals:
         await j.aclose()
-    return {"cpu_s": cpu, "wall_s": wall, "sent": sent, "journal_ids": ids}
+    return {"cpu_s": cpu, "wall_s": wall, "sent": sent}
+
+
+def _proc_cpu_s(pid: int | None) -> float | None:
+    """CPU seconds (user + system) of another process, from /proc (None where it cannot be read)."""
+    if pid is None:
+        return None
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _cpu_s() -> float:
@@ -147,16 +157,48 @@ def bench_fleet(
         broker = Mosquitto(work / "broker")
         broker.start()
         broker_url = broker.url
+    pid = broker.pid if broker is not None else None
     try:
-        return asyncio.run(_run(work, broker_url, stations, bags, rate_hz, timeout_s))
+        return asyncio.run(_run(work, broker_url, stations, bags, rate_hz, timeout_s, pid))
     finally:
         if broker is not None:
             broker.stop()
 
 
-async def _run(
-    work: Path, broker_url: str, stations: int, bags: int, rate_hz: float, timeout_s: float
-) -> dict[str, Any]:
+@dataclass
+class _Window:
+    """What the host saw between the first live bag and the last bag."""
+
+    messages0: int | None = None
+    t_first: float = 0.0
+    t_last: float = 0.0
+
+
+async def _wait_stations(proc: Any, queue: Any, watch: FleetWatch, latencies: list[float],
+                         window: _Window, deadline: float) -> dict[str, Any]:  # fmt: skip
+    """The child's report once it is done; the host's window starts at its first live bag."""
+    result = asyncio.get_running_loop().run_in_executor(None, queue.get)
+    while not result.done():
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise EdgeError("bench: the stations did not finish in time")
+        if latencies and window.messages0 is None:
+            window.messages0, window.t_first = watch.counters.messages, time.monotonic()
+        await asyncio.sleep(0.05)
+    out: dict[str, Any] = result.result()
+    proc.join(timeout=10)
+    if "error" in out:
+        raise EdgeError(f"bench stations failed: {out['error']}")
+    # The host may be a little behind the stations' last PUBACK.
+    want = sum(len(v) for v in out["sent"].values())
+    while watch.counters.bags_new < want and time.monotonic() < deadline:
+        await asyncio.sleep(0.05)
+    window.t_last = time.monotonic()
+    return out
+
+
+async def _run(work: Path, broker_url: str, stations: int, bags: int, rate_hz: float, timeout_s: float,
+               broker_pid: int | None = None) -> dict[str, Any]:  # fmt: skip
     record = FleetRecord(work / "fleet.sqlite")
     latencies: list[float] = []
     watch = _host(broker_url, record, latencies)
@@ -164,67 +206,43 @@ async def _run(
     await asyncio.wait_for(watch.online.wait(), 15)
     ctx = multiprocessing.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(
-        target=_station_process,
-        args=(broker_url, str(work / "stations"), stations, bags, rate_hz, queue),
-        daemon=True,
-    )
-    host_cpu0 = _cpu_s()
+    args = (broker_url, str(work / "stations"), stations, bags, rate_hz, queue)
+    proc = ctx.Process(target=_station_process, args=args, daemon=True)
+    host_cpu0, broker_cpu0, t_start = _cpu_s(), _proc_cpu_s(broker_pid), time.monotonic()
     proc.start()
-    m0: int | None = None
-    t_first = t_last = 0.0
-    loop = asyncio.get_running_loop()
-    out: dict[str, Any] = {}
-    deadline = time.monotonic() + timeout_s
-    result_future = loop.run_in_executor(None, queue.get)
-    while not result_future.done():
-        if time.monotonic() > deadline:
-            proc.kill()
-            raise EdgeError(f"bench: the stations did not finish within {timeout_s:.0f} s")
-        if latencies and m0 is None:
-            m0, t_first = watch.counters.messages, time.monotonic()
-        await asyncio.sleep(0.05)
-    out = result_future.result()
-    proc.join(timeout=10)
-    if "error" in out:
-        raise EdgeError(f"bench stations failed: {out['error']}")
-    # Wait for the host to have every bag (it may be a little behind the stations' last PUBACK).
-    want = sum(len(v) for v in out["sent"].values())
-    while watch.counters.bags_new < want and time.monotonic() < deadline:
-        await asyncio.sleep(0.05)
-    t_last = time.monotonic()
-    messages = watch.counters.messages - (m0 or 0)
+    window = _Window()
+    out = await _wait_stations(proc, queue, watch, latencies, window, time.monotonic() + timeout_s)
+    span = max(1e-9, window.t_last - window.t_first)
     host_cpu = _cpu_s() - host_cpu0
+    broker_cpu1 = _proc_cpu_s(broker_pid)
     watch.stop()
     await asyncio.gather(host_task, return_exceptions=True)
     rows = [(b.edge_node_id, b.sequence) for b in record.bags()]
-    recorded = set(rows)
-    expected = {(node, seq) for node, seqs in out["sent"].items() for seq in seqs}
     record.close()
+    expected = {(node, seq) for node, seqs in out["sent"].items() for seq in seqs}
     wall = out["wall_s"]
     return {
         "stations": stations,
         "bags_per_station": bags,
         "rate_per_station_hz": rate_hz,
         "bags_expected": len(expected),
-        "bags_recorded": len(recorded),
-        "lost": len(expected - recorded),
-        "duplicated": len(rows) - len(recorded),
+        "bags_recorded": len(set(rows)),
+        "lost": len(expected - set(rows)),
+        "duplicated": len(rows) - len(set(rows)),
         "copies_received_and_dropped": watch.counters.duplicates,
         "latency_ms_median": _pct(latencies, 50),
         "latency_ms_p99": _pct(latencies, 99),
         "latency_ms_max": round(max(latencies), 2) if latencies else None,
         "latency_samples": len(latencies),
-        "messages_per_s": round(messages / max(1e-9, t_last - t_first), 1),
+        "messages_per_s": round((watch.counters.messages - (window.messages0 or 0)) / span, 1),
         "station_cpu_percent_per_station": round(100.0 * out["cpu_s"] / wall / stations, 3),
         "stations_process_cpu_percent": round(100.0 * out["cpu_s"] / wall, 1),
-        "host_cpu_percent": round(100.0 * host_cpu / max(1e-9, t_last - t_first), 1),
+        "host_cpu_percent": round(100.0 * host_cpu / span, 1),
+        "broker_cpu_percent": None
+        if broker_cpu0 is None or broker_cpu1 is None
+        else round(100.0 * (broker_cpu1 - broker_cpu0) / (window.t_last - t_start), 1),
         "wall_s": round(wall, 1),
     }
-
-
-def main_json(**kwargs: Any) -> str:
-    return json.dumps(bench_fleet(**kwargs))
 
 
 __all__ = ["bench_fleet"]
