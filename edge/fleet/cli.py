@@ -18,8 +18,9 @@ from edge.errors import EdgeError
 if TYPE_CHECKING:
     from rich.table import Table
 
+    from edge.fleet.bags import FleetBag
     from edge.fleet.config import BrokerSettings
-    from edge.fleet.host import FleetBag, NodeRow
+    from edge.fleet.host import NodeRow
     from edge.fleet.record import FleetRecord
     from edge.fleet.watch import FleetWatch
 
@@ -286,7 +287,7 @@ def status(
     """What the fleet record holds, per node: bags by status, journals, first and last bag."""
     from dataclasses import asdict
 
-    from edge.fleet.host import iso_ms
+    from edge.fleet.bags import iso_ms
     from edge.fleet.record import FleetRecord
 
     try:

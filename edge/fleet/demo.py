@@ -13,8 +13,8 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from edge.fleet.bags import FleetBag
 from edge.fleet.config import SparkplugSection
-from edge.fleet.host import FleetBag
 from edge.fleet.mosquitto import BrokerNotInstalled, Mosquitto
 from edge.fleet.record import FleetRecord
 from edge.fleet.watch import FleetWatch

@@ -4,7 +4,9 @@
 returns what the shell (`edge.fleet.watch`) must do: `RecordBag` (write a bag to the fleet record),
 `RequestRebirth` (publish NCMD ``Node Control/Rebirth``) and `Log` (one log line).  It does no I/O
 and never raises on what a node sends: a bad topic, bytes that are not a payload or an alias no
-birth declared are logged and counted.
+birth declared are logged and counted.  This module holds the machine, its actions and the live
+table's rows (`NodeRow`); a bag's data and its reading from metrics are `edge.fleet.bags`
+(`FleetBag`, which `RecordBag` carries, is re-exported here).
 
 Rules (Sparkplug B 3.0, each one a test in tests/fleet/test_host.py):
 
@@ -16,8 +18,9 @@ Rules (Sparkplug B 3.0, each one a test in tests/fleet/test_host.py):
   message itself is still used (a bag names itself, so keeping it is safe).
 * Data from a node whose birth the host has not seen (or after its death), and an alias its birth
   did not declare, ask for a rebirth: the host cannot read the message without one.  A bag in such
-  a message is still recorded, read with the station's published aliases (`PUBLISHED_ALIASES`): a
-  host that restarts gets the bags its persistent session queued before any birth comes again.
+  a message is still recorded, read with the station's published aliases
+  (`edge.fleet.bags.PUBLISHED_ALIASES`): a host that restarts gets the bags its persistent session
+  queued before any birth comes again.
 * A bag is an NDATA holding ``Bag/Sequence``; it is keyed by (group, node, journal, sequence), and
   every copy of it is passed on as `RecordBag` (the record keeps the first).  The per-node counts
   (bags, historical, bag rate) count a bag once, however often it comes; historical values never
@@ -30,10 +33,10 @@ from __future__ import annotations
 from collections import OrderedDict, deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 from typing import Literal
 
 from edge.fleet import metrics as m
+from edge.fleet.bags import PUBLISHED_ALIASES, BadBag, FleetBag, bag_from_metrics
 from edge.fleet.payload import Metric, Payload, PayloadError, Value, decode
 from edge.fleet.topics import MessageType, Topic, TopicError, is_state_topic
 
@@ -45,107 +48,9 @@ SEQ_MODULUS = 256
 RECENT_BAGS = 4096
 #: The window the bag rate is counted over.
 RATE_WINDOW_MS = 60_000
-_MAX_INT64 = (1 << 63) - 1  # SQLite's INTEGER: larger sequences are refused, not wrapped
-
-
-def iso_ms(epoch_ms: int) -> str:
-    """Epoch milliseconds as ISO 8601 UTC with milliseconds."""
-    return datetime.fromtimestamp(epoch_ms / 1000, UTC).isoformat(timespec="milliseconds")
 
 
 # -- what comes out ---------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class FleetBag:
-    """One bag's result as a station published it, and when and how the host received it."""
-
-    group_id: str
-    edge_node_id: str
-    journal: str  # the station journal's id: with the sequence, names the bag for good
-    sequence: int
-    status: str  # ok, rejected or failed
-    reason: str  # empty when ok
-    length_mm: float | None
-    width_mm: float | None
-    height_mm: float | None
-    volume_l: float | None
-    length_uncertainty_mm: float | None
-    width_uncertainty_mm: float | None
-    height_uncertainty_mm: float | None
-    cycle_time_ms: int | None
-    finished_at_ms: int  # epoch ms: when the result became final in the station's journal
-    received_ms: int  # epoch ms: when the host received this copy
-    historical: bool  # sent from the station's store-and-forward, not live
-    bd_seq: int | None  # the birth it came in
-
-    @property
-    def key(self) -> tuple[str, str, str, int]:
-        return (self.group_id, self.edge_node_id, self.journal, self.sequence)
-
-    def result(self) -> tuple[object, ...]:
-        """What every copy of the bag must agree on (`RESULT_FIELDS`)."""
-        return tuple(getattr(self, f) for f in RESULT_FIELDS)
-
-    def as_json(self) -> dict[str, str | int | float | bool | None]:
-        """The bag as one flat object (the CSV columns, `BAG_COLUMNS`, in order)."""
-        return {
-            "group_id": self.group_id,
-            "edge_node_id": self.edge_node_id,
-            "journal": self.journal,
-            "sequence": self.sequence,
-            "status": self.status,
-            "reason": self.reason,
-            "length_mm": self.length_mm,
-            "width_mm": self.width_mm,
-            "height_mm": self.height_mm,
-            "volume_l": self.volume_l,
-            "length_uncertainty_mm": self.length_uncertainty_mm,
-            "width_uncertainty_mm": self.width_uncertainty_mm,
-            "height_uncertainty_mm": self.height_uncertainty_mm,
-            "cycle_time_ms": self.cycle_time_ms,
-            "finished_at": iso_ms(self.finished_at_ms),
-            "finished_at_ms": self.finished_at_ms,
-            "received_ms": self.received_ms,
-            "historical": self.historical,
-            "bd_seq": self.bd_seq,
-        }
-
-
-#: The result of a bag: status, reason, dimensions and their uncertainties.
-RESULT_FIELDS: tuple[str, ...] = (
-    "status",
-    "reason",
-    "length_mm",
-    "width_mm",
-    "height_mm",
-    "volume_l",
-    "length_uncertainty_mm",
-    "width_uncertainty_mm",
-    "height_uncertainty_mm",
-)
-
-BAG_COLUMNS: tuple[str, ...] = (
-    "group_id",
-    "edge_node_id",
-    "journal",
-    "sequence",
-    "status",
-    "reason",
-    "length_mm",
-    "width_mm",
-    "height_mm",
-    "volume_l",
-    "length_uncertainty_mm",
-    "width_uncertainty_mm",
-    "height_uncertainty_mm",
-    "cycle_time_ms",
-    "finished_at",
-    "finished_at_ms",
-    "received_ms",
-    "historical",
-    "bd_seq",
-)
 
 
 @dataclass(frozen=True)
@@ -253,39 +158,8 @@ class _Node:
         return {"group_id": self.group_id, "edge_node_id": self.edge_node_id}
 
 
-#: The station's node aliases (`edge.fleet.metrics`: published, never reused).  A bag from a node whose
-#: birth this host has not seen (queued for it by the broker while it was away, or sent after a birth
-#: it missed) is read with these; everything else waits for the rebirth the host asks for.
-PUBLISHED_ALIASES: Mapping[int, str] = {d.alias: d.name for d in m.NODE_METRICS}
-
 #: Node metrics the host keeps as the station's current values.
 _STATION_NAMES = frozenset(d.name for d in (*m.STATUS_METRICS, *m.COUNTER_METRICS, m.STATE, m.MODE))
-
-
-class _BadBag(ValueError):
-    pass
-
-
-def _int(v: Value, what: str, *, optional: bool = False) -> int | None:
-    if v is None and optional:
-        return None
-    if not isinstance(v, int) or isinstance(v, bool):
-        raise _BadBag(f"{what} is {v!r}, not an integer")
-    return v
-
-
-def _float(v: Value, what: str) -> float | None:
-    if v is None:
-        return None
-    if not isinstance(v, int | float) or isinstance(v, bool):
-        raise _BadBag(f"{what} is {v!r}, not a number")
-    return float(v)
-
-
-def _str(v: Value, what: str) -> str:
-    if not isinstance(v, str):
-        raise _BadBag(f"{what} is {v!r}, not a string")
-    return v
 
 
 # -- the machine ------------------------------------------------------------------------------------
@@ -497,48 +371,17 @@ class FleetHost:
     def _bag(
         self, node: _Node, t: Topic, p: Payload, named: Mapping[str, Metric], received_ms: int
     ) -> list[Action]:
-        def value(d: m.MetricDef) -> Value:
-            x = named.get(d.name)
-            return None if x is None else x.value
-
-        seq_metric = named[m.BAG_SEQUENCE.name]
         try:
-            sequence = _int(value(m.BAG_SEQUENCE), "Bag/Sequence")
-            assert sequence is not None
-            if not 0 <= sequence <= _MAX_INT64:
-                raise _BadBag(f"Bag/Sequence {sequence} is out of range")
-            journal = value(m.BAG_JOURNAL)
-            if journal is None:
-                journal = node.values.get(m.JOURNAL.name)  # the birth's Properties/Journal
-            journal = _str(journal, "Bag/Journal")
-            if not journal:
-                raise _BadBag("Bag/Journal is empty")
-            status = _str(value(m.BAG_STATUS), "Bag/Status")
-            reason = value(m.BAG_REASON)
-            finished = value(m.BAG_FINISHED)
-            if finished is None:
-                finished = seq_metric.timestamp_ms if seq_metric.timestamp_ms is not None else p.timestamp_ms
-            bag = FleetBag(
+            bag = bag_from_metrics(
+                named,
                 group_id=node.group_id,
                 edge_node_id=node.edge_node_id,
-                journal=journal,
-                sequence=sequence,
-                status=status,
-                reason="" if reason is None else _str(reason, "Bag/Reason"),
-                length_mm=_float(value(m.BAG_LENGTH), "Bag/Length"),
-                width_mm=_float(value(m.BAG_WIDTH), "Bag/Width"),
-                height_mm=_float(value(m.BAG_HEIGHT), "Bag/Height"),
-                volume_l=_float(value(m.BAG_VOLUME), "Bag/Volume"),
-                length_uncertainty_mm=_float(value(m.BAG_LENGTH_SIGMA), "Bag/Length Uncertainty"),
-                width_uncertainty_mm=_float(value(m.BAG_WIDTH_SIGMA), "Bag/Width Uncertainty"),
-                height_uncertainty_mm=_float(value(m.BAG_HEIGHT_SIGMA), "Bag/Height Uncertainty"),
-                cycle_time_ms=_int(value(m.BAG_CYCLE), "Bag/Cycle Time", optional=True),
-                finished_at_ms=_int(finished, "Bag/Finished At") or 0,
-                received_ms=received_ms,
-                historical=seq_metric.is_historical,
+                birth_journal=node.values.get(m.JOURNAL.name),
                 bd_seq=node.bd_seq,
+                payload_timestamp_ms=p.timestamp_ms,
+                received_ms=received_ms,
             )
-        except _BadBag as exc:
+        except BadBag as exc:
             return self._error(node, "fleet_bad_bag", topic=str(t), error=str(exc))
         self.bags += 1
         if bag.key in node.recent:
@@ -618,15 +461,12 @@ class FleetHost:
 
 
 __all__ = [
-    "BAG_COLUMNS",
-    "PUBLISHED_ALIASES",
-    "RESULT_FIELDS",
     "Action",
     "FleetBag",
     "FleetHost",
     "Log",
+    "NodeKey",
     "NodeRow",
     "RecordBag",
     "RequestRebirth",
-    "iso_ms",
 ]

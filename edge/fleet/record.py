@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import TextIO
 
 from edge.errors import EdgeError
-from edge.fleet.host import BAG_COLUMNS, RESULT_FIELDS, FleetBag
+from edge.fleet.bags import BAG_COLUMNS, RESULT_FIELDS, FleetBag
 from edge.log import get_logger
 from edge.storage import open_durable, transaction
 

@@ -29,8 +29,9 @@ from dataclasses import asdict, dataclass
 
 import aiomqtt
 
+from edge.fleet.bags import FleetBag
 from edge.fleet.config import BrokerSettings
-from edge.fleet.host import Action, FleetBag, FleetHost, Log, NodeKey, RecordBag, RequestRebirth
+from edge.fleet.host import Action, FleetHost, Log, NodeKey, RecordBag, RequestRebirth
 from edge.fleet.metrics import REBIRTH
 from edge.fleet.mqtt import MqttError, open_client
 from edge.fleet.payload import Metric, Payload, encode

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from edge.fleet import metrics as m
-from edge.fleet.host import Action, FleetBag, FleetHost, Log, RecordBag, RequestRebirth
+from edge.fleet.bags import FleetBag
+from edge.fleet.host import Action, FleetHost, Log, RecordBag, RequestRebirth
 from edge.fleet.payload import DataType, Metric, Payload, encode
 from edge.fleet.topics import HostState, MessageType, state_topic
 from edge.packml import State

@@ -13,7 +13,7 @@ import pytest
 import structlog
 from structlog.testing import capture_logs
 
-from edge.fleet.host import BAG_COLUMNS, FleetBag
+from edge.fleet.bags import BAG_COLUMNS, FleetBag
 from edge.fleet.record import FleetRecord, FleetRecordError
 from tests.fleet.sparkplug_node import GROUP, JOURNAL, NODE, T0_MS
 

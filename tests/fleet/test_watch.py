@@ -19,8 +19,9 @@ from pathlib import Path
 import aiomqtt
 import pytest
 
+from edge.fleet.bags import FleetBag
 from edge.fleet.config import parse_broker
-from edge.fleet.host import FleetBag, FleetHost
+from edge.fleet.host import FleetHost
 from edge.fleet.mosquitto import Mosquitto
 from edge.fleet.payload import decode
 from edge.fleet.record import FleetRecord, FleetRecordError
