@@ -81,15 +81,27 @@ async def _line(node: Any, journal: Any, index: int, count: int, bags: int, rate
         await asyncio.sleep(1.0 / rate_hz)
 
 
-async def _stations(broker_url: str, workdir: str, count: int, bags: int, rate_hz: float) -> dict[str, Any]:
-    """The child process's work: the stations online, their bags made and forwarded; what was sent."""
+async def _stations(
+    broker_url: str, workdir: str, count: int, bags: int, rate_hz: float, backlog: int
+) -> dict[str, Any]:
+    """The child process's work: ``backlog`` results journalled per station before its link starts
+    (store-and-forward: drained as historical), then the stations online, their bags made and
+    forwarded; what was sent."""
+    from edge.results import BagResult, ResultStatus
+
     nodes, journals = await _open_stations(broker_url, workdir, count)
+    held = BagResult(ResultStatus.OK, length_mm=500.0, width_mm=300.0, height_mm=150.0, cycle_time_ms=12000)
+    for j in journals:
+        for _ in range(backlog):
+            await j.finalise(await j.record_arrival("bench"), held)
+    t_link = time.monotonic()
     tasks = [asyncio.ensure_future(n.run()) for n in nodes]
-    deadline = time.monotonic() + 30
-    while not all(n.link_status()["state"] == "online" for n in nodes):
+    deadline = time.monotonic() + 30 + backlog * count / 100
+    while not all(n.link_status()["state"] == "online" and n.backlog == 0 for n in nodes):
         if time.monotonic() > deadline:
-            raise EdgeError("bench: the stations did not come online within 30 s (is the host up?)")
-        await asyncio.sleep(0.05)
+            raise EdgeError("bench: the stations did not come online and drain in time (is the host up?)")
+        await asyncio.sleep(0.01)
+    drain_s = time.monotonic() - t_link
     cpu0, t0 = _cpu_s(), time.monotonic()
     await asyncio.gather(
         *(_line(n, j, i, count, bags, rate_hz) for i, (n, j) in enumerate(zip(nodes, journals, strict=True)))
@@ -105,7 +117,7 @@ async def _stations(broker_url: str, workdir: str, count: int, bags: int, rate_h
     }
     for j in journals:
         await j.aclose()
-    return {"cpu_s": cpu, "wall_s": wall, "sent": sent}
+    return {"cpu_s": cpu, "wall_s": wall, "sent": sent, "drain_s": drain_s}
 
 
 def _proc_cpu_s(pid: int | None) -> float | None:
@@ -125,13 +137,13 @@ def _cpu_s() -> float:
 
 
 def _station_process(
-    broker_url: str, workdir: str, stations: int, bags: int, rate_hz: float, out: Any
+    broker_url: str, workdir: str, stations: int, bags: int, rate_hz: float, backlog: int, out: Any
 ) -> None:
     from edge.log import configure_logging
 
     configure_logging("error", "json")
     try:
-        out.put(asyncio.run(_stations(broker_url, workdir, stations, bags, rate_hz)))
+        out.put(asyncio.run(_stations(broker_url, workdir, stations, bags, rate_hz, backlog)))
     except Exception as exc:
         out.put({"error": f"{type(exc).__name__}: {exc}"})
 
@@ -147,10 +159,16 @@ def _host(broker_url: str, record: FleetRecord, latencies: list[float]) -> Fleet
 
 
 def bench_fleet(
-    *, stations: int, bags: int, rate_hz: float = 1.0, broker_url: str | None = None, timeout_s: float = 600.0
+    *,
+    stations: int,
+    bags: int,
+    rate_hz: float = 1.0,
+    backlog: int = 0,
+    broker_url: str | None = None,
+    timeout_s: float = 600.0,
 ) -> dict[str, Any]:
-    if stations < 1 or bags < 1 or not rate_hz > 0:
-        raise EdgeError("--stations and --bags must be >= 1 and --rate > 0")
+    if stations < 1 or bags < 1 or not rate_hz > 0 or backlog < 0:
+        raise EdgeError("--stations and --bags must be >= 1, --rate > 0 and --backlog >= 0")
     work = Path(tempfile.mkdtemp(prefix="edge-bench-fleet-"))
     broker = None
     if broker_url is None:
@@ -159,7 +177,7 @@ def bench_fleet(
         broker_url = broker.url
     pid = broker.pid if broker is not None else None
     try:
-        return asyncio.run(_run(work, broker_url, stations, bags, rate_hz, timeout_s, pid))
+        return asyncio.run(_run(work, broker_url, stations, bags, rate_hz, backlog, timeout_s, pid))
     finally:
         if broker is not None:
             broker.stop()
@@ -197,8 +215,8 @@ async def _wait_stations(proc: Any, queue: Any, watch: FleetWatch, latencies: li
     return out
 
 
-async def _run(work: Path, broker_url: str, stations: int, bags: int, rate_hz: float, timeout_s: float,
-               broker_pid: int | None = None) -> dict[str, Any]:  # fmt: skip
+async def _run(work: Path, broker_url: str, stations: int, bags: int, rate_hz: float, backlog: int,
+               timeout_s: float, broker_pid: int | None = None) -> dict[str, Any]:  # fmt: skip
     record = FleetRecord(work / "fleet.sqlite")
     latencies: list[float] = []
     watch = _host(broker_url, record, latencies)
@@ -206,7 +224,7 @@ async def _run(work: Path, broker_url: str, stations: int, bags: int, rate_hz: f
     await asyncio.wait_for(watch.online.wait(), 15)
     ctx = multiprocessing.get_context("spawn")
     queue = ctx.Queue()
-    args = (broker_url, str(work / "stations"), stations, bags, rate_hz, queue)
+    args = (broker_url, str(work / "stations"), stations, bags, rate_hz, backlog, queue)
     proc = ctx.Process(target=_station_process, args=args, daemon=True)
     host_cpu0, broker_cpu0, t_start = _cpu_s(), _proc_cpu_s(broker_pid), time.monotonic()
     proc.start()
@@ -241,6 +259,9 @@ async def _run(work: Path, broker_url: str, stations: int, bags: int, rate_hz: f
         "broker_cpu_percent": None
         if broker_cpu0 is None or broker_cpu1 is None
         else round(100.0 * (broker_cpu1 - broker_cpu0) / (window.t_last - t_start), 1),
+        "backlog_per_station": backlog,
+        "backlog_drain_s": round(out["drain_s"], 2),
+        "backlog_drained_per_s": round(backlog * stations / out["drain_s"], 1) if backlog else None,
         "wall_s": round(wall, 1),
     }
 

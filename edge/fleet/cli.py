@@ -331,6 +331,10 @@ def bench_fleet(
     stations: Annotated[int, typer.Option("--stations", help="Simulated stations (edge nodes).", min=1)] = 10,
     bags: Annotated[int, typer.Option("--bags", help="Bags per station.", min=1)] = 20,
     rate: Annotated[float, typer.Option("--rate", help="Bags per second per station.")] = 1.0,
+    backlog: Annotated[
+        int,
+        typer.Option("--backlog", help="Results each station holds before its link starts (drained).", min=0),
+    ] = 0,
     broker: Annotated[
         str | None,
         typer.Option("--broker", help="Use this broker (default: a Mosquitto started for the run)."),
@@ -346,7 +350,7 @@ def bench_fleet(
     if not rate > 0:
         raise _fail(f"--rate {rate}: must be > 0")
     try:
-        out = run_bench(stations=stations, bags=bags, rate_hz=rate, broker_url=broker)
+        out = run_bench(stations=stations, bags=bags, rate_hz=rate, backlog=backlog, broker_url=broker)
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     typer.echo(json.dumps(out) if as_json else "\n".join(f"{k}: {v}" for k, v in out.items()))
