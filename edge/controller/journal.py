@@ -430,7 +430,10 @@ class Journal:
     async def finalise(self, sequence: int, result: BagResult) -> Record:
         rec = await self._run(self.db.finalise, sequence, result)
         for listener in list(self._final_listeners):
-            listener(rec)
+            try:
+                listener(rec)
+            except Exception:  # the record is final whatever a listener does; its bug is logged
+                log.exception("journal_listener_failed", sequence=sequence)
         return rec
 
     def on_final(self, listener: Callable[[Record], None]) -> None:

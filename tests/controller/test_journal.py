@@ -16,8 +16,10 @@ from edge.controller.journal import (
     HISTORY_KEYS,
     MIGRATIONS,
     SCHEMA_VERSION,
+    Journal,
     JournalDb,
     JournalError,
+    Record,
     wire_sequence,
 )
 from edge.controller.publisher import to_result
@@ -506,3 +508,20 @@ def test_a_schema_2_journal_is_migrated_and_forwards_its_history(tmp_path: Path)
     assert _schema(path) == "3" and [r.sequence for r in db.unforwarded(10)] == [1]
     assert len(db.journal_id) == 16
     db.close()
+
+
+@pytest.mark.anyio
+async def test_a_listener_that_fails_does_not_undo_the_final_record(tmp_path: Path) -> None:
+    journal = Journal(tmp_path / "j.sqlite3")
+    await journal.open()
+    seen = []
+
+    def broken(rec: Record) -> None:
+        raise RuntimeError("a bug in a listener")
+
+    journal.on_final(broken)
+    journal.on_final(lambda rec: seen.append(rec.sequence))
+    seq = await journal.record_arrival()
+    rec = await journal.finalise(seq, OK_Q)
+    assert rec.final and seen == [seq], "the next listener still hears of it"
+    await journal.aclose()
