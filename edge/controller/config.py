@@ -26,6 +26,15 @@ class CycleSection(Section):
     measure_worker: Literal["process", "thread"] = Field(
         "process", description="Where the measurement runs: a worker process (default) or a thread"
     )
+    worker_threads: int | None = Field(
+        None,
+        ge=1,
+        le=64,
+        description="OpenMP/BLAS threads of the worker process (default: the cores less one, at least 1)",
+    )
+    worker_nice: int = Field(
+        10, ge=0, le=19, description="How much lower than the station the worker process runs (nice)"
+    )
     measure_timeout_s: float = Field(
         60.0, gt=0, le=600, json_schema_extra=unit("s"), description="A measurement longer than this fails"
     )

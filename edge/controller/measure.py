@@ -21,7 +21,7 @@ import multiprocessing
 import os
 import time
 from collections import deque
-from collections.abc import Awaitable
+from collections.abc import Awaitable, Iterator
 from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Literal
 
@@ -83,13 +83,45 @@ def die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def _init_worker(cfg: StationConfig, parent_pid: int | None = None) -> None:
+#: The thread pools the worker's libraries size from the environment: OpenMP (Open3D), OpenBLAS and
+#: MKL (numpy), and OpenCV's own.
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
+
+
+def worker_threads(configured: int | None) -> int:
+    """The worker's thread count: as configured, else one less than the cores (at least 1), so the
+    station's event loop always has a core of its own."""
+    return configured if configured is not None else max(1, (os.cpu_count() or 1) - 1)
+
+
+@contextlib.contextmanager
+def _thread_limits(kind: str, configured: int | None) -> Iterator[None]:
+    """The worker-thread environment while a worker process is spawned (the station's own untouched)."""
+    if kind != "process":
+        yield
+        return
+    saved = {k: os.environ.get(k) for k in THREAD_ENV}
+    os.environ.update(dict.fromkeys(THREAD_ENV, str(worker_threads(configured))))
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _init_worker(cfg: StationConfig, parent_pid: int | None = None, nice: int = 0) -> None:
     global _worker_settings, _worker_roi, _worker_error
     from edge.log import configure_logging
     from edge.vision.roi import make_roi
 
     if parent_pid is not None:
         die_with_parent(parent_pid)
+    if nice:
+        with contextlib.suppress(OSError, AttributeError):
+            os.nice(nice)  # below the station's shell: the PLC's Modbus never waits for a measurement
 
     configure_logging("warning", "json")  # the station logs the outcome; the worker stays quiet
     _worker_settings, _worker_roi, _worker_error = measure_settings(cfg), None, None
@@ -215,14 +247,21 @@ class MeasureWorker:
             # spawn, not fork: the parent runs an event loop and library threads a fork would copy.
             ctx = multiprocessing.get_context("spawn")
             self._pool = concurrent.futures.ProcessPoolExecutor(
-                max_workers=1, mp_context=ctx, initializer=_init_worker, initargs=(self.cfg, os.getpid())
+                max_workers=1,
+                mp_context=ctx,
+                initializer=_init_worker,
+                initargs=(self.cfg, os.getpid(), self.cfg.cycle.worker_nice),
             )
         else:
             _init_worker(self.cfg)
             self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="measure")
         loop = asyncio.get_running_loop()
         try:
-            await loop.run_in_executor(self._pool, _warm)
+            # The worker is spawned at this first call, with its thread limits in its environment
+            # (OpenBLAS and OpenMP read them once, at import, before any initializer could).
+            with _thread_limits(self.kind, self.cfg.cycle.worker_threads):
+                warm = loop.run_in_executor(self._pool, _warm)
+            await warm
         except EdgeError:
             await self.aclose()
             raise

@@ -181,3 +181,46 @@ def test_the_worker_process_dies_with_a_station_killed_minus_9() -> None:
         assert not _alive(worker), "a killed station left its measurement worker running"
     finally:
         station.kill()
+
+
+_SHOW_WORKER = """
+import asyncio, os
+from edge.config import StationConfig
+from edge.controller.measure import MeasureWorker
+
+async def main():
+    cfg = StationConfig.model_validate({"cycle": {"worker_threads": 1, "worker_nice": 7}})
+    worker = MeasureWorker(cfg, "process")
+    await worker.start()
+    pid = next(iter(worker._pool._processes))
+    env = dict(e.split("=", 1) for e in open(f"/proc/{pid}/environ").read().split("\\0") if "=" in e)
+    print(env.get("OMP_NUM_THREADS"), env.get("OPENBLAS_NUM_THREADS"), os.getpriority(os.PRIO_PROCESS, pid)
+          - os.getpriority(os.PRIO_PROCESS, 0), os.environ.get("OMP_NUM_THREADS"))
+    await worker.aclose()
+
+if __name__ == "__main__":
+    asyncio.run(main())
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="reads /proc")
+def test_the_worker_process_runs_below_the_station_with_bounded_threads(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    script = tmp_path / "show_worker.py"
+    script.write_text(_SHOW_WORKER)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    omp, blas, nicer, station_omp = out.stdout.split()
+    assert (omp, blas, nicer) == ("1", "1", "7"), "OpenMP/BLAS threads bounded, niced below the station"
+    assert station_omp == "None", "the station's own environment is left as it was"
+
+
+def test_the_worker_leaves_the_station_a_core() -> None:
+    import os
+
+    from edge.controller.measure import worker_threads
+
+    assert worker_threads(3) == 3
+    assert worker_threads(None) == max(1, (os.cpu_count() or 1) - 1)
