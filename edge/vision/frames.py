@@ -106,11 +106,17 @@ def deproject(
         mask[:] = False
     v, u = np.nonzero(mask)
     z = d[v, u].astype(np.float64)
-    cam = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=1)
-    world = transform_points(camera_to_world, cam)
+    x = (u - intr.cx) * z / intr.fx
+    y = (v - intr.cy) * z / intr.fy
+    m = np.asarray(camera_to_world, dtype=np.float64)
     if belt_step > 1:
-        keep = (np.abs(world[:, 2]) > belt_band_m) | ((u % belt_step == 0) & (v % belt_step == 0))
-        u, v, cam, world = u[keep], v[keep], cam[keep], world[keep]
+        # The world height first, to drop the redundant belt pixels before the rest is computed
+        # (each value is computed as `transform_points` would: the same points, bit for bit).
+        zw = x * m[2, 0] + y * m[2, 1] + z * m[2, 2] + m[2, 3]
+        keep = (np.abs(zw) > belt_band_m) | ((u % belt_step == 0) & (v % belt_step == 0))
+        u, v, x, y, z = u[keep], v[keep], x[keep], y[keep], z[keep]
+    cam = np.stack([x, y, z], axis=1)
+    world = transform_points(m, cam)
     return ViewPoints(
         angle_deg=frame.angle_deg,
         cam=cam,

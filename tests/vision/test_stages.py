@@ -132,6 +132,22 @@ def test_deproject_keeps_only_roi_pixels() -> None:
     assert deproject(frame(d), INTR, np.eye(4), [], 0.15, 2.5).cam.shape == (0, 3)
 
 
+def test_belt_thinning_keeps_every_bag_point_and_every_nth_belt_pixel_bit_for_bit() -> None:
+    # A belt at z = 0 (0.6 m below the camera) with a box on it: the thinned view is exactly the
+    # full view's bag points plus its belt points on the every-3rd-pixel grid, values unchanged.
+    d = np.full((48, 64), 0.6, np.float32)
+    d[15:30, 20:40] = 0.45
+    pose = rig_camera_to_world(0.0, 0.6, 0.0)
+    box = [PixelBox(0, 0, 64, 48)]
+    full = deproject(frame(d), INTR, pose, box, 0.15, 2.5, belt_step=1, belt_band_m=0.025)
+    thin = deproject(frame(d), INTR, pose, box, 0.15, 2.5, belt_step=3, belt_band_m=0.025)
+    keep = (np.abs(full.world[:, 2]) > 0.025) | ((full.u % 3 == 0) & (full.v % 3 == 0))
+    assert 0 < keep.sum() < len(keep)
+    for name in ("cam", "world", "u", "v"):
+        assert np.array_equal(getattr(thin, name), getattr(full, name)[keep]), name
+    np.testing.assert_array_equal(full.world, transform_points(pose, full.cam))
+
+
 def test_geometric_roi_covers_the_station_and_clips_to_the_image() -> None:
     roi = GeometricRoi(0.2, 0.15, 0.2)
     box = roi.boxes(np.zeros((48, 64), np.float32), INTR, rig_camera_to_world(0.0, 0.6, 0.0))[0]
