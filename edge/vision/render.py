@@ -11,6 +11,14 @@ def colorize_depth(
     depth_m: NDArray[np.floating], near_m: float = 0.2, far_m: float = 1.6
 ) -> NDArray[np.uint8]:
     """Map depth to a JET-like RGB image (near = red, far = blue); no data is black.  Returns H×W×3 RGB."""
+    return np.ascontiguousarray(colorize_depth_bgr(depth_m, near_m, far_m)[:, :, ::-1])
+
+
+def colorize_depth_bgr(
+    depth_m: NDArray[np.floating], near_m: float = 0.2, far_m: float = 1.6
+) -> NDArray[np.uint8]:
+    """`colorize_depth` in OpenCV's BGR order, without the copy that reverses it (the detector
+    reverses the channels on its small input instead: the same pixels, a twelfth of the work)."""
     if depth_m.ndim != 2:
         raise ValueError(f"depth must be a 2-D array, got shape {depth_m.shape}")
     if not far_m > near_m:
@@ -20,4 +28,4 @@ def colorize_depth(
     gray = (scaled * 255.0).astype(np.uint8)
     bgr = cv2.applyColorMap(gray, cv2.COLORMAP_JET)
     bgr[~valid] = 0
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+    return np.asarray(bgr, np.uint8)

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from edge.vision.render import colorize_depth
+from edge.vision.render import colorize_depth_bgr
 
 CLASSES: tuple[str, ...] = ("bag", "bag_partial")
 INPUT_SIZE_PX = 352
@@ -113,13 +113,23 @@ def rgb_to_input(
     rgb: NDArray[np.uint8], size_px: int = INPUT_SIZE_PX, aspect: tuple[int, int] = TRAINING_ASPECT
 ) -> NDArray[np.float32]:
     """The square network input for an H×W×3 RGB render (`letterbox_rgb`), scaled to 0..1, as 1×3×S×S."""
-    resized = letterbox_rgb(rgb, size_px, aspect)
-    chw = resized.transpose(2, 0, 1).astype(np.float32) * np.float32(1.0 / 255.0)
-    return np.ascontiguousarray(chw[None])
+    return _to_tensor(letterbox_rgb(rgb, size_px, aspect), reverse_channels=False)
+
+
+def _to_tensor(image: NDArray[np.uint8], *, reverse_channels: bool) -> NDArray[np.float32]:
+    """S×S×3 uint8 as the 1×3×S×S float input in 0..1, made contiguous in the one conversion."""
+    hwc = image[:, :, ::-1] if reverse_channels else image
+    chw = hwc.transpose(2, 0, 1).astype(np.float32, order="C")
+    chw *= np.float32(1.0 / 255.0)
+    return chw[None]
 
 
 def depth_to_input(
     depth_m: NDArray[np.floating], size_px: int = INPUT_SIZE_PX, aspect: tuple[int, int] = TRAINING_ASPECT
 ) -> NDArray[np.float32]:
-    """The detector's input for a depth image: the station's colour render, letterboxed (rgb_to_input)."""
-    return rgb_to_input(colorize_depth(depth_m), size_px, aspect)
+    """The detector's input for a depth image: the station's colour render, letterboxed (rgb_to_input).
+
+    Rendered in BGR and letterboxed and resized as it is, the channels reversed on the small image:
+    padding and area resizing treat each channel alike, so this is `rgb_to_input(colorize_depth(d))`
+    value for value, without a full-size copy."""
+    return _to_tensor(letterbox_rgb(colorize_depth_bgr(depth_m), size_px, aspect), reverse_channels=True)
