@@ -48,6 +48,12 @@ say "system packages"
 export DEBIAN_FRONTEND=noninteractive
 apt-get update -qq
 apt-get install -y -qq python3 python3-venv python3-dev libusb-1.0-0 udev mbpoll ca-certificates
+# Open3D's aarch64 wheel is not the x86-64 CPU-only build: it links libGL, libEGL and libX11 (its
+# renderer) and libgfortran (its bundled BLAS/LAPACK). Without them `import open3d` fails on the Pi
+# (deploy/syslibs.sh says the same; deploy/test-arm64.sh checks it on arm64).
+if [ "$(uname -m)" = aarch64 ]; then
+    apt-get install -y -qq libgfortran5 libgl1 libegl1 libx11-6
+fi
 
 say "user edge (groups gpio, plugdev)"
 for g in gpio plugdev; do
@@ -72,6 +78,9 @@ if [ "$SRC" != "$PREFIX/src" ]; then
     rm -rf "$PREFIX/src/.venv" "$PREFIX/src/.git"
 fi
 "$PY" -m pip install -q --upgrade "$PREFIX/src"
+# A wheel that installs but cannot load a system library fails only here, not at pip time.
+"$PY" -c 'import open3d, onnxruntime, cv2' || {
+    echo "install.sh: the package installed, but open3d/onnxruntime/cv2 do not import (above)" >&2; exit 1; }
 # Technicians type `edge ...`; it finds /etc/edge/edge.toml by itself.
 ln -sf "$VENV/bin/edge" /usr/local/bin/edge
 
