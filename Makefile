@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint typecheck check syslibs testlibs clean
+.PHONY: install demo test test-arm64 lint typecheck check syslibs testlibs clean
 
 install: $(STAMP)
 
@@ -29,6 +29,12 @@ demo: $(STAMP) testlibs
 
 test: $(STAMP) testlibs
 	$(PY) -m pytest
+
+# Issue 16: install and run the station on arm64, in a Debian 12 arm64 root under qemu-user emulation
+# (root needed; slow: docs/deployment.md). X86_VENV measures the same captures here, to compare.
+X86_VENV ?= $(VENV)
+test-arm64:
+	bash deploy/test-arm64.sh --x86-venv "$(X86_VENV)"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check edge tests
