@@ -31,10 +31,12 @@ test: $(STAMP) testlibs
 	$(PY) -m pytest
 
 # Issue 16: install and run the station on arm64, in a Debian 12 arm64 root under qemu-user emulation
-# (root needed; slow: docs/deployment.md). X86_VENV measures the same captures here, to compare.
+# (root needed; slow: docs/deployment.md). X86_VENV measures the same captures here, to compare;
+# ARM64_FLAGS=--rebuild starts again from an empty root.
 X86_VENV ?= $(VENV)
+ARM64_FLAGS ?=
 test-arm64:
-	bash deploy/test-arm64.sh --x86-venv "$(X86_VENV)"
+	bash deploy/test-arm64.sh --x86-venv "$(X86_VENV)" $(ARM64_FLAGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check edge tests
