@@ -38,7 +38,9 @@ def _pipeline_in_worker(runs: int, seed: int, cfg: StationConfig) -> dict[str, A
     import os
 
     from edge.controller.heap import keep_freed_heap
+    from edge.log import configure_logging
 
+    configure_logging("warning", "json")  # as the worker: quiet, and on stderr, not in the --json output
     keep_freed_heap()  # as the worker does (`edge.controller.measure`)
     out = bench_pipeline(runs, seed, cfg)
     out["worker_threads"] = int(os.environ["OMP_NUM_THREADS"])  # as the worker's libraries saw it
@@ -53,11 +55,14 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
     spec = random_scene(rng, cut=False)
     capture = simulate_capture(spec, rng)
     settings = measure_settings(cfg)
-    measure_capture(capture, settings)  # warm-up: imports, allocator, caches
+    from edge.vision.roi import make_roi
+
+    roi = make_roi(settings.vision)  # loaded once, as the worker holds it
+    measure_capture(capture, settings, roi)  # warm-up: imports, allocator, caches
     per_stage: dict[str, list[float]] = {}
     for _ in range(runs):
         t0, c0 = time.perf_counter(), time.process_time()
-        m = measure_capture(capture, settings)
+        m = measure_capture(capture, settings, roi)
         wall = (time.perf_counter() - t0) * 1000.0
         per_stage.setdefault("cpu", []).append((time.process_time() - c0) * 1000.0)
         for k, v in m.timings_ms.items():

@@ -181,3 +181,17 @@ def test_bench_pipeline_runs_as_the_worker_with_its_threads_bounded_and_counts_c
     assert s["worker_threads"] == 1 and s["status"] == "ok"  # the worker's libraries saw one thread
     assert s["median_ms_cpu"] > 0
     assert os.environ["OMP_NUM_THREADS"] == "7"  # the bench's own environment is restored
+
+
+def test_bench_pipeline_json_on_stdout_is_only_json_though_its_worker_is_another_process() -> None:
+    # The worker is spawned: its log lines reach the real stdout, which no CliRunner captures.
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "edge", "bench", "pipeline", "--runs", "1", "--json"],
+        capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert doc["status"] == "ok" and doc["runs"] == 1
