@@ -15,6 +15,7 @@ from typing import Any, Literal
 import structlog
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
+from edge import config_relations as relations
 from edge.calibration.store import calibration_dir, calibration_updates
 from edge.config_base import Section
 from edge.controller.config import CycleSection, JournalSection, SimStationSection
@@ -71,6 +72,19 @@ class StationConfig(Section):
         check_one_owner(self.gpio_pins())
         return self
 
+    @model_validator(mode="after")
+    def _sections_agree(self) -> StationConfig:
+        wrong = [
+            *relations.vision_relations(self.vision),
+            *relations.range_relations(self.vision, self.rig),
+            *relations.rig_relations(self.rig, self.motion),
+            *relations.safety_relations(self.safety, self.modbus, self.sim.plc_poll_s),
+            *relations.port_relations(self.modbus, self.opcua, self.motion),
+        ]
+        if wrong:
+            raise ValueError("\n".join(wrong))  # one line each in `format_validation_error`
+        return self
+
     def gpio_pins(self) -> list[tuple[str, int | str]]:
         """Every Pi pin this config claims, as (config key, pin)."""
         return self.gpio.claimed_pins() + self.safety.claimed_pins() + self.motion.claimed_pins()
@@ -119,6 +133,14 @@ def format_validation_error(exc: ValidationError, source: str, model: type[BaseM
     lines = [f"{source}: invalid configuration"]
     for err in exc.errors():
         loc = tuple(err["loc"])
+        if err["type"] == "value_error" and "\n" in err["msg"]:  # several relations broken at once
+            where = ".".join(str(p) for p in loc)
+            text = err["msg"].removeprefix("Value error, ")
+            lines.extend(f"  {where + ' : ' if where else ''}{line}" for line in text.splitlines())
+            continue
+        if err["type"] == "value_error" and not loc:  # a relation between sections names its keys
+            lines.append(f"  {err['msg'].removeprefix('Value error, ')}")
+            continue
         path = ".".join(str(p) for p in loc) or "(top level)"
         u, rng = _field_meta(model, loc)
         parts = [f"  {path}"]

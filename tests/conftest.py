@@ -6,12 +6,25 @@ from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
 
+from collections.abc import Iterator
+
 import numpy as np
+import pytest
+import structlog
 
 from edge.vision.capture import Capture
 from edge.vision.sim import SceneSpec, random_scene, scene_truth, shape_for, simulate_capture
 
 FIXTURES = Path(__file__).parent / "fixtures"
+
+
+@pytest.fixture(autouse=True)
+def _structlog_as_it_was() -> Iterator[None]:
+    """Each test starts from structlog's defaults: a CLI command run in a test configures logging for
+    the process (e.g. at level warning), and `structlog.testing.capture_logs` in a later test would
+    then miss its info lines."""
+    yield
+    structlog.reset_defaults()
 
 
 @lru_cache(maxsize=32)

@@ -154,8 +154,6 @@ class SparkplugSection(Section):
             raise ValueError(str(exc)) from None
         if self.ca_file is not None and not self.broker.startswith("mqtts://"):
             raise ValueError("ca_file is given, but the broker URL is not mqtts://")
-        if self.reconnect_initial_s > self.reconnect_max_s:
-            raise ValueError("reconnect_initial_s is longer than reconnect_max_s")
         return self
 
 

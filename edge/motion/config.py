@@ -17,6 +17,30 @@ from edge.motion.registry import AxisDriverSpec, driver_table
 from edge.typing import PinName
 
 
+def check_homing(
+    u: str,
+    soft_min: float,
+    soft_max: float,
+    switch: float,
+    direction: int,
+    search: float,
+    stall_s: float,
+    poll_s: float,
+) -> None:
+    """An axis's homing and stall keys agree: the search reaches the switch from the far soft limit, and
+    the stall window spans more than one poll.  Raises ValueError naming the keys."""
+    far = soft_max if direction < 0 else soft_min
+    if search < abs(switch - far):
+        raise ValueError(
+            f"homing_search_{u} {search:g} {u} does not reach home_switch_{u} {switch:g} {u} from the far "
+            f"soft limit {far:g} {u} ({abs(switch - far):g} {u} away)"
+        )
+    if not stall_s > poll_s:
+        raise ValueError(
+            f"stall_window_s {stall_s:g} s must exceed poll_s {poll_s:g} s (a stall is seen between polls)"
+        )
+
+
 class RailSection(Section):
     """The rail angle axis (0 deg = camera straight above the belt)."""
 
@@ -49,15 +73,16 @@ class RailSection(Section):
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
-        if not self.soft_min_deg < self.soft_max_deg:
-            raise ValueError(
-                f"soft_min_deg {self.soft_min_deg} must be below soft_max_deg {self.soft_max_deg}"
-            )
+        # soft_min_deg < soft_max_deg: every min/max pair is checked by `Section`
         if not self.soft_min_deg <= self.park_deg <= self.soft_max_deg:
             raise ValueError(
                 f"park_deg {self.park_deg} is outside the soft limits "
                 f"{self.soft_min_deg}..{self.soft_max_deg}"
             )
+        check_homing(
+            "deg", self.soft_min_deg, self.soft_max_deg, self.home_switch_deg, self.home_direction,
+            self.homing_search_deg, self.stall_window_s, self.poll_s,
+        )  # fmt: skip
         return self
 
     def tuning(self) -> AxisTuning:
@@ -108,12 +133,15 @@ class LiftSection(Section):
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
-        if not self.soft_min_mm < self.soft_max_mm:
-            raise ValueError(f"soft_min_mm {self.soft_min_mm} must be below soft_max_mm {self.soft_max_mm}")
+        # soft_min_mm < soft_max_mm: every min/max pair is checked by `Section`
         if not self.soft_min_mm <= self.park_mm <= self.soft_max_mm:
             raise ValueError(
                 f"park_mm {self.park_mm} is outside the soft limits {self.soft_min_mm}..{self.soft_max_mm}"
             )
+        check_homing(
+            "mm", self.soft_min_mm, self.soft_max_mm, self.home_switch_mm, self.home_direction,
+            self.homing_search_mm, self.stall_window_s, self.poll_s,
+        )  # fmt: skip
         return self
 
     def tuning(self) -> AxisTuning:

@@ -56,7 +56,10 @@ def test_a_bad_broker_url_is_named(url: str, message: str) -> None:
         ({"ca_file": "/x.pem"}, "ca_file is given, but the broker URL is not mqtts://"),
         ({"password": "a", "password_file": "/p", "username": "u"}, "password or password_file, not both"),
         ({"password_file": "/p"}, "password_file is given without a username"),
-        ({"reconnect_initial_s": 20.0, "reconnect_max_s": 5.0}, "reconnect_initial_s is longer"),
+        (
+            {"reconnect_initial_s": 20.0, "reconnect_max_s": 5.0},
+            "reconnect_initial_s 20 s must not exceed reconnect_max_s 5 s",
+        ),
         ({"unknown": 1}, "Extra inputs are not permitted"),
     ],
 )

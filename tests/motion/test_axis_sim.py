@@ -206,7 +206,10 @@ def test_lost_home_reference_latches_and_unhomes() -> None:
 
 def test_homing_fails_when_the_switch_is_out_of_reach() -> None:
     async def scenario(clock: VirtualClock) -> None:
-        axis, sim = sim_rail(clock, rail=RailSection(homing_search_deg=20.0))
+        # `edge config check` refuses a search this short for this switch; the axis must still fault
+        # when the switch is not found where the config says (moved, broken), so the check is skipped
+        short = RailSection.model_construct(**{**RailSection().model_dump(), "homing_search_deg": 20.0})
+        axis, sim = sim_rail(clock, rail=short)
         with pytest.raises(AxisFault) as info:
             await axis.home()
         assert info.value.code is FaultCode.AXIS_HOMING_FAILED

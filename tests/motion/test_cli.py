@@ -36,7 +36,9 @@ def test_motion_demo_refuses_bad_input(tmp_path: Path) -> None:
     assert result.exit_code == 2
     assert "error: --time-scale -1.0: must be a number >= 0" in result.stderr
     cfg = tmp_path / "plc.toml"
-    cfg.write_text('[motion]\ndriver = "plc-axis"\n', encoding="utf-8")
+    cfg.write_text(
+        '[motion]\ndriver = "plc-axis"\n[motion.plc_axis]\nhost = "192.0.2.10"\n', encoding="utf-8"
+    )
     result = runner.invoke(app, ["motion", "demo", "--config", str(cfg)])
     assert result.exit_code == 2
     assert "motion demo runs the simulated rig only; the config says driver = 'plc-axis'" in result.stderr

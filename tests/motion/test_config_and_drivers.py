@@ -34,7 +34,7 @@ from tests.motion.helpers import ScriptedGate
         ({"rail": {"soft_max_deg": 200}}, "(allowed: [-180, 180])"),
         (
             {"rail": {"soft_min_deg": 10, "soft_max_deg": -10}},
-            "soft_min_deg 10.0 must be below soft_max_deg -10.0",
+            "soft_min_deg 10 deg must be below soft_max_deg -10 deg",
         ),
         (
             {"rail": {"park_deg": 95, "soft_max_deg": 90}},
@@ -49,7 +49,7 @@ from tests.motion.helpers import ScriptedGate
         ({"rail": {"bypass_limits": True}}, "motion.rail.bypass_limits is not a known key"),
         (
             {"lift": {"enabled": True, "soft_min_mm": 100, "soft_max_mm": 50}},
-            "soft_min_mm 100.0 must be below",
+            "soft_min_mm 100 mm must be below soft_max_mm 50 mm",
         ),
         (
             {"driver": "gpio-stepper", "lift": {"enabled": True}},
