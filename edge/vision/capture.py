@@ -22,6 +22,14 @@ from edge.vision.pose import Mat4, rigid_problem
 FORMAT = "edge-capture/1"
 MANIFEST = "capture.json"
 
+#: What a capture may hold, checked from its manifest and the images' headers before any image is
+#: decoded: a rig takes at most 9 views, and a 9-view 1280×960 capture is ~45 MB as float depth.
+MAX_FRAMES = 32
+MAX_MANIFEST_BYTES = 1 << 20
+MAX_IMAGE_SIDE_PX = 4096
+MAX_CAPTURE_BYTES = 256 << 20  # decoded: float32 depth and RGB colour, every frame
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -111,6 +119,33 @@ def parse_intrinsics(raw: Any, src: str) -> Intrinsics:
     )
 
 
+def png_size(path: Path) -> tuple[int, int, int]:
+    """(width, height, file bytes) of a PNG from its header, without decoding it.
+
+    Raises `CaptureError` naming the file when it is missing, not a PNG, or larger than any image a
+    capture may hold (`MAX_IMAGE_SIDE_PX`): a small file can declare a huge image."""
+    try:
+        size = path.stat().st_size
+        with path.open("rb") as f:
+            head = f.read(24)
+    except FileNotFoundError:
+        raise CaptureError(f"{path}: image not found") from None
+    except OSError as exc:
+        raise CaptureError(f"{path}: cannot read image ({exc.strerror})") from None
+    if len(head) < 24 or head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise CaptureError(f"{path}: not a readable PNG (corrupt or another format)")
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if not (1 <= width <= MAX_IMAGE_SIDE_PX and 1 <= height <= MAX_IMAGE_SIDE_PX):
+        raise CaptureError(
+            f"{path}: image is {width}×{height}; a capture's images are at most "
+            f"{MAX_IMAGE_SIDE_PX}×{MAX_IMAGE_SIDE_PX}"
+        )
+    # Deflate cannot grow 16-bit pixels much: a file far larger than its pixels is not a depth image.
+    if size > 2 * width * height * 4 + (1 << 20):
+        raise CaptureError(f"{path}: {size} bytes is far more than a {width}×{height} image needs")
+    return width, height, size
+
+
 def decode_depth_png(path: Path, intr: Intrinsics) -> NDArray[np.uint16]:
     """A 16-bit single-channel depth PNG of the intrinsics' size, as integer units.
 
@@ -118,6 +153,11 @@ def decode_depth_png(path: Path, intr: Intrinsics) -> NDArray[np.uint16]:
     """
     if not path.is_file():
         raise CaptureError(f"{path}: depth image not found")
+    if path.stat().st_size == 0:
+        raise CaptureError(f"{path}: depth image is empty")
+    width, height, _ = png_size(path)
+    if (height, width) != (intr.height, intr.width):
+        raise CaptureError(f"{path}: depth is {width}×{height}, intrinsics say {intr.width}×{intr.height}")
     data = np.fromfile(path, dtype=np.uint8)
     if data.size == 0:
         raise CaptureError(f"{path}: depth image is empty")
@@ -150,9 +190,19 @@ def _parse_pose(raw: Any, where: str) -> Mat4:
     return m
 
 
-def read_capture(directory: str | Path) -> Capture:
-    """Read and validate a capture directory."""
-    d = Path(directory)
+@dataclass(frozen=True)
+class _FrameEntry:
+    """One frame of a manifest, checked, its images not yet decoded."""
+
+    angle_deg: float
+    depth: str
+    pose: Mat4 | None
+    timestamp: float | None
+    color: str | None
+    decoded_bytes: int
+
+
+def _load_manifest(d: Path) -> tuple[Path, dict[str, Any]]:
     if not d.exists():
         raise CaptureError(f"{d}: capture directory not found")
     if not d.is_dir():
@@ -160,6 +210,10 @@ def read_capture(directory: str | Path) -> Capture:
     manifest = d / MANIFEST
     if not manifest.is_file():
         raise CaptureError(f"{manifest}: missing (an edge-capture/1 directory needs capture.json)")
+    if manifest.stat().st_size > MAX_MANIFEST_BYTES:
+        raise CaptureError(
+            f"{manifest}: {manifest.stat().st_size} bytes; a manifest is at most {MAX_MANIFEST_BYTES} bytes"
+        )
     try:
         doc = json.loads(manifest.read_text(encoding="utf-8"))
     except UnicodeDecodeError:
@@ -173,39 +227,85 @@ def read_capture(directory: str | Path) -> Capture:
     fmt = doc.get("format")
     if fmt != FORMAT:
         raise CaptureError(f"{manifest}: unknown format {fmt!r} (this reader understands {FORMAT!r})")
+    return manifest, doc
+
+
+def _image_name(value: Any, where: str) -> str:
+    if not isinstance(value, str) or not value or Path(value).is_absolute() or ".." in Path(value).parts:
+        raise CaptureError(f"{where} must be a relative file name inside the capture, got {value!r}")
+    return value
+
+
+def _frame_entry(fr: Any, where: str, d: Path, intr: Intrinsics, seen_angles: set[float]) -> _FrameEntry:
+    """A manifest frame checked, and its images' headers read: nothing is decoded yet."""
+    if not isinstance(fr, dict):
+        raise CaptureError(f"{where} must be an object")
+    angle = _num(fr.get("angle_deg"), f"{where}.angle_deg")
+    if not -90.0 <= angle <= 90.0:
+        raise CaptureError(f"{where}.angle_deg {angle} is outside -90..90")
+    if angle in seen_angles:
+        raise CaptureError(f"{where}.angle_deg {angle} appears twice")
+    seen_angles.add(angle)
+    name = _image_name(fr.get("depth"), f"{where}.depth")
+    if not (d / name).is_file():
+        raise CaptureError(f"{d / name}: depth image not found")
+    if (d / name).stat().st_size:  # an empty file is named when it is decoded
+        width, height, _ = png_size(d / name)
+        if (height, width) != (intr.height, intr.width):
+            raise CaptureError(
+                f"{d / name}: depth is {width}×{height}, intrinsics say {intr.width}×{intr.height}"
+            )
+    decoded = intr.width * intr.height * 4
+    color = fr.get("color") if isinstance(fr.get("color"), str) else None
+    if color is not None:
+        cw, ch, _ = png_size(d / _image_name(color, f"{where}.color"))
+        decoded += cw * ch * 3
+    pose = _parse_pose(fr["camera_to_world"], where) if fr.get("camera_to_world") is not None else None
+    ts = fr.get("timestamp")
+    timestamp = _num(ts, f"{where}.timestamp") if ts is not None else None
+    return _FrameEntry(angle, name, pose, timestamp, color, decoded)
+
+
+def read_capture(directory: str | Path) -> Capture:
+    """Read and validate a capture directory.
+
+    The manifest, every frame entry and every image's header are checked first, against the limits
+    (`MAX_FRAMES`, `MAX_IMAGE_SIDE_PX`, `MAX_CAPTURE_BYTES`); only then are the images decoded, one
+    frame at a time.  A capture that would not fit is refused before it takes any memory."""
+    d = Path(directory)
+    manifest, doc = _load_manifest(d)
     intr = parse_intrinsics(doc.get("intrinsics"), str(manifest))
     depth_scale = _num(doc.get("depth_scale", 0.001), f"{manifest}: depth_scale", positive=True)
     frames_raw = doc.get("frames")
     if not isinstance(frames_raw, list) or not frames_raw:
         raise CaptureError(f"{manifest}: 'frames' must be a non-empty list")
-    frames: list[CaptureFrame] = []
-    seen_angles: set[float] = set()
-    for i, fr in enumerate(frames_raw):
-        where = f"{manifest}: frames[{i}]"
-        if not isinstance(fr, dict):
-            raise CaptureError(f"{where} must be an object")
-        angle = _num(fr.get("angle_deg"), f"{where}.angle_deg")
-        if not -90.0 <= angle <= 90.0:
-            raise CaptureError(f"{where}.angle_deg {angle} is outside -90..90")
-        if angle in seen_angles:
-            raise CaptureError(f"{where}.angle_deg {angle} appears twice")
-        seen_angles.add(angle)
-        name = fr.get("depth")
-        if not isinstance(name, str) or not name or Path(name).is_absolute() or ".." in Path(name).parts:
-            raise CaptureError(f"{where}.depth must be a relative file name inside the capture, got {name!r}")
-        depth = _read_depth_png(d / name, intr, depth_scale)
-        pose = _parse_pose(fr["camera_to_world"], where) if fr.get("camera_to_world") is not None else None
-        ts = fr.get("timestamp")
-        timestamp = _num(ts, f"{where}.timestamp") if ts is not None else None
-        color = None
-        if isinstance(fr.get("color"), str):
-            cimg = cv2.imread(str(d / fr["color"]), cv2.IMREAD_COLOR)
-            if cimg is None:
-                raise CaptureError(f"{d / fr['color']}: colour image missing or unreadable")
-            color = np.ascontiguousarray(cimg[:, :, ::-1]).astype(np.uint8)
-        frames.append(CaptureFrame(angle, depth, pose, timestamp, color, name))
+    if len(frames_raw) > MAX_FRAMES:
+        raise CaptureError(
+            f"{manifest}: lists {len(frames_raw)} frames; a capture holds at most {MAX_FRAMES} "
+            f"(a rig takes at most 9 views)"
+        )
+    seen: set[float] = set()
+    entries = [_frame_entry(fr, f"{manifest}: frames[{i}]", d, intr, seen) for i, fr in enumerate(frames_raw)]
+    total = sum(e.decoded_bytes for e in entries)
+    if total > MAX_CAPTURE_BYTES:
+        raise CaptureError(
+            f"{manifest}: its {len(entries)} frames of {intr.width}×{intr.height} would take "
+            f"{total / 2**20:.0f} MiB decoded; a capture is at most {MAX_CAPTURE_BYTES / 2**20:.0f} MiB"
+        )
+    frames = [_decode_frame(d, e, intr, depth_scale) for e in entries]
     extra = {k: v for k, v in doc.items() if k not in ("format", "intrinsics", "depth_scale", "frames")}
     return Capture(intrinsics=intr, frames=frames, depth_scale=depth_scale, path=d, extra=extra)
+
+
+def _decode_frame(d: Path, e: _FrameEntry, intr: Intrinsics, depth_scale: float) -> CaptureFrame:
+    depth = _read_depth_png(d / e.depth, intr, depth_scale)
+    color = None
+    if e.color is not None:
+        cimg = cv2.imread(str(d / e.color), cv2.IMREAD_COLOR)
+        if cimg is None:
+            raise CaptureError(f"{d / e.color}: colour image missing or unreadable")
+        color = np.ascontiguousarray(cimg[:, :, ::-1]).astype(np.uint8)
+    return CaptureFrame(e.angle_deg, depth, e.pose, e.timestamp, color, e.depth)
 
 
 def depth_to_png_units(depth_m: NDArray[np.floating], depth_scale: float) -> NDArray[np.uint16]:
