@@ -75,6 +75,7 @@ def _register_subcommands() -> None:
     # Imported here so `edge --help` stays fast and each room owns its own commands.
     from edge.calibration import cli as calibration_cli
     from edge.controller import cli as controller_cli
+    from edge.controller import journal_cli
     from edge.fieldbus import cli as fieldbus_cli
     from edge.fleet import cli as fleet_cli
     from edge.maintenance import cli as maintenance_cli
@@ -91,6 +92,7 @@ def _register_subcommands() -> None:
     calibration_cli.register(app, bench_app)
     maintenance_cli.register(app, capture_app)
     controller_cli.register(app, bench_app)
+    journal_cli.register(app)
     fleet_cli.register(app, bench_app)
 
 

@@ -8,6 +8,9 @@ Rules (each one a test in tests/controller/test_journal.py):
   during that bag's cycle), so every bag that arrived ends with exactly one final record.
 * Sequence numbers come from an AUTOINCREMENT key: they only grow, also across restarts and even
   if rows were deleted.  The PLC sees them modulo 65535 (`wire_sequence`; 0 means "no result").
+  The last one given out is also kept beside the journal (`edge.controller.sequence_mark`): an
+  emptied or deleted journal is refused at open, a new one continues the sequence
+  (`edge journal init`), and a restored older copy continues after the mark.
 * A result is final in the journal (committed with ``synchronous=FULL``) before it is published;
   results not yet acknowledged are published again, oldest first, after a restart.
 * Each result records when the MQTT broker took it (``forwarded_at``, schema 3), for the
@@ -45,6 +48,7 @@ from edge.controller.record import (
     record_from_row,
     wire_sequence,
 )
+from edge.controller.sequence_mark import SequenceMark, check_not_lost, note_sequence, read_mark
 from edge.log import get_logger
 from edge.results import BagResult, Quality, ReasonCode, ResultStatus
 from edge.storage import open_durable, transaction
@@ -104,8 +108,14 @@ def _now() -> str:
 class JournalDb:
     """The synchronous journal; use from one thread at a time."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, new: bool = False, continue_from: int = 0) -> None:
+        """Open the journal at ``path``, creating it when there is none yet.
+
+        A journal that was lost (an empty file, or none beside its sequence mark) is refused unless
+        ``new`` (`edge journal init`); sequences then continue after the mark's, or after
+        ``continue_from`` if that is higher (`edge.controller.sequence_mark`)."""
         self.path = Path(path)
+        mark = read_mark(self.path) if new else check_not_lost(self.path)
         self._db = open_durable(self.path, JournalError, "journal", kind="journal database")
         try:
             with self._tx():
@@ -124,6 +134,8 @@ class JournalDb:
                     "INSERT OR IGNORE INTO meta VALUES ('journal_id', ?)", (uuid.uuid4().hex[:16],)
                 )
             self._db.execute("PRAGMA quick_check").fetchone()
+            self._id = self.journal_id
+            self._continue_after(max(mark.last_sequence if mark else 0, continue_from), expected=new)
         except sqlite3.DatabaseError as exc:
             self._db.close()
             raise JournalError(f"{self.path}: not a usable journal database ({exc})") from None
@@ -133,6 +145,19 @@ class JournalDb:
 
     def __repr__(self) -> str:
         return f"<JournalDb {self.path}>"
+
+    def _continue_after(self, floor: int, expected: bool) -> None:
+        """Let the next sequence be above ``floor`` (a sequence mark ahead of this journal: a restored
+        copy, or a journal started anew), so that no sequence is given out twice."""
+        last = self.last_sequence()
+        if floor <= last:
+            return
+        with self._tx():
+            self._db.execute("DELETE FROM sqlite_sequence WHERE name='results'")
+            self._db.execute("INSERT INTO sqlite_sequence (name, seq) VALUES ('results', ?)", (floor,))
+        (log.info if expected else log.warning)(
+            "journal_sequence_advanced", path=str(self.path), last_in_journal=last, next_sequence=floor + 1
+        )
 
     def _migrate(self, found: str) -> None:
         """Bring a journal of an older schema up to `SCHEMA_VERSION` (inside the opening transaction,
@@ -166,7 +191,11 @@ class JournalDb:
         with self._write("record the arrival"), self._tx():
             cur = self._db.execute("INSERT INTO results (arrived_at, source) VALUES (?, ?)", (_now(), source))
             assert cur.lastrowid is not None
-            return int(cur.lastrowid)
+            sequence = int(cur.lastrowid)
+        note_sequence(
+            self.path, SequenceMark(sequence, self._id)
+        )  # after the commit: the journal is the record
+        return sequence
 
     def finalise(self, sequence: int, result: BagResult) -> Record:
         """Make the bag's record final with its result; a second final record for the same bag is
