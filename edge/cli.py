@@ -21,7 +21,6 @@ app = typer.Typer(
     help="Grain-bag dimensioning station: capture, measure, publish to the PLC and SCADA.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
-    add_completion=False,
 )
 config_app = typer.Typer(help="Inspect and validate configuration.", no_args_is_help=True)
 app.add_typer(config_app, name="config")

@@ -54,11 +54,19 @@ def _setup(config: Path | None, state_dir: Path | None) -> tuple[StationConfig, 
     return cfg, state_dir if state_dir is not None else Path(cfg.station.state_dir)
 
 
+RESTART_HINT = (
+    "the running station applies it only after a restart: sudo systemctl restart edge "
+    "(`edge status` shows a calibration newer on disk until then)"
+)
+
+
 def _emit(as_json: bool, doc: dict[str, Any], lines: list[str]) -> None:
+    """Print a calibration's outcome; a saved one also says that the station needs a restart (the
+    controller folds calibration into its config at start only: see docs/calibration.md)."""
     if as_json:
-        typer.echo(json.dumps(doc))
+        typer.echo(json.dumps({**doc, "restart_needed": True}))
     else:
-        for line in lines:
+        for line in [*lines, RESTART_HINT]:
             typer.echo(line)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 
 from edge.clock import Clock
 from edge.controller.sequencer import CycleSequencer
@@ -24,6 +25,7 @@ from edge.packml import (
     MoveKind,
     PackMLMachine,
     State,
+    Transition,
     Work,
     check_move,
     on_work_failed,
@@ -40,6 +42,14 @@ async def trip_rig(rig: Rig, why: str) -> None:
             await axis.trip(FaultCode.NONE, why)
         except Exception as exc:  # every axis gets its stop even if one fails
             log.error("rig_stop_failed", axis=axis.name, error=str(exc))
+
+
+@dataclass(frozen=True)
+class WorkFailed:
+    """An acting state whose work failed (and so aborted), and why."""
+
+    state: State
+    reason: str
 
 
 class PackMLRunner:
@@ -61,6 +71,8 @@ class PackMLRunner:
         self.clock = clock
         self._commands: asyncio.Queue[tuple[Command, str]] = asyncio.Queue()
         self.acting: asyncio.Task[None] | None = None
+        self.last_failure: WorkFailed | None = None  # the last acting state whose work failed
+        self._why = ""
 
     def __repr__(self) -> str:
         return f"<PackMLRunner {self.machine!r} queued={self._commands.qsize()}>"
@@ -76,15 +88,29 @@ class PackMLRunner:
 
     def apply(self, cmd: Command, source: str) -> bool:
         """Apply ``cmd`` now and start the work of the state it leads to; returns whether it was legal."""
+        try:
+            self.command(cmd, source)
+        except IllegalCommand:
+            return False
+        return True
+
+    def command(self, cmd: Command, source: str) -> Transition:
+        """`apply`, raising the machine's `IllegalCommand` (logged) when ``cmd`` is not legal."""
         before = self.machine.state
         try:
             tr = self.machine.command(cmd)
         except IllegalCommand as exc:
             log.warning("command_refused", command=cmd.name, source=source, reason=str(exc))
-            return False
+            raise
         log.info("packml_state", state=tr.target.name, previous=before.name, command=cmd.name, source=source)
         self._enter(tr.target)
-        return True
+        return tr
+
+    async def settle(self) -> State:
+        """Wait until no acting state's work runs (the machine waits, or runs Execute's cycle)."""
+        while (task := self.acting) is not None and not task.done():
+            await asyncio.wait({task})  # never cancels the work, even if this wait is cancelled
+        return self.machine.state
 
     def _enter(self, state: State) -> None:
         work = ACTING_WORK.get(state)
@@ -101,15 +127,19 @@ class PackMLRunner:
             previous.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await previous
+        self._why = "its work did not complete"
         try:
             done = await work()
         except asyncio.CancelledError:
             raise
         except Exception as exc:
-            log.error("packml_work_failed", state=state.name, error=f"{type(exc).__name__}: {exc}")
+            self._why = f"{type(exc).__name__}: {exc}"
+            log.error("packml_work_failed", state=state.name, error=self._why)
             done = False
         if self.machine.state is not state:
             return
+        if not done:
+            self.last_failure = WorkFailed(state, self._why)
         if done:
             tr = self.machine.state_complete()
             log.info("packml_state", state=tr.target.name, previous=state.name, command="StateComplete")
@@ -137,6 +167,7 @@ class PackMLRunner:
             await self.supervisor.reset()
         except MotionRefused as exc:
             log.warning("reset_refused", reason=str(exc))
+            self._why = str(exc)
             return False
         check_move(self.machine.mode, self.machine.state, MoveKind.HOME)
         log.info("homing_for_reset")
@@ -159,6 +190,7 @@ class PackMLRunner:
             await self.supervisor.reset()
         except MotionRefused as exc:
             log.warning("clear_refused", reason=str(exc))
+            self._why = str(exc)
             return False
         return True
 
@@ -168,4 +200,4 @@ class PackMLRunner:
         return True
 
 
-__all__ = ["PackMLRunner", "trip_rig"]
+__all__ = ["PackMLRunner", "WorkFailed", "trip_rig"]

@@ -52,7 +52,8 @@ def run(
         bool,
         typer.Option(
             "--fleet",
-            help="Sim: also run a Mosquitto and the fleet's primary host, [sparkplug] on (needs mosquitto).",
+            help="Sim: also run a Mosquitto and the fleet's primary host, \\[sparkplug] on "
+            "(needs mosquitto).",
         ),
     ] = False,
 ) -> None:
@@ -306,28 +307,51 @@ def parse_since(text: str) -> datetime:
     return dt if dt.tzinfo is not None else dt.replace(tzinfo=UTC)
 
 
-def _print_history(path: Path, records: list[Record]) -> None:
-    """`edge history`'s table."""
-    from rich.console import Console
-    from rich.table import Table
+EVIDENCE_LETTERS: dict[Evidence, str] = {
+    Evidence.NONE: "-",
+    Evidence.SEEN_FACE: "F",
+    Evidence.FREE_SPACE: "f",
+    Evidence.MODEL: "M",
+}
+HISTORY_WIDTH = 80
+_HISTORY_ROW = "{:>5} {:<8} {:<22} {:<14} {:<11} {:<5} {:>4} {:<3}"
 
-    t = Table(title=f"journal {path} ({len(records)} records)")
-    cols = ("seq", "arrived (UTC)", "status", "reason", "L mm", "W mm", "H mm", "evidence L/W/H", "cycle s")
-    for col in (*cols, "acked"):
-        t.add_column(col)
+
+def _history_result(status: str, reason: str | None) -> str:
+    short = {"failed": "fail", "rejected": "rej"}.get(status, status)
+    return short if not reason or reason == "none" else f"{short} {reason}"[:22]
+
+
+def history_lines(path: Path, records: list[Record]) -> list[str]:
+    """`edge history`'s table in at most 80 columns: the day once, then each bag's time, result,
+    size rounded to the mm, 1-sigma uncertainties, evidence letters, cycle time and acknowledge."""
+    out = [f"journal {path} ({len(records)} records)"]
+    head = _HISTORY_ROW.format("seq", "UTC", "result", "L×W×H mm", "±1σ mm", "evid", "s", "ack")
+    out.append(head.rstrip())
+    day = None
     for r in records:
         j = r.as_json()
-        t.add_row(
-            str(r.sequence),
-            r.arrived_at[:23],
-            j["status"],
-            r.reason or "",
-            *dimension_cells((r.length_mm, r.width_mm, r.height_mm), r.quality),
-            evidence_cell(r.quality),
+        if r.arrived_at[:10] != day:
+            day = r.arrived_at[:10]
+            out.append(f"{'':>5} {day}")
+        dims = (r.length_mm, r.width_mm, r.height_mm)
+        size = "×".join(f"{v:.0f}" for v in dims) if all(v is not None for v in dims) else ""
+        sigma = "" if r.quality is None else "/".join(f"{q.uncertainty_mm:.1f}" for _, q in r.quality)
+        ev = "" if r.quality is None else "/".join(EVIDENCE_LETTERS[q.evidence] for _, q in r.quality)
+        row = _HISTORY_ROW.format(
+            r.sequence,
+            r.arrived_at[11:19],
+            _history_result(j["status"], r.reason),
+            size,
+            sigma[:11],
+            ev,
             f"{(r.cycle_time_ms or 0) / 1000:.1f}",
             "yes" if r.acked else "no",
         )
-    Console().print(t)
+        out.append(row.rstrip())
+    if records:
+        out.append("evidence: F seen face, f free space, M model, - none; all fields: --json, --csv")
+    return out
 
 
 def history(
@@ -341,7 +365,7 @@ def history(
     ] = None,
     config: Annotated[Path | None, typer.Option("--config", "-c", help="Station TOML config.")] = None,
 ) -> None:
-    """Print the result journal."""
+    """Print the result journal (80 columns; --json and --csv hold every field)."""
     from edge.config import load_config
     from edge.controller.journal import HISTORY_KEYS, JournalDb
 
@@ -371,7 +395,8 @@ def history(
         for r in records:
             w.writerow(r.as_row())
         return
-    _print_history(path, records)
+    for line in history_lines(path, records):
+        typer.echo(line)
 
 
 def bench_modbus(

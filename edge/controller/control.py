@@ -23,7 +23,7 @@ class MaintenanceApi(Protocol):
 
     async def capture(self, out_dir: str | Path) -> Path: ...
 
-    async def reset(self) -> str | None: ...
+    async def command(self, name: str) -> dict[str, Any]: ...
 
     def set_unit_mode(self, mode: str) -> None: ...
 
@@ -49,8 +49,8 @@ class StationControl:
     async def capture(self, out_dir: str) -> str:
         return str(await self.api.capture(out_dir))
 
-    async def reset(self) -> None:
-        await self.api.reset()
+    async def command(self, command: str) -> dict[str, Any]:
+        return await self.api.command(command)
 
     async def set_unit_mode(self, mode: str) -> None:
         self.api.set_unit_mode(mode)

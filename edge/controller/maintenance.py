@@ -1,9 +1,11 @@
 """The station's maintenance API: what the technician's CLI calls (`edge status|home|jog|capture|
-reset|unit-mode`, through `edge.controller.control`).
+unit-mode` and the PackML commands `edge clear|reset|start|...`, through `edge.controller.control`).
 
 Anything that moves the rig needs unit mode Maintenance, an idle rig and the interlocks, on top of
 the rules the axes and the supervisor enforce anyway; `maintenance_refusal` is that decision, pure.
-Every refusal is a `StationError` whose message the CLI shows as it is.
+A PackML command goes through `PackMLRunner.command`, the path a Modbus or OPC UA command takes,
+with the same rules.  Every refusal is a `StationError` whose message the CLI shows as it is (the
+CLI adds no prefix of its own), with a hint from `edge.controller.recovery`.
 """
 
 from __future__ import annotations
@@ -14,14 +16,26 @@ from collections.abc import AsyncIterator, Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from edge.controller.acting import PackMLRunner
 from edge.controller.cycle import CycleRunner
 from edge.controller.errors import StationError
+from edge.controller.recovery import command_hint, mode_change_hint, move_hint, recovery_hint
 from edge.controller.sequencer import describe_missing
 from edge.controller.views import ViewCapture
 from edge.log import get_logger
-from edge.motion.errors import MotionError, MotionRefused, MoveRejected
+from edge.motion.errors import MotionError, MoveRejected
 from edge.motion.rig import Rig
-from edge.packml import IllegalModeChange, IllegalMove, MoveKind, PackMLMachine, State, UnitMode, check_move
+from edge.packml import (
+    Command,
+    IllegalCommand,
+    IllegalModeChange,
+    IllegalMove,
+    MoveKind,
+    PackMLMachine,
+    State,
+    UnitMode,
+    check_move,
+)
 from edge.safety.interlock import Permissive
 from edge.safety.supervisor import SafetySupervisor
 from edge.vision.camera.base import CameraError
@@ -37,21 +51,41 @@ def maintenance_refusal(
     *,
     busy: bool,
     missing: Callable[[], Sequence[tuple[Permissive, str]]],
-) -> str | None:
-    """Why a maintenance move of ``kind`` may not run now, or ``None`` (``missing``: the interlocks
-    the move lacks, asked last)."""
+) -> StationError | None:
+    """Why a maintenance move of ``kind`` may not run now, with what to do next, or ``None``
+    (``missing``: the interlocks the move lacks, asked last)."""
+    retry = f"`edge {kind.value}`"
     if mode is not UnitMode.MAINTENANCE:
-        return f"{kind.value} needs unit mode Maintenance (the station is in {mode.name.title()})"
+        return StationError(
+            f"{kind.value} needs unit mode Maintenance (the station is in {mode.name.title()})",
+            move_hint(state, mode, kind),
+        )
     if busy:
-        return f"{kind.value} refused: the rig is busy"
+        return StationError(
+            f"{kind.value} refused: the rig is busy",
+            f"wait for the move or bag under way (`edge status`: cycle phase), then run {retry} again",
+        )
     try:
         check_move(mode, state, kind)
     except IllegalMove as exc:
-        return str(exc)
+        return StationError(str(exc), move_hint(state, mode, kind))
     open_now = missing()
     if open_now:
-        return f"{kind.value} refused: {describe_missing(open_now)}"
+        names = ", ".join(p.value for p, _ in open_now)
+        return StationError(
+            f"{kind.value} refused: {describe_missing(open_now)}",
+            f"make {names} hold (`edge status`: permissives), then run {retry} again",
+        )
     return None
+
+
+def parse_command(name: str) -> Command:
+    """A PackML command by name (any case); raises `StationError` naming the known ones."""
+    try:
+        return Command[name.upper()]
+    except KeyError:
+        known = ", ".join(c.name.lower() for c in Command)
+        raise StationError(f"{name!r} is not a PackML command (known: {known})") from None
 
 
 def parse_unit_mode(mode: UnitMode | int | str) -> UnitMode | int:
@@ -71,6 +105,7 @@ class StationMaintenance:
         self,
         *,
         machine: PackMLMachine,
+        packml: PackMLRunner,
         cycle: CycleRunner,
         supervisor: SafetySupervisor,
         rig: Rig,
@@ -78,12 +113,15 @@ class StationMaintenance:
         park_deg: float,
         link: Callable[[], dict[str, Any]] | None = None,
         loop: Callable[[], dict[str, Any]] | None = None,
+        about: Callable[[], dict[str, Any]] | None = None,
     ) -> None:
-        self.machine, self.cycle, self.supervisor = machine, cycle, supervisor
+        self.machine, self.packml, self.cycle, self.supervisor = machine, packml, cycle, supervisor
+        self._about = about  # the PLC link, version, uptime, calibration (`edge.controller.about`)
         self._link = link  # the Sparkplug link's status, when [sparkplug] is on
         self._loop = loop  # the event loop's lag (`edge.controller.loop_lag`)
         self.rig, self.views, self.park_deg = rig, views, park_deg
         self._busy = False
+        self._job: dict[str, str] = {}  # the maintenance move under way and its step, for `edge status`
 
     def __repr__(self) -> str:
         return f"<StationMaintenance {self.machine.mode.name} busy={self._busy}>"
@@ -117,6 +155,9 @@ class StationMaintenance:
             "unacknowledged": self.cycle.publisher.pending,
             "sparkplug": {"state": "disabled"} if self._link is None else self._link(),
             "loop": {} if self._loop is None else self._loop(),
+            "maintenance": dict(self._job),
+            "next": recovery_hint(self.machine.state, self.machine.mode),
+            **({} if self._about is None else self._about()),
         }
 
     def set_unit_mode(self, mode: UnitMode | int | str) -> None:
@@ -126,16 +167,33 @@ class StationMaintenance:
         try:
             self.machine.set_mode(new)
         except IllegalModeChange as exc:
-            raise StationError(str(exc)) from None
+            hint = None
+            if not isinstance(new, int) or new in set(UnitMode):
+                hint = mode_change_hint(self.machine.state, before, UnitMode(new))
+            raise StationError(str(exc), hint) from None
         log.info("unit_mode", mode=self.machine.mode.name, previous=before.name)
 
-    async def reset(self) -> str | None:
-        """The explicit fault reset (never moves); returns the fault it cleared, if any."""
+    async def command(self, name: str) -> dict[str, Any]:
+        """Send PackML command ``name`` as the PLC would (`PackMLRunner.command`: same rules, same
+        work) and wait until its acting state has ended; returns where the station went.  A command
+        whose work fails aborts, as from the PLC; that is a `StationError` too."""
+        cmd = parse_command(name)
+        before, mode = self.machine.state, self.machine.mode
+        self.packml.last_failure = None
         try:
-            cleared = await self.supervisor.reset()
-        except MotionRefused as exc:
-            raise StationError(str(exc)) from None
-        return None if cleared is None else cleared.describe()
+            self.packml.command(cmd, "cli")
+        except IllegalCommand as exc:
+            raise StationError(str(exc), command_hint(before, mode, cmd)) from None
+        state = await self.packml.settle()
+        failed = self.packml.last_failure
+        if failed is not None:
+            raise StationError(
+                f"{cmd.name.lower()}: {failed.state.name.title()} failed ({failed.reason}); "
+                f"the station is in {state.name.title()}",
+                f"remove the cause; then {command_hint(state, self.machine.mode, cmd)}",
+            )
+        log.info("cli_command_done", command=cmd.name, previous=before.name, state=state.name)
+        return {"command": cmd.name.title(), "from": before.name.title(), "state": state.name.title()}
 
     @contextlib.asynccontextmanager
     async def _moving(self, kind: MoveKind) -> AsyncIterator[None]:
@@ -148,38 +206,54 @@ class StationMaintenance:
             missing=lambda: sup.interlock.missing(sup.snapshot(), kind),
         )
         if refusal is not None:
-            raise StationError(refusal)
+            raise refusal
         self._busy = True
+        self._job = {"job": kind.value, "step": "starting"}
         try:
             yield
         except (MotionError, MoveRejected) as exc:
-            raise StationError(f"{kind.value} failed: {exc}") from exc
+            then = command_hint(State.ABORTED, self.machine.mode, Command.RESET)
+            raise StationError(
+                f"{kind.value} failed: {exc}",
+                f"a latched fault (`edge status`) aborts the station; then {then}",
+            ) from exc
         finally:
             self._busy = False
+            self._job = {}
+
+    def _step(self, job: str, step: str) -> None:
+        self._job = {"job": job, "step": step}
 
     async def home(self) -> float:
         """Home the rig (Maintenance mode only); returns the parked angle."""
         async with self._moving(MoveKind.HOME):
+            self._step("home", "homing the rail")
             return await self.rig.rail.home()
 
     async def jog(self, angle_deg: float) -> float:
         """Move the rail to ``angle_deg`` (Maintenance mode only); returns the settled angle."""
         async with self._moving(MoveKind.JOG):
+            self._step("jog", f"moving to {angle_deg:g} deg")
             return await self.rig.rail.move_to(angle_deg, MoveKind.JOG)
 
     async def capture(self, out_dir: str | Path) -> Path:
         """Record an edge-capture/1 directory at the configured angles (Maintenance mode only)."""
         async with self._moving(MoveKind.JOG):
             frames: list[CaptureFrame] = []
-            for angle in self.cycle.sequencer.angles_deg:
+            angles = self.cycle.sequencer.angles_deg
+            for n, angle in enumerate(angles, 1):
+                self._step("capture", f"view {n}/{len(angles)}: moving to {angle:g} deg")
                 await self.rig.rail.move_to(angle, MoveKind.JOG)
+                self._step("capture", f"view {n}/{len(angles)}: grabbing at {angle:g} deg")
                 try:
                     frame, _img = await self.views.grab_frame(angle)
                 except CameraError as exc:
                     raise StationError(f"capture at {angle:g} deg failed: {exc}") from exc
                 frames.append(frame)
+            self._step("capture", f"parking at {self.park_deg:g} deg")
             await self.rig.rail.move_to(self.park_deg, MoveKind.JOG)
+            self._step("capture", "writing the capture")
             return await asyncio.to_thread(write_capture, out_dir, Capture(self.views.intrinsics, frames))
 
 
-__all__ = ["StationMaintenance", "maintenance_refusal", "parse_unit_mode"]
+__all__ = ["StationMaintenance", "maintenance_refusal", "parse_command", "parse_unit_mode"]

@@ -2,6 +2,12 @@
 PLC and its operator (`LinePlc`), the conveyor bringing random bags (`SimulatedConveyor`), the rig's
 unknown mechanical angle error (`RigAngleError`), and the plant's writes into the signal table.
 
+When the station is out of Production (a technician put it in Maintenance or Manual), the line
+does what a warehouse line does: the conveyor belongs to the PLC, not to the station, so it keeps
+running, bags pass the station unmeasured (`LinePlc.pass_bag`), and the panel operator leaves the
+station's PackML commands to the technician.  A jog practised on the sim therefore meets the
+conveyor as it would on site: refused while the belt runs, fault 103 if the belt starts mid-move.
+
 None of them is a driver: the station reaches the plant through its own rooms' ``sim`` drivers
 (motion, camera, pins) and the fieldbus, exactly as it reaches a real one.
 """
@@ -19,7 +25,7 @@ from edge.config import StationConfig
 from edge.fieldbus.registers import BY_NAME
 from edge.fieldbus.sim import SimulatedPlc
 from edge.log import get_logger
-from edge.packml import Command, State
+from edge.packml import Command, State, UnitMode
 from edge.safety.signals import SignalTable, SignalValue
 from edge.safety.sim import SimulatedPlantIO
 from edge.vision.sim import PreparedScene, SceneSpec, random_scene, scene_truth
@@ -117,6 +123,7 @@ class LinePlc(SimulatedPlc):
         self.operator_delay_s = cfg.sim.operator_delay_s
         self.online = True
         self.state = State.STOPPED
+        self.unit_mode = UnitMode.PRODUCTION
         self.status_bits = 0
         self._last_command: tuple[State, float] | None = None
         self._closing = False
@@ -144,6 +151,7 @@ class LinePlc(SimulatedPlc):
                     else:
                         if not rr.isError():
                             self.state = State(rr.registers[BY_NAME["packml_state"].address])
+                            self.unit_mode = UnitMode(rr.registers[BY_NAME["unit_mode"].address])
                             self.status_bits = rr.registers[BY_NAME["status_bits"].address]
                     await self._operate()
             await self._sleep(self.poll_interval_s)
@@ -152,7 +160,11 @@ class LinePlc(SimulatedPlc):
         return bool(self.status_bits >> bit & 1)
 
     async def _operate(self) -> None:
-        """The operator at the panel: bring the station to Execute, recover it after a fault."""
+        """The operator at the panel: bring the station to Execute, recover it after a fault; never
+        while a technician has it out of Production."""
+        if self.unit_mode is not UnitMode.PRODUCTION:
+            self._last_command = None
+            return
         cmd = {
             State.STOPPED: Command.RESET,
             State.IDLE: Command.START,
@@ -183,6 +195,17 @@ class LinePlc(SimulatedPlc):
         log.info("sim_operator", action=cmd.name.lower(), state=self.state.name)
         await self.send_command(cmd)
         self._last_command = (self.state, now)
+
+    async def pass_bag(self, conveyor: SimulatedConveyor, transport_s: float) -> None:
+        """Out of Production, the line runs on: the next bag is carried through the station
+        (``transport_s``) and off, unmeasured; the belt rests as long before the next one."""
+        log.debug("sim_line_passing", unit_mode=self.unit_mode.name, why="station out of Production")
+        self.plant.conveyor_running = True
+        conveyor.at_station = None
+        await conveyor.next_bag()
+        await self.clock.sleep(transport_s)
+        self.plant.conveyor_running = False
+        await self.clock.sleep(transport_s)
 
     async def go_offline(self, seconds: float) -> None:
         """The PLC drops off the network (cable, switch, PLC in STOP) and comes back."""

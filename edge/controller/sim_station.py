@@ -48,7 +48,7 @@ from edge.fieldbus.registers import StatusBit
 from edge.log import get_logger
 from edge.motion.rig import Rig
 from edge.motion.sim import SimFault, sim_drive
-from edge.packml import State
+from edge.packml import State, UnitMode
 from edge.results import Quality
 from edge.safety.config import HeartbeatSource, SignalSource
 from edge.safety.signals import SignalTable
@@ -399,7 +399,10 @@ class SimulatedStation:
                 and not self.plc.bit(StatusBit.RESULT_VALID)
                 and self.station.publisher.pending == 0
             ):
-                await self.clock.sleep(0.1)
+                if self.plc.unit_mode is not UnitMode.PRODUCTION:  # the line does not stop for it
+                    await self.plc.pass_bag(self.conveyor, self.cfg.sim.transport_s)
+                else:
+                    await self.clock.sleep(0.1)
             self.plant.conveyor_running = True
             self.conveyor.at_station = None
             bag = await self.conveyor.next_bag()

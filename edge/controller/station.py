@@ -33,6 +33,7 @@ from typing import Any
 from edge.clock import Clock
 from edge.config import StationConfig
 from edge.controller import sequencer as sq
+from edge.controller.about import StationAbout
 from edge.controller.acting import PackMLRunner, trip_rig
 from edge.controller.control import StationControl
 from edge.controller.cycle import CycleRunner, StationObserver
@@ -104,11 +105,13 @@ class Station:
         self.sequencer = sq.CycleSequencer(cfg.rig.angles_deg)
         self.publisher = ResultPublisher(journal, fieldbus, clock)
         self.loop_lag = LoopLagMonitor(cfg.cycle.loop_stall_ms)
-        self.cycle, self.maintenance = self._wire(observer)
-        self._tasks: list[asyncio.Task[Any]] = []
         self.packml = PackMLRunner(
             machine=self.machine, sequencer=self.sequencer, supervisor=supervisor, rig=rig, clock=clock
         )
+        src = cfg.safety.plc_heartbeat_fresh
+        self._hb_signal = src.signal if isinstance(src, HeartbeatSource | SignalSource) else None
+        self.cycle, self.maintenance = self._wire(observer)
+        self._tasks: list[asyncio.Task[Any]] = []
         self._last_status: StationStatus | None = None
         self.recovered: list[int] = []
         self._closing = False
@@ -116,8 +119,6 @@ class Station:
         self._failure: BaseException | None = None
         self.failed = asyncio.Event()
         self._trip_task: asyncio.Future[None] | None = None
-        src = cfg.safety.plc_heartbeat_fresh
-        self._hb_signal = src.signal if isinstance(src, HeartbeatSource | SignalSource) else None
 
     def __repr__(self) -> str:
         return f"<Station {self.machine.state.name} {self.sequencer!r}>"
@@ -141,8 +142,15 @@ class Station:
             publisher=self.publisher,
             observer=observer,
         )
+        about = StationAbout(
+            signals=self.signals,
+            heartbeat_signal=self._hb_signal,
+            now_s=self.clock.now,
+            state_dir=cfg.station.state_dir,
+        )
         maintenance = StationMaintenance(
             machine=self.machine,
+            packml=self.packml,
             cycle=cycle,
             supervisor=self.supervisor,
             rig=self.rig,
@@ -150,6 +158,7 @@ class Station:
             park_deg=park_deg,
             link=self.fleet.link_status if self.fleet is not None else None,
             loop=self.loop_lag.status,
+            about=about,
         )
         return cycle, maintenance
 

@@ -53,7 +53,7 @@ def registers(
 def hash_password_cmd(
     stdin: Annotated[bool, typer.Option("--stdin", help="Read the password from standard input.")] = False,
 ) -> None:
-    """Print a salted scrypt hash for an `[[opcua.users]]` entry's password_hash."""
+    r"""Print a salted scrypt hash for an `[\[opcua.users]]` entry's password_hash."""
     from edge.fieldbus.passwords import hash_password
 
     if stdin:
@@ -105,8 +105,8 @@ def serve(
         bool, typer.Option("--sim", help="Simulated station: loopback, mock pins, auto-trust.")
     ] = False,
     config: Annotated[Path | None, typer.Option("--config", "-c", help="Station TOML config.")] = None,
-    modbus_port: Annotated[int | None, typer.Option(help="Override [modbus] port.")] = None,
-    opcua_port: Annotated[int | None, typer.Option(help="Override [opcua] port.")] = None,
+    modbus_port: Annotated[int | None, typer.Option(help="Override \\[modbus] port.")] = None,
+    opcua_port: Annotated[int | None, typer.Option(help="Override \\[opcua] port.")] = None,
     seconds: Annotated[
         float | None, typer.Option(help="Stop after this long (default: until Ctrl-C).")
     ] = None,

@@ -1,10 +1,15 @@
-"""`edge status | home | jog | capture | unit-mode | reset`: the technician's commands to the controller."""
+"""`edge status | home | jog | capture | unit-mode` and the PackML commands (`edge clear | reset |
+start | stop | hold | unhold | suspend | unsuspend | abort`): the technician's commands to the
+controller.  A refusal prints the controller's message and its hint (what to do next), and exits 2."""
 
 from __future__ import annotations
 
 import asyncio
 import enum
 import json
+import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -29,38 +34,56 @@ DEFAULT_TIMEOUT_S = {
     "home": 120.0,
     "jog": 60.0,
     "capture": 180.0,
-    "reset": 10.0,
+    "command": 150.0,  # Reset homes the rig (up to 120 s); Stop lets the bag under way finish
     "set_unit_mode": 10.0,
 }
 
 
-def _fail(message: str) -> typer.Exit:
+def _fail(message: str, hint: str | None = None) -> typer.Exit:
     typer.echo(f"error: {message}", err=True)
+    if hint:
+        typer.echo(f"hint: {hint}", err=True)
     return typer.Exit(2)
 
 
-def _call(config: Path | None, sock: Path | None, timeout_s: float | None, method: str, **params: Any) -> Any:
+def _socket(config: Path | None, sock: Path | None) -> Path:
     from edge.config import load_config
     from edge.maintenance.config import resolve_config_path
-    from edge.maintenance.control import ControlClient, socket_path_for
+    from edge.maintenance.control import socket_path_for
+
+    if sock is not None:
+        return sock
+    cfg = load_config(resolve_config_path(config))
+    return socket_path_for(cfg.control.socket_path, cfg.station.state_dir)
+
+
+def _call(
+    config: Path | None,
+    sock: Path | None,
+    timeout_s: float | None,
+    method: str,
+    progress: str | None = None,
+    **params: Any,
+) -> Any:
+    """The controller's answer to ``method``; with ``progress``, show the job's progress meanwhile."""
+    from edge.maintenance.control import ControlClient
 
     try:
-        if sock is None:
-            cfg = load_config(resolve_config_path(config))
-            sock = socket_path_for(cfg.control.socket_path, cfg.station.state_dir)
-        client = ControlClient(sock, timeout_s or DEFAULT_TIMEOUT_S[method])
-        return asyncio.run(client.call(method, **params))
+        path = _socket(config, sock)
+        client = ControlClient(path, timeout_s or DEFAULT_TIMEOUT_S[method])
+        if progress is None:
+            return asyncio.run(client.call(method, **params))
+        return asyncio.run(_with_progress(progress, client.call(method, **params), ControlClient(path, 5.0)))
     except EdgeError as exc:
-        raise _fail(str(exc)) from None
+        raise _fail(str(exc), getattr(exc, "hint", None)) from None
 
 
-def _flatten(doc: Any, prefix: str = "") -> list[tuple[str, str]]:
-    if isinstance(doc, dict):
-        out: list[tuple[str, str]] = []
-        for k, v in doc.items():
-            out.extend(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
-        return out
-    return [(prefix, json.dumps(doc) if isinstance(doc, list | dict) else str(doc))]
+async def _with_progress(what: str, request: Any, poller: Any) -> Any:
+    from edge.maintenance.progress import ProgressPrinter, with_progress
+
+    printer = ProgressPrinter(sys.stderr, tty=sys.stderr.isatty())
+    poll: Callable[[], Any] = lambda: poller.call("status")  # noqa: E731
+    return await with_progress(what, request, poll, printer, now=time.monotonic)
 
 
 def status(
@@ -69,20 +92,21 @@ def status(
     timeout: TimeoutOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the status as JSON.")] = False,
 ) -> None:
-    """State, interlocks, last result and counters of the running controller."""
+    """State, PLC link, version, uptime, permissives, fault, calibration and last bag of the running
+    controller, grouped for a person (--json: the whole document, for a program)."""
+    from edge.maintenance.status_view import render_status
+
     doc = _call(config, sock, timeout, "status")
     if as_json:
         typer.echo(json.dumps(doc))
         return
-    rows = _flatten(doc)
-    width = max((len(k) for k, _ in rows), default=0)
-    for k, v in rows:
-        typer.echo(f"{k.ljust(width)}  {v}")
+    for line in render_status(doc):
+        typer.echo(line)
 
 
 def home(config: ConfigOpt = None, sock: SocketOpt = None, timeout: TimeoutOpt = None) -> None:
-    """Home the rail (Maintenance mode, interlocks permitting)."""
-    _call(config, sock, timeout, "home")
+    """Home the rail (Maintenance mode, interlocks permitting); shows its progress."""
+    _call(config, sock, timeout, "home", progress="home")
     typer.echo("homed")
 
 
@@ -113,7 +137,9 @@ def capture(
     if out is None:
         raise _fail("edge capture needs --out DIR (or a subcommand: edge capture import --help)")
     # The controller runs elsewhere (another working directory): send it an absolute path.
-    written = _call(config, sock, timeout, "capture", out_dir=str(out.expanduser().resolve()))
+    written = _call(
+        config, sock, timeout, "capture", progress="capture", out_dir=str(out.expanduser().resolve())
+    )
     typer.echo(f"captured {written}")
 
 
@@ -139,10 +165,29 @@ def unit_mode(
     typer.echo(f"unit mode {mode.value}")
 
 
-def reset(config: ConfigOpt = None, sock: SocketOpt = None, timeout: TimeoutOpt = None) -> None:
-    """Reset the controller after a fault has been cleared."""
-    _call(config, sock, timeout, "reset")
-    typer.echo("reset")
+PACKML_HELP = {
+    "clear": "PackML Clear (9): in Aborted, reset the latched fault (refused while its cause holds); "
+    "ends in Stopped.",
+    "reset": "PackML Reset (1): in Stopped or Complete, reset the interlock latch and home the rig; "
+    "ends in Idle.",
+    "start": "PackML Start (2): in Idle, start taking bags; ends in Execute.",
+    "stop": "PackML Stop (3): stop the rig and let the bag under way finish; ends in Stopped.",
+    "hold": "PackML Hold (4): in Execute, finish the bag under way and hold; ends in Held.",
+    "unhold": "PackML Unhold (5): in Held, go back to Execute.",
+    "suspend": "PackML Suspend (6): in Execute, finish the bag under way and wait; ends in Suspended.",
+    "unsuspend": "PackML Unsuspend (7): in Suspended, go back to Execute.",
+    "abort": "PackML Abort (8): stop and de-energise the rig at once, from any state; ends in Aborted.",
+}
+
+
+def _packml_command(name: str) -> Callable[..., None]:
+    def send(config: ConfigOpt = None, sock: SocketOpt = None, timeout: TimeoutOpt = None) -> None:
+        done = _call(config, sock, timeout, "command", command=name)
+        typer.echo(f"{name}: {done['from']} -> {done['state']}")
+
+    send.__doc__ = PACKML_HELP[name] + " Sent as the PLC sends it, with the same rules."
+    send.__name__ = name
+    return send
 
 
 def register(app: typer.Typer, capture_app: typer.Typer) -> None:
@@ -152,4 +197,5 @@ def register(app: typer.Typer, capture_app: typer.Typer) -> None:
     app.command("jog")(jog)
     capture_app.callback(invoke_without_command=True)(capture)
     app.command("unit-mode")(unit_mode)
-    app.command("reset")(reset)
+    for name in PACKML_HELP:
+        app.command(name)(_packml_command(name))

@@ -6,11 +6,14 @@ per line, one reply per line::
 
     → {"id": 1, "method": "jog", "params": {"angle_deg": 30}}
     ← {"id": 1, "ok": true, "result": null}
-    ← {"id": 1, "ok": false, "error": {"code": "refused", "message": "needs unit mode Maintenance"}}
+    ← {"id": 1, "ok": false, "error": {"code": "refused", "message": "jog needs unit mode Maintenance
+       (the station is in Production)", "hint": "in Idle (unit mode Production): run `edge unit-mode
+       maintenance`, then `edge jog`"}}
 
 A bad request (garbage, an unknown method, wrong parameter types, an oversized line) gets an error
 reply and never takes the server down; the controller's own refusals (`EdgeError`) come back as
-``refused`` with its message.  The controller implements `ControlHandler`.
+``refused`` with its message, whole (the client adds no prefix), and its ``hint`` attribute if it
+has one: what to do next.  The controller implements `ControlHandler`.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ class ControlHandler(Protocol):
 
     async def capture(self, out_dir: str) -> str: ...
 
-    async def reset(self) -> None: ...
+    async def command(self, command: str) -> dict[str, Any]: ...
 
     async def set_unit_mode(self, mode: str) -> None: ...
 
@@ -58,9 +61,10 @@ class ControlHandler(Protocol):
 class ControlError(EdgeError, RuntimeError):
     """The control channel failed, or the controller answered with an error."""
 
-    def __init__(self, message: str, code: str = "error") -> None:
+    def __init__(self, message: str, code: str = "error", hint: str | None = None) -> None:
         super().__init__(message)
         self.code = code
+        self.hint = hint
 
 
 class ControllerNotRunning(ControlError, ConnectionError):
@@ -75,7 +79,7 @@ METHODS: dict[str, ParamSpec] = {
     "home": {},
     "jog": {"angle_deg": float},
     "capture": {"out_dir": str},
-    "reset": {},
+    "command": {"command": str},
     "set_unit_mode": {"mode": str},
 }
 
@@ -134,12 +138,16 @@ def parse_request(line: bytes) -> Request:
     return Request(doc.get("id"), method, out)
 
 
-def _reply(req_id: Any, result: Any = None, error: tuple[str, str] | None = None) -> bytes:
+def _reply(
+    req_id: Any, result: Any = None, error: tuple[str, str] | None = None, hint: str | None = None
+) -> bytes:
     doc: dict[str, Any] = {"id": req_id, "ok": error is None}
     if error is None:
         doc["result"] = result
     else:
         doc["error"] = {"code": error[0], "message": error[1]}
+        if hint:
+            doc["error"]["hint"] = hint
     return (json.dumps(doc, default=str) + "\n").encode("utf-8")
 
 
@@ -282,7 +290,8 @@ class ControlServer:
             result = await call(**req.params)
         except EdgeError as exc:
             log.info("control request refused", method=req.method, message=str(exc))
-            return _reply(req.id, error=("refused", str(exc)))
+            hint = getattr(exc, "hint", None)
+            return _reply(req.id, error=("refused", str(exc)), hint=hint if isinstance(hint, str) else None)
         except Exception as exc:  # a controller bug must not take the channel down with it
             log.exception("control request failed", method=req.method)
             return _reply(req.id, error=("internal", f"{req.method} failed: {type(exc).__name__}: {exc}"))
@@ -353,9 +362,12 @@ class ControlClient:
         if not isinstance(doc, dict) or "ok" not in doc:
             raise ControlError(f"{method}: the controller sent a malformed reply", "bad_reply")
         if not doc["ok"]:
-            err = doc.get("error") or {}
-            code, message = str(err.get("code", "error")), str(err.get("message", "unknown error"))
-            raise ControlError(f"{method} {'refused' if code == 'refused' else 'failed'}: {message}", code)
+            # The message is the controller's, whole: it names the request already.
+            raw = doc.get("error")
+            err: dict[str, Any] = raw if isinstance(raw, dict) else {}
+            code, message = str(err.get("code", "error")), str(err.get("message", f"{method} failed"))
+            hint = err.get("hint")
+            raise ControlError(message, code, hint if isinstance(hint, str) else None)
         return doc.get("result")
 
 

@@ -155,7 +155,8 @@ def measure(
         Path | None, typer.Option("--snapshot", help="Write a check-at-a-glance PNG (first capture).")
     ] = None,
 ) -> None:
-    """Measure captures: length, width, height, volume and yaw, or why not."""
+    """Measure captures: length, width, height, volume and yaw, or why not (exit status 2 if a
+    capture cannot be read or an output cannot be written)."""
     from edge.config import apply_calibration, load_config, measure_settings
     from edge.log import configure_logging
     from edge.results import ReasonCode, ResultStatus
@@ -174,11 +175,14 @@ def measure(
     settings = measure_settings(cfg)
     rows: list[dict[str, Any]] = []
     mesh_done = snap_done = False
+    unreadable = 0  # captures that could not be read, or outputs not written: exit status 2
     for c in captures:
         cap: Capture | None = None
         try:
             cap = read_capture(c)
         except EdgeError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            unreadable += 1
             m = Measurement(str(c), ResultStatus.FAILED, reason=ReasonCode.BAD_CAPTURE, message=str(exc))
         else:
             m = measure_capture(cap, settings, roi)
@@ -193,11 +197,14 @@ def measure(
                 mesh_done = True
         except EdgeError as exc:
             typer.echo(f"error: {exc}", err=True)
+            unreadable += 1
         rows.append(out)
         if as_json:
             typer.echo(json.dumps(out))
     if not as_json:
         _print_measurements(rows)
+    if unreadable:
+        raise typer.Exit(2)
 
 
 def bench_accuracy_cmd(

@@ -51,6 +51,18 @@ def test_calibrate_plane_and_a_second_run_keeps_the_first(tmp_path: Path, empty_
     assert len(files) == 2
     assert len(json.loads(files[0].read_text())["coeffs"]) == 4
     assert len(list((tmp_path / "calibration").glob("plane-*.png"))) == 2
+    assert json.loads(first.stdout.splitlines()[-1])["restart_needed"] is True
+
+
+def test_a_calibration_says_the_running_station_needs_a_restart(
+    tmp_path: Path, empty_captures: list[Path]
+) -> None:
+    res = runner.invoke(app, ["calibrate", "plane", "--state-dir", str(tmp_path), *map(str, empty_captures)])
+    assert res.exit_code == 0, res.output
+    assert res.stdout.splitlines()[-1] == (
+        "the running station applies it only after a restart: sudo systemctl restart edge "
+        "(`edge status` shows a calibration newer on disk until then)"
+    )
 
 
 def test_calibrate_scale_json_has_before_and_after(

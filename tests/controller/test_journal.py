@@ -457,9 +457,15 @@ def test_the_history_table_shows_value_uncertainty_and_evidence(tmp_path: Path) 
     assert dimension_cells((412.34, None, None), None) == ["412.3", "", ""]
     assert evidence_cell(QUALITY) == "face/free/model" and evidence_cell(None) == ""
     state = _journal_with_records(tmp_path)
-    res = CliRunner().invoke(app, ["history", "--state-dir", str(state)], env={"COLUMNS": "200"})
+    res = CliRunner().invoke(app, ["history", "--state-dir", str(state)])
     assert res.exit_code == 0, res.output
-    assert "300.0 ±1.2" in res.output and "face/free/model" in res.output and "evidence L/W/H" in res.output
+    lines = res.stdout.splitlines()
+    assert max(len(line) for line in lines[1:]) <= 80  # below the journal path: no wrapping
+    assert lines[1].split() == ["seq", "UTC", "result", "L×W×H", "mm", "±1σ", "mm", "evid", "s", "ack"]
+    ok, failed = (line.split() for line in lines[3:5])
+    assert ok[0] == "1" and ok[2:] == ["ok", "300×200×100", "1.2/2.5/4.8", "F/f/M", ok[-2], "yes"]
+    assert failed[0] == "2" and failed[2:4] == ["fail", "camera_timeout"] and failed[-1] == "no"
+    assert lines[-1].startswith("evidence: F seen face, f free space, M model")
 
 
 def test_store_and_forward_marks_what_the_broker_took_and_survives_a_reopen(tmp_path: Path) -> None:

@@ -41,15 +41,14 @@ def controller(tmp_path: Path) -> Iterator[tuple[Path, FakeController]]:
     loop.close()
 
 
-def test_status_prints_flattened_fields(controller: tuple[Path, FakeController]) -> None:
+def test_status_is_grouped_for_a_person(controller: tuple[Path, FakeController]) -> None:
     path, _ = controller
     res = runner.invoke(app, ["status", "--socket", str(path)])
     assert res.exit_code == 0, res.output
     assert res.stdout.splitlines() == [
-        "state           Idle",
-        "unit_mode       Production",
-        "rail.angle_deg  0.0",
-        "counters.ok     3",
+        "State       Idle, unit mode Production",
+        "Fault       none",
+        "Counters    ok 3",
     ]
 
 
@@ -63,7 +62,10 @@ def test_jog_refused_outside_maintenance_is_one_line(controller: tuple[Path, Fak
     path, fake = controller
     res = runner.invoke(app, ["jog", "--angle", "30", "--socket", str(path)])
     assert res.exit_code == 2
-    assert res.stderr == "error: jog refused: jog needs unit mode Maintenance (now Production)\n"
+    assert res.stderr == (
+        "error: jog needs unit mode Maintenance (now Production)\n"
+        "hint: run `edge unit-mode maintenance`, then `edge jog`\n"
+    )
     assert fake.angle_deg == 0.0
 
 
@@ -78,7 +80,8 @@ def test_home_jog_capture_in_maintenance(
     res = runner.invoke(app, ["capture", "--out", "caps/c1", "--socket", str(path)])
     assert res.exit_code == 0, res.output
     # A relative directory is sent as an absolute path: the controller has another working directory.
-    assert fake.calls[-1] == ("capture", str(tmp_path / "caps" / "c1"))
+    moves = [c for c in fake.calls if c[0] != "status"]  # the progress polls the status meanwhile
+    assert moves[-1] == ("capture", str(tmp_path / "caps" / "c1"))
     assert res.stdout == f"captured {tmp_path / 'caps' / 'c1'}\n"
     assert fake.angle_deg == -45.5
 
@@ -123,8 +126,28 @@ def test_unit_mode_and_reset(controller: tuple[Path, FakeController]) -> None:
     assert res.exit_code == 0, res.output
     assert res.stdout == "unit mode maintenance\n"
     assert fake.mode == "Maintenance"
-    assert runner.invoke(app, ["reset", "--socket", str(path)]).stdout == "reset\n"
-    assert fake.calls[-2:] == [("set_unit_mode", "Maintenance"), ("reset", None)]
+    assert runner.invoke(app, ["clear", "--socket", str(path)]).stdout == "clear: Aborted -> Stopped\n"
+    assert fake.calls[-2:] == [("set_unit_mode", "Maintenance"), ("command", "clear")]
+
+
+def test_a_refused_packml_command_prints_its_hint_and_exits_2(
+    controller: tuple[Path, FakeController],
+) -> None:
+    path, fake = controller
+    res = runner.invoke(app, ["reset", "--socket", str(path)])
+    assert res.exit_code == 2
+    assert res.stdout == ""
+    assert res.stderr == "error: command Reset is not legal in state Aborted\nhint: run `edge clear`\n"
+    assert fake.calls == [("command", "reset")]
+
+
+def test_every_packml_command_is_an_edge_command() -> None:
+    from edge.packml import Command
+
+    for cmd in Command:
+        res = runner.invoke(app, [cmd.name.lower(), "--help"])
+        assert res.exit_code == 0, cmd
+        assert f"PackML {cmd.name.title()} ({cmd.value})" in " ".join(res.stdout.split())
 
 
 def test_unknown_unit_mode_is_refused_before_sending(controller: tuple[Path, FakeController]) -> None:
@@ -132,3 +155,28 @@ def test_unknown_unit_mode_is_refused_before_sending(controller: tuple[Path, Fak
     res = runner.invoke(app, ["unit-mode", "turbo", "--socket", str(path)])
     assert res.exit_code == 2
     assert fake.calls == []
+
+
+def test_a_long_capture_shows_its_progress_as_plain_lines_when_not_on_a_terminal(
+    controller: tuple[Path, FakeController], tmp_path: Path
+) -> None:
+    path, fake = controller
+    fake.mode, fake.capture_s = "Maintenance", 1.6
+    res = runner.invoke(app, ["capture", "--out", str(tmp_path / "c"), "--socket", str(path)])
+    assert res.exit_code == 0, res.output
+    assert res.stdout == f"captured {tmp_path / 'c'}\n"  # the result alone on stdout
+    steps = [line.split(", ")[0] for line in res.stderr.splitlines()]
+    # one plain line per step (no carriage returns off a terminal), each with its elapsed time
+    assert steps == ["capture: view 1/2: grabbing at -60 deg", "capture: view 2/2: grabbing at 60 deg"]
+    assert "\r" not in res.stderr and all(line.endswith(" s") for line in res.stderr.splitlines())
+
+
+def test_a_capture_that_fails_after_its_progress_still_exits_2(
+    controller: tuple[Path, FakeController], tmp_path: Path
+) -> None:
+    path, fake = controller
+    fake.mode, fake.capture_s = "Maintenance", 1.2
+    res = runner.invoke(app, ["capture", "--out", str(tmp_path / "full"), "--socket", str(path)])
+    assert res.exit_code == 2
+    assert res.stderr.splitlines()[-1] == "error: capture failed: disk full"
+    assert res.stdout == ""

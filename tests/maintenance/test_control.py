@@ -64,24 +64,34 @@ async def test_commands_reach_the_handler_with_their_arguments(
     await client.call("home")
     await client.call("jog", angle_deg=30)
     assert await client.call("capture", out_dir="/var/lib/edge/captures/c1") == "/var/lib/edge/captures/c1"
-    await client.call("reset")
+    assert await client.call("command", command="clear") == {
+        "command": "Clear",
+        "from": "Aborted",
+        "state": "Stopped",
+    }
     assert fake.calls == [
         ("set_unit_mode", "Maintenance"),
         ("home", None),
         ("jog", 30.0),
         ("capture", "/var/lib/edge/captures/c1"),
-        ("reset", None),
+        ("command", "clear"),
     ]
     assert isinstance(fake.calls[2][1], float)
 
 
 async def test_controller_refusal_is_a_structured_error(served: tuple[ControlServer, FakeController]) -> None:
     server, _ = served
-    with pytest.raises(
-        ControlError, match=r"^jog refused: jog needs unit mode Maintenance \(now Production\)$"
-    ) as ei:
+    # The controller's message whole, with no second prefix, and its hint beside it.
+    with pytest.raises(ControlError, match=r"^jog needs unit mode Maintenance \(now Production\)$") as ei:
         await ControlClient(server.path).call("jog", angle_deg=10.0)
     assert ei.value.code == "refused"
+    assert ei.value.hint == "run `edge unit-mode maintenance`, then `edge jog`"
+    replies = await _raw(server.path, b'{"id": 3, "method": "command", "params": {"command": "start"}}\n')
+    assert replies[0]["error"] == {
+        "code": "refused",
+        "message": "command Start is not legal in state Aborted",
+        "hint": "run `edge clear`",
+    }
 
 
 async def test_handler_bug_is_reported_and_the_server_survives(
@@ -105,7 +115,7 @@ async def test_handler_bug_is_reported_and_the_server_survives(
         (
             b'{"method": "explode"}\n',
             "unknown_method",
-            "unknown method 'explode' (known: status, home, jog, capture, reset, set_unit_mode)",
+            "unknown method 'explode' (known: status, home, jog, capture, command, set_unit_mode)",
         ),
         (
             b'{"method": "jog", "params": {"angle_deg": "ten"}}\n',
@@ -129,6 +139,12 @@ async def test_handler_bug_is_reported_and_the_server_survives(
             "capture: out_dir must be a non-empty string, got 5",
         ),
         (b'{"method": "home", "params": [1]}\n', "bad_params", "home: 'params' must be an object"),
+        (b'{"method": "command", "params": {}}\n', "bad_params", "command: missing parameter 'command'"),
+        (
+            b'{"method": "command", "params": {"command": 9}}\n',
+            "bad_params",
+            "command: command must be a non-empty string, got 9",
+        ),
         (b"\xff\xfe\n", "bad_request", "request is not UTF-8"),
     ],
 )

@@ -46,7 +46,9 @@ def test_sim_scene_then_measure_json(tmp_path: Path) -> None:
     r = runner.invoke(
         app, ["measure", "--json", "--snapshot", str(snap), str(out), str(broken), str(tmp_path / "missing")]
     )
-    assert r.exit_code == 0, r.output
+    # Every capture is reported; the two that cannot be read also make the exit status non-zero.
+    assert r.exit_code == 2, r.output
+    assert f"error: {tmp_path / 'missing'}: capture directory not found" in r.stderr.splitlines()
     lines = [json.loads(x) for x in r.stdout.strip().splitlines()]
     assert [x["capture"] for x in lines] == [str(out), str(broken), str(tmp_path / "missing")]
     ok, bad, missing = lines
@@ -58,6 +60,12 @@ def test_sim_scene_then_measure_json(tmp_path: Path) -> None:
     assert "length_mm" not in bad
     assert missing["reason"]["message"].endswith("capture directory not found")
     assert snap.stat().st_size > 10_000
+
+
+def test_measure_of_a_directory_that_does_not_exist_exits_non_zero() -> None:
+    r = runner.invoke(app, ["measure", "/nonexistent"])
+    assert r.exit_code == 2
+    assert r.stderr.splitlines()[0] == "error: /nonexistent: capture directory not found"
 
 
 def test_measure_table_and_mesh(tmp_path: Path) -> None:
