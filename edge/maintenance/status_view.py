@@ -7,6 +7,7 @@ controller still prints.
 
 from __future__ import annotations
 
+import re
 import textwrap
 from typing import Any
 
@@ -34,7 +35,10 @@ def duration(seconds: float | None) -> str:
 
 
 def _row(label: str, text: str) -> list[str]:
-    lines = textwrap.wrap(text, WIDTH - LABEL, break_on_hyphens=False) or [""]
+    # A command in backticks (`edge unit-mode maintenance`) is never split across lines.
+    kept = re.sub(r"`[^`]*`", lambda m: m.group(0).replace(" ", "\x00"), text)
+    lines = textwrap.wrap(kept, WIDTH - LABEL, break_on_hyphens=False) or [""]
+    lines = [line.replace("\x00", " ") for line in lines]
     return [f"{label:<{LABEL}}{lines[0]}"] + [" " * LABEL + line for line in lines[1:]]
 
 

@@ -60,8 +60,12 @@ async def _until(sim: SimulatedStation, state: State) -> None:
 
 async def test_moves_need_maintenance_mode_and_the_interlocks(sim: SimulatedStation, tmp_path: Path) -> None:
     st = sim.station
-    with pytest.raises(StationError, match="jog needs unit mode Maintenance"):
+    with pytest.raises(StationError, match="jog needs unit mode Maintenance") as ei:
         await st.maintenance.jog(-30.0)
+    assert ei.value.hint == (
+        "in Stopped (unit mode Production): run `edge unit-mode maintenance`, then `edge reset`, "
+        "then `edge jog`"
+    )
     st.maintenance.set_unit_mode("maintenance")
     assert await st.command(Command.RESET)
     await _until(sim, State.IDLE)  # Resetting homed the rig
@@ -74,8 +78,9 @@ async def test_moves_need_maintenance_mode_and_the_interlocks(sim: SimulatedStat
 
     sim.plant.guard_closed = False
     await sim.clock.sleep(0.2)
-    with pytest.raises(StationError, match=r"jog refused: guard_closed does not hold"):
+    with pytest.raises(StationError, match=r"^jog refused: guard_closed does not hold") as ei:
         await st.maintenance.jog(10.0)
+    assert ei.value.hint == "make guard_closed hold (`edge status`: permissives), then run `edge jog` again"
     assert st.rig.rail.position_deg == pytest.approx(-30.0, abs=0.3)  # nothing moved
     sim.plant.guard_closed = True
     await sim.clock.sleep(0.2)
@@ -91,17 +96,50 @@ async def test_moves_need_maintenance_mode_and_the_interlocks(sim: SimulatedStat
     assert st.machine.mode is UnitMode.MAINTENANCE
 
 
-async def test_reset_reports_the_fault_it_cleared(sim: SimulatedStation) -> None:
+async def test_clear_is_refused_while_the_estop_is_pressed_and_the_station_stays_aborted(
+    sim: SimulatedStation,
+) -> None:
     st = sim.station
     sim.plant.estop_healthy = False
-    await sim.clock.sleep(0.2)
-    with pytest.raises(StationError, match="reset refused: estop_healthy does not hold"):
-        await st.maintenance.reset()
+    await _until(sim, State.ABORTED)  # fault 101 latched at rest: the status loop aborts
+    with pytest.raises(StationError, match=r"^clear: Clearing failed \(reset refused: estop_healthy") as ei:
+        await st.maintenance.command("clear")
+    # The Clearing work (the same as for the PLC's 9) found the cause; the station aborted again.
+    assert st.machine.state is State.ABORTED and st.status()["fault"]["code"] == 101
+    assert ei.value.hint == ("remove the cause; then in Aborted (unit mode Production): run `edge clear`")
     sim.plant.estop_healthy = True
     await sim.clock.sleep(0.2)
-    cleared = await st.maintenance.reset()
-    assert cleared is not None and "ESTOP_CHAIN_OPEN" in cleared
-    assert st.status()["fault"] is None
+    assert await st.maintenance.command("clear") == {
+        "command": "Clear",
+        "from": "Aborted",
+        "state": "Stopped",
+    }
+    assert st.status()["fault"] is None and st.status()["next"] == (
+        "in Stopped (unit mode Production): run `edge reset`"
+    )
+
+
+async def test_commands_follow_packml_and_name_what_to_do_next(sim: SimulatedStation) -> None:
+    st = sim.station
+    with pytest.raises(StationError, match=r"^command Start is not legal in state Stopped") as ei:
+        await st.maintenance.command("start")
+    assert ei.value.hint == "in Stopped (unit mode Production): run `edge reset`, then `edge start`"
+    with pytest.raises(StationError, match=r"^'go' is not a PackML command \(known: reset, start, stop"):
+        await st.maintenance.command("go")
+    assert st.machine.state is State.STOPPED  # nothing was sent
+    assert (await st.maintenance.command("reset"))["state"] == "Idle"
+    assert st.rig.homed
+    assert (await st.maintenance.command("start"))["state"] == "Execute"
+    with pytest.raises(StationError, match="unit mode cannot change") as ei:
+        st.maintenance.set_unit_mode("maintenance")
+    assert (
+        ei.value.hint
+        == "in Execute (unit mode Production): run `edge stop`, then `edge unit-mode maintenance`"
+    )
+    assert (await st.maintenance.command("hold"))["state"] == "Held"
+    assert (await st.maintenance.command("unhold"))["state"] == "Execute"
+    assert (await st.maintenance.command("abort"))["state"] == "Aborted"
+    assert not getattr(st.rig.rail.driver, "energised", True)  # Abort de-energised the rail
 
 
 async def test_shutdown_mid_move_stops_the_rig_and_records_the_bag(
@@ -152,7 +190,8 @@ async def test_the_cli_reaches_the_station_over_its_control_socket(sim: Simulate
 def _refusal(
     mode: UnitMode, state: State, kind: MoveKind, busy: bool = False, missing: Any = ()
 ) -> str | None:
-    return maintenance_refusal(mode, state, kind, busy=busy, missing=lambda: list(missing))
+    refusal = maintenance_refusal(mode, state, kind, busy=busy, missing=lambda: list(missing))
+    return None if refusal is None else str(refusal)
 
 
 def test_maintenance_moves_need_the_mode_an_idle_rig_the_state_and_the_interlocks() -> None:
@@ -190,3 +229,52 @@ def test_unit_modes_by_name_or_number() -> None:
         StationError, match=r"^unit mode 'turbo' is not one of production, maintenance, manual$"
     ):
         parse_unit_mode("turbo")
+
+
+async def test_a_technician_recovers_a_stall_from_the_cli(sim: SimulatedStation) -> None:
+    """Issue 17: fault 201 latched; `edge unit-mode`, `edge reset` and `edge home` used to be the
+    dead end.  Now the refusals say what to do, and `edge clear`, `edge reset` recover it."""
+    from typer.testing import CliRunner
+
+    from edge.cli import app
+    from edge.maintenance.control import socket_path_for
+    from edge.motion.sim import SimFault, sim_drive
+
+    sock = str(socket_path_for(sim.cfg.control.socket_path, sim.cfg.station.state_dir))
+
+    async def edge(*args: str) -> tuple[int, str, str]:
+        res = await asyncio.to_thread(CliRunner().invoke, app, [*args, "--socket", sock])
+        # The station, in this process, logs to the same (captured) stderr: keep the CLI's own lines.
+        said = [line for line in res.stderr.splitlines(keepends=True) if line.startswith(("error:", "hint:"))]
+        return res.exit_code, res.stdout, "".join(said)
+
+    st = sim.station
+    assert await edge("unit-mode", "maintenance") == (0, "unit mode maintenance\n", "")
+    assert (await edge("reset"))[:2] == (0, "reset: Stopped -> Idle\n")
+    sim_drive(st.rig.rail).inject(SimFault.STALL, after=0.2)
+    code, _, err = await edge("jog", "--angle", "-40")
+    assert code == 2 and err.startswith("error: jog failed: ") and "201" in err
+    await _until(sim, State.ABORTED)
+    assert st.status()["fault"]["code"] == 201
+
+    code, out, err = await edge("home")
+    assert code == 2 and out == ""
+    assert err == (
+        "error: home moves are not allowed in state Aborted in unit mode Maintenance "
+        "(allowed in: Idle, Execute, Resetting)\n"
+        "hint: in Aborted (unit mode Maintenance): run `edge clear`, then `edge reset`, then `edge home`\n"
+    )
+    code, _, err = await edge("reset")
+    assert code == 2 and err.splitlines() == [
+        "error: command Reset is not legal in state Aborted (legal here: Clear)",
+        "hint: in Aborted (unit mode Maintenance): run `edge clear`, then `edge reset`",
+    ]
+    code, out, _ = await edge("status")
+    assert code == 0 and "Next        in Aborted (unit mode Maintenance): run `edge clear`, then" in out
+    assert max(len(line) for line in out.splitlines()) <= 80
+
+    assert await edge("clear") == (0, "clear: Aborted -> Stopped\n", "")
+    assert st.status()["fault"] is None
+    assert await edge("reset") == (0, "reset: Stopped -> Idle\n", "")  # Resetting homed the rail
+    assert (await edge("home"))[:2] == (0, "homed\n")
+    assert (await edge("jog", "--angle", "-40"))[:2] == (0, "at -40 deg\n")
