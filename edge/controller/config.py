@@ -83,6 +83,13 @@ class SimStationSection(Section):
     transport_s: float = Field(
         2.0, ge=0, le=120, json_schema_extra=unit("s"), description="Conveyor run time to bring the next bag"
     )
+    maintenance_gap_s: float = Field(
+        30.0,
+        ge=0,
+        le=600,
+        json_schema_extra=unit("s"),
+        description="Out of Production the line runs on: belt rest between bags passing unmeasured",
+    )
     cut_fraction: float = Field(0.1, ge=0, le=1, description="Share of bags placed partly out of view")
     max_angle_error_deg: float = Field(
         1.5, ge=0, le=5, json_schema_extra=unit("deg"), description="The rig's unknown angle error, at most"

@@ -19,7 +19,7 @@ from typing import Any
 from edge.controller.acting import PackMLRunner
 from edge.controller.cycle import CycleRunner
 from edge.controller.errors import StationError
-from edge.controller.recovery import command_hint, mode_change_hint, move_hint, recovery_hint
+from edge.controller.recovery import command_hint, mode_change_hint, move_hint, recovery_hint, settled
 from edge.controller.sequencer import describe_missing
 from edge.controller.views import ViewCapture
 from edge.log import get_logger
@@ -181,15 +181,17 @@ class StationMaintenance:
         before, mode = self.machine.state, self.machine.mode
         self.packml.last_failure = None
         try:
-            self.packml.command(cmd, "cli")
+            tr = self.packml.command(cmd, "cli")
         except IllegalCommand as exc:
             raise StationError(str(exc), command_hint(before, mode, cmd)) from None
+        expected = settled(tr.target)
         state = await self.packml.settle()
-        failed = self.packml.last_failure
-        if failed is not None:
+        if state is not expected:
+            # Its work failed, or a fault latched meanwhile (the status loop aborts on it): either
+            # way the station did not get where the command leads.
             raise StationError(
-                f"{cmd.name.lower()}: {failed.state.name.title()} failed ({failed.reason}); "
-                f"the station is in {state.name.title()}",
+                f"{cmd.name.lower()}: the station ended in {state.name.title()}, not "
+                f"{expected.name.title()} ({self._why_not(tr.target)})",
                 f"remove the cause; then {command_hint(state, self.machine.mode, cmd)}",
             )
         log.info("cli_command_done", command=cmd.name, previous=before.name, state=state.name)
@@ -220,6 +222,15 @@ class StationMaintenance:
         finally:
             self._busy = False
             self._job = {}
+
+    def _why_not(self, acting: State) -> str:
+        failed = self.packml.last_failure
+        if failed is not None:
+            return f"{failed.state.name.title()} failed: {failed.reason}"
+        latched = self.supervisor.status().latched
+        if latched is not None:
+            return f"{acting.name.title()} ended by {latched.describe()}"
+        return "another command came first"
 
     def _step(self, job: str, step: str) -> None:
         self._job = {"job": job, "step": step}

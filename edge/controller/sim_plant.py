@@ -196,16 +196,17 @@ class LinePlc(SimulatedPlc):
         await self.send_command(cmd)
         self._last_command = (self.state, now)
 
-    async def pass_bag(self, conveyor: SimulatedConveyor, transport_s: float) -> None:
+    async def pass_bag(self, conveyor: SimulatedConveyor, transport_s: float, gap_s: float) -> None:
         """Out of Production, the line runs on: the next bag is carried through the station
-        (``transport_s``) and off, unmeasured; the belt rests as long before the next one."""
+        (``transport_s``) and off, unmeasured; the belt rests ``gap_s`` before the next one
+        (`[sim] maintenance_gap_s`: a technician's move must fit in it, as on site)."""
         log.debug("sim_line_passing", unit_mode=self.unit_mode.name, why="station out of Production")
         self.plant.conveyor_running = True
         conveyor.at_station = None
         await conveyor.next_bag()
         await self.clock.sleep(transport_s)
         self.plant.conveyor_running = False
-        await self.clock.sleep(transport_s)
+        await self.clock.sleep(gap_s)
 
     async def go_offline(self, seconds: float) -> None:
         """The PLC drops off the network (cable, switch, PLC in STOP) and comes back."""

@@ -400,7 +400,8 @@ class SimulatedStation:
                 and self.station.publisher.pending == 0
             ):
                 if self.plc.unit_mode is not UnitMode.PRODUCTION:  # the line does not stop for it
-                    await self.plc.pass_bag(self.conveyor, self.cfg.sim.transport_s)
+                    sim = self.cfg.sim
+                    await self.plc.pass_bag(self.conveyor, sim.transport_s, sim.maintenance_gap_s)
                 else:
                     await self.clock.sleep(0.1)
             self.plant.conveyor_running = True

@@ -102,7 +102,11 @@ async def test_clear_is_refused_while_the_estop_is_pressed_and_the_station_stays
     st = sim.station
     sim.plant.estop_healthy = False
     await _until(sim, State.ABORTED)  # fault 101 latched at rest: the status loop aborts
-    with pytest.raises(StationError, match=r"^clear: Clearing failed \(reset refused: estop_healthy") as ei:
+    with pytest.raises(
+        StationError,
+        match=r"^clear: the station ended in Aborted, not Stopped "
+        r"\(Clearing failed: reset refused: estop_healthy",
+    ) as ei:
         await st.maintenance.command("clear")
     # The Clearing work (the same as for the PLC's 9) found the cause; the station aborted again.
     assert st.machine.state is State.ABORTED and st.status()["fault"]["code"] == 101
@@ -117,6 +121,27 @@ async def test_clear_is_refused_while_the_estop_is_pressed_and_the_station_stays
     assert st.status()["fault"] is None and st.status()["next"] == (
         "in Stopped (unit mode Production): run `edge reset`"
     )
+
+
+async def test_a_reset_whose_homing_meets_the_conveyor_is_a_failure_not_a_success(
+    sim: SimulatedStation,
+) -> None:
+    st = sim.station
+    st.maintenance.set_unit_mode("maintenance")
+    reset = asyncio.ensure_future(st.maintenance.command("reset"))
+    for _ in range(2000):
+        if st.rig.rail.moving:
+            break
+        await sim.clock.sleep(0.01)
+    assert st.rig.rail.moving  # Resetting is homing the rail
+    sim.plant.conveyor_running = True  # the line starts its belt mid-move
+    with pytest.raises(StationError, match=r"^reset: the station ended in Aborted, not Idle \(") as ei:
+        await reset
+    assert "fault 103 (CONVEYOR_RUNNING)" in str(ei.value)
+    assert ei.value.hint == (
+        "remove the cause; then in Aborted (unit mode Maintenance): run `edge clear`, then `edge reset`"
+    )
+    assert not getattr(st.rig.rail.driver, "energised", True)  # failed to motor off
 
 
 async def test_commands_follow_packml_and_name_what_to_do_next(sim: SimulatedStation) -> None:

@@ -35,7 +35,7 @@ async def _until(sim: SimulatedStation, what: str, check: Callable[[], bool]) ->
 
 async def test_in_maintenance_the_conveyor_runs_on_and_a_jog_meets_it(tmp_path: Path) -> None:
     cfg = StationConfig.model_validate(
-        {"sim": {"render": "thread", "operator_delay_s": 1.0, "transport_s": 20.0}}
+        {"sim": {"render": "thread", "operator_delay_s": 1.0, "transport_s": 2.0, "maintenance_gap_s": 30.0}}
     )
     sim = SimulatedStation(
         cfg, bags=None, time_scale=0.0, modbus_port=_free_port(), opcua_port=_free_port(),
@@ -61,7 +61,7 @@ async def test_in_maintenance_the_conveyor_runs_on_and_a_jog_meets_it(tmp_path: 
                 arrived = st.cycle.counters["arrived"]
         assert st.machine.state is State.ABORTED and st.cycle.counters["arrived"] == arrived
 
-        # Reset homes the rail: in the belt's rest (20 s), as a technician on site would wait for it.
+        # Reset homes the rail: in the belt's rest (30 s), as a technician on site would wait for it.
         await _until(sim, "the belt running", lambda: sim.plant.conveyor_running)
         await _until(sim, "the belt at rest", lambda: not sim.plant.conveyor_running)
         assert (await st.maintenance.command("clear"))["state"] == "Stopped"
