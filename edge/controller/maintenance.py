@@ -167,9 +167,8 @@ class StationMaintenance:
         try:
             self.machine.set_mode(new)
         except IllegalModeChange as exc:
-            hint = None
-            if not isinstance(new, int) or new in set(UnitMode):
-                hint = mode_change_hint(self.machine.state, before, UnitMode(new))
+            known = new in set(UnitMode)  # an unknown number has no way there
+            hint = mode_change_hint(self.machine.state, before, UnitMode(new)) if known else None
             raise StationError(str(exc), hint) from None
         log.info("unit_mode", mode=self.machine.mode.name, previous=before.name)
 

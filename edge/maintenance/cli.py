@@ -9,13 +9,16 @@ import enum
 import json
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from edge.errors import EdgeError
+
+if TYPE_CHECKING:
+    from edge.maintenance.control import ControlClient
 
 ConfigOpt = Annotated[
     Path | None,
@@ -78,11 +81,15 @@ def _call(
         raise _fail(str(exc), getattr(exc, "hint", None)) from None
 
 
-async def _with_progress(what: str, request: Any, poller: Any) -> Any:
+async def _with_progress(what: str, request: Coroutine[Any, Any, Any], poller: ControlClient) -> Any:
+    """``request``'s result, with the status polled on ``poller`` shown on stderr meanwhile."""
     from edge.maintenance.progress import ProgressPrinter, with_progress
 
+    async def poll() -> dict[str, Any]:
+        doc = await poller.call("status")
+        return doc if isinstance(doc, dict) else {}
+
     printer = ProgressPrinter(sys.stderr, tty=sys.stderr.isatty())
-    poll: Callable[[], Any] = lambda: poller.call("status")  # noqa: E731
     return await with_progress(what, request, poll, printer, now=time.monotonic)
 
 
@@ -92,8 +99,8 @@ def status(
     timeout: TimeoutOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the status as JSON.")] = False,
 ) -> None:
-    """State, PLC link, version, uptime, permissives, fault, calibration and last bag of the running
-    controller, grouped for a person (--json: the whole document, for a program)."""
+    """The running station for a person: state, PLC link, version, uptime, permissives, fault,
+    calibration, last bag (--json: the whole document, for a program)."""
     from edge.maintenance.status_view import render_status
 
     doc = _call(config, sock, timeout, "status")
