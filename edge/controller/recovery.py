@@ -1,10 +1,12 @@
 """What to do next: the technician's commands that lead from the station's state to one where a
 refused request is legal, searched in `edge.packml`'s tables (never written per case).
 
-Pure: states and modes in, a hint out.  A hint reads like
-``in Aborted: run `edge clear`, then `edge reset`, then `edge home```.  The search steps only
-through commands (the acting states finish by themselves, so each command leads to the settled
-state its acting state ends in) and prefers the fewest commands.
+Pure: states and modes in, a hint out.  A hint reads like::
+
+    in Aborted (unit mode Maintenance): run `edge clear`, then `edge reset`, then `edge home`
+
+The search steps only through commands (the acting states finish by themselves, so each command
+leads to the settled state its acting state ends in) and prefers the fewest commands.
 """
 
 from __future__ import annotations
