@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import shutil
 from collections.abc import Awaitable, Callable
 from typing import Any, TextIO
 
@@ -34,8 +35,12 @@ def progress_line(what: str, status: dict[str, Any], elapsed_s: float) -> str:
 class ProgressPrinter:
     """Prints progress lines to ``out``: rewritten in place on a TTY, plain lines otherwise."""
 
-    def __init__(self, out: TextIO, *, tty: bool, plain_every_s: float = PLAIN_EVERY_S) -> None:
+    def __init__(
+        self, out: TextIO, *, tty: bool, plain_every_s: float = PLAIN_EVERY_S, columns: int | None = None
+    ) -> None:
         self.out, self.tty, self.plain_every_s = out, tty, plain_every_s
+        # A rewritten line must not wrap, or the carriage return rewrites only its last part.
+        self.columns = columns if columns is not None else shutil.get_terminal_size().columns
         self._last_step: str | None = None
         self._last_plain_s: float | None = None
         self._width = 0
@@ -43,6 +48,7 @@ class ProgressPrinter:
     def show(self, what: str, status: dict[str, Any], elapsed_s: float) -> None:
         line = progress_line(what, status, elapsed_s)
         if self.tty:
+            line = line[: max(10, self.columns - 1)]
             pad = max(0, self._width - len(line))
             self.out.write("\r" + line + " " * pad)
             self._width = len(line)

@@ -30,13 +30,20 @@ def test_a_progress_line_has_the_step_the_angle_and_the_elapsed_time() -> None:
 
 def test_on_a_terminal_the_line_is_rewritten_and_cleared_at_the_end() -> None:
     out = io.StringIO()
-    p = ProgressPrinter(out, tty=True)
+    p = ProgressPrinter(out, tty=True, columns=120)
     p.show("home", HOMING, 1.0)
     p.show("home", HOMING, 1.5)
     p.done()
     first = "home: homing the rail, rail at -12.3 deg (moving), 1.0 s"
     second = first.replace("1.0 s", "1.5 s")
     assert out.getvalue() == f"\r{first}\r{second}\r{' ' * len(second)}\r"
+
+
+def test_on_a_narrow_terminal_the_rewritten_line_never_wraps() -> None:
+    out = io.StringIO()
+    p = ProgressPrinter(out, tty=True, columns=40)
+    p.show("home", HOMING, 1.0)
+    assert out.getvalue() == "\r" + "home: homing the rail, rail at -12.3 deg (moving), 1.0 s"[:39]
 
 
 def test_off_a_terminal_a_line_when_the_step_changes_or_every_few_seconds() -> None:
