@@ -315,15 +315,23 @@ class ControlClient:
         try:
             reader, writer = await asyncio.wait_for(asyncio.open_unix_connection(str(self.path)), limit)
         except (FileNotFoundError, ConnectionRefusedError):
-            raise ControllerNotRunning(f"controller not running at {self.path}", "not_running") from None
+            raise ControllerNotRunning(
+                f"controller not running at {self.path}",
+                "not_running",
+                "`systemctl status edge`; the CLI finds the socket from --config, else $EDGE_CONFIG, "
+                "else /etc/edge/edge.toml",
+            ) from None
         except PermissionError:
             raise ControlError(
                 f"permission denied on {self.path}: your user must be in the control socket's group",
                 "permission",
+                "`sudo usermod -a -G <[control] group> $USER`, then log in again",
             ) from None
         except TimeoutError:
             raise ControlError(
-                f"no answer from the controller at {self.path} within {limit:g} s", "timeout"
+                f"no answer from the controller at {self.path} within {limit:g} s",
+                "timeout",
+                "`systemctl status edge`; a controller that hangs is restarted by its watchdog",
             ) from None
         except OSError as exc:
             raise ControlError(
@@ -339,7 +347,9 @@ class ControlClient:
             line = await asyncio.wait_for(reader.readline(), limit)
         except TimeoutError:
             raise ControlError(
-                f"{method}: no reply from the controller within {limit:g} s", "timeout"
+                f"{method}: no reply from the controller within {limit:g} s",
+                "timeout",
+                f"`edge status` shows whether it is still at it; give a slow {method} more with --timeout",
             ) from None
         except (ConnectionError, ValueError) as exc:
             raise ControlError(

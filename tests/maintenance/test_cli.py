@@ -98,7 +98,11 @@ def test_no_controller(tmp_path: Path) -> None:
     cfg.write_text(f'[station]\nstate_dir = "{tmp_path}"\n', encoding="utf-8")
     res = runner.invoke(app, ["status", "--config", str(cfg)])
     assert res.exit_code == 2
-    assert res.stderr == f"error: controller not running at {tmp_path / 'control.sock'}\n"
+    assert res.stderr == (
+        f"error: controller not running at {tmp_path / 'control.sock'}\n"
+        "hint: `systemctl status edge`; the CLI finds the socket from --config, else $EDGE_CONFIG, "
+        "else /etc/edge/edge.toml\n"
+    )
 
 
 def test_config_resolution_order(tmp_path: Path) -> None:
@@ -117,7 +121,7 @@ def test_edge_config_env_points_the_cli_at_the_station(
     cfg.write_text(f'[control]\nsocket_path = "{tmp_path}/ctl.sock"\n', encoding="utf-8")
     monkeypatch.setenv("EDGE_CONFIG", str(cfg))
     res = runner.invoke(app, ["home"])
-    assert res.stderr == f"error: controller not running at {tmp_path}/ctl.sock\n"
+    assert res.stderr.splitlines()[0] == f"error: controller not running at {tmp_path}/ctl.sock"
 
 
 def test_unit_mode_and_reset(controller: tuple[Path, FakeController]) -> None:

@@ -190,8 +190,9 @@ async def test_unknown_group_is_named(tmp_path: Path) -> None:
 
 async def test_no_server_is_a_clear_error(tmp_path: Path) -> None:
     path = tmp_path / "control.sock"
-    with pytest.raises(ControllerNotRunning, match=f"^controller not running at {path}$"):
+    with pytest.raises(ControllerNotRunning, match=f"^controller not running at {path}$") as ei:
         await ControlClient(path).call("status")
+    assert ei.value.hint is not None and ei.value.hint.startswith("`systemctl status edge`")
 
 
 async def test_stale_socket_is_replaced_but_a_live_one_is_not(tmp_path: Path) -> None:
@@ -225,6 +226,9 @@ async def test_slow_controller_times_out_on_the_client(tmp_path: Path) -> None:
         with pytest.raises(ControlError, match=r"home: no reply from the controller within 0\.2 s") as ei:
             await ControlClient(server.path, timeout_s=0.2).call("home")
         assert ei.value.code == "timeout"
+        assert ei.value.hint == (
+            "`edge status` shows whether it is still at it; give a slow home more with --timeout"
+        )
 
 
 def test_default_socket_path_is_in_the_state_dir() -> None:
