@@ -195,6 +195,7 @@ def fieldbus_settings(cfg: StationConfig) -> FieldbusSettings:
         gpio=cfg.gpio,
         station_name=cfg.station.name,
         state_dir=Path(cfg.station.state_dir),
+        journal_path=Path(cfg.station.state_dir) / cfg.journal.file,
     )
 
 

@@ -189,6 +189,7 @@ def bus_status(
             "guard": Permissive.GUARD_CLOSED not in missing,
             "motor_ready": axes_ok and latched is None and rig.homed,
         },
+        permissives={p.value: p not in missing for p in Permissive},
         rig_homed=rig.homed,
         rig_angle_deg=round(angle, 2) if math.isfinite(angle := rig.rail.position_deg) else 0.0,
     )

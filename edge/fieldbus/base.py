@@ -173,6 +173,9 @@ class StationStatus:
     fault_code: int = 0
     fault_text: str = ""
     interlocks: Mapping[str, bool] = field(default_factory=lambda: dict.fromkeys(INTERLOCK_NAMES, False))
+    #: Each of the six permissives by name (`edge.safety.interlock.Permissive` values), as in
+    #: ``edge status``; on OPC UA, not Modbus.  Empty: not known (every one shows False).
+    permissives: Mapping[str, bool] = field(default_factory=dict)
     rig_homed: bool = False
     rig_angle_deg: float = 0.0
     sparkplug_state: str = "disabled"  # the fleet link (edge.fleet.node.Phase): on OPC UA, not Modbus

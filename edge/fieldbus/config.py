@@ -170,3 +170,4 @@ class FieldbusSettings:
     gpio: GpioSection
     station_name: str
     state_dir: Path
+    journal_path: Path | None = None  # the result journal, which OPC UA HistoryRead reads

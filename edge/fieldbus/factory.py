@@ -36,7 +36,11 @@ def build_endpoints(
     if settings.opcua.enabled:
         from edge.fieldbus.opcua_server import OpcUaServer
 
-        endpoints.append(OpcUaServer(settings.opcua, settings.station_name, settings.state_dir, sim=sim))
+        endpoints.append(
+            OpcUaServer(
+                settings.opcua, settings.station_name, settings.state_dir, sim=sim, journal_path=settings.journal_path
+            )
+        )
     if settings.gpio.wired():
         from edge.fieldbus.gpio import GpioInputs
 

@@ -10,7 +10,9 @@ interpreter without gdbm) the shelf is ``NAME.dat`` and ``NAME.dir``, so its che
 fails and it builds the address space again at every start.
 
 So the shelf is written by a child process (``python -m edge.fieldbus.opcua_aspace PATH``, ~5 s,
-once per asyncua and Python version), under the state directory beside the server's key: a pickle
+once per asyncua and Python version and shipped companion NodeSets), with the companion models
+(DI, IA, Machinery: `edge.fieldbus.opcua_nodesets`) imported into it by asyncua's XML importer, so
+a station start neither builds nor imports them, under the state directory beside the server's key: a pickle
 is code, so it is read only from where the station keeps its secrets.  ``NAME`` itself is written
 last, so a build cut short leaves nothing that would be read.  If the shelf cannot be had, the
 server builds the address space in memory, as it always did, and says so in the log.
@@ -23,7 +25,9 @@ import os
 import sys
 from importlib.metadata import version
 from pathlib import Path
+from typing import Any
 
+from edge.fieldbus.opcua_nodesets import COMPANIONS, FIRST_INDEX, CompanionError, digest, nodeset_text
 from edge.log import get_logger
 
 log = get_logger("fieldbus.opcua")
@@ -34,7 +38,7 @@ PREFIX = "standard-address-space"
 def shelf_path(directory: Path) -> Path:
     """The shelf for the installed asyncua and Python (each writes its own nodes and pickles)."""
     py = f"{sys.version_info.major}.{sys.version_info.minor}"
-    return Path(directory) / f"{PREFIX}-asyncua{version('asyncua')}-py{py}"
+    return Path(directory) / f"{PREFIX}-asyncua{version('asyncua')}-py{py}-models{digest()}"
 
 
 async def standard_address_space(directory: Path) -> Path | None:
@@ -61,15 +65,27 @@ async def standard_address_space(directory: Path) -> Path | None:
     return None
 
 
-def write_shelf(path: Path) -> None:
-    """Build the standard address space and write it to ``path`` (in the child process)."""
-    from asyncua.server.address_space import AddressSpace, NodeManagementService
-    from asyncua.server.standard_address_space import standard_address_space as standard
+async def _build_with_companions() -> Any:
+    """The standard address space with the companion NodeSets imported (asyncua's `AddressSpace`)."""
+    from asyncua import Server
 
+    server = Server()
+    await server.init()  # the standard nodes, built in this process only
+    for companion in COMPANIONS:
+        await server.import_xml(xmlstring=nodeset_text(companion))
+    names = await server.get_namespace_array()
+    want = [c.uri for c in COMPANIONS]
+    if names[FIRST_INDEX:] != want:
+        raise CompanionError(f"the companions were imported as namespaces {names[FIRST_INDEX:]}, not {want}")
+    return server.iserver.aspace
+
+
+def write_shelf(path: Path) -> None:
+    """Build the standard address space and the companions and write them to ``path`` (in the
+    child process)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(f"{path.name}.partial-{os.getpid()}")
-    aspace = AddressSpace()
-    standard.fill_address_space(NodeManagementService(aspace))
+    aspace = asyncio.run(_build_with_companions())
     aspace.make_aspace_shelf(partial)
     # gdbm writes ``partial`` itself; dbm.dumb ``partial.dat``, ``.dir`` and ``.bak``.
     for f in sorted(path.parent.glob(f"{partial.name}*"), key=lambda p: p.name == partial.name):

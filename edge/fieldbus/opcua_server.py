@@ -33,53 +33,31 @@ from edge.fieldbus.base import (
     Result,
     StationStatus,
 )
+from edge import __version__
 from edge.fieldbus.config import OpcUaSection
+from edge.fieldbus.opcua_alarms import FaultAlarms
 from edge.fieldbus.opcua_aspace import standard_address_space
+from edge.fieldbus.opcua_build import build_model
+from edge.fieldbus.opcua_history import JournalHistory
+from edge.fieldbus.opcua_model import MANUFACTURER, MODEL_URI, PRODUCT_NAME, PRODUCT_URI, camel, permissive_key
+from edge.fieldbus.opcua_nodesets import register_companions
 from edge.fieldbus.opcua_trust import AutoTrustValidator, TrustFolderValidator
 from edge.fieldbus.passwords import verify_password
 from edge.log import get_logger
-from edge.packml import Command, State
+from edge.packml import Command
 from edge.results import DIMENSIONS, ResultStatus
+from edge.safety.interlock import Permissive
 
 log = get_logger("fieldbus.opcua")
 
 Role = Literal["viewer", "operator", "admin"]
 
-#: UNECE Rec. 20 common codes, encoded as OPC UA Part 8 prescribes (one byte per character).
-UNECE_NAMESPACE = "http://www.opcfoundation.org/UA/units/un/cefact"
-UNITS: dict[str, tuple[str, str, str]] = {
-    "mm": ("MMT", "mm", "millimetre"),
-    "L": ("LTR", "l", "litre"),
-    "ms": ("C26", "ms", "millisecond"),
-    "deg": ("DD", "°", "degree [unit of angle]"),
-}
-
-
-def _std(identifier: int) -> ua.NodeId:
-    """A node id in the standard namespace 0."""
-    return ua.NodeId(ua.Int32(identifier))
-
-
-def _auto_id(ns: int) -> ua.NodeId:
-    """A node id the server assigns, in namespace ``ns``."""
-    return ua.NodeId(ua.Int32(0), ua.Int16(ns))
-
-
-def unece_unit_id(code: str) -> int:
-    uid = 0
-    for ch in code:
-        uid = (uid << 8) | ord(ch)
-    return uid
-
-
-def eu_information(unit: str) -> ua.EUInformation:
-    code, display, description = UNITS[unit]
-    return ua.EUInformation(
-        NamespaceUri=UNECE_NAMESPACE,
-        UnitId=unece_unit_id(code),
-        DisplayName=ua.LocalizedText(display),
-        Description=ua.LocalizedText(description),
-    )
+_ACCEPTED = ua.Argument(
+    Name="Accepted",
+    DataType=ua.NodeId(ua.ObjectIds.Boolean),
+    ValueRank=-1,
+    Description=ua.LocalizedText("True when the station took the command into its queue"),
+)
 
 
 # --- users and permissions --------------------------------------------------------------------------
@@ -125,7 +103,7 @@ class StationUserManager(UserManager):
 
 
 def _ids(*names: str) -> frozenset[ua.NodeId]:
-    return frozenset(_std(getattr(ua.ObjectIds, f"{n}Request_Encoding_DefaultBinary")) for n in names)
+    return frozenset(ua.NodeId(getattr(ua.ObjectIds, f"{n}Request_Encoding_DefaultBinary")) for n in names)
 
 
 _READ = _ids(
@@ -133,7 +111,7 @@ _READ = _ids(
     "FindServers", "TranslateBrowsePathsToNodeIds", "CreateSubscription", "ModifySubscription",
     "DeleteSubscriptions", "TransferSubscriptions", "CreateMonitoredItems", "ModifyMonitoredItems",
     "DeleteMonitoredItems", "SetMonitoringMode", "SetPublishingMode", "Publish", "Republish",
-    "CloseSecureChannel", "RegisterNodes", "UnregisterNodes",
+    "CloseSecureChannel", "RegisterNodes", "UnregisterNodes", "HistoryRead",
 )  # fmt: skip
 _CALL = _ids("Call")
 
@@ -168,18 +146,28 @@ class OpcUaServer:
 
     name = "opcua"
 
-    def __init__(self, cfg: OpcUaSection, station_name: str, state_dir: Path, *, sim: bool = False) -> None:
+    def __init__(
+        self,
+        cfg: OpcUaSection,
+        station_name: str,
+        state_dir: Path,
+        *,
+        sim: bool = False,
+        journal_path: Path | None = None,
+    ) -> None:
         if cfg.auto_trust_clients and not sim:
             raise FieldbusError("opcua.auto_trust_clients is allowed only on the simulated station (--sim)")
         self.cfg = cfg
         self.station_name = station_name
         self.state_dir = Path(state_dir)
         self.sim = sim
+        self.journal_path = journal_path  # HistoryRead reads it (read-only); None: no history
         self.app_uri = f"urn:edge:{station_name}"
         self.endpoint_url = f"opc.tcp://{cfg.bind_host}:{cfg.port}/edge/"
         self._server: Server | None = None
         self._sink: EventSink | None = None
         self._nodes: dict[str, Node] = {}
+        self._alarms: FaultAlarms | None = None
         self._status_shown: dict[str, Any] = {}  # what `show_status` last wrote to each node
         self._counts = {"measured": 0, "rejected": 0, "failed": 0}
 
@@ -225,7 +213,11 @@ class OpcUaServer:
         )
         shelf = await standard_address_space(self.cert_path.parent)  # read node by node, not built
         server = Server(user_manager=StationUserManager(self.cfg, validator.is_trusted))
+        server.iserver.bind_condition_methods = True  # ConditionRefresh replays the active alarms
         await server.init(shelf)
+        await server.set_build_info(
+            PRODUCT_URI, MANUFACTURER, PRODUCT_NAME, __version__, __version__, datetime.now(UTC)
+        )
         server.allow_remote_admin(False)
         server.set_endpoint(self.endpoint_url)
         server.set_server_name(f"edge {self.station_name}")
@@ -264,82 +256,34 @@ class OpcUaServer:
         )
 
     async def _build_tree(self, server: Server) -> None:
-        idx = await server.register_namespace(self.app_uri)
-        self.ns = idx
-        root = await server.nodes.objects.add_object(idx, self.station_name)
-        self._nodes["root"] = root
-        meas = await root.add_object(idx, "Measurement")
-        for dim in DIMENSIONS:  # each dimension, then how it is known, side by side
-            await self._quantity(meas, dim.title(), "mm")
-            await self._quantity(meas, f"{dim.title()}Uncertainty", "mm")
-            await self._var(meas, f"Measurement.{dim.title()}Evidence", "", ua.VariantType.String)
-        await self._quantity(meas, "Volume", "L")
-        await self._var(meas, "Measurement.Sequence", 0, ua.VariantType.UInt32)
-        await self._var(
-            meas, "Measurement.Timestamp", datetime(1970, 1, 1, tzinfo=UTC), ua.VariantType.DateTime
-        )
-        await self._var(meas, "Measurement.Status", ResultStatus.NONE.code, ua.VariantType.Int32)
-        await self._var(meas, "Measurement.ReasonCode", 0, ua.VariantType.Int32)
-        state = await root.add_object(idx, "State")
-        await self._var(state, "State.StateCurrent", int(State.STOPPED), ua.VariantType.Int32)
-        await self._var(state, "State.StateName", State.STOPPED.name.title(), ua.VariantType.String)
-        await self._var(state, "State.UnitMode", 1, ua.VariantType.Int32)
-        await self._var(state, "State.FaultCode", 0, ua.VariantType.UInt16)
-        await self._var(state, "State.FaultText", "", ua.VariantType.String)
-        interlocks = await state.add_object(idx, "Interlocks")
-        for name in INTERLOCK_NAMES:
-            await self._var(interlocks, f"State.Interlocks.{_camel(name)}", False, ua.VariantType.Boolean)
-        rig = await root.add_object(idx, "Rig")
-        angle = await self._var(rig, "Rig.Angle", 0.0, ua.VariantType.Double)
-        await angle.add_property(
-            _auto_id(idx), ua.QualifiedName("EngineeringUnits", 0), eu_information("deg"),
-            datatype=_std(ua.ObjectIds.EUInformation),
-        )  # fmt: skip
-        await self._var(rig, "Rig.Homed", False, ua.VariantType.Boolean)
-        fleet = await root.add_object(idx, "Fleet")  # the Sparkplug B link ([sparkplug], docs/fleet.md)
-        await self._var(fleet, "Fleet.SparkplugState", "disabled", ua.VariantType.String)
-        await self._var(fleet, "Fleet.Backlog", 0, ua.VariantType.UInt32)
-        stats = await root.add_object(idx, "Statistics")
-        await self._var(stats, "Statistics.BagsMeasured", 0, ua.VariantType.UInt32)
-        await self._var(stats, "Statistics.BagsRejected", 0, ua.VariantType.UInt32)
-        await self._var(stats, "Statistics.BagsFailed", 0, ua.VariantType.UInt32)
-        cycle = await self._var(stats, "Statistics.LastCycleTime", 0.0, ua.VariantType.Double)
-        await cycle.add_property(
-            _auto_id(idx), ua.QualifiedName("EngineeringUnits", 0), eu_information("ms"),
-            datatype=_std(ua.ObjectIds.EUInformation),
-        )  # fmt: skip
-        accepted = ua.Argument(
-            Name="Accepted",
-            DataType=_std(ua.ObjectIds.Boolean),
-            ValueRank=-1,
-            Description=ua.LocalizedText("True when the station took the command into its queue"),
-        )
-        for cmd in (Command.RESET, Command.START, Command.STOP, Command.ABORT, Command.CLEAR):
-            await root.add_method(idx, cmd.name.title(), self._command_method(cmd), [], [accepted])
-        source = ua.Argument(
-            Name="Source",
-            DataType=_std(ua.ObjectIds.String),
-            ValueRank=-1,
-            Description=ua.LocalizedText("Who reports the bag (free text for the log, e.g. 'scada-hmi')"),
-        )
-        await root.add_method(idx, "Trigger", self._trigger, [source], [accepted])
+        await register_companions(server)
+        self.ns = await server.register_namespace(MODEL_URI)
+        identification = {
+            "Manufacturer": MANUFACTURER,
+            "Model": PRODUCT_NAME,
+            "ProductCode": "edge-bagdim",
+            "SerialNumber": self.station_name,
+            "SoftwareRevision": __version__,
+            "ProductInstanceUri": self.app_uri,
+        }
+        built = await build_model(server, self.ns, self.station_name, identification, self._method_for)
+        self._nodes = built.nodes
+        self._alarms = await FaultAlarms.create(server, built.root, instance_ns=1)
+        if self.journal_path is not None:
+            history = JournalHistory(self.journal_path, self.ns)
+            server.iserver.history_manager.set_storage(history)
 
-    async def _quantity(self, meas: Node, name: str, unit: str) -> None:
-        """A Double under Measurement with its EngineeringUnits property."""
-        node = await meas.add_variable(
-            self.ns, name, 0.0, varianttype=ua.VariantType.Double, datatype=ua.ObjectIds.Double
-        )
-        await node.add_property(
-            _auto_id(self.ns), ua.QualifiedName("EngineeringUnits", 0), eu_information(unit),
-            datatype=_std(ua.ObjectIds.EUInformation),
-        )  # fmt: skip
-        self._nodes[f"Measurement.{name}"] = node
-
-    async def _var(self, parent: Node, key: str, value: Any, vtype: ua.VariantType) -> Node:
-        node = await parent.add_variable(self.ns, key.rsplit(".", 1)[1], value, varianttype=vtype)
-        # Read-only for everybody (the default access level; asserted by a test, said here for the reader).
-        self._nodes[key] = node
-        return node
+    def _method_for(self, key: str) -> tuple[Any, list[ua.Argument], list[ua.Argument]]:
+        """The callback and arguments of the model's method ``key``."""
+        if key == "Trigger":
+            source = ua.Argument(
+                Name="Source",
+                DataType=ua.NodeId(ua.ObjectIds.String),
+                ValueRank=-1,
+                Description=ua.LocalizedText("Who reports the bag (free text for the log, e.g. 'scada-hmi')"),
+            )
+            return self._trigger, [source], [_ACCEPTED]
+        return self._command_method(Command[key.upper()]), [], [_ACCEPTED]
 
     def _emit(self, event: CommandReceived | BagArrived) -> None:
         if self._sink is not None:
@@ -365,63 +309,53 @@ class OpcUaServer:
         self._emit(BagArrived(f"opcua:{text}" if text else "opcua"))
         return [ua.Variant(True, ua.VariantType.Boolean)]
 
-    async def _write(self, key: str, value: Any, vtype: ua.VariantType) -> None:
-        await self._nodes[key].write_value(ua.DataValue(ua.Variant(value, vtype)))
+    async def _write(self, key: str, value: Any, vtype: ua.VariantType, at: datetime | None = None) -> None:
+        """Write a value with its SourceTimestamp (``at``: when it was measured; default now)."""
+        now = datetime.now(UTC)
+        dv = ua.DataValue(ua.Variant(value, vtype), SourceTimestamp=at or now, ServerTimestamp=now)
+        await self._nodes[key].write_value(dv)
 
     async def show_result(self, result: Result) -> None:
         if self._server is None:
             return
-        d = ua.VariantType.Double
+        d, at = ua.VariantType.Double, result.timestamp  # SourceTimestamp: when the bag was measured
         # Sequence last: a subscriber keyed on it sees a complete result.
-        await self._write("Measurement.Length", result.length_mm, d)
-        await self._write("Measurement.Width", result.width_mm, d)
-        await self._write("Measurement.Height", result.height_mm, d)
-        await self._write("Measurement.Volume", result.volume_l, d)
+        await self._write("Measurement.Length", result.length_mm, d, at)
+        await self._write("Measurement.Width", result.width_mm, d, at)
+        await self._write("Measurement.Height", result.height_mm, d, at)
+        await self._write("Measurement.Volume", result.volume_l, d, at)
         # Not known: 0 with evidence "" (as the Modbus registers carry it: 0 and code 0).
         known = dict(result.quality) if result.quality is not None else {}
         for dim in DIMENSIONS:
             q = known.get(dim)
-            await self._write(f"Measurement.{dim.title()}Uncertainty", q.uncertainty_mm if q else 0.0, d)
-            await self._write(
-                f"Measurement.{dim.title()}Evidence", q.evidence.slug if q else "", ua.VariantType.String
-            )
-        await self._write("Measurement.Status", result.status.code, ua.VariantType.Int32)
-        await self._write("Measurement.ReasonCode", int(result.reason), ua.VariantType.Int32)
-        await self._write("Measurement.Timestamp", result.timestamp, ua.VariantType.DateTime)
+            await self._write(f"Measurement.{dim.title()}Uncertainty", q.uncertainty_mm if q else 0.0, d, at)
+            evidence = q.evidence.slug if q else ""
+            await self._write(f"Measurement.{dim.title()}Evidence", evidence, ua.VariantType.String, at)
+        await self._write("Measurement.Status", result.status.code, ua.VariantType.UInt32, at)
+        await self._write("Measurement.ReasonCode", int(result.reason), ua.VariantType.UInt32, at)
+        await self._write("Measurement.Timestamp", result.timestamp, ua.VariantType.DateTime, at)
         key = {ResultStatus.OK: "measured", ResultStatus.REJECTED: "rejected", ResultStatus.FAILED: "failed"}
         if result.status in key:
             self._counts[key[result.status]] += 1
-        await self._write("Statistics.BagsMeasured", self._counts["measured"], ua.VariantType.UInt32)
-        await self._write("Statistics.BagsRejected", self._counts["rejected"], ua.VariantType.UInt32)
-        await self._write("Statistics.BagsFailed", self._counts["failed"], ua.VariantType.UInt32)
-        await self._write("Statistics.LastCycleTime", float(result.cycle_time_ms), d)
-        await self._write("Measurement.Sequence", result.sequence, ua.VariantType.UInt32)
+        u32 = ua.VariantType.UInt32
+        await self._write("Statistics.BagsMeasured", self._counts["measured"], u32, at)
+        await self._write("Statistics.BagsRejected", self._counts["rejected"], u32, at)
+        await self._write("Statistics.BagsFailed", self._counts["failed"], u32, at)
+        await self._write("Statistics.LastCycleTime", float(result.cycle_time_ms), d, at)
+        await self._write("Measurement.Sequence", result.sequence, u32, at)
 
     async def show_status(self, status: StationStatus) -> None:
         """Write the status nodes whose value changed: while the rail moves, every refresh
-        (``status_period_s``) changes the angle alone, and each write is asyncua's work on the loop."""
+        (``status_period_s``) changes the angle alone, and each write is asyncua's work on the loop.
+        A fault that latches or clears raises or clears its alarm."""
         if self._server is None:
             return
-        i32, text, on = ua.VariantType.Int32, ua.VariantType.String, ua.VariantType.Boolean
-        values = [
-            ("State.StateCurrent", int(status.state), i32),
-            ("State.StateName", status.state.name.title(), text),
-            ("State.UnitMode", int(status.unit_mode), i32),
-            ("State.FaultCode", status.fault_code, ua.VariantType.UInt16),
-            ("State.FaultText", status.fault_text, text),
-            *(
-                (f"State.Interlocks.{_camel(n)}", bool(status.interlocks.get(n, False)), on)
-                for n in INTERLOCK_NAMES
-            ),
-            ("Rig.Angle", status.rig_angle_deg, ua.VariantType.Double),
-            ("Rig.Homed", status.rig_homed, on),
-            ("Fleet.SparkplugState", status.sparkplug_state, text),
-            ("Fleet.Backlog", status.sparkplug_backlog, ua.VariantType.UInt32),
-        ]
-        for key, value, vtype in values:
+        for key, value, vtype in _status_values(status):
             if key not in self._status_shown or self._status_shown[key] != value:
                 await self._write(key, value, vtype)
                 self._status_shown[key] = value
+        if self._alarms is not None:
+            await self._alarms.show_fault(status.fault_code, status.fault_text)
 
     async def aclose(self) -> None:
         server, self._server = self._server, None
@@ -433,5 +367,19 @@ class OpcUaServer:
             log.info("opcua_server_closed", url=self.endpoint_url)
 
 
-def _camel(name: str) -> str:
-    return "".join(part.title() for part in name.split("_"))
+def _status_values(status: StationStatus) -> list[tuple[str, Any, ua.VariantType]]:
+    """What `show_status` shows: (model key, value, variant type)."""
+    i32, text, on = ua.VariantType.Int32, ua.VariantType.String, ua.VariantType.Boolean
+    return [
+        ("State.StateCurrent", int(status.state), i32),
+        ("State.StateName", status.state.name.title(), text),
+        ("State.UnitMode", int(status.unit_mode), i32),
+        ("State.FaultCode", status.fault_code, ua.VariantType.UInt16),
+        ("State.FaultText", status.fault_text, text),
+        *((f"State.Interlocks.{camel(n)}", bool(status.interlocks.get(n, False)), on) for n in INTERLOCK_NAMES),
+        *((permissive_key(p), bool(status.permissives.get(p.value, False)), on) for p in Permissive),
+        ("Rig.Angle", status.rig_angle_deg, ua.VariantType.Double),
+        ("Rig.Homed", status.rig_homed, on),
+        ("Fleet.SparkplugState", status.sparkplug_state, text),
+        ("Fleet.Backlog", status.sparkplug_backlog, ua.VariantType.UInt32),
+    ]
