@@ -94,6 +94,16 @@ class AlarmBook:
         cond.acked = True
 
 
+#: Subtypes of built-in types asyncua's event fields cannot encode: UtcTime, Duration.
+_SUBTYPES = {ua.NodeId(294): ua.VariantType.DateTime, ua.NodeId(290): ua.VariantType.Double}
+
+
+def _builtin_types(data_types: dict[str, Any]) -> None:
+    for name, dtype in data_types.items():
+        if isinstance(dtype, ua.NodeId) and dtype in _SUBTYPES:
+            data_types[name] = _SUBTYPES[dtype]
+
+
 class FaultAlarms:
     """The asyncua side of the alarms; build with `create`."""
 
@@ -115,6 +125,7 @@ class FaultAlarms:
             node = await folder.add_object(ua.NodeId(key, instance_ns), ua.QualifiedName(key.split(".")[-1], instance_ns))
             gen = EventGenerator(server.iserver.isession)
             await gen.init(ua.ObjectIds.AlarmConditionType, source, add_generates_event=i == 0)
+            _builtin_types(gen.event.data_types)
             conditions[code] = (node, gen)
         alarms = cls(source, name, conditions)
         server.iserver.isession.add_method_callback(ACKNOWLEDGE, alarms._acknowledge)

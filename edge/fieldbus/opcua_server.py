@@ -40,7 +40,7 @@ from edge.fieldbus.opcua_aspace import standard_address_space
 from edge.fieldbus.opcua_build import build_model
 from edge.fieldbus.opcua_history import JournalHistory
 from edge.fieldbus.opcua_model import MANUFACTURER, MODEL_URI, PRODUCT_NAME, PRODUCT_URI, camel, permissive_key
-from edge.fieldbus.opcua_nodesets import register_companions
+from edge.fieldbus.opcua_nodesets import COMPANIONS, nodeset_text, register_companions
 from edge.fieldbus.opcua_trust import AutoTrustValidator, TrustFolderValidator
 from edge.fieldbus.passwords import verify_password
 from edge.log import get_logger
@@ -238,7 +238,7 @@ class OpcUaServer:
         server.set_identity_tokens(tokens)
         server.set_certificate_validator(validator)
         self._status_shown.clear()
-        await self._build_tree(server)
+        await self._build_tree(server, from_shelf=shelf is not None)
         await server.start()
         self._server = server
         log.info("opcua_server_listening", url=self.endpoint_url, none_policy=self.cfg.allow_none_policy)
@@ -255,8 +255,12 @@ class OpcUaServer:
             {"organizationName": "edge", "commonName": self.station_name},
         )
 
-    async def _build_tree(self, server: Server) -> None:
-        await register_companions(server)
+    async def _build_tree(self, server: Server, *, from_shelf: bool) -> None:
+        if from_shelf:
+            await register_companions(server)  # their nodes are in the shelf
+        else:  # the degraded path: imported here, on the loop (~1 s), as the standard nodes were built
+            for companion in COMPANIONS:
+                await server.import_xml(xmlstring=nodeset_text(companion))
         self.ns = await server.register_namespace(MODEL_URI)
         identification = {
             "Manufacturer": MANUFACTURER,

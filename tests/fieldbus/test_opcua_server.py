@@ -16,7 +16,9 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from edge.fieldbus.base import BagArrived, CommandReceived, FieldbusError, FieldbusEvent, StationStatus
 from edge.fieldbus.config import OpcUaSection, OpcUaUser
-from edge.fieldbus.opcua_server import OpcUaServer, unece_unit_id
+from edge.fieldbus.opcua_build import unece_unit_id
+from edge.fieldbus.opcua_model import MODEL_URI
+from edge.fieldbus.opcua_server import OpcUaServer
 from edge.fieldbus.passwords import hash_password
 from edge.packml import Command, State
 from tests.fieldbus.helpers import QUALITY, result
@@ -80,8 +82,9 @@ def _client(url: str, user: str | None = None, password: str | None = None) -> C
 
 
 async def _station(c: Client) -> tuple[int, ua.Node]:
-    ns = await c.get_namespace_index(f"urn:edge:{STATION}")
-    return ns, await c.nodes.objects.get_child([f"{ns}:{STATION}"])
+    ns = await c.get_namespace_index(MODEL_URI)
+    machinery = await c.get_namespace_index("http://opcfoundation.org/UA/Machinery/")
+    return ns, await c.nodes.objects.get_child([f"{machinery}:Machines", f"{ns}:Dimensioner"])
 
 
 async def test_browse_tree_and_engineering_units(running: Running) -> None:
@@ -89,7 +92,9 @@ async def test_browse_tree_and_engineering_units(running: Running) -> None:
         ns, station = await _station(c)
         names = {(await n.read_browse_name()).Name for n in await station.get_children()}
         assert {"Measurement", "State", "Rig", "Statistics"} <= names
-        assert {"Reset", "Start", "Stop", "Abort", "Clear", "Trigger"} <= names
+        assert {"Reset", "Start", "Stop", "Hold", "Unhold", "Suspend", "Unsuspend", "Abort", "Clear"} <= names
+        assert {"Trigger", "Identification", "Alarms"} <= names
+        assert (await station.read_display_name()).Text == STATION
         length = await station.get_child([f"{ns}:Measurement", f"{ns}:Length"])
         assert await length.read_data_type_as_variant_type() == ua.VariantType.Double
         eu = await (await length.get_child(["0:EngineeringUnits"])).read_value()
