@@ -56,7 +56,8 @@ def read_rows(
         raise ValueError(f"journal column {column!r} is not historized")
     backwards = start is not None and end is not None and end < start
     low, high = (end, start) if backwards else (start, end)
-    where, args = ["final = 1", f"{column} IS NOT NULL"], []
+    # An ok bag's reason is NULL (none, 0); a bag without a dimension has no value in its history.
+    where, args = ["final = 1"] if column == "reason" else ["final = 1", f"{column} IS NOT NULL"], []
     if low is not None:
         where.append("finished_at >= ?")
         args.append(low.astimezone(UTC).isoformat(timespec="milliseconds"))
