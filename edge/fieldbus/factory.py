@@ -38,7 +38,11 @@ def build_endpoints(
 
         endpoints.append(
             OpcUaServer(
-                settings.opcua, settings.station_name, settings.state_dir, sim=sim, journal_path=settings.journal_path
+                settings.opcua,
+                settings.station_name,
+                settings.state_dir,
+                sim=sim,
+                journal_path=settings.journal_path,
             )
         )
     if settings.gpio.wired():

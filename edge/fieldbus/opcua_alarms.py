@@ -20,12 +20,13 @@ from asyncua import Node, Server, ua
 from asyncua.server.event_generator import EventGenerator
 
 from edge.faults import FaultCode
+from edge.fieldbus.opcua_build import nid, status
 from edge.fieldbus.opcua_model import ALARM_CODES, alarm_key, camel
 from edge.log import get_logger
 
 log = get_logger("fieldbus.opcua")
 
-ACKNOWLEDGE = ua.NodeId(ua.ObjectIds.AcknowledgeableConditionType_Acknowledge)
+ACKNOWLEDGE = nid(ua.ObjectIds.AcknowledgeableConditionType_Acknowledge)
 
 
 def severity(code: FaultCode) -> int:
@@ -88,14 +89,18 @@ class AlarmBook:
     def acknowledge(self, code: FaultCode, event_id: bytes) -> None:
         cond = self.conditions[code]
         if event_id != cond.event_id:
-            raise AckRefused(ua.StatusCodes.BadEventIdUnknown, "the EventId is not the condition's last event")
+            raise AckRefused(
+                ua.StatusCodes.BadEventIdUnknown, "the EventId is not the condition's last event"
+            )
         if cond.acked:
-            raise AckRefused(ua.StatusCodes.BadConditionBranchAlreadyAcked, "the condition is already acknowledged")
+            raise AckRefused(
+                ua.StatusCodes.BadConditionBranchAlreadyAcked, "the condition is already acknowledged"
+            )
         cond.acked = True
 
 
 #: Subtypes of built-in types asyncua's event fields cannot encode: UtcTime, Duration.
-_SUBTYPES = {ua.NodeId(294): ua.VariantType.DateTime, ua.NodeId(290): ua.VariantType.Double}
+_SUBTYPES = {nid(294): ua.VariantType.DateTime, nid(290): ua.VariantType.Double}
 
 
 def _builtin_types(data_types: dict[str, Any]) -> None:
@@ -107,7 +112,9 @@ def _builtin_types(data_types: dict[str, Any]) -> None:
 class FaultAlarms:
     """The asyncua side of the alarms; build with `create`."""
 
-    def __init__(self, source: Node, source_name: str, conditions: dict[FaultCode, tuple[Node, EventGenerator]]) -> None:
+    def __init__(
+        self, source: Node, source_name: str, conditions: dict[FaultCode, tuple[Node, EventGenerator]]
+    ) -> None:
         self.book = AlarmBook()
         self._source = source
         self._source_name = source_name
@@ -117,12 +124,14 @@ class FaultAlarms:
     @classmethod
     async def create(cls, server: Server, source: Node, instance_ns: int) -> FaultAlarms:
         """The condition nodes under ``source`` (an event notifier from now) and their generators."""
-        folder = await source.add_object(ua.NodeId("Alarms", instance_ns), ua.QualifiedName("Alarms", instance_ns))
+        folder = await source.add_object(nid("Alarms", instance_ns), ua.QualifiedName("Alarms", instance_ns))
         name = (await source.read_display_name()).Text or ""
         conditions: dict[FaultCode, tuple[Node, EventGenerator]] = {}
         for i, code in enumerate(ALARM_CODES):
             key = alarm_key(code)
-            node = await folder.add_object(ua.NodeId(key, instance_ns), ua.QualifiedName(key.split(".")[-1], instance_ns))
+            node = await folder.add_object(
+                nid(key, instance_ns), ua.QualifiedName(key.split(".")[-1], instance_ns)
+            )
             gen = EventGenerator(server.iserver.isession)
             await gen.init(ua.ObjectIds.AlarmConditionType, source, add_generates_event=i == 0)
             _builtin_types(gen.event.data_types)
@@ -152,12 +161,12 @@ class FaultAlarms:
             "SourceNode": self._source.nodeid,
             "SourceName": self._source_name,
             "ConditionName": camel(code.name.lower()),
-            "ConditionClassId": ua.NodeId(ua.ObjectIds.BaseConditionClassType),
+            "ConditionClassId": nid(ua.ObjectIds.BaseConditionClassType),
             "BranchId": ua.NodeId(),
             "Severity": severity(code),
             "LastSeverity": severity(code),
             "Retain": cond.retain,
-            "Quality": ua.StatusCode(ua.StatusCodes.Good),
+            "Quality": status(ua.StatusCodes.Good),
             "EnabledState": ua.LocalizedText("Enabled"),
             "EnabledState/Id": True,
             "ActiveState": ua.LocalizedText("Active" if cond.active else "Inactive"),
@@ -176,15 +185,15 @@ class FaultAlarms:
     async def _acknowledge(self, parent: ua.NodeId, *args: ua.Variant) -> ua.StatusCode:
         code = self._by_node.get(parent)
         if code is None:
-            return ua.StatusCode(ua.StatusCodes.BadNodeIdUnknown)
+            return status(ua.StatusCodes.BadNodeIdUnknown)
         if len(args) != 2 or not isinstance(args[0].Value, bytes):
-            return ua.StatusCode(ua.StatusCodes.BadInvalidArgument)
+            return status(ua.StatusCodes.BadInvalidArgument)
         comment = args[1].Value.Text if isinstance(args[1].Value, ua.LocalizedText) else ""
         try:
             self.book.acknowledge(code, args[0].Value)
         except AckRefused as exc:
             log.warning("opcua_alarm_ack_refused", fault_code=int(code), why=str(exc))
-            return ua.StatusCode(exc.status)
+            return status(exc.status)
         log.info("opcua_alarm_acknowledged", fault_code=int(code), comment=comment or "")
         await self._emit(code, comment or "")
-        return ua.StatusCode(ua.StatusCodes.Good)
+        return status(ua.StatusCodes.Good)

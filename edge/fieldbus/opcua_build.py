@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, cast
 
 from asyncua import Node, Server, ua
 from asyncua.common.instantiate_util import instantiate
@@ -59,8 +59,19 @@ def eu_information(unit: str) -> ua.EUInformation:
     )
 
 
-def _std(identifier: int) -> ua.NodeId:
-    return ua.NodeId(identifier, 0)
+def nid(identifier: int | str, ns: int = 0) -> ua.NodeId:
+    """A NodeId: numeric or string ``identifier`` in namespace ``ns`` (default: OPC UA's own)."""
+    ident = ua.String(identifier) if isinstance(identifier, str) else ua.Int32(identifier)
+    return ua.NodeId(ident, ua.Int16(ns))
+
+
+def ua_time(t: datetime) -> ua.DateTime:
+    """A timestamp as asyncua's DataValue types it (it takes any aware datetime)."""
+    return cast(ua.DateTime, t)
+
+
+def status(code: int) -> ua.StatusCode:
+    return ua.StatusCode(ua.UInt32(code))
 
 
 @dataclass
@@ -80,8 +91,8 @@ async def build_model(
 ) -> BuiltModel:
     """Make the station object and every model node (``methods(key)`` gives each method's callback)."""
     machinery = await server.get_namespace_index(MACHINERY_URI)
-    machines = server.get_node(ua.NodeId(MACHINES_FOLDER, machinery))
-    root = await machines.add_object(ua.NodeId(ROOT, ns), ua.QualifiedName(ROOT, ns))
+    machines = server.get_node(nid(MACHINES_FOLDER, machinery))
+    root = await machines.add_object(nid(ROOT, ns), ua.QualifiedName(ROOT, ns))
     await root.write_attribute(
         ua.AttributeIds.DisplayName, ua.DataValue(ua.Variant(ua.LocalizedText(station_name)))
     )
@@ -91,7 +102,7 @@ async def build_model(
         parent = built.nodes[spec.parent]
         if spec.kind == "object":
             built.nodes[spec.key] = await parent.add_object(
-                ua.NodeId(spec.key, ns), ua.QualifiedName(spec.browse_name, ns)
+                nid(spec.key, ns), ua.QualifiedName(spec.browse_name, ns)
             )
         elif spec.kind == "method":
             built.nodes[spec.key] = await _method(parent, ns, spec.key, methods(spec.key))
@@ -104,25 +115,29 @@ async def _identification(server: Server, root: Node, ns: int, values: dict[str,
     """Machinery's MachineIdentification (DI browse names), its values set and read-only."""
     di = await server.get_namespace_index(DI_URI)
     machinery = await server.get_namespace_index(MACHINERY_URI)
-    type_node = server.get_node(ua.NodeId(MACHINE_IDENTIFICATION_TYPE, machinery))
+    type_node = server.get_node(nid(MACHINE_IDENTIFICATION_TYPE, machinery))
     ident, *_ = await instantiate(
-        root, type_node, ua.NodeId("Identification", ns), ua.QualifiedName("Identification", di),
+        root, type_node, nid("Identification", ns), ua.QualifiedName("Identification", di),
         instantiate_optional=False,
     )  # fmt: skip
     for name in IDENTIFICATION:
         try:
             node = await ident.get_child([f"{di}:{name}"])
         except ua.uaerrors.BadNoMatch:
-            node = await ident.add_property(ua.NodeId(f"Identification.{name}", ns), ua.QualifiedName(name, di), "")
+            node = await ident.add_property(nid(f"Identification.{name}", ns), ua.QualifiedName(name, di), "")
         value = values[name]
         vtype = await node.read_data_type_as_variant_type()
         shown = ua.LocalizedText(value) if vtype == ua.VariantType.LocalizedText else value
         await node.write_value(ua.DataValue(ua.Variant(shown, vtype)))
 
 
-async def _method(parent: Node, ns: int, key: str, call: tuple[Any, list[ua.Argument], list[ua.Argument]]) -> Node:
+async def _method(
+    parent: Node, ns: int, key: str, call: tuple[Any, list[ua.Argument], list[ua.Argument]]
+) -> Node:
     func, inputs, outputs = call
-    return await parent.add_method(ua.NodeId(key, ns), ua.QualifiedName(key.rsplit(".", 1)[-1], ns), func, inputs, outputs)
+    return await parent.add_method(
+        nid(key, ns), ua.QualifiedName(key.rsplit(".", 1)[-1], ns), func, inputs, outputs
+    )
 
 
 async def _variable(server: Server, parent: Node, ns: int, spec: ModelNode) -> Node:
@@ -132,16 +147,16 @@ async def _variable(server: Server, parent: Node, ns: int, spec: ModelNode) -> N
         "enum": ua.ObjectIds.MultiStateDiscreteType,
     }.get(spec.kind, ua.ObjectIds.BaseDataVariableType)
     item = ua.AddNodesItem()
-    item.RequestedNewNodeId = ua.NodeId(spec.key, ns)
+    item.RequestedNewNodeId = nid(spec.key, ns)
     item.BrowseName = ua.QualifiedName(spec.browse_name, ns)
     item.NodeClass = ua.NodeClass.Variable
     item.ParentNodeId = parent.nodeid
-    item.ReferenceTypeId = _std(ua.ObjectIds.HasComponent)
-    item.TypeDefinition = _std(typedef)
+    item.ReferenceTypeId = nid(ua.ObjectIds.HasComponent)
+    item.TypeDefinition = nid(typedef)
     attrs = ua.VariableAttributes()
     attrs.DisplayName = ua.LocalizedText(spec.browse_name)
     attrs.Description = ua.LocalizedText(spec.browse_name)
-    attrs.DataType = _std(getattr(ua.ObjectIds, spec.datatype))
+    attrs.DataType = nid(getattr(ua.ObjectIds, spec.datatype))
     attrs.Value = ua.Variant(_INITIAL[spec.datatype], vtype)
     attrs.ValueRank = ua.ValueRank.Scalar
     attrs.WriteMask = attrs.UserWriteMask = 0
@@ -156,7 +171,9 @@ async def _variable(server: Server, parent: Node, ns: int, spec: ModelNode) -> N
     if spec.kind == "analog":
         low, high = spec.eu_range
         await _property(node, ns, spec.key, "EURange", ua.Range(low, high), ua.ObjectIds.Range)
-        await _property(node, ns, spec.key, "EngineeringUnits", eu_information(spec.unit), ua.ObjectIds.EUInformation)
+        await _property(
+            node, ns, spec.key, "EngineeringUnits", eu_information(spec.unit), ua.ObjectIds.EUInformation
+        )
     elif spec.kind == "enum":
         texts = [ua.LocalizedText(s) for s in spec.enum_strings]
         await _property(node, ns, spec.key, "EnumStrings", texts, ua.ObjectIds.LocalizedText)
@@ -165,5 +182,5 @@ async def _variable(server: Server, parent: Node, ns: int, spec: ModelNode) -> N
 
 async def _property(node: Node, ns: int, key: str, name: str, value: Any, datatype: int) -> None:
     await node.add_property(
-        ua.NodeId(f"{key}.{name}", ns), ua.QualifiedName(name, 0), value, datatype=_std(datatype)
+        nid(f"{key}.{name}", ns), ua.QualifiedName(name, 0), value, datatype=nid(datatype)
     )

@@ -20,6 +20,7 @@ from typing import Any
 from asyncua import ua
 from asyncua.server.history import HistoryStorageInterface
 
+from edge.fieldbus.opcua_build import nid, ua_time
 from edge.fieldbus.opcua_model import BY_KEY
 from edge.log import get_logger
 from edge.results import ReasonCode, ResultStatus
@@ -33,7 +34,11 @@ COLUMNS: dict[str, tuple[str, Callable[[Any], Any], ua.VariantType]] = {
     "Measurement.Height": ("height_mm", float, ua.VariantType.Double),
     "Measurement.Volume": ("volume_l", float, ua.VariantType.Double),
     "Measurement.Status": ("status", lambda s: ResultStatus.from_slug(s).code, ua.VariantType.UInt32),
-    "Measurement.ReasonCode": ("reason", lambda s: int(ReasonCode.from_slug(s)) if s else 0, ua.VariantType.UInt32),
+    "Measurement.ReasonCode": (
+        "reason",
+        lambda s: int(ReasonCode.from_slug(s)) if s else 0,
+        ua.VariantType.UInt32,
+    ),
 }
 assert {k for k, n in BY_KEY.items() if n.historized} == set(COLUMNS), "the model's historized nodes"
 
@@ -82,7 +87,7 @@ class JournalHistory(HistoryStorageInterface):
     def __init__(self, journal_path: Path, model_ns: int) -> None:
         super().__init__(max_history_data_response_size=MAX_VALUES)
         self.journal_path = journal_path
-        self._by_node = {ua.NodeId(key, model_ns): key for key in COLUMNS}
+        self._by_node = {nid(key, model_ns): key for key in COLUMNS}
 
     async def init(self) -> None:
         return None
@@ -102,13 +107,19 @@ class JournalHistory(HistoryStorageInterface):
         column, convert, vtype = COLUMNS[key]
         limit = nb_values if 0 < nb_values <= MAX_VALUES else MAX_VALUES
         try:
-            rows = await asyncio.to_thread(read_rows, self.journal_path, column, _bound(start), _bound(end), limit)
+            rows = await asyncio.to_thread(
+                read_rows, self.journal_path, column, _bound(start), _bound(end), limit
+            )
         except sqlite3.Error as exc:
             log.warning("opcua_history_unreadable", journal=str(self.journal_path), error=str(exc))
             return [], None
         more = rows[limit:]
         values = [
-            ua.DataValue(ua.Variant(convert(v), vtype), SourceTimestamp=(t := datetime.fromisoformat(ts)), ServerTimestamp=t)
+            ua.DataValue(
+                ua.Variant(convert(v), vtype),
+                SourceTimestamp=(t := ua_time(datetime.fromisoformat(ts))),
+                ServerTimestamp=t,
+            )
             for ts, v in rows[:limit]
         ]
         cont = datetime.fromisoformat(more[0][0]) if more else None

@@ -100,7 +100,8 @@ def _measurement() -> list[ModelNode]:
             ModelNode(f"{name}Uncertainty", "analog", "Double", "mm", (0.0, DIMENSION_MAX_MM)),
             ModelNode(f"{name}Evidence", "value", "String"),
         ]
-    return nodes + [
+    return [
+        *nodes,
         ModelNode("Measurement.Volume", "analog", "Double", "L", (0.0, VOLUME_MAX_L), historized=True),
         ModelNode("Measurement.Sequence", "value", "UInt32"),
         ModelNode("Measurement.Timestamp", "value", "DateTime"),

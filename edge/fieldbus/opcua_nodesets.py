@@ -72,7 +72,9 @@ def digest(directory: Path = NODESET_DIR) -> str:
         try:
             h.update((directory / c.file).read_bytes())
         except OSError as exc:
-            raise CompanionError(f"OPC UA nodeset {directory / c.file}: cannot read it ({exc.strerror})") from None
+            raise CompanionError(
+                f"OPC UA nodeset {directory / c.file}: cannot read it ({exc.strerror})"
+            ) from None
     return h.hexdigest()[:10]
 
 

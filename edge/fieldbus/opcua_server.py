@@ -24,6 +24,7 @@ from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
 from asyncua.server.user_managers import UserManager
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
+from edge import __version__
 from edge.fieldbus.base import (
     INTERLOCK_NAMES,
     BagArrived,
@@ -33,13 +34,19 @@ from edge.fieldbus.base import (
     Result,
     StationStatus,
 )
-from edge import __version__
 from edge.fieldbus.config import OpcUaSection
 from edge.fieldbus.opcua_alarms import FaultAlarms
 from edge.fieldbus.opcua_aspace import standard_address_space
-from edge.fieldbus.opcua_build import build_model
+from edge.fieldbus.opcua_build import build_model, nid, ua_time
 from edge.fieldbus.opcua_history import JournalHistory
-from edge.fieldbus.opcua_model import MANUFACTURER, MODEL_URI, PRODUCT_NAME, PRODUCT_URI, camel, permissive_key
+from edge.fieldbus.opcua_model import (
+    MANUFACTURER,
+    MODEL_URI,
+    PRODUCT_NAME,
+    PRODUCT_URI,
+    camel,
+    permissive_key,
+)
 from edge.fieldbus.opcua_nodesets import COMPANIONS, nodeset_text, register_companions
 from edge.fieldbus.opcua_trust import AutoTrustValidator, TrustFolderValidator
 from edge.fieldbus.passwords import verify_password
@@ -54,7 +61,7 @@ Role = Literal["viewer", "operator", "admin"]
 
 _ACCEPTED = ua.Argument(
     Name="Accepted",
-    DataType=ua.NodeId(ua.ObjectIds.Boolean),
+    DataType=nid(ua.ObjectIds.Boolean),
     ValueRank=-1,
     Description=ua.LocalizedText("True when the station took the command into its queue"),
 )
@@ -103,7 +110,7 @@ class StationUserManager(UserManager):
 
 
 def _ids(*names: str) -> frozenset[ua.NodeId]:
-    return frozenset(ua.NodeId(getattr(ua.ObjectIds, f"{n}Request_Encoding_DefaultBinary")) for n in names)
+    return frozenset(nid(getattr(ua.ObjectIds, f"{n}Request_Encoding_DefaultBinary")) for n in names)
 
 
 _READ = _ids(
@@ -282,7 +289,7 @@ class OpcUaServer:
         if key == "Trigger":
             source = ua.Argument(
                 Name="Source",
-                DataType=ua.NodeId(ua.ObjectIds.String),
+                DataType=nid(ua.ObjectIds.String),
                 ValueRank=-1,
                 Description=ua.LocalizedText("Who reports the bag (free text for the log, e.g. 'scada-hmi')"),
             )
@@ -316,7 +323,9 @@ class OpcUaServer:
     async def _write(self, key: str, value: Any, vtype: ua.VariantType, at: datetime | None = None) -> None:
         """Write a value with its SourceTimestamp (``at``: when it was measured; default now)."""
         now = datetime.now(UTC)
-        dv = ua.DataValue(ua.Variant(value, vtype), SourceTimestamp=at or now, ServerTimestamp=now)
+        dv = ua.DataValue(
+            ua.Variant(value, vtype), SourceTimestamp=ua_time(at or now), ServerTimestamp=ua_time(now)
+        )
         await self._nodes[key].write_value(dv)
 
     async def show_result(self, result: Result) -> None:
@@ -380,7 +389,10 @@ def _status_values(status: StationStatus) -> list[tuple[str, Any, ua.VariantType
         ("State.UnitMode", int(status.unit_mode), i32),
         ("State.FaultCode", status.fault_code, ua.VariantType.UInt16),
         ("State.FaultText", status.fault_text, text),
-        *((f"State.Interlocks.{camel(n)}", bool(status.interlocks.get(n, False)), on) for n in INTERLOCK_NAMES),
+        *(
+            (f"State.Interlocks.{camel(n)}", bool(status.interlocks.get(n, False)), on)
+            for n in INTERLOCK_NAMES
+        ),
         *((permissive_key(p), bool(status.permissives.get(p.value, False)), on) for p in Permissive),
         ("Rig.Angle", status.rig_angle_deg, ua.VariantType.Double),
         ("Rig.Homed", status.rig_homed, on),

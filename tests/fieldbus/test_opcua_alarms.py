@@ -31,7 +31,12 @@ def test_a_fault_raises_its_condition_and_clearing_it_leaves_it_until_acknowledg
     book = AlarmBook()
     assert book.fault(201, "stall on the rail") == [FaultCode.AXIS_STALL]
     stall = book.conditions[FaultCode.AXIS_STALL]
-    assert (stall.active, stall.acked, stall.retain, stall.message) == (True, False, True, "stall on the rail")
+    assert (stall.active, stall.acked, stall.retain, stall.message) == (
+        True,
+        False,
+        True,
+        "stall on the rail",
+    )
     assert book.fault(201, "stall on the rail") == [], "an unchanged fault changes nothing"
     assert book.fault(0, "") == [FaultCode.AXIS_STALL]
     assert (stall.active, stall.retain) == (False, True), "inactive, retained until acknowledged"
@@ -86,7 +91,7 @@ async def server(tmp_path_factory: pytest.TempPathFactory) -> AsyncIterator[OpcU
 
 
 async def _subscribe(c: Client) -> tuple[Events, ua.NodeId, ua.Node]:
-    ns, root = await station(c)
+    _, root = await station(c)
     events = Events()
     sub = await c.create_subscription(10, events)
     await sub.subscribe_events(root, ua.ObjectIds.AlarmConditionType)
@@ -106,7 +111,9 @@ async def test_subscribe_receive_acknowledge_and_clear_an_alarm(server: OpcUaSer
         event_id = raised["EventId"].Value
         cond = c.get_node(stall)
         with pytest.raises(ua.uaerrors.BadEventIdUnknown):
-            await cond.call_method(ACK, ua.Variant(b"stale", ua.VariantType.ByteString), ua.LocalizedText("x"))
+            await cond.call_method(
+                ACK, ua.Variant(b"stale", ua.VariantType.ByteString), ua.LocalizedText("x")
+            )
         await cond.call_method(ACK, ua.Variant(event_id, ua.VariantType.ByteString), ua.LocalizedText("seen"))
         acked = await events.next(stall)
         assert acked["AckedState/Id"].Value is True and acked["ActiveState/Id"].Value is True
@@ -131,7 +138,7 @@ async def test_condition_refresh_replays_the_active_alarm(server: OpcUaServer) -
     await server.show_status(StationStatus(fault_code=101))
     async with client(server.endpoint_url, "op", "op-pw") as c:
         events = Events()
-        ns, root = await station(c)
+        _, root = await station(c)
         sub = await c.create_subscription(10, events)
         await sub.subscribe_events(root, ua.ObjectIds.AlarmConditionType)
         await c.nodes.server.call_method(

@@ -71,7 +71,12 @@ async def test_history_of_length_status_and_reason_comes_from_the_journal(
         assert [dv.Value.Value for dv in status] == [1, 2, 1, 3]
         assert status[0].Value.VariantType == ua.VariantType.UInt32
         reason = await c.get_node(ua.NodeId("Measurement.ReasonCode", ns)).read_raw_history(*WINDOW)
-        assert [dv.Value.Value for dv in reason] == [0, int(ReasonCode.BAG_PARTIAL), 0, int(ReasonCode.CAMERA_TIMEOUT)]
+        assert [dv.Value.Value for dv in reason] == [
+            0,
+            int(ReasonCode.BAG_PARTIAL),
+            0,
+            int(ReasonCode.CAMERA_TIMEOUT),
+        ]
         volume = await c.get_node(ua.NodeId("Measurement.Volume", ns)).read_raw_history(*WINDOW)
         assert [dv.Value.Value for dv in volume] == [30.1, 31.0]
 
@@ -91,7 +96,9 @@ async def test_history_pages_with_a_continuation_point_and_respects_the_range(
         assert await status.read_raw_history(WINDOW[1], WINDOW[1] + timedelta(hours=1)) == []
 
 
-def test_read_rows_newest_first_when_the_end_is_before_the_start(journal: tuple[Path, list[datetime]]) -> None:
+def test_read_rows_newest_first_when_the_end_is_before_the_start(
+    journal: tuple[Path, list[datetime]],
+) -> None:
     path, finished = journal
     rows = read_rows(path, "status", WINDOW[1], WINDOW[0], 10)
     assert [v for _, v in rows] == ["failed", "ok", "rejected", "ok"]

@@ -83,10 +83,11 @@ async def test_the_same_node_ids_on_another_station_and_after_a_restart(
     async def ids(s: OpcUaServer) -> list[str]:
         async with client(s.endpoint_url) as c:
             ns, root = await station(c)
+            uris = await c.get_namespace_array()
             found = []
             for spec in MODEL:
                 node = await root.get_child([f"{ns}:{p}" for p in spec.key.split(".")])
-                found.append(f"{(await c.get_namespace_array())[node.nodeid.NamespaceIndex]};s={node.nodeid.Identifier}")
+                found.append(f"{uris[node.nodeid.NamespaceIndex]};s={node.nodeid.Identifier}")
             return found
 
     first = await ids(server)
@@ -117,7 +118,10 @@ async def test_dimensions_are_analog_items_with_range_and_units(server: OpcUaSer
 async def test_status_and_reason_carry_enum_strings_from_results(server: OpcUaServer) -> None:
     async with client(server.endpoint_url) as c:
         ns, _ = await station(c)
-        for key, strings in (("Measurement.Status", STATUS_STRINGS), ("Measurement.ReasonCode", REASON_STRINGS)):
+        for key, strings in (
+            ("Measurement.Status", STATUS_STRINGS),
+            ("Measurement.ReasonCode", REASON_STRINGS),
+        ):
             node = c.get_node(ua.NodeId(key, ns))
             assert await node.read_type_definition() == ua.NodeId(ua.ObjectIds.MultiStateDiscreteType)
             enum = await c.get_node(ua.NodeId(f"{key}.EnumStrings", ns)).read_value()
@@ -151,7 +155,8 @@ async def test_machinery_identification_and_build_info_name_the_product(server: 
             values[name] = v.Text if isinstance(v, ua.LocalizedText) else v
         assert values == {
             "Manufacturer": "edge-bagdim", "Model": "edge-bagdim dimensioner", "ProductCode": "edge-bagdim",
-            "SerialNumber": STATION, "SoftwareRevision": __version__, "ProductInstanceUri": f"urn:edge:{STATION}",
+            "SerialNumber": STATION, "SoftwareRevision": __version__,
+            "ProductInstanceUri": f"urn:edge:{STATION}",
         }  # fmt: skip
         build = await c.get_node(ua.NodeId(ua.ObjectIds.Server_ServerStatus_BuildInfo)).read_value()
         assert (build.ProductName, build.ManufacturerName, build.SoftwareVersion) == (

@@ -224,6 +224,26 @@ async def test_methods_need_operator(running: Running) -> None:
     ]
 
 
+async def test_every_packml_command_is_a_method_reaching_the_controller_as_modbus_commands_do(
+    running: Running,
+) -> None:
+    running.events.clear()
+    async with _client(running.url, "op", "op-pw") as c:
+        ns, station = await _station(c)
+        for cmd in Command:  # PackTags CntrlCmd 1 Reset ... 9 Clear
+            method = await station.get_child([f"{ns}:{cmd.name.title()}"])
+            assert method.nodeid == ua.NodeId(cmd.name.title(), ns)
+            assert await station.call_method(method) is True
+    assert running.events == [CommandReceived(cmd, "opcua") for cmd in sorted(Command)]
+    running.events.clear()
+    async with _client(running.url, "viewer", "view-pw") as c:
+        ns, station = await _station(c)
+        for name in ("Hold", "Suspend", "Unhold", "Unsuspend"):
+            with pytest.raises(ua.uaerrors.BadUserAccessDenied):
+                await station.call_method(f"{ns}:{name}")
+    assert running.events == [], "a refused call reaches nothing"
+
+
 async def test_nobody_writes_measurement_nodes(running: Running) -> None:
     for user, pw in ((None, None), ("op", "op-pw"), ("root", "root-pw")):
         async with _client(running.url, user, pw) as c:
