@@ -95,3 +95,40 @@ def test_a_new_shelf_replaces_another_versions(tmp_path: Path) -> None:
     names = {p.name for p in tmp_path.iterdir()}
     assert shelf_path(tmp_path).name in names
     assert not any(n.startswith(old.name) for n in names)
+
+
+async def test_the_shelf_holds_the_companion_models(shelf: Path) -> None:
+    from edge.fieldbus.opcua_nodesets import register_companions
+
+    server = Server()
+    await server.init(shelf)
+    try:
+        await register_companions(server)
+        machines = server.get_node(ua.NodeId(1001, 4))  # Machinery's Objects/Machines
+        assert (await machines.read_browse_name()).Name == "Machines"
+        di_type = server.get_node(ua.NodeId(1002, 2))  # DI's DeviceType
+        assert (await di_type.read_browse_name()).Name == "DeviceType"
+        assert len(server.iserver.aspace._nodes) < 300, "the companions were built in memory"
+    finally:
+        await server.stop()
+
+
+async def test_without_a_shelf_the_station_imports_the_companions_itself(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import edge.fieldbus.opcua_server as mod
+
+    async def no_shelf(directory: Path) -> None:
+        return None
+
+    monkeypatch.setattr(mod, "standard_address_space", no_shelf)
+    cfg = OpcUaSection(port=_free_port(), allow_none_policy=True, anonymous="read")
+    server = OpcUaServer(cfg, "edge-test", tmp_path)
+    await server.start(lambda event: None)
+    try:
+        async with Client(server.endpoint_url, timeout=5) as c:
+            ns = await c.get_namespace_index("urn:edge-bagdim:dimensioner:model")
+            length = c.get_node(ua.NodeId("Measurement.Length", ns))
+            assert (await length.read_browse_name()).Name == "Length"
+    finally:
+        await server.aclose()
