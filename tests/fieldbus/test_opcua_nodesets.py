@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -46,7 +47,7 @@ def test_a_missing_or_foreign_nodeset_is_refused_by_name(tmp_path: Path) -> None
         NODESET_DIR / COMPANIONS[0].file, tmp_path / machinery.file
     )  # DI's file under Machinery's name
     with pytest.raises(
-        CompanionError, match="it does not define namespace http://opcfoundation.org/UA/Machinery/"
+        CompanionError, match=re.escape("it does not define namespace http://opcfoundation.org/UA/Machinery/")
     ):
         nodeset_text(machinery, tmp_path)
     with pytest.raises(CompanionError, match="cannot read it"):
