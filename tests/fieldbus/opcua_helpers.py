@@ -32,10 +32,20 @@ def free_port() -> int:
 
 @asynccontextmanager
 async def running_server(
-    state_dir: Path, journal: Path | None = None, sink: Callable[[FieldbusEvent], None] | None = None
+    state_dir: Path,
+    journal: Path | None = None,
+    sink: Callable[[FieldbusEvent], None] | None = None,
+    *,
+    sim_auto_trust: bool = False,
 ) -> AsyncIterator[OpcUaServer]:
-    cfg = OpcUaSection(port=free_port(), allow_none_policy=True, anonymous="read", users=USERS)
-    server = OpcUaServer(cfg, STATION, state_dir, journal_path=journal)
+    cfg = OpcUaSection(
+        port=free_port(),
+        allow_none_policy=True,
+        anonymous="read",
+        users=USERS,
+        auto_trust_clients=sim_auto_trust,
+    )
+    server = OpcUaServer(cfg, STATION, state_dir, journal_path=journal, sim=sim_auto_trust)
     await server.start(sink or (lambda e: None))
     try:
         yield server
