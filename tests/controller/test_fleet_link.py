@@ -7,11 +7,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from asyncua import Client
+from asyncua import Client, ua
 
 from edge.config import StationConfig
 from edge.controller.journal import JournalDb
 from edge.controller.sim_station import SimulatedStation
+from edge.fieldbus.opcua_model import MODEL_URI
 from edge.fleet.mosquitto import free_port
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(240)]
@@ -38,8 +39,8 @@ async def test_no_broker_no_stall_the_results_wait_in_the_journal(tmp_path: Path
         url = sim.opcua_url
         assert url is not None
         async with Client(url, timeout=5) as c:
-            ns = await c.get_namespace_index(f"urn:edge:{cfg.station.name}")
-            fleet = await c.nodes.objects.get_child([f"{ns}:{cfg.station.name}", f"{ns}:Fleet"])
+            ns = await c.get_namespace_index(MODEL_URI)
+            fleet = c.get_node(ua.NodeId("Fleet", ns))
             seen["ua_state"] = await (await fleet.get_child([f"{ns}:SparkplugState"])).read_value()
             seen["ua_backlog"] = await (await fleet.get_child([f"{ns}:Backlog"])).read_value()
 

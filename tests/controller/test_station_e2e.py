@@ -9,13 +9,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from asyncua import Client
+from asyncua import Client, ua
 from pymodbus.client import AsyncModbusTcpClient
 
 from edge.config import StationConfig, measure_settings
 from edge.controller.fault_plan import parse_faults
 from edge.controller.journal import JournalDb, wire_sequence
 from edge.controller.sim_station import SimulatedStation
+from edge.fieldbus.opcua_model import MODEL_URI
 from edge.fieldbus.registers import (
     BY_NAME,
     RESULT_BLOCK_COUNT,
@@ -65,14 +66,14 @@ async def test_simulated_station_end_to_end_with_faults(tmp_path: Path) -> None:
         url = sim.opcua_url
         assert url is not None
         async with Client(url, timeout=5) as c:
-            ns = await c.get_namespace_index(f"urn:edge:{cfg.station.name}")
-            meas = await c.nodes.objects.get_child([f"{ns}:{cfg.station.name}", f"{ns}:Measurement"])
+            ns = await c.get_namespace_index(MODEL_URI)
+            meas = c.get_node(ua.NodeId("Measurement", ns))
             names = ("Sequence", "Length", "Width", "Height", "Status", "ReasonCode")
             seen["opcua"] = {
                 name: await (await meas.get_child([f"{ns}:{name}"])).read_value()
                 for name in (*names, "LengthUncertainty", "LengthEvidence")
             }
-            stats = await c.nodes.objects.get_child([f"{ns}:{cfg.station.name}", f"{ns}:Statistics"])
+            stats = c.get_node(ua.NodeId("Statistics", ns))
             seen["failed"] = await (await stats.get_child([f"{ns}:BagsFailed"])).read_value()
 
     summary = await sim.run(on_done=read_buses)
