@@ -120,6 +120,7 @@ class FaultAlarms:
         self._source_name = source_name
         self._conditions = conditions
         self._by_node = {node.nodeid: code for code, (node, _) in conditions.items()}
+        self._unknown = 0  # the unknown fault code last logged
 
     @classmethod
     async def create(cls, server: Server, source: Node, instance_ns: int) -> FaultAlarms:
@@ -145,8 +146,11 @@ class FaultAlarms:
         try:
             changed = self.book.fault(code, text)
         except ValueError as exc:
-            log.warning("opcua_alarm_unknown_fault", fault_code=code, why=str(exc))
+            if code != self._unknown:  # once, not at every status refresh
+                log.warning("opcua_alarm_unknown_fault", fault_code=code, why=str(exc))
+            self._unknown = code
             return
+        self._unknown = 0
         for c in changed:
             await self._emit(c)
             log.info("opcua_alarm", fault_code=int(c), active=self.book.conditions[c].active)

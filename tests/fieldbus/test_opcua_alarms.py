@@ -147,3 +147,13 @@ async def test_condition_refresh_replays_the_active_alarm(server: OpcUaServer) -
         )
         replayed = await events.next(ua.NodeId(alarm_key(FaultCode.ESTOP_CHAIN_OPEN), 1))
         assert replayed["ActiveState/Id"].Value is True and replayed["Severity"].Value == 900
+
+
+async def test_an_unknown_fault_code_on_the_bus_is_logged_once(server: OpcUaServer) -> None:
+    import structlog
+
+    with structlog.testing.capture_logs() as logs:
+        for _ in range(3):
+            await server.show_status(StationStatus(fault_code=150))
+    assert [e["event"] for e in logs if e["event"].startswith("opcua_alarm")] == ["opcua_alarm_unknown_fault"]
+    assert server._alarms is not None and server._alarms.book.latched is FaultCode.NONE
