@@ -47,7 +47,7 @@ from edge.fieldbus.opcua_model import (
     camel,
     permissive_key,
 )
-from edge.fieldbus.opcua_nodesets import COMPANIONS, nodeset_text, register_companions
+from edge.fieldbus.opcua_nodesets import COMPANIONS, CompanionError, nodeset_text, register_companions
 from edge.fieldbus.opcua_trust import AutoTrustValidator, TrustFolderValidator
 from edge.fieldbus.passwords import verify_password
 from edge.log import get_logger
@@ -199,7 +199,7 @@ class OpcUaServer:
             await self._start()
         except FieldbusError:
             raise
-        except (OSError, ua.UaError) as exc:
+        except (OSError, ua.UaError, CompanionError) as exc:
             await self.aclose()
             raise FieldbusError(f"OPC UA server cannot start on {self.endpoint_url}: {exc}") from exc
 

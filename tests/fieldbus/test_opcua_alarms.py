@@ -157,3 +157,19 @@ async def test_an_unknown_fault_code_on_the_bus_is_logged_once(server: OpcUaServ
             await server.show_status(StationStatus(fault_code=150))
     assert [e["event"] for e in logs if e["event"].startswith("opcua_alarm")] == ["opcua_alarm_unknown_fault"]
     assert server._alarms is not None and server._alarms.book.latched is FaultCode.NONE
+
+
+async def test_a_malformed_acknowledge_is_refused_with_a_status(server: OpcUaServer) -> None:
+    await server.show_status(StationStatus(fault_code=204))
+    async with client(server.endpoint_url, "op", "op-pw") as c:
+        _, root = await station(c)
+        cond = c.get_node(ua.NodeId(alarm_key(FaultCode.AXIS_LIMIT_SWITCH), 1))
+        with pytest.raises(ua.uaerrors.BadInvalidArgument):
+            await cond.call_method(ACK, ua.Variant(7, ua.VariantType.Int32), ua.LocalizedText("x"))
+        with pytest.raises(ua.uaerrors.BadInvalidArgument):
+            await cond.call_method(ACK, ua.Variant(b"only-one", ua.VariantType.ByteString))
+        with pytest.raises(ua.uaerrors.BadNodeIdUnknown):
+            await root.call_method(ACK, ua.Variant(b"x", ua.VariantType.ByteString), ua.LocalizedText(""))
+    assert (
+        server._alarms is not None and not server._alarms.book.conditions[FaultCode.AXIS_LIMIT_SWITCH].acked
+    )
