@@ -128,7 +128,10 @@ async def _identification(server: Server, root: Node, ns: int, values: dict[str,
         value = values[name]
         vtype = await node.read_data_type_as_variant_type()
         shown = ua.LocalizedText(value) if vtype == ua.VariantType.LocalizedText else value
-        await node.write_value(ua.DataValue(ua.Variant(shown, vtype)))
+        now = ua_time(datetime.now(UTC))
+        await node.write_value(
+            ua.DataValue(ua.Variant(shown, vtype), SourceTimestamp=now, ServerTimestamp=now)
+        )
 
 
 async def _method(

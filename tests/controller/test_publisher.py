@@ -148,6 +148,7 @@ def test_the_bus_status_is_ready_only_in_execute_with_no_bag_under_way() -> None
     shown = bus_status(State.EXECUTE, UnitMode.PRODUCTION, sup, rig, busy=False, idle=True)  # type: ignore[arg-type]
     assert shown.ready and not shown.busy and shown.fault_code == 0 and shown.fault_text == ""
     assert shown.interlocks == {"estop": True, "guard": False, "motor_ready": True}
+    assert shown.permissives == {p.value: p is not Permissive.GUARD_CLOSED for p in Permissive}, "all six"
     assert shown.rig_angle_deg == 0.0  # an unknown angle reads as 0 on the buses
     busy = bus_status(State.EXECUTE, UnitMode.PRODUCTION, sup, rig, busy=True, idle=False)  # type: ignore[arg-type]
     assert not busy.ready and busy.busy

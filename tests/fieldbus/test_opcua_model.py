@@ -11,6 +11,7 @@ from asyncua import ua
 
 from edge import __version__
 from edge.faults import FaultCode
+from edge.fieldbus.base import StationStatus
 from edge.fieldbus.opcua_build import unece_unit_id
 from edge.fieldbus.opcua_model import (
     ALARM_CODES,
@@ -23,10 +24,12 @@ from edge.fieldbus.opcua_model import (
     UNITS,
     alarm_key,
     markdown,
+    permissive_key,
 )
 from edge.fieldbus.opcua_nodesets import DI_URI, MACHINERY_URI
 from edge.fieldbus.opcua_server import OpcUaServer
 from edge.results import ReasonCode, ResultStatus
+from edge.safety.interlock import Permissive
 from tests.fieldbus.helpers import result
 from tests.fieldbus.opcua_helpers import STATION, client, running_server, station
 
@@ -139,6 +142,11 @@ async def test_every_value_write_carries_its_source_timestamp(server: OpcUaServe
             assert dv.SourceTimestamp == r.timestamp, key
         status = await c.get_node(ua.NodeId("Measurement.Status", ns)).read_value()
         assert status == ResultStatus.OK.code
+        revision = await c.get_node(ua.NodeId("Identification.SoftwareRevision", ns)).read_data_value()
+        assert revision.SourceTimestamp is not None and revision.SourceTimestamp <= datetime.now(UTC)
+        await server.show_status(StationStatus(rig_angle_deg=12.5))
+        angle = await c.get_node(ua.NodeId("Rig.Angle", ns)).read_data_value()
+        assert angle.SourceTimestamp is not None and angle.SourceTimestamp > r.timestamp
 
 
 async def test_machinery_identification_and_build_info_name_the_product(server: OpcUaServer) -> None:
@@ -175,3 +183,13 @@ async def test_alarm_conditions_live_in_the_stations_own_namespace(server: OpcUa
         ids = {n.nodeid for n in await alarms.get_children()}
         assert ids == {ua.NodeId(alarm_key(code), own) for code in ALARM_CODES}
         assert alarm_key(FaultCode.AXIS_STALL) == "Alarms.AxisStall"
+
+
+async def test_all_six_permissives_are_shown(server: OpcUaServer) -> None:
+    held = {p.value: p is not Permissive.CONVEYOR_STOPPED for p in Permissive}
+    await server.show_status(StationStatus(permissives=held))
+    async with client(server.endpoint_url) as c:
+        ns, _ = await station(c)
+        shown = {p.value: await c.get_node(ua.NodeId(permissive_key(p), ns)).read_value() for p in Permissive}
+    assert shown == held and len(shown) == 6
+    assert permissive_key(Permissive.PLC_HEARTBEAT_FRESH) == "State.Permissives.PlcHeartbeatFresh"
