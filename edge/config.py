@@ -45,6 +45,11 @@ class StationSection(Section):
 class LoggingSection(Section):
     level: Literal["debug", "info", "warning", "error"] = "info"
     format: Literal["auto", "json", "console"] = "auto"
+    journal_priority: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Start each line with its sd-daemon(3) priority (<4> warning...) for journald: "
+        "auto = when stderr is the journal's stream (JOURNAL_STREAM), on, off",
+    )
 
 
 class StationConfig(Section):

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import sys
+from pathlib import Path
 
 import pytest
 
-from edge.log import configure_logging, get_logger
+from edge.log import configure_logging, get_logger, sd_priority, under_journald
 
 
 def test_lines_follow_stderr_when_it_is_swapped_and_a_closed_one_is_harmless(
@@ -35,3 +37,67 @@ def test_an_explicit_stream_and_the_level_filter() -> None:
     lines = [json.loads(x) for x in out.getvalue().splitlines()]
     assert [x["event"] for x in lines] == ["shown"]
     configure_logging("warning")
+
+
+def test_library_lines_render_as_ours_and_asyncua_info_is_held_back() -> None:
+    import logging
+
+    out = io.StringIO()
+    configure_logging("info", "json", stream=out)
+    logging.getLogger("asyncua.server.server").info("New session created")  # chatty: held back
+    logging.getLogger("asyncua.server.server").warning("Endpoints other than open requested")
+    logging.getLogger("pymodbus.logging").error("Connection to (127.0.0.1, 502) failed")
+    get_logger("test").info("ours")
+    lines = [json.loads(x) for x in out.getvalue().splitlines()]  # every line is JSON
+    assert [(x["component"], x["level"], x["event"]) for x in lines] == [
+        ("asyncua.server.server", "warning", "Endpoints other than open requested"),
+        ("pymodbus.logging", "error", "Connection to (127.0.0.1, 502) failed"),
+        ("test", "info", "ours"),
+    ]
+    assert all("timestamp" in x for x in lines)
+    configure_logging("warning")
+
+
+def test_journal_priorities_prefix_every_line_ours_and_the_libraries() -> None:
+    import logging
+
+    out = io.StringIO()
+    configure_logging("debug", "json", stream=out, journal="on")
+    log = get_logger("test")
+    log.debug("d")
+    log.info("i")
+    log.warning("w")
+    log.error("e")
+    logging.getLogger("pymodbus").warning("lib")
+    got = [(line[: line.index(">") + 1], json.loads(line[line.index(">") + 1 :])["event"]) for line in
+           out.getvalue().splitlines()]  # fmt: skip
+    assert got == [("<7>", "d"), ("<6>", "i"), ("<4>", "w"), ("<3>", "e"), ("<4>", "lib")]
+    configure_logging("warning")
+
+
+def test_journal_priorities_off_and_auto_off_the_journal() -> None:
+    out = io.StringIO()
+    configure_logging("info", "json", stream=out, journal="off")
+    get_logger("test").warning("w")
+    configure_logging("info", "json", stream=out, journal="auto")  # a StringIO is not the journal
+    get_logger("test").warning("w")
+    assert [line[0] for line in out.getvalue().splitlines()] == ["{", "{"]
+    configure_logging("warning")
+
+
+def test_under_journald_matches_journal_stream_to_the_streams_device_and_inode(tmp_path: Path) -> None:
+    with (tmp_path / "a").open("w") as a, (tmp_path / "b").open("w") as b:
+        st = os.fstat(a.fileno())
+        env = {"JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"}
+        assert under_journald(a, env)
+        assert not under_journald(b, env)  # stderr redirected elsewhere: not the journal any more
+        assert not under_journald(a, {})
+        assert not under_journald(a, {"JOURNAL_STREAM": "garbage"})
+        assert not under_journald(io.StringIO(), env)  # no file descriptor
+
+
+def test_sd_priorities_follow_syslog() -> None:
+    assert [sd_priority(x) for x in ("critical", "error", "warning", "info", "debug", "WARNING")] == [
+        2, 3, 4, 6, 7, 4,
+    ]  # fmt: skip
+    assert sd_priority("notice-me") == 6

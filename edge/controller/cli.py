@@ -72,12 +72,14 @@ def run(
     if not sim:
         _check_hardware_options(bags=bags, time_scale=time_scale, faults=faults, seed=seed, fleet=fleet)
         _check_ports(modbus_port, opcua_port)
-        configure_logging(cfg.logging.level, cfg.logging.format)
+        configure_logging(cfg.logging.level, cfg.logging.format, journal=cfg.logging.journal_priority)
         raise typer.Exit(_run_hardware(cfg, modbus_port, opcua_port, state_dir))
     _check_sim_options(bags=bags, time_scale=time_scale, seed=seed)
     _check_ports(modbus_port, opcua_port)
     tty = sys.stderr.isatty()
-    configure_logging("warning" if tty else cfg.logging.level, cfg.logging.format)
+    configure_logging(
+        "warning" if tty else cfg.logging.level, cfg.logging.format, journal=cfg.logging.journal_priority
+    )
     summary = _run_sim(
         cfg, bags, plan, seed, time_scale, modbus_port, opcua_port, state_dir, progress=tty, fleet=fleet
     )
@@ -150,6 +152,7 @@ def _run_sim(
     fleet: bool = False,
 ) -> Any:
     """The simulated station; with ``fleet``, beside a Mosquitto and the fleet host (`edge.fleet.demo`)."""
+    from edge.controller.progress import run_with_progress
     from edge.controller.sim_station import SimulatedStation
 
     async def main() -> Any:
@@ -171,7 +174,7 @@ def _run_sim(
                 run_cfg, bags=bags, faults=plan, seed=seed, time_scale=time_scale,
                 modbus_port=modbus_port, opcua_port=opcua_port, state_dir=state_dir,
             )  # fmt: skip
-            summary = await _run_with_progress(sim, bags, progress)
+            summary = await run_with_progress(sim, bags, progress)
             if demo is not None:
                 node = run_cfg.sparkplug.edge_node_id or run_cfg.station.name
                 got = await demo.settle(node, len(summary.rows))
@@ -188,18 +191,6 @@ def _run_sim(
         raise _fail(str(exc)) from None
     except KeyboardInterrupt:  # a second Ctrl-C during shutdown
         raise typer.Exit(130) from None
-
-
-async def _run_with_progress(sim: Any, bags: int | None, progress: bool) -> Any:
-    if not progress:
-        return await sim.run()
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    with Progress(
-        TextColumn("[bold]bags"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True
-    ) as bar:
-        task = bar.add_task("bags", total=bags)
-        return await sim.run(on_progress=lambda n: bar.update(task, completed=n))
 
 
 #: How the tables abbreviate an `Evidence` (the JSON and CSV carry the full slug).

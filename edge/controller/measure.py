@@ -36,6 +36,7 @@ from edge.controller.measure_worker import (
 from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics
+from edge.workers import interrupts_ignored
 
 log = get_logger("measure")
 
@@ -115,8 +116,8 @@ class MeasureWorker:
         try:
             # The worker is spawned at this first call, with its thread limits in its environment
             # (OpenBLAS and OpenMP read them once, at import, before any initializer could).
-            with thread_limits(self.kind, self.cfg.cycle.worker_threads):
-                warming = loop.run_in_executor(self._pool, warm)
+            with thread_limits(self.kind, self.cfg.cycle.worker_threads), interrupts_ignored():
+                warming = loop.run_in_executor(self._pool, warm)  # SIGINT: see edge.workers
             await warming
         except EdgeError:
             await self.aclose()

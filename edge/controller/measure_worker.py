@@ -18,6 +18,7 @@ from edge.errors import EdgeError
 from edge.results import BagResult
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics
 from edge.vision.config import MeasureSettings
+from edge.workers import ignore_interrupts
 
 if TYPE_CHECKING:
     from edge.vision.measurement import Measurement
@@ -86,7 +87,8 @@ def init_worker(
     from edge.log import configure_logging
     from edge.vision.roi import make_roi
 
-    if parent_pid is not None:
+    if parent_pid is not None:  # a worker process, not the station's own thread
+        ignore_interrupts()
         die_with_parent(parent_pid)
     yield_to_station(nice, policy)
 

@@ -204,8 +204,12 @@ class Axis:
 
     async def trip(self, code: FaultCode, cause: str) -> None:
         """Stop at once and de-energise because an interlock dropped (called by the supervisor)."""
+        moving = self._busy
         self._request_stop(f"interlock {code.name}: {cause}")
-        self._log.warning("interlock_trip", code=code.name, cause=cause)
+        # A stop with no fault at rest (the station shutting down between bags) is routine; a trip
+        # that stops a move, or names a fault, is not.
+        routine = code is FaultCode.NONE and not moving
+        (self._log.info if routine else self._log.warning)("interlock_trip", code=code.name, cause=cause)
         await self._halt_and_disable()
         if self._state is not AxisState.FAULT:
             self._state = AxisState.IDLE

@@ -35,6 +35,10 @@ from edge.typing import GuardedRig
 
 log = get_logger("safety")
 
+#: Permissives that drop in normal operation, their edges logged at info: the conveyor runs between
+#: bags by design.  Any other drop is news (a warning); a drop during motion latches a fault (an error).
+ROUTINE_DROPS: frozenset[Permissive] = frozenset({Permissive.CONVEYOR_STOPPED})
+
 
 @dataclass(frozen=True)
 class SafetyStatus:
@@ -189,6 +193,8 @@ class SafetySupervisor:
             if prev is not None and prev != r.holds:
                 if r.holds:
                     log.info("permissive_restored", permissive=p.value, detail=r.detail)
+                elif p in ROUTINE_DROPS:
+                    log.info("permissive_dropped", permissive=p.value, detail=r.detail)
                 else:
                     log.warning("permissive_dropped", permissive=p.value, detail=r.detail)
             self._last[p] = r.holds

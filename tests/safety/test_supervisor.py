@@ -323,3 +323,40 @@ def test_a_failing_supervisor_latches_and_stops_the_rig() -> None:
         await rig.aclose()
 
     run(scenario)
+
+
+def test_the_conveyor_running_between_bags_is_info_and_an_open_guard_at_rest_a_warning() -> None:
+    async def scenario() -> None:
+        async with station() as st:
+            await st.rig.rail.home()
+            with capture_logs() as logs:
+                st.plant.conveyor_running = True  # between bags: the line brings the next one
+                st.plant.publish()
+                await st.clock.sleep(0.1)
+                st.plant.guard_closed = False  # at rest, but nobody opens the guard by routine
+                st.plant.publish()
+                await st.clock.sleep(0.1)
+            drops = {e["permissive"]: e["log_level"] for e in logs if e["event"] == "permissive_dropped"}
+            assert drops == {"conveyor_stopped": "info", "guard_closed": "warning"}
+
+    run(scenario)
+
+
+def test_an_axis_stopped_at_rest_on_shutdown_is_info_and_a_trip_that_stops_a_move_a_warning() -> None:
+    async def scenario() -> None:
+        async with station() as st:
+            rail = st.rig.rail
+            await rail.home()
+            with capture_logs() as logs:
+                await rail.trip(FaultCode.NONE, "station shutting down")
+            assert [e["log_level"] for e in logs if e["event"] == "interlock_trip"] == ["info"]
+            move = asyncio.create_task(rail.move_to(60.0))
+            await st.clock.sleep(0.5)
+            with capture_logs() as logs:
+                await rail.trip(FaultCode.NONE, "station shutting down")
+                with contextlib.suppress(MotionStopped):
+                    await move
+            trips = [e["log_level"] for e in logs if e["event"] == "interlock_trip"]
+            assert trips == ["warning"]
+
+    run(scenario)

@@ -30,6 +30,7 @@ from edge.clock import Clock, hold_time
 from edge.vision.camera.base import CameraError, CameraTimeout, DepthCamera, DepthImage
 from edge.vision.capture import D435I_640x480, Intrinsics
 from edge.vision.sim import PreparedScene, SceneSpec, prepare_scene, render_view
+from edge.workers import ignore_interrupts, interrupts_ignored
 
 Depth = NDArray[np.float32]
 
@@ -71,6 +72,7 @@ def _init_render_process(parent_pid: int, nice: int, idle: bool) -> None:
             ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG
     if os.getppid() != parent_pid:
         os._exit(3)
+    ignore_interrupts()  # Ctrl-C: the station stops this process (edge.workers)
     with contextlib.suppress(OSError):
         os.nice(nice)
     if idle:  # SCHED_IDLE: the station's loop takes the CPU from it at once
@@ -112,7 +114,8 @@ class ProcessRenderer:
                 initializer=_init_render_process,
                 initargs=(os.getpid(), self._nice, self._idle),
             )
-            self._pool.submit(_ready)  # the process spawns now, and imports Open3D
+            with interrupts_ignored():
+                self._pool.submit(_ready)  # the process spawns now, and imports Open3D
 
     async def render(
         self, prepared: PreparedScene, angle_deg: float, rng: np.random.Generator
