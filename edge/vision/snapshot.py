@@ -19,9 +19,37 @@ from edge.vision.render import colorize_depth
 PANEL_W, PANEL_H = 400, 300
 
 
-def _text(img: NDArray[np.uint8], s: str, org: tuple[int, int], scale: float = 0.55) -> None:
-    cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+TEXT_BGR = (255, 255, 255)
+OUTLINE_BGR = (0, 0, 0)
+_OUTLINE_KERNEL = np.ones((3, 3), np.uint8)
+
+
+def draw_label(
+    img: NDArray[np.uint8], s: str, org: tuple[int, int], scale: float = 0.55, outline_px: int = 2
+) -> None:
+    """Light text with a dark outline ``outline_px`` wide, readable on any depth colour.
+
+    The outline is the text's own mask grown (dilated), not the text drawn again thicker: OpenCV 5's
+    putText renders a thicker line as a bolder font with wider advances, so a thick dark pass drifts
+    right of the thin light one along the string (8 px over 24 characters at 0.6)."""
+    (w, h), base = cv2.getTextSize(s, FONT, scale, 1)
+    pad = outline_px + 2
+    x0, y0 = max(0, org[0] - pad), max(0, org[1] - h - pad)
+    x1, y1 = min(img.shape[1], org[0] + w + pad), min(img.shape[0], org[1] + base + pad)
+    if x1 <= x0 or y1 <= y0:
+        return
+    box = img[y0:y1, x0:x1]  # only the label's box is worked on
+    mask = np.zeros(box.shape[:2], np.uint8)
+    cv2.putText(mask, s, (org[0] - x0, org[1] - y0), FONT, scale, 255, 1, cv2.LINE_AA)
+    halo = cv2.dilate(mask, _OUTLINE_KERNEL, iterations=outline_px)
+    for coverage, colour in ((halo, OUTLINE_BGR), (mask, TEXT_BGR)):
+        a = (coverage.astype(np.float32) / 255.0)[:, :, None]
+        blended = box.astype(np.float32) * (1.0 - a) + np.asarray(colour, np.float32) * a
+        np.copyto(box, blended.astype(np.uint8), where=coverage[:, :, None] > 0)
+
+
+_text = draw_label
 
 
 def _view_panels(
