@@ -70,6 +70,46 @@ class CycleSection(Section):
         ),
     )
 
+    pictures: bool = Field(
+        True,
+        description=(
+            "Keep each bag's snapshot PNG (its views in false colour and the result) in "
+            "state_dir/pictures, within pictures_max_mb and the rotation; best effort: a picture that "
+            "cannot be kept is logged and the bag goes on"
+        ),
+    )
+    pictures_max_mb: float = Field(
+        100.0,
+        gt=0,
+        le=1_000_000,
+        json_schema_extra=unit("MB"),
+        description="The pictures' size cap: the oldest go first beyond it, whatever the rotation",
+    )
+    pictures_rotation: Literal["count", "age"] = Field(
+        "count",
+        description="Which pictures go besides the cap: count (all but the last pictures_keep_last) or age "
+        "(those older than pictures_max_age_days)",
+    )
+    pictures_keep_last: int = Field(
+        1000, ge=1, le=10_000_000, description="count rotation: keep the last N bags' pictures"
+    )
+    pictures_max_age_days: float = Field(
+        14.0, gt=0, le=3650, json_schema_extra=unit("d"), description="age rotation: keep pictures this long"
+    )
+    pictures_min_free_mb: float = Field(
+        1024.0,
+        ge=0,
+        le=1_000_000,
+        json_schema_extra=unit("MB"),
+        description="No picture is written while the state directory's file system has less free (a "
+        "nearly full SD card keeps its room for the journal)",
+    )
+    depth_previews: bool = Field(
+        True,
+        description="Each kept capture's 16-bit depth PNG gets a viewable false-colour companion "
+        "(depth_0_colour.png beside depth_0.png)",
+    )
+
 
 class JournalSection(Section):
     """The result journal (SQLite in the state directory)."""

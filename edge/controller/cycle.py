@@ -306,7 +306,8 @@ class CycleRunner:
         if self._report is not None:
             self._report.worker_ms, self._report.finish_ms = measured.worker_ms, measured.finish_ms
             self._report.measure_wall = (wall0, time.time())
-        await self.views.retain(capture, self.state_dir, measured_ok=measured.status is ResultStatus.OK)
+        ok = measured.status is ResultStatus.OK
+        await self.views.retain(capture, self.state_dir, measured_ok=ok, result=measured)
         return sq.Measured(measured.status, measured.reason, measured.message)
 
     async def _journal_result(self, cmd: sq.JournalResult) -> sq.Event:

@@ -16,10 +16,11 @@ from pathlib import Path
 from edge.config import RigSection
 from edge.controller import sequencer as sq
 from edge.controller.config import CycleSection
-from edge.errors import CaptureError
+from edge.controller.pictures import PICTURES_DIR, PictureKeeper
+from edge.errors import CaptureError, EdgeError
 from edge.log import get_logger
 from edge.motion.rig import RailAxis
-from edge.results import ReasonCode
+from edge.results import BagResult, ReasonCode
 from edge.vision.camera.base import CameraError, CameraTimeout, DepthCamera, DepthImage
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics, write_capture
 from edge.vision.frames import validate_frame
@@ -73,6 +74,7 @@ class ViewCapture:
         self.timed = timed
         self.on_bad_frame = on_bad_frame
         self.axis_height_m = nominal_axis_height_m(rig)
+        self.pictures: PictureKeeper | None = None  # made at the first bag's `retain`
 
     def __repr__(self) -> str:
         return f"<ViewCapture retries={self.cycle.capture_retries} average={self.cycle.capture_average}>"
@@ -130,27 +132,45 @@ class ViewCapture:
             self.on_bad_frame()
         log.warning(event, angle_deg=angle_deg, attempt=attempt + 1, error=str(exc))
 
-    async def retain(self, capture: Capture, state_dir: Path, *, measured_ok: bool) -> None:
-        """Keep the newest captures (and the newest rejected ones) under ``state_dir``, as configured."""
-        await keep_capture(capture, state_dir / "captures", self.cycle.keep_captures)
+    async def retain(
+        self, capture: Capture, state_dir: Path, *, measured_ok: bool, result: BagResult | None = None
+    ) -> None:
+        """Keep the newest captures (and the newest rejected ones) under ``state_dir``, as configured,
+        and the bag's picture (``result``: the measurement's) in the background (`PictureKeeper`)."""
+        previews = self.cycle.depth_previews
+        await keep_capture(capture, state_dir / "captures", self.cycle.keep_captures, previews=previews)
         if not measured_ok:
-            await keep_capture(capture, state_dir / "captures-rejected", self.cycle.keep_rejected_captures)
+            await keep_capture(
+                capture, state_dir / "captures-rejected", self.cycle.keep_rejected_captures, previews=previews
+            )
+        if result is not None and capture.path is not None:
+            if self.pictures is None or self.pictures.root != state_dir / PICTURES_DIR:
+                self.pictures = PictureKeeper(self.cycle, state_dir / PICTURES_DIR)
+            self.pictures.keep(
+                capture, result, capture.path.name, f"{capture.path.name}  {capture.capture_id}"
+            )
 
 
-async def keep_capture(capture: Capture, root: Path, keep: int) -> None:
+async def keep_capture(capture: Capture, root: Path, keep: int, *, previews: bool = False) -> None:
     """Write ``capture`` under ``root`` and delete all but the newest ``keep`` there (in a thread:
-    the PNGs, the listing and the deletes are disk work the event loop must not wait for)."""
+    the PNGs, the listing and the deletes are disk work the event loop must not wait for); with
+    ``previews``, each depth PNG gets its false-colour companion."""
     if keep <= 0:
         return
     assert capture.path is not None
     try:
-        await asyncio.to_thread(_write_and_prune, capture, root / capture.path.name, keep)
-    except OSError as exc:  # a full disk must not cost the result
+        await asyncio.to_thread(_write_and_prune, capture, root / capture.path.name, keep, previews)
+    except (OSError, EdgeError) as exc:  # a full disk must not cost the result
         log.warning("capture_not_kept", directory=str(root), error=str(exc))
 
 
-def _write_and_prune(capture: Capture, directory: Path, keep: int) -> None:
+def _write_and_prune(capture: Capture, directory: Path, keep: int, previews: bool = False) -> None:
+    from edge.vision.snapshot import write_depth_preview
+
     write_capture(directory, capture)
+    if previews:
+        for fr in capture.frames:
+            write_depth_preview(directory / (fr.name or frame_name(fr.angle_deg)), fr.depth_m)
     for p in sorted(p for p in directory.parent.iterdir() if p.is_dir())[:-keep]:
         shutil.rmtree(p, ignore_errors=True)
 

@@ -9,12 +9,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.errors import EdgeError
+from edge.results import BagResult, ResultStatus
 from edge.vision.capture import Capture
 from edge.vision.config import RigSection
 from edge.vision.frames import RoiStage
 from edge.vision.measurement import Measurement
 from edge.vision.pipeline import frame_pose
-from edge.vision.render import colorize_depth
+from edge.vision.render import colorize_depth, colorize_depth_bgr
 
 PANEL_W, PANEL_H = 400, 300
 
@@ -131,6 +132,45 @@ def write_snapshot(
     if not cv2.imwrite(str(p), sheet):
         raise EdgeError(f"{p}: could not write the snapshot PNG")
     return p
+
+
+def result_text(result: BagResult) -> str:
+    """One line saying how the bag ended: its dimensions when ok, else its status, reason and message."""
+    if result.status is ResultStatus.OK:
+        text = f"ok   L {result.length_mm:.1f} mm   W {result.width_mm:.1f} mm   H {result.height_mm:.1f} mm"
+        return text + (f"   V {result.volume_l:.2f} l" if result.volume_l is not None else "")
+    return f"{result.status.slug}: {result.reason.slug} - {result.message}"[:110]
+
+
+def write_bag_picture(path: str | Path, capture: Capture, result: BagResult, title: str) -> Path:
+    """The picture the station keeps of each bag: every view's depth in false colour with its angle,
+    and a strip with ``title`` and the result.  The station's process has the views and the result,
+    not the worker's fused cloud, so the fused top view is `write_snapshot`'s (``edge measure``)."""
+    panels = []
+    for fr in capture.frames:
+        small = np.asarray(
+            cv2.resize(colorize_depth_bgr(fr.depth_m), (PANEL_W, PANEL_H), interpolation=cv2.INTER_AREA),
+            np.uint8,
+        )
+        draw_label(small, f"{fr.angle_deg:+g} deg", (8, 22), 0.6)
+        panels.append(small)
+    row = np.concatenate(panels, axis=1) if panels else np.zeros((PANEL_H, PANEL_W, 3), np.uint8)
+    strip = np.full((64, row.shape[1], 3), 40, np.uint8)
+    draw_label(strip, title, (10, 24))
+    draw_label(strip, result_text(result), (10, 52), 0.6)
+    p = Path(path)
+    if not cv2.imwrite(str(p), np.concatenate([row, strip], axis=0)):
+        raise EdgeError(f"{p}: could not write the bag's picture")
+    return p
+
+
+def write_depth_preview(depth_png: Path, depth_m: NDArray[np.floating]) -> Path:
+    """The false-colour companion of a kept 16-bit depth PNG (which an image viewer shows black):
+    ``depth_0.png`` -> ``depth_0_colour.png``, near red, far blue, no data black."""
+    out = depth_png.with_name(f"{depth_png.stem}_colour.png")
+    if not cv2.imwrite(str(out), colorize_depth_bgr(depth_m)):
+        raise EdgeError(f"{out}: could not write the depth preview")
+    return out
 
 
 def write_mesh(path: str | Path, m: Measurement, alpha_m: float, voxel_m: float = 0.004) -> dict[str, object]:

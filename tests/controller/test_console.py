@@ -52,6 +52,10 @@ def test_a_normal_sim_run_logs_no_warning_and_every_line_carries_its_journal_pri
     ]
     assert "permissive_dropped" in levels and "interlock_trip" in levels  # present, and at info
     assert "cycle_done" in levels
+    # Each bag's picture is kept by default.
+    assert sorted(p.name for p in (tmp_path / "state" / "pictures").glob("*.png")) == [
+        f"bag-{n:08d}.png" for n in (1, 2, 3)
+    ]
 
 
 def test_ctrl_c_ends_the_sim_without_a_traceback(tmp_path: Path) -> None:
