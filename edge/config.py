@@ -17,7 +17,7 @@ from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from edge.calibration.store import calibration_dir, calibration_updates
 from edge.config_base import Section
-from edge.controller.config import CycleSection, JournalSection, SimStationSection
+from edge.controller.config import CycleSection, JournalSection, MetricsSection, SimStationSection
 from edge.errors import ConfigError
 from edge.fieldbus.config import FieldbusSettings, ModbusSection, OpcUaSection
 from edge.fleet.config import SparkplugSection
@@ -68,6 +68,7 @@ class StationConfig(Section):
     control: ControlSection = Field(default_factory=lambda: ControlSection.model_validate({}))
     cycle: CycleSection = Field(default_factory=lambda: CycleSection.model_validate({}))
     journal: JournalSection = Field(default_factory=lambda: JournalSection.model_validate({}))
+    metrics: MetricsSection = Field(default_factory=lambda: MetricsSection.model_validate({}))
     sim: SimStationSection = Field(default_factory=lambda: SimStationSection.model_validate({}))
     sparkplug: SparkplugSection = Field(default_factory=lambda: SparkplugSection.model_validate({}))
 

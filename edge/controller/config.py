@@ -1,5 +1,5 @@
-"""The controller's config sections: ``[cycle]`` (one bag's sequence), ``[journal]`` and ``[sim]``
-(the simulated station: conveyor, operator, PLC outages)."""
+"""The controller's config sections: ``[cycle]`` (one bag's sequence), ``[metrics]``, ``[journal]``
+and ``[sim]`` (the simulated station: conveyor, operator, PLC outages)."""
 
 from __future__ import annotations
 
@@ -108,6 +108,19 @@ class CycleSection(Section):
         True,
         description="Each kept capture's 16-bit depth PNG gets a viewable false-colour companion "
         "(depth_0_colour.png beside depth_0.png)",
+    )
+
+
+class MetricsSection(Section):
+    """The Prometheus endpoint (`edge.controller.metrics`): off by default, and on localhost when on."""
+
+    enabled: bool = Field(False, description="Serve /metrics over HTTP (imports prometheus-client)")
+    bind_host: str = Field(
+        "127.0.0.1", min_length=1, description="Address to listen on (0.0.0.0: every interface)"
+    )
+    port: int = Field(9108, ge=0, le=65535, description="TCP port of /metrics (0: any free one)")
+    update_s: float = Field(
+        1.0, gt=0, le=60, json_schema_extra=unit("s"), description="How often the figures are refreshed"
     )
 
 

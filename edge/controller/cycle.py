@@ -60,6 +60,7 @@ class CycleReport:
     worker_ms: float = 0.0  # the measurement worker's time on the bag, views prepared in motion included
     finish_ms: float = 0.0  # the part of it after the last view
     measure_wall: tuple[float, float] | None = None  # wall-clock span of the measurement (benchmarks)
+    timings_ms: dict[str, float] = field(default_factory=dict)  # the pipeline's stages (metrics)
     real_wall_start: float = field(default_factory=time.time)
 
     @property
@@ -305,6 +306,7 @@ class CycleRunner:
         self._measured = measured  # its dimensions reach the report through the journalled result
         if self._report is not None:
             self._report.worker_ms, self._report.finish_ms = measured.worker_ms, measured.finish_ms
+            self._report.timings_ms = dict(measured.timings_ms)
             self._report.measure_wall = (wall0, time.time())
         ok = measured.status is ResultStatus.OK
         await self.views.retain(capture, self.state_dir, measured_ok=ok, result=measured)

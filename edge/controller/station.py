@@ -28,7 +28,7 @@ import contextlib
 from collections.abc import Awaitable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from edge.clock import Clock
 from edge.config import StationConfig
@@ -67,6 +67,9 @@ from edge.safety.config import HeartbeatSource, SignalSource
 from edge.safety.signals import SignalTable
 from edge.safety.supervisor import SafetySupervisor
 from edge.vision.camera.base import DepthCamera
+
+if TYPE_CHECKING:
+    from edge.controller.metrics import MetricsEndpoint
 
 log = get_logger("station")
 
@@ -113,6 +116,7 @@ class Station:
         self.recovered: list[int] = []
         self._closing = False
         self._control: ControlServer | None = None
+        self.metrics: MetricsEndpoint | None = None  # [metrics] enabled
         self._failure: BaseException | None = None
         self.failed = asyncio.Event()
         self._trip_task: asyncio.Future[None] | None = None
@@ -179,6 +183,10 @@ class Station:
             self._fleet_task = asyncio.ensure_future(self.fleet.run())
             self._fleet_task.set_name("station sparkplug")
         await self._open_control_channel()
+        if self.cfg.metrics.enabled:  # prometheus-client is imported only then
+            from edge.controller.metrics import serve_metrics
+
+            self.metrics = serve_metrics(self, self.cfg.metrics)
         log.info(
             "station_started",
             state=self.machine.state.name,
@@ -229,6 +237,9 @@ class Station:
         if self._control is not None:
             await self._control.aclose()
             self._control = None
+        if self.metrics is not None:
+            await self.metrics.aclose()
+            self.metrics = None
         await trip_rig(self.rig, "station shutting down")
         if self.sequencer.busy:
             # The stopped move (or the measurement under way) ends the bag; give it a moment to
