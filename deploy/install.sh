@@ -5,8 +5,8 @@
 #   sudo deploy/install.sh [--prefix DIR] [--no-realsense] [--no-start]
 #
 # What it does: system packages; the `edge` system user in the gpio and plugdev groups; a venv in
-# PREFIX/venv with this checkout installed; pyrealsense2 (a wheel on x86_64, built from librealsense on
-# a Pi); /etc/edge/edge.toml from the rig example if there is none; the udev rule; the systemd unit.
+# PREFIX/venv with this checkout and lgpio; pyrealsense2 (a wheel on x86_64, built from librealsense
+# on a Pi); /etc/edge/edge.toml from the rig example if there is none; the udev rule; the systemd unit.
 set -euo pipefail
 
 PREFIX=/opt/edge
@@ -78,6 +78,17 @@ if [ "$SRC" != "$PREFIX/src" ]; then
     rm -rf "$PREFIX/src/.venv" "$PREFIX/src/.git"
 fi
 "$PY" -m pip install -q --upgrade "$PREFIX/src"
+# lgpio, the rig config's pin_factory ([gpio] pin_factory = "lgpio"), inside the venv: Raspberry Pi
+# OS's python3-lgpio is the system Python's and a venv does not see it. PyPI has 0.2.2.0 as an x86_64
+# wheel and an sdist only; its one aarch64-installable wheel (0.0.0.2) is an empty placeholder, hence
+# the floor. On the Pi the sdist builds with swig, and PYPI=1 links the lg library in statically
+# (no liblgpio needed: plain Debian 12 has none).
+if [ "$(uname -m)" = aarch64 ]; then
+    apt-get install -y -qq swig build-essential
+fi
+PYPI=1 "$PY" -m pip install -q "$PREFIX/src[gpio]"
+"$PY" -c 'import lgpio; lgpio.gpiochip_open' || {
+    echo "install.sh: lgpio installed, but does not import (above)" >&2; exit 1; }
 # A wheel that installs but cannot load a system library fails only here, not at pip time.
 "$PY" -c 'import open3d, onnxruntime, cv2' || {
     echo "install.sh: the package installed, but open3d/onnxruntime/cv2 do not import (above)" >&2; exit 1; }
