@@ -138,3 +138,49 @@ async def test_a_port_in_use_is_logged_and_the_station_goes_on_without_metrics()
     assert got is None
     (entry,) = [e for e in logs if e["event"] == "metrics_unavailable"]
     assert entry["bind"] == f"127.0.0.1:{port}" and entry["log_level"] == "error"
+
+
+class _Fake:
+    """A scripted station: the attributes `StationMetrics.update` reads, set by the test."""
+
+    def __init__(self) -> None:
+        from types import SimpleNamespace
+
+        self.cycle = SimpleNamespace(counters={}, reports=[])
+        self.supervisor = SimpleNamespace(interlock=SimpleNamespace(latched=None))
+        self.lag = {"lag_ms": 0.0, "stalls": 0}
+        self.loop_lag = SimpleNamespace(status=lambda: dict(self.lag))
+        self.modbus = SimpleNamespace(connection_count=0)
+        self.fieldbus = SimpleNamespace(endpoints=(self.modbus,))
+
+
+def test_a_fault_counts_once_per_latch_and_sessions_and_stalls_follow_the_station() -> None:
+    from prometheus_client import generate_latest
+
+    from edge.controller.metrics import StationMetrics
+    from edge.faults import FaultCode
+    from edge.safety.interlock import LatchedFault
+
+    st = _Fake()
+    m = StationMetrics(st)
+    scrape = lambda: generate_latest(m.registry).decode()  # noqa: E731
+    m.update()
+    assert _value(scrape(), "edge_fault_latched_code") == 0
+    st.supervisor.interlock.latched = LatchedFault(FaultCode.AXIS_STALL, "rail: stalled", 1.0)
+    st.modbus.connection_count = 2
+    st.lag = {"lag_ms": 35.0, "stalls": 3}
+    for _ in range(3):  # still the same latch: counted once
+        m.update()
+    text = scrape()
+    stall = f'edge_faults_total{{code="{int(FaultCode.AXIS_STALL)}",fault="AXIS_STALL"}}'
+    assert _value(text, stall) == 1
+    assert _value(text, "edge_fault_latched_code") == int(FaultCode.AXIS_STALL)
+    assert _value(text, 'edge_fieldbus_sessions{bus="modbus"}') == 2
+    assert _value(text, "edge_loop_lag_seconds") == pytest.approx(0.035)
+    assert _value(text, "edge_loop_stalls_total") == 3
+    st.supervisor.interlock.latched = None  # reset
+    m.update()
+    st.supervisor.interlock.latched = LatchedFault(FaultCode.AXIS_STALL, "rail: stalled again", 9.0)
+    m.update()
+    assert _value(scrape(), stall) == 2
+    assert 'bus="opcua"' not in scrape()  # no OPC UA server on this station: no figure for it
