@@ -18,7 +18,7 @@ from pydantic import BaseModel, Field, ValidationError, model_validator
 from edge import config_relations as relations
 from edge.calibration.store import calibration_dir, calibration_updates
 from edge.config_base import Section
-from edge.controller.config import CycleSection, JournalSection, SimStationSection
+from edge.controller.config import CycleSection, JournalSection, MetricsSection, SimStationSection
 from edge.errors import ConfigError
 from edge.fieldbus.config import FieldbusSettings, ModbusSection, OpcUaSection
 from edge.fleet.config import SparkplugSection
@@ -46,6 +46,11 @@ class StationSection(Section):
 class LoggingSection(Section):
     level: Literal["debug", "info", "warning", "error"] = "info"
     format: Literal["auto", "json", "console"] = "auto"
+    journal_priority: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Start each line with its sd-daemon(3) priority (<4> warning...) for journald: "
+        "auto = when stderr is the journal's stream (JOURNAL_STREAM), on, off",
+    )
 
 
 class StationConfig(Section):
@@ -64,6 +69,7 @@ class StationConfig(Section):
     control: ControlSection = Field(default_factory=lambda: ControlSection.model_validate({}))
     cycle: CycleSection = Field(default_factory=lambda: CycleSection.model_validate({}))
     journal: JournalSection = Field(default_factory=lambda: JournalSection.model_validate({}))
+    metrics: MetricsSection = Field(default_factory=lambda: MetricsSection.model_validate({}))
     sim: SimStationSection = Field(default_factory=lambda: SimStationSection.model_validate({}))
     sparkplug: SparkplugSection = Field(default_factory=lambda: SparkplugSection.model_validate({}))
 

@@ -1,5 +1,5 @@
-"""The controller's config sections: ``[cycle]`` (one bag's sequence), ``[journal]`` and ``[sim]``
-(the simulated station: conveyor, operator, PLC outages)."""
+"""The controller's config sections: ``[cycle]`` (one bag's sequence), ``[metrics]``, ``[journal]``
+and ``[sim]`` (the simulated station: conveyor, operator, PLC outages)."""
 
 from __future__ import annotations
 
@@ -68,6 +68,59 @@ class CycleSection(Section):
             "Keep the captures of the last N bags not measured ok (rejected, or failed after the views "
             "were taken) in state_dir/captures-rejected, to replay with `edge measure` (0: none)"
         ),
+    )
+
+    pictures: bool = Field(
+        True,
+        description=(
+            "Keep each bag's snapshot PNG (its views in false colour and the result) in "
+            "state_dir/pictures, within pictures_max_mb and the rotation; best effort: a picture that "
+            "cannot be kept is logged and the bag goes on"
+        ),
+    )
+    pictures_max_mb: float = Field(
+        100.0,
+        gt=0,
+        le=1_000_000,
+        json_schema_extra=unit("MB"),
+        description="The pictures' size cap: the oldest go first beyond it, whatever the rotation",
+    )
+    pictures_rotation: Literal["count", "age"] = Field(
+        "count",
+        description="Which pictures go besides the cap: count (all but the last pictures_keep_last) or age "
+        "(those older than pictures_max_age_days)",
+    )
+    pictures_keep_last: int = Field(
+        1000, ge=1, le=10_000_000, description="count rotation: keep the last N bags' pictures"
+    )
+    pictures_max_age_days: float = Field(
+        14.0, gt=0, le=3650, json_schema_extra=unit("d"), description="age rotation: keep pictures this long"
+    )
+    pictures_min_free_mb: float = Field(
+        1024.0,
+        ge=0,
+        le=1_000_000,
+        json_schema_extra=unit("MB"),
+        description="No picture is written while the state directory's file system has less free (a "
+        "nearly full SD card keeps its room for the journal)",
+    )
+    depth_previews: bool = Field(
+        True,
+        description="Each kept capture's 16-bit depth PNG gets a viewable false-colour companion "
+        "(depth_0_colour.png beside depth_0.png)",
+    )
+
+
+class MetricsSection(Section):
+    """The Prometheus endpoint (`edge.controller.metrics`): off by default, and on localhost when on."""
+
+    enabled: bool = Field(False, description="Serve /metrics over HTTP (imports prometheus-client)")
+    bind_host: str = Field(
+        "127.0.0.1", min_length=1, description="Address to listen on (0.0.0.0: every interface)"
+    )
+    port: int = Field(9108, ge=0, le=65535, description="TCP port of /metrics (0: any free one)")
+    update_s: float = Field(
+        1.0, gt=0, le=60, json_schema_extra=unit("s"), description="How often the figures are refreshed"
     )
 
 

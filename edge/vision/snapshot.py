@@ -9,19 +9,48 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.errors import EdgeError
+from edge.results import BagResult, ResultStatus
 from edge.vision.capture import Capture
 from edge.vision.config import RigSection
 from edge.vision.frames import RoiStage
 from edge.vision.measurement import Measurement
 from edge.vision.pipeline import frame_pose
-from edge.vision.render import colorize_depth
+from edge.vision.render import colorize_depth, colorize_depth_bgr
 
 PANEL_W, PANEL_H = 400, 300
 
 
-def _text(img: NDArray[np.uint8], s: str, org: tuple[int, int], scale: float = 0.55) -> None:
-    cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+TEXT_BGR = (255, 255, 255)
+OUTLINE_BGR = (0, 0, 0)
+_OUTLINE_KERNEL = np.ones((3, 3), np.uint8)
+
+
+def draw_label(
+    img: NDArray[np.uint8], s: str, org: tuple[int, int], scale: float = 0.55, outline_px: int = 2
+) -> None:
+    """Light text with a dark outline ``outline_px`` wide, readable on any depth colour.
+
+    The outline is the text's own mask grown (dilated), not the text drawn again thicker: OpenCV 5's
+    putText renders a thicker line as a bolder font with wider advances, so a thick dark pass drifts
+    right of the thin light one along the string (8 px over 24 characters at 0.6)."""
+    (w, h), base = cv2.getTextSize(s, FONT, scale, 1)
+    pad = outline_px + 2
+    x0, y0 = max(0, org[0] - pad), max(0, org[1] - h - pad)
+    x1, y1 = min(img.shape[1], org[0] + w + pad), min(img.shape[0], org[1] + base + pad)
+    if x1 <= x0 or y1 <= y0:
+        return
+    box = img[y0:y1, x0:x1]  # only the label's box is worked on
+    mask = np.zeros(box.shape[:2], np.uint8)
+    cv2.putText(mask, s, (org[0] - x0, org[1] - y0), FONT, scale, 255, 1, cv2.LINE_AA)
+    halo = cv2.dilate(mask, _OUTLINE_KERNEL, iterations=outline_px)
+    for coverage, colour in ((halo, OUTLINE_BGR), (mask, TEXT_BGR)):
+        a = (coverage.astype(np.float32) / 255.0)[:, :, None]
+        blended = box.astype(np.float32) * (1.0 - a) + np.asarray(colour, np.float32) * a
+        np.copyto(box, blended.astype(np.uint8), where=coverage[:, :, None] > 0)
+
+
+_text = draw_label
 
 
 def _view_panels(
@@ -103,6 +132,45 @@ def write_snapshot(
     if not cv2.imwrite(str(p), sheet):
         raise EdgeError(f"{p}: could not write the snapshot PNG")
     return p
+
+
+def result_text(result: BagResult) -> str:
+    """One line saying how the bag ended: its dimensions when ok, else its status, reason and message."""
+    if result.status is ResultStatus.OK:
+        text = f"ok   L {result.length_mm:.1f} mm   W {result.width_mm:.1f} mm   H {result.height_mm:.1f} mm"
+        return text + (f"   V {result.volume_l:.2f} l" if result.volume_l is not None else "")
+    return f"{result.status.slug}: {result.reason.slug} - {result.message}"[:110]
+
+
+def write_bag_picture(path: str | Path, capture: Capture, result: BagResult, title: str) -> Path:
+    """The picture the station keeps of each bag: every view's depth in false colour with its angle,
+    and a strip with ``title`` and the result.  The station's process has the views and the result,
+    not the worker's fused cloud, so the fused top view is `write_snapshot`'s (``edge measure``)."""
+    panels = []
+    for fr in capture.frames:
+        small = np.asarray(
+            cv2.resize(colorize_depth_bgr(fr.depth_m), (PANEL_W, PANEL_H), interpolation=cv2.INTER_AREA),
+            np.uint8,
+        )
+        draw_label(small, f"{fr.angle_deg:+g} deg", (8, 22), 0.6)
+        panels.append(small)
+    row = np.concatenate(panels, axis=1) if panels else np.zeros((PANEL_H, PANEL_W, 3), np.uint8)
+    strip = np.full((64, row.shape[1], 3), 40, np.uint8)
+    draw_label(strip, title, (10, 24))
+    draw_label(strip, result_text(result), (10, 52), 0.6)
+    p = Path(path)
+    if not cv2.imwrite(str(p), np.concatenate([row, strip], axis=0)):
+        raise EdgeError(f"{p}: could not write the bag's picture")
+    return p
+
+
+def write_depth_preview(depth_png: Path, depth_m: NDArray[np.floating]) -> Path:
+    """The false-colour companion of a kept 16-bit depth PNG (which an image viewer shows black):
+    ``depth_0.png`` -> ``depth_0_colour.png``, near red, far blue, no data black."""
+    out = depth_png.with_name(f"{depth_png.stem}_colour.png")
+    if not cv2.imwrite(str(out), colorize_depth_bgr(depth_m)):
+        raise EdgeError(f"{out}: could not write the depth preview")
+    return out
 
 
 def write_mesh(path: str | Path, m: Measurement, alpha_m: float, voxel_m: float = 0.004) -> dict[str, object]:
