@@ -11,14 +11,21 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ctypes
+import ctypes.util
 import heapq
 import itertools
 import math
+import os
+import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Protocol
 
 from edge.errors import ConfigError
+from edge.log import get_logger
+
+log = get_logger("clock")
 
 
 class Clock(Protocol):
@@ -127,3 +134,127 @@ def hold_time(clock: Clock) -> contextlib.AbstractContextManager[None]:
     if isinstance(clock, VirtualClock):
         return clock.hold()
     return contextlib.nullcontext()
+
+
+# --- wall-clock synchronisation ----------------------------------------------------------------------
+#
+# A Pi 4 has no real-time clock: until NTP has set it, its wall clock starts from the last shutdown
+# (or 1970), and a result stamped then carries a wrong time.  The kernel knows whether its clock is
+# disciplined: adjtimex(2) returns TIME_ERROR, and sets STA_UNSYNC, until timesyncd or chrony has
+# synchronised it.  Read with modes = 0 the call changes nothing and needs no privilege.
+
+TIME_ERROR = 5  # adjtimex(2) return value: the clock is not synchronised
+STA_UNSYNC = 0x0040  # struct timex status bit: the clock is not synchronised
+
+
+class ClockSync(Protocol):
+    """Whether the wall clock is synchronised (NTP), asked before a result is stamped."""
+
+    def synced(self) -> bool: ...
+
+
+class FixedClockSync:
+    """A clock sync status that says what it is told (tests, the simulator, platforms without
+    adjtimex)."""
+
+    def __init__(self, synced: bool = True) -> None:
+        self.value = synced
+
+    def synced(self) -> bool:
+        return self.value
+
+    def __repr__(self) -> str:
+        return f"FixedClockSync({self.value})"
+
+
+class _Timex(ctypes.Structure):
+    # The leading fields of struct timex (<sys/timex.h>) in native layout; the padding covers the
+    # rest, so the kernel writes into our buffer whatever its exact size on this architecture.
+    _fields_ = (
+        ("modes", ctypes.c_uint),
+        ("offset", ctypes.c_long),
+        ("freq", ctypes.c_long),
+        ("maxerror", ctypes.c_long),
+        ("esterror", ctypes.c_long),
+        ("status", ctypes.c_int),
+        ("_rest", ctypes.c_byte * 256),
+    )
+
+
+class KernelClockSync:
+    """The kernel's own view, from adjtimex(2) with modes = 0 (a read; one syscall, no subprocess)."""
+
+    def __init__(self) -> None:
+        libc_name = ctypes.util.find_library("c")
+        if sys.platform != "linux" or libc_name is None:
+            raise OSError(f"adjtimex(2) is not available on {sys.platform}")
+        self._adjtimex = ctypes.CDLL(libc_name, use_errno=True).adjtimex
+        self._adjtimex.argtypes = (ctypes.POINTER(_Timex),)
+        self._adjtimex.restype = ctypes.c_int
+
+    def synced(self) -> bool:
+        tx = _Timex()
+        state = self._adjtimex(ctypes.byref(tx))
+        if state < 0:
+            err = ctypes.get_errno()
+            raise OSError(err, f"adjtimex failed: {os.strerror(err)}")
+        return state != TIME_ERROR and not tx.status & STA_UNSYNC
+
+    def __repr__(self) -> str:
+        return "KernelClockSync()"
+
+
+class CachedClockSync:
+    """Asks ``source`` at most once per ``period_s`` (at the first call, then periodically) and logs
+    each change, so a caller on a hot path pays for a syscall only now and then."""
+
+    def __init__(
+        self, source: ClockSync, period_s: float = 10.0, now: Callable[[], float] = time.monotonic
+    ) -> None:
+        if not math.isfinite(period_s) or period_s < 0:
+            raise ConfigError(f"clock sync period_s = {period_s!r}: must be a finite number >= 0")
+        self.source = source
+        self.period_s = period_s
+        self._now = now
+        self._checked_at: float | None = None
+        self._synced = False
+
+    def synced(self) -> bool:
+        t = self._now()
+        if self._checked_at is None or t - self._checked_at >= self.period_s:
+            first = self._checked_at is None
+            self._checked_at = t
+            try:
+                synced = self.source.synced()
+            except OSError as exc:
+                log.warning("clock_sync_unknown", error=str(exc), assumed="not synchronised")
+                synced = False
+            if first or synced != self._synced:
+                _log_sync(synced, first)
+            self._synced = synced
+        return self._synced
+
+    def __repr__(self) -> str:
+        return f"CachedClockSync({self.source!r}, period_s={self.period_s}, synced={self._synced})"
+
+
+def _log_sync(synced: bool, first: bool) -> None:
+    if synced:
+        log.info("clock_synchronised", at_start=first)
+    else:
+        log.warning(
+            "clock_not_synchronised",
+            at_start=first,
+            effect="results are flagged clock_unsynced until NTP has set the clock",
+        )
+
+
+def system_clock_sync(period_s: float = 10.0) -> CachedClockSync:
+    """The station's clock sync status: the kernel's (cached), or "synced" where there is no
+    adjtimex (a developer's laptop running the simulator), said once in the log."""
+    try:
+        source: ClockSync = KernelClockSync()
+    except OSError as exc:
+        log.info("clock_sync_not_checked", why=str(exc), assumed="synchronised")
+        source = FixedClockSync(True)
+    return CachedClockSync(source, period_s)

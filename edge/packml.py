@@ -95,14 +95,43 @@ class MoveKind(Enum):
     CALIBRATE = "calibrate"  # moves of a calibration routine
 
 
+class CommandRefusal(IntEnum):
+    """Why a command was refused, as the fieldbus reports it (0: it was not refused)."""
+
+    NONE = 0
+    UNKNOWN_COMMAND = 1  # the value is not a PackML command
+    NOT_IN_UNIT_MODE = 2  # the unit mode does not offer the command
+    NOT_IN_STATE = 3  # the command has no transition from the current state
+
+    @property
+    def text(self) -> str:
+        return _REFUSAL_TEXT[self]
+
+
+_REFUSAL_TEXT = {
+    CommandRefusal.NONE: "accepted",
+    CommandRefusal.UNKNOWN_COMMAND: "not a PackML command",
+    CommandRefusal.NOT_IN_UNIT_MODE: "not allowed in the current unit mode",
+    CommandRefusal.NOT_IN_STATE: "not legal in the current state",
+}
+
+
 class IllegalCommand(EdgeError, ValueError):
     """A command (or state-complete event) that is not legal in the current state or unit mode."""
 
-    def __init__(self, message: str, trigger: Trigger | int, state: State, mode: UnitMode) -> None:
+    def __init__(
+        self,
+        message: str,
+        trigger: Trigger | int,
+        state: State,
+        mode: UnitMode,
+        refusal: CommandRefusal = CommandRefusal.NOT_IN_STATE,
+    ) -> None:
         super().__init__(message)
         self.trigger = trigger
         self.state = state
         self.mode = mode
+        self.refusal = refusal
 
 
 class IllegalModeChange(EdgeError, ValueError):
@@ -286,6 +315,7 @@ class PackMLMachine:
                 cmd,
                 self._state,
                 self._mode,
+                CommandRefusal.UNKNOWN_COMMAND,
             ) from None
         if command not in MODE_COMMANDS[self._mode]:
             raise IllegalCommand(
@@ -294,6 +324,7 @@ class PackMLMachine:
                 command,
                 self._state,
                 self._mode,
+                CommandRefusal.NOT_IN_UNIT_MODE,
             )
         return self._fire(command)
 

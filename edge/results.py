@@ -86,6 +86,28 @@ class ReasonCode(_Slugged):
     def _kind(cls) -> str:
         return "reason code"
 
+    @property
+    def text(self) -> str:
+        """A one-line description for people (register map, HMI texts)."""
+        return _REASON_TEXT[self]
+
+
+_REASON_TEXT = {
+    ReasonCode.NONE: "no reason: the result is OK (or none is shown)",
+    ReasonCode.NO_BAG: "no bag was found in the views",
+    ReasonCode.MULTIPLE_OBJECTS: "more than one object was in the measuring zone",
+    ReasonCode.BAG_PARTIAL: "the bag was only partly in view",
+    ReasonCode.TOO_FEW_POINTS: "too few depth points on the bag to measure it",
+    ReasonCode.SIZE_OUT_OF_LIMITS: "the measured size is outside the configured limits",
+    ReasonCode.BAD_CAPTURE: "the capture was unusable (frames missing or bad)",
+    ReasonCode.CAMERA_TIMEOUT: "the camera did not deliver frames in time",
+    ReasonCode.MOTION_FAULT: "the rig could not reach a capture angle",
+    ReasonCode.INTERLOCK: "an interlock stopped the cycle",
+    ReasonCode.PIPELINE_ERROR: "the measurement software failed",
+    ReasonCode.ABORTED: "the station stopped during the bag's cycle",
+    ReasonCode.LOW_CONFIDENCE: "a dimension's uncertainty is over vision.max_uncertainty_mm",
+}
+
 
 class Evidence(_Slugged):
     """What one dimension was measured from (the value is its register code), strongest first.

@@ -14,12 +14,14 @@ from collections.abc import Awaitable, Callable
 from edge.clock import Clock
 from edge.controller.sequencer import CycleSequencer
 from edge.faults import FaultCode
+from edge.fieldbus.base import CommandOutcome
 from edge.log import get_logger
 from edge.motion.errors import MotionRefused
 from edge.motion.rig import Rig
 from edge.packml import (
     ACTING_WORK,
     Command,
+    CommandRefusal,
     IllegalCommand,
     MoveKind,
     PackMLMachine,
@@ -60,6 +62,7 @@ class PackMLRunner:
         self.rig = rig
         self.clock = clock
         self._commands: asyncio.Queue[tuple[Command, str]] = asyncio.Queue()
+        self.last_outcome: CommandOutcome | None = None  # the newest peer command's verdict, for the buses
         self.acting: asyncio.Task[None] | None = None
 
     def __repr__(self) -> str:
@@ -72,15 +75,30 @@ class PackMLRunner:
     async def run(self) -> None:
         while True:
             cmd, source = await self._commands.get()
-            self.apply(cmd, source)
+            self.judge(cmd, source)
 
-    def apply(self, cmd: Command, source: str) -> bool:
-        """Apply ``cmd`` now and start the work of the state it leads to; returns whether it was legal."""
+    def judge(self, cmd: Command, source: str) -> bool:
+        """`apply` a peer's command (a bus's, the CLI's) and keep its verdict in `last_outcome`,
+        which the buses show (the station's own commands, e.g. an abort on fault, are not kept)."""
+        refusal: list[CommandRefusal] = []
+        ok = self.apply(cmd, source, refusal.append)
+        serial = self.last_outcome.serial + 1 if self.last_outcome else 1
+        why = refusal[0] if refusal else CommandRefusal.NONE
+        self.last_outcome = CommandOutcome(serial, int(cmd), why, source)
+        return ok
+
+    def apply(
+        self, cmd: Command, source: str, refused: Callable[[CommandRefusal], None] | None = None
+    ) -> bool:
+        """Apply ``cmd`` now and start the work of the state it leads to; returns whether it was legal
+        (``refused`` hears why not)."""
         before = self.machine.state
         try:
             tr = self.machine.command(cmd)
         except IllegalCommand as exc:
             log.warning("command_refused", command=cmd.name, source=source, reason=str(exc))
+            if refused is not None:
+                refused(exc.refusal)
             return False
         log.info("packml_state", state=tr.target.name, previous=before.name, command=cmd.name, source=source)
         self._enter(tr.target)

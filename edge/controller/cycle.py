@@ -123,13 +123,14 @@ class CycleRunner:
         self.counters = {"arrived": 0, "ok": 0, "rejected": 0, "failed": 0, "regrabs": 0}
         self.last_result: Record | None = None
         self.reports: list[CycleReport] = []
-        self._arrivals: asyncio.Queue[str] = asyncio.Queue()
+        self._arrivals: asyncio.Queue[tuple[str, int]] = asyncio.Queue()
         self._frames: list[CaptureFrame] = []
         self._measured: BagResult | None = None  # this bag's measurement, until the journal has it
         self._report: CycleReport | None = None
         self._bag = 0
         self._arrival_s = 0.0
         self._source = ""
+        self._tracking_id = 0
         self._trim: asyncio.Future[None] | None = None
         self._steps: dict[type[Any], Callable[[Any], Awaitable[sq.Event]]] = {
             sq.JournalArrival: self._journal_arrival,
@@ -148,9 +149,9 @@ class CycleRunner:
     def __repr__(self) -> str:
         return f"<CycleRunner bag={self._bag} {self.sequencer!r} queued={self._arrivals.qsize()}>"
 
-    def arrive(self, source: str) -> None:
+    def arrive(self, source: str, tracking_id: int = 0) -> None:
         """A bag arrived (reported by ``source``); it is cycled after those before it."""
-        self._arrivals.put_nowait(source)
+        self._arrivals.put_nowait((source, tracking_id))
 
     @property
     def idle(self) -> bool:
@@ -159,10 +160,10 @@ class CycleRunner:
 
     async def run(self) -> None:
         while True:
-            source = await self._arrivals.get()
-            await self.run_cycle(source)
+            source, tracking_id = await self._arrivals.get()
+            await self.run_cycle(source, tracking_id)
 
-    async def run_cycle(self, source: str) -> None:
+    async def run_cycle(self, source: str, tracking_id: int = 0) -> None:
         """One bag from its arrival to its acknowledged result."""
         self._bag += 1
         self._frames, self._measured = [], None
@@ -171,6 +172,7 @@ class CycleRunner:
         self._report = report
         pending: list[sq.Command] = self.sequencer.handle(sq.BagArrived())
         self._source = source
+        self._tracking_id = tracking_id
         with structlog.contextvars.bound_contextvars(bag=self._bag):
             while pending:
                 cmd = pending.pop(0)
@@ -217,12 +219,12 @@ class CycleRunner:
     # -- the steps, one per sequencer command ---------------------------------------------------------
 
     async def _journal_arrival(self, cmd: sq.JournalArrival) -> sq.Event:
-        seq = await self.journal.record_arrival(self._source)
+        seq = await self.journal.record_arrival(self._source, self._tracking_id)
         self.counters["arrived"] += 1
         assert self._report is not None
         self._report.sequence = seq
         structlog.contextvars.bind_contextvars(sequence=seq)
-        log.info("bag_arrived", sequence=seq, source=self._source)
+        log.info("bag_arrived", sequence=seq, source=self._source, tracking_id=self._tracking_id)
         if self.observer is not None:
             self.observer.on_arrival(seq, self._bag)
         return sq.ArrivalJournalled(seq)

@@ -15,6 +15,9 @@ Rules (each one a test in tests/controller/test_journal.py):
   forwarded, oldest first, whenever it can take them; the journal's ``journal_id`` (made once, kept
   in ``meta``) says with the sequence which bag a fleet record holds, and ``sparkplug_bd_seq`` keeps
   the edge node's birth/death sequence across restarts.
+* A bag may carry the PLC's own tracking ID (``tracking_id``, schema 4, 0 when the PLC sent none),
+  recorded with its arrival; a final record says whether the wall clock was NTP-synchronised when
+  it was stamped (``clock_synced``, schema 4: 1 or 0; NULL for rows an older release wrote).
 * A journal written by an older release is migrated in place when it is opened (`MIGRATIONS`, in
   the same transaction that checks the schema), so an upgraded station keeps its history and its
   sequence numbers; a journal from a newer release is refused, never rewritten.
@@ -37,14 +40,17 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
+from edge.clock import ClockSync, system_clock_sync
 from edge.controller.record import (
     HISTORY_KEYS,
     QUALITY_COLUMNS,
+    TRACE_COLUMNS,
     JournalError,
     Record,
     record_from_row,
     wire_sequence,
 )
+from edge.fieldbus.base import check_tracking_id
 from edge.log import get_logger
 from edge.results import BagResult, Quality, ReasonCode, ResultStatus
 from edge.storage import open_durable, transaction
@@ -53,7 +59,7 @@ _T = TypeVar("_T")
 
 log = get_logger("journal")
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -75,7 +81,8 @@ CREATE TABLE IF NOT EXISTS results (
     published_at  TEXT,
     acked_at      TEXT,
     {", ".join(f"{name} {decl}" for name, decl in QUALITY_COLUMNS)},
-    forwarded_at  TEXT
+    forwarded_at  TEXT,
+    {", ".join(f"{name} {decl}" for name, decl in TRACE_COLUMNS)}
 );
 CREATE INDEX IF NOT EXISTS results_unacked ON results (sequence) WHERE acked_at IS NULL;
 """
@@ -94,6 +101,8 @@ MIGRATIONS: dict[int, tuple[str, ...]] = {
     1: tuple(f"ALTER TABLE results ADD COLUMN {name} {decl}" for name, decl in QUALITY_COLUMNS),
     # Results journalled before the edge node existed have not been forwarded: it sends them too.
     2: ("ALTER TABLE results ADD COLUMN forwarded_at TEXT",),
+    # Older rows keep NULL: no tracking ID was sent, and whether the clock was synced is not known.
+    3: tuple(f"ALTER TABLE results ADD COLUMN {name} {decl}" for name, decl in TRACE_COLUMNS),
 }
 
 
@@ -104,8 +113,9 @@ def _now() -> str:
 class JournalDb:
     """The synchronous journal; use from one thread at a time."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, clock_sync: ClockSync | None = None) -> None:
         self.path = Path(path)
+        self._clock_sync = clock_sync
         self._db = open_durable(self.path, JournalError, "journal", kind="journal database")
         try:
             with self._tx():
@@ -161,21 +171,27 @@ class JournalDb:
 
     # -- writes -------------------------------------------------------------------------------------
 
-    def record_arrival(self, source: str = "") -> int:
-        """A bag arrived: its row and sequence number, committed."""
+    def record_arrival(self, source: str = "", tracking_id: int = 0) -> int:
+        """A bag arrived (with the PLC's tracking ID for it, 0 for none): its row and sequence number,
+        committed."""
+        check_tracking_id(tracking_id, "journal arrival")
         with self._write("record the arrival"), self._tx():
-            cur = self._db.execute("INSERT INTO results (arrived_at, source) VALUES (?, ?)", (_now(), source))
+            cur = self._db.execute(
+                "INSERT INTO results (arrived_at, source, tracking_id) VALUES (?, ?, ?)",
+                (_now(), source, tracking_id),
+            )
             assert cur.lastrowid is not None
             return int(cur.lastrowid)
 
     def finalise(self, sequence: int, result: BagResult) -> Record:
         """Make the bag's record final with its result; a second final record for the same bag is
         refused."""
+        synced = self._synced()
         with self._write(f"finalise sequence {sequence}"), self._tx():
             cur = self._db.execute(
                 "UPDATE results SET final=1, finished_at=?, status=?, reason=?, message=?, length_mm=?, "
-                f"width_mm=?, height_mm=?, volume_l=?, cycle_time_ms=?, capture_id=?, {_SET_QUALITY} "
-                "WHERE sequence=? AND final=0",
+                f"width_mm=?, height_mm=?, volume_l=?, cycle_time_ms=?, capture_id=?, {_SET_QUALITY}, "
+                "clock_synced=? WHERE sequence=? AND final=0",
                 (
                     _now(),
                     result.status.slug,
@@ -188,6 +204,7 @@ class JournalDb:
                     result.cycle_time_ms,
                     result.capture_id,
                     *_quality_columns(result.quality),
+                    synced,
                     sequence,
                 ),
             )
@@ -198,6 +215,12 @@ class JournalDb:
         rec = self.get(sequence)
         assert rec is not None
         return rec
+
+    def _synced(self) -> int:
+        """1 if the wall clock is synchronised now (the stamp about to be written holds), else 0."""
+        if self._clock_sync is None:
+            self._clock_sync = system_clock_sync()
+        return int(self._clock_sync.synced())
 
     def mark_published(self, sequence: int) -> None:
         with self._write(f"mark sequence {sequence} published"), self._tx():
@@ -242,13 +265,14 @@ class JournalDb:
             rows = self._db.execute("SELECT sequence FROM results WHERE final=0 ORDER BY sequence").fetchall()
             for (seq,) in rows:
                 self._db.execute(
-                    "UPDATE results SET final=1, finished_at=?, status=?, reason=?, message=? "
-                    "WHERE sequence=? AND final=0",
+                    "UPDATE results SET final=1, finished_at=?, status=?, reason=?, message=?, "
+                    "clock_synced=? WHERE sequence=? AND final=0",
                     (
                         _now(),
                         ResultStatus.FAILED.slug,
                         ReasonCode.ABORTED.slug,
                         "the station stopped during this bag's cycle",
+                        self._synced(),
                         seq,
                     ),
                 )
@@ -343,8 +367,9 @@ def _quality_columns(quality: Quality | None) -> list[str | float | None]:
 class Journal:
     """The station's async handle: every call runs on the journal's own thread, one at a time."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, clock_sync: ClockSync | None = None) -> None:
         self.path = Path(path)
+        self._clock_sync = clock_sync
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal")
         self._db: JournalDb | None = None
         self._id: str | None = None
@@ -362,7 +387,7 @@ class Journal:
 
     async def open(self) -> list[int]:
         """Open (creating if needed) and recover; returns the sequences finalised by recovery."""
-        self._db = await self._run(JournalDb, self.path)
+        self._db = await self._run(JournalDb, self.path, self._clock_sync)
         recovered = await self._run(self._db.recover)
         self._id = await self.journal_id()
         return recovered
@@ -374,8 +399,8 @@ class Journal:
             raise JournalError(f"{self.path}: journal is not open")
         return self._id
 
-    async def record_arrival(self, source: str = "") -> int:
-        return await self._run(self.db.record_arrival, source)
+    async def record_arrival(self, source: str = "", tracking_id: int = 0) -> int:
+        return await self._run(self.db.record_arrival, source, tracking_id)
 
     async def finalise(self, sequence: int, result: BagResult) -> Record:
         rec = await self._run(self.db.finalise, sequence, result)

@@ -161,7 +161,7 @@ def to_result(rec: Record) -> Result:
     cycle_ms = rec.result.cycle_time_ms
     result = replace(rec.result, cycle_time_ms=min(cycle_ms, 0xFFFFFFFF)) if cycle_ms else rec.result
     ts = datetime.fromisoformat(rec.finished_at) if rec.finished_at else datetime.now(UTC)
-    return Result(rec.wire_sequence, result, ts)
+    return Result(rec.wire_sequence, result, ts, rec.tracking_id, rec.clock_synced)
 
 
 def _fault_text(code: FaultCode) -> str:

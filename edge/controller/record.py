@@ -29,6 +29,13 @@ QUALITY_COLUMNS: tuple[tuple[str, str], ...] = tuple(
 )
 
 
+#: Schema 4: the PLC's tracking ID for the bag, and whether the clock was synced when it was stamped.
+TRACE_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("tracking_id", "INTEGER CHECK (tracking_id IS NULL OR tracking_id BETWEEN 0 AND 4294967295)"),
+    ("clock_synced", "INTEGER CHECK (clock_synced IS NULL OR clock_synced IN (0, 1))"),
+)
+
+
 def wire_sequence(sequence: int) -> int:
     """The journal sequence as the uint16 register carries it: 1..65535, never 0."""
     if sequence < 1:
@@ -49,6 +56,8 @@ class Record:
     acked_at: str | None = None
     forwarded_at: str | None = None  # when the MQTT broker took it (Sparkplug store-and-forward)
     result: BagResult | None = None  # None while the bag's cycle runs
+    tracking_id: int = 0  # the PLC's own ID for the bag (0: none sent, or journalled before schema 4)
+    clock_synced: bool | None = None  # was the clock synced when finished_at was stamped (None: unknown)
 
     @property
     def final(self) -> bool:
@@ -126,6 +135,8 @@ class Record:
             "forwarded_at": self.forwarded_at,
             "source": self.source,
             "capture_id": self.capture_id,
+            "tracking_id": self.tracking_id,
+            "clock_synced": self.clock_synced,
             **_quality_json(self.quality),
         }
 
@@ -167,6 +178,8 @@ HISTORY_KEYS = (
     "forwarded_at",
     "source",
     "capture_id",
+    "tracking_id",
+    "clock_synced",
     *(f"{d}_{key}" for key in _QUALITY_KEYS for d in DIMENSIONS),
 )
 """The keys of `Record.as_row`, in order: the CSV columns of `edge history --csv` (those of
@@ -203,6 +216,8 @@ def record_from_row(row: sqlite3.Row, path: Path) -> Record:
         acked_at=row["acked_at"],
         forwarded_at=row["forwarded_at"],
         result=_result(row, path) if row["final"] else None,
+        tracking_id=int(row["tracking_id"] or 0),
+        clock_synced=None if row["clock_synced"] is None else bool(row["clock_synced"]),
     )
 
 

@@ -282,8 +282,8 @@ class Station:
         elif isinstance(event, ResultAcknowledged):
             self.publisher.ack(event.sequence)
         elif isinstance(event, BagArrived):
-            log.info("bag_arrival_reported", source=event.source)
-            self.cycle.arrive(event.source)
+            log.info("bag_arrival_reported", source=event.source, tracking_id=event.tracking_id)
+            self.cycle.arrive(event.source, event.tracking_id)
         elif isinstance(event, CommandReceived):
             self.packml.submit(event.command, event.source)
         elif isinstance(event, PeerSignal):
@@ -296,7 +296,7 @@ class Station:
 
     async def command(self, cmd: Command | int, source: str = "cli") -> bool:
         """A PackML command, as the PLC or SCADA would send it; returns whether it was legal."""
-        return self.packml.apply(Command(cmd), source)
+        return self.packml.judge(Command(cmd), source)
 
     # -- status ------------------------------------------------------------------------------------
 
@@ -314,6 +314,7 @@ class Station:
             busy=self.sequencer.busy,
             idle=self.cycle.idle,
         )
+        status = replace(status, last_command=self.packml.last_outcome)
         if self.fleet is None:
             return status
         link = self.fleet.link_status()

@@ -18,7 +18,7 @@ from typing import Protocol, runtime_checkable
 from edge.errors import EdgeError
 from edge.errors import FieldbusError as FieldbusError  # defined there: edge.gpio raises it too
 from edge.log import get_logger
-from edge.packml import Command, State, UnitMode
+from edge.packml import Command, CommandRefusal, State, UnitMode
 from edge.results import BagResult, Evidence, Quality, ReasonCode, ResultStatus
 
 log = get_logger("fieldbus")
@@ -29,6 +29,16 @@ DIMENSION_MAX_MM = 6553.5  # the largest value the uint16 0.1 mm registers can c
 
 class FieldbusValueError(EdgeError, ValueError):
     """A value handed to the fieldbus cannot be represented on the wire."""
+
+
+TRACKING_ID_MAX = 0xFFFFFFFF  # the PLC's tracking ID is a uint32 register pair
+
+
+def check_tracking_id(value: int, what: str) -> int:
+    """``value`` if it is a tracking ID (0..4294967295, 0 = none), else a `FieldbusValueError`."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= TRACKING_ID_MAX:
+        raise FieldbusValueError(f"{what}: tracking_id {value!r} is outside 0..{TRACKING_ID_MAX}")
+    return value
 
 
 def next_sequence(previous: int) -> int:
@@ -46,6 +56,8 @@ class Result:
     sequence: int
     result: BagResult
     timestamp: datetime = field(default_factory=lambda: datetime.now(UTC))
+    tracking_id: int = 0  # the PLC's own ID for the bag, written with its trigger (0: none)
+    clock_synced: bool | None = None  # was the wall clock NTP-synchronised at `timestamp` (None: unknown)
 
     @classmethod
     def of(
@@ -61,6 +73,8 @@ class Result:
         timestamp: datetime | None = None,
         measured_volume_l: float | None = None,
         quality: Quality | None = None,
+        tracking_id: int = 0,
+        clock_synced: bool | None = None,
     ) -> Result:
         """A result from the values the wire carries (a peer's or a tool's view); one that is not a
         valid result is a `FieldbusValueError`, like one the wire cannot carry."""
@@ -79,7 +93,7 @@ class Result:
             )
         except ValueError as exc:
             raise FieldbusValueError(f"result {sequence}: {exc}") from None
-        return cls(sequence, bag, timestamp or datetime.now(UTC))
+        return cls(sequence, bag, timestamp or datetime.now(UTC), tracking_id, clock_synced)
 
     def __post_init__(self) -> None:
         if not 1 <= self.sequence <= SEQUENCE_MAX:
@@ -98,6 +112,7 @@ class Result:
             raise FieldbusValueError(f"result measured_volume_l = {self.measured_volume_l!r} is not a volume")
         if self.timestamp.tzinfo is None:
             raise FieldbusValueError("result timestamp must be timezone-aware (UTC)")
+        check_tracking_id(self.tracking_id, f"result {self.sequence}")
         if self.quality is not None:
             self._check_quality(self.quality)
 
@@ -163,6 +178,21 @@ INTERLOCK_NAMES = ("estop", "guard", "motor_ready")
 
 
 @dataclass(frozen=True)
+class CommandOutcome:
+    """What became of one PackML command (from any source): ``serial`` counts commands judged, so
+    two refusals of the same command are told apart."""
+
+    serial: int
+    command: int
+    refusal: CommandRefusal = CommandRefusal.NONE
+    source: str = ""
+
+    @property
+    def accepted(self) -> bool:
+        return self.refusal is CommandRefusal.NONE
+
+
+@dataclass(frozen=True)
 class StationStatus:
     """What the station says about itself on every bus."""
 
@@ -177,6 +207,7 @@ class StationStatus:
     rig_angle_deg: float = 0.0
     sparkplug_state: str = "disabled"  # the fleet link (edge.fleet.node.Phase): on OPC UA, not Modbus
     sparkplug_backlog: int = 0  # results the MQTT broker has not had yet
+    last_command: CommandOutcome | None = None  # the controller's verdict on the newest command
 
     def __post_init__(self) -> None:
         if not 0 <= self.fault_code <= 0xFFFF:
@@ -220,9 +251,11 @@ class ResultAcknowledged:
 
 @dataclass(frozen=True)
 class BagArrived:
-    """A bag is in the station (PLC trigger, photo-eye or SCADA Trigger method)."""
+    """A bag is in the station (PLC trigger, photo-eye or SCADA Trigger method), with the PLC's
+    tracking ID for it when the PLC wrote one (0: none)."""
 
     source: str
+    tracking_id: int = 0
 
 
 @dataclass(frozen=True)

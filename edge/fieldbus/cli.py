@@ -20,18 +20,21 @@ def _fail(message: str) -> typer.Exit:
 
 def registers(
     as_json: Annotated[bool, typer.Option("--json", help="The map as JSON rows.")] = False,
+    as_csv: Annotated[
+        bool, typer.Option("--csv", help="The map as a Kepware tag CSV (see docs/register-map.md).")
+    ] = False,
     doc: Annotated[bool, typer.Option("--doc", help="The whole docs/register-map.md.")] = False,
     word_order: Annotated[
         str | None, typer.Option("--word-order", help="ABCD or CDAB (default: from config, else ABCD).")
     ] = None,
     config: Annotated[Path | None, typer.Option("--config", "-c", help="Station TOML config.")] = None,
 ) -> None:
-    """Print the Modbus register map (Markdown table unless --json or --doc)."""
+    """Print the Modbus register map and its code tables (Markdown unless --json, --csv or --doc)."""
     from edge.config import load_config
-    from edge.fieldbus.registers import render_doc, render_json, render_markdown
+    from edge.fieldbus.register_doc import code_tables, render_csv, render_doc, render_json, render_markdown
 
-    if as_json and doc:
-        raise _fail("--json and --doc are alternatives; pick one")
+    if sum((as_json, as_csv, doc)) > 1:
+        raise _fail("--json, --csv and --doc are alternatives; pick one")
     try:
         order = word_order or load_config(config).modbus.word_order
     except EdgeError as exc:
@@ -45,8 +48,11 @@ def registers(
         typer.echo(render_doc(), nl=False)
     elif as_json:
         typer.echo(render_json(wo), nl=False)
+    elif as_csv:
+        # Kepware sets the word order on the device, not per tag: the CSV is the same for both.
+        typer.echo(render_csv(), nl=False)
     else:
-        typer.echo(render_markdown(wo), nl=False)
+        typer.echo(render_markdown(wo) + "\n" + code_tables(), nl=False)
 
 
 @opcua_app.command("hash-password")

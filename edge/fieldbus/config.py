@@ -83,6 +83,10 @@ class ModbusSection(Section):
         description="Client networks allowed to connect (CIDR); anything else is dropped at accept",
     )
     max_connections: int = Field(4, ge=1, le=64, description="Concurrent client connections")
+    unit_id: int = Field(
+        1, ge=1, le=255, description="The unit ID the server answers (1..247 or 255); others: exception 0B"
+    )
+    answer_unit_255: bool = Field(True, description="Also answer unit ID 255 (Modbus TCP's 'this server')")
     idle_timeout_s: float = Field(
         60.0, gt=0.0, le=3600.0, json_schema_extra=unit("s"), description="Drop a client silent this long"
     )
@@ -97,6 +101,17 @@ class ModbusSection(Section):
     @classmethod
     def _bind_is_ip(cls, v: str) -> str:
         return _ip_literal(v, "bind_host")
+
+    @field_validator("unit_id")
+    @classmethod
+    def _unit_id(cls, v: int) -> int:
+        if 248 <= v <= 254:
+            raise ValueError(f"unit_id {v} is reserved by Modbus; use 1..247 or 255")
+        return v
+
+    def answers_unit(self, unit_id: int) -> bool:
+        """Whether the server answers a request addressed to ``unit_id``."""
+        return unit_id == self.unit_id or (unit_id == 255 and self.answer_unit_255)
 
     @field_validator("allow_clients")
     @classmethod

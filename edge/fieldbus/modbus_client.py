@@ -1,9 +1,10 @@
 """Modbus client mode: the edge writes its results into the PLC's own holding registers.
 
 The same meaning as server mode, moved onto configured PLC addresses: the result block (holding
-0..26 of the register map, `RESULT_BLOCK_COUNT` registers) is written in one FC16 request at
+0..39 of the register map, `RESULT_BLOCK_COUNT` registers) is written in one FC16 request at
 ``client.result_address`` so the PLC never sees half a result; the command block (command, ack,
-PLC heartbeat) is read from ``client.command_address``.  A command is taken by writing 0 back.  The
+PLC heartbeat, conveyor running, tracking ID) is read from ``client.command_address``.  A command
+is taken by writing 0 back (a trigger's tracking ID too).  The
 same `Handshake` holds a result until the PLC writes its sequence into the ack register.  A lost
 PLC is retried with exponential back-off on an injected sleep.
 """
@@ -17,7 +18,6 @@ from typing import Protocol
 
 from edge.fieldbus.base import EventSink, FieldbusError, Result, StationStatus
 from edge.fieldbus.config import ModbusClientSection, ModbusSection
-from edge.fieldbus.modbus_pdu import VALID_COMMANDS
 from edge.fieldbus.modbus_server import PlcLink
 from edge.fieldbus.registers import (
     BY_NAME,
@@ -25,6 +25,8 @@ from edge.fieldbus.registers import (
     COMMAND_BLOCK_START,
     RESULT_BLOCK_COUNT,
     RESULT_BLOCK_START,
+    TRIGGER_COMMAND,
+    value_from_words,
 )
 from edge.log import get_logger
 
@@ -188,17 +190,19 @@ class ModbusClient:
         await conn.write_words(
             self.ccfg.result_address, image.output_block(RESULT_BLOCK_START, RESULT_BLOCK_COUNT)
         )
-        command, ack, heartbeat, conveyor = await conn.read_words(
+        command, ack, heartbeat, conveyor, *tracking = await conn.read_words(
             self.ccfg.command_address, COMMAND_BLOCK_COUNT
         )
         if command:
             # Take it (write 0) before acting, so a slow controller never sees it twice.
             cmd_addr = self.ccfg.command_address + BY_NAME["command"].address - COMMAND_BLOCK_START
             await conn.write_words(cmd_addr, [0])
-            if command in VALID_COMMANDS:
-                self.link.command(command)
-            else:
-                log.warning("plc_command_unknown", value=command)
+            tracking_id = None
+            if command == TRIGGER_COMMAND:
+                tid_addr = cmd_addr + BY_NAME["plc_tracking_id"].address - BY_NAME["command"].address
+                await conn.write_words(tid_addr, [0, 0])
+                tracking_id = int(value_from_words(tracking, "uint32", self.cfg.word_order))
+            self.link.command(command, tracking_id)
         if self._last_ack is not None and ack != self._last_ack:
             self.link.ack(ack)
         self._last_ack = ack

@@ -10,18 +10,22 @@ from __future__ import annotations
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import IntEnum
 
 from edge.errors import EdgeError
-from edge.fieldbus.base import Result, StationStatus
+from edge.fieldbus.base import CommandOutcome, Result, StationStatus
+from edge.fieldbus.device_id import read_device_identification
 from edge.fieldbus.registers import (
     BY_NAME,
     REGISTERS,
+    STATUS_BITS,
     TRIGGER_COMMAND,
+    ExceptionCode,
+    ModbusRefusal,
     Register,
-    StatusBit,
     WordOrder,
+    command_values,
     encode,
+    identity_values,
     result_values,
     status_word,
 )
@@ -34,21 +38,6 @@ VALID_COMMANDS = frozenset({0, TRIGGER_COMMAND, *(int(c) for c in Command)})
 
 class MalformedFrame(EdgeError, ValueError):
     """Bytes that are not a Modbus TCP frame; the connection that sent them is closed."""
-
-
-class ExceptionCode(IntEnum):
-    ILLEGAL_FUNCTION = 0x01
-    ILLEGAL_DATA_ADDRESS = 0x02
-    ILLEGAL_DATA_VALUE = 0x03
-
-
-class ModbusRefusal(Exception):
-    """A request refused with a Modbus exception code (internal control flow, never escapes)."""
-
-    def __init__(self, code: ExceptionCode, why: str) -> None:
-        super().__init__(why)
-        self.code = code
-        self.why = why
 
 
 @dataclass(frozen=True)
@@ -96,6 +85,7 @@ class RegisterImage:
         self.holding: dict[int, int] = {}
         self.bits: dict[str, dict[int, bool]] = {"coil": {}, "discrete": {}}
         self._owner: dict[tuple[str, int], Register] = {}
+        self.refused_command: int | None = None  # the last command value refused (for its feedback)
         for r in REGISTERS:
             for a in range(r.address, r.address + r.width):
                 self._owner[(r.table, a)] = r
@@ -103,6 +93,8 @@ class RegisterImage:
                     self.holding[a] = 0
                 elif r.table in self.bits:
                     self.bits[r.table][a] = False
+        for name, value in identity_values().items():
+            self.set(name, value)
 
     def set(self, name: str, value: int | float) -> None:
         reg = BY_NAME[name]
@@ -116,21 +108,19 @@ class RegisterImage:
         for name, value in result_values(result).items():
             self.set(name, value)
 
-    def show_status(self, status: StationStatus, result_valid: bool) -> None:
+    def show_status(self, status: StationStatus, result_valid: bool, clock_synced: bool = False) -> None:
         self.set("packml_state", int(status.state))
         self.set("unit_mode", int(status.unit_mode))
         self.set("fault_code", status.fault_code)
-        word = status_word(status, result_valid)
+        word = status_word(status, result_valid, clock_synced)
         self.set("status_bits", word)
-        for name, bit in (
-            ("ready", StatusBit.READY),
-            ("busy", StatusBit.BUSY),
-            ("result_valid", StatusBit.RESULT_VALID),
-            ("fault", StatusBit.FAULT),
-            ("interlocks_healthy", StatusBit.INTERLOCKS_HEALTHY),
-            ("rig_homed", StatusBit.RIG_HOMED),
-        ):
+        for bit, name, _ in STATUS_BITS:
             self.bits["discrete"][BY_NAME[name].address] = bool(word >> bit & 1)
+
+    def show_command(self, outcome: CommandOutcome, count: int) -> None:
+        """The command feedback registers: ``outcome`` is the ``count``-th command judged."""
+        for name, value in command_values(outcome, count).items():
+            self.set(name, value)
 
     def output_block(self, start: int, count: int) -> list[int]:
         return [self.holding[a] for a in range(start, start + count)]
@@ -170,6 +160,7 @@ class RegisterImage:
         regs = self._writable("holding", address, len(values))
         for reg, v in zip(regs, values, strict=True):
             if reg.name == "command" and v not in VALID_COMMANDS:
+                self.refused_command = v
                 raise ModbusRefusal(ExceptionCode.ILLEGAL_DATA_VALUE, f"command {v} is not a known command")
             if reg.name == "plc_conveyor_running" and v not in (0, 1):
                 raise ModbusRefusal(
@@ -217,12 +208,24 @@ def _check_qty(qty: int, lo: int, hi: int) -> None:
         raise ModbusRefusal(ExceptionCode.ILLEGAL_DATA_VALUE, f"quantity {qty} is outside {lo}..{hi}")
 
 
+def refuse_unit(pdu: bytes, unit_id: int) -> tuple[bytes, list[Write], str]:
+    """The answer to a request for a unit ID this server is not: exception 0B, as a gateway answers
+    for a device that is not behind it; nothing is read or written."""
+    if not pdu:
+        raise MalformedFrame("empty PDU")
+    fc = pdu[0] & 0x7F
+    why = f"unit ID {unit_id} is not served here"
+    return bytes([fc | 0x80, ExceptionCode.GATEWAY_TARGET_FAILED]), [], why
+
+
 def handle_pdu(pdu: bytes, image: RegisterImage) -> tuple[bytes, list[Write], str | None]:
     """Answer one request PDU: (response PDU, writes made, refusal reason or None)."""
     if not pdu:
         raise MalformedFrame("empty PDU")
     fc = pdu[0]
     try:
+        if fc == 0x2B:
+            return read_device_identification(pdu), [], None
         response, writes = _dispatch(fc, pdu, image)
     except ModbusRefusal as refusal:
         return bytes([fc | 0x80, refusal.code]), [], refusal.why

@@ -16,8 +16,10 @@ import contextlib
 import ipaddress
 from collections.abc import Awaitable, Callable
 
+from edge.clock import ClockSync, system_clock_sync
 from edge.fieldbus.base import (
     BagArrived,
+    CommandOutcome,
     CommandReceived,
     EventSink,
     FieldbusError,
@@ -31,16 +33,18 @@ from edge.fieldbus.config import ModbusSection
 from edge.fieldbus.handshake import Ack, Action, ClearValid, Handshake, Ignored, Publish, Show
 from edge.fieldbus.modbus_pdu import (
     MBAP_HEADER_LEN,
+    VALID_COMMANDS,
     MalformedFrame,
     RegisterImage,
     Write,
     frame,
     handle_pdu,
     parse_mbap,
+    refuse_unit,
 )
-from edge.fieldbus.registers import BY_NAME, TRIGGER_COMMAND
+from edge.fieldbus.registers import BY_NAME, TRIGGER_COMMAND, value_from_words
 from edge.log import get_logger
-from edge.packml import Command
+from edge.packml import Command, CommandRefusal
 
 log = get_logger("fieldbus.modbus_server")
 
@@ -51,14 +55,18 @@ class PlcLink:
     """What server and client mode share: the register image, the handshake, and turning the
     PLC's writes into events."""
 
-    def __init__(self, cfg: ModbusSection, source: str) -> None:
+    def __init__(self, cfg: ModbusSection, source: str, clock_sync: ClockSync | None = None) -> None:
         self.image = RegisterImage(cfg.word_order)
         self.handshake = Handshake(cfg.max_queued_results)
         self.status = StationStatus()
         self.source = source
+        self.clock_sync: ClockSync = clock_sync if clock_sync is not None else system_clock_sync()
+        self.clock_synced = False
+        self.commands_judged = 0
+        self._controller_outcome: CommandOutcome | None = None
         self._sink: EventSink | None = None
         self._last_peer_heartbeat: int | None = None
-        self.image.show_status(self.status, result_valid=False)
+        self.refresh_clock()
 
     def attach(self, sink: EventSink) -> None:
         self._sink = sink
@@ -77,20 +85,55 @@ class PlcLink:
             log.info("result_valid_cleared")
         elif isinstance(action, Ignored):
             log.debug("handshake_ignored", why=action.why)
-        self.image.show_status(self.status, self.handshake.result_valid)
+        self._show_status()
+
+    def _show_status(self) -> None:
+        self.image.show_status(self.status, self.handshake.result_valid, self.clock_synced)
+
+    def refresh_clock(self) -> None:
+        """Ask the clock sync status again (at start, then with every heartbeat tick)."""
+        self.clock_synced = self.clock_sync.synced()
+        self._show_status()
 
     def publish(self, result: Result) -> None:
         self.apply(self.handshake.handle(Publish(result)))
 
     def set_status(self, status: StationStatus) -> None:
         self.status = status
-        self.image.show_status(status, self.handshake.result_valid)
+        outcome = status.last_command
+        if outcome is not None and outcome != self._controller_outcome:
+            self._controller_outcome = outcome
+            self._judged(outcome)
+        self._show_status()
 
-    def command(self, value: int) -> None:
+    def _judged(self, outcome: CommandOutcome) -> None:
+        self.commands_judged = (self.commands_judged + 1) & 0xFFFF
+        self.image.show_command(outcome, self.commands_judged)
+
+    def refused_value(self, value: int) -> None:
+        """A command word the fieldbus refused before the controller saw it (not a command)."""
+        log.warning("plc_command_unknown", value=value, source=self.source)
+        self._judged(CommandOutcome(0, value, CommandRefusal.UNKNOWN_COMMAND, self.source))
+
+    def take_tracking_id(self) -> int:
+        """The tracking ID the PLC wrote for the bag it triggers now; the register reads 0 after."""
+        reg = BY_NAME["plc_tracking_id"]
+        words = [self.image.holding[reg.address], self.image.holding[reg.address + 1]]
+        self.image.holding[reg.address] = self.image.holding[reg.address + 1] = 0
+        return int(value_from_words(words, "uint32", self.image.word_order))
+
+    def command(self, value: int, tracking_id: int | None = None) -> None:
         if value == TRIGGER_COMMAND:
-            self._emit(BagArrived(self.source))
-        elif value:
+            self.arrived(tracking_id)
+        elif value in VALID_COMMANDS and value:
             self._emit(CommandReceived(Command(value), self.source))
+        elif value:
+            self.refused_value(value)
+
+    def arrived(self, tracking_id: int | None = None) -> None:
+        """A bag was triggered; its tracking ID is the one given, else the one in the register."""
+        tid = self.take_tracking_id() if tracking_id is None else tracking_id
+        self._emit(BagArrived(self.source, tid))
 
     def ack(self, sequence: int) -> None:
         shown = self.handshake.shown
@@ -118,7 +161,7 @@ class PlcLink:
             elif name == "bag_arrived":
                 self.image.bits["coil"][BY_NAME["bag_arrived"].address] = False
                 if w.value:
-                    self._emit(BagArrived(self.source))
+                    self.arrived()
             elif name == "ack_sequence":
                 self.ack(w.value)
             elif name == "plc_heartbeat":
@@ -132,10 +175,12 @@ class ModbusServer:
 
     name = "modbus-server"
 
-    def __init__(self, cfg: ModbusSection, *, sleep: Sleep = asyncio.sleep) -> None:
+    def __init__(
+        self, cfg: ModbusSection, *, sleep: Sleep = asyncio.sleep, clock_sync: ClockSync | None = None
+    ) -> None:
         self.cfg = cfg
         self._sleep = sleep
-        self.link = PlcLink(cfg, source="modbus")
+        self.link = PlcLink(cfg, source="modbus", clock_sync=clock_sync)
         self._networks = [ipaddress.ip_network(n, strict=False) for n in cfg.allow_clients]
         self._server: asyncio.Server | None = None
         self._connections: set[asyncio.Task[None]] = set()
@@ -205,6 +250,7 @@ class ModbusServer:
         while True:
             await self._sleep(self.cfg.heartbeat_period_s)
             self.image.holding[addr] = (self.image.holding[addr] + 1) & 0xFFFF
+            self.link.refresh_clock()  # cached: the kernel is asked every few seconds at most
 
     def allows(self, host: str) -> bool:
         """Whether a peer address is in `allow_clients`."""
@@ -255,7 +301,10 @@ class ModbusServer:
                 header = await asyncio.wait_for(reader.readexactly(MBAP_HEADER_LEN), idle)
                 mbap = parse_mbap(header)
                 pdu = await asyncio.wait_for(reader.readexactly(mbap.pdu_len), idle)
-                response, writes, refused = handle_pdu(pdu, self.image)
+                if self.cfg.answers_unit(mbap.unit_id):
+                    response, writes, refused = handle_pdu(pdu, self.image)
+                else:
+                    response, writes, refused = refuse_unit(pdu, mbap.unit_id)
             except TimeoutError:
                 return f"idle for {idle} s"
             except asyncio.IncompleteReadError as exc:
@@ -269,6 +318,9 @@ class ModbusServer:
                 return f"malformed frame: {exc}"
             if refused is not None:
                 log.debug("modbus_request_refused", function=pdu[0], exception_code=response[1], why=refused)
+                refused_command, self.image.refused_command = self.image.refused_command, None
+                if refused_command is not None:
+                    self.link.refused_value(refused_command)
             self.link.take_writes(writes)
             writer.write(frame(mbap, response))
             await writer.drain()

@@ -2,21 +2,26 @@
 and docs/register-map.md are all derived.
 
 Addresses are 0-based (the number on the wire).  Outputs (the edge writes, the PLC reads) sit in
-holding registers 0..26 so every PLC can read them with FC3; the PLC's inputs sit at 100..103.  The
+holding registers 0..39 so every PLC can read them with FC3; the PLC's inputs sit at 100..105.  The
 status bits are mirrored as discrete inputs and the "bag arrived" trigger is also a coil, for PLCs
-that prefer bit access.
+that prefer bit access.  Registers are only ever added at the end of a block: an address, once
+published, never moves (`REGISTER_MAP_VERSION` counts the additions).
+
+The code tables (status bits, result flags, command results) are here too; `edge.fieldbus.register_doc`
+renders them with the enums they come from into `edge registers` and docs/register-map.md.
 """
 
 from __future__ import annotations
 
-import json
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import IntEnum
 from typing import Literal
 
-from edge.fieldbus.base import DIMENSION_MAX_MM, FieldbusValueError, Result, StationStatus
-from edge.packml import Command, State
+import edge
+from edge.fieldbus.base import DIMENSION_MAX_MM, CommandOutcome, FieldbusValueError, Result, StationStatus
+from edge.packml import Command, CommandRefusal, State
 from edge.results import DIMENSIONS, Evidence, ReasonCode
 
 Table = Literal["holding", "input", "coil", "discrete"]
@@ -26,6 +31,34 @@ WordOrder = Literal["ABCD", "CDAB"]
 
 #: Command-word value for "bag arrived", beside the PackTags CntrlCmd values 1..9.
 TRIGGER_COMMAND = 100
+
+#: Counts additions to the map (1: holding 0..26 and 100..103; 2: 27..39 and 104..105).
+REGISTER_MAP_VERSION = 2
+
+
+def package_version() -> tuple[int, int, int]:
+    """The station software's version (``edge.__version__``) as major, minor, patch."""
+    parts = [int("".join(ch for ch in p if ch.isdigit()) or 0) for p in edge.__version__.split(".")[:3]]
+    major, minor, patch = [*parts, 0, 0, 0][:3]
+    return major, minor, patch
+
+
+class ExceptionCode(IntEnum):
+    """The Modbus exception codes this server answers with."""
+
+    ILLEGAL_FUNCTION = 0x01
+    ILLEGAL_DATA_ADDRESS = 0x02
+    ILLEGAL_DATA_VALUE = 0x03
+    GATEWAY_TARGET_FAILED = 0x0B
+
+
+class ModbusRefusal(Exception):
+    """A request refused with a Modbus exception code (internal control flow, never escapes)."""
+
+    def __init__(self, code: ExceptionCode, why: str) -> None:
+        super().__init__(why)
+        self.code = code
+        self.why = why
 
 
 @dataclass(frozen=True)
@@ -54,6 +87,36 @@ class StatusBit:
     FAULT = 3
     INTERLOCKS_HEALTHY = 4
     RIG_HOMED = 5
+    CLOCK_SYNCED = 6
+
+
+#: (bit, discrete-input name, meaning) of each status bit: the one list the register, the discrete
+#: inputs and the docs are made from.
+STATUS_BITS: tuple[tuple[int, str, str], ...] = (
+    (StatusBit.READY, "ready", "Execute, and no bag in the cycle or waiting: send the next bag"),
+    (StatusBit.BUSY, "busy", "a bag's cycle runs"),
+    (StatusBit.RESULT_VALID, "result_valid", "a result is shown and waits for its ack"),
+    (StatusBit.FAULT, "fault", "a fault is latched (fault_code says which)"),
+    (StatusBit.INTERLOCKS_HEALTHY, "interlocks_healthy", "e-stop chain, guard and motor all made"),
+    (StatusBit.RIG_HOMED, "rig_homed", "the rig has its home reference"),
+    (StatusBit.CLOCK_SYNCED, "clock_synced", "the wall clock is NTP-synchronised (timestamps hold)"),
+)
+
+
+class ResultFlag:
+    """Bit numbers in the ``result_flags`` register."""
+
+    CLOCK_UNSYNCED = 0
+    CLOCK_SYNC_UNKNOWN = 1
+
+
+RESULT_FLAGS: tuple[tuple[int, str, str], ...] = (
+    (ResultFlag.CLOCK_UNSYNCED, "clock_unsynced", "result_time_s was stamped before the clock was synced"),
+    (ResultFlag.CLOCK_SYNC_UNKNOWN, "clock_sync_unknown", "journalled by a release that did not record it"),
+)
+
+#: ``last_command_result`` values.
+COMMAND_RESULTS: tuple[tuple[int, str], ...] = ((0, "none yet"), (1, "accepted"), (2, "refused"))
 
 
 _STATE_LIST = ", ".join(f"{s.value} {s.name.title()}" for s in State)
@@ -61,15 +124,16 @@ _COMMAND_LIST = ", ".join(f"{c.value} {c.name.title()}" for c in Command)
 _REASON_LIST = ", ".join(f"{r.value} {r.slug}" for r in ReasonCode)
 _EVIDENCE_LIST = ", ".join(f"{e.value} {e.slug}" for e in Evidence)
 _SIGMA_TEXT = "1-sigma uncertainty in 0.1 mm steps, 0 when not known"
+_BITS_TEXT = ", ".join(f"bit{b} {n.replace('_', ' ')}" for b, n, _ in STATUS_BITS)
+_FLAGS_TEXT = ", ".join(f"bit{b} {n}" for b, n, _ in RESULT_FLAGS)
+_CMD_RESULT_TEXT = ", ".join(f"{v} {t}" for v, t in COMMAND_RESULTS)
+_REFUSAL_LIST = ", ".join(f"{r.value} {r.name.lower()}" for r in CommandRefusal)
 
 REGISTERS: tuple[Register, ...] = (
     Register("heartbeat", "holding", 0, "uint16", 1, "", "r", "Counts up once a second, wraps 65535 → 0"),
     Register("packml_state", "holding", 1, "uint16", 1, "", "r", f"PackTags StateCurrent: {_STATE_LIST}"),
     Register("unit_mode", "holding", 2, "uint16", 1, "", "r", "1 Production, 2 Maintenance, 3 Manual"),
-    Register(
-        "status_bits", "holding", 3, "uint16", 1, "", "r",
-        "bit0 ready, bit1 busy, bit2 result valid, bit3 fault, bit4 interlocks healthy, bit5 rig homed",
-    ),
+    Register("status_bits", "holding", 3, "uint16", 1, "", "r", _BITS_TEXT),
     Register("fault_code", "holding", 4, "uint16", 1, "", "r", "0 = no fault"),
     Register("sequence", "holding", 5, "uint16", 1, "", "r", "Result shown, 1..65535 (0 = none yet)"),
     Register("result_status", "holding", 6, "uint16", 1, "", "r", "0 none, 1 OK, 2 rejected, 3 failed"),
@@ -96,6 +160,21 @@ REGISTERS: tuple[Register, ...] = (
     Register(
         "height_evidence", "holding", 26, "uint16", 1, "", "r", f"What the height rests on: {_EVIDENCE_LIST}"
     ),
+    # Map version 2: appended, nothing above moved.
+    Register(
+        "tracking_id", "holding", 27, "uint32", 1, "", "r",
+        "The PLC's tracking ID written with this bag's trigger (plc_tracking_id), 0 = none",
+    ),
+    Register("result_time_s", "holding", 29, "uint32", 1, "s", "r", "When the result became final (Unix)"),
+    Register("result_flags", "holding", 31, "uint16", 1, "", "r", _FLAGS_TEXT),
+    Register("command_count", "holding", 32, "uint16", 1, "", "r", "Counts commands judged, wraps 65535 → 0"),
+    Register("last_command", "holding", 33, "uint16", 1, "", "r", "The newest command value judged"),
+    Register("last_command_result", "holding", 34, "uint16", 1, "", "r", _CMD_RESULT_TEXT),
+    Register("last_command_reason", "holding", 35, "uint16", 1, "", "r", f"Why refused: {_REFUSAL_LIST}"),
+    Register("version_major", "holding", 36, "uint16", 1, "", "r", "Station software version: major"),
+    Register("version_minor", "holding", 37, "uint16", 1, "", "r", "Station software version: minor"),
+    Register("version_patch", "holding", 38, "uint16", 1, "", "r", "Station software version: patch"),
+    Register("register_map_version", "holding", 39, "uint16", 1, "", "r", "This map's version (2)"),
     Register(
         "command", "holding", 100, "uint16", 1, "", "rw",
         f"Write a command: {_COMMAND_LIST}, {TRIGGER_COMMAND} bag arrived. Reads back 0 once taken",
@@ -107,12 +186,11 @@ REGISTERS: tuple[Register, ...] = (
         "1 while the conveyor runs, 0 when it is stopped; write it with plc_heartbeat on every scan "
         "(FC16 102..103): the rig moves only while this reads 0 and was written recently",
     ),
-    Register("ready", "discrete", 0, "bool", 1, "", "r", "Mirror of status bit 0"),
-    Register("busy", "discrete", 1, "bool", 1, "", "r", "Mirror of status bit 1"),
-    Register("result_valid", "discrete", 2, "bool", 1, "", "r", "Mirror of status bit 2"),
-    Register("fault", "discrete", 3, "bool", 1, "", "r", "Mirror of status bit 3"),
-    Register("interlocks_healthy", "discrete", 4, "bool", 1, "", "r", "Mirror of status bit 4"),
-    Register("rig_homed", "discrete", 5, "bool", 1, "", "r", "Mirror of status bit 5"),
+    Register(
+        "plc_tracking_id", "holding", 104, "uint32", 1, "", "rw",
+        "Your ID for the next bag: write it before or with the trigger; taken with it, reads back 0",
+    ),
+    *(Register(n, "discrete", b, "bool", 1, "", "r", f"Mirror of status bit {b}") for b, n, _ in STATUS_BITS),
     Register("bag_arrived", "coil", 0, "bool", 1, "", "rw", "Write 1: bag is here. Reads back 0 once taken"),
 )  # fmt: skip
 
@@ -120,10 +198,10 @@ BY_NAME: dict[str, Register] = {r.name: r for r in REGISTERS}
 
 #: The contiguous output block (sequence and values) that client mode writes into the PLC.
 RESULT_BLOCK_START = 0
-RESULT_BLOCK_COUNT = 27
-#: The PLC-writable block (command, ack, heartbeat, conveyor running).
+RESULT_BLOCK_COUNT = 40
+#: The PLC-writable block (command, ack, heartbeat, conveyor running, tracking ID).
 COMMAND_BLOCK_START = 100
-COMMAND_BLOCK_COUNT = 4
+COMMAND_BLOCK_COUNT = 6
 
 
 def _check_table() -> None:
@@ -172,7 +250,7 @@ def value_from_words(words: Sequence[int], reg_type: RegType, word_order: WordOr
     return struct.unpack(fmt, struct.pack(">HH", hi, lo))[0]
 
 
-def status_word(status: StationStatus, result_valid: bool) -> int:
+def status_word(status: StationStatus, result_valid: bool, clock_synced: bool = False) -> int:
     bits = {
         StatusBit.READY: status.ready,
         StatusBit.BUSY: status.busy,
@@ -180,8 +258,38 @@ def status_word(status: StationStatus, result_valid: bool) -> int:
         StatusBit.FAULT: status.fault,
         StatusBit.INTERLOCKS_HEALTHY: status.interlocks_healthy,
         StatusBit.RIG_HOMED: status.rig_homed,
+        StatusBit.CLOCK_SYNCED: clock_synced,
     }
     return sum(1 << bit for bit, on in bits.items() if on)
+
+
+def result_flags(result: Result) -> int:
+    """The ``result_flags`` word of a result."""
+    if result.clock_synced is None:
+        return 1 << ResultFlag.CLOCK_SYNC_UNKNOWN
+    return 0 if result.clock_synced else 1 << ResultFlag.CLOCK_UNSYNCED
+
+
+def command_values(outcome: CommandOutcome | None, count: int) -> dict[str, int]:
+    """The command feedback registers for the newest verdict (``count``: commands judged so far)."""
+    if outcome is None:
+        return {"command_count": count, "last_command": 0, "last_command_result": 0, "last_command_reason": 0}
+    return {
+        "command_count": count & 0xFFFF,
+        "last_command": outcome.command & 0xFFFF,
+        "last_command_result": 1 if outcome.accepted else 2,
+        "last_command_reason": int(outcome.refusal),
+    }
+
+
+def identity_values() -> dict[str, int]:
+    major, minor, patch = package_version()
+    return {
+        "version_major": major,
+        "version_minor": minor,
+        "version_patch": patch,
+        "register_map_version": REGISTER_MAP_VERSION,
+    }
 
 
 def result_values(result: Result) -> dict[str, int | float]:
@@ -199,6 +307,9 @@ def result_values(result: Result) -> dict[str, int | float]:
         "volume_l": result.volume_l,
         "cycle_time_ms": result.cycle_time_ms,
         **_quality_values(result),
+        "tracking_id": result.tracking_id,
+        "result_time_s": max(0, min(int(result.timestamp.timestamp()), 0xFFFFFFFF)),
+        "result_flags": result_flags(result),
     }
 
 
@@ -225,116 +336,3 @@ def encode(reg: Register, value: int | float, word_order: WordOrder) -> list[int
     if not lo <= raw <= hi:
         raise FieldbusValueError(f"register {reg.name}: {value!r} × {reg.scale} does not fit a {reg.type}")
     return [raw & 0xFFFF]
-
-
-# --- documentation ----------------------------------------------------------------------------------
-
-
-def as_json_rows(word_order: WordOrder = "ABCD") -> list[dict[str, object]]:
-    """The map as the JSON rows of `edge registers --json`."""
-    rows: list[dict[str, object]] = []
-    for r in REGISTERS:
-        rows.append(
-            {
-                "name": r.name,
-                "table": r.table,
-                "address": r.address,
-                "type": "uint16" if r.type == "bool" else r.type,
-                "scale": r.scale,
-                "unit": r.unit,
-                "access": r.access,
-                "word_order": word_order if r.width == 2 else None,
-                "description": r.description,
-            }
-        )
-    return rows
-
-
-def render_json(word_order: WordOrder = "ABCD") -> str:
-    return json.dumps(as_json_rows(word_order), indent=2, ensure_ascii=False) + "\n"
-
-
-def render_markdown(word_order: WordOrder = "ABCD") -> str:
-    """The map as one Markdown table."""
-    lines = [
-        "| Name | Table | Address | Type | Scale | Unit | Access | Word order | Description |",
-        "|---|---|---:|---|---:|---|---|---|---|",
-    ]
-    for row, r in zip(as_json_rows(word_order), REGISTERS, strict=True):
-        addr = f"{r.address}" if r.width == 1 else f"{r.address}–{r.address + 1}"
-        typ = "bit" if r.type == "bool" else r.type
-        lines.append(
-            f"| `{r.name}` | {r.table} | {addr} | {typ} | {r.scale} | {r.unit} | {r.access} | "
-            f"{row['word_order'] or ''} | {r.description} |"
-        )
-    return "\n".join(lines) + "\n"
-
-
-_BLOCK_LAST = RESULT_BLOCK_START + RESULT_BLOCK_COUNT - 1
-_QUALITY_AT = BY_NAME["length_sigma_01mm"].address  # sigmas then evidence codes, to the block's end
-
-HANDSHAKE_DIAGRAM = f"""\
-```
-                result 7            result 8             PLC acks 7:           PLC acks 8:
-                published           published            8 shown now           none waiting
-                                    (queued)
-                    |                   |                     |                     |
-sequence     ..6....|77777777777777777777777777777777777777777|888888888888888888888|88888888888
-values       ..old..|values of 7..............................|values of 8..........|values of 8 stay
-result_valid _______|‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾|‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾‾|___________
-ack_sequence ................................................7.....................8...........
-```
-
-1. The edge changes values, `sequence` and `result_valid` (status bit 2) together, between two
-   requests, so no read sees half a result.
-2. The PLC sees `result_valid` = 1, reads the values, and writes `sequence` into `ack_sequence`.
-3. Only an ack equal to the shown `sequence` counts; any other value is ignored and changes nothing.
-4. A result published while another is unacknowledged waits in order (result 8 above): nothing on
-   the wire changes until the ack.  On the ack the next queued result is shown at once (valid stays
-   1 with a new sequence), or `result_valid` clears when none is waiting; the last values stay.
-5. Read `sequence` and the values in one request (FC3, {RESULT_BLOCK_START}..{_BLOCK_LAST}).
-"""
-
-
-MBPOLL_SNIPPET = f"""\
-```sh
-# Holding registers {RESULT_BLOCK_START}..{_BLOCK_LAST}, 0-based addresses (-0), unit 1, poll once (-1):
-mbpoll -m tcp -a 1 -t 4 -0 -r {RESULT_BLOCK_START} -c {RESULT_BLOCK_COUNT} -1 -p 502 127.0.0.1
-# L, W, H and volume as float32 (ABCD = big-endian word order, -B), registers 11..18:
-mbpoll -m tcp -a 1 -t 4:float -B -0 -r 11 -c 4 -1 -p 502 127.0.0.1
-# 1-sigma uncertainty of L, W, H (0.1 mm), then their evidence codes, registers {_QUALITY_AT}..{_BLOCK_LAST}:
-mbpoll -m tcp -a 1 -t 4 -0 -r {_QUALITY_AT} -c {_BLOCK_LAST - _QUALITY_AT + 1} -1 -p 502 127.0.0.1
-# Acknowledge sequence 7 (write holding register 101), then send Start (2) to the command word (100):
-mbpoll -m tcp -a 1 -t 4 -0 -r 101 -p 502 127.0.0.1 7
-mbpoll -m tcp -a 1 -t 4 -0 -r 100 -p 502 127.0.0.1 2
-```
-
-For a CDAB-configured station drop `-B`.  The station listens on 127.0.0.1 unless `[modbus] bind_host`
-says otherwise, and only clients in `allow_clients` get an answer.
-"""
-
-
-def render_doc() -> str:
-    """docs/register-map.md, generated: `edge registers --doc > docs/register-map.md`."""
-    return (
-        "# Modbus register map\n\n"
-        "<!-- Generated from edge/fieldbus/registers.py by `edge registers --doc`; "
-        "do not edit by hand. -->\n\n"
-        "Addresses are 0-based (the number on the wire; add 1 for 1-based tools, 40001 for the classic "
-        "holding-register notation).  32-bit values use ABCD word order unless `[modbus] word_order = "
-        '"CDAB"` is configured; bytes within a word are always big-endian.  A value stored with scale *s* '
-        "holds *value × s* (so 12345 in `length_01mm` is 1234.5 mm).\n\n"
-        + render_markdown()
-        + "\n## Exceptions\n\n"
-        "- Writing a read-only register (or an address not in the map): exception 02, illegal data address; "
-        "nothing changes.\n"
-        "- A `command` value that is not in the list, or a coil value other than 0/1: exception 03, "
-        "illegal data value.\n"
-        "- Function codes other than 1, 2, 3, 4, 5, 6, 15, 16, 23: exception 01, illegal function.\n"
-        "- A malformed frame (protocol id ≠ 0, MBAP length outside 2..254, truncated PDU): that "
-        "connection is closed; other clients carry on.\n"
-        "\n## Result handshake\n\n"
-        + HANDSHAKE_DIAGRAM
-        + "\n## Reading results with mbpoll\n\n"
-        + MBPOLL_SNIPPET
-    )

@@ -322,7 +322,7 @@ def test_a_version_1_journal_is_migrated_in_place_keeping_history_and_sequences(
             "component": "journal",
             "path": str(path),
             "from_schema": 1,
-            "to_schema": 3,
+            "to_schema": 4,
         }
     ]
     # History, acks and the publish queue are as they were; old rows have no quality.
@@ -341,7 +341,7 @@ def test_a_version_1_journal_is_migrated_in_place_keeping_history_and_sequences(
     assert seq == 5 and db.last_sequence() == 5
     assert db.finalise(seq, OK_Q).quality == QUALITY
     db.close()
-    assert _schema(path) == str(SCHEMA_VERSION) == "3"
+    assert _schema(path) == str(SCHEMA_VERSION) == "4"
     fresh = tmp_path / "fresh.sqlite3"
     JournalDb(fresh).close()
     assert _columns(path) == _columns(fresh), "a migrated journal has exactly a new one's columns"
@@ -373,7 +373,7 @@ def test_there_is_one_migration_for_every_older_schema() -> None:
     assert sorted(MIGRATIONS) == list(range(1, SCHEMA_VERSION))
 
 
-@pytest.mark.parametrize("found", ["4", "17", "0", "two"])
+@pytest.mark.parametrize("found", ["5", "17", "0", "two"])
 def test_a_journal_of_an_unknown_schema_is_refused_untouched(tmp_path: Path, found: str) -> None:
     path = tmp_path / "j.sqlite3"
     JournalDb(path).close()
@@ -383,7 +383,7 @@ def test_a_journal_of_an_unknown_schema_is_refused_untouched(tmp_path: Path, fou
     raw.close()
     with pytest.raises(JournalError) as err:
         JournalDb(path)
-    assert str(err.value) == f"{path}: journal schema {found} is not the supported 3"
+    assert str(err.value) == f"{path}: journal schema {found} is not the supported 4"
     assert _schema(path) == found
 
 
@@ -500,12 +500,14 @@ def test_a_schema_2_journal_is_migrated_and_forwards_its_history(tmp_path: Path)
     raw = sqlite3.connect(path)
     raw.execute("DROP INDEX results_unforwarded")
     raw.execute("ALTER TABLE results DROP COLUMN forwarded_at")
+    raw.execute("ALTER TABLE results DROP COLUMN tracking_id")  # and schema 4's columns
+    raw.execute("ALTER TABLE results DROP COLUMN clock_synced")
     raw.execute("DELETE FROM meta WHERE key='journal_id'")
     raw.execute("UPDATE meta SET value='2' WHERE key='schema'")
     raw.commit()
     raw.close()
     db = JournalDb(path)
-    assert _schema(path) == "3" and [r.sequence for r in db.unforwarded(10)] == [1]
+    assert _schema(path) == "4" and [r.sequence for r in db.unforwarded(10)] == [1]
     assert len(db.journal_id) == 16
     db.close()
 

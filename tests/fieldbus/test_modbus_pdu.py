@@ -53,7 +53,7 @@ def test_write_to_read_only_register_is_exception_02_and_changes_nothing() -> No
 
 def test_unknown_function_code_is_exception_01() -> None:
     img = RegisterImage()
-    for fc in (7, 8, 0x2B, 0x41):
+    for fc in (7, 8, 0x41):
         resp, _, why = handle_pdu(bytes([fc, 0, 0, 0, 1]), img)
         assert resp == bytes([fc | 0x80, 0x01])
         assert why == f"function code {fc} is not supported"

@@ -232,9 +232,9 @@ async def test_valid_raw_frame_gets_echoed_transaction_id(
     server, _ = served
     reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
     try:
-        writer.write(struct.pack(">HHHB", 0xBEEF, 0, 6, 17) + bytes([3, 0, 1, 0, 1]))
+        writer.write(struct.pack(">HHHB", 0xBEEF, 0, 6, 1) + bytes([3, 0, 1, 0, 1]))
         resp = await asyncio.wait_for(reader.readexactly(11), 5)
-        assert resp == struct.pack(">HHHB", 0xBEEF, 0, 5, 17) + bytes([3, 2, 0, int(State.STOPPED)])
+        assert resp == struct.pack(">HHHB", 0xBEEF, 0, 5, 1) + bytes([3, 2, 0, int(State.STOPPED)])
     finally:
         writer.close()
 

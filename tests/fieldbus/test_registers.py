@@ -8,15 +8,13 @@ from typer.testing import CliRunner
 
 from edge.cli import app
 from edge.fieldbus.base import FieldbusValueError
+from edge.fieldbus.register_doc import HANDSHAKE_DIAGRAM, MBPOLL_SNIPPET, render_doc
 from edge.fieldbus.registers import (
     BY_NAME,
-    HANDSHAKE_DIAGRAM,
-    MBPOLL_SNIPPET,
     REGISTERS,
     RESULT_BLOCK_COUNT,
     RESULT_BLOCK_START,
     encode,
-    render_doc,
     result_values,
     value_from_words,
     words_from_32,
@@ -74,13 +72,14 @@ def test_required_content_is_in_the_map() -> None:
         "ack_sequence",
         "plc_heartbeat",
         "plc_conveyor_running",
+        "plc_tracking_id",
     }
 
 
 def test_cli_bad_options_are_clear() -> None:
     out = CliRunner().invoke(app, ["registers", "--json", "--doc"])
     assert out.exit_code == 2
-    assert "error: --json and --doc are alternatives; pick one" in out.output
+    assert "error: --json, --csv and --doc are alternatives; pick one" in out.output
 
 
 @pytest.mark.parametrize("order", ["ABCD", "CDAB"])
@@ -115,9 +114,9 @@ PINNED = {
 }  # fmt: skip
 
 
-def test_no_existing_address_moves_and_the_quality_registers_close_the_result_block() -> None:
+def test_no_existing_address_moves_and_the_quality_registers_follow_the_dimensions() -> None:
     assert {n: BY_NAME[n].address for n in PINNED} == PINNED
-    assert (RESULT_BLOCK_START, RESULT_BLOCK_COUNT) == (0, 27)
+    assert (RESULT_BLOCK_START, RESULT_BLOCK_COUNT) == (0, 40)
     for d in ("length", "width", "height"):
         sigma, evidence = BY_NAME[f"{d}_sigma_01mm"], BY_NAME[f"{d}_evidence"]
         assert (sigma.table, sigma.type, sigma.scale, sigma.unit, sigma.access) == (
@@ -157,13 +156,15 @@ def test_a_result_without_quality_reads_zeros() -> None:
     for d in ("length", "width", "height"):
         assert (values[f"{d}_sigma_01mm"], values[f"{d}_evidence"]) == (0, 0)
     assert set(values) == {r.name for r in REGISTERS if r.table == "holding" and r.access == "r"} - {
-        "heartbeat", "packml_state", "unit_mode", "status_bits", "fault_code",
+        "heartbeat", "packml_state", "unit_mode", "status_bits", "fault_code", "command_count", "last_command",
+        "last_command_result", "last_command_reason", "version_major", "version_minor", "version_patch",
+        "register_map_version",
     }  # fmt: skip
 
 
 def test_handshake_and_mbpoll_text_follow_the_block_size() -> None:
-    assert "(FC3, 0..26)" in HANDSHAKE_DIAGRAM
-    assert "# Holding registers 0..26," in MBPOLL_SNIPPET
-    assert "-r 0 -c 27 " in MBPOLL_SNIPPET
-    assert "registers 21..26:\nmbpoll -m tcp -a 1 -t 4 -0 -r 21 -c 6 " in MBPOLL_SNIPPET
-    assert "0..20" not in render_doc() and "-c 21 " not in render_doc()
+    assert "(FC3, 0..39)" in HANDSHAKE_DIAGRAM
+    assert "# Holding registers 0..39," in MBPOLL_SNIPPET
+    assert "-r 0 -c 40 " in MBPOLL_SNIPPET
+    assert "codes (21..26):\nmbpoll -m tcp -a 1 -t 4 -0 -r 21 -c 6 " in MBPOLL_SNIPPET
+    assert "0..26" not in render_doc() and "-c 27 " not in render_doc()
