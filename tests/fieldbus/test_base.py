@@ -202,7 +202,9 @@ def test_station_config_carries_fieldbus_sections_with_clear_errors() -> None:
         match=r"overlap in the PLC's registers \(results 76\.\.115, 40 registers; commands 100\.\.105\)",
     ):
         config_from_dict({"modbus": {"client": {"result_address": 76, "command_address": 100}}})
-    with pytest.raises(ConfigError, match=r"modbus\.unit_id = 250 : Value error, unit_id 250 is reserved by Modbus"):
+    with pytest.raises(
+        ConfigError, match=r"modbus\.unit_id = 250 : Value error, unit_id 250 is reserved by Modbus"
+    ):
         config_from_dict({"modbus": {"unit_id": 250}})
     with pytest.raises(ConfigError, match=r"modbus\.unit_id = 0 : .*\(allowed: \[1, 255\]\)"):
         config_from_dict({"modbus": {"unit_id": 0}})
