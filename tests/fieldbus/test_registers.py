@@ -156,9 +156,9 @@ def test_a_result_without_quality_reads_zeros() -> None:
     for d in ("length", "width", "height"):
         assert (values[f"{d}_sigma_01mm"], values[f"{d}_evidence"]) == (0, 0)
     assert set(values) == {r.name for r in REGISTERS if r.table == "holding" and r.access == "r"} - {
-        "heartbeat", "packml_state", "unit_mode", "status_bits", "fault_code", "command_count", "last_command",
-        "last_command_result", "last_command_reason", "version_major", "version_minor", "version_patch",
-        "register_map_version",
+        "heartbeat", "packml_state", "unit_mode", "status_bits", "fault_code", "command_count",
+        "last_command", "last_command_result", "last_command_reason", "version_major", "version_minor",
+        "version_patch", "register_map_version",
     }  # fmt: skip
 
 
