@@ -11,8 +11,9 @@ from edge.clock import VirtualClock
 from edge.controller.acting import PackMLRunner, trip_rig
 from edge.controller.sequencer import CycleSequencer
 from edge.faults import FaultCode
+from edge.fieldbus.base import CommandOutcome
 from edge.motion.errors import MotionRefused
-from edge.packml import Command, PackMLMachine, State
+from edge.packml import Command, CommandRefusal, PackMLMachine, State, UnitMode
 
 pytestmark = pytest.mark.anyio
 
@@ -100,3 +101,21 @@ async def test_trip_rig_reaches_every_axis() -> None:
     rig = Rig(fail_rail=True)
     await trip_rig(rig, "station shutting down")  # type: ignore[arg-type]
     assert rig.lift.calls == ["trip station shutting down"]
+
+
+async def test_a_peers_commands_leave_their_verdict_for_the_buses() -> None:
+    rig = Rig()
+    runner = _runner(rig, Supervisor())
+    assert runner.last_outcome is None
+    assert not runner.judge(Command.START, "modbus")  # Stopped: Start has no transition
+    assert runner.last_outcome == CommandOutcome(1, 2, CommandRefusal.NOT_IN_STATE, "modbus")
+    assert runner.judge(Command.RESET, "opcua")
+    await _settle(runner)
+    assert runner.last_outcome == CommandOutcome(2, 1, CommandRefusal.NONE, "opcua")
+    assert runner.last_outcome.accepted
+    runner.machine.set_mode(UnitMode.MANUAL)
+    assert not runner.judge(Command.START, "cli")  # Manual does not offer Start
+    assert runner.last_outcome == CommandOutcome(3, 2, CommandRefusal.NOT_IN_UNIT_MODE, "cli")
+    # The station's own commands (an abort on fault) are not a peer's and leave the verdict alone.
+    assert runner.apply(Command.ABORT, "interlock")
+    assert runner.last_outcome.serial == 3
