@@ -19,6 +19,7 @@ from edge.fieldbus.base import (
     Result,
     ResultAcknowledged,
     StationStatus,
+    check_tracking_id,
 )
 from edge.fieldbus.handshake import Ack, Handshake, Publish
 from edge.fieldbus.registers import (
@@ -30,6 +31,7 @@ from edge.fieldbus.registers import (
     StatusBit,
     WordOrder,
     value_from_words,
+    words_from_32,
 )
 from edge.log import get_logger
 from edge.packml import Command
@@ -161,8 +163,15 @@ class SimulatedPlc:
     async def send_command(self, command: Command) -> None:
         await self._write("command", int(command))
 
-    async def trigger(self) -> None:
-        """Report a bag at the station, as the PLC's conveyor logic would."""
+    async def trigger(self, tracking_id: int = 0) -> None:
+        """Report a bag at the station, as the PLC's conveyor logic would, with the PLC's own ID
+        for it (0: none) written just before the trigger."""
+        if tracking_id:
+            words = words_from_32(check_tracking_id(tracking_id, "simulated PLC"), "uint32", self.word_order)
+            # Not one FC16 over 100..105: that would rewrite the conveyor word and so refresh it.
+            rr = await self._client.write_registers(BY_NAME["plc_tracking_id"].address, words)
+            if rr.isError():
+                raise FieldbusError(f"simulated PLC: writing plc_tracking_id refused ({rr.exception_code})")
         await self._write("command", TRIGGER_COMMAND)
 
     async def poll_once(self) -> None:

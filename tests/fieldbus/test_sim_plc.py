@@ -1,10 +1,18 @@
 from __future__ import annotations
 
 import asyncio
+from dataclasses import replace
 
 import pytest
 
-from edge.fieldbus.base import BagArrived, CommandReceived, FieldbusEvent, PeerHeartbeat, ResultAcknowledged
+from edge.fieldbus.base import (
+    BagArrived,
+    CommandReceived,
+    FieldbusEvent,
+    FieldbusValueError,
+    PeerHeartbeat,
+    ResultAcknowledged,
+)
 from edge.fieldbus.config import ModbusSection
 from edge.fieldbus.modbus_server import ModbusServer
 from edge.fieldbus.sim import SimulatedPlc
@@ -50,3 +58,35 @@ async def test_simulated_plc_drains_the_handshake_queue_in_order() -> None:
     assert CommandReceived(Command.RESET, "modbus") in events
     assert BagArrived("modbus") in events
     assert any(isinstance(e, PeerHeartbeat) for e in events)
+
+
+async def test_simulated_plc_sends_a_tracking_id_with_its_trigger_and_reads_it_back() -> None:
+    events: list[FieldbusEvent] = []
+    server = ModbusServer(ModbusSection(port=0, word_order="CDAB"), sleep=Never())
+    await server.start(events.append)
+    ticks: asyncio.Queue[None] = asyncio.Queue()
+
+    async def step(seconds: float) -> None:
+        await ticks.get()
+
+    plc = SimulatedPlc("127.0.0.1", server.port, word_order="CDAB", sleep=step)
+    await plc.start()
+    try:
+        await plc.trigger(tracking_id=70_000)
+        await plc.trigger()
+        with pytest.raises(FieldbusValueError, match=r"simulated PLC: tracking_id -3 is outside"):
+            await plc.trigger(tracking_id=-3)
+        await server.show_result(replace(result(1), tracking_id=70_000))
+        ticks.put_nowait(None)
+        for _ in range(400):
+            if plc.received:
+                break
+            await asyncio.sleep(0.005)
+    finally:
+        await plc.aclose()
+        await server.aclose()
+    assert [e for e in events if isinstance(e, BagArrived)] == [
+        BagArrived("modbus", 70_000),
+        BagArrived("modbus"),
+    ]
+    assert plc.received[0]["tracking_id"] == 70_000
