@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import socket
 from collections.abc import AsyncIterator, Awaitable, Callable
+from dataclasses import replace
 
 import pytest
 from pymodbus.client import AsyncModbusTcpClient
@@ -229,3 +230,22 @@ async def test_pymodbus_connection_wraps_refusals_and_unreachable_plcs(plc_port:
     with pytest.raises(FieldbusError, match="cannot connect"):
         await dead.connect()
     dead.close()
+
+
+async def test_client_mode_takes_the_tracking_id_and_reports_an_unknown_command() -> None:
+    plc, sleep = ScriptedPlc(fail_connects=0), VirtualSleep()
+    events: list[FieldbusEvent] = []
+    client = ModbusClient(_cfg(result_address=10, command_address=200), connect=plc, sleep=sleep)
+    await client.start(events.append)
+    try:
+        plc.memory[204:206] = [0x0001, 0x2345]  # tracking ID 0x00012345, high word first (ABCD)
+        plc.memory[200] = 100
+        await _until(lambda: plc.memory[200] == 0, "trigger taken")
+        assert plc.memory[204:206] == [0, 0], "the ID is taken with the trigger"
+        plc.memory[200] = 42  # not a command: taken, and the verdict is in the result block
+        await _until(lambda: plc.memory[10 + 32 : 10 + 36] == [1, 42, 2, 1], "feedback in the PLC")
+        await client.show_result(replace(result(1), tracking_id=0x00012345))
+        await _until(lambda: plc.memory[10 + 27 : 10 + 29] == [0x0001, 0x2345], "tracking ID in the PLC")
+    finally:
+        await client.aclose()
+    assert [e for e in events if isinstance(e, BagArrived)] == [BagArrived("modbus-client", 0x00012345)]
