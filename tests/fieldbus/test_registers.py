@@ -168,3 +168,19 @@ def test_handshake_and_mbpoll_text_follow_the_block_size() -> None:
     assert "-r 0 -c 40 " in MBPOLL_SNIPPET
     assert "codes (21..26):\nmbpoll -m tcp -a 1 -t 4 -0 -r 21 -c 6 " in MBPOLL_SNIPPET
     assert "0..26" not in render_doc() and "-c 27 " not in render_doc()
+
+
+PINNED_V2 = {
+    "tracking_id": 27, "result_time_s": 29, "result_flags": 31, "command_count": 32, "last_command": 33,
+    "last_command_result": 34, "last_command_reason": 35, "version_major": 36, "version_minor": 37,
+    "version_patch": 38, "register_map_version": 39, "plc_tracking_id": 104,
+}  # fmt: skip
+
+
+def test_map_version_2_only_appends_to_the_blocks() -> None:
+    assert {n: BY_NAME[n].address for n in PINNED_V2} == PINNED_V2
+    v1_last = max(BY_NAME[n].address + BY_NAME[n].width for n in PINNED) - 1  # 103
+    assert all(BY_NAME[n].address > 26 for n in PINNED_V2 if BY_NAME[n].access == "r")
+    assert BY_NAME["plc_tracking_id"].address > v1_last
+    assert (BY_NAME["tracking_id"].type, BY_NAME["result_time_s"].type) == ("uint32", "uint32")
+    assert BY_NAME["clock_synced"].table == "discrete" and BY_NAME["clock_synced"].address == 6
