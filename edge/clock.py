@@ -12,7 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import ctypes
-import ctypes.util
+import functools
 import heapq
 import itertools
 import math
@@ -185,10 +185,13 @@ class KernelClockSync:
     """The kernel's own view, from adjtimex(2) with modes = 0 (a read; one syscall, no subprocess)."""
 
     def __init__(self) -> None:
-        libc_name = ctypes.util.find_library("c")
-        if sys.platform != "linux" or libc_name is None:
+        if sys.platform != "linux":
             raise OSError(f"adjtimex(2) is not available on {sys.platform}")
-        self._adjtimex = ctypes.CDLL(libc_name, use_errno=True).adjtimex
+        # The C library this process already has loaded (ctypes.util.find_library would run ldconfig).
+        try:
+            self._adjtimex = ctypes.CDLL(None, use_errno=True).adjtimex
+        except AttributeError:
+            raise OSError("adjtimex(2) is not in this process's C library") from None
         self._adjtimex.argtypes = (ctypes.POINTER(_Timex),)
         self._adjtimex.restype = ctypes.c_int
 
@@ -249,9 +252,11 @@ def _log_sync(synced: bool, first: bool) -> None:
         )
 
 
+@functools.cache
 def system_clock_sync(period_s: float = 10.0) -> CachedClockSync:
-    """The station's clock sync status: the kernel's (cached), or "synced" where there is no
-    adjtimex (a developer's laptop running the simulator), said once in the log."""
+    """The station's clock sync status, one per process (the journal and the Modbus server share it):
+    the kernel's (cached), or "synced" where there is no adjtimex (a developer's laptop running the
+    simulator), said once in the log."""
     try:
         source: ClockSync = KernelClockSync()
     except OSError as exc:

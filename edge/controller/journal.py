@@ -115,7 +115,7 @@ class JournalDb:
 
     def __init__(self, path: str | Path, clock_sync: ClockSync | None = None) -> None:
         self.path = Path(path)
-        self._clock_sync = clock_sync
+        self._clock_sync = clock_sync if clock_sync is not None else system_clock_sync()
         self._db = open_durable(self.path, JournalError, "journal", kind="journal database")
         try:
             with self._tx():
@@ -218,8 +218,6 @@ class JournalDb:
 
     def _synced(self) -> int:
         """1 if the wall clock is synchronised now (the stamp about to be written holds), else 0."""
-        if self._clock_sync is None:
-            self._clock_sync = system_clock_sync()
         return int(self._clock_sync.synced())
 
     def mark_published(self, sequence: int) -> None:
