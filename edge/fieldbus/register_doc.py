@@ -288,8 +288,10 @@ def render_doc() -> str:
         "<!-- Generated from edge/fieldbus/registers.py by `edge registers --doc`; "
         "do not edit by hand. -->\n\n"
         "Addresses are 0-based (the number on the wire; add 1 for 1-based tools, 40001 for the classic "
-        "holding-register notation).  32-bit values use ABCD word order unless `[modbus] word_order = "
-        '"CDAB"` is configured; bytes within a word are always big-endian.  A value stored with scale *s* '
+        "holding-register notation).  32-bit values use ABCD word order (high word first: big-endian, "
+        "as Siemens S7 reads a REAL or DINT) unless `[modbus] word_order = "
+        '"CDAB"` is configured (word-swapped, the Modicon/Schneider habit); bytes within a word are always '
+        "big-endian.  A value stored with scale *s* "
         "holds *value × s* (so 12345 in `length_01mm` is 1234.5 mm).  "
         f"Register map version {REGISTER_MAP_VERSION}.\n\n"
         + render_markdown()
