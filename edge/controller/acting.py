@@ -15,12 +15,14 @@ from dataclasses import dataclass
 from edge.clock import Clock
 from edge.controller.sequencer import CycleSequencer
 from edge.faults import FaultCode
+from edge.fieldbus.base import CommandOutcome
 from edge.log import get_logger
 from edge.motion.errors import MotionRefused
 from edge.motion.rig import Rig
 from edge.packml import (
     ACTING_WORK,
     Command,
+    CommandRefusal,
     IllegalCommand,
     MoveKind,
     PackMLMachine,
@@ -70,6 +72,7 @@ class PackMLRunner:
         self.rig = rig
         self.clock = clock
         self._commands: asyncio.Queue[tuple[Command, str]] = asyncio.Queue()
+        self.last_outcome: CommandOutcome | None = None  # the newest peer command's verdict, for the buses
         self.acting: asyncio.Task[None] | None = None
         self.last_failure: WorkFailed | None = None  # the last acting state whose work failed
         self._why = ""
@@ -84,10 +87,10 @@ class PackMLRunner:
     async def run(self) -> None:
         while True:
             cmd, source = await self._commands.get()
-            self.apply(cmd, source)
+            self.judge(cmd, source)
 
-    def apply(self, cmd: Command, source: str) -> bool:
-        """Apply ``cmd`` now and start the work of the state it leads to; returns whether it was legal."""
+    def judge(self, cmd: Command, source: str) -> bool:
+        """`command`, returning whether it was legal instead of raising."""
         try:
             self.command(cmd, source)
         except IllegalCommand:
@@ -95,7 +98,30 @@ class PackMLRunner:
         return True
 
     def command(self, cmd: Command, source: str) -> Transition:
-        """`apply`, raising the machine's `IllegalCommand` (logged) when ``cmd`` is not legal."""
+        """A peer's command (a bus's, the CLI's): `apply` it, raising the machine's `IllegalCommand`
+        (logged) when it is not legal, and keep its verdict in `last_outcome`, which the buses show."""
+        try:
+            tr = self._transition(cmd, source)
+        except IllegalCommand as exc:
+            self._keep(cmd, exc.refusal, source)
+            raise
+        self._keep(cmd, CommandRefusal.NONE, source)
+        return tr
+
+    def _keep(self, cmd: Command, why: CommandRefusal, source: str) -> None:
+        serial = self.last_outcome.serial + 1 if self.last_outcome else 1
+        self.last_outcome = CommandOutcome(serial, int(cmd), why, source)
+
+    def apply(self, cmd: Command, source: str) -> bool:
+        """The station's own command (e.g. an abort on fault): applied now, the work of the state it
+        leads to started; returns whether it was legal.  Its verdict is not kept for the buses."""
+        try:
+            self._transition(cmd, source)
+        except IllegalCommand:
+            return False
+        return True
+
+    def _transition(self, cmd: Command, source: str) -> Transition:
         before = self.machine.state
         try:
             tr = self.machine.command(cmd)

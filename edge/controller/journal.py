@@ -18,6 +18,9 @@ Rules (each one a test in tests/controller/test_journal.py):
   forwarded, oldest first, whenever it can take them; the journal's ``journal_id`` (made once, kept
   in ``meta``) says with the sequence which bag a fleet record holds, and ``sparkplug_bd_seq`` keeps
   the edge node's birth/death sequence across restarts.
+* A bag may carry the PLC's own tracking ID (``tracking_id``, schema 4, 0 when the PLC sent none),
+  recorded with its arrival; a final record says whether the wall clock was NTP-synchronised when
+  it was stamped (``clock_synced``, schema 4: 1 or 0; NULL for rows an older release wrote).
 * A journal written by an older release is migrated in place when it is opened (`MIGRATIONS`, in
   the same transaction that checks the schema), so an upgraded station keeps its history and its
   sequence numbers; a journal from a newer release is refused, never rewritten.
@@ -40,6 +43,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
+from edge.clock import ClockSync, system_clock_sync
+from edge.controller.journal_schema import INDEXES, MIGRATIONS, SCHEMA, SCHEMA_VERSION
 from edge.controller.record import (
     HISTORY_KEYS,
     QUALITY_COLUMNS,
@@ -49,6 +54,7 @@ from edge.controller.record import (
     wire_sequence,
 )
 from edge.controller.sequence_mark import SequenceMark, check_not_lost, note_sequence, read_mark
+from edge.fieldbus.base import check_tracking_id
 from edge.log import get_logger
 from edge.results import BagResult, Quality, ReasonCode, ResultStatus
 from edge.storage import open_durable, transaction
@@ -57,48 +63,7 @@ _T = TypeVar("_T")
 
 log = get_logger("journal")
 
-SCHEMA_VERSION = 3
-
-_SCHEMA = f"""
-CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
-CREATE TABLE IF NOT EXISTS results (
-    sequence      INTEGER PRIMARY KEY AUTOINCREMENT,
-    arrived_at    TEXT NOT NULL,
-    source        TEXT NOT NULL DEFAULT '',
-    final         INTEGER NOT NULL DEFAULT 0 CHECK (final IN (0, 1)),
-    finished_at   TEXT,
-    status        TEXT CHECK (status IS NULL OR status IN ('ok', 'rejected', 'failed')),
-    reason        TEXT,
-    message       TEXT,
-    length_mm     REAL,
-    width_mm      REAL,
-    height_mm     REAL,
-    volume_l      REAL,
-    cycle_time_ms INTEGER,
-    capture_id    TEXT,
-    published_at  TEXT,
-    acked_at      TEXT,
-    {", ".join(f"{name} {decl}" for name, decl in QUALITY_COLUMNS)},
-    forwarded_at  TEXT
-);
-CREATE INDEX IF NOT EXISTS results_unacked ON results (sequence) WHERE acked_at IS NULL;
-"""
-
-#: Made after `_migrate`, which adds the column a schema-2 file lacks.
-_INDEXES = (
-    "CREATE INDEX IF NOT EXISTS results_unforwarded ON results (sequence) "
-    "WHERE final = 1 AND forwarded_at IS NULL",
-)
-
 _SET_QUALITY = ", ".join(f"{name}=?" for name, _ in QUALITY_COLUMNS)
-
-#: The statements that take a journal from schema N to N + 1, run in order in the transaction that
-#: opens it.  A migration only adds (columns default to NULL): rows and sequences stay as they were.
-MIGRATIONS: dict[int, tuple[str, ...]] = {
-    1: tuple(f"ALTER TABLE results ADD COLUMN {name} {decl}" for name, decl in QUALITY_COLUMNS),
-    # Results journalled before the edge node existed have not been forwarded: it sends them too.
-    2: ("ALTER TABLE results ADD COLUMN forwarded_at TEXT",),
-}
 
 
 def _now() -> str:
@@ -108,19 +73,27 @@ def _now() -> str:
 class JournalDb:
     """The synchronous journal; use from one thread at a time."""
 
-    def __init__(self, path: str | Path, *, new: bool = False, continue_from: int = 0) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        clock_sync: ClockSync | None = None,
+        *,
+        new: bool = False,
+        continue_from: int = 0,
+    ) -> None:
         """Open the journal at ``path``, creating it when there is none yet.
 
         A journal that was lost (an empty file, or none beside its sequence mark) is refused unless
         ``new`` (`edge journal init`); sequences then continue after the mark's, or after
         ``continue_from`` if that is higher (`edge.controller.sequence_mark`)."""
         self.path = Path(path)
+        self._clock_sync = clock_sync if clock_sync is not None else system_clock_sync()
         mark = read_mark(self.path) if new else check_not_lost(self.path)
         self._db = open_durable(self.path, JournalError, "journal", kind="journal database")
         try:
             with self._tx():
                 # On an existing file the tables keep their columns; `_migrate` adds what is missing.
-                for stmt in _SCHEMA.strip().split(";"):
+                for stmt in SCHEMA.strip().split(";"):
                     if stmt.strip():
                         self._db.execute(stmt)
                 row = self._db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
@@ -128,7 +101,7 @@ class JournalDb:
                     self._db.execute("INSERT INTO meta VALUES ('schema', ?)", (str(SCHEMA_VERSION),))
                 else:
                     self._migrate(row[0])
-                for stmt in _INDEXES:
+                for stmt in INDEXES:
                     self._db.execute(stmt)
                 self._db.execute(
                     "INSERT OR IGNORE INTO meta VALUES ('journal_id', ?)", (uuid.uuid4().hex[:16],)
@@ -186,10 +159,15 @@ class JournalDb:
 
     # -- writes -------------------------------------------------------------------------------------
 
-    def record_arrival(self, source: str = "") -> int:
-        """A bag arrived: its row and sequence number, committed."""
+    def record_arrival(self, source: str = "", tracking_id: int = 0) -> int:
+        """A bag arrived (with the PLC's tracking ID for it, 0 for none): its row and sequence number,
+        committed."""
+        check_tracking_id(tracking_id, "journal arrival")
         with self._write("record the arrival"), self._tx():
-            cur = self._db.execute("INSERT INTO results (arrived_at, source) VALUES (?, ?)", (_now(), source))
+            cur = self._db.execute(
+                "INSERT INTO results (arrived_at, source, tracking_id) VALUES (?, ?, ?)",
+                (_now(), source, tracking_id),
+            )
             assert cur.lastrowid is not None
             sequence = int(cur.lastrowid)
         note_sequence(
@@ -200,11 +178,12 @@ class JournalDb:
     def finalise(self, sequence: int, result: BagResult) -> Record:
         """Make the bag's record final with its result; a second final record for the same bag is
         refused."""
+        synced = self._synced()
         with self._write(f"finalise sequence {sequence}"), self._tx():
             cur = self._db.execute(
                 "UPDATE results SET final=1, finished_at=?, status=?, reason=?, message=?, length_mm=?, "
-                f"width_mm=?, height_mm=?, volume_l=?, cycle_time_ms=?, capture_id=?, {_SET_QUALITY} "
-                "WHERE sequence=? AND final=0",
+                f"width_mm=?, height_mm=?, volume_l=?, cycle_time_ms=?, capture_id=?, {_SET_QUALITY}, "
+                "clock_synced=? WHERE sequence=? AND final=0",
                 (
                     _now(),
                     result.status.slug,
@@ -217,6 +196,7 @@ class JournalDb:
                     result.cycle_time_ms,
                     result.capture_id,
                     *_quality_columns(result.quality),
+                    synced,
                     sequence,
                 ),
             )
@@ -227,6 +207,10 @@ class JournalDb:
         rec = self.get(sequence)
         assert rec is not None
         return rec
+
+    def _synced(self) -> int:
+        """1 if the wall clock is synchronised now (the stamp about to be written holds), else 0."""
+        return int(self._clock_sync.synced())
 
     def mark_published(self, sequence: int) -> None:
         with self._write(f"mark sequence {sequence} published"), self._tx():
@@ -271,13 +255,14 @@ class JournalDb:
             rows = self._db.execute("SELECT sequence FROM results WHERE final=0 ORDER BY sequence").fetchall()
             for (seq,) in rows:
                 self._db.execute(
-                    "UPDATE results SET final=1, finished_at=?, status=?, reason=?, message=? "
-                    "WHERE sequence=? AND final=0",
+                    "UPDATE results SET final=1, finished_at=?, status=?, reason=?, message=?, "
+                    "clock_synced=? WHERE sequence=? AND final=0",
                     (
                         _now(),
                         ResultStatus.FAILED.slug,
                         ReasonCode.ABORTED.slug,
                         "the station stopped during this bag's cycle",
+                        self._synced(),
                         seq,
                     ),
                 )
@@ -372,8 +357,9 @@ def _quality_columns(quality: Quality | None) -> list[str | float | None]:
 class Journal:
     """The station's async handle: every call runs on the journal's own thread, one at a time."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, clock_sync: ClockSync | None = None) -> None:
         self.path = Path(path)
+        self._clock_sync = clock_sync
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal")
         self._db: JournalDb | None = None
         self._id: str | None = None
@@ -391,7 +377,7 @@ class Journal:
 
     async def open(self) -> list[int]:
         """Open (creating if needed) and recover; returns the sequences finalised by recovery."""
-        self._db = await self._run(JournalDb, self.path)
+        self._db = await self._run(JournalDb, self.path, self._clock_sync)
         recovered = await self._run(self._db.recover)
         self._id = await self.journal_id()
         return recovered
@@ -403,8 +389,8 @@ class Journal:
             raise JournalError(f"{self.path}: journal is not open")
         return self._id
 
-    async def record_arrival(self, source: str = "") -> int:
-        return await self._run(self.db.record_arrival, source)
+    async def record_arrival(self, source: str = "", tracking_id: int = 0) -> int:
+        return await self._run(self.db.record_arrival, source, tracking_id)
 
     async def finalise(self, sequence: int, result: BagResult) -> Record:
         rec = await self._run(self.db.finalise, sequence, result)
