@@ -114,3 +114,12 @@ def test_fixed_sync_and_the_system_default() -> None:
     assert isinstance(system.synced(), bool)
     expected = KernelClockSync if sys.platform == "linux" else FixedClockSync
     assert isinstance(system.source, expected)
+
+
+def test_a_real_station_asks_the_kernel_and_the_simulated_one_stands_in_for_a_synced_clock() -> None:
+    from edge.clock import MonotonicClock, system_clock_sync
+    from edge.controller.assembly import HardwarePlant
+    from edge.controller.sim_station import SimulatedStation
+
+    assert HardwarePlant(clock=MonotonicClock()).clock_sync is system_clock_sync()
+    assert SimulatedStation.clock_sync.synced()  # whatever this host's clock says

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from edge.clock import Clock
+from edge.clock import Clock, ClockSync, system_clock_sync
 from edge.config import StationConfig, apply_calibration, fieldbus_settings
 from edge.controller.cycle import StationObserver
 from edge.controller.fleet_link import build_fleet_node
@@ -80,6 +80,12 @@ class Plant(Protocol):
         ...
 
     @property
+    def clock_sync(self) -> ClockSync:
+        """Whether the station's wall clock is synchronised, for the results' timestamps: the
+        kernel's on a real station (`edge.clock.system_clock_sync`)."""
+        ...
+
+    @property
     def pin_factory(self) -> PinFactory | None:
         """An injected pin factory (a test's MockFactory), or None: the assembly opens the one
         ``[gpio] pin_factory`` names, and closes it."""
@@ -106,6 +112,7 @@ class HardwarePlant:
     camera_options: dict[str, Any] = field(default_factory=dict)
     simulated: bool = False
     observer: StationObserver | None = None
+    clock_sync: ClockSync = field(default_factory=system_clock_sync)
 
     def camera_parts(self, rig: Rig) -> dict[str, Any]:
         return dict(self.camera_options)
@@ -161,9 +168,11 @@ async def assemble(cfg: StationConfig, plant: Plant) -> AsyncIterator[Assembly]:
             cfg.camera, angle_deg=lambda: rail.position_deg, **plant.camera_parts(rig)
         )
         stack.push_async_callback(camera.aclose)
-        hub = build_hub(fieldbus_settings(cfg), sim=plant.simulated, pin_factory=pins)
+        hub = build_hub(
+            fieldbus_settings(cfg), sim=plant.simulated, pin_factory=pins, clock_sync=plant.clock_sync
+        )
         stack.push_async_callback(hub.aclose)  # closes only the endpoints that started
-        journal = Journal(state_dir / cfg.journal.file)
+        journal = Journal(state_dir / cfg.journal.file, plant.clock_sync)
         stack.push_async_callback(journal.aclose)
         fleet = build_fleet_node(cfg, journal)
         station = Station(

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from edge.clock import Clock, MonotonicClock, VirtualClock
+from edge.clock import Clock, FixedClockSync, MonotonicClock, VirtualClock
 from edge.config import StationConfig, fieldbus_settings
 from edge.controller import assembly
 from edge.controller import sequencer as sq
@@ -205,6 +205,9 @@ class SimulatedStation:
 
     simulated = True
     pin_factory = None  # [gpio] pin_factory = "mock": the assembly opens it, as on a real station
+    #: The simulated station stands in for a station whose clock NTP has set: the host it runs on is
+    #: not that station, and a demo or a test reads alike on a host whose clock is not synchronised.
+    clock_sync = FixedClockSync(True)
 
     def __init__(
         self,

@@ -21,14 +21,14 @@ def sim_config(settings: FieldbusSettings) -> FieldbusSettings:
 
 
 def build_endpoints(
-    settings: FieldbusSettings, *, sim: bool = False, pin_factory: Any = None
+    settings: FieldbusSettings, *, sim: bool = False, pin_factory: Any = None, clock_sync: Any = None
 ) -> list[FieldbusEndpoint]:
     """One endpoint per enabled connection, in start order (PLC first, then SCADA, then inputs)."""
     endpoints: list[FieldbusEndpoint] = []
     if settings.modbus.mode == "server":
         from edge.fieldbus.modbus_server import ModbusServer
 
-        endpoints.append(ModbusServer(settings.modbus))
+        endpoints.append(ModbusServer(settings.modbus, clock_sync=clock_sync))
     elif settings.modbus.mode == "client":
         from edge.fieldbus.modbus_client import ModbusClient
 
@@ -52,6 +52,9 @@ def build_endpoints(
     return endpoints
 
 
-def build_hub(settings: FieldbusSettings, *, sim: bool = False, pin_factory: Any = None) -> FieldbusHub:
-    """The `Fieldbus` the controller holds (apply `sim_config` first for the simulated station)."""
-    return FieldbusHub(build_endpoints(settings, sim=sim, pin_factory=pin_factory))
+def build_hub(
+    settings: FieldbusSettings, *, sim: bool = False, pin_factory: Any = None, clock_sync: Any = None
+) -> FieldbusHub:
+    """The `Fieldbus` the controller holds (apply `sim_config` first for the simulated station);
+    ``clock_sync`` (an `edge.clock.ClockSync`) defaults to the kernel's."""
+    return FieldbusHub(build_endpoints(settings, sim=sim, pin_factory=pin_factory, clock_sync=clock_sync))

@@ -3,48 +3,25 @@ status the buses show, and a bag's tracking ID goes from the arrival to the jour
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import AsyncIterator
 from pathlib import Path
 
 import pytest
 
-from edge.config import StationConfig
 from edge.controller.journal import JournalDb
 from edge.controller.publisher import to_result
 from edge.controller.sim_station import SimulatedStation
-from edge.fieldbus.base import BagArrived, CommandOutcome, CommandReceived, PeerHeartbeat, PeerSignal
+from edge.fieldbus.base import BagArrived, CommandOutcome, CommandReceived
 from edge.packml import Command, CommandRefusal, State
+from tests.controller.sim_helpers import scanned_sim_station
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]
 
 
 @pytest.fixture
 async def sim(tmp_path: Path) -> AsyncIterator[SimulatedStation]:
-    s = SimulatedStation(
-        StationConfig(), bags=None, time_scale=0.0, state_dir=tmp_path, measure_worker="thread"
-    )
-    await s.assemble()  # the real station on the simulated plant; no sockets (the hub is not started)
-    s.plant.publish()
-    tasks = [asyncio.ensure_future(s.plant.run())]
-
-    async def plc_scan() -> None:  # what the PLC writes every scan: registers 102..103
-        n = 0
-        while True:
-            n += 1
-            s.station.handle_event(PeerHeartbeat(n, "test"))
-            s.station.handle_event(PeerSignal("conveyor_running", int(s.plant.conveyor_running), "test"))
-            await s.clock.sleep(0.1)
-
-    tasks.append(asyncio.ensure_future(plc_scan()))
-    await s.station.start()
-    try:
+    async with scanned_sim_station(tmp_path) as s:
         yield s
-    finally:
-        await s.aclose()
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
 
 
 async def _until(sim: SimulatedStation, done: object, what: str) -> None:

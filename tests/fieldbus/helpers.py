@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from datetime import UTC, datetime, timedelta
 
 from edge.fieldbus.base import Result
@@ -33,3 +34,20 @@ def result(
         timestamp=datetime(2026, 12, 13, 8, 0, tzinfo=UTC) + timedelta(seconds=seq),
         quality=quality,
     )
+
+
+class Ticks:
+    """An injected sleep that returns once per `tick()`: the station's heartbeat (and the clock check
+    it runs) stepped by hand, one tick a heartbeat."""
+
+    def __init__(self) -> None:
+        self._go = asyncio.Event()
+
+    async def __call__(self, seconds: float) -> None:
+        await self._go.wait()
+        self._go.clear()
+
+    async def tick(self) -> None:
+        self._go.set()
+        for _ in range(5):
+            await asyncio.sleep(0)

@@ -3,7 +3,6 @@ flags, the clock-synced status bit, and feedback for commands."""
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import AsyncIterator
 from dataclasses import replace
 from datetime import UTC, datetime
@@ -17,28 +16,12 @@ from edge.fieldbus.config import ModbusSection
 from edge.fieldbus.modbus_server import ModbusServer
 from edge.fieldbus.registers import BY_NAME, RESULT_BLOCK_COUNT, StatusBit, value_from_words, words_from_32
 from edge.packml import Command, CommandRefusal, State
-from tests.fieldbus.helpers import result
+from tests.fieldbus.helpers import Ticks, result
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(30)]
 
 TRACK = BY_NAME["plc_tracking_id"].address
 STAMP = datetime(2026, 12, 21, 19, 0, 5, tzinfo=UTC)
-
-
-class Ticks:
-    """An injected sleep that returns once per `tick()`: the heartbeat (and the clock check) step by hand."""
-
-    def __init__(self) -> None:
-        self._go = asyncio.Event()
-
-    async def __call__(self, seconds: float) -> None:
-        await self._go.wait()
-        self._go.clear()
-
-    async def tick(self) -> None:
-        self._go.set()
-        for _ in range(5):
-            await asyncio.sleep(0)
 
 
 class Served:

@@ -3,7 +3,6 @@ in a PLC scan loop that talks real Modbus TCP (pymodbus) to the station's server
 
 from __future__ import annotations
 
-import asyncio
 import re
 from collections.abc import AsyncIterator
 from dataclasses import replace
@@ -17,7 +16,7 @@ from edge.fieldbus.base import BagArrived, FieldbusEvent
 from edge.fieldbus.config import ModbusSection, WordOrder
 from edge.fieldbus.modbus_server import ModbusServer
 from edge.fieldbus.registers import BY_NAME, RESULT_BLOCK_COUNT, words_from_32
-from tests.fieldbus.helpers import result
+from tests.fieldbus.helpers import Ticks, result
 from tests.fieldbus.plc_block import FB_Dimensioner
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(60)]
@@ -25,22 +24,6 @@ pytestmark = [pytest.mark.anyio, pytest.mark.timeout(60)]
 ST = Path(__file__).resolve().parents[2] / "deploy" / "plc" / "FB_Dimensioner.st"
 PY = Path(__file__).resolve().parent / "plc_block.py"
 SCAN_S = 0.1  # PLC time per scan
-
-
-class Ticks:
-    """The station's heartbeat sleep, stepped by the test (one tick = one heartbeat)."""
-
-    def __init__(self) -> None:
-        self._go = asyncio.Event()
-
-    async def __call__(self, seconds: float) -> None:
-        await self._go.wait()
-        self._go.clear()
-
-    async def tick(self) -> None:
-        self._go.set()
-        for _ in range(5):
-            await asyncio.sleep(0)
 
 
 class Plc:
