@@ -104,7 +104,9 @@ def _measurement() -> list[ModelNode]:
         *nodes,
         ModelNode("Measurement.Volume", "analog", "Double", "L", (0.0, VOLUME_MAX_L), historized=True),
         ModelNode("Measurement.Sequence", "value", "UInt32"),
+        ModelNode("Measurement.TrackingId", "value", "UInt32"),
         ModelNode("Measurement.Timestamp", "value", "DateTime"),
+        ModelNode("Measurement.ClockSynced", "value", "Boolean"),
         ModelNode("Measurement.Status", "enum", "UInt32", enum_strings=STATUS_STRINGS, historized=True),
         ModelNode("Measurement.ReasonCode", "enum", "UInt32", enum_strings=REASON_STRINGS, historized=True),
     ]

@@ -347,6 +347,10 @@ class OpcUaServer:
         await self._write("Measurement.Status", result.status.code, ua.VariantType.UInt32, at)
         await self._write("Measurement.ReasonCode", int(result.reason), ua.VariantType.UInt32, at)
         await self._write("Measurement.Timestamp", result.timestamp, ua.VariantType.DateTime, at)
+        # The PLC's own ID for the bag (0: none sent), and whether NTP had set the clock at Timestamp
+        # (not known, for a result journalled by an older release: shown as not synced).
+        await self._write("Measurement.TrackingId", result.tracking_id, ua.VariantType.UInt32, at)
+        await self._write("Measurement.ClockSynced", bool(result.clock_synced), ua.VariantType.Boolean, at)
         key = {ResultStatus.OK: "measured", ResultStatus.REJECTED: "rejected", ResultStatus.FAILED: "failed"}
         if result.status in key:
             self._counts[key[result.status]] += 1

@@ -193,3 +193,15 @@ async def test_all_six_permissives_are_shown(server: OpcUaServer) -> None:
         shown = {p.value: await c.get_node(ua.NodeId(permissive_key(p), ns)).read_value() for p in Permissive}
     assert shown == held and len(shown) == 6
     assert permissive_key(Permissive.PLC_HEARTBEAT_FRESH) == "State.Permissives.PlcHeartbeatFresh"
+
+
+async def test_the_plcs_tracking_id_and_the_clock_flag_come_with_the_result(server: OpcUaServer) -> None:
+    from dataclasses import replace
+
+    async with client(server.endpoint_url) as c:
+        ns, _ = await station(c)
+        for tracking_id, synced in ((4_000_000_123, True), (0, None)):
+            await server.show_result(replace(result(8), tracking_id=tracking_id, clock_synced=synced))
+            tid = await c.get_node(ua.NodeId("Measurement.TrackingId", ns)).read_value()
+            clock = await c.get_node(ua.NodeId("Measurement.ClockSynced", ns)).read_value()
+            assert (tid, clock) == (tracking_id, bool(synced))  # not known (an older row): not synced
