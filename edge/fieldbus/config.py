@@ -144,6 +144,16 @@ class OpcUaSection(Section):
     auto_trust_clients: bool = Field(
         False, description="Trust every client certificate (simulated station only)"
     )
+    login_max_failures: int = Field(
+        5, ge=1, le=100, description="Failed logins in a row that lock the user name, and the peer host"
+    )
+    login_lockout_s: float = Field(
+        30.0, gt=0.0, le=3600.0, json_schema_extra=unit("s"),
+        description="First lockout; each further one of the same user or host doubles it",
+    )  # fmt: skip
+    login_lockout_max_s: float = Field(
+        900.0, gt=0.0, le=86400.0, json_schema_extra=unit("s"), description="Longest lockout"
+    )
 
     @field_validator("bind_host")
     @classmethod
@@ -158,6 +168,15 @@ class OpcUaSection(Section):
         if dup:
             raise ValueError(f"duplicate user name(s): {', '.join(sorted(dup))}")
         return v
+
+    @model_validator(mode="after")
+    def _lockout_order(self) -> OpcUaSection:
+        if self.login_lockout_max_s < self.login_lockout_s:
+            raise ValueError(
+                f"login_lockout_max_s ({self.login_lockout_max_s:g} s) must not be smaller than "
+                f"login_lockout_s ({self.login_lockout_s:g} s)"
+            )
+        return self
 
 
 @dataclass(frozen=True)

@@ -12,16 +12,13 @@ from __future__ import annotations
 
 import asyncio
 import socket
-from collections.abc import Callable
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from asyncua import Node, Server, ua
 from asyncua.crypto.cert_gen import setup_self_signed_certificate
-from asyncua.crypto.permission_rules import SimpleRoleRuleset, User, UserRole
-from asyncua.server.user_managers import UserManager
+from asyncua.crypto.permission_rules import SimpleRoleRuleset, User
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from edge import __version__
@@ -49,15 +46,13 @@ from edge.fieldbus.opcua_model import (
 )
 from edge.fieldbus.opcua_nodesets import COMPANIONS, CompanionError, nodeset_text, register_companions
 from edge.fieldbus.opcua_trust import AutoTrustValidator, TrustFolderValidator
-from edge.fieldbus.passwords import verify_password
+from edge.fieldbus.opcua_users import Role, StationUser, StationUserManager, install_activate_hook
 from edge.log import get_logger
 from edge.packml import Command
 from edge.results import DIMENSIONS, ResultStatus
 from edge.safety.interlock import Permissive
 
 log = get_logger("fieldbus.opcua")
-
-Role = Literal["viewer", "operator", "admin"]
 
 _ACCEPTED = ua.Argument(
     Name="Accepted",
@@ -68,45 +63,6 @@ _ACCEPTED = ua.Argument(
 
 
 # --- users and permissions --------------------------------------------------------------------------
-
-
-@dataclass
-class StationUser(User):
-    """An asyncua user carrying our role."""
-
-    station_role: Role = "viewer"
-
-
-class StationUserManager(UserManager):
-    """Users from config; anonymous only when configured; nobody is admin by name alone."""
-
-    def __init__(self, cfg: OpcUaSection, channel_trusted: Callable[[bytes], bool]) -> None:
-        self._users = {u.name: u for u in cfg.users}
-        self._anonymous = cfg.anonymous == "read"
-        self._channel_trusted = channel_trusted
-
-    def get_user(
-        self, iserver: Any, username: str | None = None, password: str | None = None, certificate: Any = None
-    ) -> User | None:
-        # ``certificate`` is the secure channel's client certificate.  asyncua validates only the one a
-        # client volunteers in CreateSession, so the channel's is checked here too.
-        if certificate and not self._channel_trusted(bytes(certificate)):
-            log.warning(
-                "opcua_login_refused", user=username or "(anonymous)", why="channel certificate untrusted"
-            )
-            return None
-        if username is None:
-            if self._anonymous:  # X509 identity tokens are not offered, so no user name means anonymous
-                return StationUser(role=UserRole.Anonymous, name=None, station_role="viewer")
-            log.warning("opcua_login_refused", user="(anonymous)", why="anonymous access is off")
-            return None
-        entry = self._users.get(username)
-        if entry is None or password is None or not verify_password(password, entry.password_hash):
-            log.warning("opcua_login_refused", user=username, why="unknown user or wrong password")
-            return None
-        log.info("opcua_login", user=username, role=entry.role)
-        # Never asyncua's Admin role: it skips the node access levels, so it could write measurements.
-        return StationUser(role=UserRole.User, name=username, station_role=entry.role)
 
 
 def _ids(*names: str) -> frozenset[ua.NodeId]:
@@ -177,6 +133,7 @@ class OpcUaServer:
         self._alarms: FaultAlarms | None = None
         self._status_shown: dict[str, Any] = {}  # what `show_status` last wrote to each node
         self._counts = {"measured": 0, "rejected": 0, "failed": 0}
+        self._users: StationUserManager | None = None
 
     @property
     def cert_path(self) -> Path:
@@ -219,7 +176,9 @@ class OpcUaServer:
             else TrustFolderValidator(self.trust_dir)
         )
         shelf = await standard_address_space(self.cert_path.parent)  # read node by node, not built
-        server = Server(user_manager=StationUserManager(self.cfg, validator.is_trusted))
+        install_activate_hook()  # password checks off the loop (raises if asyncua is not the checked one)
+        users = self._users = StationUserManager(self.cfg, validator.is_trusted)
+        server = Server(user_manager=users)
         server.iserver.bind_condition_methods = True  # ConditionRefresh replays the active alarms
         await server.init(shelf)
         await server.set_build_info(
@@ -372,6 +331,9 @@ class OpcUaServer:
 
     async def aclose(self) -> None:
         server, self._server = self._server, None
+        users, self._users = self._users, None
+        if users is not None:
+            users.close()
         if server is not None:
             try:
                 await asyncio.shield(server.stop())

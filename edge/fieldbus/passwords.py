@@ -24,6 +24,22 @@ def hash_password(password: str, *, n: int = DEFAULT_N, r: int = DEFAULT_R, p: i
     return f"scrypt${n}${r}${p}${base64.b64encode(salt).decode()}${base64.b64encode(digest).decode()}"
 
 
+def dummy_hash(like: str | None = None) -> str:
+    """A hash no password matches, with the parameters of ``like`` (default: this module's).
+
+    Checking an unknown user's password against it costs what checking a real one costs, so the
+    answer's timing does not tell which user names exist."""
+    n, r, p = DEFAULT_N, DEFAULT_R, DEFAULT_P
+    if like is not None:
+        try:
+            _, n_s, r_s, p_s, _, _ = like.split("$")
+            n, r, p = int(n_s), int(r_s), int(p_s)
+        except ValueError:
+            pass  # a malformed hash never matches anyway; the defaults are as good as any
+    salt, digest = secrets.token_bytes(16), secrets.token_bytes(_DKLEN)
+    return f"scrypt${n}${r}${p}${base64.b64encode(salt).decode()}${base64.b64encode(digest).decode()}"
+
+
 def verify_password(password: str, encoded: str) -> bool:
     """Whether ``password`` matches ``encoded`` (constant-time compare; a malformed hash never matches)."""
     try:
