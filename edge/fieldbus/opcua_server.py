@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import time
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -117,6 +119,7 @@ class OpcUaServer:
         *,
         sim: bool = False,
         journal_path: Path | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if cfg.auto_trust_clients and not sim:
             raise FieldbusError("opcua.auto_trust_clients is allowed only on the simulated station (--sim)")
@@ -134,6 +137,7 @@ class OpcUaServer:
         self._status_shown: dict[str, Any] = {}  # what `show_status` last wrote to each node
         self._counts = {"measured": 0, "rejected": 0, "failed": 0}
         self._users: StationUserManager | None = None
+        self._clock = clock  # the login lockout's clock
 
     @property
     def cert_path(self) -> Path:
@@ -177,7 +181,7 @@ class OpcUaServer:
         )
         shelf = await standard_address_space(self.cert_path.parent)  # read node by node, not built
         install_activate_hook()  # password checks off the loop (raises if asyncua is not the checked one)
-        users = self._users = StationUserManager(self.cfg, validator.is_trusted)
+        users = self._users = StationUserManager(self.cfg, validator.is_trusted, clock=self._clock)
         server = Server(user_manager=users)
         server.iserver.bind_condition_methods = True  # ConditionRefresh replays the active alarms
         await server.init(shelf)

@@ -9,6 +9,9 @@ verdict waits in a context variable for `StationUserManager.get_user`, in the sa
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import os
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -77,8 +80,11 @@ class StationUserManager(UserManager):
         self._dummy = dummy_hash(like)
         policy = LoginPolicy(cfg.login_max_failures, cfg.login_lockout_s, cfg.login_lockout_max_s)
         self.throttle = LoginThrottle(policy)
-        # One thread: a storm of logins uses one core at most, and the loop keeps the other.
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="opcua-login")
+        # One thread, at a lower priority: a storm of logins uses one core at most, and yields it to the
+        # event loop (Modbus, the cycle) whenever both want the same core.
+        self._executor = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="opcua-login", initializer=_lower_priority
+        )
 
     def close(self) -> None:
         """Stop the login thread (checks still queued are dropped)."""
@@ -156,6 +162,12 @@ class StationUserManager(UserManager):
         return StationUser(role=UserRole.User, name=username, station_role=entry.role)
 
 
+def _lower_priority() -> None:
+    """Nice the calling thread by 10 (Linux nice values are per thread; elsewhere, nothing)."""
+    with contextlib.suppress(AttributeError, OSError):
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+
+
 _ACTIVATE = nid(ua.ObjectIds.ActivateSessionRequest_Encoding_DefaultBinary)
 
 
@@ -192,6 +204,7 @@ def install_activate_hook() -> None:
             _verdict.reset(token)
 
     _process_message.edge_login_hook = True  # type: ignore[attr-defined]
+    _process_message.edge_original = original  # type: ignore[attr-defined]
     setattr(UaProcessor, "_process_message", _process_message)  # noqa: B010 (a method, replaced on purpose)
 
 
