@@ -246,8 +246,9 @@ def test_an_unchecked_asyncua_release_is_refused_with_a_clear_error(monkeypatch:
 @asynccontextmanager
 async def _serving(tmp_path: Path, clock: Clock | None = None, **keys: Any) -> AsyncIterator[OpcUaServer]:
     keys.setdefault("users", CHEAP)
+    sim = bool(keys.pop("sim", False))
     cfg = OpcUaSection(port=free_port(), allow_none_policy=True, **keys)
-    server = OpcUaServer(cfg, STATION, tmp_path, clock=clock or time.monotonic)
+    server = OpcUaServer(cfg, STATION, tmp_path, sim=sim, clock=clock or time.monotonic)
     await server.start(lambda e: None)
     try:
         yield server
@@ -351,19 +352,22 @@ def _p(values_ms: list[float], q: float) -> float:
 
 
 @pytest.mark.timeout(180)
-async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Path) -> None:
+@pytest.mark.parametrize("channel", ["none", "secure"])
+async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Path, channel: str) -> None:
     """Modbus and OPC UA in one loop, as the station runs them; production scrypt cost; a second process
     sends 3 x 20 wrong passwords with the lockout set high, so every one is hashed."""
     users = [OpcUaUser(name="op", password_hash=hash_password("op-pw"), role="operator")]
     modbus = ModbusServer(ModbusSection(port=0))
     await modbus.start(lambda e: None)
     try:
-        async with _serving(tmp_path, users=users, login_max_failures=100) as opcua:
+        sim = {"auto_trust_clients": True, "sim": True} if channel == "secure" else {}
+        async with _serving(tmp_path, users=users, login_max_failures=100, **sim) as opcua:
             reader = AsyncModbusTcpClient("127.0.0.1", port=modbus.port, timeout=2, retries=0)
             assert await reader.connect()
             env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
             storm = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "tests.fieldbus.storm_client", opcua.endpoint_url, "op", "3", "20",
+                sys.executable, "-m", "tests.fieldbus.storm_client",
+                opcua.endpoint_url, "op", "3", "20", channel,
                 stdout=subprocess.PIPE, cwd=REPO, env=env,
             )  # fmt: skip
             latencies_ms: list[float] = []
@@ -386,6 +390,6 @@ async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Pat
         f"{len(latencies_ms)} reads over {storm_s:.1f} s: "
         f"p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {worst:.2f} ms"
     )
-    print(f"login storm {counts}; Modbus {figures}")
+    print(f"login storm ({channel}) {counts}; Modbus {figures}")
     assert counts.get("refused") == 60 and counts.get("accepted") == 0, counts
     assert p99 <= 10.0, figures
