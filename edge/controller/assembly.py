@@ -31,7 +31,7 @@ import asyncio
 import contextlib
 import os
 import signal
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -126,14 +126,37 @@ class Assembly:
         await self.station.start()
 
 
-def check_state_dir(path: Path) -> None:
-    """Create ``path`` if needed; `EdgeError` naming it when it cannot be created or written."""
+PROBE_NAME = ".edge-write-probe"
+
+
+def probe_write(directory: Path) -> None:
+    """Create and remove an empty file in ``directory``: the first write, so that a read-only file
+    system (or an immutable directory) shows as such whoever runs the station (root included)."""
+    probe = directory / PROBE_NAME
+    fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.close(fd)
+    probe.unlink()
+
+
+def check_state_dir(path: Path, *, probe: Callable[[Path], None] = probe_write) -> None:
+    """Create ``path`` if needed, and write in it and in each directory already in it (the journal,
+    the OPC UA certificates, captures): `EdgeError` naming the directory and why it cannot be."""
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise EdgeError(f"station.state_dir {str(path)!r}: cannot create it ({exc.strerror})") from None
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise EdgeError(f"station.state_dir {str(path)!r}: not writable by this user")
+    try:
+        subdirs = sorted(p for p in path.iterdir() if p.is_dir() and not p.is_symlink())
+    except OSError as exc:
+        raise EdgeError(f"station.state_dir {str(path)!r}: cannot list it ({exc.strerror})") from None
+    for directory in (path, *subdirs):
+        where = "it" if directory == path else f"{directory.name}/ in it"
+        try:
+            probe(directory)
+        except OSError as exc:
+            raise EdgeError(
+                f"station.state_dir {str(path)!r}: cannot write in {where} ({exc.strerror or exc})"
+            ) from None
 
 
 @contextlib.asynccontextmanager
