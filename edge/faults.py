@@ -2,7 +2,7 @@
 
 Shared by the interlocks (`edge.safety`), the axes (`edge.motion`) and, later, the fieldbus that
 publishes the latched fault, so a code means the same thing everywhere.  1xx: a permissive dropped
-(or the supervisor failed); 2xx: the axis itself failed.
+(or the supervisor failed); 2xx: the axis itself failed; 3xx: the station's own storage.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ class FaultCode(IntEnum):
     AXIS_HOMING_FAILED = 205
     AXIS_DRIVE_FAULT = 206
     AXIS_COMMS = 207
+    STATE_DIR_FULL = 301
 
     @property
     def text(self) -> str:
@@ -49,4 +50,5 @@ _TEXT: dict[FaultCode, str] = {
     FaultCode.AXIS_HOMING_FAILED: "the homing sequence did not find the home switch",
     FaultCode.AXIS_DRIVE_FAULT: "the drive reported a fault",
     FaultCode.AXIS_COMMS: "the drive could not be reached",
+    FaultCode.STATE_DIR_FULL: "the state directory's disk is below [journal] min_free_mb: no bag is taken",
 }

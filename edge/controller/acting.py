@@ -30,6 +30,7 @@ from edge.packml import (
     check_move,
     on_work_failed,
 )
+from edge.safety.interlock import ResetRefused
 from edge.safety.supervisor import SafetySupervisor
 
 log = get_logger("station")
@@ -73,6 +74,8 @@ class PackMLRunner:
         self.acting: asyncio.Task[None] | None = None
         self.last_failure: WorkFailed | None = None  # the last acting state whose work failed
         self._why = ""
+        self.refuse_reset: Callable[[], str | None] = lambda: None
+        """Why Clear and Reset must not clear the latch now although its inputs hold (the disk)."""
 
     def __repr__(self) -> str:
         return f"<PackMLRunner {self.machine!r} queued={self._commands.qsize()}>"
@@ -164,6 +167,7 @@ class PackMLRunner:
     async def _resetting(self) -> bool:
         """Reset: clear the latch (refused while its cause is present), then home the rig."""
         try:
+            self._check_reset("reset")
             await self.supervisor.reset()
         except MotionRefused as exc:
             log.warning("reset_refused", reason=str(exc))
@@ -185,8 +189,14 @@ class PackMLRunner:
         await trip_rig(self.rig, "PackML Abort")
         return True
 
+    def _check_reset(self, what: str) -> None:
+        why = self.refuse_reset()
+        if why is not None:
+            raise ResetRefused(f"{what} refused: {why}", FaultCode.STATE_DIR_FULL, why)
+
     async def _clearing(self) -> bool:
         try:
+            self._check_reset("clear")
             await self.supervisor.reset()
         except MotionRefused as exc:
             log.warning("clear_refused", reason=str(exc))

@@ -101,8 +101,9 @@ class CycleSection(Section):
         ge=0,
         le=1_000_000,
         json_schema_extra=unit("MB"),
-        description="No picture is written while the state directory's file system has less free (a "
-        "nearly full SD card keeps its room for the journal)",
+        description="No picture or kept capture is written that would leave the state directory's file "
+        "system less free than this (nor than [journal] min_free_mb): a nearly full SD card keeps its "
+        "room for the journal",
     )
     depth_previews: bool = Field(
         True,
@@ -128,6 +129,15 @@ class JournalSection(Section):
     """The result journal (SQLite in the state directory)."""
 
     file: str = Field("journal.sqlite3", min_length=1, description="File name under station.state_dir")
+    min_free_mb: float = Field(
+        64.0,
+        ge=0,
+        le=1_000_000,
+        json_schema_extra=unit("MB"),
+        description="The journal's floor: with less free on the state directory's file system the station "
+        "takes no bag (fault 301, at start and before each bag) until there is room again and a Clear; "
+        "kept captures and pictures stop before it (0: off)",
+    )
 
 
 class SimStationSection(Section):

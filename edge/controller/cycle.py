@@ -20,6 +20,7 @@ import structlog
 from edge.clock import Clock, hold_time
 from edge.controller import sequencer as sq
 from edge.controller.config import CycleSection
+from edge.controller.disk import JournalFloor
 from edge.controller.heap import trim_heap
 from edge.controller.journal import Journal, Record
 from edge.controller.measure import MeasureError, MeasureWorker, WorkerResult
@@ -114,7 +115,9 @@ class CycleRunner:
         journal: Journal,
         publisher: ResultPublisher,
         observer: StationObserver | None = None,
+        floor: JournalFloor | None = None,
     ) -> None:
+        self.floor = floor  # checked before each bag: below it the bag is refused (fault 301)
         self.cfg, self.park_deg, self.state_dir = cycle, park_deg, state_dir
         self.clock, self.machine, self.sequencer = clock, machine, sequencer
         self.supervisor, self.rig, self.views = supervisor, rig, views
@@ -229,6 +232,8 @@ class CycleRunner:
         return sq.ArrivalJournalled(seq)
 
     async def _check_permissives(self, cmd: sq.CheckPermissives) -> sq.Event:
+        if self.floor is not None:
+            self.floor.check()  # latches fault 301 below the journal's floor: the bag is refused
         sup = self.supervisor
         missing = sup.interlock.missing(sup.snapshot(), MoveKind.CAPTURE)
         return sq.check_permissives(self.machine.state, self.machine.mode, missing, rig_homed=self.rig.homed)

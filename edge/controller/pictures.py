@@ -4,21 +4,22 @@
 after each measurement, in a thread and off the cycle's path: the result is journalled and published
 without waiting for it.  Then `to_delete` (pure) picks what goes: beyond ``pictures_keep_last``
 (rotation ``count``) or older than ``pictures_max_age_days`` (``age``), and always the oldest beyond
-``pictures_max_mb``.  Below ``pictures_min_free_mb`` free on the file system nothing is written, so a
-nearly full SD card keeps its room for the journal.  Keeping is best effort: a failure is logged
+``pictures_max_mb``.  Below the keeping floor (`edge.controller.disk.keeping_floor_mb`:
+``pictures_min_free_mb``, at least ``[journal] min_free_mb``) free on the file system nothing is
+written, so a nearly full SD card keeps its room for the journal.  Keeping is best effort: a failure is logged
 (``picture_not_kept``) and measuring goes on.
 """
 
 from __future__ import annotations
 
 import asyncio
-import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from edge.controller.config import CycleSection
+from edge.controller.disk import MB, FreeMb, free_mb, keeping_floor_mb
 from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.results import BagResult
@@ -27,7 +28,6 @@ from edge.vision.capture import Capture
 log = get_logger("station")
 
 PICTURES_DIR = "pictures"
-MB = 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -71,13 +71,6 @@ def list_pictures(root: Path) -> list[KeptPicture]:
     return out
 
 
-def free_mb(path: Path) -> float:
-    """Free space on ``path``'s file system (its nearest existing parent), for the station's user."""
-    while not path.exists() and path != path.parent:
-        path = path.parent
-    return shutil.disk_usage(path).free / MB
-
-
 class PictureKeeper:
     """Writes each bag's picture and rotates the directory (`keep` returns at once)."""
 
@@ -86,10 +79,12 @@ class PictureKeeper:
         cycle: CycleSection,
         root: Path,
         *,
-        free_mb: Callable[[Path], float] = free_mb,
+        free_mb: FreeMb = free_mb,
         now: Callable[[], float] = time.time,
+        journal_min_free_mb: float = 0.0,
     ) -> None:
         self.cycle, self.root = cycle, root
+        self.floor_mb = keeping_floor_mb(cycle, journal_min_free_mb)
         self._free_mb, self._now = free_mb, now
         self._tasks: set[asyncio.Task[None]] = set()
         self._short_of_space = False
@@ -124,12 +119,12 @@ class PictureKeeper:
         from edge.vision.snapshot import write_bag_picture
 
         free = self._free_mb(self.root)
-        if free < self.cycle.pictures_min_free_mb:
+        if free < self.floor_mb:
             if not self._short_of_space:
                 log.warning(
                     "pictures_paused",
                     free_mb=round(free, 1),
-                    min_free_mb=self.cycle.pictures_min_free_mb,
+                    min_free_mb=self.floor_mb,
                     why="the file system is nearly full; pictures resume when it has room",
                 )
             self._short_of_space = True
@@ -144,4 +139,4 @@ class PictureKeeper:
         return True
 
 
-__all__ = ["PICTURES_DIR", "KeptPicture", "PictureKeeper", "free_mb", "list_pictures", "to_delete"]
+__all__ = ["MB", "PICTURES_DIR", "KeptPicture", "PictureKeeper", "free_mb", "list_pictures", "to_delete"]

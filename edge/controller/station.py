@@ -37,6 +37,7 @@ from edge.controller.about import StationAbout
 from edge.controller.acting import PackMLRunner, trip_rig
 from edge.controller.control import StationControl
 from edge.controller.cycle import CycleRunner, StationObserver
+from edge.controller.disk import FreeMb, JournalFloor, free_mb
 from edge.controller.journal import Journal
 from edge.controller.loop_lag import LoopLagMonitor
 from edge.controller.maintenance import StationMaintenance
@@ -92,6 +93,7 @@ class Station:
         measurer: MeasureWorker,
         observer: StationObserver | None = None,
         fleet: SparkplugEdgeNode | None = None,
+        free: FreeMb = free_mb,
     ) -> None:
         self.cfg = cfg
         self.clock = clock
@@ -108,9 +110,14 @@ class Station:
         self.sequencer = sq.CycleSequencer(cfg.rig.angles_deg)
         self.publisher = ResultPublisher(journal, fieldbus, clock)
         self.loop_lag = LoopLagMonitor(cfg.cycle.loop_stall_ms)
+        self.disk = JournalFloor(
+            Path(cfg.station.state_dir), cfg.journal.min_free_mb, supervisor.interlock, clock.now, free=free
+        )
         self.packml = PackMLRunner(
             machine=self.machine, sequencer=self.sequencer, supervisor=supervisor, rig=rig, clock=clock
         )
+        self.packml.refuse_reset = self.disk.check  # Clear and Reset wait for room on the disk
+        self._free = free
         src = cfg.safety.plc_heartbeat_fresh
         self._hb_signal = src.signal if isinstance(src, HeartbeatSource | SignalSource) else None
         self.cycle, self.maintenance = self._wire(observer)
@@ -130,7 +137,14 @@ class Station:
     def _wire(self, observer: StationObserver | None) -> tuple[CycleRunner, StationMaintenance]:
         """The cycle runner and the maintenance API, sharing the machine, the rig and the camera."""
         cfg, park_deg = self.cfg, self.cfg.motion.rail.park_deg
-        views = ViewCapture(self.camera, self.rig.rail, cfg.rig, cfg.cycle)
+        views = ViewCapture(
+            self.camera,
+            self.rig.rail,
+            cfg.rig,
+            cfg.cycle,
+            journal_min_free_mb=cfg.journal.min_free_mb,
+            free=self._free,
+        )
         cycle = CycleRunner(
             cycle=cfg.cycle,
             park_deg=park_deg,
@@ -145,6 +159,7 @@ class Station:
             journal=self.journal,
             publisher=self.publisher,
             observer=observer,
+            floor=self.disk,
         )
         about = StationAbout(
             signals=self.signals,
@@ -178,6 +193,7 @@ class Station:
                 why="the station stopped during these bags' cycles; recorded as failed/aborted",
             )
         await self.publisher.load()
+        self.disk.check()  # below the floor: the fault is latched before the first bag
         await self.measurer.start()
         spawn = self._spawn
         spawn(self.supervisor.run(), "supervisor")

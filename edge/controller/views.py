@@ -11,11 +11,13 @@ import asyncio
 import shutil
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from edge.config import RigSection
 from edge.controller import sequencer as sq
 from edge.controller.config import CycleSection
+from edge.controller.disk import MB, FreeMb, free_mb, keeping_floor_mb
 from edge.controller.pictures import PICTURES_DIR, PictureKeeper
 from edge.errors import CaptureError, EdgeError
 from edge.log import get_logger
@@ -66,6 +68,8 @@ class ViewCapture:
         *,
         timed: Timed = _untimed,
         on_bad_frame: Callable[[], None] = lambda: None,
+        journal_min_free_mb: float = 0.0,
+        free: FreeMb = free_mb,
     ) -> None:
         self.camera = camera
         self.rail = rail
@@ -73,6 +77,7 @@ class ViewCapture:
         self.cycle = cycle
         self.timed = timed
         self.on_bad_frame = on_bad_frame
+        self.journal_min_free_mb, self.free = journal_min_free_mb, free
         self.axis_height_m = nominal_axis_height_m(rig)
         self.pictures: PictureKeeper | None = None  # made at the first bag's `retain`
 
@@ -137,42 +142,100 @@ class ViewCapture:
     ) -> None:
         """Keep the newest captures (and the newest rejected ones) under ``state_dir``, as configured,
         and the bag's picture (``result``: the measurement's) in the background (`PictureKeeper`)."""
+        room = Room(keeping_floor_mb(self.cycle, self.journal_min_free_mb), self.free)
         previews = self.cycle.depth_previews
-        await keep_capture(capture, state_dir / "captures", self.cycle.keep_captures, previews=previews)
+        await keep_capture(
+            capture, state_dir / "captures", self.cycle.keep_captures, previews=previews, room=room
+        )
         if not measured_ok:
-            await keep_capture(
-                capture, state_dir / "captures-rejected", self.cycle.keep_rejected_captures, previews=previews
-            )
+            keep = self.cycle.keep_rejected_captures
+            await keep_capture(capture, state_dir / "captures-rejected", keep, previews=previews, room=room)
         if result is not None and capture.path is not None:
             if self.pictures is None or self.pictures.root != state_dir / PICTURES_DIR:
-                self.pictures = PictureKeeper(self.cycle, state_dir / PICTURES_DIR)
+                self.pictures = PictureKeeper(
+                    self.cycle,
+                    state_dir / PICTURES_DIR,
+                    free_mb=self.free,
+                    journal_min_free_mb=self.journal_min_free_mb,
+                )
             self.pictures.keep(
                 capture, result, capture.path.name, f"{capture.path.name}  {capture.capture_id}"
             )
 
 
-async def keep_capture(capture: Capture, root: Path, keep: int, *, previews: bool = False) -> None:
+@dataclass(frozen=True)
+class Room:
+    """The free space a kept capture must leave (`edge.controller.disk.keeping_floor_mb`), and how
+    free space is measured."""
+
+    floor_mb: float = 0.0
+    free: FreeMb = free_mb
+
+    def refusal(self, directory: Path, need_mb: float) -> str | None:
+        """Why writing ``need_mb`` under ``directory`` would cross the floor, or None."""
+        free = self.free(directory)
+        if free - need_mb >= self.floor_mb:
+            return None
+        return (
+            f"the file system is nearly full: {free:.1f} MB free, a capture needs up to {need_mb:.1f} MB "
+            f"and keeping stops {self.floor_mb:g} MB above empty"
+        )
+
+
+def capture_size_mb(capture: Capture, previews: bool) -> float:
+    """An upper bound of what the capture takes on disk: its 16-bit depth images uncompressed, and
+    the colour images and 8-bit RGB previews."""
+    total = 4096  # the manifest
+    for fr in capture.frames:
+        pixels = int(fr.depth_m.size)
+        total += pixels * 2 + (pixels * 3 if previews else 0)
+        if fr.color is not None:
+            total += int(fr.color.size)
+    return total / MB
+
+
+async def keep_capture(
+    capture: Capture, root: Path, keep: int, *, previews: bool = False, room: Room | None = None
+) -> None:
     """Write ``capture`` under ``root`` and delete all but the newest ``keep`` there (in a thread:
     the PNGs, the listing and the deletes are disk work the event loop must not wait for); with
-    ``previews``, each depth PNG gets its false-colour companion."""
+    ``previews``, each depth PNG gets its false-colour companion.  Best effort: not written (logged
+    ``capture_not_kept`` with the path and the reason) when it would leave less than ``room``'s
+    floor free or the write fails; a capture written part-way is removed."""
     if keep <= 0:
         return
     assert capture.path is not None
+    directory = root / capture.path.name
     try:
-        await asyncio.to_thread(_write_and_prune, capture, root / capture.path.name, keep, previews)
+        why = await asyncio.to_thread(_write_and_prune, capture, directory, keep, previews, room or Room())
     except (OSError, EdgeError) as exc:  # a full disk must not cost the result
-        log.warning("capture_not_kept", directory=str(root), error=str(exc))
+        why = str(exc)
+        await asyncio.to_thread(shutil.rmtree, directory, True)
+    if why is not None:
+        log.warning("capture_not_kept", path=str(directory), reason=why)
 
 
-def _write_and_prune(capture: Capture, directory: Path, keep: int, previews: bool = False) -> None:
+def _write_and_prune(capture: Capture, directory: Path, keep: int, previews: bool, room: Room) -> str | None:
     from edge.vision.snapshot import write_depth_preview
 
+    why = room.refusal(directory.parent, capture_size_mb(capture, previews))
+    if why is not None:
+        return why
     write_capture(directory, capture)
     if previews:
         for fr in capture.frames:
             write_depth_preview(directory / (fr.name or frame_name(fr.angle_deg)), fr.depth_m)
     for p in sorted(p for p in directory.parent.iterdir() if p.is_dir())[:-keep]:
         shutil.rmtree(p, ignore_errors=True)
+    return None
 
 
-__all__ = ["ViewCapture", "camera_pose", "frame_name", "keep_capture", "nominal_axis_height_m"]
+__all__ = [
+    "Room",
+    "ViewCapture",
+    "camera_pose",
+    "capture_size_mb",
+    "frame_name",
+    "keep_capture",
+    "nominal_axis_height_m",
+]

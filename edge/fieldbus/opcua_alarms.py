@@ -72,7 +72,8 @@ class AlarmBook:
         try:
             new = FaultCode(code)
         except ValueError:
-            raise ValueError(f"fault code {code} is not a FaultCode (known: 0, 101..207)") from None
+            known = ", ".join(str(int(c)) for c in FaultCode)
+            raise ValueError(f"fault code {code} is not a FaultCode (known: {known})") from None
         if new is self.latched:
             return []
         changed: list[FaultCode] = []

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+from edge.faults import FaultCode
 from edge.fieldbus.base import DIMENSION_MAX_MM, FieldbusValueError, Result, StationStatus
 from edge.packml import Command, State
 from edge.results import DIMENSIONS, Evidence, ReasonCode
@@ -59,6 +60,7 @@ class StatusBit:
 _STATE_LIST = ", ".join(f"{s.value} {s.name.title()}" for s in State)
 _COMMAND_LIST = ", ".join(f"{c.value} {c.name.title()}" for c in Command)
 _REASON_LIST = ", ".join(f"{r.value} {r.slug}" for r in ReasonCode)
+_FAULT_LIST = ", ".join(f"{int(c)} {c.name.lower()}" for c in FaultCode)
 _EVIDENCE_LIST = ", ".join(f"{e.value} {e.slug}" for e in Evidence)
 _SIGMA_TEXT = "1-sigma uncertainty in 0.1 mm steps, 0 when not known"
 
@@ -70,7 +72,7 @@ REGISTERS: tuple[Register, ...] = (
         "status_bits", "holding", 3, "uint16", 1, "", "r",
         "bit0 ready, bit1 busy, bit2 result valid, bit3 fault, bit4 interlocks healthy, bit5 rig homed",
     ),
-    Register("fault_code", "holding", 4, "uint16", 1, "", "r", "0 = no fault"),
+    Register("fault_code", "holding", 4, "uint16", 1, "", "r", f"Latched fault: {_FAULT_LIST}"),
     Register("sequence", "holding", 5, "uint16", 1, "", "r", "Result shown, 1..65535 (0 = none yet)"),
     Register("result_status", "holding", 6, "uint16", 1, "", "r", "0 none, 1 OK, 2 rejected, 3 failed"),
     Register("reason_code", "holding", 7, "uint16", 1, "", "r", f"Why not OK: {_REASON_LIST}"),

@@ -60,8 +60,10 @@ def test_one_fault_replacing_another_clears_the_first() -> None:
 
 
 def test_an_unknown_fault_code_is_refused_by_name() -> None:
-    with pytest.raises(ValueError, match=r"fault code 150 is not a FaultCode \(known: 0, 101..207\)"):
+    known = "0, 101, 102, 103, 104, 105, 106, 201, 202, 203, 204, 205, 206, 207, 301"
+    with pytest.raises(ValueError) as err:
         AlarmBook().fault(150, "")
+    assert str(err.value) == f"fault code 150 is not a FaultCode (known: {known})"
 
 
 def test_severities() -> None:
