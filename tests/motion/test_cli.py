@@ -48,6 +48,7 @@ def test_safety_codes_lists_every_code() -> None:
     result = runner.invoke(app, ["safety", "codes"])
     assert result.exit_code == 0
     assert " 102  GUARD_OPEN             the guard is open" in result.stdout.splitlines()
-    full = " 301  STATE_DIR_FULL         the state directory's disk is below [journal] min_free_mb: no bag is taken"
+    text = "the state directory's disk is below [journal] min_free_mb: no bag is taken"
+    full = f" 301  STATE_DIR_FULL         {text}"
     assert full in result.stdout.splitlines()
     assert len(result.stdout.splitlines()) == 14
