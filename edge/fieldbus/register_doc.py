@@ -97,7 +97,7 @@ def code_tables() -> str:
                ((int(r), f"`{r.slug}`: {r.text}") for r in ReasonCode)),
         _table("Evidence", "`length_evidence`, `width_evidence`, `height_evidence`", ("Value", "Evidence"),
                ((int(e), f"`{e.slug}`") for e in Evidence)),
-        _table("Fault codes", "`fault_code` (1xx: a permissive dropped; 2xx: the axis failed)",
+        _table("Fault codes", "`fault_code` (1xx: a permissive dropped; 2xx: the axis; 3xx: the station)",
                ("Value", "Fault"), ((int(f), f"`{f.name.lower()}`: {f.text}") for f in FaultCode)),
         _table("Result flags", "`result_flags`", ("Bit", "Meaning"),
                ((b, f"`{n}`: {t}") for b, n, t in RESULT_FLAGS)),

@@ -134,7 +134,7 @@ REGISTERS: tuple[Register, ...] = (
     Register("packml_state", "holding", 1, "uint16", 1, "", "r", f"PackTags StateCurrent: {_STATE_LIST}"),
     Register("unit_mode", "holding", 2, "uint16", 1, "", "r", "1 Production, 2 Maintenance, 3 Manual"),
     Register("status_bits", "holding", 3, "uint16", 1, "", "r", _BITS_TEXT),
-    Register("fault_code", "holding", 4, "uint16", 1, "", "r", "0 = no fault"),
+    Register("fault_code", "holding", 4, "uint16", 1, "", "r", "Latched fault, 0 = none (fault codes below)"),
     Register("sequence", "holding", 5, "uint16", 1, "", "r", "Result shown, 1..65535 (0 = none yet)"),
     Register("result_status", "holding", 6, "uint16", 1, "", "r", "0 none, 1 OK, 2 rejected, 3 failed"),
     Register("reason_code", "holding", 7, "uint16", 1, "", "r", f"Why not OK: {_REASON_LIST}"),
