@@ -3,6 +3,7 @@ the PLC, the results wait in the journal, and the link's state shows in `edge st
 
 from __future__ import annotations
 
+import asyncio
 from pathlib import Path
 from typing import Any
 
@@ -41,8 +42,15 @@ async def test_no_broker_no_stall_the_results_wait_in_the_journal(tmp_path: Path
         async with Client(url, timeout=5) as c:
             ns = await c.get_namespace_index(MODEL_URI)
             fleet = c.get_node(ua.NodeId("Fleet", ns))
+            backlog = await fleet.get_child([f"{ns}:Backlog"])
+            # The nodes follow the station's status refresh (`status_period_s`), which a loaded machine
+            # may run a little after the last bag: the backlog is read until it settles.
+            for _ in range(50):
+                seen["ua_backlog"] = await backlog.read_value()
+                if seen["ua_backlog"] == 2:
+                    break
+                await asyncio.sleep(0.1)
             seen["ua_state"] = await (await fleet.get_child([f"{ns}:SparkplugState"])).read_value()
-            seen["ua_backlog"] = await (await fleet.get_child([f"{ns}:Backlog"])).read_value()
 
     summary = await sim.run(on_done=read)
     # The PLC got both results, acknowledged, as with no MQTT at all.
