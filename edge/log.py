@@ -12,7 +12,8 @@ from __future__ import annotations
 import logging
 import os
 import sys
-from collections.abc import MutableMapping
+import time
+from collections.abc import Callable, MutableMapping
 from typing import Any, Literal, TextIO
 
 import structlog
@@ -162,3 +163,42 @@ def get_logger(name: str) -> structlog.stdlib.BoundLogger:
     """A logger bound to a component name."""
     logger: structlog.stdlib.BoundLogger = structlog.get_logger(component=name)
     return logger
+
+
+class RepeatLimiter:
+    """Rate-limits a log line that can repeat in a loop (a poll that keeps failing, a reconnect).
+
+    The first occurrence of an event (per ``key``) is logged at once; later ones at most once every
+    ``every_s``, carrying ``repeated=k``: how many were held back since the last line.  `clear`
+    after a recovery, so the next failure is logged at once again."""
+
+    def __init__(self, every_s: float = 10.0, now: Callable[[], float] = time.monotonic) -> None:
+        if not every_s > 0:
+            raise ValueError(f"every_s must be > 0, got {every_s!r}")
+        self.every_s = every_s
+        self._now = now
+        self._seen: dict[tuple[str, str], list[float]] = {}  # (event, key) -> [last logged, held back]
+
+    def log(self, logger: Any, level: str, event: str, *, key: str = "", **fields: Any) -> bool:
+        """Log ``event`` at ``level`` on ``logger`` unless it was logged less than ``every_s`` ago;
+        returns whether it was written."""
+        now = self._now()
+        seen = self._seen.get((event, key))
+        if seen is not None and now - seen[0] < self.every_s:
+            seen[1] += 1
+            return False
+        if seen is not None and seen[1]:
+            fields["repeated"] = int(seen[1])
+        self._seen[(event, key)] = [now, 0]
+        getattr(logger, level)(event, **fields)
+        return True
+
+    def held_back(self, event: str, key: str = "") -> int:
+        """Occurrences of ``event`` not logged since its last line."""
+        seen = self._seen.get((event, key))
+        return int(seen[1]) if seen is not None else 0
+
+    def clear(self, event: str, key: str = "") -> int:
+        """Forget ``event`` (it recovered); returns how many occurrences were still held back."""
+        seen = self._seen.pop((event, key), None)
+        return int(seen[1]) if seen is not None else 0

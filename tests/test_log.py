@@ -101,3 +101,37 @@ def test_sd_priorities_follow_syslog() -> None:
         2, 3, 4, 6, 7, 4,
     ]  # fmt: skip
     assert sd_priority("notice-me") == 6
+
+
+def test_repeat_limiter_logs_the_first_then_once_per_period_with_the_count() -> None:
+    from structlog.testing import capture_logs
+
+    from edge.log import RepeatLimiter
+
+    now = [100.0]
+    limiter = RepeatLimiter(every_s=10.0, now=lambda: now[0])
+    log = get_logger("test")
+    with capture_logs() as logs:
+        for _ in range(500):  # a loop failing at full speed for 5 s
+            limiter.log(log, "warning", "poll_failed", error="refused")
+            now[0] += 0.01
+        assert limiter.held_back("poll_failed") == 499
+        now[0] = 110.0
+        assert limiter.log(log, "warning", "poll_failed", error="refused")
+        assert limiter.log(log, "warning", "poll_failed", key="other peer", error="refused")
+        assert limiter.clear("poll_failed") == 0
+        assert limiter.log(log, "warning", "poll_failed", error="back again")
+    assert [(e["event"], e.get("repeated"), e["error"]) for e in logs] == [
+        ("poll_failed", None, "refused"),
+        ("poll_failed", 499, "refused"),
+        ("poll_failed", None, "refused"),
+        ("poll_failed", None, "back again"),
+    ]
+    assert logs[1]["log_level"] == "warning"
+
+
+def test_repeat_limiter_refuses_a_period_that_is_not_positive() -> None:
+    from edge.log import RepeatLimiter
+
+    with pytest.raises(ValueError, match="every_s must be > 0, got 0"):
+        RepeatLimiter(every_s=0)

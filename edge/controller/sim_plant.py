@@ -142,18 +142,22 @@ class LinePlc(SimulatedPlc):
     async def _run(self) -> None:
         while not self._closing:
             if self.online:
+                failed: str | None = None
                 with hold_time(self.clock):
                     try:
                         await self.poll_once()
                         rr = await self._client.read_holding_registers(0, count=4)
-                    except Exception as exc:  # pymodbus raises its own types for a dropped link
-                        log.warning("sim_plc_poll_failed", error=f"{type(exc).__name__}: {exc}")
-                    else:
                         if not rr.isError():
                             self.state = State(rr.registers[BY_NAME["packml_state"].address])
                             self.unit_mode = UnitMode(rr.registers[BY_NAME["unit_mode"].address])
                             self.status_bits = rr.registers[BY_NAME["status_bits"].address]
-                    await self._operate()
+                        await self._operate()
+                    except Exception as exc:  # pymodbus raises its own types for a dropped link
+                        failed = f"{type(exc).__name__}: {exc}"
+                if failed is not None:
+                    # Dropped (idle timeout, restart): reconnect with back-off, not a full-speed loop.
+                    await self.reconnect(failed)
+                    continue
             await self._sleep(self.poll_interval_s)
 
     def bit(self, bit: int) -> bool:

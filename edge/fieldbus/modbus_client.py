@@ -28,7 +28,7 @@ from edge.fieldbus.registers import (
     TRIGGER_COMMAND,
     value_from_words,
 )
-from edge.log import get_logger
+from edge.log import RepeatLimiter, get_logger
 
 log = get_logger("fieldbus.modbus_client")
 
@@ -124,6 +124,7 @@ class ModbusClient:
         self.link = PlcLink(cfg, source="modbus-client")
         self.connected = False
         self.attempts = 0
+        self._repeats = RepeatLimiter(every_s=10.0)
         self._task: asyncio.Task[None] | None = None
         self._heartbeat_task: asyncio.Task[None] | None = None
         self._last_ack: int | None = None
@@ -210,7 +211,8 @@ class ModbusClient:
         if conveyor in (0, 1):
             self.link.peer_signal("conveyor_running", conveyor)
         else:  # not refreshed: the value goes stale and the conveyor permissive drops
-            log.warning("plc_conveyor_running_invalid", value=conveyor)
+            # Every poll would say it again: the first, then once per 10 s with the count.
+            self._repeats.log(log, "warning", "plc_conveyor_running_invalid", value=conveyor)
 
     async def _poll_forever(self, conn: PlcConnection) -> None:
         while True:

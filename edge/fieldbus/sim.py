@@ -33,10 +33,14 @@ from edge.fieldbus.registers import (
     value_from_words,
     words_from_32,
 )
-from edge.log import get_logger
+from edge.log import RepeatLimiter, get_logger
 from edge.packml import Command
 
 log = get_logger("fieldbus.sim")
+
+#: The simulated PLC's reconnect delays: the first, and the longest it doubles up to (seconds).
+RECONNECT_INITIAL_S = 0.5
+RECONNECT_MAX_S = 5.0
 
 
 class MemoryFieldbus:
@@ -131,19 +135,58 @@ class SimulatedPlc:
         self.heartbeat = 0
         self._client: Any = None
         self._task: asyncio.Task[None] | None = None
+        self._backoff_s = RECONNECT_INITIAL_S
+        self.reconnects = 0  # links re-established after a drop
+        self.repeats = RepeatLimiter(every_s=10.0)
 
     def __repr__(self) -> str:
         return f"<SimulatedPlc {self.host}:{self.port} received={len(self.received)}>"
 
-    async def start(self) -> None:
+    def _new_client(self) -> Any:
         from pymodbus.client import AsyncModbusTcpClient
 
-        self._client = AsyncModbusTcpClient(
-            self.host, port=self.port, timeout=2, retries=0, reconnect_delay=0
-        )
+        return AsyncModbusTcpClient(self.host, port=self.port, timeout=2, retries=0, reconnect_delay=0)
+
+    async def start(self) -> None:
+        self._client = self._new_client()
         if not await self._client.connect():
             raise FieldbusError(f"simulated PLC cannot reach the edge at {self.host}:{self.port}")
         self._task = asyncio.create_task(self._run(), name="simulated PLC")
+
+    async def scan(self) -> bool:
+        """One PLC scan (`poll_once`); a failed one (the server dropped us, or is gone) closes the
+        link and reconnects after a back-off that doubles up to `RECONNECT_MAX_S`; the failure and
+        the reconnect are each logged at once, then at most every 10 s.  Returns whether the scan
+        went through."""
+        try:
+            await self.poll_once()
+        except Exception as exc:  # pymodbus raises its own types for a dropped link
+            await self.reconnect(f"{type(exc).__name__}: {exc}")
+            return False
+        return True
+
+    async def reconnect(self, error: str) -> bool:
+        """Close the link, wait the back-off, and connect again; returns whether it is back."""
+        self.repeats.log(log, "warning", "sim_plc_poll_failed", error=error, retry_in_s=self._backoff_s)
+        if self._client is not None:
+            self._client.close()
+        await self._sleep(self._backoff_s)
+        self._client = self._new_client()
+        try:
+            ok = bool(await self._client.connect())
+        except Exception:  # as above: pymodbus's own types
+            ok = False
+        if not ok:
+            self._backoff_s = min(self._backoff_s * 2, RECONNECT_MAX_S)
+            return False
+        # Not cleared: a link dropped again and again (an idle timeout) stays one line per 10 s.
+        failed = self.repeats.held_back("sim_plc_poll_failed")
+        self._backoff_s = RECONNECT_INITIAL_S
+        self.reconnects += 1
+        self.repeats.log(
+            log, "info", "sim_plc_reconnected", host=self.host, port=self.port, failures_not_logged=failed
+        )
+        return True
 
     async def aclose(self) -> None:
         if self._task is not None:
@@ -215,5 +258,5 @@ class SimulatedPlc:
 
     async def _run(self) -> None:
         while True:
-            await self.poll_once()
-            await self._sleep(self.poll_interval_s)
+            if await self.scan():
+                await self._sleep(self.poll_interval_s)
