@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationInfo, field_validator, model_validator
 
 from edge.config_base import Section, unit
 from edge.gpio.config import GpioSection
@@ -82,7 +82,18 @@ class ModbusSection(Section):
         default_factory=lambda: ["127.0.0.1/32", "::1/128"],
         description="Client networks allowed to connect (CIDR); anything else is dropped at accept",
     )
-    max_connections: int = Field(4, ge=1, le=64, description="Concurrent client connections")
+    write_clients: list[str] | None = Field(
+        None,
+        description="The PLC's address(es) (CIDR), the only clients that may write; the others only read. "
+        "Unset: the single-host entries (/32, /128) of allow_clients",
+    )
+    max_connections: int = Field(
+        4,
+        ge=1,
+        le=64,
+        description="Concurrent client connections; when full, a newcomer evicts the idlest, and one "
+        "slot stays for write_clients",
+    )
     unit_id: int = Field(
         1, ge=1, le=255, description="The unit ID the server answers (1..247 or 255); others: exception 0B"
     )
@@ -113,15 +124,42 @@ class ModbusSection(Section):
         """Whether the server answers a request addressed to ``unit_id``."""
         return unit_id == self.unit_id or (unit_id == 255 and self.answer_unit_255)
 
-    @field_validator("allow_clients")
+    @field_validator("allow_clients", "write_clients")
     @classmethod
-    def _networks(cls, v: list[str]) -> list[str]:
+    def _networks(cls, v: list[str], info: ValidationInfo) -> list[str]:
         for net in v:
             try:
                 ipaddress.ip_network(net, strict=False)
             except ValueError:
-                raise ValueError(f"allow_clients entry {net!r} is not an address or CIDR network") from None
+                raise ValueError(
+                    f"{info.field_name} entry {net!r} is not an address or CIDR network"
+                ) from None
         return v
+
+    def writers(self) -> list[str]:
+        """The clients that may write: `write_clients`, else the single hosts in `allow_clients`
+        (in server mode the PLC is a client, and a /32 or /128 entry names one machine: it)."""
+        if self.write_clients is not None:
+            return list(self.write_clients)
+        nets = [ipaddress.ip_network(n, strict=False) for n in self.allow_clients]
+        return [str(n) for n in nets if n.num_addresses == 1]
+
+    @model_validator(mode="after")
+    def _writers_are_allowed(self) -> ModbusSection:
+        if self.mode == "server" and self.write_clients is None and not self.writers():
+            raise ValueError(
+                "allow_clients names only networks, so the PLC's address is not known: set "
+                'write_clients to the PLC\'s address (e.g. ["10.20.0.15/32"]); other clients only read'
+            )
+        allowed = [ipaddress.ip_network(n, strict=False) for n in self.allow_clients]
+        for entry in self.write_clients or []:
+            net = ipaddress.ip_network(entry, strict=False)
+            if not any(net.version == a.version and net.subnet_of(a) for a in allowed):  # type: ignore[arg-type]
+                raise ValueError(
+                    f"write_clients entry {entry!r} is not within allow_clients "
+                    f"({', '.join(self.allow_clients) or 'empty'}): that client could never connect"
+                )
+        return self
 
 
 _SCRYPT_RE = re.compile(r"^scrypt\$\d+\$\d+\$\d+\$[A-Za-z0-9+/=]+\$[A-Za-z0-9+/=]+$")

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ipaddress
+import time
 from collections.abc import Awaitable, Callable
 
 from edge.clock import ClockSync, system_clock_sync
@@ -42,8 +42,9 @@ from edge.fieldbus.modbus_pdu import (
     parse_mbap,
     refuse_unit,
 )
-from edge.fieldbus.registers import BY_NAME, TRIGGER_COMMAND, value_from_words
-from edge.log import get_logger
+from edge.fieldbus.modbus_slots import WRITE_FUNCTIONS, Refuse, Slot, make_room, networks, peer_in
+from edge.fieldbus.registers import BY_NAME, TRIGGER_COMMAND, ExceptionCode, value_from_words
+from edge.log import RepeatLimiter, get_logger
 from edge.packml import Command, CommandRefusal
 
 log = get_logger("fieldbus.modbus_server")
@@ -181,10 +182,14 @@ class ModbusServer:
         self.cfg = cfg
         self._sleep = sleep
         self.link = PlcLink(cfg, source="modbus", clock_sync=clock_sync)
-        self._networks = [ipaddress.ip_network(n, strict=False) for n in cfg.allow_clients]
+        self._networks = networks(cfg.allow_clients)
+        self._write_networks = networks(cfg.writers())
         self._server: asyncio.Server | None = None
         self._connections: set[asyncio.Task[None]] = set()
         self._writers: dict[asyncio.Task[None], asyncio.StreamWriter] = {}
+        self._slots: dict[asyncio.Task[None], Slot] = {}
+        self._now = time.monotonic
+        self._repeats = RepeatLimiter(every_s=10.0)  # refusals a misbehaving peer can repeat in a loop
         self._closing = False
         self._heartbeat_task: asyncio.Task[None] | None = None
         self.port: int = cfg.port
@@ -254,57 +259,89 @@ class ModbusServer:
 
     def allows(self, host: str) -> bool:
         """Whether a peer address is in `allow_clients`."""
-        try:
-            ip = ipaddress.ip_address(host.split("%")[0])
-        except ValueError:  # no usable peer address: nothing to match the allow-list against
+        return peer_in(host, self._networks)
+
+    def may_write(self, host: str) -> bool:
+        """Whether a peer address is in `write_clients` (the PLC): others may only read."""
+        return peer_in(host, self._write_networks)
+
+    def _refuse(self, writer: asyncio.StreamWriter, host: str, why: str) -> None:
+        self._repeats.log(log, "warning", "modbus_client_refused", key=host, peer=host, why=why)
+        writer.close()
+
+    def _admit(self, task: asyncio.Task[None], writer: asyncio.StreamWriter, host: str) -> bool:
+        """Take a slot for the newcomer, evicting an idle connection if the slots are full."""
+        now = self._now()
+        slot = Slot(host, self.may_write(host), now)
+        decision = make_room(
+            list(self._slots.values()),
+            can_write=slot.can_write,
+            max_connections=self.cfg.max_connections,
+            now_s=now,
+        )
+        if isinstance(decision, Refuse):
+            self._refuse(writer, host, decision.why)
             return False
-        if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
-            ip = ip.ipv4_mapped
-        return any(ip in net for net in self._networks)
+        if decision.evict is not None:
+            victim = next(t for t, s in self._slots.items() if s is decision.evict)
+            log.warning("modbus_client_evicted", peer=decision.evict.peer, why=decision.why, for_peer=host)
+            self._writers[victim].transport.abort()
+            self._forget(victim)
+        self._connections.add(task)
+        self._writers[task] = writer
+        self._slots[task] = slot
+        return True
+
+    def _forget(self, task: asyncio.Task[None]) -> None:
+        self._connections.discard(task)
+        self._writers.pop(task, None)
+        self._slots.pop(task, None)
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         peer = writer.get_extra_info("peername")
         host = str(peer[0]) if peer else "?"
         if not self.allows(host):
-            log.warning("modbus_client_refused", peer=host, why="not in allow_clients")
-            writer.close()
-            return
-        if len(self._connections) >= self.cfg.max_connections:
-            log.warning("modbus_client_refused", peer=host, why=f"max_connections {self.cfg.max_connections}")
-            writer.close()
+            self._refuse(writer, host, "not in allow_clients")
             return
         task = asyncio.current_task()
         assert task is not None
-        self._connections.add(task)
-        self._writers[task] = writer
-        log.info("modbus_client_connected", peer=host, connections=len(self._connections))
+        if not self._admit(task, writer, host):
+            return
+        log.info(
+            "modbus_client_connected",
+            peer=host,
+            writes=self._slots[task].can_write,
+            connections=len(self._connections),
+        )
         why = "closed by peer"
         try:
-            why = await self._session(reader, writer)
+            why = await self._session(reader, writer, self._slots[task])
         except asyncio.CancelledError:
             # Only aclose() cancels handlers; asyncio's stream callback would log a re-raised cancel.
             why = "server closing"
         except (ConnectionError, OSError) as exc:
             why = f"connection error: {exc}"
         finally:
-            self._connections.discard(task)
-            self._writers.pop(task, None)
+            self._forget(task)
             writer.close()
             with contextlib.suppress(Exception, asyncio.CancelledError):
                 await writer.wait_closed()
             log.info("modbus_client_disconnected", peer=host, why=why, connections=len(self._connections))
 
-    async def _session(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> str:
+    async def _session(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, slot: Slot) -> str:
         idle = self.cfg.idle_timeout_s
         while not self._closing:
             try:
                 header = await asyncio.wait_for(reader.readexactly(MBAP_HEADER_LEN), idle)
                 mbap = parse_mbap(header)
                 pdu = await asyncio.wait_for(reader.readexactly(mbap.pdu_len), idle)
-                if self.cfg.answers_unit(mbap.unit_id):
-                    response, writes, refused = handle_pdu(pdu, self.image)
-                else:
+                slot.last_frame_s = self._now()
+                if not self.cfg.answers_unit(mbap.unit_id):
                     response, writes, refused = refuse_unit(pdu, mbap.unit_id)
+                elif pdu and pdu[0] in WRITE_FUNCTIONS and not slot.can_write:
+                    response, writes, refused = self._refuse_write(pdu, slot.peer)
+                else:
+                    response, writes, refused = handle_pdu(pdu, self.image)
             except TimeoutError:
                 return f"idle for {idle} s"
             except asyncio.IncompleteReadError as exc:
@@ -325,3 +362,9 @@ class ModbusServer:
             writer.write(frame(mbap, response))
             await writer.drain()
         return "server closing"
+
+    def _refuse_write(self, pdu: bytes, host: str) -> tuple[bytes, list[Write], str]:
+        """A write from a client outside ``write_clients``: exception 01, nothing written."""
+        why = f"{host} is not in write_clients: it may read, not write"
+        self._repeats.log(log, "warning", "modbus_write_refused", key=host, peer=host, function=pdu[0])
+        return bytes([pdu[0] | 0x80, ExceptionCode.ILLEGAL_FUNCTION]), [], why

@@ -241,7 +241,7 @@ async def test_valid_raw_frame_gets_echoed_transaction_id(
 
 async def test_allow_list_refuses_other_addresses() -> None:
     events: list[FieldbusEvent] = []
-    server = await _server(events, allow_clients=["10.0.0.0/8"])
+    server = await _server(events, allow_clients=["10.0.0.0/8"], write_clients=["10.0.0.1/32"])
     try:
         assert (
             await _raw_exchange(server.port, struct.pack(">HHHB", 1, 0, 6, 1) + bytes([3, 0, 0, 0, 1])) == b""
@@ -250,15 +250,21 @@ async def test_allow_list_refuses_other_addresses() -> None:
         await server.aclose()
 
 
-async def test_connection_limit_refuses_the_extra_client_only() -> None:
+async def test_connection_limit_evicts_the_idlest_client_for_a_newcomer() -> None:
     events: list[FieldbusEvent] = []
     server = await _server(events, max_connections=2)
     a, b = await _client(server.port), await _client(server.port)
     try:
-        request = struct.pack(">HHHB", 1, 0, 6, 1) + bytes([3, 0, 0, 0, 1])
-        assert await _raw_exchange(server.port, request) == b""
         assert not (await a.read_holding_registers(0, count=1)).isError()
+        await asyncio.sleep(0.05)
+        assert not (await b.read_holding_registers(0, count=1)).isError()  # a is now the idlest
+        request = struct.pack(">HHHB", 1, 0, 6, 1) + bytes([3, 0, 0, 0, 1])
+        reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+        writer.write(request)
+        assert len(await asyncio.wait_for(reader.readexactly(11), 5)) == 11  # answered, not refused
+        writer.close()
         assert not (await b.read_holding_registers(0, count=1)).isError()
+        assert server.connection_count <= 2
     finally:
         a.close()
         b.close()
