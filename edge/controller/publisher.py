@@ -6,6 +6,11 @@ restart, the unacknowledged ones from before).  The publisher only carries out w
 puts the shown result on the fieldbus (a result is final in the journal before it is shown) and
 records the acknowledgement in the journal.  `to_result` and `bus_status` turn a journal record and
 the station's parts into what the buses carry.
+
+An ack is durable before "result valid" drops: the fieldbus holds the bit after the PLC's ack
+(`DurableAcks.hold_acks`) until the journal has committed it (`ack_durable`).  So a result is shown
+until acked and never after; one whose ack had not reached the journal when the station died is
+shown again after the restart under the same sequence, which the PLC takes as a repeat.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from edge.controller.errors import StationError
 from edge.controller.journal import Journal, Record
 from edge.errors import EdgeError
 from edge.faults import FaultCode
-from edge.fieldbus.base import SEQUENCE_MAX, Fieldbus, Result, StationStatus
+from edge.fieldbus.base import SEQUENCE_MAX, DurableAcks, Fieldbus, Result, StationStatus
 from edge.fieldbus.handshake import Ack, Handshake, Ignored, Publish
 from edge.log import get_logger
 from edge.motion.rig import Rig
@@ -46,6 +51,8 @@ class ResultPublisher:
         self._wake = asyncio.Event()
         self._acked_waiters: dict[int, asyncio.Future[None]] = {}
         self.republished = 0
+        if isinstance(fieldbus, DurableAcks):
+            fieldbus.hold_acks()  # result valid drops only once `_journal_ack` has committed the ack
 
     def __repr__(self) -> str:
         shown = self.shown
@@ -127,6 +134,11 @@ class ResultPublisher:
         del self._records[on_bus.sequence]
         self._on_bus = None
         log.info("result_acknowledged", sequence=rec.sequence)
+        if isinstance(self._fieldbus, DurableAcks):
+            try:
+                await self._fieldbus.ack_durable(on_bus.sequence)  # committed: now valid may drop
+            except EdgeError as exc:
+                log.error("ack_durable_not_shown", sequence=rec.sequence, error=str(exc))
         fut = self._acked_waiters.pop(rec.sequence, None)
         if fut is not None and not fut.done():
             fut.set_result(None)

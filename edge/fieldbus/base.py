@@ -317,6 +317,22 @@ class FieldbusEndpoint(Protocol):
     async def aclose(self) -> None: ...
 
 
+async def _done() -> None:
+    return None
+
+
+@runtime_checkable
+class DurableAcks(Protocol):
+    """A fieldbus (or endpoint) that can keep "result valid" set after the PLC's ack until the
+    controller has journalled it (issue 18: an ack written just before a crash was lost)."""
+
+    def hold_acks(self) -> None:
+        """From now on, an ack leaves the result shown until `ack_durable` names its sequence."""
+
+    async def ack_durable(self, sequence: int) -> None:
+        """The ack of wire ``sequence`` is journalled: clear result valid, or show the next."""
+
+
 class FieldbusHub:
     """The `Fieldbus` the controller holds: fans results and status out, merges events in."""
 
@@ -374,6 +390,17 @@ class FieldbusHub:
 
     async def set_status(self, status: StationStatus) -> None:
         await self._each("show_status", lambda ep: ep.show_status(status))
+
+    def hold_acks(self) -> None:
+        """Every endpoint that can (Modbus server and client) holds result valid until `ack_durable`."""
+        for ep in self._endpoints:
+            if isinstance(ep, DurableAcks):
+                ep.hold_acks()
+
+    async def ack_durable(self, sequence: int) -> None:
+        await self._each(
+            "ack_durable", lambda ep: ep.ack_durable(sequence) if isinstance(ep, DurableAcks) else _done()
+        )
 
     async def _each(self, call: str, send: Callable[[FieldbusEndpoint], Awaitable[None]]) -> None:
         """``send`` to every started endpoint (``call`` names it in the log); raise the first refusal."""

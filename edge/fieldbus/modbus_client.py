@@ -144,6 +144,12 @@ class ModbusClient:
     async def show_status(self, status: StationStatus) -> None:
         self.link.set_status(status)
 
+    def hold_acks(self) -> None:
+        self.link.hold_acks = True
+
+    async def ack_durable(self, sequence: int) -> None:
+        self.link.ack_durable(sequence)
+
     async def aclose(self) -> None:
         for task in (self._task, self._heartbeat_task):
             if task is not None:

@@ -67,6 +67,10 @@ class PlcLink:
         self._controller_outcome: CommandOutcome | None = None
         self._sink: EventSink | None = None
         self._last_peer_heartbeat: int | None = None
+        #: Hold "result valid" after an ack until the controller says the ack is journalled
+        #: (`ack_durable`); set by `FieldbusHub.hold_acks` when a controller journals acks.
+        self.hold_acks = False
+        self._held: tuple[int, Action] | None = None  # (acknowledged wire sequence, what the ack does)
         self.refresh_clock()
 
     def attach(self, sink: EventSink) -> None:
@@ -89,7 +93,8 @@ class PlcLink:
         self._show_status()
 
     def _show_status(self) -> None:
-        self.image.show_status(self.status, self.handshake.result_valid, self.clock_synced)
+        valid = self.handshake.result_valid or self._held is not None
+        self.image.show_status(self.status, valid, self.clock_synced)
 
     def refresh_clock(self) -> None:
         """Ask the clock sync status again (at start, then with every heartbeat tick)."""
@@ -137,11 +142,33 @@ class PlcLink:
         self._emit(BagArrived(self.source, tid))
 
     def ack(self, sequence: int) -> None:
+        if self._held is not None:
+            log.debug("ack_while_held", sequence=sequence, held=self._held[0], why="ack being journalled")
+            return
         shown = self.handshake.shown
         action = self.handshake.handle(Ack(sequence))
-        if not isinstance(action, Ignored) and shown is not None:
-            self._emit(ResultAcknowledged(shown.sequence, self.source))
+        if isinstance(action, Ignored) or shown is None:
+            self.apply(action)
+            return
+        self._emit(ResultAcknowledged(shown.sequence, self.source))
+        if self.hold_acks:
+            # The result stays shown, valid set, until the journal has the ack: a crash before then
+            # shows it again after the restart (a repeat, by sequence), a crash after never does.
+            self._held = (shown.sequence, action)
+            return
         self.apply(action)
+
+    def ack_durable(self, sequence: int) -> None:
+        """The controller journalled the ack of wire ``sequence``: now clear valid (or show the next)."""
+        held = self._held
+        if held is None:
+            shown = self.handshake.shown
+            if self.handshake.result_valid and shown is not None and shown.sequence == sequence:
+                self.apply(self.handshake.handle(Ack(sequence)))  # acked by another route (OPC UA, CLI)
+            return
+        if held[0] == sequence:
+            self._held = None
+            self.apply(held[1])
 
     def peer_heartbeat(self, value: int) -> None:
         if value != self._last_peer_heartbeat:
@@ -249,6 +276,12 @@ class ModbusServer:
 
     async def show_status(self, status: StationStatus) -> None:
         self.link.set_status(status)
+
+    def hold_acks(self) -> None:
+        self.link.hold_acks = True
+
+    async def ack_durable(self, sequence: int) -> None:
+        self.link.ack_durable(sequence)
 
     async def _heartbeat(self) -> None:
         addr = BY_NAME["heartbeat"].address

@@ -189,6 +189,15 @@ ack_sequence ................................................7..................
    the wire changes until the ack.  On the ack the next queued result is shown at once (valid stays
    1 with a new sequence), or `result_valid` clears when none is waiting; the last values stay.
 5. Read `sequence` and the values in one request (FC3, {RESULT_BLOCK_START}..{_BLOCK_LAST}).
+6. The ack is durable before `result_valid` drops: after your ack the result stays shown (valid 1,
+   same sequence) until the station has committed the ack to its journal, a few milliseconds.  So a
+   result is shown until acked and never after: once you have seen valid drop (or the next sequence)
+   it is not shown again, even if the station restarts at that moment.
+7. **A repeated sequence is a repeat.**  If the station stops after your ack reached it but before
+   the journal had it, it shows the same result again after the restart, under the same sequence.
+   Remember the last sequence you consumed: a result with that sequence is the one you have
+   already; ack it again and do not count it twice (deploy/plc/FB_Dimensioner.st does this and
+   counts such reads in `uiRepeats`).  Repeated acks while an ack is being journalled change nothing.
 """
 
 
@@ -307,6 +316,9 @@ def render_doc() -> str:
         "- Function codes other than 1, 2, 3, 4, 5, 6, 15, 16, 23 and 43/14: exception 01, "
         "illegal function.\n"
         "- A unit ID other than the configured one: exception 0B (see below).\n"
+        "- A write (FC 5, 6, 15, 16, 23) from a client outside `[modbus] write_clients` (the PLC's "
+        "address; other allowed clients may only read): exception 01, illegal function; nothing "
+        "changes (docs/fieldbus.md).\n"
         "- A malformed frame (protocol id ≠ 0, MBAP length outside 2..254, truncated PDU): that "
         "connection is closed; other clients carry on.\n\n"
         + SERVER_RULES
