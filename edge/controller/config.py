@@ -47,6 +47,16 @@ class CycleSection(Section):
     measure_timeout_s: float = Field(
         60.0, gt=0, le=600, json_schema_extra=unit("s"), description="A measurement longer than this fails"
     )
+    arrival_debounce_s: float = Field(
+        0.5,
+        ge=0,
+        le=60,
+        json_schema_extra=unit("s"),
+        description=(
+            "One bag at a time: an arrival while a bag is held, or this soon after the last one "
+            "taken, is refused and counted (arrivals_refused)"
+        ),
+    )
     status_period_s: float = Field(
         0.1, gt=0, le=5, json_schema_extra=unit("s"), description="How often status is refreshed on the buses"
     )

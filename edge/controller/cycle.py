@@ -19,13 +19,15 @@ import structlog
 
 from edge.clock import Clock, hold_time
 from edge.controller import sequencer as sq
+from edge.controller.arrival_gate import ArrivalGate, Verdict
 from edge.controller.config import CycleSection
 from edge.controller.heap import trim_heap
 from edge.controller.journal import Journal, Record
 from edge.controller.measure import MeasureError, MeasureWorker, WorkerResult
 from edge.controller.publisher import ResultPublisher
 from edge.controller.views import ViewCapture
-from edge.log import get_logger
+from edge.fieldbus.base import ArrivalCounts
+from edge.log import RepeatLimiter, get_logger
 from edge.motion.rig import Rig
 from edge.packml import MoveKind, PackMLMachine
 from edge.results import BagResult, ReasonCode, ResultStatus
@@ -121,10 +123,21 @@ class CycleRunner:
         self.measurer, self.journal, self.publisher, self.observer = measurer, journal, publisher, observer
         views.timed, views.on_bad_frame = self._wait, self._bad_frame
         self.closing = False  # set by the station on its way out: no new motion
-        self.counters = {"arrived": 0, "ok": 0, "rejected": 0, "failed": 0, "regrabs": 0}
+        self.counters = {
+            "arrived": 0,
+            "ok": 0,
+            "rejected": 0,
+            "failed": 0,
+            "regrabs": 0,
+            "arrivals_refused": 0,
+            "photo_eye_chatter": 0,
+        }
         self.last_result: Record | None = None
         self.reports: list[CycleReport] = []
-        self._arrivals: asyncio.Queue[tuple[str, int]] = asyncio.Queue()
+        self.gate = ArrivalGate(cycle.arrival_debounce_s)
+        self.arrivals_taken = 0  # arrivals journalled: what the PLC sees as its trigger's ack
+        self._repeats = RepeatLimiter(every_s=10.0)
+        self._arrivals: asyncio.Queue[tuple[str, int]] = asyncio.Queue(maxsize=1)  # the gate holds one
         self._frames: list[CaptureFrame] = []
         self._measured: BagResult | None = None  # this bag's measurement, until the journal has it
         self._report: CycleReport | None = None
@@ -150,19 +163,42 @@ class CycleRunner:
     def __repr__(self) -> str:
         return f"<CycleRunner bag={self._bag} {self.sequencer!r} queued={self._arrivals.qsize()}>"
 
-    def arrive(self, source: str, tracking_id: int = 0) -> None:
-        """A bag arrived (reported by ``source``); it is cycled after those before it."""
+    def arrive(self, source: str, tracking_id: int = 0) -> Verdict:
+        """A bag arrived (reported by ``source``): taken if the station holds none and the last was
+        not just now (`ArrivalGate`), else refused and counted."""
+        verdict = self.gate.offer(source, self.clock.now())
+        if not verdict.accepted:
+            self.counters["arrivals_refused"] = self.gate.refused
+            self.counters["photo_eye_chatter"] = self.gate.chatter
+            # A trigger storm is one line, then one per 10 s with the count.
+            self._repeats.log(
+                log,
+                "warning",
+                "bag_arrival_refused",
+                source=source,
+                why=verdict.refusal.name.lower(),
+                refused=self.gate.refused,
+            )
+            return verdict
         self._arrivals.put_nowait((source, tracking_id))
+        return verdict
+
+    def arrival_counts(self) -> ArrivalCounts:
+        g = self.gate
+        return ArrivalCounts(self.arrivals_taken, g.refused, g.last_refusal, g.chatter)
 
     @property
     def idle(self) -> bool:
         """No bag is being cycled or waiting to be."""
-        return not self.sequencer.busy and self._arrivals.empty()
+        return not self.sequencer.busy and not self.gate.holding
 
     async def run(self) -> None:
         while True:
             source, tracking_id = await self._arrivals.get()
-            await self.run_cycle(source, tracking_id)
+            try:
+                await self.run_cycle(source, tracking_id)
+            finally:
+                self.gate.release()
 
     async def run_cycle(self, source: str, tracking_id: int = 0) -> None:
         """One bag from its arrival to its acknowledged result."""
@@ -221,6 +257,7 @@ class CycleRunner:
 
     async def _journal_arrival(self, cmd: sq.JournalArrival) -> sq.Event:
         seq = await self.journal.record_arrival(self._source, self._tracking_id)
+        self.arrivals_taken += 1  # committed: only now does the PLC see its trigger counted
         self.counters["arrived"] += 1
         assert self._report is not None
         self._report.sequence = seq

@@ -302,8 +302,8 @@ class Station:
         elif isinstance(event, ResultAcknowledged):
             self.publisher.ack(event.sequence)
         elif isinstance(event, BagArrived):
-            log.info("bag_arrival_reported", source=event.source, tracking_id=event.tracking_id)
-            self.cycle.arrive(event.source, event.tracking_id)
+            if self.cycle.arrive(event.source, event.tracking_id).accepted:  # refusals: logged there
+                log.info("bag_arrival_reported", source=event.source, tracking_id=event.tracking_id)
         elif isinstance(event, CommandReceived):
             self.packml.submit(event.command, event.source)
         elif isinstance(event, PeerSignal):
@@ -334,7 +334,7 @@ class Station:
             busy=self.sequencer.busy,
             idle=self.cycle.idle,
         )
-        status = replace(status, last_command=self.packml.last_outcome)
+        status = replace(status, last_command=self.packml.last_outcome, arrivals=self.cycle.arrival_counts())
         if self.fleet is None:
             return status
         link = self.fleet.link_status()

@@ -13,6 +13,7 @@ import math
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from enum import IntEnum
 from typing import Protocol, runtime_checkable
 
 from edge.errors import EdgeError
@@ -177,6 +178,32 @@ class Result:
 INTERLOCK_NAMES = ("estop", "guard", "motor_ready")
 
 
+class ArrivalRefusal(IntEnum):
+    """Why the station refused a bag arrival (``last_arrival_refusal``; `edge.controller.arrival_gate`)."""
+
+    NONE = 0
+    BAG_HELD = 1
+    DEBOUNCE = 2
+
+    @property
+    def text(self) -> str:
+        return {
+            ArrivalRefusal.NONE: "none refused yet",
+            ArrivalRefusal.BAG_HELD: "a bag is held: its cycle runs or its result waits for the ack",
+            ArrivalRefusal.DEBOUNCE: "within [cycle] arrival_debounce_s of the last accepted arrival",
+        }[self]
+
+
+@dataclass(frozen=True)
+class ArrivalCounts:
+    """The arrival gate's counts as the buses show them (each wraps at 65535 on Modbus)."""
+
+    taken: int = 0  # arrivals taken, each journalled before it counts
+    refused: int = 0
+    last_refusal: ArrivalRefusal = ArrivalRefusal.NONE
+    chatter: int = 0  # photo-eye arrivals refused
+
+
 @dataclass(frozen=True)
 class CommandOutcome:
     """What became of one PackML command (from any source): ``serial`` counts commands judged, so
@@ -211,6 +238,7 @@ class StationStatus:
     sparkplug_state: str = "disabled"  # the fleet link (edge.fleet.node.Phase): on OPC UA, not Modbus
     sparkplug_backlog: int = 0  # results the MQTT broker has not had yet
     last_command: CommandOutcome | None = None  # the controller's verdict on the newest command
+    arrivals: ArrivalCounts = field(default_factory=ArrivalCounts)
 
     def __post_init__(self) -> None:
         if not 0 <= self.fault_code <= 0xFFFF:

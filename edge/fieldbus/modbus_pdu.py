@@ -23,6 +23,7 @@ from edge.fieldbus.registers import (
     ModbusRefusal,
     Register,
     WordOrder,
+    arrival_values,
     command_values,
     encode,
     identity_values,
@@ -112,6 +113,8 @@ class RegisterImage:
         self.set("packml_state", int(status.state))
         self.set("unit_mode", int(status.unit_mode))
         self.set("fault_code", status.fault_code)
+        for name, value in arrival_values(status.arrivals).items():
+            self.set(name, value)
         word = status_word(status, result_valid, clock_synced)
         self.set("status_bits", word)
         for bit, name, _ in STATUS_BITS:

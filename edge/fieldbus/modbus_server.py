@@ -369,6 +369,7 @@ class ModbusServer:
                 mbap = parse_mbap(header)
                 pdu = await asyncio.wait_for(reader.readexactly(mbap.pdu_len), idle)
                 slot.last_frame_s = self._now()
+                refused: str | None
                 if not self.cfg.answers_unit(mbap.unit_id):
                     response, writes, refused = refuse_unit(pdu, mbap.unit_id)
                 elif pdu and pdu[0] in WRITE_FUNCTIONS and not slot.can_write:

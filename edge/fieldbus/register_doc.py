@@ -13,6 +13,7 @@ import json
 from collections.abc import Iterable
 
 from edge.faults import FaultCode
+from edge.fieldbus.base import ArrivalRefusal
 from edge.fieldbus.registers import (
     BY_NAME,
     COMMAND_BLOCK_START,
@@ -104,6 +105,8 @@ def code_tables() -> str:
         _table("Command results", "`last_command_result`", ("Value", "Result"), COMMAND_RESULTS),
         _table("Command refusals", "`last_command_reason`", ("Value", "Reason"),
                ((int(r), f"`{r.name.lower()}`: {r.text}") for r in CommandRefusal)),
+        _table("Arrival refusals", "`last_arrival_refusal`", ("Value", "Reason"),
+               ((int(r), f"`{r.name.lower()}`: {r.text}") for r in ArrivalRefusal)),
     ]  # fmt: skip
     return "\n".join(parts)
 
@@ -248,7 +251,14 @@ RESULT_PARTS = f"""\
   command is refused with exception 03 and reported here at once.
 - **Versions.**  `version_major`..`version_patch` are the station software's version and
   `register_map_version` this map's ({REGISTER_MAP_VERSION}).  Registers are only added at the end of a block:
-  version 2 added holding 27..39 and {_TRACK}..{_TRACK + 1}; no address of version 1 moved.
+  version 2 added holding 27..39 and {_TRACK}..{_TRACK + 1}, version 3 added 40..43; no address ever moved.
+- **Arrivals.**  The station holds one bag at a time.  A trigger (command {TRIGGER_COMMAND}, the
+  `bag_arrived` coil, the photo-eye or SCADA's Trigger) while a bag is held (its cycle runs, or its
+  result waits for your ack), or within `[cycle] arrival_debounce_s` of the last trigger taken, is
+  refused: `arrivals_refused` counts up and `last_arrival_refusal` says why; no cycle starts.  A
+  trigger taken is journalled first, then `arrival_count` counts up: that is your acknowledgement
+  that the bag is in the station's books (a crash after it loses nothing).  Send the next bag when
+  `ready` (status bit 0) is set.  Refused photo-eye arrivals also count in `photo_eye_chatter`.
 """
 
 SERVER_RULES = """\

@@ -2,7 +2,7 @@
 and docs/register-map.md are all derived.
 
 Addresses are 0-based (the number on the wire).  Outputs (the edge writes, the PLC reads) sit in
-holding registers 0..39 so every PLC can read them with FC3; the PLC's inputs sit at 100..105.  The
+holding registers 0..43 so every PLC can read them with FC3; the PLC's inputs sit at 100..105.  The
 status bits are mirrored as discrete inputs and the "bag arrived" trigger is also a coil, for PLCs
 that prefer bit access.  Registers are only ever added at the end of a block: an address, once
 published, never moves (`REGISTER_MAP_VERSION` counts the additions).
@@ -20,7 +20,15 @@ from enum import IntEnum
 from typing import Literal
 
 import edge
-from edge.fieldbus.base import DIMENSION_MAX_MM, CommandOutcome, FieldbusValueError, Result, StationStatus
+from edge.fieldbus.base import (
+    DIMENSION_MAX_MM,
+    ArrivalCounts,
+    ArrivalRefusal,
+    CommandOutcome,
+    FieldbusValueError,
+    Result,
+    StationStatus,
+)
 from edge.packml import Command, CommandRefusal, State
 from edge.results import DIMENSIONS, Evidence, ReasonCode
 
@@ -32,8 +40,8 @@ WordOrder = Literal["ABCD", "CDAB"]
 #: Command-word value for "bag arrived", beside the PackTags CntrlCmd values 1..9.
 TRIGGER_COMMAND = 100
 
-#: Counts additions to the map (1: holding 0..26 and 100..103; 2: 27..39 and 104..105).
-REGISTER_MAP_VERSION = 2
+#: Counts additions to the map (1: holding 0..26 and 100..103; 2: 27..39 and 104..105; 3: 40..43).
+REGISTER_MAP_VERSION = 3
 
 
 def package_version() -> tuple[int, int, int]:
@@ -128,6 +136,7 @@ _BITS_TEXT = ", ".join(f"bit{b} {n.replace('_', ' ')}" for b, n, _ in STATUS_BIT
 _FLAGS_TEXT = ", ".join(f"bit{b} {n}" for b, n, _ in RESULT_FLAGS)
 _CMD_RESULT_TEXT = ", ".join(f"{v} {t}" for v, t in COMMAND_RESULTS)
 _REFUSAL_LIST = ", ".join(f"{r.value} {r.name.lower()}" for r in CommandRefusal)
+_ARRIVAL_REFUSAL_LIST = ", ".join(f"{r.value} {r.name.lower()}" for r in ArrivalRefusal)
 
 REGISTERS: tuple[Register, ...] = (
     Register("heartbeat", "holding", 0, "uint16", 1, "", "r", "Counts up once a second, wraps 65535 → 0"),
@@ -174,7 +183,27 @@ REGISTERS: tuple[Register, ...] = (
     Register("version_major", "holding", 36, "uint16", 1, "", "r", "Station software version: major"),
     Register("version_minor", "holding", 37, "uint16", 1, "", "r", "Station software version: minor"),
     Register("version_patch", "holding", 38, "uint16", 1, "", "r", "Station software version: patch"),
-    Register("register_map_version", "holding", 39, "uint16", 1, "", "r", "This map's version (2)"),
+    Register(
+        "register_map_version", "holding", 39, "uint16", 1, "", "r",
+        f"This map's version ({REGISTER_MAP_VERSION})",
+    ),
+    # Map version 3: appended, nothing above moved.
+    Register(
+        "arrival_count", "holding", 40, "uint16", 1, "", "r",
+        "Counts bag arrivals taken, each journalled before it counts; wraps 65535 → 0. "
+        "Your trigger was taken when this counted up",
+    ),
+    Register(
+        "arrivals_refused", "holding", 41, "uint16", 1, "", "r",
+        "Counts arrivals refused (one bag at a time); wraps 65535 → 0",
+    ),
+    Register(
+        "last_arrival_refusal", "holding", 42, "uint16", 1, "", "r", f"Why: {_ARRIVAL_REFUSAL_LIST}"
+    ),
+    Register(
+        "photo_eye_chatter", "holding", 43, "uint16", 1, "", "r",
+        "Counts photo-eye arrivals refused (the beam chattering on a bag); wraps 65535 → 0",
+    ),
     Register(
         "command", "holding", 100, "uint16", 1, "", "rw",
         f"Write a command: {_COMMAND_LIST}, {TRIGGER_COMMAND} bag arrived. Reads back 0 once taken",
@@ -198,7 +227,7 @@ BY_NAME: dict[str, Register] = {r.name: r for r in REGISTERS}
 
 #: The contiguous output block (sequence and values) that client mode writes into the PLC.
 RESULT_BLOCK_START = 0
-RESULT_BLOCK_COUNT = 40
+RESULT_BLOCK_COUNT = 44
 #: The PLC-writable block (command, ack, heartbeat, conveyor running, tracking ID).
 COMMAND_BLOCK_START = 100
 COMMAND_BLOCK_COUNT = 6
@@ -279,6 +308,16 @@ def command_values(outcome: CommandOutcome | None, count: int) -> dict[str, int]
         "last_command": outcome.command & 0xFFFF,
         "last_command_result": 1 if outcome.accepted else 2,
         "last_command_reason": int(outcome.refusal),
+    }
+
+
+def arrival_values(counts: ArrivalCounts) -> dict[str, int]:
+    """The arrival gate's registers."""
+    return {
+        "arrival_count": counts.taken & 0xFFFF,
+        "arrivals_refused": counts.refused & 0xFFFF,
+        "last_arrival_refusal": int(counts.last_refusal),
+        "photo_eye_chatter": counts.chatter & 0xFFFF,
     }
 
 

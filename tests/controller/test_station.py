@@ -151,12 +151,15 @@ async def test_a_bag_is_measured_shown_until_acknowledged_and_journalled_once(ri
     assert st.sequencer.phase is sq.Phase.WAIT_ACK and st.publisher.shown is not None
     assert st.publisher.shown.wire_sequence == shown.sequence
 
-    # A second bag waits: nothing else is shown until the PLC acknowledges the first.
+    # One bag at a time: an arrival while the first is held is refused and counted, not queued.
     bus.inject(BagArrived("plc"))
     await rigged.clock.sleep(1.0)
     assert len(bus.results) == 1 and not bus.status.ready  # type: ignore[union-attr]
+    assert st.cycle.gate.refused == 1
 
     bus.inject(ResultAcknowledged(shown.sequence, "plc"))
+    await rigged.until("the first acknowledged", lambda: st.cycle.idle)
+    bus.inject(BagArrived("plc"))
     await rigged.until("published the second", lambda: len(bus.results) == 2)
     bus.inject(ResultAcknowledged(bus.results[1].sequence, "plc"))
     await rigged.until("acknowledged both", lambda: st.publisher.pending == 0 and not st.sequencer.busy)

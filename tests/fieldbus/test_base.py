@@ -196,10 +196,10 @@ def test_station_config_carries_fieldbus_sections_with_clear_errors() -> None:
         config_from_dict({"modbus": {"allow_clients": ["everyone"]}})
     with pytest.raises(ConfigError, match="result block and command block overlap"):
         config_from_dict({"modbus": {"client": {"result_address": 90, "command_address": 100}}})
-    # 76 fitted the 21-register block below 100; the 40-register one does not, and the error says why.
+    # 76 fitted the 21-register block below 100; the 44-register one does not, and the error says why.
     with pytest.raises(
         ConfigError,
-        match=r"overlap in the PLC's registers \(results 76\.\.115, 40 registers; commands 100\.\.105\)",
+        match=r"overlap in the PLC's registers \(results 76\.\.119, 44 registers; commands 100\.\.105\)",
     ):
         config_from_dict({"modbus": {"client": {"result_address": 76, "command_address": 100}}})
     with pytest.raises(

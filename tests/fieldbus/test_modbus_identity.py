@@ -90,7 +90,7 @@ async def test_version_registers_hold_the_package_version(served: ModbusServer) 
         start = BY_NAME["version_major"].address
         regs = (await plc.read_holding_registers(start, count=4)).registers
         assert tuple(regs[:3]) == package_version() == tuple(int(p) for p in edge.__version__.split("."))
-        assert regs[3] == REGISTER_MAP_VERSION == 2
+        assert regs[3] == REGISTER_MAP_VERSION == 3
     finally:
         plc.close()
 

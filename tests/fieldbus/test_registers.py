@@ -11,6 +11,7 @@ from edge.fieldbus.base import FieldbusValueError
 from edge.fieldbus.register_doc import HANDSHAKE_DIAGRAM, MBPOLL_SNIPPET, render_doc
 from edge.fieldbus.registers import (
     BY_NAME,
+    REGISTER_MAP_VERSION,
     REGISTERS,
     RESULT_BLOCK_COUNT,
     RESULT_BLOCK_START,
@@ -116,7 +117,7 @@ PINNED = {
 
 def test_no_existing_address_moves_and_the_quality_registers_follow_the_dimensions() -> None:
     assert {n: BY_NAME[n].address for n in PINNED} == PINNED
-    assert (RESULT_BLOCK_START, RESULT_BLOCK_COUNT) == (0, 40)
+    assert (RESULT_BLOCK_START, RESULT_BLOCK_COUNT) == (0, 44)
     for d in ("length", "width", "height"):
         sigma, evidence = BY_NAME[f"{d}_sigma_01mm"], BY_NAME[f"{d}_evidence"]
         assert (sigma.table, sigma.type, sigma.scale, sigma.unit, sigma.access) == (
@@ -158,14 +159,15 @@ def test_a_result_without_quality_reads_zeros() -> None:
     assert set(values) == {r.name for r in REGISTERS if r.table == "holding" and r.access == "r"} - {
         "heartbeat", "packml_state", "unit_mode", "status_bits", "fault_code", "command_count",
         "last_command", "last_command_result", "last_command_reason", "version_major", "version_minor",
-        "version_patch", "register_map_version",
+        "version_patch", "register_map_version", "arrival_count", "arrivals_refused",
+        "last_arrival_refusal", "photo_eye_chatter",
     }  # fmt: skip
 
 
 def test_handshake_and_mbpoll_text_follow_the_block_size() -> None:
-    assert "(FC3, 0..39)" in HANDSHAKE_DIAGRAM
-    assert "# Holding registers 0..39," in MBPOLL_SNIPPET
-    assert "-r 0 -c 40 " in MBPOLL_SNIPPET
+    assert "(FC3, 0..43)" in HANDSHAKE_DIAGRAM
+    assert "# Holding registers 0..43," in MBPOLL_SNIPPET
+    assert "-r 0 -c 44 " in MBPOLL_SNIPPET
     assert "codes (21..26):\nmbpoll -m tcp -a 1 -t 4 -0 -r 21 -c 6 " in MBPOLL_SNIPPET
     assert "0..26" not in render_doc() and "-c 27 " not in render_doc()
 
@@ -184,3 +186,15 @@ def test_map_version_2_only_appends_to_the_blocks() -> None:
     assert BY_NAME["plc_tracking_id"].address > v1_last
     assert (BY_NAME["tracking_id"].type, BY_NAME["result_time_s"].type) == ("uint32", "uint32")
     assert BY_NAME["clock_synced"].table == "discrete" and BY_NAME["clock_synced"].address == 6
+
+
+PINNED_V3 = {"arrival_count": 40, "arrivals_refused": 41, "last_arrival_refusal": 42, "photo_eye_chatter": 43}
+
+
+def test_map_version_3_appends_the_arrival_registers_after_version_2() -> None:
+    assert REGISTER_MAP_VERSION == 3
+    assert {n: BY_NAME[n].address for n in PINNED_V3} == PINNED_V3
+    assert {n: BY_NAME[n].address for n in PINNED_V2} == PINNED_V2
+    v2_last = max(BY_NAME[n].address + BY_NAME[n].width for n in PINNED_V2 if BY_NAME[n].table == "holding"
+                  and BY_NAME[n].access == "r") - 1  # fmt: skip
+    assert all(BY_NAME[n].address > v2_last for n in PINNED_V3)

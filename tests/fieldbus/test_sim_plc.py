@@ -40,8 +40,8 @@ async def test_simulated_plc_drains_the_handshake_queue_in_order() -> None:
                 await server.show_result(result(seq, length_mm=600.0 + seq))
             for _ in range(6):
                 ticks.put_nowait(None)
-            for _ in range(400):
-                if len(plc.received) == batch[-1]:
+            for _ in range(400):  # until the batch's last ack has landed, not only its read
+                if ResultAcknowledged(batch[-1], "modbus") in events:
                     break
                 await asyncio.sleep(0.005)
         await plc.send_command(Command.RESET)
