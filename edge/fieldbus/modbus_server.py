@@ -385,7 +385,7 @@ class ModbusServer:
                     else f"closed mid-frame after {len(exc.partial)} bytes"
                 )
             except MalformedFrame as exc:
-                log.warning("modbus_frame_malformed", error=str(exc))
+                self._repeats.log(log, "warning", "modbus_frame_malformed", key=slot.peer, error=str(exc))
                 return f"malformed frame: {exc}"
             if refused is not None:
                 log.debug("modbus_request_refused", function=pdu[0], exception_code=response[1], why=refused)
