@@ -126,8 +126,8 @@ class ModbusSection(Section):
 
     @field_validator("allow_clients", "write_clients")
     @classmethod
-    def _networks(cls, v: list[str], info: ValidationInfo) -> list[str]:
-        for net in v:
+    def _networks(cls, v: list[str] | None, info: ValidationInfo) -> list[str] | None:
+        for net in v or []:
             try:
                 ipaddress.ip_network(net, strict=False)
             except ValueError:

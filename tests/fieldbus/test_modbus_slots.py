@@ -218,3 +218,10 @@ async def test_a_raw_write_from_a_read_only_peer_is_answered_with_exception_01(
         assert events == []
     finally:
         writer.close()
+
+
+def test_an_unset_write_clients_survives_a_config_round_trip() -> None:
+    """A config dumped and validated again (as `apply_calibration` does) keeps write_clients unset."""
+    cfg = config_from_dict({"modbus": {"allow_clients": ["192.168.10.10/32"]}})
+    again = config_from_dict(cfg.model_dump())
+    assert again.modbus.write_clients is None and again.modbus.writers() == ["192.168.10.10/32"]
