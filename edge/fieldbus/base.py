@@ -13,6 +13,7 @@ import math
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from enum import IntEnum
 from typing import Protocol, runtime_checkable
 
 from edge.errors import EdgeError
@@ -177,6 +178,32 @@ class Result:
 INTERLOCK_NAMES = ("estop", "guard", "motor_ready")
 
 
+class ArrivalRefusal(IntEnum):
+    """Why the station refused a bag arrival (``last_arrival_refusal``; `edge.controller.arrival_gate`)."""
+
+    NONE = 0
+    BAG_HELD = 1
+    DEBOUNCE = 2
+
+    @property
+    def text(self) -> str:
+        return {
+            ArrivalRefusal.NONE: "none refused yet",
+            ArrivalRefusal.BAG_HELD: "a bag is held: its cycle runs or its result waits for the ack",
+            ArrivalRefusal.DEBOUNCE: "within [cycle] arrival_debounce_s of the last accepted arrival",
+        }[self]
+
+
+@dataclass(frozen=True)
+class ArrivalCounts:
+    """The arrival gate's counts as the buses show them (each wraps at 65535 on Modbus)."""
+
+    taken: int = 0  # arrivals taken, each journalled before it counts
+    refused: int = 0
+    last_refusal: ArrivalRefusal = ArrivalRefusal.NONE
+    chatter: int = 0  # photo-eye arrivals refused
+
+
 @dataclass(frozen=True)
 class CommandOutcome:
     """What became of one PackML command (from any source): ``serial`` counts commands judged, so
@@ -211,6 +238,7 @@ class StationStatus:
     sparkplug_state: str = "disabled"  # the fleet link (edge.fleet.node.Phase): on OPC UA, not Modbus
     sparkplug_backlog: int = 0  # results the MQTT broker has not had yet
     last_command: CommandOutcome | None = None  # the controller's verdict on the newest command
+    arrivals: ArrivalCounts = field(default_factory=ArrivalCounts)
 
     def __post_init__(self) -> None:
         if not 0 <= self.fault_code <= 0xFFFF:
@@ -317,6 +345,22 @@ class FieldbusEndpoint(Protocol):
     async def aclose(self) -> None: ...
 
 
+async def _done() -> None:
+    return None
+
+
+@runtime_checkable
+class DurableAcks(Protocol):
+    """A fieldbus (or endpoint) that can keep "result valid" set after the PLC's ack until the
+    controller has journalled it (issue 18: an ack written just before a crash was lost)."""
+
+    def hold_acks(self) -> None:
+        """From now on, an ack leaves the result shown until `ack_durable` names its sequence."""
+
+    async def ack_durable(self, sequence: int) -> None:
+        """The ack of wire ``sequence`` is journalled: clear result valid, or show the next."""
+
+
 class FieldbusHub:
     """The `Fieldbus` the controller holds: fans results and status out, merges events in."""
 
@@ -374,6 +418,17 @@ class FieldbusHub:
 
     async def set_status(self, status: StationStatus) -> None:
         await self._each("show_status", lambda ep: ep.show_status(status))
+
+    def hold_acks(self) -> None:
+        """Every endpoint that can (Modbus server and client) holds result valid until `ack_durable`."""
+        for ep in self._endpoints:
+            if isinstance(ep, DurableAcks):
+                ep.hold_acks()
+
+    async def ack_durable(self, sequence: int) -> None:
+        await self._each(
+            "ack_durable", lambda ep: ep.ack_durable(sequence) if isinstance(ep, DurableAcks) else _done()
+        )
 
     async def _each(self, call: str, send: Callable[[FieldbusEndpoint], Awaitable[None]]) -> None:
         """``send`` to every started endpoint (``call`` names it in the log); raise the first refusal."""

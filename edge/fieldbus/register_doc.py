@@ -13,6 +13,7 @@ import json
 from collections.abc import Iterable
 
 from edge.faults import FaultCode
+from edge.fieldbus.base import ArrivalRefusal
 from edge.fieldbus.registers import (
     BY_NAME,
     COMMAND_BLOCK_START,
@@ -104,6 +105,8 @@ def code_tables() -> str:
         _table("Command results", "`last_command_result`", ("Value", "Result"), COMMAND_RESULTS),
         _table("Command refusals", "`last_command_reason`", ("Value", "Reason"),
                ((int(r), f"`{r.name.lower()}`: {r.text}") for r in CommandRefusal)),
+        _table("Arrival refusals", "`last_arrival_refusal`", ("Value", "Reason"),
+               ((int(r), f"`{r.name.lower()}`: {r.text}") for r in ArrivalRefusal)),
     ]  # fmt: skip
     return "\n".join(parts)
 
@@ -189,6 +192,15 @@ ack_sequence ................................................7..................
    the wire changes until the ack.  On the ack the next queued result is shown at once (valid stays
    1 with a new sequence), or `result_valid` clears when none is waiting; the last values stay.
 5. Read `sequence` and the values in one request (FC3, {RESULT_BLOCK_START}..{_BLOCK_LAST}).
+6. The ack is durable before `result_valid` drops: after your ack the result stays shown (valid 1,
+   same sequence) until the station has committed the ack to its journal, a few milliseconds.  So a
+   result is shown until acked and never after: once you have seen valid drop (or the next sequence)
+   it is not shown again, even if the station restarts at that moment.
+7. **A repeated sequence is a repeat.**  If the station stops after your ack reached it but before
+   the journal had it, it shows the same result again after the restart, under the same sequence.
+   Remember the last sequence you consumed: a result with that sequence is the one you have
+   already; ack it again and do not count it twice (deploy/plc/FB_Dimensioner.st does this and
+   counts such reads in `uiRepeats`).  Repeated acks while an ack is being journalled change nothing.
 """
 
 
@@ -239,7 +251,14 @@ RESULT_PARTS = f"""\
   command is refused with exception 03 and reported here at once.
 - **Versions.**  `version_major`..`version_patch` are the station software's version and
   `register_map_version` this map's ({REGISTER_MAP_VERSION}).  Registers are only added at the end of a block:
-  version 2 added holding 27..39 and {_TRACK}..{_TRACK + 1}; no address of version 1 moved.
+  version 2 added holding 27..39 and {_TRACK}..{_TRACK + 1}, version 3 added 40..43; no address ever moved.
+- **Arrivals.**  The station holds one bag at a time.  A trigger (command {TRIGGER_COMMAND}, the
+  `bag_arrived` coil, the photo-eye or SCADA's Trigger) while a bag is held (its cycle runs, or its
+  result waits for your ack), or within `[cycle] arrival_debounce_s` of the last trigger taken, is
+  refused: `arrivals_refused` counts up and `last_arrival_refusal` says why; no cycle starts.  A
+  trigger taken is journalled first, then `arrival_count` counts up: that is your acknowledgement
+  that the bag is in the station's books (a crash after it loses nothing).  Send the next bag when
+  `ready` (status bit 0) is set.  Refused photo-eye arrivals also count in `photo_eye_chatter`.
 """
 
 SERVER_RULES = """\
@@ -307,6 +326,9 @@ def render_doc() -> str:
         "- Function codes other than 1, 2, 3, 4, 5, 6, 15, 16, 23 and 43/14: exception 01, "
         "illegal function.\n"
         "- A unit ID other than the configured one: exception 0B (see below).\n"
+        "- A write (FC 5, 6, 15, 16, 23) from a client outside `[modbus] write_clients` (the PLC's "
+        "address; other allowed clients may only read): exception 01, illegal function; nothing "
+        "changes (docs/fieldbus.md).\n"
         "- A malformed frame (protocol id ≠ 0, MBAP length outside 2..254, truncated PDU): that "
         "connection is closed; other clients carry on.\n\n"
         + SERVER_RULES
