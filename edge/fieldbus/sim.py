@@ -41,6 +41,7 @@ log = get_logger("fieldbus.sim")
 #: The simulated PLC's reconnect delays: the first, and the longest it doubles up to (seconds).
 RECONNECT_INITIAL_S = 0.5
 RECONNECT_MAX_S = 5.0
+STOP_WAIT_S = 3.0  # how long a close waits for a request on the wire to be answered
 
 
 class MemoryFieldbus:
@@ -135,6 +136,7 @@ class SimulatedPlc:
         self.heartbeat = 0
         self._client: Any = None
         self._task: asyncio.Task[None] | None = None
+        self._busy = asyncio.Lock()  # one request at a time, from the scan loop or a command
         self._backoff_s = RECONNECT_INITIAL_S
         self.reconnects = 0  # links re-established after a drop
         self.repeats = RepeatLimiter(every_s=10.0)
@@ -190,10 +192,18 @@ class SimulatedPlc:
 
     async def aclose(self) -> None:
         if self._task is not None:
+            # Between requests, not in one: a request cancelled on the wire leaves its reply to arrive
+            # unasked, which pymodbus logs as an error ("received pdu without a corresponding request").
+            held = False
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(STOP_WAIT_S):
+                    held = await self._busy.acquire()
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
             self._task = None
+            if held:
+                self._busy.release()
         if self._client is not None:
             self._client.close()
             self._client = None
@@ -204,11 +214,16 @@ class SimulatedPlc:
             raise FieldbusError(f"simulated PLC: writing {name} refused with exception {rr.exception_code}")
 
     async def send_command(self, command: Command) -> None:
-        await self._write("command", int(command))
+        async with self._busy:
+            await self._write("command", int(command))
 
     async def trigger(self, tracking_id: int = 0) -> None:
         """Report a bag at the station, as the PLC's conveyor logic would, with the PLC's own ID
         for it (0: none) written just before the trigger."""
+        async with self._busy:
+            await self._trigger(tracking_id)
+
+    async def _trigger(self, tracking_id: int) -> None:
         if tracking_id:
             words = words_from_32(check_tracking_id(tracking_id, "simulated PLC"), "uint32", self.word_order)
             # Not one FC16 over 100..105: that would rewrite the conveyor word and so refresh it.
@@ -218,6 +233,11 @@ class SimulatedPlc:
         await self._write("command", TRIGGER_COMMAND)
 
     async def poll_once(self) -> None:
+        """One scan: read the result block, ack a new result, write the heartbeat (and conveyor)."""
+        async with self._busy:
+            await self._poll()
+
+    async def _poll(self) -> None:
         rr = await self._client.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT)
         if rr.isError():
             raise FieldbusError(f"simulated PLC: reading results refused with exception {rr.exception_code}")
