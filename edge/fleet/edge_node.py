@@ -32,10 +32,12 @@ from edge.fleet.metrics import BagReport, Counters
 from edge.fleet.mqtt import MqttError, open_client
 from edge.fleet.node import Action, Disconnect, EdgeNode, Phase
 from edge.fleet.topics import is_state_topic
-from edge.log import get_logger
+from edge.log import RepeatLimiter, get_logger
 from edge.results import ResultStatus
 
 log = get_logger("fleet.node")
+
+LOST_LOG_EVERY_S = 60.0  # `sparkplug_disconnected` while the broker stays away
 
 
 def wall_ms() -> int:
@@ -86,6 +88,8 @@ class SparkplugEdgeNode:
         self.sessions = 0
         self.last_error: str | None = None
         self._client: aiomqtt.Client | None = None
+        # A broker away for hours: its first loss at once, then a line a minute, not one a retry.
+        self._repeats = RepeatLimiter(every_s=LOST_LOG_EVERY_S)
 
     def __repr__(self) -> str:
         return (
@@ -174,7 +178,9 @@ class SparkplugEdgeNode:
     def _lost(self, exc: BaseException) -> None:
         self.last_error = f"{type(exc).__name__}: {exc}"
         was = self.node.phase
-        log.warning(
+        self._repeats.log(
+            log,
+            "warning",
             "sparkplug_disconnected",
             broker=self.settings.broker.url,
             error=self.last_error,
@@ -199,7 +205,11 @@ class SparkplugEdgeNode:
             self.sessions += 1
             for topic in self.node.subscriptions():
                 await client.subscribe(topic, qos=1)
-            log.info("sparkplug_connected", broker=s.broker.url, bd_seq=bd_seq, session=self.sessions)
+            failed = self._repeats.clear("sparkplug_disconnected")
+            log.info(
+                "sparkplug_connected", broker=s.broker.url, bd_seq=bd_seq, session=self.sessions,
+                failed_attempts_not_logged=failed,
+            )  # fmt: skip
             self.last_error = None
             self._inbox.clear()
             reader = asyncio.ensure_future(self._read(client))

@@ -205,3 +205,30 @@ async def test_over_tls_with_a_password(tmp_path: Path, tls_broker: Mosquitto) -
             "authoriz" in node.link_status()["last_error"].lower()
             or "password" in node.link_status()["last_error"].lower()
         )
+
+
+async def test_a_broker_that_stays_away_is_logged_at_once_then_boundedly(tmp_path: Path) -> None:
+    from structlog.testing import capture_logs
+
+    from edge.config import StationConfig
+    from edge.controller.fleet_link import JournalResults
+    from edge.fleet.config import sparkplug_settings
+    from edge.fleet.edge_node import SparkplugEdgeNode
+    from edge.fleet.mosquitto import free_port
+
+    journal = Journal(tmp_path / "journal.sqlite3")
+    await journal.open()
+    section = StationConfig.model_validate(
+        {"sparkplug": {"enabled": True, "broker": f"mqtt://127.0.0.1:{free_port()}",
+                       "reconnect_initial_s": 0.02, "reconnect_max_s": 0.02}}
+    ).sparkplug  # fmt: skip
+    node = SparkplugEdgeNode(sparkplug_settings(section, "line-1"), JournalResults(journal))
+    with capture_logs() as logs:
+        task = asyncio.ensure_future(node.run())
+        await asyncio.sleep(1.0)  # about 40 attempts at a dead port
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+    await journal.aclose()
+    lost = [e for e in logs if e["event"] == "sparkplug_disconnected"]
+    assert len(lost) == 1 and lost[0]["log_level"] == "warning"  # not one line per retry
+    assert node.last_error is not None and node._repeats.held_back("sparkplug_disconnected") >= 5
