@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -201,6 +202,11 @@ class _FrameEntry:
     color: str | None
     decoded_bytes: int
 
+    @property
+    def camera_to_world(self) -> Mat4 | None:
+        """The frame's recorded pose (as `CaptureFrame` has it), known before its images are decoded."""
+        return self.pose
+
 
 def _load_manifest(d: Path) -> tuple[Path, dict[str, Any]]:
     if not d.exists():
@@ -266,12 +272,35 @@ def _frame_entry(fr: Any, where: str, d: Path, intr: Intrinsics, seen_angles: se
     return _FrameEntry(angle, name, pose, timestamp, color, decoded)
 
 
-def read_capture(directory: str | Path) -> Capture:
-    """Read and validate a capture directory.
+@dataclass(frozen=True)
+class CaptureManifest:
+    """A capture directory checked against its limits (`open_capture`), its images not decoded:
+    `frames` decodes them one at a time, `load` all of them."""
 
-    The manifest, every frame entry and every image's header are checked first, against the limits
-    (`MAX_FRAMES`, `MAX_IMAGE_SIDE_PX`, `MAX_CAPTURE_BYTES`); only then are the images decoded, one
-    frame at a time.  A capture that would not fit is refused before it takes any memory."""
+    path: Path
+    intrinsics: Intrinsics
+    depth_scale: float
+    entries: tuple[_FrameEntry, ...]
+    extra: dict[str, Any]
+
+    @property
+    def capture_id(self) -> str:
+        return self.path.name
+
+    def frames(self) -> Iterator[CaptureFrame]:
+        """Each frame, decoded when it is asked for: a caller that lets go of one before asking for the
+        next holds one frame's images at a time."""
+        for e in self.entries:
+            yield _decode_frame(self.path, e, self.intrinsics, self.depth_scale)
+
+    def load(self) -> Capture:
+        return Capture(self.intrinsics, list(self.frames()), self.depth_scale, self.path, dict(self.extra))
+
+
+def open_capture(directory: str | Path) -> CaptureManifest:
+    """Check a capture directory without decoding its images: the manifest, every frame entry and
+    every image's header, against the limits (`MAX_FRAMES`, `MAX_IMAGE_SIDE_PX`, `MAX_CAPTURE_BYTES`).
+    A capture that would not fit is refused before it takes any memory."""
     d = Path(directory)
     manifest, doc = _load_manifest(d)
     intr = parse_intrinsics(doc.get("intrinsics"), str(manifest))
@@ -292,9 +321,13 @@ def read_capture(directory: str | Path) -> Capture:
             f"{manifest}: its {len(entries)} frames of {intr.width}×{intr.height} would take "
             f"{total / 2**20:.0f} MiB decoded; a capture is at most {MAX_CAPTURE_BYTES / 2**20:.0f} MiB"
         )
-    frames = [_decode_frame(d, e, intr, depth_scale) for e in entries]
     extra = {k: v for k, v in doc.items() if k not in ("format", "intrinsics", "depth_scale", "frames")}
-    return Capture(intrinsics=intr, frames=frames, depth_scale=depth_scale, path=d, extra=extra)
+    return CaptureManifest(d, intr, depth_scale, tuple(entries), extra)
+
+
+def read_capture(directory: str | Path) -> Capture:
+    """Read and validate a capture directory: `open_capture`, then every frame decoded."""
+    return open_capture(directory).load()
 
 
 def _decode_frame(d: Path, e: _FrameEntry, intr: Intrinsics, depth_scale: float) -> CaptureFrame:

@@ -160,9 +160,9 @@ def measure(
     from edge.config import apply_calibration, load_config, measure_settings
     from edge.log import configure_logging
     from edge.results import ReasonCode, ResultStatus
-    from edge.vision.capture import Capture, read_capture
+    from edge.vision.capture import CaptureManifest, open_capture
     from edge.vision.measurement import Measurement
-    from edge.vision.pipeline import measure_capture
+    from edge.vision.pipeline import measure_manifest
     from edge.vision.roi import make_roi
     from edge.vision.snapshot import write_mesh, write_snapshot
 
@@ -177,20 +177,20 @@ def measure(
     mesh_done = snap_done = False
     unreadable = 0  # captures that could not be read, or outputs not written: exit status 2
     for c in captures:
-        cap: Capture | None = None
+        manifest: CaptureManifest | None = None
         try:
-            cap = read_capture(c)
+            manifest = open_capture(c)  # checked against its limits; its frames decoded one at a time
+            m = measure_manifest(manifest, settings, roi)
         except EdgeError as exc:
             typer.echo(f"error: {exc}", err=True)
             unreadable += 1
+            manifest = None
             m = Measurement(str(c), ResultStatus.FAILED, reason=ReasonCode.BAD_CAPTURE, message=str(exc))
-        else:
-            m = measure_capture(cap, settings, roi)
         m.capture = str(c)
         out = m.as_json()
         try:
-            if snapshot is not None and not snap_done and cap is not None:
-                write_snapshot(snapshot, cap, m, roi, cfg.rig)
+            if snapshot is not None and not snap_done and manifest is not None:
+                write_snapshot(snapshot, manifest.load(), m, roi, cfg.rig)
                 snap_done = True
             if mesh is not None and not mesh_done and m.status is ResultStatus.OK:
                 out["mesh"] = write_mesh(mesh, m, cfg.vision.alpha)

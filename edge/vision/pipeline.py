@@ -7,18 +7,18 @@ their findings into a `Measurement`.  Every measurement's log lines carry its ca
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import structlog
 from numpy.typing import NDArray
 
-from edge.errors import EdgeError
+from edge.errors import CaptureError, EdgeError
 from edge.results import ReasonCode, ResultStatus
-from edge.vision.capture import Capture, CaptureFrame
+from edge.vision.capture import Capture, CaptureFrame, CaptureManifest
 from edge.vision.config import MeasureSettings, RigSection, VisionSection
 from edge.vision.dimensions import BagDimensions
 from edge.vision.frames import (
@@ -62,7 +62,18 @@ class _Timer:
             self.ms[name] = self.ms.get(name, 0.0) + (time.perf_counter() - t0) * 1000.0
 
 
-def frame_pose(frame: CaptureFrame, rig: RigSection) -> Mat4:
+class FrameHead(Protocol):
+    """What the capture-wide stages read of a frame before its images: its angle and recorded pose
+    (a `CaptureFrame`, or a manifest's entry)."""
+
+    @property
+    def angle_deg(self) -> float: ...
+
+    @property
+    def camera_to_world(self) -> Mat4 | None: ...
+
+
+def frame_pose(frame: FrameHead, rig: RigSection) -> Mat4:
     """The frame's recorded pose, or the rig model's (with the calibrated angle offset) when absent."""
     if frame.camera_to_world is not None:
         return frame.camera_to_world
@@ -163,7 +174,7 @@ def top_view_angle_deg(angles_deg: list[float]) -> float:
     return min(angles_deg, key=abs)
 
 
-def capture_axis_height_m(frames: list[CaptureFrame], rig: RigSection) -> float:
+def capture_axis_height_m(frames: Sequence[FrameHead], rig: RigSection) -> float:
     """The rail axis height for a capture's views (from their poses, see `rail_axis_height_m`)."""
     return rail_axis_height_m([frame_pose(fr, rig) for fr in frames], rig.axis_height_m)
 
@@ -216,17 +227,66 @@ def prepare_view(
 
 
 def _measure(capture: Capture, settings: MeasureSettings, roi_stage: RoiStage | None) -> Measurement:
+    return _measure_frames(
+        capture.capture_id, capture.intrinsics, capture.frames, iter(capture.frames), capture.extra,
+        settings, roi_stage,
+    )  # fmt: skip
+
+
+def _measure_frames(
+    cid: str,
+    intr: Any,
+    heads: Sequence[FrameHead],
+    frames: Iterator[CaptureFrame],
+    extra: dict[str, Any],
+    settings: MeasureSettings,
+    roi_stage: RoiStage | None,
+) -> Measurement:
+    """`measure_capture`'s core: ``heads`` are the frames' angles and poses, ``frames`` yields the
+    frames themselves in the same order, each prepared (and let go) before the next is asked for."""
     t_all = time.perf_counter()
-    axis_h = capture_axis_height_m(capture.frames, settings.rig)
-    noise = depth_noise(settings.vision.depth_noise_mm_at_1m, capture.extra)
-    top_angle = top_view_angle_deg([fr.angle_deg for fr in capture.frames])
+    axis_h = capture_axis_height_m(heads, settings.rig)
+    noise = depth_noise(settings.vision.depth_noise_mm_at_1m, extra)
+    top_angle = top_view_angle_deg([h.angle_deg for h in heads])
     prepared = [
-        prepare_view(fr, i, capture.intrinsics, settings, roi_stage, axis_h, noise, fr.angle_deg == top_angle)
-        for i, fr in enumerate(capture.frames)
+        prepare_view(fr, i, intr, settings, roi_stage, axis_h, noise, fr.angle_deg == top_angle)
+        for i, fr in enumerate(frames)
     ]
-    return finish(
-        capture.capture_id, capture.intrinsics, prepared, settings, roi_stage, t_all=t_all, noise=noise
-    )
+    return finish(cid, intr, prepared, settings, roi_stage, t_all=t_all, noise=noise)
+
+
+def measure_manifest(
+    manifest: CaptureManifest, settings: MeasureSettings, roi: RoiStage | None = None
+) -> Measurement:
+    """`measure_capture` on a capture directory opened with `open_capture`, its frames decoded one at
+    a time as they are measured (the same result as on the loaded capture).  Bad content is a
+    `failed`/`rejected` result, as there; an image that will not decode raises its `CaptureError`,
+    as `read_capture` would have."""
+    cid = manifest.capture_id
+    if roi is None:
+        from edge.vision.roi import make_roi
+
+        roi = make_roi(settings.vision)
+    unreadable: list[CaptureError] = []
+
+    def frames() -> Iterator[CaptureFrame]:
+        try:
+            yield from manifest.frames()
+        except CaptureError as exc:
+            unreadable.append(exc)
+            raise
+
+    with structlog.contextvars.bound_contextvars(capture_id=cid):
+        try:
+            m = _measure_frames(
+                cid, manifest.intrinsics, manifest.entries, frames(), manifest.extra, settings, roi
+            )
+        except EdgeError as exc:
+            if unreadable:
+                raise unreadable[0] from None
+            m = Measurement(cid, ResultStatus.FAILED, reason=ReasonCode.BAD_CAPTURE, message=str(exc))
+        log_outcome(m)
+        return m
 
 
 def finish_measurement(

@@ -140,3 +140,45 @@ def test_edge_measure_names_the_limit_and_goes_on_with_the_next_capture(tmp_path
     assert "a manifest is at most 1048576 bytes" in rows[0]["reason"]["message"]
     assert "Traceback" not in r.output
     assert len(rows) == 2  # the next capture is still measured
+
+
+def test_edge_measure_decodes_one_frame_at_a_time_and_measures_as_the_loaded_capture(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import weakref
+
+    from edge.config import StationConfig, measure_settings
+    from edge.vision.capture import open_capture
+    from edge.vision.pipeline import measure_capture, measure_manifest
+    from edge.vision.roi import make_roi
+    from tests.conftest import FIXTURES
+
+    settings = measure_settings(StationConfig())
+    roi = make_roi(settings.vision)
+    whole = measure_capture(read_capture(FIXTURES / "capture-320"), settings, roi).as_json()
+    alive: list[weakref.ref[object]] = []
+    most = 0
+    decode = capture_mod._decode_frame
+
+    def counted(*args: object) -> object:
+        nonlocal most
+        frame = decode(*args)  # type: ignore[arg-type]
+        alive.append(weakref.ref(frame.depth_m))
+        most = max(most, sum(r() is not None for r in alive))
+        return frame
+
+    monkeypatch.setattr(capture_mod, "_decode_frame", counted)
+    lazy = measure_manifest(open_capture(FIXTURES / "capture-320"), settings, roi).as_json()
+    assert len(alive) == 3 and most <= 2  # the view being measured and the next one, never all
+    for doc in (whole, lazy):
+        doc.pop("timings_ms")
+    assert lazy == whole
+
+
+def test_an_image_that_will_not_decode_is_still_an_unreadable_capture(tmp_path: Path) -> None:
+    d = write_capture(tmp_path / "cap", small_capture())
+    data = (d / "depth_1.png").read_bytes()
+    (d / "depth_1.png").write_bytes(data[:40] + b"\0" * (len(data) - 40))  # a good header, broken pixels
+    r = CliRunner().invoke(app, ["measure", "--json", str(d)])
+    assert r.exit_code == 2
+    assert "depth_1.png: not a readable PNG" in r.stderr and "Traceback" not in r.output
