@@ -16,7 +16,7 @@ from edge.clock import Clock
 from edge.controller.sequencer import CycleSequencer
 from edge.faults import FaultCode
 from edge.fieldbus.base import CommandOutcome
-from edge.log import get_logger
+from edge.log import RepeatLimiter, get_logger
 from edge.motion.errors import MotionRefused
 from edge.motion.rig import Rig
 from edge.packml import (
@@ -77,6 +77,9 @@ class PackMLRunner:
         self.acting: asyncio.Task[None] | None = None
         self.last_failure: WorkFailed | None = None  # the last acting state whose work failed
         self._why = ""
+        # A PLC (or the simulated operator) that retries a refused command every scan: its first
+        # refusal at once, then one line per 10 s with the count held back, not one per retry.
+        self._repeats = RepeatLimiter()
         self.refuse_reset: Callable[[], str | None] = lambda: None
         """Why Clear and Reset must not clear the latch now although its inputs hold (the disk)."""
 
@@ -129,7 +132,10 @@ class PackMLRunner:
         try:
             tr = self.machine.command(cmd)
         except IllegalCommand as exc:
-            log.warning("command_refused", command=cmd.name, source=source, reason=str(exc))
+            self._repeats.log(
+                log, "warning", "command_refused", key=f"{cmd.name}/{source}/{exc}",
+                command=cmd.name, source=source, reason=str(exc),
+            )  # fmt: skip
             raise
         log.info("packml_state", state=tr.target.name, previous=before.name, command=cmd.name, source=source)
         self._enter(tr.target)
@@ -225,7 +231,7 @@ class PackMLRunner:
             self._check_reset("clear")
             await self.supervisor.reset()
         except MotionRefused as exc:
-            log.warning("clear_refused", reason=str(exc))
+            self._repeats.log(log, "warning", "clear_refused", key=str(exc), reason=str(exc))
             self._why = str(exc)
             return False
         return True

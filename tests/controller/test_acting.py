@@ -119,3 +119,16 @@ async def test_a_peers_commands_leave_their_verdict_for_the_buses() -> None:
     # The station's own commands (an abort on fault) are not a peer's and leave the verdict alone.
     assert runner.apply(Command.ABORT, "interlock")
     assert runner.last_outcome.serial == 3
+
+
+async def test_a_command_refused_on_every_scan_is_logged_once_not_once_a_scan() -> None:
+    from structlog.testing import capture_logs
+
+    runner = _runner(Rig(), Supervisor())
+    with capture_logs() as logs:
+        for _ in range(50):  # a PLC writing Start into a Stopped station every scan
+            assert not runner.judge(Command.START, "modbus")
+        assert not runner.judge(Command.START, "cli")  # another source: its own first line
+    refused = [(e["command"], e["source"]) for e in logs if e["event"] == "command_refused"]
+    assert refused == [("START", "modbus"), ("START", "cli")]
+    assert runner.last_outcome is not None and runner.last_outcome.serial == 51  # each still judged
