@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import os
 import signal
 from collections.abc import AsyncIterator, Callable
@@ -40,6 +41,7 @@ from edge.clock import Clock, ClockSync, system_clock_sync
 from edge.config import StationConfig, apply_calibration, fieldbus_settings
 from edge.controller.cycle import StationObserver
 from edge.controller.fleet_link import build_fleet_node
+from edge.controller.heap import freeze_startup_heap
 from edge.controller.journal import Journal
 from edge.controller.measure import MeasureWorker
 from edge.controller.station import Station
@@ -128,9 +130,11 @@ class Assembly:
     hub: FieldbusHub
 
     async def start(self) -> None:
-        """Start the fieldbus, then the station (a failure here unwinds the whole assembly)."""
+        """Start the fieldbus, then the station (a failure here unwinds the whole assembly); then
+        freeze the start-up heap, so that no full collection walks it while the station serves."""
         await self.hub.start()
         await self.station.start()
+        freeze_startup_heap()
 
 
 PROBE_NAME = ".edge-write-probe"
@@ -173,6 +177,7 @@ async def assemble(cfg: StationConfig, plant: Plant) -> AsyncIterator[Assembly]:
     cfg = apply_calibration(cfg)
     clock = plant.clock
     async with contextlib.AsyncExitStack() as stack:
+        stack.callback(gc.unfreeze)  # last: what `Assembly.start` froze is collectable again
         measurer = MeasureWorker(cfg, cfg.cycle.measure_worker)
         await measurer.start()
         stack.push_async_callback(measurer.aclose)

@@ -36,7 +36,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _reader(port: int, interval_s: float, stop: MpEvent, out: Any) -> None:
+def plc_reader(port: int, interval_s: float, stop: MpEvent, out: Any) -> None:
     """The second process: poll like a PLC and record (wall time, latency) of each read."""
     from pymodbus.client import ModbusTcpClient
 
@@ -161,7 +161,7 @@ def _bench_modbus(
     ctx = multiprocessing.get_context("spawn")
     stop = ctx.Event()
     queue = ctx.Queue()
-    proc = ctx.Process(target=_reader, args=(port, interval_ms / 1000.0, stop, queue), daemon=True)
+    proc = ctx.Process(target=plc_reader, args=(port, interval_ms / 1000.0, stop, queue), daemon=True)
     proc.start()
 
     async def done() -> None:

@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import functools
+import gc
 import sys
 from typing import Any
+
+from edge.log import get_logger
+
+log = get_logger("controller.heap")
 
 
 def trim_heap() -> None:
@@ -26,6 +31,21 @@ def trim_heap() -> None:
         libc.malloc_trim(0)
     except AttributeError:  # not glibc (e.g. musl): nothing to trim
         return
+
+
+def freeze_startup_heap() -> int:
+    """Move everything alive after start-up out of the garbage collector's reach; the count moved.
+
+    The station's start-up leaves ~150 k long-lived objects (the OPC UA address space, the config,
+    the imported modules).  Every full collection walked them all, holding the event loop for
+    60-210 ms on the dev VM (gc.callbacks, 2026-12-21): a Modbus read arriving then waited as long.
+    Frozen, they are never scanned again; objects made afterwards are collected as before.
+    """
+    gc.collect()
+    gc.freeze()
+    frozen = gc.get_freeze_count()
+    log.info("startup_heap_frozen", objects=frozen)
+    return frozen
 
 
 @functools.cache

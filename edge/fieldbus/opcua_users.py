@@ -2,8 +2,10 @@
 
 asyncua 2.1 asks the user manager synchronously, inside its ActivateSession handling, so a password
 check there would run on the event loop (~50 ms of scrypt per attempt, the Modbus server waiting).
-`install_activate_hook` adds one await before that call: the check runs in the login thread and its
-verdict waits in a context variable for `StationUserManager.get_user`, in the same task.
+`install_activate_hook` adds one await before that call: the token's RSA decryption and the check run
+in the login thread, and the verdict waits in a context variable for `StationUserManager.get_user`
+and asyncua's own `decrypt_user_token` (so the password is decrypted once, off the loop), in the
+same task.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ class _Verdict:
     username: str
     password: str
     accepted: bool
+    token_password: bytes | None = None  # the token as it came, encrypted: asyncua decrypts it again
 
 
 _verdict: ContextVar[_Verdict | None] = ContextVar("opcua_login_verdict", default=None)
@@ -93,13 +96,24 @@ class StationUserManager(UserManager):
     async def check(self, username: str, password: str, peer: str) -> bool:
         """Whether ``username`` may log in from ``peer``: the lockout first, then scrypt in the
         login thread, against a dummy hash of the same cost when the user is unknown."""
+        _, accepted = await self.check_token(username, lambda: password, peer)
+        return accepted
+
+    async def check_token(self, username: str, decrypt: Callable[[], str], peer: str) -> tuple[str, bool]:
+        """`check` for a password still encrypted: the lockout first (the user name is in clear), then
+        ``decrypt`` and scrypt together in the login thread; the password and the verdict."""
         if self._refused_locked(username, peer):
-            return False
+            return "", False
         entry = self._users.get(username)
         encoded = entry.password_hash if entry is not None else self._dummy
+
+        def decrypt_and_verify() -> tuple[str, bool]:
+            password = decrypt()
+            return password, verify_password(password, encoded)
+
         loop = asyncio.get_running_loop()
-        matched = await loop.run_in_executor(self._executor, verify_password, password, encoded)
-        return self._record(username, peer, matched and entry is not None)
+        password, matched = await loop.run_in_executor(self._executor, decrypt_and_verify)
+        return password, self._record(username, peer, matched and entry is not None)
 
     def _check_here(self, username: str, password: str, peer: str) -> bool:
         """`check` on the calling thread, for a `get_user` that no ActivateSession prepared."""
@@ -206,6 +220,30 @@ def install_activate_hook() -> None:
     _process_message.edge_login_hook = True  # type: ignore[attr-defined]
     _process_message.edge_original = original  # type: ignore[attr-defined]
     setattr(UaProcessor, "_process_message", _process_message)  # noqa: B010 (a method, replaced on purpose)
+    _install_decrypt_memo()
+
+
+def _install_decrypt_memo() -> None:
+    """asyncua's ``InternalServer.decrypt_user_token`` answers from the verdict when the token is the
+    one `_prepare` decrypted in the login thread (the RSA private-key step, ~1-2 ms holding the GIL,
+    runs once and off the loop); any other token is decrypted as before."""
+    from asyncua.server.internal_server import InternalServer
+
+    original = InternalServer.decrypt_user_token
+
+    def decrypt_user_token(self: Any, isession: Any, token: Any) -> Any:
+        verdict = _verdict.get()
+        if (
+            verdict is not None
+            and verdict.token_password is not None
+            and token.UserName == verdict.username
+            and bytes(token.Password or b"") == verdict.token_password
+        ):
+            return verdict.username, verdict.password
+        return original(self, isession, token)
+
+    decrypt_user_token.edge_original = original  # type: ignore[attr-defined]
+    setattr(InternalServer, "decrypt_user_token", decrypt_user_token)  # noqa: B010 (replaced on purpose)
 
 
 async def _prepare(
@@ -223,11 +261,34 @@ async def _prepare(
         )
         if session is None:
             return None
-        username, password = processor.iserver.decrypt_user_token(session, token)
     except Exception:  # asyncua refuses a token it cannot read, with its own status code
         return None
     certificate = processor._connection.security_policy.peer_certificate
     if certificate and not manager._channel_trusted(bytes(certificate)):
         return None  # get_user refuses it first, without a password check
     peer = str(processor.name[0]) if processor.name else "(unknown)"
-    return _Verdict(username, password, await manager.check(username, password or "", peer))
+    decrypt = _decrypted_password(processor.iserver, session, token)
+    try:
+        password, accepted = await manager.check_token(token.UserName, decrypt, peer)
+    except _Unreadable:
+        return None  # asyncua decrypts it again, and refuses it with its own status code
+    return _Verdict(token.UserName, password, accepted, bytes(token.Password or b""))
+
+
+class _Unreadable(Exception):
+    """A user token asyncua could not decrypt."""
+
+
+def _decrypted_password(iserver: Any, session: Any, token: Any) -> Callable[[], str]:
+    """The token's password, decrypted by asyncua's own code (run in the login thread)."""
+
+    def decrypt() -> str:
+        original = type(iserver).decrypt_user_token
+        original = getattr(original, "edge_original", original)
+        try:
+            _, password = original(iserver, session, token)
+        except Exception as exc:
+            raise _Unreadable from exc
+        return str(password or "")
+
+    return decrypt

@@ -4,6 +4,7 @@ must agree, and every bag must end with exactly one final, acknowledged record."
 
 from __future__ import annotations
 
+import gc
 import socket
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,7 @@ async def test_simulated_station_end_to_end_with_faults(tmp_path: Path) -> None:
     seen: dict[str, Any] = {}
 
     async def read_buses() -> None:
+        seen["frozen"] = gc.get_freeze_count()
         # A second Modbus client, as another PLC or an HMI would read the station.
         client = AsyncModbusTcpClient("127.0.0.1", port=sim.modbus_port, timeout=3, retries=0)
         assert await client.connect()
@@ -77,6 +79,9 @@ async def test_simulated_station_end_to_end_with_faults(tmp_path: Path) -> None:
             seen["failed"] = await (await stats.get_child([f"{ns}:BagsFailed"])).read_value()
 
     summary = await sim.run(on_done=read_buses)
+    # While it served, no full collection walked the start-up heap (a 60-210 ms loop stall each):
+    # frozen once started, collectable again once closed.
+    assert seen["frozen"] > 10_000 and gc.get_freeze_count() == 0, seen["frozen"]
 
     # The journal: one final, acknowledged record per bag, sequences 1..4, the documented outcomes.
     db = JournalDb(tmp_path / cfg.journal.file)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import inspect
 import json
+import multiprocessing
 import os
 import statistics
 import subprocess
@@ -21,9 +22,9 @@ import pytest
 import structlog
 from asyncua import Client, ua
 from pydantic import ValidationError
-from pymodbus.client import AsyncModbusTcpClient
 
 import edge.fieldbus.opcua_users as users_mod
+from edge.controller.bench import plc_reader
 from edge.fieldbus.base import FieldbusError
 from edge.fieldbus.config import ModbusSection, OpcUaSection, OpcUaUser
 from edge.fieldbus.modbus_server import ModbusServer
@@ -286,6 +287,27 @@ async def test_the_password_check_runs_in_the_login_thread(
     assert not [e for e in logs if e["event"] == "opcua_login_checked_in_place"]
 
 
+async def test_the_password_is_decrypted_once_and_in_the_login_thread(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The RSA private-key step holds the GIL for 1-2 ms: asyncua would run it twice, on the loop."""
+    from asyncua.crypto import uacrypto
+
+    threads: list[str] = []
+    for name in ("decrypt_rsa_oaep", "decrypt_rsa15", "decrypt_rsa_oaep_sha256"):
+        original = getattr(uacrypto, name)
+
+        def noting(*args: Any, _original: Any = original) -> Any:
+            threads.append(threading.current_thread().name)
+            return _original(*args)
+
+        monkeypatch.setattr(uacrypto, name, noting)
+    async with _serving(tmp_path) as server:
+        assert not await _login(server.endpoint_url, "op", "wrong")
+        assert await _login(server.endpoint_url, "op", "op-pw")
+    assert len(threads) == 2 and all(t.startswith("opcua-login") for t in threads), threads
+
+
 async def test_after_the_failures_even_the_right_password_is_refused_and_logged(tmp_path: Path) -> None:
     clock = Clock()
     async with _serving(tmp_path, clock, login_max_failures=3, login_lockout_s=30.0) as server:
@@ -357,8 +379,9 @@ def _p(values_ms: list[float], q: float) -> float:
     [
         "none",
         # Each storm connection on Basic256Sha256 opens its secure channel with RSA that asyncua runs
-        # on the event loop: p99 1.2-7.5 ms in most runs, 14.5 ms in one on an idle machine
-        # (2026-12-21). Measured every run, not yet a gate: moving that handshake off the loop is open.
+        # on the event loop: p99 8.1-9.8 ms over three quiet runs (2026-12-21, the reader in its own
+        # process), 14.5 ms once before. Measured every run, not yet a gate: moving that handshake
+        # off the loop is open.
         pytest.param(
             "secure",
             marks=pytest.mark.xfail(reason="asyncua's RSA channel handshake on the loop", strict=False),
@@ -366,40 +389,42 @@ def _p(values_ms: list[float], q: float) -> float:
     ],
 )
 async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Path, channel: str) -> None:
-    """Modbus and OPC UA in one loop, as the station runs them; production scrypt cost; a second process
-    sends 3 x 20 wrong passwords with the lockout set high, so every one is hashed."""
+    """Modbus and OPC UA in one loop, as the station runs them; production scrypt cost; one process
+    sends 3 x 20 wrong passwords with the lockout set high, so every one is hashed, and another polls
+    the Modbus server every 5 ms as the PLC does (`edge bench modbus`'s reader)."""
     users = [OpcUaUser(name="op", password_hash=hash_password("op-pw"), role="operator")]
     modbus = ModbusServer(ModbusSection(port=0))
     await modbus.start(lambda e: None)
+    ctx = multiprocessing.get_context("spawn")
+    stop, queue = ctx.Event(), ctx.Queue()
+    reader = ctx.Process(target=plc_reader, args=(modbus.port, 0.005, stop, queue), daemon=True)
     try:
         sim = {"auto_trust_clients": True, "sim": True} if channel == "secure" else {}
         async with _serving(tmp_path, users=users, login_max_failures=100, **sim) as opcua:
-            reader = AsyncModbusTcpClient("127.0.0.1", port=modbus.port, timeout=2, retries=0)
-            assert await reader.connect()
+            reader.start()
             env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+            # The attacker is another machine on the network: here it gets only the CPU left over.
             storm = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "tests.fieldbus.storm_client",
+                "nice", "-n", "19", sys.executable, "-m", "tests.fieldbus.storm_client",
                 opcua.endpoint_url, "op", "3", "20", channel,
                 stdout=subprocess.PIPE, cwd=REPO, env=env,
             )  # fmt: skip
-            latencies_ms: list[float] = []
-            t_storm = time.perf_counter()
-            finished = asyncio.create_task(storm.communicate())
-            while not finished.done():
-                t0 = time.perf_counter()
-                rr = await reader.read_holding_registers(0, count=10)
-                latencies_ms.append((time.perf_counter() - t0) * 1e3)
-                assert not rr.isError()
-                await asyncio.sleep(0.005)
-            storm_s = time.perf_counter() - t_storm
-            out, _ = finished.result()
-            reader.close()
+            await asyncio.sleep(1.0)  # the reader's interpreter starting, and its first reads
+            t_storm = time.time()
+            out, _ = await storm.communicate()
+            t_end = time.time()
+            stop.set()
+            samples, errors = await asyncio.to_thread(queue.get, timeout=30)
     finally:
+        stop.set()
+        reader.join(timeout=10)
         await modbus.aclose()
     counts = json.loads(out.decode().strip().splitlines()[-1]) if out else {}
+    latencies_ms = [ms for t, ms in samples if t_storm <= t <= t_end]
+    assert errors == 0 and len(latencies_ms) > 100, (errors, len(latencies_ms))
     p50, p99, worst = _p(latencies_ms, 0.5), _p(latencies_ms, 0.99), max(latencies_ms)
     figures = (
-        f"{len(latencies_ms)} reads over {storm_s:.1f} s: "
+        f"{len(latencies_ms)} reads over {t_end - t_storm:.1f} s: "
         f"p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {worst:.2f} ms"
     )
     print(f"login storm ({channel}) {counts}; Modbus {figures}")
