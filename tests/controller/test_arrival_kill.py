@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -45,8 +46,11 @@ async def _words(plc: AsyncModbusTcpClient, name: str, count: int) -> list[int]:
     return list(rr.registers)
 
 
-async def test_kill_9_after_an_acknowledged_arrival_loses_nothing(tmp_path: Path) -> None:
+async def test_kill_9_after_an_acknowledged_arrival_loses_nothing(
+    tmp_path: Path, seed_shelf: Callable[[Path], None]
+) -> None:
     port, state = _free_port(), tmp_path / "state"
+    seed_shelf(state)
     env = {**{k: v for k, v in os.environ.items() if k != "JOURNAL_STREAM"}, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
         [sys.executable, "-m", "edge", "run", "--sim", "--time-scale", "0", "--state-dir", str(state),

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -22,7 +23,10 @@ def _env(**extra: str) -> dict[str, str]:
     return {**env, **extra}
 
 
-def test_a_normal_sim_run_logs_no_warning_and_every_line_carries_its_journal_priority(tmp_path: Path) -> None:
+def test_a_normal_sim_run_logs_no_warning_and_every_line_carries_its_journal_priority(
+    tmp_path: Path, seed_shelf: Callable[[Path], None]
+) -> None:
+    seed_shelf(tmp_path / "state")
     # A stall of the loop (`loop_stalled`, over 20 ms) is a real warning, but on a test machine that
     # others share it is the machine's load, not the station's operation: only a 1 s one counts here.
     config = tmp_path / "edge.toml"
@@ -58,7 +62,8 @@ def test_a_normal_sim_run_logs_no_warning_and_every_line_carries_its_journal_pri
     ]
 
 
-def test_ctrl_c_ends_the_sim_without_a_traceback(tmp_path: Path) -> None:
+def test_ctrl_c_ends_the_sim_without_a_traceback(tmp_path: Path, seed_shelf: Callable[[Path], None]) -> None:
+    seed_shelf(tmp_path / "state")
     err_path = tmp_path / "stderr"
     with err_path.open("wb") as err:
         proc = subprocess.Popen(

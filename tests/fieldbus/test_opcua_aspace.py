@@ -16,7 +16,8 @@ from edge.fieldbus.config import OpcUaSection
 from edge.fieldbus.opcua_aspace import PREFIX, shelf_path, standard_address_space
 from edge.fieldbus.opcua_server import OpcUaServer
 
-pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]
+# The product's own shelf path, from an empty state dir: no prebuilt shelf (tests/conftest.py).
+pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120), pytest.mark.cold_shelf]
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ import csv
 import io
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -17,9 +18,12 @@ from tests.fleet.conftest import require_mosquitto
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
 
-def test_the_demo_records_every_result_in_the_fleet(tmp_path: Path) -> None:
+def test_the_demo_records_every_result_in_the_fleet(
+    tmp_path: Path, seed_shelf: Callable[[Path], None]
+) -> None:
     require_mosquitto()
     state = tmp_path / "demo"
+    seed_shelf(state)
     run = subprocess.run(
         [sys.executable, "-m", "edge", "run", "--sim", "--bags", "2", "--time-scale", "0", "--fleet",
          "--state-dir", str(state), "--modbus-port", str(free_port()), "--opcua-port", str(free_port())],

@@ -126,7 +126,9 @@ def _plc_reads(stderr: str) -> list[dict[str, Any]]:
     return reads
 
 
-def test_three_stations_lose_nothing_through_broker_host_and_station_faults(tmp_path: Path) -> None:
+def test_three_stations_lose_nothing_through_broker_host_and_station_faults(
+    tmp_path: Path, seed_shelf: Callable[[Path], None]
+) -> None:
     from tests.fleet.conftest import require_mosquitto
 
     require_mosquitto()
@@ -156,6 +158,7 @@ def test_three_stations_lose_nothing_through_broker_host_and_station_faults(tmp_
         name = f"line-{i}"
         cfg = tmp_path / f"{name}.toml"
         _station_config(cfg, name, broker)
+        seed_shelf(tmp_path / name)
         args = [
             *EDGE, "run", "--sim", "--time-scale", "0", "--seed", str(i), "--config", str(cfg),
             "--state-dir", str(tmp_path / name),
