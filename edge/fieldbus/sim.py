@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any
+from typing import Any, TypeVar
 
 from edge.fieldbus.base import (
     EventSink,
@@ -41,6 +41,7 @@ log = get_logger("fieldbus.sim")
 #: The simulated PLC's reconnect delays: the first, and the longest it doubles up to (seconds).
 RECONNECT_INITIAL_S = 0.5
 RECONNECT_MAX_S = 5.0
+T = TypeVar("T")
 STOP_WAIT_S = 3.0  # how long a close waits for a request on the wire to be answered
 
 
@@ -209,7 +210,7 @@ class SimulatedPlc:
             self._client = None
 
     async def _write(self, name: str, value: int) -> None:
-        rr = await self._client.write_register(BY_NAME[name].address, value)
+        rr = await _whole(self._client.write_register(BY_NAME[name].address, value))
         if rr.isError():
             raise FieldbusError(f"simulated PLC: writing {name} refused with exception {rr.exception_code}")
 
@@ -227,7 +228,7 @@ class SimulatedPlc:
         if tracking_id:
             words = words_from_32(check_tracking_id(tracking_id, "simulated PLC"), "uint32", self.word_order)
             # Not one FC16 over 100..105: that would rewrite the conveyor word and so refresh it.
-            rr = await self._client.write_registers(BY_NAME["plc_tracking_id"].address, words)
+            rr = await _whole(self._client.write_registers(BY_NAME["plc_tracking_id"].address, words))
             if rr.isError():
                 raise FieldbusError(f"simulated PLC: writing plc_tracking_id refused ({rr.exception_code})")
         await self._write("command", TRIGGER_COMMAND)
@@ -238,7 +239,7 @@ class SimulatedPlc:
             await self._poll()
 
     async def _poll(self) -> None:
-        rr = await self._client.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT)
+        rr = await _whole(self._client.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT))
         if rr.isError():
             raise FieldbusError(f"simulated PLC: reading results refused with exception {rr.exception_code}")
         words = list(rr.registers)
@@ -269,7 +270,7 @@ class SimulatedPlc:
             return
         # One FC16 for heartbeat and conveyor state, as the register map asks of a real PLC.
         words = [self.heartbeat, int(self.conveyor_running())]
-        rr = await self._client.write_registers(BY_NAME["plc_heartbeat"].address, words)
+        rr = await _whole(self._client.write_registers(BY_NAME["plc_heartbeat"].address, words))
         if rr.isError():
             raise FieldbusError(
                 f"simulated PLC: writing plc_heartbeat/plc_conveyor_running refused with "
@@ -280,3 +281,17 @@ class SimulatedPlc:
         while True:
             if await self.scan():
                 await self._sleep(self.poll_interval_s)
+
+
+async def _whole(request: Awaitable[T]) -> T:
+    """Await a Modbus request to its reply even when the caller is cancelled (the line's task, at the
+    end of a run): a request cancelled on the wire leaves its reply to arrive unasked, which pymodbus
+    logs as an error ("received pdu without a corresponding request").  The client's own timeout
+    bounds the wait; the cancellation is raised once the request is over."""
+    task = asyncio.ensure_future(request)
+    try:
+        return await asyncio.shield(task)
+    except asyncio.CancelledError:
+        with contextlib.suppress(Exception, asyncio.CancelledError):
+            await task
+        raise

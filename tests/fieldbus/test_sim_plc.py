@@ -90,3 +90,36 @@ async def test_simulated_plc_sends_a_tracking_id_with_its_trigger_and_reads_it_b
         BagArrived("modbus"),
     ]
     assert plc.received[0]["tracking_id"] == 70_000
+
+
+async def test_a_command_cancelled_on_the_wire_still_waits_for_its_reply(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """The line's task is cancelled at the end of a run, maybe mid-write: the reply must not arrive
+    unasked (pymodbus logs that as an error, which a normal run's console showed as a warning)."""
+    events: list[FieldbusEvent] = []
+    server = ModbusServer(ModbusSection(port=0), sleep=Never())
+    await server.start(events.append)
+
+    async def idle(seconds: float) -> None:
+        await asyncio.Event().wait()
+
+    plc = SimulatedPlc("127.0.0.1", server.port, sleep=idle)
+    await plc.start()
+    try:
+        for _ in range(20):
+            task = asyncio.ensure_future(plc.send_command(Command.RESET))
+            await asyncio.sleep(0)  # the request is on the wire, its reply not yet read
+            await asyncio.sleep(0)
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+        await asyncio.sleep(0.2)  # any late reply has arrived by now
+        await plc.send_command(Command.RESET)  # and the link still works
+    finally:
+        await plc.aclose()
+        await server.aclose()
+    unasked = [r for r in caplog.records if "without a corresponding request" in r.getMessage()]
+    assert not unasked, unasked[0].getMessage()
+    # Some were cancelled before they were sent; those sent were answered, and the last one went through.
+    assert 1 < sum(e == CommandReceived(Command.RESET, "modbus") for e in events) <= 21
