@@ -10,10 +10,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:  # Open3D only where a mesh is built: the station's shell computes truth without it
+    import open3d as o3d
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,18 @@ def bag_mesh(
     shape: BagShape, n_around: int = 144, n_side: int = 40, n_top: int = 14
 ) -> o3d.geometry.TriangleMesh:
     """Triangle mesh of the bag in world coordinates (on the belt, yawed and offset)."""
+    import open3d as o3d
+
+    world, tris = bag_vertices(shape, n_around, n_side, n_top)
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(world), o3d.utility.Vector3iVector(tris))
+    mesh.compute_triangle_normals()
+    return mesh
+
+
+def bag_vertices(
+    shape: BagShape, n_around: int = 144, n_side: int = 40, n_top: int = 14
+) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
+    """`bag_mesh`'s vertices (world coordinates, m) and triangles, as arrays."""
     h_mm = shape.height_mm
     tb = shape.bulge_frac
     # Denser slices near the shoulder, where the surface turns fastest.
@@ -118,16 +133,14 @@ def bag_mesh(
         [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
     )
     world = (verts @ rot.T + [shape.offset_x_mm, shape.offset_y_mm, 0.0]) / 1000.0
-    mesh = o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(world), o3d.utility.Vector3iVector(np.concatenate(tris).astype(np.int32))
-    )
-    mesh.compute_triangle_normals()
-    return mesh
+    return world, np.concatenate(tris).astype(np.int32)
 
 
-def bag_truth_mm(shape: BagShape, mesh: o3d.geometry.TriangleMesh) -> dict[str, float]:
-    """The bag's own extents (mm), measured on its mesh in the bag's frame, with L ≥ W."""
-    v = np.asarray(mesh.vertices) * 1000.0 - [shape.offset_x_mm, shape.offset_y_mm, 0.0]
+def bag_truth_mm(shape: BagShape, mesh: o3d.geometry.TriangleMesh | NDArray[np.float64]) -> dict[str, float]:
+    """The bag's own extents (mm), measured on its mesh (or `bag_vertices`' vertices) in the bag's
+    frame, with L ≥ W."""
+    world = np.asarray(mesh) if isinstance(mesh, np.ndarray) else np.asarray(mesh.vertices)
+    v = world * 1000.0 - [shape.offset_x_mm, shape.offset_y_mm, 0.0]
     yaw = math.radians(shape.yaw_deg)
     along = v[:, 0] * math.cos(yaw) + v[:, 1] * math.sin(yaw)
     across = -v[:, 0] * math.sin(yaw) + v[:, 1] * math.cos(yaw)
@@ -139,6 +152,8 @@ def bag_truth_mm(shape: BagShape, mesh: o3d.geometry.TriangleMesh) -> dict[str, 
 
 
 def _box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float) -> o3d.geometry.TriangleMesh:
+    import open3d as o3d
+
     m = o3d.geometry.TriangleMesh.create_box(x1 - x0, y1 - y0, z1 - z0)
     m.translate((x0, y0, z0))
     return m
@@ -175,6 +190,8 @@ class ReferenceBox:
 
 def reference_box_mesh(box: ReferenceBox) -> o3d.geometry.TriangleMesh:
     """Triangle mesh of the box standing on the belt, yawed and offset (world coordinates)."""
+    import open3d as o3d
+
     lx, wy, hz = box.length_mm / 1000.0, box.width_mm / 1000.0, box.height_mm / 1000.0
     mesh = o3d.geometry.TriangleMesh.create_box(lx, wy, hz)
     mesh.translate((-lx / 2.0, -wy / 2.0, 0.0))

@@ -37,10 +37,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import open3d as o3d
 from numpy.typing import NDArray
 
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics, write_capture
@@ -68,6 +68,9 @@ from edge.vision.sim_scene import (
     scene_truth,
     shape_for,
 )
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 BASELINE_M = 0.050
 SUBPIXEL_RMS = 0.08
@@ -124,6 +127,8 @@ class _Scene:
     """The ray-casting scene of a spec, with the geometry id of each bag."""
 
     def __init__(self, spec: SceneSpec) -> None:
+        import open3d as o3d  # here, where the rays are cast: the simulated station's shell only plans
+
         self.scene = o3d.t.geometry.RaycastingScene()
         self.bag_ids: list[int] = []
         self.bag_vertices: list[NDArray[np.float64]] = []
@@ -134,6 +139,12 @@ class _Scene:
             self.bag_vertices.append(np.asarray(mesh.vertices))
         for m in surroundings_meshes(spec.surroundings):
             self.scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+
+
+def _tensor(rays: NDArray[np.float32]) -> o3d.core.Tensor:
+    import open3d as o3d
+
+    return o3d.core.Tensor.from_numpy(rays)
 
 
 def _pixel_rays(intr: Intrinsics) -> NDArray[np.float64]:
@@ -173,7 +184,7 @@ def _cast(sc: _Scene, intr: Intrinsics, pose: Mat4) -> _Hits:
     rot, origin = pose[:3, :3], pose[:3, 3]
     dirs_w = unit_cam @ rot.T
     rays = np.concatenate([np.broadcast_to(origin, dirs_w.shape), dirs_w], axis=-1).astype(np.float32)
-    hit = sc.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+    hit = sc.scene.cast_rays(_tensor(rays))
     t = hit["t_hit"].numpy().astype(np.float64)
     gid = hit["geometry_ids"].numpy().astype(np.int64)
     normals = hit["primitive_normals"].numpy().astype(np.float64)
@@ -217,7 +228,7 @@ def _stereo_valid(
     rr_flat = rr.reshape(-1, 6)[sel].astype(np.float32)
     shadow = np.zeros(sel.shape, dtype=bool)
     if rr_flat.shape[0]:
-        t_r = sc.scene.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rr_flat)))["t_hit"].numpy()
+        t_r = sc.scene.cast_rays(_tensor(np.ascontiguousarray(rr_flat)))["t_hit"].numpy()
         shadow[sel] = t_r < dist.reshape(-1)[sel] - 0.004
     valid &= ~shadow.reshape(z.shape)
     u_right = np.arange(intr.width)[None, :] - intr.fx * BASELINE_M / np.maximum(z, 1e-6)

@@ -18,8 +18,8 @@ from edge.vision.scene import (
     BagShape,
     ReferenceBox,
     Surroundings,
-    bag_mesh,
     bag_truth_mm,
+    bag_vertices,
     reference_truth_mm,
 )
 from edge.vision.sim_artefacts import SensorArtefacts
@@ -220,7 +220,7 @@ def scene_truth(spec: SceneSpec) -> dict[str, Any]:
         truth["reference"] = True
     else:
         obj = spec.bag
-        truth = bag_truth_mm(spec.bag, bag_mesh(spec.bag))
+        truth = bag_truth_mm(spec.bag, bag_vertices(spec.bag)[0])  # no Open3D in the station shell
     truth.update(
         {
             "offset_x_mm": obj.offset_x_mm,

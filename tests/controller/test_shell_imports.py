@@ -1,6 +1,7 @@
 """What the station's shell process imports: the controller, the fieldbus, the journal and the fleet
-link, not the measurement's libraries (ONNX Runtime, and Open3D outside the simulator), which live
-in the worker process.  Each is counted in the station's resident size (docs/benchmarks.md, issue 16)."""
+link, not the measurement's libraries (ONNX Runtime and Open3D), which live in the worker process
+(the simulator's Open3D in its render process).  Each is counted in the station's resident size
+(docs/benchmarks.md, issue 16)."""
 
 from __future__ import annotations
 
@@ -23,7 +24,9 @@ WORKER_ONLY = ("onnxruntime", "torch", "dash", "plotly", "scipy", "sklearn", "ma
     ("module", "heavy"),
     [
         ("edge.controller.hardware", (*WORKER_ONLY, "open3d")),  # the real station renders nothing
-        ("edge.controller.sim_station", WORKER_ONLY),  # the simulated camera ray-casts with Open3D
+        # The simulated camera ray-casts with Open3D in its render process; the shell plans the scenes
+        # and computes their truth with numpy (Open3D was ~37 MB of the shell's resident size).
+        ("edge.controller.sim_station", (*WORKER_ONLY, "open3d")),
         ("edge.controller.bench", WORKER_ONLY),
     ],
 )
