@@ -33,19 +33,17 @@ def trim_heap() -> None:
         return
 
 
-def freeze_startup_heap() -> int:
-    """Move everything alive after start-up out of the garbage collector's reach; the count moved.
+def freeze_startup_heap() -> None:
+    """Move everything alive after start-up out of the garbage collector's reach.
 
     The station's start-up leaves ~150 k long-lived objects (the OPC UA address space, the config,
     the imported modules).  Every full collection walked them all, holding the event loop for
     60-210 ms on the dev VM (gc.callbacks, 2026-12-21): a Modbus read arriving then waited as long.
-    Frozen, they are never scanned again; objects made afterwards are collected as before.
+    Frozen, they are never scanned again; objects made afterwards are collected as before.  No
+    collection first: it would be the very stall avoided (~170 ms, and it found ~90 objects to free).
     """
-    gc.collect()
     gc.freeze()
-    frozen = gc.get_freeze_count()
-    log.info("startup_heap_frozen", objects=frozen)
-    return frozen
+    log.info("startup_heap_frozen")  # not gc.get_freeze_count(): it walks every frozen object (~20 ms)
 
 
 @functools.cache
