@@ -6,7 +6,7 @@ Standard library only, so the arm64 root's /usr/bin/python3 runs it (no venv nee
     python3 arm64_checks.py detect DETECT.json [GRAPH]      which detector graph ran (default plain)
     python3 arm64_checks.py run LOG BAGS                     `edge run --sim` journalled every bag
     python3 arm64_checks.py compare ARM64.jsonl X86.jsonl    the same captures measured on both
-    python3 arm64_checks.py built PIP_CACHE                  wheels pip built from source
+    python3 arm64_checks.py built VENV                       compiled packages pip built from source
     PYTHON arm64_checks.py renders DIR_A DIR_B              two renders of the same scenes, pixel by pixel
                                                             (needs numpy and cv2: a venv's python)
 
@@ -126,11 +126,23 @@ def compare(arm_path: Path, x86_path: Path) -> int:
     return 1 if bad else 0
 
 
-def built(cache: Path) -> int:
-    """Wheels pip built from an sdist land in its cache (the project itself, a local directory, does not)."""
-    wheels = sorted(p.name for p in cache.glob("wheels/**/*.whl") if not p.name.startswith("edge_bagdim-"))
-    print("built from source: " + (", ".join(wheels) if wheels else "nothing"))
-    return 1 if wheels else 0
+def built(venv: Path) -> int:
+    """Compiled packages in ``venv`` that pip built here from an sdist: their WHEEL tag is a bare
+    ``linux_<arch>`` one, where PyPI's are ``manylinux``/``musllinux`` (pip's cache is not a witness:
+    install.sh runs pip without one).  The project itself, pure Python, is not counted."""
+    local = []
+    for info in sorted(venv.glob("lib/python3*/site-packages/*.dist-info/WHEEL")):
+        tags = [ln.split(":", 1)[1].strip() for ln in info.read_text().splitlines() if ln.startswith("Tag:")]
+        if any(re.search(r"-linux_[a-z0-9_]+$", t) for t in tags):
+            local.append(info.parent.name.removesuffix(".dist-info"))
+    if not list(venv.glob("lib/python3*/site-packages")):
+        print(f"built from source: no site-packages under {venv}")
+        return 1
+    print(
+        "built from source: "
+        + (", ".join(local) if local else "nothing (every compiled package is PyPI's wheel)")
+    )
+    return 1 if local else 0
 
 
 def renders(a_dir: Path, b_dir: Path) -> int:

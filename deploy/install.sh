@@ -79,10 +79,11 @@ if [ "$SRC" != "$PREFIX/src" ]; then
 fi
 "$PY" -m pip install -q --upgrade "$PREFIX/src"
 # lgpio, the rig config's pin_factory ([gpio] pin_factory = "lgpio"), inside the venv: Raspberry Pi
-# OS's python3-lgpio is the system Python's and a venv does not see it. PyPI has 0.2.2.0 as an x86_64
-# wheel and an sdist only; its one aarch64-installable wheel (0.0.0.2) is an empty placeholder, hence
-# the floor. On the Pi the sdist builds with swig, and PYPI=1 links the lg library in statically
-# (no liblgpio needed: plain Debian 12 has none).
+# OS's python3-lgpio is the system Python's and a venv does not see it. PyPI's lgpio 0.0.0.2 is an
+# empty placeholder, hence the floor. For CPython 3.11 on aarch64 PyPI has a 0.2.2.0 wheel
+# (manylinux_2_34: Debian 12 and Raspberry Pi OS 12 have glibc 2.36), which `make test-arm64` installs
+# (2026-12-22); for a Python it has no wheel for, the sdist builds with swig, and PYPI=1 links the lg
+# library in statically (no liblgpio needed: plain Debian 12 has none).
 if [ "$(uname -m)" = aarch64 ]; then
     apt-get install -y -qq swig build-essential
 fi

@@ -264,7 +264,7 @@ step_install() {
     in_root "$PREFIX/venv/bin/python -m pip list --format=freeze" >"$OUT/pip-freeze-arm64.txt"
     note "$(grep -iE '^(open3d|onnxruntime|numpy|opencv-python-headless|pymodbus|asyncua|cryptography|protobuf)==' \
         "$OUT/pip-freeze-arm64.txt" | tr '\n' ' ')"
-    in_root "python3 /root/edge-src/deploy/arm64_checks.py built /root/.cache/pip" | tee -a "$OUT/notes/$STEP"
+    in_root "python3 /root/edge-src/deploy/arm64_checks.py built $PREFIX/venv" | tee -a "$OUT/notes/$STEP"
 }
 
 step_imports() {
@@ -332,7 +332,7 @@ print(*(x.getsockname()[1] for x in s))')
 
 step_devextra() {
     in_root "$PREFIX/venv/bin/python -m pip install -q '$PREFIX/src[dev]'"
-    in_root "python3 /root/edge-src/deploy/arm64_checks.py built /root/.cache/pip" | tee "$OUT/notes/$STEP"
+    in_root "python3 /root/edge-src/deploy/arm64_checks.py built $PREFIX/venv" | tee "$OUT/notes/$STEP"
 }
 
 step_tests() {
