@@ -37,11 +37,11 @@ from edge.log import RepeatLimiter, get_logger
 from edge.packml import Command
 
 log = get_logger("fieldbus.sim")
+T = TypeVar("T")
 
 #: The simulated PLC's reconnect delays: the first, and the longest it doubles up to (seconds).
 RECONNECT_INITIAL_S = 0.5
 RECONNECT_MAX_S = 5.0
-T = TypeVar("T")
 STOP_WAIT_S = 3.0  # how long a close waits for a request on the wire to be answered
 
 
