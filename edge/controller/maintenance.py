@@ -223,10 +223,15 @@ class StationMaintenance:
             self._job = {}
 
     def _why_not(self, acting: State) -> str:
+        # A move the interlock stops reports the trip in one of two words (stopped by the trip, or
+        # stopped where it was when the permissive dropped): the latched fault is named either way.
         failed = self.packml.last_failure
-        if failed is not None:
-            return f"{failed.state.name.title()} failed: {failed.reason}"
         latched = self.supervisor.status().latched
+        if failed is not None:
+            why = f"{failed.state.name.title()} failed: {failed.reason}"
+            if latched is None or f"fault {int(latched.code)} ({latched.code.name})" in why:
+                return why
+            return f"{why}; {latched.describe()}"
         if latched is not None:
             return f"{acting.name.title()} ended by {latched.describe()}"
         return "another command came first"

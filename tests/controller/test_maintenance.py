@@ -10,9 +10,11 @@ from typing import Any
 
 import pytest
 
+from edge.controller.acting import WorkFailed
 from edge.controller.errors import StationError
 from edge.controller.maintenance import maintenance_refusal, parse_unit_mode
 from edge.controller.sim_station import SimulatedStation
+from edge.faults import FaultCode
 from edge.packml import Command, MoveKind, State, UnitMode
 from edge.safety.interlock import Permissive
 from edge.vision.capture import read_capture
@@ -119,6 +121,22 @@ async def test_a_reset_whose_homing_meets_the_conveyor_is_a_failure_not_a_succes
         "remove the cause; then in Aborted (unit mode Maintenance): run `edge clear`, then `edge reset`"
     )
     assert not getattr(st.rig.rail.driver, "energised", True)  # failed to motor off
+
+
+async def test_a_failed_work_names_the_fault_it_latched_in_either_order(sim: SimulatedStation) -> None:
+    # CI's order: the move reported where it stopped ("stopped at -0.107 deg (interlock ...)"),
+    # without the fault's number, while the supervisor had latched fault 103.
+    st = sim.station
+    st.maintenance.packml.last_failure = WorkFailed(State.RESETTING, "MotionStopped: stopped at 0.1 deg")
+    st.supervisor.interlock.latch(FaultCode.CONVEYOR_RUNNING, "conveyor_stopped dropped", 0.0)
+    assert st.maintenance._why_not(State.RESETTING) == (
+        "Resetting failed: MotionStopped: stopped at 0.1 deg; "
+        "fault 103 (CONVEYOR_RUNNING): conveyor_stopped dropped"
+    )
+    # A reason that already names it is not repeated.
+    said = "MotionStopped: interlock tripped: fault 103 (CONVEYOR_RUNNING): conveyor_stopped dropped"
+    st.maintenance.packml.last_failure = WorkFailed(State.RESETTING, said)
+    assert st.maintenance._why_not(State.RESETTING) == f"Resetting failed: {said}"
 
 
 async def test_commands_follow_packml_and_name_what_to_do_next(sim: SimulatedStation) -> None:
