@@ -197,7 +197,11 @@ async def assemble(cfg: StationConfig, plant: Plant) -> AsyncIterator[Assembly]:
         )
         stack.push_async_callback(camera.aclose)
         hub = build_hub(
-            fieldbus_settings(cfg), sim=plant.simulated, pin_factory=pins, clock_sync=plant.clock_sync
+            fieldbus_settings(cfg),
+            sim=plant.simulated,
+            pin_factory=pins,
+            clock_sync=plant.clock_sync,
+            clock=clock,
         )
         stack.push_async_callback(hub.aclose)  # closes only the endpoints that started
         journal = Journal(state_dir / cfg.journal.file, plant.clock_sync)

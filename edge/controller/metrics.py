@@ -103,7 +103,7 @@ class StationMetrics:
         for ep in getattr(self.station.fieldbus, "endpoints", ()):
             if hasattr(ep, "connection_count"):
                 modbus = (modbus or 0) + int(ep.connection_count)
-            elif type(ep).__name__ == "OpcUaServer":
+            elif type(getattr(ep, "inner", ep)).__name__ == "OpcUaServer":  # on its own thread or not
                 opcua = opcua_session_count()
         for bus, count in (("modbus", modbus), ("opcua", opcua)):
             if count is not None:

@@ -149,12 +149,17 @@ class ResultPublisher:
         if result is None or result is self._on_bus:
             return True
         rec = self._records[result.sequence]
+        # On the bus from the first endpoint that shows it: the PLC can read and ack it on Modbus while
+        # the hub still writes it to OPC UA (on its own thread), and that ack must count.
+        self._on_bus = result
         try:
             await self._fieldbus.publish_result(result)
         except EdgeError as exc:
             log.error("publish_failed", sequence=rec.sequence, error=str(exc))
-            return False
-        self._on_bus = result
+            if self._showing() is result:  # not acked where it was shown: show it again later
+                self._on_bus = None
+                return False
+            # acked meanwhile on an endpoint that took it: published, and the ack is journalled next
         await self._journal.mark_published(rec.sequence)
         log.info(
             "result_published",

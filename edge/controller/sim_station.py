@@ -308,8 +308,9 @@ class SimulatedStation:
     @property
     def opcua_url(self) -> str | None:
         from edge.fieldbus.opcua_server import OpcUaServer
+        from edge.fieldbus.threaded import unwrap
 
-        for ep in self.hub.endpoints:
+        for ep in map(unwrap, self.hub.endpoints):
             if isinstance(ep, OpcUaServer):
                 return ep.endpoint_url
         return None

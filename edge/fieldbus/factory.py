@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import replace
 from typing import Any
 
+from edge.clock import Clock, MonotonicClock, hold_time
 from edge.fieldbus.base import FieldbusEndpoint, FieldbusHub
 from edge.fieldbus.config import FieldbusSettings
 
@@ -21,9 +22,15 @@ def sim_config(settings: FieldbusSettings) -> FieldbusSettings:
 
 
 def build_endpoints(
-    settings: FieldbusSettings, *, sim: bool = False, pin_factory: Any = None, clock_sync: Any = None
+    settings: FieldbusSettings,
+    *,
+    sim: bool = False,
+    pin_factory: Any = None,
+    clock_sync: Any = None,
+    clock: Clock | None = None,
 ) -> list[FieldbusEndpoint]:
-    """One endpoint per enabled connection, in start order (PLC first, then SCADA, then inputs)."""
+    """One endpoint per enabled connection, in start order (PLC first, then SCADA, then inputs).
+    ``clock``: the station's, held still while an endpoint on its own thread works (virtual time)."""
     endpoints: list[FieldbusEndpoint] = []
     if settings.modbus.mode == "server":
         from edge.fieldbus.modbus_server import ModbusServer
@@ -35,16 +42,18 @@ def build_endpoints(
         endpoints.append(ModbusClient(settings.modbus))
     if settings.opcua.enabled:
         from edge.fieldbus.opcua_server import OpcUaServer
+        from edge.fieldbus.threaded import ThreadedEndpoint
 
-        endpoints.append(
-            OpcUaServer(
-                settings.opcua,
-                settings.station_name,
-                settings.state_dir,
-                sim=sim,
-                journal_path=settings.journal_path,
-            )
+        # On a loop of its own: a storm of SCADA logins must not delay the PLC's Modbus answers.
+        server = OpcUaServer(
+            settings.opcua,
+            settings.station_name,
+            settings.state_dir,
+            sim=sim,
+            journal_path=settings.journal_path,
         )
+        held = clock or MonotonicClock()  # real time cannot be held: nothing to do then
+        endpoints.append(ThreadedEndpoint(server, hold=lambda: hold_time(held)))
     if settings.gpio.wired():
         from edge.fieldbus.gpio import GpioInputs
 
@@ -53,8 +62,16 @@ def build_endpoints(
 
 
 def build_hub(
-    settings: FieldbusSettings, *, sim: bool = False, pin_factory: Any = None, clock_sync: Any = None
+    settings: FieldbusSettings,
+    *,
+    sim: bool = False,
+    pin_factory: Any = None,
+    clock_sync: Any = None,
+    clock: Clock | None = None,
 ) -> FieldbusHub:
     """The `Fieldbus` the controller holds (apply `sim_config` first for the simulated station);
-    ``clock_sync`` (an `edge.clock.ClockSync`) defaults to the kernel's."""
-    return FieldbusHub(build_endpoints(settings, sim=sim, pin_factory=pin_factory, clock_sync=clock_sync))
+    ``clock_sync`` (an `edge.clock.ClockSync`) defaults to the kernel's; ``clock`` is the station's."""
+    endpoints = build_endpoints(
+        settings, sim=sim, pin_factory=pin_factory, clock_sync=clock_sync, clock=clock
+    )
+    return FieldbusHub(endpoints)

@@ -199,3 +199,50 @@ async def test_the_handshake_decides_and_an_ack_before_the_result_is_on_the_bus_
     finally:
         task.cancel()
         await journal.aclose()
+
+
+class _SlowSecondEndpoint(MemoryFieldbus):
+    """Shows the result at once (Modbus), then takes a while on a second endpoint (OPC UA on its own
+    thread), as the hub does; ``fail_after`` makes that second endpoint refuse it."""
+
+    def __init__(self, fail_after: bool = False) -> None:
+        super().__init__()
+        self.fail_after = fail_after
+        self.slow = asyncio.Event()
+
+    async def publish_result(self, result: Result) -> None:
+        await super().publish_result(result)
+        self.slow.set()
+        await asyncio.sleep(0.05)
+        self.slow.clear()
+        if self.fail_after:
+            raise FieldbusError("opcua: not started")
+
+
+@pytest.mark.anyio
+@pytest.mark.parametrize("fail_after", [False, True])
+async def test_an_ack_while_a_slower_endpoint_still_shows_the_result_counts(
+    tmp_path: Path, fail_after: bool
+) -> None:
+    """CI hung on it: the PLC acked on Modbus while the hub still wrote OPC UA, the ack was dropped
+    as "no result waits for one", and the PLC, having acked, waited for the next result for ever."""
+    journal = Journal(tmp_path / "j.sqlite3")
+    await journal.open()
+    bus = _SlowSecondEndpoint(fail_after)
+    pub = ResultPublisher(journal, bus, VirtualClock(), retry_s=0.5)
+    first, second = await journal.record_arrival(), await journal.record_arrival()
+    for s in (first, second):
+        await journal.finalise(s, OK)
+        await pub.enqueue(s)
+    task = asyncio.ensure_future(pub.run())
+    try:
+        await bus.slow.wait()  # shown on the first endpoint, the second still at work
+        pub.ack(wire_sequence(first))
+        await asyncio.wait_for(pub.wait_acked(first), 5)
+        await _settle()
+        assert (await journal.get(first)).acked  # type: ignore[union-attr]
+        assert (await journal.get(first)).published_at  # type: ignore[union-attr]
+        assert [r.sequence for r in bus.results][:2] == [wire_sequence(first), wire_sequence(second)]
+    finally:
+        task.cancel()
+        await journal.aclose()

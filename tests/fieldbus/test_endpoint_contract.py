@@ -17,6 +17,7 @@ from edge.fieldbus.modbus_client import ModbusClient
 from edge.fieldbus.modbus_server import ModbusServer
 from edge.fieldbus.opcua_server import OpcUaServer
 from edge.fieldbus.sim import MemoryEndpoint
+from edge.fieldbus.threaded import ThreadedEndpoint
 from edge.gpio.config import GpioSection
 from edge.packml import State
 from tests.fieldbus.helpers import result
@@ -39,6 +40,9 @@ BUILDERS: dict[str, Callable[[Path], FieldbusEndpoint]] = {
         ModbusSection.model_validate({"mode": "client"}), connect=ScriptedPlc(0), sleep=VirtualSleep()
     ),
     "opcua": lambda tmp: OpcUaServer(OpcUaSection(port=_free_port()), "contract", tmp),
+    "opcua-own-thread": lambda tmp: ThreadedEndpoint(
+        OpcUaServer(OpcUaSection(port=_free_port()), "contract", tmp)
+    ),
     "gpio": lambda tmp: GpioInputs(GpioSection(pin_factory="mock"), pin_factory=MockFactory()),
 }
 

@@ -11,6 +11,7 @@ from edge.fieldbus.gpio import GpioInputs
 from edge.fieldbus.modbus_client import ModbusClient
 from edge.fieldbus.modbus_server import ModbusServer
 from edge.fieldbus.opcua_server import OpcUaServer
+from edge.fieldbus.threaded import ThreadedEndpoint, unwrap
 
 
 def test_endpoints_follow_config() -> None:
@@ -18,7 +19,9 @@ def test_endpoints_follow_config() -> None:
     kinds = [type(e) for e in build_endpoints(fieldbus_settings(cfg))]
     assert kinds == [ModbusClient, GpioInputs]
     cfg = config_from_dict({"gpio": {"arrival": None, "estop_aux": None, "guard": None, "home": None}})
-    assert [type(e) for e in build_endpoints(fieldbus_settings(cfg))] == [ModbusServer, OpcUaServer]
+    built = build_endpoints(fieldbus_settings(cfg))
+    assert [type(unwrap(e)) for e in built] == [ModbusServer, OpcUaServer]
+    assert isinstance(built[1], ThreadedEndpoint), "OPC UA on a loop of its own, away from the PLC's"
     cfg = config_from_dict({"modbus": {"mode": "off"}, "opcua": {"enabled": False}, "gpio": {"home": None,
                             "arrival": None, "estop_aux": None, "guard": None}})  # fmt: skip
     assert build_endpoints(fieldbus_settings(cfg)) == []

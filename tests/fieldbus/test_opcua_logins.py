@@ -4,6 +4,7 @@ and Modbus answering within 10 ms (p99) through a storm of wrong passwords."""
 from __future__ import annotations
 
 import asyncio
+import gc
 import inspect
 import json
 import multiprocessing
@@ -25,6 +26,7 @@ from pydantic import ValidationError
 
 import edge.fieldbus.opcua_users as users_mod
 from edge.controller.bench import plc_reader
+from edge.controller.heap import freeze_startup_heap
 from edge.fieldbus.base import FieldbusError
 from edge.fieldbus.config import ModbusSection, OpcUaSection, OpcUaUser
 from edge.fieldbus.modbus_server import ModbusServer
@@ -32,6 +34,7 @@ from edge.fieldbus.opcua_logins import Lock, LoginPolicy, LoginThrottle
 from edge.fieldbus.opcua_server import OpcUaServer
 from edge.fieldbus.opcua_users import ASYNCUA_CHECKED, StationUserManager, install_activate_hook
 from edge.fieldbus.passwords import dummy_hash, hash_password, verify_password
+from edge.fieldbus.threaded import ThreadedEndpoint
 from tests.fieldbus.opcua_helpers import STATION, free_port
 
 pytestmark = pytest.mark.anyio
@@ -245,16 +248,20 @@ def test_an_unchecked_asyncua_release_is_refused_with_a_clear_error(monkeypatch:
 
 
 @asynccontextmanager
-async def _serving(tmp_path: Path, clock: Clock | None = None, **keys: Any) -> AsyncIterator[OpcUaServer]:
+async def _serving(
+    tmp_path: Path, clock: Clock | None = None, *, own_thread: bool = False, **keys: Any
+) -> AsyncIterator[OpcUaServer]:
+    """The server on this loop, or (``own_thread``) on a loop of its own as the station runs it."""
     keys.setdefault("users", CHEAP)
     sim = bool(keys.pop("sim", False))
     cfg = OpcUaSection(port=free_port(), allow_none_policy=True, **keys)
     server = OpcUaServer(cfg, STATION, tmp_path, sim=sim, clock=clock or time.monotonic)
-    await server.start(lambda e: None)
+    endpoint: OpcUaServer | ThreadedEndpoint = ThreadedEndpoint(server) if own_thread else server
+    await endpoint.start(lambda e: None)
     try:
         yield server
     finally:
-        await server.aclose()
+        await endpoint.aclose()
 
 
 async def _login(url: str, user: str, password: str) -> bool:
@@ -374,32 +381,16 @@ def _p(values_ms: list[float], q: float) -> float:
 
 
 @pytest.mark.timeout(180)
-@pytest.mark.parametrize(
-    "channel",
-    [
-        # Quiet runs: p99 4.3-8.5 ms; inside two full suites on clean clones, 12.35 and 12.77 ms
-        # (2026-12-21/22), the storm's own logins slower there. Not reliably within 10 ms on this
-        # machine class, so measured and printed every run but not a gate: issue 18 stays open on it.
-        pytest.param(
-            "none",
-            marks=pytest.mark.xfail(
-                reason="p99 over 10 ms in full-suite runs (12.35, 12.77 ms)", strict=False
-            ),
-        ),
-        # Each storm connection on Basic256Sha256 opens its secure channel with RSA that asyncua runs
-        # on the event loop: p99 8.1-9.8 ms over three quiet runs (2026-12-21, the reader in its own
-        # process), 14.5 ms once before. Measured every run, not yet a gate: moving that handshake
-        # off the loop is open.
-        pytest.param(
-            "secure",
-            marks=pytest.mark.xfail(reason="asyncua's RSA channel handshake on the loop", strict=False),
-        ),
-    ],
-)
+# The OPC UA server on its own loop and thread, as the station runs it (`ThreadedEndpoint`), and this
+# process's heap frozen as the station's is. 2026-12-22, three quiet runs side by side: None p99
+# 4.03 / 2.23 / 2.18 ms (on the Modbus loop: 7.12 / 4.55 / 2.51), Basic256Sha256 4.54 / 4.13 / 4.00
+# (9.68 / 6.14 / 4.54); inside two full suites on clean clones, on the Modbus loop, 12.35 and 12.77.
+@pytest.mark.parametrize("channel", ["none", "secure"])
 async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Path, channel: str) -> None:
-    """Modbus and OPC UA in one loop, as the station runs them; production scrypt cost; one process
-    sends 3 x 20 wrong passwords with the lockout set high, so every one is hashed, and another polls
-    the Modbus server every 5 ms as the PLC does (`edge bench modbus`'s reader)."""
+    """Modbus and OPC UA in one process, each on its own loop, as the station runs them; production
+    scrypt cost; one process sends 3 x 20 wrong passwords with the lockout set high, so every one is
+    hashed, and another polls the Modbus server every 5 ms as the PLC does (`edge bench modbus`'s
+    reader)."""
     users = [OpcUaUser(name="op", password_hash=hash_password("op-pw"), role="operator")]
     modbus = ModbusServer(ModbusSection(port=0))
     await modbus.start(lambda e: None)
@@ -407,9 +398,10 @@ async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Pat
     stop, queue = ctx.Event(), ctx.Queue()
     reader = ctx.Process(target=plc_reader, args=(modbus.port, 0.005, stop, queue), daemon=True)
     try:
-        sim = {"auto_trust_clients": True, "sim": True} if channel == "secure" else {}
-        async with _serving(tmp_path, users=users, login_max_failures=100, **sim) as opcua:
+        sim: dict[str, Any] = {"auto_trust_clients": True, "sim": True} if channel == "secure" else {}
+        async with _serving(tmp_path, users=users, login_max_failures=100, own_thread=True, **sim) as opcua:
             reader.start()
+            freeze_startup_heap()  # as the station does once started (this process's heap is the suite's)
             env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
             # The attacker is another machine on the network: here it gets only the CPU left over.
             storm = await asyncio.create_subprocess_exec(
@@ -424,6 +416,7 @@ async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Pat
             stop.set()
             samples, errors = await asyncio.to_thread(queue.get, timeout=30)
     finally:
+        gc.unfreeze()
         stop.set()
         reader.join(timeout=10)
         await modbus.aclose()
