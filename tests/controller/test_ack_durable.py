@@ -95,14 +95,20 @@ async def _until(plc: AsyncModbusTcpClient, want: tuple[bool, int]) -> None:
     raise AssertionError(f"never saw {want}, last {await _shown(plc)}")
 
 
-async def test_result_valid_stays_set_until_the_ack_is_committed(tmp_path: Path) -> None:
+async def _line_showing_one(tmp_path: Path) -> tuple[Line, GatedJournal, int]:
+    """A started line with one final result enqueued (shown to the PLC once the publisher runs)."""
     journal = GatedJournal(tmp_path / "j.sqlite3")
     line = Line(journal)
     await line.start()
+    seq = await journal.record_arrival("test")
+    await journal.finalise(seq, OK)
+    await line.publisher.enqueue(seq)
+    return line, journal, seq
+
+
+async def test_result_valid_stays_set_until_the_ack_is_committed(tmp_path: Path) -> None:
+    line, journal, seq = await _line_showing_one(tmp_path)
     try:
-        seq = await journal.record_arrival("test")
-        await journal.finalise(seq, OK)
-        await line.publisher.enqueue(seq)
         async with _plc(line.server.port) as plc:
             await _until(plc, (True, seq))
             journal.gate.clear()  # the commit of the ack is slow
@@ -120,12 +126,7 @@ async def test_result_valid_stays_set_until_the_ack_is_committed(tmp_path: Path)
 
 
 async def test_after_a_crash_just_after_the_ack_the_sequence_is_not_shown_again(tmp_path: Path) -> None:
-    journal = GatedJournal(tmp_path / "j.sqlite3")
-    line = Line(journal)
-    await line.start()
-    seq = await journal.record_arrival("test")
-    await journal.finalise(seq, OK)
-    await line.publisher.enqueue(seq)
+    line, _journal, seq = await _line_showing_one(tmp_path)
     async with _plc(line.server.port) as plc:
         await _until(plc, (True, seq))
         assert not (await plc.write_register(BY_NAME["ack_sequence"].address, seq)).isError()
@@ -146,12 +147,7 @@ async def test_after_a_crash_just_after_the_ack_the_sequence_is_not_shown_again(
 async def test_a_crash_before_the_ack_is_committed_shows_the_same_sequence_again(tmp_path: Path) -> None:
     """The other side of the rule: the PLC's ack did not reach the journal, so after the restart the
     same sequence is shown again; the PLC takes a sequence it has already consumed as a repeat."""
-    journal = GatedJournal(tmp_path / "j.sqlite3")
-    line = Line(journal)
-    await line.start()
-    seq = await journal.record_arrival("test")
-    await journal.finalise(seq, OK)
-    await line.publisher.enqueue(seq)
+    line, journal, seq = await _line_showing_one(tmp_path)
     async with _plc(line.server.port) as plc:
         await _until(plc, (True, seq))
         journal.gate.clear()
