@@ -13,11 +13,14 @@ from edge.fieldbus.base import PeerHeartbeat, PeerSignal
 
 
 @contextlib.asynccontextmanager
-async def scanned_sim_station(state_dir: Path) -> AsyncIterator[SimulatedStation]:
-    """The station assembled on the simulated plant (no sockets: the hub is not started), the plant
-    running, and what a PLC writes every scan (registers 102..103) sent every 0.1 s of its clock."""
+async def scanned_sim_station(
+    state_dir: Path, cfg: StationConfig | None = None, *, start_hub: bool = False
+) -> AsyncIterator[SimulatedStation]:
+    """The station assembled on the simulated plant (no sockets unless ``start_hub``: the hub is
+    not started), the plant running, and what a PLC writes every scan (registers 102..103) sent every
+    0.1 s of its clock."""
     s = SimulatedStation(
-        StationConfig(), bags=None, time_scale=0.0, state_dir=state_dir, measure_worker="thread"
+        cfg or StationConfig(), bags=None, time_scale=0.0, state_dir=state_dir, measure_worker="thread"
     )
     await s.assemble()
     s.plant.publish()
@@ -32,6 +35,8 @@ async def scanned_sim_station(state_dir: Path) -> AsyncIterator[SimulatedStation
             await s.clock.sleep(0.1)
 
     tasks.append(asyncio.ensure_future(plc_scan()))
+    if start_hub:
+        await s.station.fieldbus.start()  # type: ignore[attr-defined]
     await s.station.start()
     try:
         yield s

@@ -14,10 +14,11 @@ from pymodbus.client import AsyncModbusTcpClient
 from edge.config import StationConfig
 from edge.controller.journal import JournalDb
 from edge.controller.sim_station import SimulatedStation
-from edge.fieldbus.base import ArrivalRefusal, BagArrived, PeerHeartbeat, PeerSignal
+from edge.fieldbus.base import ArrivalRefusal, BagArrived
 from edge.fieldbus.modbus_server import ModbusServer
 from edge.fieldbus.registers import BY_NAME, TRIGGER_COMMAND
 from edge.packml import Command, State
+from tests.controller.sim_helpers import scanned_sim_station
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]
 
@@ -25,29 +26,9 @@ pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]
 @pytest.fixture
 async def sim(tmp_path: Path) -> AsyncIterator[SimulatedStation]:
     cfg = StationConfig.model_validate({"modbus": {"port": 0}, "opcua": {"enabled": False}})
-    s = SimulatedStation(cfg, bags=None, time_scale=0.0, state_dir=tmp_path, measure_worker="thread")
-    await s.assemble()  # the real station on the simulated plant, without the built-in PLC
-    s.plant.publish()
-    tasks = [asyncio.ensure_future(s.plant.run())]
-
-    async def plc_scan() -> None:  # what the PLC writes every scan: registers 102..103
-        n = 0
-        while True:
-            n += 1
-            s.station.handle_event(PeerHeartbeat(n, "test"))
-            s.station.handle_event(PeerSignal("conveyor_running", int(s.plant.conveyor_running), "test"))
-            await s.clock.sleep(0.1)
-
-    tasks.append(asyncio.ensure_future(plc_scan()))
-    await s.station.fieldbus.start()  # type: ignore[attr-defined]
-    await s.station.start()
-    try:
+    # the real station on the simulated plant, without the built-in PLC; its Modbus server listening
+    async with scanned_sim_station(tmp_path, cfg, start_hub=True) as s:
         yield s
-    finally:
-        await s.aclose()
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
 
 
 async def _until(sim: SimulatedStation, done: object, what: str) -> None:
