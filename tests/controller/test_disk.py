@@ -8,7 +8,6 @@ fills a real 4 MB tmpfs and skips when this process may not mount one.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import os
 import subprocess
@@ -18,30 +17,20 @@ from typing import Any
 
 import numpy as np
 import pytest
-from gpiozero.pins.mock import MockFactory
 from structlog.testing import capture_logs
 
-from edge.clock import VirtualClock
 from edge.config import StationConfig
 from edge.controller.config import CycleSection, JournalSection
 from edge.controller.disk import JournalFloor, below_floor, keeping_floor_mb
-from edge.controller.journal import Journal
-from edge.controller.measure import MeasureWorker
 from edge.controller.pictures import PictureKeeper
-from edge.controller.station import Station
 from edge.controller.views import Room, capture_size_mb, keep_capture
 from edge.faults import FaultCode
-from edge.fieldbus.base import BagArrived, PeerHeartbeat, PeerSignal, ResultAcknowledged
-from edge.fieldbus.sim import MemoryFieldbus
-from edge.motion.drivers import open_rig
+from edge.fieldbus.base import BagArrived, ResultAcknowledged
 from edge.packml import Command, State
 from edge.results import BagResult, ReasonCode, ResultStatus
-from edge.safety import build_supervisor
 from edge.safety.interlock import Interlock
-from edge.safety.signals import SignalTable
-from edge.vision.camera import open_configured_camera
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics
-from tests.controller.test_station import ESTOP_PIN, GUARD_PIN, Rigged, _cfg, _to_execute
+from tests.controller.test_station import Rigged, _cfg, _to_execute, rigged_station
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(180)]
 
@@ -51,47 +40,9 @@ MB = 1024 * 1024
 @contextlib.asynccontextmanager
 async def _station(cfg: StationConfig, free: list[float] | None) -> AsyncIterator[Rigged]:
     """The test_station rig, with the state dir's free space scripted (``free[0]`` MB) or real (None)."""
-    Path(cfg.station.state_dir).mkdir(parents=True, exist_ok=True)
-    clock, signals, pins = VirtualClock(), SignalTable(), MockFactory()
-    supervisor = build_supervisor(cfg.safety, clock=clock, signals=signals, pin_factory=pins)
-    rig = await open_rig(cfg.motion, clock=clock, gate=supervisor, pin_factory=pins)
-    supervisor.attach(rig)
-    camera = await open_configured_camera(cfg.camera, angle_deg=lambda: rig.rail.position_deg)
-    bus = MemoryFieldbus()
     extra: dict[str, Any] = {} if free is None else {"free": lambda _path: free[0]}
-    station = Station(
-        cfg,
-        clock=clock,
-        fieldbus=bus,
-        rig=rig,
-        supervisor=supervisor,
-        signals=signals,
-        camera=camera,
-        journal=Journal(Path(cfg.station.state_dir) / cfg.journal.file),
-        measurer=MeasureWorker(cfg, "thread"),
-        **extra,
-    )
-    pins.pin(ESTOP_PIN).drive_low()
-    pins.pin(GUARD_PIN).drive_low()
-    plc: dict[str, Any] = {"conveyor_running": 0}
-
-    async def plc_scan() -> None:
-        beat = 0
-        while True:
-            beat += 1
-            bus.inject(PeerHeartbeat(beat, "plc"))
-            bus.inject(PeerSignal("conveyor_running", plc["conveyor_running"], "plc"))
-            await clock.sleep(0.1)
-
-    scan = asyncio.ensure_future(plc_scan())
-    await station.start()
-    try:
-        yield Rigged(station, bus, clock, pins, plc)
-    finally:
-        await station.aclose()
-        scan.cancel()
-        await asyncio.gather(scan, return_exceptions=True)
-        pins.close()
+    async with rigged_station(cfg, **extra) as r:
+        yield r
 
 
 async def _one_bag(r: Rigged) -> Any:

@@ -10,6 +10,7 @@ acknowledged, and a latched fault turned into Abort.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,10 +87,11 @@ class Rigged:
         await self.until(f"reached {state.name}", lambda: self.station.machine.state is state)
 
 
-@pytest.fixture
-async def rigged(tmp_path: Path) -> AsyncIterator[Rigged]:
-    cfg = _cfg(tmp_path)
-    Path(cfg.station.state_dir).mkdir(parents=True)
+@contextlib.asynccontextmanager
+async def rigged_station(cfg: StationConfig, **station_kwargs: Any) -> AsyncIterator[Rigged]:
+    """The real station on the simulated rig and camera, a `MemoryFieldbus` for the PLC, mock pins
+    (e-stop healthy, guard shut) and the PLC's scan; ``station_kwargs`` go to `Station`."""
+    Path(cfg.station.state_dir).mkdir(parents=True, exist_ok=True)
     clock, signals, pins = VirtualClock(), SignalTable(), MockFactory()
     supervisor = build_supervisor(cfg.safety, clock=clock, signals=signals, pin_factory=pins)
     rig = await open_rig(cfg.motion, clock=clock, gate=supervisor, pin_factory=pins)
@@ -106,6 +108,7 @@ async def rigged(tmp_path: Path) -> AsyncIterator[Rigged]:
         camera=camera,
         journal=Journal(Path(cfg.station.state_dir) / cfg.journal.file),
         measurer=MeasureWorker(cfg, "thread"),
+        **station_kwargs,
     )
     pins.pin(ESTOP_PIN).drive_low()  # both contacts closed: the chain is healthy, the guard shut
     pins.pin(GUARD_PIN).drive_low()
@@ -128,6 +131,12 @@ async def rigged(tmp_path: Path) -> AsyncIterator[Rigged]:
         scan.cancel()
         await asyncio.gather(scan, return_exceptions=True)
         pins.close()
+
+
+@pytest.fixture
+async def rigged(tmp_path: Path) -> AsyncIterator[Rigged]:
+    async with rigged_station(_cfg(tmp_path)) as r:
+        yield r
 
 
 async def _to_execute(r: Rigged) -> None:
