@@ -14,6 +14,7 @@ import contextlib
 from typing import Any
 
 from edge.controller.config import MetricsSection
+from edge.fieldbus.threaded import unwrap
 from edge.log import get_logger
 
 log = get_logger("metrics")
@@ -103,7 +104,7 @@ class StationMetrics:
         for ep in getattr(self.station.fieldbus, "endpoints", ()):
             if hasattr(ep, "connection_count"):
                 modbus = (modbus or 0) + int(ep.connection_count)
-            elif type(getattr(ep, "inner", ep)).__name__ == "OpcUaServer":  # on its own thread or not
+            elif type(unwrap(ep)).__name__ == "OpcUaServer":  # on its own thread or not
                 opcua = opcua_session_count()
         for bus, count in (("modbus", modbus), ("opcua", opcua)):
             if count is not None:

@@ -113,8 +113,13 @@ class ThreadedEndpoint:
         if loop is None:
             coro.close()
             raise FieldbusError(f"{self.name}: not started")
+        try:
+            future = asyncio.run_coroutine_threadsafe(coro, loop)
+        except RuntimeError:  # its loop has closed under it
+            coro.close()
+            raise FieldbusError(f"{self.name}: its event loop has stopped") from None
         with self._hold():
-            return await asyncio.wrap_future(asyncio.run_coroutine_threadsafe(coro, loop))
+            return await asyncio.wrap_future(future)
 
     @staticmethod
     def _serve(loop: asyncio.AbstractEventLoop) -> None:

@@ -140,3 +140,18 @@ async def test_virtual_time_stands_still_while_the_endpoint_works_when_held(held
     finally:
         sleeper.cancel()
         await ep.aclose()
+
+
+async def test_a_call_after_its_loop_stopped_under_it_is_a_named_error() -> None:
+    ep = ThreadedEndpoint(Recording())
+    await ep.start(lambda e: None)
+    loop, thread = ep._loop, ep._thread
+    assert loop is not None and thread is not None
+    loop.call_soon_threadsafe(loop.stop)  # as if the loop had ended by itself
+    thread.join(5)
+    with pytest.raises(FieldbusError, match=r"^recording: its event loop has stopped$"):
+        await ep.show_status(StationStatus(state=State.IDLE, ready=True))
+    with pytest.raises(FieldbusError, match=r"^recording: its event loop has stopped$"):
+        await ep.aclose()  # the inner close cannot run there: said, and the wrapper is released
+    await ep.aclose()
+    assert ep._loop is None and ep._thread is None
