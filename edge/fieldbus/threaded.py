@@ -142,7 +142,7 @@ class ThreadedEndpoint:
         self._loop = self._thread = None
         if loop is None or thread is None:
             return
-        if not loop.is_closed():
+        with contextlib.suppress(RuntimeError):  # it may have stopped and closed by itself meanwhile
             loop.call_soon_threadsafe(loop.stop)
         await asyncio.to_thread(thread.join, JOIN_TIMEOUT_S)
         if thread.is_alive():
