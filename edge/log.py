@@ -140,6 +140,8 @@ def configure_logging(
     ``journal``: prefix each line with its sd-daemon(3) priority: ``on``, ``off``, or ``auto`` (when
     the stream is the journal's, `under_journald`)."""
     out: Any = stream if stream is not None else _CurrentStderr()
+    if stream is None:  # a child process writing to the same stderr can copy these
+        _SETTINGS.update(level=level, fmt=fmt, journal=journal)
     use_console = fmt == "console" or (fmt == "auto" and hasattr(out, "isatty") and out.isatty())
     renderer: Any = structlog.dev.ConsoleRenderer() if use_console else structlog.processors.JSONRenderer()
     if journal == "on" or (journal == "auto" and under_journald(out)):
@@ -157,6 +159,15 @@ def configure_logging(
         cache_logger_on_first_use=False,
     )
     _bridge_stdlib(out, renderer, numeric)
+
+
+_SETTINGS: dict[str, Any] = {}
+
+
+def logging_settings() -> dict[str, Any]:
+    """`configure_logging`'s arguments as last called for stderr (empty if it never was): a child
+    process that inherits stderr passes them to its own `configure_logging`."""
+    return dict(_SETTINGS)
 
 
 def get_logger(name: str) -> structlog.stdlib.BoundLogger:

@@ -10,6 +10,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -87,6 +88,17 @@ def _prebuilt_opcua_shelf(
         return await original(directory)
 
     monkeypatch.setattr(server_mod, "standard_address_space", seeded)
+    import edge.fieldbus.process as process_mod
+
+    spawn = process_mod.ProcessEndpoint._spawn
+
+    async def spawn_seeded(self: Any) -> Any:  # an OPC UA server in a process of its own, as stations run it
+        state_dir = self.kwargs.get("state_dir")
+        if self.builder.endswith(":OpcUaServer") and state_dir is not None:
+            seed_opcua_shelf(Path(state_dir) / "opcua", _opcua_shelf_dir)
+        return await spawn(self)
+
+    monkeypatch.setattr(process_mod.ProcessEndpoint, "_spawn", spawn_seeded)
 
 
 @lru_cache(maxsize=32)

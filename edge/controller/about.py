@@ -1,5 +1,6 @@
 """What `edge status` says about the station beyond its state: the PLC link, the software version,
-the uptime and the calibration in use (and whether a newer one waits for a restart).
+the uptime, the calibration in use (and whether a newer one waits for a restart), and the fieldbus
+endpoints that run in processes of their own.
 
 `StationAbout` is read on every status request; it only looks at the signal table, two clocks and
 the calibration directory's file names (the files themselves are read once, at start).
@@ -8,7 +9,7 @@ the calibration directory's file names (the files themselves are read once, at s
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -51,10 +52,12 @@ class StationAbout:
         state_dir: str | Path,
         wall: Callable[[], datetime] = lambda: datetime.now(UTC),
         monotonic: Callable[[], float] = time.monotonic,
+        endpoints: Callable[[], Iterable[Any]] = tuple,
     ) -> None:
         self._signals, self._hb, self._now_s = signals, heartbeat_signal, now_s
         self._state_dir = Path(state_dir)
         self._wall, self._monotonic = wall, monotonic
+        self._endpoints = endpoints  # the fieldbus endpoints: those in a process of their own say so
         self._started = monotonic()
         self._started_at = wall()
         self._in_use = _calibration_in_use(self._state_dir)
@@ -91,7 +94,13 @@ class StationAbout:
             "uptime_s": self._monotonic() - self._started,
             "plc": self.plc_link(),
             "calibration": self.calibration(),
+            "processes": self.processes(),
         }
+
+    def processes(self) -> dict[str, dict[str, Any]]:
+        """Each fieldbus endpoint that runs in a process of its own (the OPC UA server, by default):
+        its process id (None while it is being replaced) and how often it was restarted."""
+        return {ep.name: ep.process_status() for ep in self._endpoints() if hasattr(ep, "process_status")}
 
 
 __all__ = ["StationAbout"]

@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import multiprocessing
-import os
 import socket
 import statistics
 import tempfile
@@ -23,8 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from edge.config import StationConfig
+from edge.controller.bench_memory import MemorySampler
 from edge.controller.fault_plan import random_faults
-from edge.controller.heap import trim_heap
 from edge.controller.journal import JournalDb, wire_sequence
 from edge.controller.sim_station import SimulatedStation
 from edge.errors import EdgeError
@@ -74,48 +72,6 @@ def _pct(values: list[float], q: float) -> float:
     s = sorted(values)
     k = min(len(s) - 1, max(0, round(q / 100.0 * (len(s) - 1))))
     return round(s[k], 3)
-
-
-def _rss_mb(pid: int | None = None) -> float:
-    path = f"/proc/{pid or os.getpid()}/status"
-    try:
-        with open(path, encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")
-
-
-def _children() -> list[int]:
-    try:
-        with open(f"/proc/{os.getpid()}/task/{os.getpid()}/children", encoding="ascii") as fh:
-            return [int(p) for p in fh.read().split()]
-    except OSError:
-        return []
-
-
-def _is_sim_renderer(pid: int) -> bool:
-    """The simulated camera's render process: the one child that maps Open3D (the measurement worker
-    does not import it).  It stands in for hardware, so its memory is not the station's."""
-    try:
-        with open(f"/proc/{pid}/maps", encoding="ascii", errors="replace") as fh:
-            return "open3d" in fh.read()
-    except OSError:
-        return False
-
-
-def _children_rss_mb() -> tuple[float, float]:
-    """(the station's child processes: the measurement worker and multiprocessing's resource
-    tracker; the simulated camera's render process), MB resident."""
-    worker = renderer = 0.0
-    for pid in _children():
-        if _is_sim_renderer(pid):
-            renderer += _rss_mb(pid)
-        else:
-            worker += _rss_mb(pid)
-    return worker, renderer
 
 
 def bench_modbus(
@@ -211,53 +167,6 @@ def _bench_modbus(
     }
 
 
-class _MemorySampler:
-    """Resident memory of the station and its worker during a soak: after bag 1, after the warm-up,
-    at the end, and every tenth of the run.  Sampled after the heap trim the station performs after
-    every cycle anyway, not before it."""
-
-    def __init__(self, bags: int) -> None:
-        self.bags = bags
-        self.warm = min(20, max(1, bags // 10))
-        self.every = max(1, bags // 10)
-        self.rss: dict[str, float] = {}
-        self.checkpoints: list[tuple[int, float, float, float]] = []
-
-    def sample(self, n: int) -> None:
-        trim_heap()
-        if n % self.every == 0 or n == self.bags:
-            worker, renderer = _children_rss_mb()
-            self.checkpoints.append((n, round(_rss_mb(), 1), round(worker, 1), round(renderer, 1)))
-        if n == 1:
-            self.rss["first"] = _rss_mb()
-        for key, at in (("warm", self.warm), ("end", self.bags)):
-            if n == at:
-                self.rss[key] = _rss_mb()
-                self.rss[f"worker_{key}"], self.rss[f"sim_camera_{key}"] = _children_rss_mb()
-
-    @property
-    def growth_mb(self) -> float:
-        return self.rss.get("end", float("nan")) - self.rss.get("warm", float("nan"))
-
-    def figures(self) -> dict[str, Any]:
-        def mb(key: str) -> float:
-            return round(self.rss.get(key, float("nan")), 1)
-
-        return {
-            "rss_mb_after_first_bag": mb("first"),
-            f"rss_mb_after_{self.warm}_bags": mb("warm"),
-            "rss_mb_end": mb("end"),
-            "rss_growth_mb_after_warmup": round(self.growth_mb, 1),
-            "worker_rss_mb_warm": mb("worker_warm"),
-            "worker_rss_mb_end": mb("worker_end"),
-            "station_and_worker_rss_mb_end": round(
-                self.rss.get("end", math.nan) + self.rss.get("worker_end", math.nan), 1
-            ),
-            "sim_camera_rss_mb_end": mb("sim_camera_end"),
-            "rss_checkpoints_bag_main_worker_sim_camera_mb": self.checkpoints,
-        }
-
-
 def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -> dict[str, Any]:
     if bags < 1:
         raise EdgeError(f"--bags {bags}: must be at least 1")
@@ -265,7 +174,7 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
     state = Path(tempfile.mkdtemp(prefix="edge-bench-soak-"))
     sim = SimulatedStation(cfg, bags=bags, faults=plan, seed=seed, time_scale=0.0, modbus_port=_free_port(),
                            opcua_port=_free_port(), state_dir=state)  # fmt: skip
-    mem = _MemorySampler(bags)
+    mem = MemorySampler(bags)
     t0 = time.perf_counter()
     summary = asyncio.run(sim.run(on_progress=mem.sample))
     wall = time.perf_counter() - t0

@@ -26,14 +26,6 @@ STAGE_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0,
 BAG_STATUSES = ("ok", "rejected", "failed")
 
 
-def opcua_session_count() -> int:
-    """Open OPC UA sessions in this process (asyncua counts them on its session class; 0 if the
-    attribute is not there in another asyncua)."""
-    from asyncua.server.internal_session import InternalSession
-
-    return int(getattr(InternalSession, "_current_connections", 0))
-
-
 class StationMetrics:
     """The station's figures as Prometheus metrics, in a registry of their own."""
 
@@ -104,8 +96,8 @@ class StationMetrics:
         for ep in getattr(self.station.fieldbus, "endpoints", ()):
             if hasattr(ep, "connection_count"):
                 modbus = (modbus or 0) + int(ep.connection_count)
-            elif type(unwrap(ep)).__name__ == "OpcUaServer":  # on its own thread or not
-                opcua = opcua_session_count()
+            elif callable(count := getattr(unwrap(ep), "session_count", None)):  # OPC UA, wherever it runs
+                opcua = int(count())
         for bus, count in (("modbus", modbus), ("opcua", opcua)):
             if count is not None:
                 self.sessions.labels(bus).set(count)

@@ -307,12 +307,11 @@ class SimulatedStation:
 
     @property
     def opcua_url(self) -> str | None:
-        from edge.fieldbus.opcua_server import OpcUaServer
         from edge.fieldbus.threaded import unwrap
 
         for ep in map(unwrap, self.hub.endpoints):
-            if isinstance(ep, OpcUaServer):
-                return ep.endpoint_url
+            if ep.name == "opcua":  # in this process or in its own (`ProcessEndpoint`)
+                return getattr(ep, "endpoint_url", None)
         return None
 
     def request_stop(self) -> None:

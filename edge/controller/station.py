@@ -166,6 +166,7 @@ class Station:
             heartbeat_signal=self._hb_signal,
             now_s=self.clock.now,
             state_dir=cfg.station.state_dir,
+            endpoints=lambda: getattr(self.fieldbus, "endpoints", ()),
         )
         maintenance = StationMaintenance(
             machine=self.machine,

@@ -207,6 +207,14 @@ class OpcUaSection(Section):
     login_lockout_max_s: float = Field(
         900.0, gt=0.0, le=86400.0, json_schema_extra=unit("s"), description="Longest lockout"
     )
+    isolation: Literal["process", "thread"] = Field(
+        "process",
+        description="Run the server in a process of its own (restarted if it dies), or on a thread of the "
+        "station's (one interpreter: ~40 MB less, but SCADA's load then delays the PLC's Modbus answers)",
+    )
+    process_nice: int = Field(
+        5, ge=0, le=19, description="Added to the OPC UA process's nice value: SCADA yields to the PLC"
+    )
 
     @field_validator("bind_host")
     @classmethod

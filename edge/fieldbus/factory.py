@@ -41,24 +41,36 @@ def build_endpoints(
 
         endpoints.append(ModbusClient(settings.modbus))
     if settings.opcua.enabled:
-        from edge.fieldbus.opcua_server import OpcUaServer
-        from edge.fieldbus.threaded import ThreadedEndpoint
-
-        # On a loop of its own: a storm of SCADA logins must not delay the PLC's Modbus answers.
-        server = OpcUaServer(
-            settings.opcua,
-            settings.station_name,
-            settings.state_dir,
-            sim=sim,
-            journal_path=settings.journal_path,
-        )
-        held = clock or MonotonicClock()  # real time cannot be held: nothing to do then
-        endpoints.append(ThreadedEndpoint(server, hold=lambda: hold_time(held)))
+        endpoints.append(_opcua_endpoint(settings, sim, clock or MonotonicClock()))
     if settings.gpio.wired():
         from edge.fieldbus.gpio import GpioInputs
 
         endpoints.append(GpioInputs(settings.gpio, pin_factory=pin_factory))
     return endpoints
+
+
+def _opcua_endpoint(settings: FieldbusSettings, sim: bool, clock: Clock) -> FieldbusEndpoint:
+    """The OPC UA server off the loop that answers the PLC: a storm of SCADA logins must not delay
+    Modbus.  In a process of its own by default; on a thread of the station's (`opcua.isolation`)."""
+    kwargs: dict[str, Any] = dict(
+        cfg=settings.opcua,
+        station_name=settings.station_name,
+        state_dir=settings.state_dir,
+        sim=sim,
+        journal_path=settings.journal_path,
+    )
+    hold = lambda: hold_time(clock)  # noqa: E731 (real time cannot be held: nothing to do then)
+    if settings.opcua.isolation == "process":
+        from edge.fieldbus.process import ProcessEndpoint
+
+        return ProcessEndpoint(
+            "edge.fieldbus.opcua_server:OpcUaServer", kwargs, name="opcua", hold=hold,
+            nice=settings.opcua.process_nice,
+        )  # fmt: skip
+    from edge.fieldbus.opcua_server import OpcUaServer
+    from edge.fieldbus.threaded import ThreadedEndpoint
+
+    return ThreadedEndpoint(OpcUaServer(**kwargs), hold=hold)
 
 
 def build_hub(

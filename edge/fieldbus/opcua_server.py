@@ -291,6 +291,13 @@ class OpcUaServer:
         )
         await self._nodes[key].write_value(dv)
 
+    def session_count(self) -> int:
+        return session_count()
+
+    def child_info(self) -> dict[str, Any]:
+        """What `edge.fieldbus.process.ProcessEndpoint` reports of the server in its own process."""
+        return {"endpoint_url": self.endpoint_url, "sessions": session_count()}
+
     async def show_result(self, result: Result) -> None:
         if self._server is None:
             return
@@ -348,6 +355,14 @@ class OpcUaServer:
             except Exception as exc:
                 raise FieldbusError(f"OPC UA server did not stop cleanly: {exc}") from exc
             log.info("opcua_server_closed", url=self.endpoint_url)
+
+
+def session_count() -> int:
+    """Open OPC UA sessions in this process (asyncua counts them on its session class; 0 if the
+    attribute is not there in another asyncua)."""
+    from asyncua.server.internal_session import InternalSession
+
+    return int(getattr(InternalSession, "_current_connections", 0))
 
 
 def _status_values(status: StationStatus) -> list[tuple[str, Any, ua.VariantType]]:

@@ -149,6 +149,20 @@ def _loop(doc: dict[str, Any]) -> list[str]:
     return out
 
 
+def _processes(doc: dict[str, Any]) -> list[str]:
+    procs = doc.get("processes")
+    if not isinstance(procs, dict):
+        return []
+    parts = []
+    for name, p in procs.items():
+        if not isinstance(p, dict):
+            continue
+        where = f"in process {p['pid']}" if p.get("pid") is not None else "being restarted"
+        restarts = p.get("restarts", 0)
+        parts.append(f"{name} {where}" + (f", restarted {restarts}x" if restarts else ""))
+    return _row("Processes", "; ".join(parts)) if parts else []
+
+
 def render_status(doc: dict[str, Any]) -> list[str]:
     """The status document as grouped lines of at most 80 columns."""
     return [
@@ -159,6 +173,7 @@ def render_status(doc: dict[str, Any]) -> list[str]:
         *_calibration(doc),
         *_last(doc),
         *_loop(doc),
+        *_processes(doc),
     ]
 
 

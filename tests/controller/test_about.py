@@ -47,3 +47,24 @@ def test_plc_link_version_uptime_and_a_calibration_waiting_for_a_restart(tmp_pat
     assert doc["calibration"]["newer_on_disk"] == ["scale"] and doc["calibration"]["restart_needed"]
     # the one in use is still the older file: calibration is folded in at start only
     assert doc["calibration"]["in_use"]["scale"]["age_s"] == 2 * 86400
+
+
+class _InProcess:
+    name = "modbus"
+
+
+class _OwnProcess:
+    name = "opcua"
+
+    def process_status(self) -> dict[str, object]:
+        return {"pid": 4242, "restarts": 1, "sessions": 2}
+
+
+def test_endpoints_in_processes_of_their_own_are_listed_with_their_restarts(tmp_path: Path) -> None:
+    about = StationAbout(
+        signals=SignalTable(), heartbeat_signal=None, now_s=lambda: 0.0, state_dir=tmp_path,
+        endpoints=lambda: (_InProcess(), _OwnProcess()),
+    )  # fmt: skip
+    assert about()["processes"] == {"opcua": {"pid": 4242, "restarts": 1, "sessions": 2}}
+    bare = StationAbout(signals=SignalTable(), heartbeat_signal=None, now_s=lambda: 0.0, state_dir=tmp_path)
+    assert bare()["processes"] == {}

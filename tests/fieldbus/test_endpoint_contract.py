@@ -16,6 +16,7 @@ from edge.fieldbus.gpio import GpioInputs
 from edge.fieldbus.modbus_client import ModbusClient
 from edge.fieldbus.modbus_server import ModbusServer
 from edge.fieldbus.opcua_server import OpcUaServer
+from edge.fieldbus.process import ProcessEndpoint
 from edge.fieldbus.sim import MemoryEndpoint
 from edge.fieldbus.threaded import ThreadedEndpoint
 from edge.gpio.config import GpioSection
@@ -42,6 +43,11 @@ BUILDERS: dict[str, Callable[[Path], FieldbusEndpoint]] = {
     "opcua": lambda tmp: OpcUaServer(OpcUaSection(port=_free_port()), "contract", tmp),
     "opcua-own-thread": lambda tmp: ThreadedEndpoint(
         OpcUaServer(OpcUaSection(port=_free_port()), "contract", tmp)
+    ),
+    "opcua-own-process": lambda tmp: ProcessEndpoint(
+        "edge.fieldbus.opcua_server:OpcUaServer",
+        {"cfg": OpcUaSection(port=_free_port()), "station_name": "contract", "state_dir": tmp},
+        name="opcua",
     ),
     "gpio": lambda tmp: GpioInputs(GpioSection(pin_factory="mock"), pin_factory=MockFactory()),
 }

@@ -11,6 +11,7 @@ from edge.fieldbus.gpio import GpioInputs
 from edge.fieldbus.modbus_client import ModbusClient
 from edge.fieldbus.modbus_server import ModbusServer
 from edge.fieldbus.opcua_server import OpcUaServer
+from edge.fieldbus.process import ProcessEndpoint
 from edge.fieldbus.threaded import ThreadedEndpoint, unwrap
 
 
@@ -20,8 +21,14 @@ def test_endpoints_follow_config() -> None:
     assert kinds == [ModbusClient, GpioInputs]
     cfg = config_from_dict({"gpio": {"arrival": None, "estop_aux": None, "guard": None, "home": None}})
     built = build_endpoints(fieldbus_settings(cfg))
+    assert [type(e) for e in built] == [ModbusServer, ProcessEndpoint], "OPC UA away from the PLC's loop"
+    assert isinstance(built[1], ProcessEndpoint) and built[1].builder.endswith(":OpcUaServer")
+    assert built[1].kwargs["cfg"] == cfg.opcua and built[1].name == "opcua"
+    cfg = config_from_dict({"opcua": {"isolation": "thread"}, "gpio": {"arrival": None, "estop_aux": None,
+                            "guard": None, "home": None}})  # fmt: skip
+    built = build_endpoints(fieldbus_settings(cfg))
     assert [type(unwrap(e)) for e in built] == [ModbusServer, OpcUaServer]
-    assert isinstance(built[1], ThreadedEndpoint), "OPC UA on a loop of its own, away from the PLC's"
+    assert isinstance(built[1], ThreadedEndpoint), "or on a loop and thread of its own"
     cfg = config_from_dict({"modbus": {"mode": "off"}, "opcua": {"enabled": False}, "gpio": {"home": None,
                             "arrival": None, "estop_aux": None, "guard": None}})  # fmt: skip
     assert build_endpoints(fieldbus_settings(cfg)) == []

@@ -34,6 +34,7 @@ from edge.fieldbus.opcua_logins import Lock, LoginPolicy, LoginThrottle
 from edge.fieldbus.opcua_server import OpcUaServer
 from edge.fieldbus.opcua_users import ASYNCUA_CHECKED, StationUserManager, install_activate_hook
 from edge.fieldbus.passwords import dummy_hash, hash_password, verify_password
+from edge.fieldbus.process import ProcessEndpoint
 from edge.fieldbus.threaded import ThreadedEndpoint
 from tests.fieldbus.opcua_helpers import STATION, free_port
 
@@ -249,17 +250,28 @@ def test_an_unchecked_asyncua_release_is_refused_with_a_clear_error(monkeypatch:
 
 @asynccontextmanager
 async def _serving(
-    tmp_path: Path, clock: Clock | None = None, *, own_thread: bool = False, **keys: Any
-) -> AsyncIterator[OpcUaServer]:
-    """The server on this loop, or (``own_thread``) on a loop of its own as the station runs it."""
+    tmp_path: Path,
+    clock: Clock | None = None,
+    *,
+    own_thread: bool = False,
+    own_process: bool = False,
+    **keys: Any,
+) -> AsyncIterator[Any]:
+    """The server on this loop, on a loop and thread of its own (``own_thread``), or in a process of
+    its own (``own_process``, as the station runs it by default: `edge.fieldbus.process`)."""
     keys.setdefault("users", CHEAP)
     sim = bool(keys.pop("sim", False))
     cfg = OpcUaSection(port=free_port(), allow_none_policy=True, **keys)
-    server = OpcUaServer(cfg, STATION, tmp_path, sim=sim, clock=clock or time.monotonic)
-    endpoint: OpcUaServer | ThreadedEndpoint = ThreadedEndpoint(server) if own_thread else server
+    if own_process:
+        kwargs = {"cfg": cfg, "station_name": STATION, "state_dir": tmp_path, "sim": sim}
+        endpoint: Any = ProcessEndpoint("edge.fieldbus.opcua_server:OpcUaServer", kwargs, name="opcua")
+        served: Any = endpoint
+    else:
+        served = OpcUaServer(cfg, STATION, tmp_path, sim=sim, clock=clock or time.monotonic)
+        endpoint = ThreadedEndpoint(served) if own_thread else served
     await endpoint.start(lambda e: None)
     try:
-        yield server
+        yield served
     finally:
         await endpoint.aclose()
 
@@ -380,23 +392,15 @@ def _p(values_ms: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
 
 
-_NOT_YET = pytest.mark.xfail(reason="p99 over 10 ms inside full suites (issue 18 open)", strict=False)
-
-
 @pytest.mark.timeout(180)
-# The OPC UA server on its own loop and thread, as the station runs it (`ThreadedEndpoint`), and this
-# process's heap frozen as the station's is. 2026-12-22, three quiet runs side by side: None p99
-# 4.03 / 2.23 / 2.18 ms (on the Modbus loop: 7.12 / 4.55 / 2.51), Basic256Sha256 4.54 / 4.13 / 4.00
-# (9.68 / 6.14 / 4.54). Inside a clean clone's full suite, 10.43 and 14.59 ms (on the Modbus loop
-# before: 12.35 and 12.77 for None): better, still not reliably within 10 ms on this machine class,
-# so measured and printed every run but not a gate. The GIL is still shared: asyncua's RSA and
-# Python run beside the Modbus loop. The next step is the server in a process of its own.
-@pytest.mark.parametrize(
-    "channel", [pytest.param("none", marks=_NOT_YET), pytest.param("secure", marks=_NOT_YET)]
-)
+# The OPC UA server in a process of its own, as the station runs it (`ProcessEndpoint`). On a loop
+# and thread of its own (2026-12-22) it shared the interpreter lock with the Modbus loop: quiet runs
+# gave None 4.03 / 2.23 / 2.18 ms and Basic256Sha256 4.54 / 4.13 / 4.00, but inside a clean clone's
+# full suite 10.43 and 14.59 ms, so the test was not a gate until the server had its own process.
+@pytest.mark.parametrize("channel", ["none", "secure"])
 async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Path, channel: str) -> None:
-    """Modbus and OPC UA in one process, each on its own loop, as the station runs them; production
-    scrypt cost; one process sends 3 x 20 wrong passwords with the lockout set high, so every one is
+    """Modbus in this process and OPC UA in its own, as the station runs them; production scrypt
+    cost; one process sends 3 x 20 wrong passwords with the lockout set high, so every one is
     hashed, and another polls the Modbus server every 5 ms as the PLC does (`edge bench modbus`'s
     reader)."""
     users = [OpcUaUser(name="op", password_hash=hash_password("op-pw"), role="operator")]
@@ -407,7 +411,7 @@ async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Pat
     reader = ctx.Process(target=plc_reader, args=(modbus.port, 0.005, stop, queue), daemon=True)
     try:
         sim: dict[str, Any] = {"auto_trust_clients": True, "sim": True} if channel == "secure" else {}
-        async with _serving(tmp_path, users=users, login_max_failures=100, own_thread=True, **sim) as opcua:
+        async with _serving(tmp_path, users=users, login_max_failures=100, own_process=True, **sim) as opcua:
             reader.start()
             freeze_startup_heap()  # as the station does once started (this process's heap is the suite's)
             env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}

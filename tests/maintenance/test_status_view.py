@@ -94,3 +94,11 @@ def test_a_stale_plc_and_a_job_under_way_read_as_such() -> None:
     assert "PLC link    not connected (heartbeat stale), last write 12 s ago" in lines
     assert "Permissives plc_heartbeat_fresh: plc.heartbeat unchanged for 12.0 s" in lines
     assert "Calibration none (nominal config values)" in lines and "Fault       none" in lines
+
+
+def test_endpoints_in_processes_of_their_own_say_where_they_run_and_their_restarts() -> None:
+    doc = {**DOC, "processes": {"opcua": {"pid": 4242, "restarts": 0}}}
+    assert render_status(doc)[-1] == "Processes   opcua in process 4242"
+    doc = {**DOC, "processes": {"opcua": {"pid": None, "restarts": 3}}}
+    assert render_status(doc)[-1] == "Processes   opcua being restarted, restarted 3x"
+    assert not [line for line in render_status({**DOC, "processes": {}}) if line.startswith("Processes")]
