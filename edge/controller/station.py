@@ -57,7 +57,7 @@ from edge.fieldbus.base import (
     StationStatus,
 )
 from edge.fleet.edge_node import SparkplugEdgeNode
-from edge.log import get_logger
+from edge.log import RepeatLimiter, get_logger
 from edge.maintenance.control import ControlServer
 from edge.motion.rig import Rig
 from edge.packml import (
@@ -123,6 +123,7 @@ class Station:
         self.cycle, self.maintenance = self._wire(observer)
         self._tasks: list[asyncio.Task[Any]] = []
         self._last_status: StationStatus | None = None
+        self._status_repeats = RepeatLimiter(every_s=10.0)
         self.recovered: list[int] = []
         self._closing = False
         self._control: ControlServer | None = None
@@ -369,11 +370,21 @@ class Station:
                 self.packml.apply(Command.ABORT, "interlock")
             status = self.station_status()
             if status != self._last_status:
-                await self.fieldbus.set_status(status)
-                self._last_status = status
-                if self.fleet is not None:
-                    self.fleet.set_status(status)
+                await self._show_status(status)
             await self.clock.sleep(self.cfg.cycle.status_period_s)
+
+    async def _show_status(self, status: StationStatus) -> None:
+        """The status on every bus.  A bus that refuses it is logged (once every 10 s at most) and
+        asked again at the next refresh: a display that fails must not stop the station."""
+        if self.fleet is not None:
+            self.fleet.set_status(status)
+        try:
+            await self.fieldbus.set_status(status)
+        except EdgeError as exc:
+            self._status_repeats.log(log, "error", "status_not_shown", error=str(exc))
+            return
+        self._status_repeats.clear("status_not_shown")
+        self._last_status = status
 
 
 __all__ = ["Station"]

@@ -49,6 +49,10 @@ EXIT_TIMEOUT_S = 10.0
 RESTART_BACKOFF_S = (1.0, 30.0)
 
 
+class _ChildGone(FieldbusError):
+    """The child ended, or did not answer in time (and was killed), before it replied."""
+
+
 class _Child:
     """One child process and the pipe to it."""
 
@@ -163,12 +167,8 @@ class ProcessEndpoint:
             await asyncio.gather(restarting, return_exceptions=True)
         child, self._child = self._child, None
         self._sink = None
-        if child is None:
-            return
-        try:
-            await self._ask(child, "aclose", (), EXIT_TIMEOUT_S)
-        finally:
-            await self._reap(child)
+        if child is not None:
+            await self._close_child(child)
 
     # --- the child ---------------------------------------------------------------------------------
 
@@ -196,12 +196,18 @@ class ProcessEndpoint:
         return child
 
     async def _call(self, method: str, *args: Any) -> None:
+        """A show call: one the child cannot take because it ended (or hung, and was killed) is no
+        error here, as one between children is not: the next child is shown the newest status and
+        result first.  An error the endpoint itself reports is raised."""
         child = self._child
         if self._sink is None:
             raise FieldbusError(f"{self.name}: not started")
-        if child is None:  # between children: the next one is shown the newest status and result
+        if child is None:
             return
-        await self._ask(child, method, args, self._call_timeout_s)
+        try:
+            await self._ask(child, method, args, self._call_timeout_s)
+        except _ChildGone as exc:
+            log.debug("fieldbus_process_call_kept", endpoint=self.name, call=method, why=str(exc))
 
     async def _ask(self, child: _Child, method: str, args: tuple[Any, ...], timeout_s: float) -> None:
         child.number += 1
@@ -217,11 +223,11 @@ class ProcessEndpoint:
                 "fieldbus_process_hung", endpoint=self.name, pid=child.pid, call=method, waited_s=timeout_s
             )
             child.kill()  # the reader sees it end, and a new one is started
-            raise FieldbusError(
+            raise _ChildGone(
                 f"{self.name}: its process did not answer {method} within {timeout_s:g} s"
             ) from None
         except (BrokenPipeError, ConnectionResetError):
-            raise FieldbusError(f"{self.name}: its process has ended") from None
+            raise _ChildGone(f"{self.name}: its process has ended") from None
         finally:
             child.pending.pop(number, None)
         if reply.error is not None:
@@ -248,12 +254,13 @@ class ProcessEndpoint:
             why = str(exc)
             child.kill()
         code = await child.proc.wait()
-        ended = FieldbusError(f"{self.name}: its process ended ({describe_exit(code)})")
+        ended = _ChildGone(f"{self.name}: its process ended ({describe_exit(code)})")
         for future in child.pending.values():
             if not future.done():
                 future.set_exception(ended)
         if self._child is child and not self._closing:
             self._child = None
+            self.info = {**self.info, "sessions": 0}  # its clients went with it
             log.error("fieldbus_process_ended", endpoint=self.name, pid=child.pid, exit=describe_exit(code),
                       frame_error=why or None)  # fmt: skip
             self._restarting = asyncio.ensure_future(self._restart())
@@ -293,9 +300,10 @@ class ProcessEndpoint:
             return
 
     async def _close_child(self, child: _Child) -> None:
+        """Close the child's endpoint and let it exit; one that has died or hangs is killed, and said."""
         try:
-            await self._ask(child, "aclose", (), EXIT_TIMEOUT_S)
-        except FieldbusError as exc:
+            await self._ask(child, "aclose", (), min(self._call_timeout_s, EXIT_TIMEOUT_S))
+        except _ChildGone as exc:
             log.warning("fieldbus_process_close_failed", endpoint=self.name, error=str(exc))
         finally:
             await self._reap(child)

@@ -204,7 +204,7 @@ async def serve(stdin: BinaryIO, stdout: BinaryIO) -> int:
 
 
 def main() -> None:
-    frames_out = os.fdopen(os.dup(sys.stdout.fileno()), "wb", buffering=0)
+    frames_out = os.fdopen(os.dup(sys.stdout.fileno()), "wb")  # buffered: each frame written whole
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())  # stray prints go to the log, not into frames
     try:
         code = asyncio.run(serve(sys.stdin.buffer, frames_out))

@@ -253,3 +253,28 @@ async def test_stop_during_a_cycle_ends_the_bag_then_stops_once_it_is_acknowledg
     finally:
         db.close()
     assert rec.final and rec.acked and rec.reason == "aborted"
+
+
+async def test_a_bus_that_refuses_the_status_is_asked_again_and_the_station_runs_on(rigged: Rigged) -> None:
+    """A display that fails (an OPC UA process that hung, say) must not stop the station: the status
+    loop logs it, at most once every 10 s, and shows the status again at the next refresh."""
+    import structlog
+
+    from edge.fieldbus.base import FieldbusError, StationStatus
+
+    bus = rigged.bus
+    refused: list[StationStatus] = []
+    show = bus.set_status
+
+    async def refusing(status: StationStatus) -> None:
+        if len(refused) < 3:
+            refused.append(status)
+            raise FieldbusError("opcua: its process did not answer show_status within 30 s")
+        await show(status)
+
+    bus.set_status = refusing  # type: ignore[method-assign]
+    with structlog.testing.capture_logs() as logs:
+        await _to_execute(rigged)  # every state on the way reached the bus in the end
+    assert len(refused) == 3 and rigged.station.failure is None
+    lines = [e for e in logs if e["event"] == "status_not_shown"]
+    assert len(lines) == 1 and "did not answer show_status" in lines[0]["error"]

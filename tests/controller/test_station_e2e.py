@@ -175,3 +175,54 @@ async def test_the_station_keeps_the_last_captures_and_those_of_bags_not_measure
     last_rejected = next(r for r in reversed(records) if r.status != "ok")
     replay = measure_capture(read_capture(tmp_path / "captures-rejected" / not_ok[-1]), measure_settings(cfg))
     assert (replay.status, replay.reason.slug) == (last_rejected.status, last_rejected.reason)
+
+
+async def test_an_opcua_server_that_dies_mid_run_comes_back_and_the_plc_loses_nothing(tmp_path: Path) -> None:
+    """OPC UA runs in a process of its own: killed after the first bag, the station measures on,
+    the PLC gets every result once, and the new server shows the newest result."""
+    import asyncio
+    import os
+    import signal
+
+    from edge.fieldbus.process import ProcessEndpoint
+
+    sim = SimulatedStation(
+        StationConfig(), bags=4, seed=5, time_scale=0.0, modbus_port=_free_port(), opcua_port=_free_port(),
+        state_dir=tmp_path,
+    )  # fmt: skip
+    killed: list[int] = []
+    seen: dict[str, Any] = {}
+
+    def opcua() -> ProcessEndpoint:
+        ep = next(e for e in sim.hub.endpoints if e.name == "opcua")
+        assert isinstance(ep, ProcessEndpoint)
+        return ep
+
+    def kill_after_first(n: int) -> None:
+        if n == 1 and (pid := opcua().pid) is not None:
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    async def read_opcua() -> None:
+        ep = opcua()
+        for _ in range(600):  # the new server: started with backoff, in real time
+            if ep.restarts >= 1 and ep.pid is not None:
+                break
+            await asyncio.sleep(0.05)
+        seen["restarts"], seen["pid"] = ep.restarts, ep.pid
+        url = sim.opcua_url
+        assert url is not None
+        async with Client(url, timeout=5) as c:
+            ns = await c.get_namespace_index(MODEL_URI)
+            meas = c.get_node(ua.NodeId("Measurement", ns))
+            seen["sequence"] = await (await meas.get_child([f"{ns}:Sequence"])).read_value()
+
+    summary = await sim.run(on_progress=kill_after_first, on_done=read_opcua)
+    assert killed and seen["restarts"] >= 1 and seen["pid"] not in (None, killed[0])
+    db = JournalDb(tmp_path / StationConfig().journal.file)
+    records = db.history()
+    db.close()
+    assert [r.sequence for r in records] == [1, 2, 3, 4] and all(r.final and r.acked for r in records)
+    assert sorted(int(v["sequence"]) for v in sim.plc.received) == [wire_sequence(s) for s in (1, 2, 3, 4)]
+    assert summary.journal_counts["unacked"] == 0
+    assert seen["sequence"] == wire_sequence(records[-1].sequence), "the new server shows the newest result"

@@ -30,11 +30,13 @@ class Recording:
         hang_on: str = "",
         chatty: bool = False,
         bug_on: str = "",
+        slow_s: float = 0.0,
     ) -> None:
         self.record = Path(record)
         self.fail_start, self.die_on, self.hang_on, self.chatty, self.bug_on = (
             fail_start, die_on, hang_on, chatty, bug_on,
         )  # fmt: skip
+        self.slow_s = slow_s  # each status takes this long (blocking its loop, as asyncua's Python does)
         self.sink: EventSink | None = None
         self.shown: list[Any] = []
 
@@ -68,6 +70,7 @@ class Recording:
 
     async def show_status(self, status: StationStatus) -> None:
         self._note("show_status", state=status.state.name)
+        time.sleep(self.slow_s)
 
     async def aclose(self) -> None:
         self._note("aclose")

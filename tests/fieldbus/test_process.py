@@ -151,20 +151,39 @@ async def test_a_child_that_dies_is_named_replaced_and_shown_the_newest_status_a
     assert '"event": "recording_started"' in err, "the child logs in the station's format, on its stderr"
 
 
-async def test_a_child_that_hangs_is_named_killed_and_replaced(tmp_path: Path) -> None:
+async def test_a_child_that_hangs_is_named_killed_and_replaced(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    configure_logging("info", "json")
     ep = endpoint(tmp_path, hang_on="show_status", call_timeout_s=0.5)
     await ep.start(lambda e: None)
     try:
         first = ep.pid
-        with pytest.raises(
-            FieldbusError, match=r"^recording: its process did not answer show_status within 0.5 s$"
-        ):
-            await ep.show_status(IDLE)
+        t0 = time.monotonic()
+        await ep.show_status(IDLE)  # no error for the hub: the status is kept for the next child
+        assert 0.5 <= time.monotonic() - t0 < 5
         await _until(lambda: ep.restarts == 1)
         assert ep.pid != first and first is not None and not _alive(first)
     finally:
-        with contextlib.suppress(FieldbusError):  # the new child hangs on the replayed status too
-            await ep.aclose()
+        await ep.aclose()  # the new child hangs on the status shown to it again: it is killed too
+    err = capfd.readouterr().err
+    assert '"event": "fieldbus_process_hung"' in err and '"call": "show_status"' in err
+
+
+async def test_a_call_under_way_when_the_child_dies_is_kept_not_an_error(tmp_path: Path) -> None:
+    ep = endpoint(tmp_path, die_on="show_result")
+    await ep.start(lambda e: None)
+    try:
+        await ep.show_result(result(5))  # the child dies in it: the hub is not told, the result kept
+        await _until(lambda: ep.restarts >= 1)
+        # The new child is shown the result first, and dies of it again: restarted once more.
+        await _until(lambda: ep.restarts >= 2)
+        assert [c["sequence"] for c in calls(tmp_path / "calls.jsonl") if c["call"] == "show_result"][:2] == [
+            5,
+            5,
+        ]
+    finally:
+        await ep.aclose()
 
 
 async def test_a_child_that_dies_while_starting_fails_the_start(tmp_path: Path) -> None:
@@ -188,7 +207,7 @@ async def test_stray_prints_in_the_child_do_not_reach_the_frames(
 @pytest.mark.parametrize("held", [True, False])
 async def test_virtual_time_stands_still_while_the_child_works_when_held(tmp_path: Path, held: bool) -> None:
     clock = VirtualClock(time_scale=0.0)
-    ep = endpoint(tmp_path, hold=(lambda: hold_time(clock)) if held else contextlib.nullcontext)
+    ep = endpoint(tmp_path, slow_s=0.2, hold=(lambda: hold_time(clock)) if held else contextlib.nullcontext)
     await ep.start(lambda e: None)
     sleeper = asyncio.create_task(clock.sleep(100.0))
     try:
