@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -176,7 +177,7 @@ class ProcessEndpoint:
         """A new child, its endpoint started; raises `FieldbusError` (naming why) and leaves none."""
         try:
             proc = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "edge.fieldbus.process_child",
+                sys.executable, "-m", "edge.fieldbus.process_child", str(os.getpid()),
                 stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
                     start_new_session=True,  # a terminal Ctrl-C is the station's to handle
             )  # fmt: skip

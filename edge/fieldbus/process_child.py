@@ -8,7 +8,8 @@ stdout is moved to stderr first, so a stray print cannot corrupt the frames; its
 stderr, as the station's do.
 
 When its stdin ends without a close (the station was killed), the child exits at once: nothing it
-holds is worth more than the port it would keep from the station's next start.
+holds is worth more than the port it would keep from the station's next start.  On Linux the kernel
+also kills it when the station's process ends (``PR_SET_PDEATHSIG``), should it be busy in a call.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ _HEADER = struct.Struct(">I")
 #: The child's exit codes the parent names (anything else is the endpoint's own failure).
 EXIT_BAD_INIT = 3
 EXIT_BAD_FRAME = 4
+PR_SET_PDEATHSIG = 1  # prctl(2)
 #: How often the child looks whether its endpoint's `child_info()` changed.
 INFO_PERIOD_S = 1.0
 
@@ -203,7 +205,26 @@ async def serve(stdin: BinaryIO, stdout: BinaryIO) -> int:
         reporter.cancel()
 
 
+def die_with_parent(parent_pid: int | None) -> None:
+    """On Linux, have the kernel kill this process when the station's ends, however it ends (the
+    end of stdin says the same, but only once the loop next reads it)."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if parent_pid is not None and os.getppid() != parent_pid:  # it had gone already
+        os._exit(0)
+
+
 def main() -> None:
+    parent = sys.argv[1] if len(sys.argv) > 1 else ""
+    die_with_parent(int(parent) if parent.isdigit() else None)
     frames_out = os.fdopen(os.dup(sys.stdout.fileno()), "wb")  # buffered: each frame written whole
     os.dup2(sys.stderr.fileno(), sys.stdout.fileno())  # stray prints go to the log, not into frames
     try:

@@ -281,3 +281,40 @@ async def test_read_frame_names_each_way_a_stream_goes_wrong() -> None:
         await first(b"\x00\x00\x00\x03abc")
     with pytest.raises(FrameError, match="over the 16777216-byte limit"):
         encode(b"x" * (MAX_FRAME_BYTES + 1))
+
+
+def _gone(pid: int) -> bool:
+    """No such process, or a zombie nobody has reaped yet (a container's init may not)."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_the_kernel_ends_the_child_with_the_station_even_while_its_stdin_stays_open() -> None:
+    r, w = os.pipe()  # the child's stdin, held open here: only the parent-death signal can end it now
+    station = subprocess.Popen(
+        [sys.executable, "-c",
+         "import os, subprocess, sys, time; fd = int(sys.argv[1]); "
+         "p = subprocess.Popen([sys.executable, '-m', 'edge.fieldbus.process_child', str(os.getpid())], "
+         "stdin=fd, pass_fds=(fd,)); print(p.pid, flush=True); time.sleep(120)", str(r)],
+        stdout=subprocess.PIPE, pass_fds=(r,),
+    )  # fmt: skip
+    try:
+        assert station.stdout is not None
+        child = int(station.stdout.readline())
+        time.sleep(0.5)
+        assert not _gone(child), "it waits for its first frame"
+        station.kill()  # kill -9 of the station
+        station.wait()
+        deadline = time.monotonic() + 10
+        while not _gone(child):
+            assert time.monotonic() < deadline, "the child outlived the station"
+            time.sleep(0.05)
+    finally:
+        os.close(r)
+        os.close(w)
+        station.kill()
+        station.wait()
