@@ -210,7 +210,7 @@ class OpcUaSection(Section):
     isolation: Literal["process", "thread"] = Field(
         "process",
         description="Run the server in a process of its own (restarted if it dies), or on a thread of the "
-        "station's (one interpreter: ~30 MB less memory, but SCADA's load then delays the PLC's Modbus answers)",
+        "station's (one interpreter: ~30 MB less memory; SCADA's load then delays the PLC's answers)",
     )
     process_nice: int = Field(
         5, ge=0, le=19, description="Added to the OPC UA process's nice value: SCADA yields to the PLC"
