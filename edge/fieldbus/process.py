@@ -179,7 +179,7 @@ class ProcessEndpoint:
             proc = await asyncio.create_subprocess_exec(
                 sys.executable, "-m", "edge.fieldbus.process_child", str(os.getpid()),
                 stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
-                    start_new_session=True,  # a terminal Ctrl-C is the station's to handle
+                start_new_session=True,  # a terminal Ctrl-C is the station's to handle
             )  # fmt: skip
         except OSError as exc:
             raise FieldbusError(f"{self.name}: could not start its process: {exc}") from None
