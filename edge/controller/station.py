@@ -145,6 +145,7 @@ class Station:
             cfg.cycle,
             journal_min_free_mb=cfg.journal.min_free_mb,
             free=self._free,
+            offload=self.measurer.offload,
         )
         cycle = CycleRunner(
             cycle=cfg.cycle,
