@@ -31,7 +31,6 @@ from edge.controller.measure_worker import (
     finish_in_worker,
     init_worker,
     measure_in_worker,
-    offload_in_worker,
     warm,
 )
 from edge.errors import CaptureError, EdgeError
@@ -202,7 +201,7 @@ class MeasureWorker:
         if pool is None:
             return fn(*args)
         try:
-            return pool.submit(offload_in_worker, fn, *args).result(OFFLOAD_TIMEOUT_S)
+            return pool.submit(fn, *args).result(OFFLOAD_TIMEOUT_S)
         except concurrent.futures.BrokenExecutor as exc:
             raise CaptureError(f"the measurement worker could not write it: it died ({exc})") from None
         except TimeoutError:

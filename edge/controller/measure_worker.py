@@ -10,9 +10,8 @@ from __future__ import annotations
 import contextlib
 import os
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field, fields
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING
 
 from edge.controller.heap import keep_freed_heap, trim_heap
 from edge.errors import EdgeError
@@ -20,8 +19,6 @@ from edge.results import BagResult
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics
 from edge.vision.config import MeasureSettings
 from edge.workers import ignore_interrupts
-
-T = TypeVar("T")
 
 if TYPE_CHECKING:
     from edge.vision.measurement import Measurement
@@ -180,15 +177,6 @@ def _finish(key: str, count: int, capture_id: str, intrinsics: Intrinsics) -> Wo
     m = finish_measurement(capture_id, intrinsics, views, _worker_settings, _worker_roi)  # type: ignore[arg-type]
     finish_ms = (time.perf_counter() - t0) * 1000.0
     return _outcome(m, bag.worker_ms + finish_ms, finish_ms)
-
-
-def offload_in_worker(fn: Callable[..., T], *args: Any) -> T:
-    """``fn(*args)`` for the station (a bag's picture, a kept capture: `edge.controller.offload`), and
-    its PNG buffers and the capture it was handed given back to the OS, as after a measurement."""
-    try:
-        return fn(*args)
-    finally:
-        trim_heap()
 
 
 def measure_in_worker(capture: Capture) -> WorkerResult:
