@@ -268,8 +268,7 @@ class StationMaintenance:
             self._step("capture", f"parking at {self.park_deg:g} deg")
             await self.rig.rail.move_to(self.park_deg, MoveKind.JOG)
             self._step("capture", "writing the capture")
-            capture = Capture(self.views.intrinsics, frames)
-            return await asyncio.to_thread(self.views.offload, write_capture, out_dir, capture)
+            return await asyncio.to_thread(write_capture, out_dir, Capture(self.views.intrinsics, frames))
 
 
 __all__ = ["StationMaintenance", "maintenance_refusal", "parse_command", "parse_unit_mode"]

@@ -20,8 +20,8 @@ import contextlib
 import multiprocessing
 import os
 from collections import deque
-from collections.abc import Awaitable, Callable, Iterator
-from typing import Any, Literal, TypeVar
+from collections.abc import Awaitable, Iterator
+from typing import Literal
 
 from edge.config import StationConfig, measure_settings
 from edge.controller.measure_worker import (
@@ -33,7 +33,7 @@ from edge.controller.measure_worker import (
     measure_in_worker,
     warm,
 )
-from edge.errors import CaptureError, EdgeError
+from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics
 from edge.workers import interrupts_ignored
@@ -47,9 +47,6 @@ class MeasureError(EdgeError, RuntimeError):
 
 #: The thread pools the worker's libraries size from the environment: OpenMP (Open3D), OpenBLAS and
 #: MKL (numpy), and OpenCV's own.
-T = TypeVar("T")
-#: How long a thread of the station waits for the worker to write a bag's picture or capture.
-OFFLOAD_TIMEOUT_S = 60.0
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")
 
 
@@ -190,26 +187,6 @@ class MeasureWorker:
         self.fallbacks += 1
         log.warning("measure_whole_capture", why="views prepared during motion are incomplete", bag=key)
         return await self.measure(capture, timeout_s)
-
-    def offload(self, fn: Callable[..., T], *args: Any) -> T:
-        """``fn(*args)`` in the worker, from a thread of the station's (the calling thread waits): the
-        bag's pictures and kept captures are drawn and PNG-encoded where OpenCV is loaded already, so
-        the station's shell never maps it (~30 MB resident, docs/benchmarks.md).  Runs here when the
-        worker is not running; a worker that dies or takes longer than `OFFLOAD_TIMEOUT_S` is a
-        `CaptureError` (what the keeping code logs as not kept), and ``fn``'s own errors are raised."""
-        pool = self._pool
-        if pool is None:
-            return fn(*args)
-        try:
-            return pool.submit(fn, *args).result(OFFLOAD_TIMEOUT_S)
-        except concurrent.futures.BrokenExecutor as exc:
-            raise CaptureError(f"the measurement worker could not write it: it died ({exc})") from None
-        except TimeoutError:
-            raise CaptureError(
-                f"the measurement worker did not write it within {OFFLOAD_TIMEOUT_S:g} s"
-            ) from None
-        except RuntimeError as exc:  # submitted while the pool shuts down
-            raise CaptureError(f"the measurement worker could not write it: {exc}") from None
 
     async def aclose(self) -> None:
         pool, self._pool = self._pool, None

@@ -20,7 +20,6 @@ from pathlib import Path
 
 from edge.controller.config import CycleSection
 from edge.controller.disk import MB, FreeMb, free_mb, keeping_floor_mb
-from edge.controller.offload import Offload, run_here
 from edge.errors import EdgeError
 from edge.log import get_logger
 from edge.results import BagResult
@@ -72,13 +71,6 @@ def list_pictures(root: Path) -> list[KeptPicture]:
     return out
 
 
-def draw_bag_picture(path: Path, capture: Capture, result: BagResult, title: str) -> None:
-    """`edge.vision.snapshot.write_bag_picture`, imported where it runs (the worker: OpenCV's)."""
-    from edge.vision.snapshot import write_bag_picture
-
-    write_bag_picture(path, capture, result, title)
-
-
 class PictureKeeper:
     """Writes each bag's picture and rotates the directory (`keep` returns at once)."""
 
@@ -90,10 +82,8 @@ class PictureKeeper:
         free_mb: FreeMb = free_mb,
         now: Callable[[], float] = time.time,
         journal_min_free_mb: float = 0.0,
-        offload: Offload = run_here,
     ) -> None:
         self.cycle, self.root = cycle, root
-        self._offload = offload  # where the picture is drawn and encoded (the measurement worker)
         self.floor_mb = keeping_floor_mb(cycle, journal_min_free_mb)
         self._free_mb, self._now = free_mb, now
         self._tasks: set[asyncio.Task[None]] = set()
@@ -126,6 +116,8 @@ class PictureKeeper:
             self.kept += 1
 
     def _write_and_rotate(self, capture: Capture, result: BagResult, name: str, title: str) -> bool:
+        from edge.vision.snapshot import write_bag_picture
+
         free = self._free_mb(self.root)
         if free < self.floor_mb:
             if not self._short_of_space:
@@ -141,7 +133,7 @@ class PictureKeeper:
             log.info("pictures_resumed", free_mb=round(free, 1))
             self._short_of_space = False
         self.root.mkdir(parents=True, exist_ok=True)
-        self._offload(draw_bag_picture, self.root / f"{name}.png", capture, result, title)
+        write_bag_picture(self.root / f"{name}.png", capture, result, title)
         for gone in to_delete(list_pictures(self.root), self.cycle, self._now()):
             (self.root / gone).unlink(missing_ok=True)
         return True

@@ -145,7 +145,6 @@ class Station:
             cfg.cycle,
             journal_min_free_mb=cfg.journal.min_free_mb,
             free=self._free,
-            offload=self.measurer.offload,
         )
         cycle = CycleRunner(
             cycle=cfg.cycle,

@@ -18,7 +18,6 @@ from edge.config import RigSection
 from edge.controller import sequencer as sq
 from edge.controller.config import CycleSection
 from edge.controller.disk import MB, FreeMb, free_mb, keeping_floor_mb
-from edge.controller.offload import Offload, run_here
 from edge.controller.pictures import PICTURES_DIR, PictureKeeper
 from edge.errors import CaptureError, EdgeError
 from edge.log import get_logger
@@ -27,7 +26,8 @@ from edge.results import BagResult, ReasonCode
 from edge.vision.camera.base import CameraError, CameraTimeout, DepthCamera, DepthImage
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics, write_capture
 from edge.vision.frames import validate_frame
-from edge.vision.pose import Mat4, rail_axis_height_m, rig_camera_to_world
+from edge.vision.pipeline import rail_axis_height_m
+from edge.vision.pose import Mat4, rig_camera_to_world
 
 log = get_logger("station")
 
@@ -70,7 +70,6 @@ class ViewCapture:
         on_bad_frame: Callable[[], None] = lambda: None,
         journal_min_free_mb: float = 0.0,
         free: FreeMb = free_mb,
-        offload: Offload = run_here,
     ) -> None:
         self.camera = camera
         self.rail = rail
@@ -79,8 +78,6 @@ class ViewCapture:
         self.timed = timed
         self.on_bad_frame = on_bad_frame
         self.journal_min_free_mb, self.free = journal_min_free_mb, free
-        # Where the PNGs are drawn and encoded: the measurement worker's process (`MeasureWorker.offload`).
-        self.offload = offload
         self.axis_height_m = nominal_axis_height_m(rig)
         self.pictures: PictureKeeper | None = None  # made at the first bag's `retain`
 
@@ -147,20 +144,12 @@ class ViewCapture:
         and the bag's picture (``result``: the measurement's) in the background (`PictureKeeper`)."""
         room = Room(keeping_floor_mb(self.cycle, self.journal_min_free_mb), self.free)
         previews = self.cycle.depth_previews
-        off = self.offload
         await keep_capture(
-            capture,
-            state_dir / "captures",
-            self.cycle.keep_captures,
-            previews=previews,
-            room=room,
-            offload=off,
+            capture, state_dir / "captures", self.cycle.keep_captures, previews=previews, room=room
         )
         if not measured_ok:
             keep = self.cycle.keep_rejected_captures
-            await keep_capture(
-                capture, state_dir / "captures-rejected", keep, previews=previews, room=room, offload=off
-            )
+            await keep_capture(capture, state_dir / "captures-rejected", keep, previews=previews, room=room)
         if result is not None and capture.path is not None:
             if self.pictures is None or self.pictures.root != state_dir / PICTURES_DIR:
                 self.pictures = PictureKeeper(
@@ -168,22 +157,10 @@ class ViewCapture:
                     state_dir / PICTURES_DIR,
                     free_mb=self.free,
                     journal_min_free_mb=self.journal_min_free_mb,
-                    offload=self.offload,
                 )
             self.pictures.keep(
                 capture, result, capture.path.name, f"{capture.path.name}  {capture.capture_id}"
             )
-
-
-def write_capture_with_previews(directory: Path, capture: Capture, previews: bool) -> None:
-    """`write_capture`, and with ``previews`` each depth PNG's false-colour companion (one job for
-    the worker: `keep_capture`)."""
-    write_capture(directory, capture)
-    if previews:
-        from edge.vision.snapshot import write_depth_preview
-
-        for fr in capture.frames:
-            write_depth_preview(directory / (fr.name or frame_name(fr.angle_deg)), fr.depth_m)
 
 
 @dataclass(frozen=True)
@@ -218,28 +195,19 @@ def capture_size_mb(capture: Capture, previews: bool) -> float:
 
 
 async def keep_capture(
-    capture: Capture,
-    root: Path,
-    keep: int,
-    *,
-    previews: bool = False,
-    room: Room | None = None,
-    offload: Offload = run_here,
+    capture: Capture, root: Path, keep: int, *, previews: bool = False, room: Room | None = None
 ) -> None:
     """Write ``capture`` under ``root`` and delete all but the newest ``keep`` there (in a thread:
     the PNGs, the listing and the deletes are disk work the event loop must not wait for); with
     ``previews``, each depth PNG gets its false-colour companion.  Best effort: not written (logged
     ``capture_not_kept`` with the path and the reason) when it would leave less than ``room``'s
-    floor free or the write fails; a capture written part-way is removed.  ``offload`` runs the
-    writing (OpenCV's PNGs) where it should: the measurement worker, on the station."""
+    floor free or the write fails; a capture written part-way is removed."""
     if keep <= 0:
         return
     assert capture.path is not None
     directory = root / capture.path.name
     try:
-        why = await asyncio.to_thread(
-            _write_and_prune, capture, directory, keep, previews, room or Room(), offload
-        )
+        why = await asyncio.to_thread(_write_and_prune, capture, directory, keep, previews, room or Room())
     except (OSError, EdgeError) as exc:  # a full disk must not cost the result
         why = str(exc)
         await asyncio.to_thread(shutil.rmtree, directory, True)
@@ -247,13 +215,16 @@ async def keep_capture(
         log.warning("capture_not_kept", path=str(directory), reason=why)
 
 
-def _write_and_prune(
-    capture: Capture, directory: Path, keep: int, previews: bool, room: Room, offload: Offload
-) -> str | None:
+def _write_and_prune(capture: Capture, directory: Path, keep: int, previews: bool, room: Room) -> str | None:
+    from edge.vision.snapshot import write_depth_preview
+
     why = room.refusal(directory.parent, capture_size_mb(capture, previews))
     if why is not None:
         return why
-    offload(write_capture_with_previews, directory, capture, previews)
+    write_capture(directory, capture)
+    if previews:
+        for fr in capture.frames:
+            write_depth_preview(directory / (fr.name or frame_name(fr.angle_deg)), fr.depth_m)
     for p in sorted(p for p in directory.parent.iterdir() if p.is_dir())[:-keep]:
         shutil.rmtree(p, ignore_errors=True)
     return None

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -161,8 +162,6 @@ def decode_depth_png(path: Path, intr: Intrinsics) -> NDArray[np.uint16]:
     data = np.fromfile(path, dtype=np.uint8)
     if data.size == 0:
         raise CaptureError(f"{path}: depth image is empty")
-    import cv2  # here, not at import: the station's shell reads and writes no images
-
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CaptureError(f"{path}: not a readable PNG (corrupt or another format)")
@@ -335,8 +334,6 @@ def _decode_frame(d: Path, e: _FrameEntry, intr: Intrinsics, depth_scale: float)
     depth = _read_depth_png(d / e.depth, intr, depth_scale)
     color = None
     if e.color is not None:
-        import cv2
-
         cimg = cv2.imread(str(d / e.color), cv2.IMREAD_COLOR)
         if cimg is None:
             raise CaptureError(f"{d / e.color}: colour image missing or unreadable")
@@ -352,8 +349,6 @@ def depth_to_png_units(depth_m: NDArray[np.floating], depth_scale: float) -> NDA
 
 def write_capture(directory: str | Path, capture: Capture) -> Path:
     """Write ``capture`` as an edge-capture/1 directory (created if needed); returns the directory."""
-    import cv2
-
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     frames_doc: list[dict[str, Any]] = []

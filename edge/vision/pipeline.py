@@ -43,7 +43,7 @@ from edge.vision.fused import (
 )
 from edge.vision.measurement import Measurement, log_outcome, with_verdict
 from edge.vision.noise import DepthNoise, depth_noise
-from edge.vision.pose import Mat4, rail_axis_height_m, rig_camera_to_world, transform_points
+from edge.vision.pose import Mat4, rig_camera_to_world, transform_points
 from edge.vision.segment import Grid, point_spacing_m, segment_bag, segmentation_grid
 
 log = structlog.get_logger(component="vision.pipeline")
@@ -79,6 +79,31 @@ def frame_pose(frame: FrameHead, rig: RigSection) -> Mat4:
         return frame.camera_to_world
     angle = frame.angle_deg + rig.offset_for(frame.angle_deg)
     return rig_camera_to_world(angle, rig.radius_m, rig.axis_height_m)
+
+
+def rail_axis_height_m(poses: list[Mat4], fallback_m: float) -> float:
+    """Height of the rail axis: where the cameras' optical axes meet in the rail's (Y, Z) plane.
+
+    Every rig pose looks at the axis, so with two or more distinct angles the axis follows from the
+    poses themselves; with one view (or parallel ones) the configured height stands.
+    """
+    a_rows, b_rows = [], []
+    for m in poses:
+        c, d = m[1:3, 3], m[1:3, 2]
+        n = np.array([-d[1], d[0]])
+        norm = float(np.linalg.norm(n))
+        if norm < 1e-6:
+            continue
+        n /= norm
+        a_rows.append(n)
+        b_rows.append(float(n @ c))
+    if len(a_rows) < 2:
+        return fallback_m
+    a, b = np.array(a_rows), np.array(b_rows)
+    if np.linalg.cond(a) > 1e3:
+        return fallback_m
+    (_, z), *_ = np.linalg.lstsq(a, b, rcond=None)
+    return float(z) if np.isfinite(z) else fallback_m
 
 
 def _box_at_station(boxes: list[PixelBox], intr: Any, camera_to_world: Mat4) -> PixelBox | None:

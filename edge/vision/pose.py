@@ -69,28 +69,3 @@ def transform_points(m: NDArray[np.floating], pts: NDArray[np.floating]) -> NDAr
     for i in range(3):  # column by column: no BLAS threads for a 3×3 product
         out[:, i] = p[:, 0] * a[i, 0] + p[:, 1] * a[i, 1] + p[:, 2] * a[i, 2] + a[i, 3]
     return out
-
-
-def rail_axis_height_m(poses: list[Mat4], fallback_m: float) -> float:
-    """Height of the rail axis: where the cameras' optical axes meet in the rail's (Y, Z) plane.
-
-    Every rig pose looks at the axis, so with two or more distinct angles the axis follows from the
-    poses themselves; with one view (or parallel ones) the configured height stands.
-    """
-    a_rows, b_rows = [], []
-    for m in poses:
-        c, d = m[1:3, 3], m[1:3, 2]
-        n = np.array([-d[1], d[0]])
-        norm = float(np.linalg.norm(n))
-        if norm < 1e-6:
-            continue
-        n /= norm
-        a_rows.append(n)
-        b_rows.append(float(n @ c))
-    if len(a_rows) < 2:
-        return fallback_m
-    a, b = np.array(a_rows), np.array(b_rows)
-    if np.linalg.cond(a) > 1e3:
-        return fallback_m
-    (_, z), *_ = np.linalg.lstsq(a, b, rcond=None)
-    return float(z) if np.isfinite(z) else fallback_m

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -22,8 +23,6 @@ def colorize_depth_bgr(
         raise ValueError(f"depth must be a 2-D array, got shape {depth_m.shape}")
     if not far_m > near_m:
         raise ValueError(f"far_m ({far_m}) must exceed near_m ({near_m})")
-    import cv2  # here, not at import: the station's shell imports this module (its CLI) but maps no OpenCV
-
     # In place, one temporary: the same arithmetic as `255 * clip((far - d) / (far - near), 0, 1)`.
     scaled = np.subtract(far_m, depth_m)
     np.divide(scaled, far_m - near_m, out=scaled)

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -155,8 +156,6 @@ def _correlated_noise(
     rng: np.random.Generator, shape: tuple[int, int], sigma_px: float
 ) -> NDArray[np.float32]:
     """Unit-variance Gaussian noise, low-pass filtered to a correlation length of ``sigma_px``."""
-    import cv2  # the render process's: the simulated station's shell plans scenes with numpy alone
-
     small = (max(8, shape[1] // 4), max(8, shape[0] // 4))
     white = rng.standard_normal((small[1], small[0])).astype(np.float32)
     blurred = np.asarray(cv2.GaussianBlur(white, (0, 0), sigma_px / 4.0), np.float32)
@@ -245,8 +244,6 @@ def _sensor_depth(
     rng: np.random.Generator,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """The camera's depth and validity: noise, flying pixels, dropouts and holes."""
-    import cv2
-
     intr = spec.intrinsics
     # Noise in disparity, mapped to depth: white + spatially correlated, worse on slanted surfaces.
     sigma = z**2 * SUBPIXEL_RMS / (intr.fx * BASELINE_M) / np.sqrt(np.clip(cos_inc, 0.25, 1.0))

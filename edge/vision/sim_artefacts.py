@@ -11,6 +11,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -147,8 +148,6 @@ def edge_streaks(
     """Depth with pixels near depth edges smeared along their rays between the two surfaces.
 
     The chance falls from ``edge_streak_prob`` at the edge to 0 at ``edge_streak_px`` from it."""
-    import cv2  # the render process's (`edge.vision.sim`)
-
     r = art.edge_streak_px
     zf = np.where(valid, z, 0.0).astype(np.float32)
     far_fill = np.where(valid, zf, 99.0).astype(np.float32)

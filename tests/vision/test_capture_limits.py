@@ -10,7 +10,6 @@ import time
 import zlib
 from pathlib import Path
 
-import cv2
 import pytest
 from typer.testing import CliRunner
 
@@ -87,7 +86,7 @@ def test_a_depth_header_of_the_wrong_size_is_named_before_decoding(
     d = write_capture(tmp_path / "cap", small_capture())
     png_header_only(d / "depth_2.png", 640, 480)
     decoded: list[str] = []
-    monkeypatch.setattr(cv2, "imdecode", lambda *a: decoded.append("x"))  # capture imports it to decode
+    monkeypatch.setattr(capture_mod.cv2, "imdecode", lambda *a: decoded.append("x"))
     with pytest.raises(CaptureError, match=r"depth_2\.png: depth is 640×480, intrinsics say 64×48"):
         read_capture(d)
     assert decoded == []  # the headers of every frame are read before any frame is decoded

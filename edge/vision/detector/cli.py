@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Annotated, Any
 
+import cv2
 import numpy as np
 import typer
 
@@ -196,8 +197,6 @@ def train_dataset_cmd(
 
 def draw_detections(rgb: np.ndarray, detections: list[Detection]) -> np.ndarray:
     """A BGR copy of a render with each box and its label drawn on it."""
-    import cv2  # here: `edge run` imports this module with every command, and its shell maps no OpenCV
-
     img = np.ascontiguousarray(rgb[:, :, ::-1]).copy()
     for d in detections:
         colour = BOX_COLOURS_BGR.get(d.label, (0, 255, 0))
@@ -256,8 +255,6 @@ def detect_cmd(
         if snapshot is not None and renders:
             path = _snapshot_path(snapshot, capture.capture_id, len(captures) > 1)
             path.parent.mkdir(parents=True, exist_ok=True)
-            import cv2
-
             if not cv2.imwrite(str(path), np.hstack(renders)):
                 raise _fail(f"{path}: could not write the snapshot (use a .png name in a writable directory)")
             entry["snapshot"] = str(path)

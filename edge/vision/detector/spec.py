@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -90,8 +91,6 @@ def letterbox_rgb(
     rgb: NDArray[np.uint8], size_px: int = INPUT_SIZE_PX, aspect: tuple[int, int] = TRAINING_ASPECT
 ) -> NDArray[np.uint8]:
     """An H×W×3 render padded with black to the ``aspect`` ratio and plain-resized to S×S×3."""
-    import cv2  # here, not at import: the station's shell imports this module (its CLI) but maps no OpenCV
-
     lb = letterbox_for(rgb.shape[1], rgb.shape[0], aspect)
     frame: NDArray[np.uint8] = rgb
     if lb.padded:
