@@ -208,7 +208,7 @@ class OpcUaSection(Section):
         900.0, gt=0.0, le=86400.0, json_schema_extra=unit("s"), description="Longest lockout"
     )
     isolation: Literal["process", "thread"] = Field(
-        "process",
+        "thread",
         description="Run the server in a process of its own (restarted if it dies), or on a thread of the "
         "station's (one interpreter: ~30 MB less memory; SCADA's load then delays the PLC's answers)",
     )

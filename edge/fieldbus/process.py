@@ -217,8 +217,12 @@ class ProcessEndpoint:
         child.pending[number] = future
         try:
             child.send(Call(number, method, args))
+            # `asyncio.timeout`, not `wait_for`: Python 3.11's wait_for returns the result when the
+            # reply and a cancellation arrive together, and the cancellation is lost (the station's
+            # status task then ran on after its shutdown had cancelled it, and the station hung).
             with self._hold():
-                reply = await asyncio.wait_for(asyncio.shield(future), timeout_s)
+                async with asyncio.timeout(timeout_s):
+                    reply = await future
         except TimeoutError:
             log.error(
                 "fieldbus_process_hung", endpoint=self.name, pid=child.pid, call=method, waited_s=timeout_s

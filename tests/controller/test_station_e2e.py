@@ -186,8 +186,9 @@ async def test_an_opcua_server_that_dies_mid_run_comes_back_and_the_plc_loses_no
 
     from edge.fieldbus.process import ProcessEndpoint
 
+    cfg = StationConfig.model_validate({"opcua": {"isolation": "process"}})
     sim = SimulatedStation(
-        StationConfig(), bags=4, seed=5, time_scale=0.0, modbus_port=_free_port(), opcua_port=_free_port(),
+        cfg, bags=4, seed=5, time_scale=0.0, modbus_port=_free_port(), opcua_port=_free_port(),
         state_dir=tmp_path,
     )  # fmt: skip
     killed: list[int] = []

@@ -19,16 +19,16 @@ def test_endpoints_follow_config() -> None:
     cfg = config_from_dict({"modbus": {"mode": "client"}, "opcua": {"enabled": False}})
     kinds = [type(e) for e in build_endpoints(fieldbus_settings(cfg))]
     assert kinds == [ModbusClient, GpioInputs]
-    cfg = config_from_dict({"gpio": {"arrival": None, "estop_aux": None, "guard": None, "home": None}})
+    cfg = config_from_dict({"opcua": {"isolation": "process"}, "gpio": {"arrival": None, "estop_aux": None,
+                            "guard": None, "home": None}})  # fmt: skip
     built = build_endpoints(fieldbus_settings(cfg))
     assert [type(e) for e in built] == [ModbusServer, ProcessEndpoint], "OPC UA away from the PLC's loop"
     assert isinstance(built[1], ProcessEndpoint) and built[1].builder.endswith(":OpcUaServer")
     assert built[1].kwargs["cfg"] == cfg.opcua and built[1].name == "opcua"
-    cfg = config_from_dict({"opcua": {"isolation": "thread"}, "gpio": {"arrival": None, "estop_aux": None,
-                            "guard": None, "home": None}})  # fmt: skip
+    cfg = config_from_dict({"gpio": {"arrival": None, "estop_aux": None, "guard": None, "home": None}})
     built = build_endpoints(fieldbus_settings(cfg))
     assert [type(unwrap(e)) for e in built] == [ModbusServer, OpcUaServer]
-    assert isinstance(built[1], ThreadedEndpoint), "or on a loop and thread of its own"
+    assert isinstance(built[1], ThreadedEndpoint), "by default on a loop and thread of its own"
     cfg = config_from_dict({"modbus": {"mode": "off"}, "opcua": {"enabled": False}, "gpio": {"home": None,
                             "arrival": None, "estop_aux": None, "guard": None}})  # fmt: skip
     assert build_endpoints(fieldbus_settings(cfg)) == []

@@ -393,13 +393,13 @@ def _p(values_ms: list[float], q: float) -> float:
 
 
 @pytest.mark.timeout(180)
-# The OPC UA server in a process of its own, as the station runs it (`ProcessEndpoint`). On a loop
+# The OPC UA server in a process of its own, as `[opcua] isolation = "process"` runs it. On a loop
 # and thread of its own (2026-12-22) it shared the interpreter lock with the Modbus loop: quiet runs
 # gave None 4.03 / 2.23 / 2.18 ms and Basic256Sha256 4.54 / 4.13 / 4.00, but inside a clean clone's
 # full suite 10.43 and 14.59 ms, so the test was not a gate until the server had its own process.
 @pytest.mark.parametrize("channel", ["none", "secure"])
 async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Path, channel: str) -> None:
-    """Modbus in this process and OPC UA in its own, as the station runs them; production scrypt
+    """Modbus in this process and OPC UA in its own (`isolation = "process"`); production scrypt
     cost; one process sends 3 x 20 wrong passwords with the lockout set high, so every one is
     hashed, and another polls the Modbus server every 5 ms as the PLC does (`edge bench modbus`'s
     reader)."""

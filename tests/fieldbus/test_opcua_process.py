@@ -37,11 +37,17 @@ def _opcua(tmp_path: Path) -> ProcessEndpoint:
     cfg = config_from_dict(
         {
             "station": {"name": "edge-test", "state_dir": str(tmp_path)},
-            "opcua": {"port": free_port(), "allow_none_policy": True, "anonymous": "read", "users": users},
+            "opcua": {
+                "port": free_port(),
+                "allow_none_policy": True,
+                "anonymous": "read",
+                "users": users,
+                "isolation": "process",
+            },
         }
     )
     eps = [e for e in build_endpoints(fieldbus_settings(cfg)) if e.name == "opcua"]
-    assert len(eps) == 1 and isinstance(eps[0], ProcessEndpoint), "a process of its own by default"
+    assert len(eps) == 1 and isinstance(eps[0], ProcessEndpoint), "a process of its own, as configured"
     ep = eps[0]
     ep._backoff_s = (0.1, 0.5)
     return ep
@@ -112,7 +118,10 @@ async def test_a_server_that_dies_comes_back_showing_the_newest_status_and_resul
 
 async def test_a_server_that_cannot_start_fails_the_start_naming_why(tmp_path: Path) -> None:
     cfg = config_from_dict(
-        {"station": {"state_dir": str(tmp_path)}, "opcua": {"auto_trust_clients": True, "port": free_port()}}
+        {
+            "station": {"state_dir": str(tmp_path)},
+            "opcua": {"auto_trust_clients": True, "port": free_port(), "isolation": "process"},
+        }
     )
     ep = next(e for e in build_endpoints(fieldbus_settings(cfg)) if e.name == "opcua")
     with pytest.raises(FieldbusError, match=r"^opcua\.auto_trust_clients is allowed only on the simulated"):
