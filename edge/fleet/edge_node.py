@@ -254,8 +254,12 @@ class SparkplugEdgeNode:
             if due is None:
                 await self._kick.wait()
                 continue
+            # `asyncio.timeout`, not `wait_for`: Python 3.11's wait_for returns normally when the kick
+            # and a cancellation arrive together, and the cancellation is lost; this task then waited
+            # on the next kick for ever and the station's shutdown with it (1 demo in 6-8 hung).
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._kick.wait(), max(0.0, (due - wall_ms()) / 1000))
+                async with asyncio.timeout(max(0.0, (due - wall_ms()) / 1000)):
+                    await self._kick.wait()
             if not self._kick.is_set() and self._status is not None:
                 await self._do(client, self.node.status(self._status, wall_ms()))
 
