@@ -31,7 +31,7 @@ from edge.fieldbus.opcua_server import OpcUaServer
 from edge.results import ReasonCode, ResultStatus
 from edge.safety.interlock import Permissive
 from tests.fieldbus.helpers import result
-from tests.fieldbus.opcua_helpers import STATION, client, running_server, station
+from tests.fieldbus.opcua_helpers import STATION, client, free_port, running_server, station
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]
 
@@ -95,7 +95,7 @@ async def test_the_same_node_ids_on_another_station_and_after_a_restart(
 
     first = await ids(server)
     assert first == [f"{MODEL_URI};s={n.key}" for n in MODEL]
-    cfg = server.cfg.model_copy(update={"port": server.cfg.port + 1 if server.cfg.port < 65535 else 1024})
+    cfg = server.cfg.model_copy(update={"port": free_port()})
     other = OpcUaServer(cfg, "another-station", tmp_path)
     await other.start(lambda e: None)
     try:
