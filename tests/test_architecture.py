@@ -151,3 +151,20 @@ def test_no_import_cycles() -> None:
     assert new == [], "import cycles in edge/:\n" + "\n".join(new)
     gone = [" ↔ ".join(sorted(c)) for c in KNOWN_CYCLES if c not in cycles]
     assert gone == [], f"no longer a cycle, delete it from KNOWN_CYCLES: {', '.join(gone)}"
+
+
+def test_no_asyncio_wait_for() -> None:
+    """Python 3.11's `asyncio.wait_for` returns normally when its awaitable finishes as the caller is
+    cancelled, so the cancellation is lost: a demo's Sparkplug task once waited for ever that way.
+    `asyncio.timeout` keeps the cancellation; the package uses it everywhere."""
+    found = []
+    for module, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if (
+                isinstance(node, ast.Attribute)
+                and node.attr == "wait_for"
+                and isinstance(node.value, ast.Name)
+                and node.value.id == "asyncio"
+            ):
+                found.append(f"{module}:{node.lineno}")
+    assert found == [], f"asyncio.wait_for in {found}; use `async with asyncio.timeout(...)`"

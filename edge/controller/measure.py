@@ -140,7 +140,8 @@ class MeasureWorker:
     async def _guarded(self, work: Awaitable[WorkerResult | None], timeout_s: float) -> WorkerResult | None:
         """``work`` within the timeout; a crashed worker is replaced so the next bag is measured again."""
         try:
-            return await asyncio.wait_for(work, timeout_s)
+            async with asyncio.timeout(timeout_s):
+                return await work
         except TimeoutError:
             raise MeasureError(f"measurement took longer than {timeout_s:g} s") from None
         except concurrent.futures.BrokenExecutor as exc:

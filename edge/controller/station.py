@@ -272,7 +272,8 @@ class Station:
             # The stopped move (or the measurement under way) ends the bag; give it a moment to
             # journal its final record, so the bag is not left for the next start to recover.
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._until_recorded(), grace_s)
+                async with asyncio.timeout(grace_s):
+                    await self._until_recorded()
         await self._stop_fleet(grace_s)
         for t in self._tasks:
             t.cancel()

@@ -156,7 +156,8 @@ def serve(
                     typer.echo(f"event: {event!r}")
 
             with contextlib.suppress(TimeoutError):  # --seconds ran out
-                await asyncio.wait_for(pump(), seconds)
+                async with asyncio.timeout(seconds):
+                    await pump()
 
     try:
         asyncio.run(run())

@@ -365,9 +365,11 @@ class ModbusServer:
         idle = self.cfg.idle_timeout_s
         while not self._closing:
             try:
-                header = await asyncio.wait_for(reader.readexactly(MBAP_HEADER_LEN), idle)
+                async with asyncio.timeout(idle):
+                    header = await reader.readexactly(MBAP_HEADER_LEN)
                 mbap = parse_mbap(header)
-                pdu = await asyncio.wait_for(reader.readexactly(mbap.pdu_len), idle)
+                async with asyncio.timeout(idle):
+                    pdu = await reader.readexactly(mbap.pdu_len)
                 slot.last_frame_s = self._now()
                 refused: str | None
                 if not self.cfg.answers_unit(mbap.unit_id):

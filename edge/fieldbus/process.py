@@ -319,7 +319,8 @@ class ProcessEndpoint:
         if stdin is not None and not stdin.is_closing():
             stdin.close()
         try:
-            await asyncio.wait_for(asyncio.shield(child.proc.wait()), EXIT_TIMEOUT_S)
+            async with asyncio.timeout(EXIT_TIMEOUT_S):
+                await asyncio.shield(child.proc.wait())
         except TimeoutError:
             log.error("fieldbus_process_killed", endpoint=self.name, pid=child.pid, waited_s=EXIT_TIMEOUT_S)
             child.kill()

@@ -221,7 +221,8 @@ async def _run(work: Path, broker_url: str, stations: int, bags: int, rate_hz: f
     latencies: list[float] = []
     watch = _host(broker_url, record, latencies)
     host_task = asyncio.ensure_future(watch.run())
-    await asyncio.wait_for(watch.online.wait(), 15)
+    async with asyncio.timeout(15):
+        await watch.online.wait()
     ctx = multiprocessing.get_context("spawn")
     queue = ctx.Queue()
     args = (broker_url, str(work / "stations"), stations, bags, rate_hz, backlog, queue)

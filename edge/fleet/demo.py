@@ -69,7 +69,8 @@ async def demo_fleet(state_dir: Path) -> AsyncIterator[DemoFleet | None]:
     watch = FleetWatch(broker.broker_settings(), HOST_ID, record, reconnect_initial_s=0.2, on_bag=on_bag)
     task = asyncio.ensure_future(watch.run())
     try:
-        await asyncio.wait_for(watch.online.wait(), 10)
+        async with asyncio.timeout(10):
+            await watch.online.wait()
         yield DemoFleet(broker, watch, record_path, recorded)
     finally:
         watch.stop()

@@ -230,7 +230,8 @@ class SparkplugEdgeNode:
         """A clean stop: the rig's DDEATH and the NDEATH (a clean DISCONNECT does not send the will)."""
         with contextlib.suppress(MqttError, asyncio.TimeoutError, OSError):
             for out in self.node.goodbye(wall_ms()):
-                await asyncio.wait_for(client.publish(out.topic, out.payload, qos=1), 1.0)
+                async with asyncio.timeout(1.0):
+                    await client.publish(out.topic, out.payload, qos=1)
                 log.info("sparkplug_death_sent", message=out.what, bd_seq=self.node.bd_seq)
 
     async def _read(self, client: aiomqtt.Client) -> None:

@@ -159,7 +159,8 @@ class FleetWatch:
                     emit(event, broker=self.broker.url, error=str(exc), retry_in_s=delay)
                     failing = True
                     with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(self._stop.wait(), delay)
+                        async with asyncio.timeout(delay):
+                            await self._stop.wait()
         finally:
             if watchdog is not None:
                 watchdog.cancel()
@@ -226,7 +227,8 @@ class FleetWatch:
     async def _say_offline(self, client: aiomqtt.Client) -> None:
         """STATE offline before a clean disconnect (the will is only sent on an unclean one)."""
         try:
-            await asyncio.wait_for(self._publish_state(client, online=False), 2.0)
+            async with asyncio.timeout(2.0):
+                await self._publish_state(client, online=False)
         except (MqttError, TimeoutError) as exc:
             log.warning("fleet_host_offline_not_published", host_id=self.host_id, error=str(exc))
             return

@@ -313,7 +313,8 @@ class ControlClient:
         """The result of ``method``, or `ControlError` with the controller's message."""
         limit = self.timeout_s if timeout_s is None else timeout_s
         try:
-            reader, writer = await asyncio.wait_for(asyncio.open_unix_connection(str(self.path)), limit)
+            async with asyncio.timeout(limit):
+                reader, writer = await asyncio.open_unix_connection(str(self.path))
         except (FileNotFoundError, ConnectionRefusedError):
             raise ControllerNotRunning(
                 f"controller not running at {self.path}",
@@ -344,7 +345,8 @@ class ControlClient:
                 (json.dumps({"id": req_id, "method": method, "params": params}) + "\n").encode("utf-8")
             )
             await writer.drain()
-            line = await asyncio.wait_for(reader.readline(), limit)
+            async with asyncio.timeout(limit):
+                line = await reader.readline()
         except TimeoutError:
             raise ControlError(
                 f"{method}: no reply from the controller within {limit:g} s",
