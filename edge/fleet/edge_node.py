@@ -29,7 +29,7 @@ from edge.errors import EdgeError
 from edge.fieldbus.base import StationStatus
 from edge.fleet.config import SparkplugSettings
 from edge.fleet.metrics import BagReport, Counters
-from edge.fleet.mqtt import MqttError, open_client
+from edge.fleet.mqtt import MqttError, open_client, publish, subscribe
 from edge.fleet.node import Action, Disconnect, EdgeNode, Phase
 from edge.fleet.topics import is_state_topic
 from edge.log import RepeatLimiter, get_logger
@@ -204,7 +204,7 @@ class SparkplugEdgeNode:
             self._client = client
             self.sessions += 1
             for topic in self.node.subscriptions():
-                await client.subscribe(topic, qos=1)
+                await subscribe(client, topic, qos=1)
             failed = self._repeats.clear("sparkplug_disconnected")
             log.info(
                 "sparkplug_connected", broker=s.broker.url, bd_seq=bd_seq, session=self.sessions,
@@ -230,8 +230,7 @@ class SparkplugEdgeNode:
         """A clean stop: the rig's DDEATH and the NDEATH (a clean DISCONNECT does not send the will)."""
         with contextlib.suppress(MqttError, asyncio.TimeoutError, OSError):
             for out in self.node.goodbye(wall_ms()):
-                async with asyncio.timeout(1.0):
-                    await client.publish(out.topic, out.payload, qos=1)
+                await publish(client, out.topic, out.payload, qos=1, timeout_s=1.0)
                 log.info("sparkplug_death_sent", message=out.what, bd_seq=self.node.bd_seq)
 
     async def _read(self, client: aiomqtt.Client) -> None:
@@ -268,7 +267,7 @@ class SparkplugEdgeNode:
         for action in actions:
             if isinstance(action, Disconnect):
                 raise _EndSession(action.why)
-            await client.publish(action.topic, action.payload, qos=1, retain=action.retain)
+            await publish(client, action.topic, action.payload, qos=1, retain=action.retain)
             if action.what == "NBIRTH":
                 self._resend_due = self._dirty = True
 
@@ -317,7 +316,7 @@ class SparkplugEdgeNode:
         for rep in reports:
             historical = resend or int(rep.finished_at.timestamp() * 1000) < born_ms
             out = self.node.bag(rep, now, historical=historical)
-            tasks.append(asyncio.ensure_future(client.publish(out.topic, out.payload, qos=1)))
+            tasks.append(asyncio.ensure_future(publish(client, out.topic, out.payload, qos=1)))
         results = await asyncio.gather(*tasks, return_exceptions=True)
         acked = [rep.sequence for rep, res in zip(reports, results, strict=True) if res is None]
         if resend:

@@ -33,7 +33,7 @@ from edge.fleet.bags import FleetBag
 from edge.fleet.config import BrokerSettings
 from edge.fleet.host import Action, FleetHost, Log, NodeKey, RecordBag, RequestRebirth
 from edge.fleet.metrics import REBIRTH
-from edge.fleet.mqtt import MqttError, open_client
+from edge.fleet.mqtt import MqttError, open_client, publish, subscribe
 from edge.fleet.payload import Metric, Payload, encode
 from edge.fleet.record import FleetRecord
 from edge.fleet.topics import NAMESPACE, HostState, MessageType, TopicError, node_topic, state_topic
@@ -200,7 +200,7 @@ class FleetWatch:
             self.counters.reconnects = self.counters.connects - 1
             lost = False
             try:
-                await client.subscribe(SUBSCRIPTION, qos=1)
+                await subscribe(client, SUBSCRIPTION, qos=1)
                 await self._publish_state(client, online=True)
                 self.online.set()
                 log.info(
@@ -222,7 +222,7 @@ class FleetWatch:
 
     async def _publish_state(self, client: aiomqtt.Client, *, online: bool) -> None:
         state = HostState(online, self._connect_ms).encode()
-        await client.publish(self._state_topic, state, qos=1, retain=True)
+        await publish(client, self._state_topic, state, qos=1, retain=True)
 
     async def _say_offline(self, client: aiomqtt.Client) -> None:
         """STATE offline before a clean disconnect (the will is only sent on an unclean one)."""
@@ -304,7 +304,7 @@ class FleetWatch:
         self._rebirth_at[key] = now
         metric = Metric(REBIRTH.name, REBIRTH.datatype, True, alias=REBIRTH.alias)
         topic = node_topic(request.group_id, MessageType.NCMD, request.edge_node_id)
-        await client.publish(topic, encode(Payload(self._clock_ms(), [metric])), qos=0, retain=False)
+        await publish(client, topic, encode(Payload(self._clock_ms(), [metric])), qos=0, retain=False)
         self.counters.rebirths_requested += 1
         log.info("fleet_rebirth_requested", group_id=key[0], edge_node_id=key[1], why=request.why)
 
