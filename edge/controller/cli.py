@@ -56,6 +56,14 @@ def run(
             "(needs mosquitto).",
         ),
     ] = False,
+    external_plc: Annotated[
+        bool,
+        typer.Option(
+            "--external-plc",
+            help="Sim: no built-in PLC; a real PLC (or a test acting as one) drives the simulated "
+            "station over Modbus, in real time. \\[modbus] bind_host and write_clients apply.",
+        ),
+    ] = False,
 ) -> None:
     """Run the station: wait for bags, measure them, publish to the PLC and SCADA."""
     from edge.controller.heap import configure_heap
@@ -71,7 +79,9 @@ def run(
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     if not sim:
-        _check_hardware_options(bags=bags, time_scale=time_scale, faults=faults, seed=seed, fleet=fleet)
+        _check_hardware_options(
+            bags=bags, time_scale=time_scale, faults=faults, seed=seed, fleet=fleet, external_plc=external_plc
+        )
         _check_ports(modbus_port, opcua_port)
         configure_logging(cfg.logging.level, cfg.logging.format, journal=cfg.logging.journal_priority)
         raise typer.Exit(_run_hardware(cfg, modbus_port, opcua_port, state_dir))
@@ -82,8 +92,9 @@ def run(
         "warning" if tty else cfg.logging.level, cfg.logging.format, journal=cfg.logging.journal_priority
     )
     summary = _run_sim(
-        cfg, bags, plan, seed, time_scale, modbus_port, opcua_port, state_dir, progress=tty, fleet=fleet
-    )
+        cfg, bags, plan, seed, time_scale, modbus_port, opcua_port, state_dir,
+        progress=tty, fleet=fleet, external_plc=external_plc,
+    )  # fmt: skip
     if bags is not None:
         print_table(summary)
     code = 0 if summary.journal_counts.get("pending", 0) == 0 else 1
@@ -91,7 +102,13 @@ def run(
 
 
 def _check_hardware_options(
-    *, bags: int | None, time_scale: float | None, faults: str | None, seed: int, fleet: bool
+    *,
+    bags: int | None,
+    time_scale: float | None,
+    faults: str | None,
+    seed: int,
+    fleet: bool,
+    external_plc: bool = False,
 ) -> None:
     """The simulator's options have no meaning on the hardware path: refuse them by name."""
     for name, given in (
@@ -100,6 +117,7 @@ def _check_hardware_options(
         ("--faults", faults is not None),
         ("--seed", seed != 0),
         ("--fleet", fleet),
+        ("--external-plc", external_plc),
     ):
         if given:
             raise _fail(f"{name} is for the simulated station; add --sim, or leave it out")
@@ -151,6 +169,7 @@ def _run_sim(
     *,
     progress: bool,
     fleet: bool = False,
+    external_plc: bool = False,
 ) -> Any:
     """The simulated station; with ``fleet``, beside a Mosquitto and the fleet host (`edge.fleet.demo`)."""
     from edge.controller.progress import run_with_progress
@@ -174,6 +193,7 @@ def _run_sim(
             sim = SimulatedStation(
                 run_cfg, bags=bags, faults=plan, seed=seed, time_scale=time_scale,
                 modbus_port=modbus_port, opcua_port=opcua_port, state_dir=state_dir,
+                external_plc=external_plc,
             )  # fmt: skip
             summary = await run_with_progress(sim, bags, progress)
             if demo is not None:
@@ -428,15 +448,30 @@ def bench_modbus(
 
 
 def bench_soak(
-    bags: Annotated[int, typer.Option("--bags")] = 500,
+    bags: Annotated[
+        int | None, typer.Option("--bags", help="Bags (default 500; with --storms, per phase: 6).")
+    ] = None,
     fault_rate: Annotated[
         float, typer.Option("--fault-rate", help="Share of bags that get a random fault.")
     ] = 0.1,
     seed: Annotated[int, typer.Option("--seed")] = 0,
+    storms: Annotated[
+        str | None,
+        typer.Option(
+            "--storms",
+            help="Instead: the station as its own process with a PLC outside it, through storms: "
+            "all, or some of kill,disk,triggers,logins (real time, ~2 min a phase).",
+        ),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
     config: Annotated[Path | None, typer.Option("--config", "-c")] = None,
 ) -> None:
-    """Soak: many bags with random faults at time scale 0; lost, duplicated, unacknowledged, memory."""
+    """Soak: many bags with random faults at time scale 0; lost, duplicated, unacknowledged, memory.
+    With --storms: kill -9, a full disk, trigger and login storms, each with its Modbus p99."""
+    if storms is not None:
+        _bench_storms(storms, 6 if bags is None else bags, config, as_json)
+        return
+    bags = 500 if bags is None else bags
     from edge.controller.heap import configure_heap
 
     configure_heap()  # as `edge run` does
@@ -451,6 +486,25 @@ def bench_soak(
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     typer.echo(json.dumps(out) if as_json else "\n".join(f"{k}: {v}" for k, v in out.items()))
+    raise typer.Exit(0 if out["passed"] else 1)
+
+
+def _bench_storms(storms: str, bags: int, config: Path | None, as_json: bool) -> None:
+    from edge.controller.bench_storms import PHASES, bench_storms
+    from edge.log import configure_logging
+
+    phases = PHASES if storms.strip() == "all" else tuple(p.strip() for p in storms.split(",") if p.strip())
+    try:
+        configure_logging("error", "json")
+        out = bench_storms(config, bags=bags, phases=phases)
+    except EdgeError as exc:
+        raise _fail(str(exc)) from None
+    if as_json:
+        typer.echo(json.dumps(out))
+    else:
+        for name, figures in out["phases"].items():
+            typer.echo(f"{name}: " + ", ".join(f"{k} {v}" for k, v in figures.items()))
+        typer.echo(f"passed: {out['passed']} ({out['wall_s']} s; work dir {out['work_dir']})")
     raise typer.Exit(0 if out["passed"] else 1)
 
 

@@ -55,6 +55,10 @@ class FaultPlan:
     def __bool__(self) -> bool:
         return bool(self.by_bag)
 
+    def needs_plc(self) -> bool:
+        """Whether a planned fault is played by the built-in simulated PLC (a PLC disconnect)."""
+        return any(FaultName.PLC_DISCONNECT in f for f in self.by_bag.values())
+
     def describe(self) -> str:
         return ",".join(
             f"{f.value}@{b}" for b in sorted(self.by_bag) for f in sorted(self.by_bag[b], key=str)

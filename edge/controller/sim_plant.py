@@ -86,6 +86,13 @@ class SimulatedConveyor:
     async def next_bag(self) -> SimBag:
         """Place the next random bag at the station: its truth measured in a thread (meshing the bag
         takes a few ms), its ray-casting scene built where the camera renders it."""
+        bag = self.place_next()
+        bag.truth.update(await asyncio.to_thread(scene_truth, bag.spec))
+        return bag
+
+    def place_next(self) -> SimBag:
+        """The next random bag at the station at once, its truth still empty (`next_bag` fills it;
+        an external PLC's arrival places the bag before the camera's first view, and fills it after)."""
         cut = bool(self._rng.random() < self._cfg.sim.cut_fraction)
         rig = self._cfg.rig
         spec = random_scene(
@@ -96,10 +103,8 @@ class SimulatedConveyor:
             radius_m=rig.radius_m,
             axis_height_m=rig.axis_height_m,
         )
-        truth = await asyncio.to_thread(scene_truth, spec)
         self.delivered += 1
-        bag = SimBag(self.delivered, spec, PreparedScene(spec, build=False), truth)
-        bag.truth["cut"] = cut
+        bag = SimBag(self.delivered, spec, PreparedScene(spec, build=False), {"cut": cut})
         self.at_station = bag
         return bag
 

@@ -15,6 +15,13 @@ it, the simulated plant's actors (`edge.controller.sim_plant`):
 * `RigAngleError`: the rail's fixed unknown angle error per capture angle, which the camera sees.
 * the e-stop, guard and conveyor signals (`SimulatedPlantIO`).
 
+With ``external_plc`` (`edge run --sim --external-plc`) there is no `LinePlc`: a real PLC, or a test
+acting as one, runs the handshake, the commands, the heartbeat and the conveyor word against the
+station's Modbus server, for commissioning.  Each arrival the station accepts places the next
+random bag at the station before the camera's first view; a planned e-stop is released by the
+simulated operator after ``[sim] operator_delay_s``, and Clear, Reset and Start are the PLC's.  It
+runs in real time: the PLC's heartbeat and timeouts are real seconds.
+
 `SimulatedStation` is the `Plant` it passes to the assembly.  Faults (`--faults`,
 `edge.controller.fault_plan`) are injected through the `StationObserver` hooks, reaching the rail
 and the camera only through their documented handles (`sim_drive`, `sim_camera`).
@@ -40,7 +47,7 @@ from edge.controller.assembly import StopSignals
 from edge.controller.cycle import CycleReport
 from edge.controller.fault_plan import NO_FAULTS, FaultName, FaultPlan
 from edge.controller.journal import JournalDb, Record
-from edge.controller.sim_plant import LinePlc, PlantSignals, RigAngleError, SimulatedConveyor
+from edge.controller.sim_plant import LinePlc, PlantSignals, RigAngleError, SimBag, SimulatedConveyor
 from edge.controller.station import Station
 from edge.errors import EdgeError
 from edge.fieldbus.factory import sim_config
@@ -54,6 +61,7 @@ from edge.safety.config import HeartbeatSource, SignalSource
 from edge.safety.signals import SignalTable
 from edge.safety.sim import SimulatedPlantIO
 from edge.vision.camera.sim import ProcessRenderer, Renderer, ThreadRenderer, sim_camera
+from edge.vision.sim import scene_truth
 
 log = get_logger("sim")
 
@@ -76,9 +84,17 @@ class _Faults:
         t.add_done_callback(self._tasks.discard)
 
     def on_arrival(self, sequence: int, bag: int) -> None:
+        if self.sim.external_plc:
+            # The PLC's conveyor brought a bag: it is at the station before the first view.
+            placed = self.sim.conveyor.place_next()
+            self._later(self._measure_truth(placed))
+            log.info("sim_bag_delivered", bag=placed.number, sequence=sequence, by="external PLC")
         # Only the truth is kept: the bag's ray-casting scene goes when the bag leaves the station.
         if self.sim.conveyor.at_station is not None:
             self.truth_by_sequence[sequence] = self.sim.conveyor.at_station.truth
+
+    async def _measure_truth(self, bag: SimBag) -> None:
+        bag.truth.update(await asyncio.to_thread(scene_truth, bag.spec))
 
     async def on_step(self, sequence: int, bag: int, command: sq.Command) -> None:
         faults = self.plan.at(bag)
@@ -121,6 +137,10 @@ class _Faults:
         await self.sim.clock.sleep(0.3)  # into the move
         self.sim.plant.estop_healthy = False
         log.warning("sim_operator", action="e-stop pressed")
+        if self.sim.external_plc:  # the built-in PLC's operator is not there to release it
+            await self.sim.clock.sleep(self.sim.cfg.sim.operator_delay_s)
+            self.sim.plant.estop_healthy = True
+            log.warning("sim_operator", action="e-stop released; Clear, Reset and Start are the PLC's")
 
     def on_cycle_done(self, sequence: int, bag: int, record: Record, report: CycleReport) -> None:
         self.done[sequence] = (record, report)
@@ -176,12 +196,17 @@ def simulated_config(
     opcua_port: int | None = None,
     state_dir: Path | None = None,
     measure_worker: str | None = None,
+    external_plc: bool = False,
 ) -> StationConfig:
     """``cfg`` on the simulated plant: ``driver = "sim"`` in every hardware room (motion, camera,
     ``pin_factory = "mock"``), the fieldbus on loopback (Modbus 5020, OPC UA 4840 unless given);
-    at time scale 0 the worker yields by ``worker_nice`` alone (``worker_policy = "nice"``)."""
+    at time scale 0 the worker yields by ``worker_nice`` alone (``worker_policy = "nice"``).
+    ``external_plc``: Modbus keeps the configured ``bind_host`` and client lists, for a PLC elsewhere."""
     fb = sim_config(fieldbus_settings(cfg))
-    modbus = fb.modbus.model_copy(update={"mode": "server", "port": _pick_port(modbus_port, 5020)})
+    modbus_update: dict[str, Any] = {"mode": "server", "port": _pick_port(modbus_port, 5020)}
+    if external_plc:
+        modbus_update["bind_host"] = cfg.modbus.bind_host
+    modbus = fb.modbus.model_copy(update=modbus_update)
     opcua = fb.opcua.model_copy(update={"port": _pick_port(opcua_port, 4840), "anonymous": "read"})
     motion = cfg.motion.model_copy(
         update={
@@ -221,12 +246,26 @@ class SimulatedStation:
         opcua_port: int | None = None,
         state_dir: Path | None = None,
         measure_worker: str | None = None,
+        external_plc: bool = False,
     ) -> None:
         if bags is not None and bags < 1:
             raise EdgeError(f"--bags {bags}: must be at least 1")
         scale = cfg.motion.sim.time_scale if time_scale is None else time_scale
+        if external_plc:
+            scale = 1.0 if time_scale is None else time_scale
+            if scale != 1.0:
+                raise EdgeError(
+                    f"--time-scale {scale:g} with --external-plc: an external PLC runs in real time "
+                    "(its heartbeat and timeouts are real seconds); leave --time-scale out"
+                )
+            if faults.needs_plc():
+                raise EdgeError(
+                    "--faults plc-disconnect needs the built-in PLC; with --external-plc, "
+                    "disconnect the PLC itself"
+                )
         if not math.isfinite(scale) or scale < 0:
             raise EdgeError(f"--time-scale {scale}: must be a finite number >= 0")
+        self.external_plc = external_plc
         self.cfg = simulated_config(
             cfg,
             time_scale=scale,
@@ -235,6 +274,7 @@ class SimulatedStation:
             opcua_port=opcua_port,
             state_dir=state_dir,
             measure_worker=measure_worker,
+            external_plc=external_plc,
         )
         self.bags = bags
         self.seed = seed
@@ -357,6 +397,15 @@ class SimulatedStation:
         self, line: contextlib.AsyncExitStack, on_progress: Callable[[int], None] | None
     ) -> asyncio.Task[None]:
         """The PLC and the conveyor; closed newest first: the signals, the line, the faults, the PLC."""
+        if self.external_plc:
+            log.warning(
+                "sim_waiting_for_external_plc", modbus=f"{self.cfg.modbus.bind_host}:{self.modbus_port}"
+            )
+            line.push_async_callback(self.observer.aclose)
+            task = asyncio.ensure_future(self._external_line(on_progress))
+            line.push_async_callback(_cancelled, task)
+            line.callback(self._stop.release)
+            return task
         self.plc = LinePlc("127.0.0.1", self.modbus_port, cfg=self.cfg, clock=self.clock, plant=self.plant)
         await self.plc.start()
         line.push_async_callback(self.plc.aclose)
@@ -427,6 +476,17 @@ class SimulatedStation:
             if on_progress is not None:
                 on_progress(n)
         # The last result must be acknowledged before the run counts as done.
+        while self.station.publisher.pending:
+            await self.clock.sleep(0.1)
+
+    async def _external_line(self, on_progress: Callable[[int], None] | None) -> None:
+        """With an external PLC: count the bags it brings until ``bags`` are final and acknowledged."""
+        obs = self.observer
+        while self.bags is None or len(obs.done) < self.bags:
+            obs.done_event.clear()
+            await obs.done_event.wait()
+            if on_progress is not None:
+                on_progress(len(obs.done))
         while self.station.publisher.pending:
             await self.clock.sleep(0.1)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, TypeVar
 
@@ -134,6 +135,11 @@ class SimulatedPlc:
         self.poll_interval_s = poll_interval_s
         self._sleep = sleep
         self.received: list[dict[str, float]] = []
+        self.repeats_seen = 0  # a result shown again after its ack (a station restarted): acked again
+        self.words: list[int] | None = None  # the result block as the last scan read it
+        #: (wall time, ms) of each result-block read, when a bench sets it to a list.
+        self.read_ms: list[tuple[float, float]] | None = None
+        self._was_valid = False
         self.heartbeat = 0
         self._client: Any = None
         self._task: asyncio.Task[None] | None = None
@@ -239,13 +245,24 @@ class SimulatedPlc:
             await self._poll()
 
     async def _poll(self) -> None:
+        t0 = time.perf_counter()
         rr = await _whole(self._client.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT))
+        if self.read_ms is not None:
+            self.read_ms.append((time.time(), (time.perf_counter() - t0) * 1000.0))
         if rr.isError():
             raise FieldbusError(f"simulated PLC: reading results refused with exception {rr.exception_code}")
         words = list(rr.registers)
+        self.words = words
         valid = bool(words[BY_NAME["status_bits"].address] >> StatusBit.RESULT_VALID & 1)
         seq = words[BY_NAME["sequence"].address]
-        if valid and (not self.received or self.received[-1]["sequence"] != seq):
+        shown_again = valid and not self._was_valid and any(v["sequence"] == seq for v in self.received)
+        self._was_valid = valid
+        if shown_again:
+            # The register map's rule: a repeated sequence is a repeat, not a new bag; ack it again.
+            self.repeats_seen += 1
+            log.info("sim_plc_repeat", sequence=seq)
+            await self._write("ack_sequence", seq)
+        elif valid and (not self.received or self.received[-1]["sequence"] != seq):
             values: dict[str, float] = {}
             for reg in REGISTERS:
                 if reg.table == "holding" and reg.access == "r":
