@@ -48,9 +48,11 @@ def process_mem(pid: int | None = None) -> Mem:
     return Mem(_kb_field(f"/proc/{pid}/status", "VmRSS:"), _kb_field(f"/proc/{pid}/smaps_rollup", "Pss:"))
 
 
-def children() -> list[int]:
+def children(pid: int | None = None) -> list[int]:
+    """The child processes of ``pid`` (default: this process)."""
+    pid = pid or os.getpid()
     try:
-        with open(f"/proc/{os.getpid()}/task/{os.getpid()}/children", encoding="ascii") as fh:
+        with open(f"/proc/{pid}/task/{pid}/children", encoding="ascii") as fh:
             return [int(p) for p in fh.read().split()]
     except OSError:
         return []
@@ -77,10 +79,11 @@ def role(pid: int) -> str:
     return "sim_camera" if is_sim_renderer(pid) else "worker"
 
 
-def children_mem() -> dict[str, Mem]:
-    """The station's children's memory, summed by role (every role present, zero when absent)."""
+def children_mem(parent: int | None = None) -> dict[str, Mem]:
+    """The station's children's memory, summed by role (every role present, zero when absent);
+    ``parent``: the station's pid, when it is not this process."""
     out = dict.fromkeys(ROLES, Mem())
-    for pid in children():
+    for pid in children(parent):
         r = role(pid)
         out[r] = out[r] + process_mem(pid)
     return out

@@ -417,7 +417,7 @@ async def test_modbus_p99_stays_within_10_ms_through_a_login_storm(tmp_path: Pat
             env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
             # The attacker is another machine on the network: here it gets only the CPU left over.
             storm = await asyncio.create_subprocess_exec(
-                "nice", "-n", "19", sys.executable, "-m", "tests.fieldbus.storm_client",
+                "nice", "-n", "19", sys.executable, "-m", "edge.fieldbus.login_storm",
                 opcua.endpoint_url, "op", "3", "20", channel,
                 stdout=subprocess.PIPE, cwd=REPO, env=env,
             )  # fmt: skip

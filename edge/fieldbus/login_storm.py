@@ -1,5 +1,5 @@
 """A login storm, run as its own process:
-``python -m tests.fieldbus.storm_client URL USER CLIENTS TRIES [none|secure]``.
+``python -m edge.fieldbus.login_storm URL USER CLIENTS TRIES [none|secure]``.
 
 Each of CLIENTS asyncua clients tries TRIES wrong passwords for USER, one after another, each on a new
 connection (``secure``: Basic256Sha256 SignAndEncrypt with a certificate made here), and the process
@@ -19,7 +19,7 @@ from asyncua.crypto.cert_gen import setup_self_signed_certificate
 from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 from cryptography.x509.oid import ExtendedKeyUsageOID
 
-CLIENT_URI = "urn:edge-tests:storm"
+CLIENT_URI = "urn:edge-bench:login-storm"
 
 
 async def _one_client(
