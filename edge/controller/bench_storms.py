@@ -338,7 +338,8 @@ async def _trigger_steps(ph: Phase, run: asyncio.Future[None]) -> None:
 
 
 async def _login_steps(ph: Phase, run: asyncio.Future[None]) -> None:
-    """Login storms, one after another, until the line is done."""
+    """Login storms, one after another, from the station's first Execute until the line is done."""
+    await ph.until(lambda: ph.state_now() == State.EXECUTE, run, 180)
     url = f"opc.tcp://127.0.0.1:{ph.opcua_port}/edge/"
     tally = {"login_storms": 0, "logins_refused": 0, "logins_failed_otherwise": 0}
     ph.notes.update(tally)
