@@ -227,7 +227,8 @@ def fieldbus_settings(cfg: StationConfig) -> FieldbusSettings:
     )
 
 
-def _toml_value(v: Any) -> str:
+def toml_value(v: Any) -> str:
+    """``v`` (a config value: bool, number, string, list or table) as a TOML value."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int | float):
@@ -235,9 +236,9 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, str):
         return json.dumps(v)
     if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{" + ", ".join(f"{json.dumps(str(k))} = {_toml_value(x)}" for k, x in v.items()) + "}"
+        return "{" + ", ".join(f"{json.dumps(str(k))} = {toml_value(x)}" for k, x in v.items()) + "}"
     raise TypeError(f"cannot write {v!r} as TOML")
 
 
@@ -279,7 +280,7 @@ def _example_section(model: BaseModel, path: str, out: list[str]) -> None:
         elif isinstance(dumped, list) and dumped and isinstance(dumped[0], dict):
             scalars.append(f"# {name}: a list of tables, e.g. [[{path}.{name}]]; none by default")
         else:
-            scalars.append(f"{name} = {_toml_value(dumped)}")
+            scalars.append(f"{name} = {toml_value(dumped)}")
     if scalars:
         out.append(f"\n[{path}]")
         out.extend(scalars)

@@ -38,6 +38,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from edge.config import load_config, toml_value
 from edge.controller.bench_memory import children_mem, process_mem
 from edge.controller.external_line import ExternalLine
 from edge.controller.journal import JournalDb
@@ -66,23 +67,9 @@ def _pct(values: list[float], q: float) -> float | None:
     return round(s[min(len(s) - 1, max(0, round(q / 100.0 * (len(s) - 1))))], 3)
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{json.dumps(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise EdgeError(f"bench storms: cannot write {type(v).__name__} values to TOML")
-
-
 def _toml(data: dict[str, Any], prefix: str = "") -> str:
     """A TOML text for config data: scalars first, then each table (nested tables dotted)."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    lines = [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
     out = ("\n".join(lines) + "\n") if lines else ""
     for k, v in data.items():
         if isinstance(v, dict):
@@ -416,8 +403,6 @@ def bench_storms(config: Path | None, *, bags: int, phases: tuple[str, ...] = PH
     unknown = [p for p in phases if p not in PHASES]
     if unknown:
         raise EdgeError(f"unknown storm phase {unknown[0]!r}; the phases are {', '.join(PHASES)}")
-    from edge.config import load_config
-
     load_config(config)  # a bad base config is named here, before any station starts
     work = Path(tempfile.mkdtemp(prefix="edge-bench-storms-"))
     out: dict[str, Any] = {"bags_per_phase": bags, "work_dir": str(work), "phases": {}}
