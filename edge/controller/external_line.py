@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from edge.fieldbus.registers import BY_NAME, TRIGGER_COMMAND, StatusBit
+from edge.fieldbus.registers import BY_NAME, StatusBit
 from edge.fieldbus.sim import SimulatedPlc
 from edge.log import get_logger
 from edge.packml import Command, State
@@ -81,6 +81,7 @@ class ExternalLine:
         self.plc.read_ms = []
         self.counts = LineCounts()
         self._last_command_t = 0.0
+        self._linked = False
 
     @property
     def results(self) -> list[dict[str, float]]:
@@ -95,14 +96,12 @@ class ExternalLine:
 
     async def _scan(self) -> bool:
         """One scan; after a failed one (the station is gone or restarting) the link is rebuilt."""
-        if self.plc._client is None:
-            self.plc._client = self.plc._new_client()
-            if not await self.plc._client.connect():
-                self.plc._client.close()
-                self.plc._client = None
+        if not self._linked:
+            self._linked = await self.plc.connect()
+            if not self._linked:
                 self.counts.link_errors += 1
                 return False
-        ok = await self.plc.scan()
+        ok = await self.plc.scan()  # a failed scan reconnects itself, after a back-off
         if not ok:
             self.counts.link_errors += 1
         return ok and self.plc.words is not None
@@ -124,7 +123,10 @@ class ExternalLine:
         self._last_command_t = time.monotonic()
         self.counts.commands[command.name.lower()] = self.counts.commands.get(command.name.lower(), 0) + 1
         log.info("external_plc_command", command=command.name, state=state.name)
-        await self.plc.send_command(command)
+        try:
+            await self.plc.send_command(command)
+        except Exception:  # a station gone mid-write (pymodbus's own types): the next scan reconnects
+            self.counts.link_errors += 1
 
     def _ready_for_a_bag(self) -> bool:
         return (
@@ -179,11 +181,15 @@ class ExternalLine:
 
     async def _trigger(self) -> None:
         for _ in range(self.burst):
-            await self.plc.trigger()
+            try:
+                await self.plc.trigger()
+            except Exception:  # as in `_operate`; a trigger not taken is written again (`_deliver`)
+                self.counts.link_errors += 1
+                return
             self.counts.triggers_written += 1
 
     async def aclose(self) -> None:
         await self.plc.aclose()
 
 
-__all__ = ["OPERATOR", "TRIGGER_COMMAND", "ExternalLine", "LineCounts"]
+__all__ = ["OPERATOR", "ExternalLine", "LineCounts"]

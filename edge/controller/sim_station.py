@@ -500,7 +500,7 @@ class SimulatedStation:
             truth_d = self.observer.truth_by_sequence.get(seq)
             truth = (
                 None
-                if truth_d is None
+                if truth_d is None or "length_mm" not in truth_d  # an external PLC's bag not yet measured
                 else tuple(round(float(truth_d[k]), 1) for k in ("length_mm", "width_mm", "height_mm"))
             )
             meas = None

@@ -156,6 +156,18 @@ class SimulatedPlc:
 
         return AsyncModbusTcpClient(self.host, port=self.port, timeout=2, retries=0, reconnect_delay=0)
 
+    async def connect(self) -> bool:
+        """Open the link without starting the scan loop (a caller that scans itself); whether it is up."""
+        if self._client is not None and self._client.connected:
+            return True
+        if self._client is not None:
+            self._client.close()
+        self._client = self._new_client()
+        try:
+            return bool(await self._client.connect())
+        except Exception:  # pymodbus's own types for a refused connection
+            return False
+
     async def start(self) -> None:
         self._client = self._new_client()
         if not await self._client.connect():
