@@ -38,11 +38,21 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+#: A quicker rig than the default one (homing ~15 s at 10 deg/s): the tests run in real time.
+QUICK_RIG = """[motion.rail]
+speed_deg_s = 90.0
+accel_deg_s2 = 360.0
+homing_speed_deg_s = 60.0
+"""
+
+
 class Station:
     """`edge run --sim --external-plc` in a process of its own, to be killed and started again."""
 
     def __init__(self, state: Path, port: int, *extra: str) -> None:
-        self.state, self.port, self.extra = state, port, extra
+        config = state.parent / "quick-rig.toml"
+        config.write_text(QUICK_RIG, encoding="utf-8")
+        self.state, self.port, self.extra = state, port, ("-c", str(config), *extra)
         self.proc: subprocess.Popen[str] | None = None
         self.log = state.parent / "station.log"
 
