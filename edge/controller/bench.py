@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import multiprocessing
-import socket
 import statistics
 import tempfile
 import time
@@ -21,17 +20,12 @@ from pathlib import Path
 from typing import Any
 
 from edge.config import StationConfig
+from edge.controller.bench_common import free_port, outcomes, percentile
 from edge.controller.bench_memory import MemorySampler
 from edge.controller.fault_plan import random_faults
 from edge.controller.journal import JournalDb, wire_sequence
 from edge.controller.sim_station import SimulatedStation
 from edge.errors import EdgeError
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def plc_reader(port: int, interval_s: float, stop: MpEvent, out: Any) -> None:
@@ -64,14 +58,6 @@ def plc_reader(port: int, interval_s: float, stop: MpEvent, out: Any) -> None:
         time.sleep(max(0.0, next_t - time.perf_counter()))
     client.close()
     out.put((samples, errors))
-
-
-def _pct(values: list[float], q: float) -> float:
-    if not values:
-        return float("nan")
-    s = sorted(values)
-    k = min(len(s) - 1, max(0, round(q / 100.0 * (len(s) - 1))))
-    return round(s[k], 3)
 
 
 def bench_modbus(
@@ -111,9 +97,9 @@ def bench_modbus(
 def _bench_modbus(
     cfg: StationConfig, state: Path, *, bags: int, interval_ms: float, worker: str, time_scale: float
 ) -> dict[str, Any]:
-    port = _free_port()
+    port = free_port()
     sim = SimulatedStation(cfg, bags=bags, seed=1, time_scale=time_scale, modbus_port=port,
-                           opcua_port=_free_port(), state_dir=state, measure_worker=worker)  # fmt: skip
+                           opcua_port=free_port(), state_dir=state, measure_worker=worker)  # fmt: skip
     ctx = multiprocessing.get_context("spawn")
     stop = ctx.Event()
     queue = ctx.Queue()
@@ -147,12 +133,12 @@ def _bench_modbus(
         "worker": worker,
         "reads": len(lat),
         "read_errors": errors,
-        "p50_ms": _pct(lat, 50),
-        "p99_ms": _pct(lat, 99),
+        "p50_ms": percentile(lat, 50),
+        "p99_ms": percentile(lat, 99),
         "max_ms": round(max(lat), 3) if lat else None,
         "reads_while_measuring": len(during),
-        "p50_ms_while_measuring": _pct(during, 50),
-        "p99_ms_while_measuring": _pct(during, 99),
+        "p50_ms_while_measuring": percentile(during, 50),
+        "p99_ms_while_measuring": percentile(during, 99),
         "max_ms_while_measuring": round(max(during), 3) if during else None,
         "software_ms_per_bag_median": round(statistics.median(soft), 1) if soft else None,
         "software_ms_per_bag_max": round(max(soft), 1) if soft else None,
@@ -172,8 +158,8 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
         raise EdgeError(f"--bags {bags}: must be at least 1")
     plan = random_faults(bags, fault_rate, seed)
     state = Path(tempfile.mkdtemp(prefix="edge-bench-soak-"))
-    sim = SimulatedStation(cfg, bags=bags, faults=plan, seed=seed, time_scale=0.0, modbus_port=_free_port(),
-                           opcua_port=_free_port(), state_dir=state)  # fmt: skip
+    sim = SimulatedStation(cfg, bags=bags, faults=plan, seed=seed, time_scale=0.0, modbus_port=free_port(),
+                           opcua_port=free_port(), state_dir=state)  # fmt: skip
     mem = MemorySampler(bags)
     t0 = time.perf_counter()
     summary = asyncio.run(sim.run(on_progress=mem.sample))
@@ -188,9 +174,6 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
     duplicated = (len(seqs) - len(set(seqs))) + (len(received) - len(set(received)))
     unacked = sum(1 for r in records if not r.acked)
     growth = mem.growth_mb
-    statuses: dict[str, int] = {}
-    for r in records:
-        statuses[f"{r.status}/{r.reason or '-'}"] = statuses.get(f"{r.status}/{r.reason or '-'}", 0) + 1
     return {
         "bags": bags,
         "faults_planned": len(plan.by_bag),
@@ -200,7 +183,7 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
         "duplicated": duplicated,
         "unacknowledged": unacked,
         "plc_received_in_order": received == expected_wire,
-        "outcomes": statuses,
+        "outcomes": outcomes(records),
         **mem.figures(),
         "wall_s": round(wall, 1),
         "state_dir": str(state),

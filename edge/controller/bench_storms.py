@@ -25,10 +25,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from edge.config import load_config, toml_value
+from edge.controller.bench_common import free_port, outcomes, percentile
 from edge.controller.bench_memory import children_mem, process_mem
 from edge.controller.external_line import ExternalLine
 from edge.controller.journal import JournalDb
@@ -52,19 +53,6 @@ log = get_logger("bench.storms")
 PHASES = ("kill", "disk", "triggers", "logins")
 FAULT_STATE_DIR_FULL = 301
 P99_TARGET_MS = 10.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _pct(values: list[float], q: float) -> float | None:
-    if not values:
-        return None
-    s = sorted(values)
-    return round(s[min(len(s) - 1, max(0, round(q / 100.0 * (len(s) - 1))))], 3)
 
 
 def _toml(data: dict[str, Any], prefix: str = "") -> str:
@@ -126,17 +114,18 @@ class StationProcess:
             return
         kids = children_mem(self.proc.pid)
         total = process_mem(self.proc.pid) + kids["worker"] + kids["opcua"]
-        if total.rss_mb == total.rss_mb:  # not NaN
+        if not math.isnan(total.rss_mb):  # /proc said nothing: the process was ending
             self.peak_rss_mb = max(self.peak_rss_mb, total.rss_mb)
 
 
 class Phase:
-    """One phase's station, line and clocks; `run` drives it, `figures` reports it."""
+    """One phase's station, line and clocks; `_phase` drives it, `figures` reports it."""
 
-    def __init__(self, name: str, work: Path, config: Path, bags: int) -> None:
+    def __init__(self, name: str, work: Path, config: Path, bags: int, journal_file: str) -> None:
         self.name, self.bags = name, bags
+        self.journal_file = journal_file
         self.state = work / name
-        self.modbus_port, self.opcua_port = _free_port(), _free_port()
+        self.modbus_port, self.opcua_port = free_port(), free_port()
         self.station = StationProcess(config, self.state, self.modbus_port, self.opcua_port)
         self.line = ExternalLine(
             "127.0.0.1", self.modbus_port, bags=bags, burst=20 if name == "triggers" else 1
@@ -146,16 +135,7 @@ class Phase:
         self.started = 0.0
 
     def state_now(self) -> int | None:
-        w = self.line.plc.words
-        return None if w is None else w[BY_NAME["packml_state"].address]
-
-    def bit(self, bit: int) -> bool:
-        w = self.line.plc.words
-        return w is not None and bool(w[BY_NAME["status_bits"].address] >> bit & 1)
-
-    def word(self, name: str) -> int:
-        w = self.line.plc.words
-        return 0 if w is None else w[BY_NAME[name].address]
+        return None if self.line.plc.words is None else self.line.word("packml_state")
 
     async def until(
         self, check: Callable[[], bool], run: asyncio.Future[None], timeout_s: float = 120
@@ -177,7 +157,7 @@ class Phase:
         self.down[-1][1] = time.time()
 
     def figures(self, code: int) -> dict[str, Any]:
-        db = JournalDb(self.state / "journal.sqlite3")
+        db = JournalDb(self.state / self.journal_file)
         try:
             records = db.history()
         finally:
@@ -191,7 +171,8 @@ class Phase:
             for t, ms in self.line.plc.read_ms or []
             if t >= self.started and not any(a <= t <= b for a, b in self.down)
         ]
-        p99 = _pct(reads, 99)
+        # None, not NaN, when there are no reads: the figures are JSON
+        p50, p99 = (percentile(reads, 50), percentile(reads, 99)) if reads else (None, None)
         out = {
             "bags": self.bags,
             "delivered": self.line.counts.delivered,
@@ -202,16 +183,16 @@ class Phase:
             "unacknowledged": sum(1 for r in records if not r.acked),
             "phantom_cycles": max(0, len(records) - self.line.counts.delivered),
             "repeats_acked_again": self.line.plc.repeats_seen,
-            "outcomes": _outcomes(records),
+            "outcomes": outcomes(records),
             "modbus_reads": len(reads),
-            "modbus_p50_ms": _pct(reads, 50),
+            "modbus_p50_ms": p50,
             "modbus_p99_ms": p99,
             "modbus_max_ms": round(max(reads), 3) if reads else None,
             "station_peak_rss_mb": round(self.station.peak_rss_mb, 1),
             "station_exit": code,
             "kills": self.station.kills,
             "triggers_written": self.line.counts.triggers_written,
-            "arrivals_refused": self.word("arrivals_refused"),
+            "arrivals_refused": self.line.word("arrivals_refused"),
             "operator_commands": self.line.counts.commands,
             **self.notes,
         }
@@ -227,23 +208,15 @@ class Phase:
         return out
 
 
-def _outcomes(records: list[Any]) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for r in records:
-        key = f"{r.status}/{r.reason or '-'}"
-        out[key] = out.get(key, 0) + 1
-    return out
-
-
 async def _kill_steps(ph: Phase, run: asyncio.Future[None]) -> None:
-    busy = lambda: ph.bit(StatusBit.BUSY)  # noqa: E731
+    busy = lambda: ph.line.bit(StatusBit.BUSY)  # noqa: E731
     # 1: 2 s into bag 1's cycle (the rail moving).
     await ph.until(lambda: len(ph.line.results) == 0 and busy(), run)
     await asyncio.sleep(2.0)
     await ph.restart(run)
     # 2: as bag 2's result is shown (before or while the PLC acks it).
     n = len(ph.line.results)
-    await ph.until(lambda: ph.bit(StatusBit.RESULT_VALID) and ph.word("sequence") > n, run)
+    await ph.until(lambda: ph.line.bit(StatusBit.RESULT_VALID) and ph.line.word("sequence") > n, run)
     await ph.restart(run)
     # 3: 0.3 s after the next trigger was taken.
     n = len(ph.line.results)
@@ -269,7 +242,7 @@ async def _disk_steps(ph: Phase, run: asyncio.Future[None]) -> None:
         os.close(fd)
     ph.notes["ballast_mb"] = round(size / 1024 / 1024)
     t = time.time()
-    await ph.until(lambda: ph.word("fault_code") == FAULT_STATE_DIR_FULL, run, 120)
+    await ph.until(lambda: ph.line.word("fault_code") == FAULT_STATE_DIR_FULL, run, 120)
     ph.notes["fault_301_after_s"] = round(time.time() - t, 1)
     await asyncio.sleep(5.0)  # the PLC's operator tries Clear: refused while the disk is full
     ballast.unlink()
@@ -290,9 +263,9 @@ async def _trigger_steps(ph: Phase, run: asyncio.Future[None]) -> None:
     cycles = 0
     while not run.done():
         # The next cycle: busy again after the last storm's cycle ended.
-        while ph.bit(StatusBit.BUSY) and not run.done():
+        while ph.line.bit(StatusBit.BUSY) and not run.done():
             await asyncio.sleep(0.02)
-        while not ph.bit(StatusBit.BUSY) and not run.done():
+        while not ph.line.bit(StatusBit.BUSY) and not run.done():
             await asyncio.sleep(0.02)
         if run.done():
             break
@@ -375,7 +348,7 @@ async def _phase(ph: Phase) -> dict[str, Any]:
                 await run
         await asyncio.gather(steps, return_exceptions=True)
         for _ in range(50):  # the last ack committed before the stop
-            if not ph.bit(StatusBit.RESULT_VALID):
+            if not ph.line.bit(StatusBit.RESULT_VALID):
                 break
             await asyncio.sleep(0.1)
         await asyncio.sleep(1.0)
@@ -403,7 +376,7 @@ def bench_storms(config: Path | None, *, bags: int, phases: tuple[str, ...] = PH
     unknown = [p for p in phases if p not in PHASES]
     if unknown:
         raise EdgeError(f"unknown storm phase {unknown[0]!r}; the phases are {', '.join(PHASES)}")
-    load_config(config)  # a bad base config is named here, before any station starts
+    journal_file = load_config(config).journal.file  # a bad base config is named before any station starts
     work = Path(tempfile.mkdtemp(prefix="edge-bench-storms-"))
     out: dict[str, Any] = {"bags_per_phase": bags, "work_dir": str(work), "phases": {}}
     t0 = time.perf_counter()
@@ -416,7 +389,7 @@ def bench_storms(config: Path | None, *, bags: int, phases: tuple[str, ...] = PH
             overrides["journal"] = {"min_free_mb": floor}
             notes["journal_min_free_mb"] = floor
         config_path = write_config(config, work / f"{name}.toml", overrides)
-        ph = Phase(name, work, config_path, bags)
+        ph = Phase(name, work, config_path, bags, journal_file)
         ph.notes.update(notes)
         log.info("bench_storm_phase", phase=name, bags=bags)
         t = time.perf_counter()

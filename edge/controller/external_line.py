@@ -87,12 +87,14 @@ class ExternalLine:
     def results(self) -> list[dict[str, float]]:
         return self.plc.received
 
-    def _word(self, name: str) -> int:
-        assert self.plc.words is not None
-        return self.plc.words[BY_NAME[name].address]
+    def word(self, name: str) -> int:
+        """Register ``name`` of the result block as the last scan read it (0 before the first)."""
+        w = self.plc.words
+        return 0 if w is None else w[BY_NAME[name].address]
 
-    def _bit(self, bit: int) -> bool:
-        return bool(self._word("status_bits") >> bit & 1)
+    def bit(self, bit: int) -> bool:
+        """`StatusBit` ``bit`` as the last scan read it (False before the first)."""
+        return bool(self.word("status_bits") >> bit & 1)
 
     async def _scan(self) -> bool:
         """One scan; after a failed one (the station is gone or restarting) the link is rebuilt."""
@@ -114,7 +116,7 @@ class ExternalLine:
 
     async def _operate(self) -> None:
         try:
-            state = State(self._word("packml_state"))
+            state = State(self.word("packml_state"))
         except ValueError:
             return
         command = OPERATOR.get(state)
@@ -130,9 +132,9 @@ class ExternalLine:
 
     def _ready_for_a_bag(self) -> bool:
         return (
-            self._word("packml_state") == State.EXECUTE
-            and self._bit(StatusBit.READY)
-            and not self._bit(StatusBit.RESULT_VALID)
+            self.word("packml_state") == State.EXECUTE
+            and self.bit(StatusBit.READY)
+            and not self.bit(StatusBit.RESULT_VALID)
         )
 
     async def run(self) -> None:

@@ -40,7 +40,7 @@ def test_the_phase_config_is_the_base_with_the_overrides(tmp_path: Path) -> None
 
 
 def test_figures_count_lost_duplicated_unacked_and_phantom_cycles(tmp_path: Path) -> None:
-    ph = Phase("kill", tmp_path, tmp_path / "c.toml", bags=3)
+    ph = Phase("kill", tmp_path, tmp_path / "c.toml", bags=3, journal_file="journal.sqlite3")
     ph.state.mkdir()
     db = JournalDb(ph.state / "journal.sqlite3")
     for _ in range(4):

@@ -153,10 +153,6 @@ async def test_kill_9_with_a_bag_in_its_cycle_loses_nothing_and_shows_nothing_tw
         line = ExternalLine("127.0.0.1", port, bags=3)
         run = asyncio.ensure_future(line.run())
 
-        def busy() -> bool:
-            w = line.plc.words
-            return w is not None and bool(w[BY_NAME["status_bits"].address] >> StatusBit.BUSY & 1)
-
         async def until(check: Callable[[], bool]) -> None:
             while not check():
                 assert not run.done(), run
@@ -166,7 +162,7 @@ async def test_kill_9_with_a_bag_in_its_cycle_loses_nothing_and_shows_nothing_tw
             async with asyncio.timeout(240):
                 # Bag 1 killed 2 s into its cycle (the rail moving), bag 2 just after its trigger.
                 for n, into_s in ((0, 2.0), (1, 0.3)):
-                    await until(lambda n=n: len(line.results) == n and busy())  # type: ignore[misc]
+                    await until(lambda n=n: len(line.results) == n and line.bit(StatusBit.BUSY))  # type: ignore[misc]
                     await asyncio.sleep(into_s)
                     st.kill()
                     st.start()
