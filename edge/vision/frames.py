@@ -125,6 +125,11 @@ def deproject(
     )
 
 
+# float32 heights this close to the band's edge are recomputed as `transform_points` computes them
+# (float32 is off by under a micrometre at station ranges; this margin is a hundred times that).
+_BAND_EDGE_MARGIN_M = 1e-4
+
+
 def _off_belt_or_on_lattice(
     d: NDArray[np.float32], intr: Intrinsics, m: NDArray[np.float64], step: int, band_m: float
 ) -> NDArray[np.bool_]:
@@ -132,14 +137,26 @@ def _off_belt_or_on_lattice(
     lattice (every ``step``-th pixel in both directions).
 
     Computed on the whole image, before any pixel is gathered: the kept pixels are then gathered once.
-    Each height is computed as `transform_points` computes it, so the same pixels are kept, bit for bit.
+    A pixel's world height is z·g(u, v) + m₂₃, with g fixed by the pose and intrinsics; in float32
+    that is two passes over the image.  The few pixels whose height lands within a tenth of a
+    millimetre of the band's edge are decided again in float64, each height computed as
+    `transform_points` computes it, so the same pixels are kept, bit for bit.
     """
     h, w = d.shape
-    z = d.astype(np.float64)
-    x = (np.arange(w) - intr.cx) * z / intr.fx
-    y = (np.arange(h)[:, None] - intr.cy) * z / intr.fy
-    zw = x * m[2, 0] + y * m[2, 1] + z * m[2, 2] + m[2, 3]
-    keep = np.abs(zw) > band_m
+    gu = ((np.arange(w) - intr.cx) / intr.fx * m[2, 0]).astype(np.float32)
+    gv = ((np.arange(h) - intr.cy) / intr.fy * m[2, 1] + m[2, 2]).astype(np.float32)
+    zw = np.add(gu, gv[:, None])
+    np.multiply(zw, d.astype(np.float32, copy=False), out=zw)
+    zw += np.float32(m[2, 3])
+    np.abs(zw, out=zw)
+    keep = zw > np.float32(band_m + _BAND_EDGE_MARGIN_M)
+    edge = np.flatnonzero((zw >= np.float32(band_m - _BAND_EDGE_MARGIN_M)) & ~keep)
+    if edge.size:
+        v, u = np.divmod(edge, w)
+        z = d.ravel()[edge].astype(np.float64)
+        x = (u - intr.cx) * z / intr.fx
+        y = (v - intr.cy) * z / intr.fy
+        keep.ravel()[edge] = np.abs(x * m[2, 0] + y * m[2, 1] + z * m[2, 2] + m[2, 3]) > band_m
     keep[::step, ::step] = True
     return keep
 
@@ -176,6 +193,7 @@ class GeometricRoi:
 
 
 _NEIGHBOURS = tuple((dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+_K3 = np.ones((3, 3), np.uint8)
 # A sorting network for nine values (25 compare-exchanges): sorts nine column arrays elementwise,
 # far faster than numpy's per-row sort of an N×9 array.
 _NETWORK_9 = (
@@ -211,8 +229,11 @@ def drop_flying_pixels(depth_m: NDArray[np.float32], step_m: float = 0.02) -> ND
     count = cv2.boxFilter(valid.view(np.uint8), -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
     med = cv2.medianBlur(d, 3)
     out[(count == 9) & (np.abs(d - med) > step_m)] = 0.0
-    # Where a neighbour is empty, the median of the valid ones decides (3 or more of them).
-    flat = np.flatnonzero(valid & (count < 9) & (count > 2))
+    # Where a neighbour is empty, the median of the valid ones decides (3 or more of them).  That
+    # median lies between the neighbourhood's lowest and highest valid depth, so a pixel whose
+    # neighbourhood spans no more than the step is kept without sorting it (most of a hole's rim).
+    spread = cv2.dilate(d, _K3) - cv2.erode(np.where(valid, d, np.float32(np.inf)), _K3)
+    flat = np.flatnonzero(valid & (count < 9) & (count > 2) & (spread > step_m))
     if flat.size:
         w = d.shape[1]
         pad = np.pad(d, 1).ravel()  # outside the image is no data, not a repeated edge

@@ -149,6 +149,60 @@ def test_belt_thinning_keeps_every_bag_point_and_every_nth_belt_pixel_bit_for_bi
     np.testing.assert_array_equal(full.world, transform_points(pose, full.cam))
 
 
+@pytest.mark.parametrize("angle", [-60.0, 0.0, 35.0])
+def test_belt_thinning_decides_pixels_at_the_band_s_edge_as_the_full_view_does(angle: float) -> None:
+    # Heights straddling the band's edge by micrometres: the float32 pass must hand them to the float64
+    # check, so the thinned view keeps exactly the full view's off-belt pixels.
+    intr = Intrinsics(640, 480, 384.0, 384.0, 319.5, 239.5)
+    pose = rig_camera_to_world(angle, 0.6, 0.05)
+    full_d = np.full((480, 640), 0.6, np.float32)
+    full_view = deproject(frame(full_d, angle), intr, pose, [PixelBox(0, 0, 640, 480)], 0.15, 2.5)
+    # Depth along each pixel's ray that puts it at a height of 25 mm ± a few micrometres.
+    ray_z = full_view.world[:, 2] - pose[2, 3]
+    rng = np.random.default_rng(3)
+    target = 0.025 + rng.normal(0.0, 5e-6, ray_z.size) * rng.choice([1.0, 100.0], ray_z.size)
+    depth = np.zeros((480, 640), np.float32)
+    depth[full_view.v, full_view.u] = 0.6 * (target - pose[2, 3]) / ray_z
+    box = [PixelBox(0, 0, 640, 480)]
+    full = deproject(frame(depth, angle), intr, pose, box, 0.15, 2.5, belt_step=1, belt_band_m=0.025)
+    thin = deproject(frame(depth, angle), intr, pose, box, 0.15, 2.5, belt_step=2, belt_band_m=0.025)
+    off = np.abs(full.world[:, 2]) > 0.025
+    assert 1000 < off.sum() < off.size - 1000  # both sides of the edge are well populated
+    keep = off | ((full.u % 2 == 0) & (full.v % 2 == 0))
+    for name in ("cam", "world", "u", "v"):
+        assert np.array_equal(getattr(thin, name), getattr(full, name)[keep]), name
+
+
+def _median_of_valid_neighbours_reference(d: np.ndarray, step_m: float) -> np.ndarray:
+    """`drop_flying_pixels` the slow way: per pixel, the median of its valid 3×3 neighbourhood."""
+    out = d.copy()
+    h, w = d.shape
+    for r in range(h):
+        for c in range(w):
+            if d[r, c] <= 0:
+                continue
+            nb = d[max(r - 1, 0) : r + 2, max(c - 1, 0) : c + 2]
+            nb = np.sort(nb[nb > 0])
+            if nb.size < 3:
+                continue
+            n = nb.size
+            med = nb[(n - 1) // 2] if n % 2 else np.float32(0.5) * (nb[n // 2 - 1] + nb[n // 2])
+            if abs(d[r, c] - med) > step_m:
+                out[r, c] = 0.0
+    return out
+
+
+def test_flying_pixels_are_the_median_rule_exactly_on_holes_edges_and_sieves() -> None:
+    rng = np.random.default_rng(8)
+    d = np.full((40, 50), 0.9, np.float32) + rng.normal(0, 0.004, (40, 50)).astype(np.float32)
+    d[10:30, 15:35] = 0.6 + rng.normal(0, 0.004, (20, 20)).astype(np.float32)  # a box: real edges
+    d[12:14, 20:24] = 0.0  # a hole on it
+    d[rng.random(d.shape) < 0.3] = 0.0  # a sieve: most pixels have empty neighbours
+    d[5, 5:9] = (0.75, 0.9, 0.66, 0.72)  # streak pixels
+    for step in (0.02, 0.005):
+        assert np.array_equal(drop_flying_pixels(d, step), _median_of_valid_neighbours_reference(d, step))
+
+
 def test_geometric_roi_covers_the_station_and_clips_to_the_image() -> None:
     roi = GeometricRoi(0.2, 0.15, 0.2)
     box = roi.boxes(np.zeros((48, 64), np.float32), INTR, rig_camera_to_world(0.0, 0.6, 0.0))[0]

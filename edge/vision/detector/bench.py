@@ -159,7 +159,9 @@ def bench_detector(
     views = render_heldout(n_images, seed, artefact_fraction=artefact_fraction, wide_fraction=wide_fraction)
     truths = [v.boxes for v in views]
     frame = views[0].depth_m
-    tensor = depth_to_input(frame, detector.spec.input_size_px)
+    tensor = depth_to_input(
+        frame, detector.spec.input_size_px, detector.spec.training_aspect, detector.spec.resize
+    )
     map_by_graph, ms_by_graph, per_class = _by_graph(detector, views, truths, tensor, runs)
     ort_ms = ms_by_graph[detector.graph]
     detect_ms = median_ms(lambda: detector.detect(frame), runs)

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.errors import EdgeError
-from edge.vision.detector.spec import Letterbox, letterbox_for
+from edge.vision.detector.spec import RESIZES, Letterbox, Resize, letterbox_for
 
 METADATA_KEY = "edge_detector"
 
@@ -52,6 +52,9 @@ class ModelSpec:
     anchors_px: NDArray[np.float32]  # (levels, anchors, 2) as w, h in input pixels
     image_width_px: int
     image_height_px: int
+    # How the render was resized to the input in training (`edge.vision.detector.spec`); a model whose
+    # metadata does not say (before 2026-12-24) was trained on "area".
+    resize: Resize = "area"
 
     @property
     def training_aspect(self) -> tuple[int, int]:
@@ -74,6 +77,7 @@ class ModelSpec:
                 "anchors_px": np.round(self.anchors_px.astype(np.float64), 3).tolist(),
                 "image_width_px": self.image_width_px,
                 "image_height_px": self.image_height_px,
+                "resize": self.resize,
             }
         )
 
@@ -84,6 +88,9 @@ class ModelSpec:
             classes = tuple(str(c) for c in raw["classes"])
             strides = tuple(int(s) for s in raw["strides"])
             anchors = np.asarray(raw["anchors_px"], dtype=np.float32)
+            resize = raw.get("resize", "area")
+            if resize not in RESIZES:
+                raise ValueError(f"resize {resize!r} is not one of {', '.join(RESIZES)}")
             spec = cls(
                 classes=classes,
                 input_size_px=int(raw["input_size_px"]),
@@ -91,6 +98,7 @@ class ModelSpec:
                 anchors_px=anchors,
                 image_width_px=int(raw["image_width_px"]),
                 image_height_px=int(raw["image_height_px"]),
+                resize=resize,
             )
         except (ValueError, KeyError, TypeError) as exc:
             raise DetectorModelError(f"{where}: metadata {METADATA_KEY!r} is malformed ({exc})") from None
@@ -107,39 +115,47 @@ class ModelSpec:
 
 
 def _decode_level(
-    out: NDArray[np.float32], anchors_px: NDArray[np.float32], stride: int, num_classes: int
+    out: NDArray[np.float32],
+    anchors_px: NDArray[np.float32],
+    stride: int,
+    num_classes: int,
+    score_threshold: float | None = None,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
-    """Boxes (x0, y0, x1, y1 in input px), scores and class ids of every anchor of one level.
+    """Boxes (x0, y0, x1, y1 in input px), scores and class ids of every anchor of one level (those
+    scoring ``score_threshold`` or more, when given: the others' boxes are never computed).
 
     ``out`` is one activated NHWC map (H, W, 4·A + A + C): per anchor tx, ty, tw, th in 0..1, then
     A objectness values, then C class probabilities shared by the cell's anchors.
     """
     h, w, _ = out.shape
     a = anchors_px.shape[0]
-    reg = out[:, :, : 4 * a].reshape(h, w, a, 4)
     obj = out[:, :, 4 * a : 5 * a]
     cls = out[:, :, 5 * a : 5 * a + num_classes]
-    gy, gx = np.meshgrid(np.arange(h, dtype=np.float32), np.arange(w, dtype=np.float32), indexing="ij")
-    cx = (reg[..., 0] * 2.0 - 0.5 + gx[..., None]) * stride
-    cy = (reg[..., 1] * 2.0 - 0.5 + gy[..., None]) * stride
-    bw = (reg[..., 2] * 2.0) ** 2 * anchors_px[:, 0]
-    bh = (reg[..., 3] * 2.0) ** 2 * anchors_px[:, 1]
     class_id = np.argmax(cls, axis=-1)
     class_prob = np.take_along_axis(cls, class_id[..., None], axis=-1)
     scores = obj * class_prob  # (h, w, a)
+    if score_threshold is None:
+        gy, gx, k = (g.ravel() for g in np.indices((h, w, a)))
+    else:
+        gy, gx, k = np.nonzero(scores >= score_threshold)
+    reg = out[gy[:, None], gx[:, None], 4 * k[:, None] + np.arange(4)]  # (n, 4): tx, ty, tw, th
+    cx = (reg[:, 0] * 2.0 - 0.5 + gx.astype(np.float32)) * stride
+    cy = (reg[:, 1] * 2.0 - 0.5 + gy.astype(np.float32)) * stride
+    bw = (reg[:, 2] * 2.0) ** 2 * anchors_px[k, 0]
+    bh = (reg[:, 3] * 2.0) ** 2 * anchors_px[k, 1]
     boxes = np.stack((cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2), axis=-1)
-    ids = np.broadcast_to(class_id[..., None], (h, w, a))
     return (
-        boxes.reshape(-1, 4).astype(np.float32),
-        scores.reshape(-1).astype(np.float32),
-        ids.reshape(-1).astype(np.int64),
+        boxes.astype(np.float32),
+        scores[gy, gx, k].astype(np.float32),
+        class_id[gy, gx].astype(np.int64),
     )
 
 
 def decode_outputs(
-    outputs: list[NDArray[np.float32]], spec: ModelSpec
+    outputs: list[NDArray[np.float32]], spec: ModelSpec, score_threshold: float | None = None
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
-    """Decode every level's map (batch 1, any order: matched to strides by grid size) into candidates."""
+    """Decode every level's map (batch 1, any order: matched to strides by grid size) into candidates:
+    every anchor's, or those scoring ``score_threshold`` or more."""
     by_grid: dict[int, NDArray[np.float32]] = {}
     for out in outputs:
         arr = out[0] if out.ndim == 4 else out
@@ -149,7 +165,9 @@ def decode_outputs(
         grid = spec.input_size_px // stride
         if grid not in by_grid:
             raise DetectorModelError(f"no output with a {grid}×{grid} grid for stride {stride}")
-        b, s, i = _decode_level(by_grid[grid], spec.anchors_px[level], stride, len(spec.classes))
+        b, s, i = _decode_level(
+            by_grid[grid], spec.anchors_px[level], stride, len(spec.classes), score_threshold
+        )
         all_boxes.append(b)
         all_scores.append(s)
         all_ids.append(i)
@@ -207,9 +225,7 @@ def postprocess(
     The input was the image letterboxed to the model's training aspect ratio (`letterbox_for`, unless
     ``letterbox`` says otherwise): the boxes are scaled back and the padding taken off, then clipped
     to the image."""
-    boxes, scores, ids = decode_outputs(outputs, spec)
-    mask = scores >= score_threshold
-    boxes, scores, ids = boxes[mask], scores[mask], ids[mask]
+    boxes, scores, ids = decode_outputs(outputs, spec, score_threshold)
     if scores.size == 0:
         return []
     if scores.size > max_candidates:  # bounds NMS time when a low threshold lets most anchors through

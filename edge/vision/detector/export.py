@@ -22,7 +22,14 @@ from edge.vision.detector.decode import METADATA_KEY, ModelSpec
 from edge.vision.detector.infer import DEFAULT_MODEL_NAME, SOURCE_KEY, nchwc_path
 from edge.vision.detector.model import YoloFastestV2
 from edge.vision.detector.nchwc import build_nchwc_graph
-from edge.vision.detector.spec import CLASSES, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX, INPUT_SIZE_PX, STRIDES
+from edge.vision.detector.spec import (
+    CLASSES,
+    IMAGE_HEIGHT_PX,
+    IMAGE_WIDTH_PX,
+    INPUT_RESIZE,
+    INPUT_SIZE_PX,
+    STRIDES,
+)
 
 OPSET = 17
 EXPORT_TOLERANCE = 1e-4  # largest difference from torch allowed in any activated output (0..1)
@@ -41,6 +48,7 @@ def model_spec(anchors_px: NDArray[np.float32]) -> ModelSpec:
         anchors_px=np.asarray(anchors_px, np.float32),
         image_width_px=IMAGE_WIDTH_PX,
         image_height_px=IMAGE_HEIGHT_PX,
+        resize=INPUT_RESIZE,
     )
 
 

@@ -240,14 +240,18 @@ class DetectorROI:
     def detect(self, depth_m: NDArray[np.floating]) -> list[Detection]:
         """Every bag box in a depth image (metres, 0 = no data, any aspect ratio), best score first."""
         depth = self._check_depth(depth_m)
-        outputs = self.run_raw(depth_to_input(depth, self.spec.input_size_px, self.spec.training_aspect))
+        outputs = self.run_raw(
+            depth_to_input(depth, self.spec.input_size_px, self.spec.training_aspect, self.spec.resize)
+        )
         return postprocess(outputs, self.spec, depth.shape[:2], self.score_threshold, self.nms_iou)
 
     def detect_rgb(self, rgb: NDArray[np.uint8]) -> list[Detection]:
         """Every bag box in an already colour-rendered image (H×W×3 RGB), best score first."""
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise DetectorInputError(f"rendered image must be H×W×3 uint8, got {rgb.shape} {rgb.dtype}")
-        outputs = self.run_raw(rgb_to_input(rgb, self.spec.input_size_px, self.spec.training_aspect))
+        outputs = self.run_raw(
+            rgb_to_input(rgb, self.spec.input_size_px, self.spec.training_aspect, self.spec.resize)
+        )
         return postprocess(
             outputs, self.spec, (rgb.shape[0], rgb.shape[1]), self.score_threshold, self.nms_iou
         )

@@ -5,11 +5,18 @@ aspect ratio than the training views' (640×480, 4:3) is padded with the "no dat
 that aspect ratio, centred, before the plain resize to the square input, so a bag keeps the shape it
 had in training.  A view of the training aspect ratio is not padded at all.  `Letterbox` says where
 the view sits in the padded frame, and maps boxes between the view's pixels and the input's.
+
+The resize is the model's (its metadata says which, `Resize`).  Models from 2026-12-24 on take the
+nearest pixel (``"nearest"``): picking pixels commutes with colouring them, so the depth image is
+resized first and only the input's 352×352 pixels are coloured, which is value for value the
+resized render the model was trained on.  Earlier models averaged the render's colours over each
+input pixel (``"area"``), which needs the full-size render.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -25,6 +32,13 @@ IMAGE_WIDTH_PX = 640
 IMAGE_HEIGHT_PX = 480
 TRAINING_ASPECT: tuple[int, int] = (IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX)
 ASPECT_TOLERANCE = 0.01  # relative width/height mismatch still taken as the training views' aspect
+Resize = Literal["area", "nearest"]
+RESIZES: tuple[Resize, ...] = ("area", "nearest")
+INPUT_RESIZE: Resize = "nearest"  # what models trained now take (a model's metadata says its own)
+_INTERPOLATION = {"area": cv2.INTER_AREA, "nearest": cv2.INTER_NEAREST}
+# The render's near and far limits (`edge.vision.render`): red at 0.2 m, blue at 1.6 m.
+RENDER_NEAR_M = 0.2
+RENDER_FAR_M = 1.6
 
 
 @dataclass(frozen=True)
@@ -87,33 +101,50 @@ def letterbox_for(width_px: int, height_px: int, aspect: tuple[int, int] = TRAIN
     )
 
 
+def check_resize(resize: str) -> Resize:
+    """``resize`` as a `Resize`, or ValueError naming the ones there are."""
+    for r in RESIZES:
+        if resize == r:
+            return r
+    raise ValueError(f"input resize {resize!r} is not one of {', '.join(RESIZES)}")
+
+
+def _letterboxed(image: NDArray[Any], size_px: int, aspect: tuple[int, int], resize: Resize) -> NDArray[Any]:
+    """An image (H×W render or depth) padded with zeros (black, no data) to the ``aspect`` ratio and
+    plain-resized to S×S by ``resize``."""
+    lb = letterbox_for(image.shape[1], image.shape[0], aspect)
+    frame = image
+    if lb.padded:
+        frame = cv2.copyMakeBorder(
+            image,
+            lb.pad_top_px,
+            lb.frame_height_px - lb.height_px - lb.pad_top_px,
+            lb.pad_left_px,
+            lb.frame_width_px - lb.width_px - lb.pad_left_px,
+            cv2.BORDER_CONSTANT,
+            value=0,
+        )
+    return np.asarray(cv2.resize(frame, (size_px, size_px), interpolation=_INTERPOLATION[resize]))
+
+
 def letterbox_rgb(
-    rgb: NDArray[np.uint8], size_px: int = INPUT_SIZE_PX, aspect: tuple[int, int] = TRAINING_ASPECT
+    rgb: NDArray[np.uint8],
+    size_px: int = INPUT_SIZE_PX,
+    aspect: tuple[int, int] = TRAINING_ASPECT,
+    resize: Resize = INPUT_RESIZE,
 ) -> NDArray[np.uint8]:
     """An H×W×3 render padded with black to the ``aspect`` ratio and plain-resized to S×S×3."""
-    lb = letterbox_for(rgb.shape[1], rgb.shape[0], aspect)
-    frame: NDArray[np.uint8] = rgb
-    if lb.padded:
-        frame = np.asarray(
-            cv2.copyMakeBorder(
-                rgb,
-                lb.pad_top_px,
-                lb.frame_height_px - lb.height_px - lb.pad_top_px,
-                lb.pad_left_px,
-                lb.frame_width_px - lb.width_px - lb.pad_left_px,
-                cv2.BORDER_CONSTANT,
-                value=(0, 0, 0),
-            ),
-            np.uint8,
-        )
-    return np.asarray(cv2.resize(frame, (size_px, size_px), interpolation=cv2.INTER_AREA), np.uint8)
+    return np.asarray(_letterboxed(rgb, size_px, aspect, check_resize(resize)), np.uint8)
 
 
 def rgb_to_input(
-    rgb: NDArray[np.uint8], size_px: int = INPUT_SIZE_PX, aspect: tuple[int, int] = TRAINING_ASPECT
+    rgb: NDArray[np.uint8],
+    size_px: int = INPUT_SIZE_PX,
+    aspect: tuple[int, int] = TRAINING_ASPECT,
+    resize: Resize = INPUT_RESIZE,
 ) -> NDArray[np.float32]:
     """The square network input for an H×W×3 RGB render (`letterbox_rgb`), scaled to 0..1, as 1×3×S×S."""
-    return _to_tensor(letterbox_rgb(rgb, size_px, aspect), reverse_channels=False)
+    return _to_tensor(letterbox_rgb(rgb, size_px, aspect, resize), reverse_channels=False)
 
 
 def _to_tensor(image: NDArray[np.uint8], *, reverse_channels: bool) -> NDArray[np.float32]:
@@ -124,12 +155,49 @@ def _to_tensor(image: NDArray[np.uint8], *, reverse_channels: bool) -> NDArray[n
     return chw[None]
 
 
-def depth_to_input(
-    depth_m: NDArray[np.floating], size_px: int = INPUT_SIZE_PX, aspect: tuple[int, int] = TRAINING_ASPECT
-) -> NDArray[np.float32]:
-    """The detector's input for a depth image: the station's colour render, letterboxed (rgb_to_input).
+def _jet_lut() -> NDArray[np.float32]:
+    """The render's colours as the network sees them: (3, 257) RGB in 0..1 per colour index, the last
+    column black (no data); each value is the render's byte times 1/255, as `_to_tensor` makes it."""
+    bgr = cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(1, 256), cv2.COLORMAP_JET)[0]
+    lut = np.zeros((3, 257), np.float32)
+    lut[:, :256] = bgr[:, ::-1].T.astype(np.float32)
+    lut *= np.float32(1.0 / 255.0)
+    return lut
 
-    Rendered in BGR and letterboxed and resized as it is, the channels reversed on the small image:
-    padding and area resizing treat each channel alike, so this is `rgb_to_input(colorize_depth(d))`
-    value for value, without a full-size copy."""
-    return _to_tensor(letterbox_rgb(colorize_depth_bgr(depth_m), size_px, aspect), reverse_channels=True)
+
+_LUT = _jet_lut()
+
+
+def _coloured_input(depth: NDArray[np.floating]) -> NDArray[np.float32]:
+    """An S×S depth image as the 1×3×S×S input of its render: `colorize_depth`'s colour index, computed
+    as it computes it, looked up per channel (no data: black)."""
+    scaled = np.subtract(RENDER_FAR_M, depth)
+    np.divide(scaled, RENDER_FAR_M - RENDER_NEAR_M, out=scaled)
+    np.clip(scaled, 0.0, 1.0, out=scaled)
+    np.multiply(scaled, 255.0, out=scaled)
+    index = scaled.astype(np.uint16)
+    index[depth <= 0] = 256
+    out = np.empty((1, 3, *depth.shape), np.float32)
+    for c in range(3):
+        np.take(_LUT[c], index, out=out[0, c])
+    return out
+
+
+def depth_to_input(
+    depth_m: NDArray[np.floating],
+    size_px: int = INPUT_SIZE_PX,
+    aspect: tuple[int, int] = TRAINING_ASPECT,
+    resize: Resize = INPUT_RESIZE,
+) -> NDArray[np.float32]:
+    """The detector's input for a depth image: the station's colour render, letterboxed (rgb_to_input),
+    value for value `rgb_to_input(colorize_depth(d), resize=resize)`.
+
+    ``"nearest"``: the depth is letterboxed and resized (picking pixels commutes with colouring them),
+    and only the S×S input is coloured.  ``"area"``: rendered in BGR and letterboxed and resized as it
+    is, the channels reversed on the small image (padding and area resizing treat each channel
+    alike), without a full-size copy."""
+    if check_resize(resize) == "nearest":
+        depth = depth_m if depth_m.dtype in (np.float32, np.float64) else depth_m.astype(np.float32)
+        return _coloured_input(_letterboxed(depth, size_px, aspect, "nearest"))
+    rendered = colorize_depth_bgr(depth_m, RENDER_NEAR_M, RENDER_FAR_M)
+    return _to_tensor(letterbox_rgb(rendered, size_px, aspect, "area"), reverse_channels=True)

@@ -118,8 +118,9 @@ class TrainResult:
 def to_input_arrays(samples: Sequence[Sample]) -> tuple[NDArray[np.uint8], list[NDArray[np.float32]]]:
     """Images as the network input (N, S, S, 3) and their boxes in input pixels.
 
-    The same letterbox as inference (`edge.vision.detector.spec`): a view of another aspect ratio
-    than 640×480 is padded with black to it before the resize, and its boxes move with it."""
+    The same letterbox and resize as inference (`edge.vision.detector.spec`, `INPUT_RESIZE`): a view
+    of another aspect ratio than 640×480 is padded with black to it before the resize, and its boxes
+    move with it."""
     s = INPUT_SIZE_PX
     images = np.empty((len(samples), s, s, 3), dtype=np.uint8)
     targets = []

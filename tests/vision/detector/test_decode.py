@@ -14,7 +14,7 @@ from edge.vision.detector.decode import (
     nms,
     postprocess,
 )
-from edge.vision.detector.spec import Letterbox, letterbox_for, rgb_to_input
+from edge.vision.detector.spec import Letterbox, Resize, letterbox_for, rgb_to_input
 
 ANCHORS = np.array([[[20, 30], [40, 40], [60, 50]], [[100, 80], [150, 120], [200, 160]]], np.float32)
 SPEC = ModelSpec(
@@ -133,6 +133,20 @@ def test_model_spec_round_trips_through_json_and_rejects_bad_tables() -> None:
         ModelSpec.from_json(bad, "m.onnx")
 
 
+def test_model_spec_says_how_its_input_was_resized() -> None:
+    import json
+    from dataclasses import replace
+
+    nearest = replace(SPEC, resize="nearest")
+    assert ModelSpec.from_json(nearest.to_json(), "m.onnx").resize == "nearest"
+    raw = json.loads(nearest.to_json())
+    del raw["resize"]  # a model from before 2026-12-24: trained on area-resized renders
+    assert ModelSpec.from_json(json.dumps(raw), "m.onnx").resize == "area"
+    raw["resize"] = "bicubic"
+    with pytest.raises(DetectorModelError, match=r"m.onnx: metadata .* malformed \(resize 'bicubic'"):
+        ModelSpec.from_json(json.dumps(raw), "m.onnx")
+
+
 def one_box_outputs() -> list[np.ndarray]:
     """One confident `bag` at input centre (168, 168), 20×30 input px (see the 640×480 case above)."""
     outs = empty_outputs()
@@ -156,14 +170,16 @@ def test_a_16_9_view_is_letterboxed_and_its_boxes_come_back_in_its_own_pixels() 
     assert letterbox_for(480, 640) == Letterbox(480, 640, 186, 0, 853, 640)
 
 
+@pytest.mark.parametrize("resize", ["area", "nearest"])
 @pytest.mark.parametrize("size", [(640, 480), (320, 240), (1280, 960), (642, 480)])
-def test_a_4_3_view_is_not_padded_and_maps_as_a_plain_resize(size: tuple[int, int]) -> None:
+def test_a_4_3_view_is_not_padded_and_maps_as_a_plain_resize(size: tuple[int, int], resize: Resize) -> None:
     w, h = size
     assert not letterbox_for(w, h).padded
     rgb = np.random.default_rng(0).integers(0, 256, (h, w, 3), dtype=np.uint8)
-    plain = cv2.resize(rgb, (352, 352), interpolation=cv2.INTER_AREA)  # the input before letterboxing
+    flag = {"area": cv2.INTER_AREA, "nearest": cv2.INTER_NEAREST}[resize]
+    plain = cv2.resize(rgb, (352, 352), interpolation=flag)  # the input before letterboxing
     old = plain.transpose(2, 0, 1).astype(np.float32) * np.float32(1.0 / 255.0)
-    np.testing.assert_array_equal(rgb_to_input(rgb)[0], old)
+    np.testing.assert_array_equal(rgb_to_input(rgb, resize=resize)[0], old)
     (d,) = postprocess(one_box_outputs(), SPEC, (h, w), score_threshold=0.3, nms_iou=0.45)
     scale = np.array([w, h, w, h], np.float32) / np.float32(352)
     expected = np.array([158, 153, 178, 183], np.float32) * scale
