@@ -31,7 +31,7 @@ class BeltView:
 
     capture: str
     angle_deg: float
-    world: NDArray[np.float64]
+    world: NDArray[np.floating]
     u: NDArray[np.int32]
     v: NDArray[np.int32]
     width: int

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.results import DimensionQuality, Evidence, Quality
+from edge.vision.rows import rows
 from edge.vision.segment import Grid, height_map
 from edge.vision.sides import (
     BULGE_REL,
@@ -54,7 +55,7 @@ def _axis_frame(footprint_xy: NDArray[np.float64]) -> tuple[NDArray[np.float64],
 class FreeSpace:
     """Belt points one view saw, and where its two imagers were: their rays cannot pass through the bag."""
 
-    belt_xy_m: NDArray[np.float64]
+    belt_xy_m: NDArray[np.floating]
     imagers_m: NDArray[np.float64]  # 2×3: left (depth origin) and right imager centres, world frame
     belt_sigma_m: float = 0.0  # depth noise where this view sees the belt
     belt_h_m: NDArray[np.float64] | None = None  # the belt points' heights above the fitted plane
@@ -88,7 +89,7 @@ def free_space_bound_m(
             continue
         origin = fs.imagers_m[0]
         ray = np.concatenate(
-            [fs.belt_xy_m[beyond] - origin[:2], np.full((int(beyond.sum()), 1), -origin[2])], axis=1
+            [rows(fs.belt_xy_m, beyond) - origin[:2], np.full((int(beyond.sum()), 1), -origin[2])], axis=1
         )
         along = np.abs(ray[:, :2] @ axis) / np.maximum(np.linalg.norm(ray, axis=1), 1e-9)
         noise_out = 2.0 * fs.belt_sigma_m * along
@@ -148,8 +149,8 @@ TOP_FIT_MAX_POINTS = 8_000  # a regular subsample beyond this: plenty for six co
 
 
 def top_height(
-    xy: NDArray[np.float64],
-    h: NDArray[np.float64],
+    xy: NDArray[np.floating],
+    h: NDArray[np.floating],
     sigma_pt: NDArray[np.float64],
     hmap: NDArray[np.float64],
     shape: BagShapeKind = "soft",
@@ -178,7 +179,7 @@ def top_height(
     if int(cand.sum()) < 12:
         return TopHeight(h0, math.hypot(sigma_p, HEIGHT_FLOOR_M), 0)
     step = int(cand.sum()) // TOP_FIT_MAX_POINTS + 1
-    cxy, ch = xy[cand][::step], h[cand][::step]
+    cxy, ch = rows(xy, cand)[::step], h[cand][::step]
     c = cxy.mean(axis=0)
     terms = _surface_terms(cxy[:, 0] - c[0], cxy[:, 1] - c[1], quadratic)
     # Start from points near the top's level (its upper quartile: unbiased by noise, which the first
@@ -205,8 +206,8 @@ def top_height(
 
 
 def belt_offset_m(
-    belt_xy: NDArray[np.float64] | None,
-    belt_h: NDArray[np.float64] | None,
+    belt_xy: NDArray[np.floating] | None,
+    belt_h: NDArray[np.floating] | None,
     centre: NDArray[np.float64],
     ax: NDArray[np.float64],
     ay: NDArray[np.float64],
@@ -250,7 +251,7 @@ class _Footprint:
     q_v: NDArray[np.float64]
 
 
-def _footprint(bag_xyz: NDArray[np.float64], grid: Grid, hmap: NDArray[np.float64]) -> _Footprint:
+def _footprint(bag_xyz: NDArray[np.floating], grid: Grid, hmap: NDArray[np.float64]) -> _Footprint:
     rows, cols = np.nonzero(np.isfinite(hmap))
     centre, theta = _axis_frame(grid.centres(rows, cols))
     ax = np.array([math.cos(theta), math.sin(theta)])
@@ -271,7 +272,7 @@ def _near_free_space(free: list[FreeSpace], fp: _Footprint) -> list[FreeSpace]:
         r = fs.belt_xy_m - fp.centre
         near = (np.abs(r @ fp.ax) < reach_u) & (np.abs(r @ fp.ay) < reach_v)
         h_near = fs.belt_h_m[near] if fs.belt_h_m is not None else None
-        cropped.append(replace(fs, belt_xy_m=fs.belt_xy_m[near], belt_h_m=h_near))
+        cropped.append(replace(fs, belt_xy_m=rows(fs.belt_xy_m, near), belt_h_m=h_near))
     return cropped
 
 
@@ -318,7 +319,7 @@ class _SideContext:
     """What every side's estimate shares."""
 
     centre: NDArray[np.float64]
-    bag_h: NDArray[np.float64]
+    bag_h: NDArray[np.floating]
     noise_h: NDArray[np.float64]
     top_m: float
     free: list[FreeSpace]
@@ -414,8 +415,8 @@ def _extents(fp: _Footprint, sides: list[SideEstimate]) -> _Extents:
 
 
 def measure_dimensions(
-    bag_xyz: NDArray[np.float64],
-    bag_h: NDArray[np.float64],
+    bag_xyz: NDArray[np.floating],
+    bag_h: NDArray[np.floating],
     grid: Grid,
     use_shoulder_model: bool = True,
     free: list[FreeSpace] | None = None,

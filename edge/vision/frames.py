@@ -44,8 +44,8 @@ class ViewPoints:
     """The valid points of one view inside its ROI: camera frame, world frame and their pixels."""
 
     angle_deg: float
-    cam: NDArray[np.float64]
-    world: NDArray[np.float64]
+    cam: NDArray[np.float32]
+    world: NDArray[np.float32]
     u: NDArray[np.int32]
     v: NDArray[np.int32]
     left_limit: NDArray[np.int32]  # per image row, the first column with data (the D4xx left band)
@@ -107,11 +107,9 @@ def deproject(
     m = np.asarray(camera_to_world, dtype=np.float64)
     if belt_step > 1:
         mask &= _off_belt_or_on_lattice(d, intr, m, belt_step, belt_band_m)
-    v, u = np.nonzero(mask)
-    z = d[mask].astype(np.float64)
-    x = (u - intr.cx) * z / intr.fx
-    y = (v - intr.cy) * z / intr.fy
-    cam = np.stack([x, y, z], axis=1)
+    flat = np.flatnonzero(mask)  # as np.nonzero(mask) and d[mask], without numpy's 2-D indexing
+    v, u = np.divmod(flat, d.shape[1])
+    cam = np.stack(_camera_xyz(u, v, np.ravel(d).take(flat), intr), axis=1)
     world = transform_points(m, cam)
     return ViewPoints(
         angle_deg=frame.angle_deg,
@@ -125,8 +123,19 @@ def deproject(
     )
 
 
-# float32 heights this close to the band's edge are recomputed as `transform_points` computes them
-# (float32 is off by under a micrometre at station ranges; this margin is a hundred times that).
+def _camera_xyz(
+    u: NDArray[np.integer], v: NDArray[np.integer], z: NDArray[np.floating], intr: Intrinsics
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """Pinhole back-projection of pixels (u, v) at depth z, in float32 (a tenth of a micrometre at
+    station ranges, far below the depth noise; half the memory traffic of float64)."""
+    z32 = np.asarray(z, np.float32)
+    x = (u.astype(np.float32) - np.float32(intr.cx)) * z32 / np.float32(intr.fx)
+    y = (v.astype(np.float32) - np.float32(intr.cy)) * z32 / np.float32(intr.fy)
+    return x.astype(np.float32, copy=False), y.astype(np.float32, copy=False), z32
+
+
+# Heights this close to the band's edge by the fast pass are recomputed as `deproject` and
+# `transform_points` compute them (the two differ by under a micrometre; the margin is 100 times that).
 _BAND_EDGE_MARGIN_M = 1e-4
 
 
@@ -139,8 +148,8 @@ def _off_belt_or_on_lattice(
     Computed on the whole image, before any pixel is gathered: the kept pixels are then gathered once.
     A pixel's world height is z·g(u, v) + m₂₃, with g fixed by the pose and intrinsics; in float32
     that is two passes over the image.  The few pixels whose height lands within a tenth of a
-    millimetre of the band's edge are decided again in float64, each height computed as
-    `transform_points` computes it, so the same pixels are kept, bit for bit.
+    millimetre of the band's edge are decided again, each height computed as `deproject` and
+    `transform_points` compute it, so the same pixels are kept, bit for bit.
     """
     h, w = d.shape
     gu = ((np.arange(w) - intr.cx) / intr.fx * m[2, 0]).astype(np.float32)
@@ -152,11 +161,9 @@ def _off_belt_or_on_lattice(
     keep = zw > np.float32(band_m + _BAND_EDGE_MARGIN_M)
     edge = np.flatnonzero((zw >= np.float32(band_m - _BAND_EDGE_MARGIN_M)) & ~keep)
     if edge.size:
-        v, u = np.divmod(edge, w)
-        z = d.ravel()[edge].astype(np.float64)
-        x = (u - intr.cx) * z / intr.fx
-        y = (v - intr.cy) * z / intr.fy
-        keep.ravel()[edge] = np.abs(x * m[2, 0] + y * m[2, 1] + z * m[2, 2] + m[2, 3]) > band_m
+        x, y, z = _camera_xyz(*np.divmod(edge, w)[::-1], d.ravel()[edge], intr)
+        a = m.astype(np.float32)
+        keep.ravel()[edge] = np.abs(x * a[2, 0] + y * a[2, 1] + z * a[2, 2] + a[2, 3]) > band_m
     keep[::step, ::step] = True
     return keep
 

@@ -10,12 +10,13 @@ from edge.vision.frames import ViewPoints
 from edge.vision.fuse import FusedCloud
 from edge.vision.noise import DepthNoise
 from edge.vision.plane import BeltPlane
+from edge.vision.rows import rows
 
 
 def viewing_rays(cloud: FusedCloud, views: list[ViewPoints], sel: np.ndarray) -> np.ndarray:
     """Unit rays from each selected point's camera to the point (world frame)."""
-    origins = np.stack([v.camera_to_world[:3, 3] for v in views])[cloud.view_index[sel]]
-    d = cloud.points[sel] - origins
+    origins = np.take(np.stack([v.camera_to_world[:3, 3] for v in views]), cloud.view_index[sel], axis=0)
+    d = rows(cloud.points, sel) - origins
     out: np.ndarray = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
     return out
 
@@ -42,5 +43,5 @@ def free_space(
         imagers = np.stack([left, right])
         imagers[:, 2] = plane.height_m(imagers)
         belt_sigma = noise.at_median_range(cloud.range_m[idx]) if noise is not None else 0.0
-        out.append(FreeSpace(cloud.points[idx, :2], imagers, belt_sigma, height[idx]))
+        out.append(FreeSpace(rows(cloud.points[:, :2], idx), imagers, belt_sigma, height[idx]))
     return out

@@ -11,6 +11,7 @@ from edge.errors import PipelineError
 from edge.vision.frames import ViewPoints
 from edge.vision.plane import ransac_plane
 from edge.vision.pose import rotation_about_axis, transform_points
+from edge.vision.rows import rows
 
 
 @dataclass(frozen=True)
@@ -39,7 +40,7 @@ def level_view(
     near = np.abs(view.world[:, 2]) < band_m
     if int(near.sum()) < 200:
         return ViewCorrection(view.angle_deg, 0.0, 0.0, int(near.sum()))
-    belt = view.world[near]
+    belt = rows(view.world, near)
     plane = ransac_plane(belt, tolerance_m, rng)
     roll = plane.tilt_about_x_deg
     if abs(roll) > max_roll_deg:
@@ -53,7 +54,8 @@ def level_view(
     view.world = transform_points(fix, view.world)
     view.camera_to_world = fix @ view.camera_to_world
     # After the roll, the belt's remaining height error is a lift along Z.
-    lift = float(np.clip(-np.median(view.world[on_belt, 2]), -band_m, band_m)) if on_belt.any() else 0.0
+    on_belt_z = view.world[:, 2].compress(on_belt)
+    lift = float(np.clip(-np.median(on_belt_z), -band_m, band_m)) if on_belt_z.size else 0.0
     view.world[:, 2] += lift
     view.camera_to_world[2, 3] += lift
     return ViewCorrection(view.angle_deg, roll, lift * 1000.0, int(on_belt.sum()))
@@ -63,7 +65,7 @@ def level_view(
 class FusedCloud:
     """All views' points in the world frame, with where each came from."""
 
-    points: NDArray[np.float64]
+    points: NDArray[np.float32]
     view_index: NDArray[np.int16]
     u: NDArray[np.int32]
     v: NDArray[np.int32]

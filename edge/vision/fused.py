@@ -19,6 +19,7 @@ from edge.vision.freespace import free_space, viewing_rays
 from edge.vision.fuse import FusedCloud
 from edge.vision.noise import DepthNoise
 from edge.vision.plane import BeltPlane, ransac_plane
+from edge.vision.rows import rows
 from edge.vision.segment import Grid, Segmentation, point_spacing_m
 
 DIMENSION_MAX_POINTS = 60_000  # bag points the dimension stage works on (a regular subsample beyond)
@@ -81,7 +82,7 @@ class Belt:
     """The belt plane, every fused point's height above it, and the belt's noise."""
 
     plane: BeltPlane
-    height: NDArray[np.float64]
+    height: NDArray[np.floating]
     tolerance_m: float
     sigma_m: float
 
@@ -97,7 +98,7 @@ def belt_plane(cloud: FusedCloud, vc: VisionSection, noise: DepthNoise, rng: np.
     if vc.belt_plane == "calibrated" and vc.belt_plane_coeffs is not None:
         plane = BeltPlane.from_coeffs(vc.belt_plane_coeffs)
     else:
-        plane = ransac_plane(cloud.points[near], tolerance, rng)
+        plane = ransac_plane(rows(cloud.points, near), tolerance, rng)
     height = plane.height_m(cloud.points)
     return Belt(plane, height, tolerance, robust_sigma(height[near & (np.abs(height) < 3.0 * tolerance)]))
 
@@ -167,10 +168,13 @@ def bag_dimensions(
     cost (sparse data: all)."""
     free = free_space(views, cloud, belt.height, belt.plane, vc.stereo_baseline_m, belt.band_m, noise)
     idx = np.flatnonzero(bag)
-    spacing = point_spacing_m(cloud.points[idx, :2])
-    idx = idx[:: idx.size // DIMENSION_MAX_POINTS + 1]
+    bag_xyz = rows(cloud.points, idx)
+    spacing = point_spacing_m(bag_xyz[:, :2])
+    step = idx.size // DIMENSION_MAX_POINTS + 1
+    if step > 1:
+        idx, bag_xyz = idx[::step], np.ascontiguousarray(bag_xyz[::step])
     dims = measure_dimensions(
-        cloud.points[idx],
+        bag_xyz,
         belt.height[idx],
         grid,
         vc.shoulder_model,

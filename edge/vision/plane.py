@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.errors import PipelineError
+from edge.vision.rows import rows
 
 
 @dataclass(frozen=True)
@@ -20,7 +21,7 @@ class BeltPlane:
     inliers: int = 0
     rms_m: float = 0.0
 
-    def height_m(self, pts: NDArray[np.float64]) -> NDArray[np.float64]:
+    def height_m(self, pts: NDArray[np.floating]) -> NDArray[np.floating]:
         """Signed height of points above the plane."""
         a, b, c = self.normal
         return pts[:, 0] * a + pts[:, 1] * b + pts[:, 2] * c + self.d
@@ -42,12 +43,12 @@ class BeltPlane:
         return BeltPlane((a / n, b / n, c / n), d / n)
 
 
-def fit_plane_lsq(pts: NDArray[np.float64], max_points: int = 20000) -> tuple[NDArray[np.float64], float]:
+def fit_plane_lsq(pts: NDArray[np.floating], max_points: int = 20000) -> tuple[NDArray[np.float64], float]:
     """Least-squares plane (unit normal up, offset) through ``pts``, on a regular subsample if large."""
     if pts.shape[0] > max_points:
         pts = pts[:: pts.shape[0] // max_points + 1]
-    c = pts.mean(axis=0)
-    q = pts - c
+    c = pts.mean(axis=0, dtype=np.float64)
+    q = pts - c  # float64 whatever the points' type: the scatter sums thousands of squares
     _, vecs = np.linalg.eigh(q.T @ q)  # 3×3 scatter matrix: its smallest eigenvector is the normal
     n = vecs[:, 0]
     if n[2] < 0:
@@ -55,13 +56,15 @@ def fit_plane_lsq(pts: NDArray[np.float64], max_points: int = 20000) -> tuple[ND
     return n, float(-n @ c)
 
 
-def _sample(pts: NDArray[np.float64], max_sample: int, rng: np.random.Generator) -> NDArray[np.float64]:
-    return pts if pts.shape[0] <= max_sample else pts[rng.choice(pts.shape[0], max_sample, replace=False)]
+def _sample(pts: NDArray[np.floating], max_sample: int, rng: np.random.Generator) -> NDArray[np.floating]:
+    if pts.shape[0] <= max_sample:
+        return pts
+    return rows(pts, rng.choice(pts.shape[0], max_sample, replace=False))
 
 
 def _candidates(
-    sample: NDArray[np.float64], iterations: int, rng: np.random.Generator
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    sample: NDArray[np.floating], iterations: int, rng: np.random.Generator
+) -> tuple[NDArray[np.floating], NDArray[np.floating], NDArray[np.bool_]]:
     """RANSAC's candidate planes through random point triples: unit normals (where the triple is not
     degenerate, ``ok``), and a point of each."""
     idx = rng.integers(0, sample.shape[0], size=(iterations, 3))
@@ -74,7 +77,7 @@ def _candidates(
 
 
 def ransac_plane(
-    pts: NDArray[np.float64],
+    pts: NDArray[np.floating],
     tolerance_m: float,
     rng: np.random.Generator,
     iterations: int = 120,
@@ -100,9 +103,9 @@ def ransac_plane(
     best = int(np.argmax(counts))
     # Polish on a regular subsample of all candidates: plenty for three parameters, and fast.
     polish = pts if pts.shape[0] <= 4 * max_sample else pts[:: pts.shape[0] // (4 * max_sample) + 1]
-    inl = polish[np.abs(_dot(polish, n[best]) + d[best]) < tolerance_m]
+    inl = rows(polish, np.abs(_dot(polish, n[best]) + d[best]) < tolerance_m)
     normal, off = fit_plane_lsq(inl)
-    inl = polish[np.abs(_dot(polish, normal) + off) < tolerance_m * 0.75]
+    inl = rows(polish, np.abs(_dot(polish, normal) + off) < tolerance_m * 0.75)
     if inl.shape[0] >= 3:
         normal, off = fit_plane_lsq(inl)
     rms = float(np.sqrt(np.mean((_dot(inl, normal) + off) ** 2))) if inl.shape[0] else 0.0
@@ -110,7 +113,7 @@ def ransac_plane(
     return BeltPlane((float(normal[0]), float(normal[1]), float(normal[2])), off, n_inliers, rms)
 
 
-def _dot(pts: NDArray[np.float64], n: NDArray[np.float64]) -> NDArray[np.float64]:
+def _dot(pts: NDArray[np.floating], n: NDArray[np.floating]) -> NDArray[np.floating]:
     """pts · n without BLAS threads (which only cost time on N×3 data)."""
     return pts[:, 0] * n[0] + pts[:, 1] * n[1] + pts[:, 2] * n[2]
 

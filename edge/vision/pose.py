@@ -7,6 +7,7 @@ rotation axis, right-handed.  Camera frame: OpenCV (X right, Y down, Z forward).
 from __future__ import annotations
 
 import math
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,11 +62,17 @@ def rigid_problem(m: NDArray[np.floating], tol: float = 1e-4) -> str | None:
     return None
 
 
-def transform_points(m: NDArray[np.floating], pts: NDArray[np.floating]) -> NDArray[np.float64]:
-    """Apply a 4×4 transform to N×3 points."""
-    p = np.asarray(pts, dtype=np.float64)
-    a = np.asarray(m, dtype=np.float64)
-    out = np.empty((p.shape[0], 3))
+Real = TypeVar("Real", np.float32, np.float64)
+
+
+def transform_points(m: NDArray[np.floating], pts: NDArray[Real]) -> NDArray[Real]:
+    """Apply a 4×4 transform to N×3 points, in their precision: float32 stays float32 (the pipeline's
+    points), anything else is float64."""
+    p = np.asarray(pts)
+    if p.dtype != np.float32:
+        p = p.astype(np.float64, copy=False)
+    a = np.asarray(m, dtype=p.dtype)
+    out = np.empty((p.shape[0], 3), p.dtype)
     for i in range(3):  # column by column: no BLAS threads for a 3×3 product
         out[:, i] = p[:, 0] * a[i, 0] + p[:, 1] * a[i, 1] + p[:, 2] * a[i, 2] + a[i, 3]
     return out

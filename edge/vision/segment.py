@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.results import ReasonCode
+from edge.vision.rows import rows
 
 SPANNING = 0.95  # an object spanning this much of the station along the belt is a guard or frame
 STATION_RADIUS_M = 0.05  # an object covering a cell this close to the station centre is "at the station"
@@ -36,7 +37,7 @@ class Grid:
         )
 
     def cells(
-        self, xy: NDArray[np.float64]
+        self, xy: NDArray[np.floating]
     ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
         """(row, col, inside) for each XY point."""
         col = np.floor((xy[:, 0] + self.half_length_m) / self.cell_m).astype(np.int64) - self.origin[1]
@@ -52,7 +53,7 @@ class Grid:
             axis=1,
         )
 
-    def window(self, xy: NDArray[np.float64], margin_cells: int) -> Grid:
+    def window(self, xy: NDArray[np.floating], margin_cells: int) -> Grid:
         """The smallest window of this grid that holds every point of ``xy`` inside it, and
         ``margin_cells`` of empty cells around them (clipped to the grid).  Each point falls in the same
         cell of the station's grid as before, so per-cell statistics are unchanged; filters whose
@@ -84,7 +85,7 @@ class Segmentation:
     others: list[NDArray[np.bool_]] | None = None  # per object off the centre: its points
 
 
-def point_spacing_m(xy: NDArray[np.float64], probe_cell_m: float = 0.02) -> float:
+def point_spacing_m(xy: NDArray[np.floating], probe_cell_m: float = 0.02) -> float:
     """Typical distance between neighbouring points of a surface seen from above (m).
 
     The median number of points in the occupied cells of a coarse grid gives the density where there is
@@ -124,7 +125,7 @@ def join_fragments(
     labels: NDArray[np.int32],
     n: int,
     belt_seen: NDArray[np.bool_],
-    cell_height: NDArray[np.float64],
+    cell_height: NDArray[np.floating],
     max_gap_cells: int,
     min_cells: int,
 ) -> NDArray[np.int32]:
@@ -185,8 +186,8 @@ def _finite_median(values: NDArray[np.floating]) -> float | None:
 
 
 def _object_labels(
-    points: NDArray[np.float64],
-    height_m: NDArray[np.float64],
+    points: NDArray[np.floating],
+    height_m: NDArray[np.floating],
     grid: Grid,
     cells: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]],
     sel: NDArray[np.bool_],
@@ -205,7 +206,7 @@ def _object_labels(
     n, labels_raw = cv2.connectedComponents(opened, connectivity=8)
     labels: NDArray[np.int32] = np.asarray(labels_raw, np.int32)
     return join_fragments(
-        labels, n, belt_seen, cell_max_height(points[sel, :2], height_m[sel], grid),
+        labels, n, belt_seen, cell_max_height(rows(points[:, :2], sel), height_m[sel], grid),
         max(1, round(max_gap_m / grid.cell_m)), _min_cells(grid),
     )  # fmt: skip
 
@@ -247,8 +248,8 @@ def _near_centre(grid: Grid) -> NDArray[np.bool_]:
 
 
 def segment_bag(
-    points: NDArray[np.float64],
-    height_m: NDArray[np.float64],
+    points: NDArray[np.floating],
+    height_m: NDArray[np.floating],
     grid: Grid,
     min_height_m: float,
     belt_band_m: float | None = None,
@@ -300,18 +301,18 @@ def segment_bag(
     return Segmentation(bag, footprint, objects)
 
 
-def cell_max_height(xy: NDArray[np.float64], h: NDArray[np.float64], grid: Grid) -> NDArray[np.float64]:
+def cell_max_height(xy: NDArray[np.floating], h: NDArray[np.floating], grid: Grid) -> NDArray[np.floating]:
     """Highest point per grid cell (NaN where empty)."""
     row, col, inside = grid.cells(xy)
     rows, cols = grid.shape
-    out = np.full(rows * cols, -np.inf)
+    out = np.full(rows * cols, -np.inf, h.dtype)  # h's own type: `ufunc.at` is slow when it casts
     np.maximum.at(out, row[inside] * cols + col[inside], h[inside])
     out[out == -np.inf] = np.nan
     return out.reshape(rows, cols)
 
 
 def height_map(
-    xy: NDArray[np.float64], h: NDArray[np.float64], grid: Grid
+    xy: NDArray[np.floating], h: NDArray[np.floating], grid: Grid
 ) -> tuple[NDArray[np.float64], NDArray[np.int32]]:
     """Median height per grid cell (NaN where empty) and the point count per cell."""
     row, col, inside = grid.cells(xy)

@@ -84,7 +84,7 @@ def _robust_spread(x: NDArray[np.float64]) -> float:
 
 
 def top_rim_m(
-    a: NDArray[np.float64], h: NDArray[np.float64], top_m: float, noise_m: float = 0.0
+    a: NDArray[np.floating], h: NDArray[np.floating], top_m: float, noise_m: float = 0.0
 ) -> float | None:
     """How far out the top reaches on this side, or None when too little of the top is seen.
 
@@ -100,8 +100,8 @@ def top_rim_m(
 
 
 def face_bands(
-    a: NDArray[np.float64],
-    h: NDArray[np.float64],
+    a: NDArray[np.floating],
+    h: NDArray[np.floating],
     sigma_a: NDArray[np.float64],
     sigma_h: NDArray[np.float64],
     top_m: float,
@@ -171,7 +171,7 @@ def _fit_circle(u: NDArray[np.float64], z: NDArray[np.float64]) -> tuple[float, 
 
 
 def shoulder_extension_m(
-    a: NDArray[np.float64], h: NDArray[np.float64], top_m: float, edge_m: float
+    a: NDArray[np.floating], h: NDArray[np.floating], top_m: float, edge_m: float
 ) -> float:
     """How far past ``edge_m`` the side goes if the shoulder seen continues along its curvature to
     vertical (a circle fitted to the top profile where it falls away); 0 when no shoulder is seen (a
@@ -239,8 +239,8 @@ def soft_fraction(lowest_rel: float, incidence_deg: float) -> tuple[float, float
 
 
 def estimate_side(
-    a: NDArray[np.float64],
-    h: NDArray[np.float64],
+    a: NDArray[np.floating],
+    h: NDArray[np.floating],
     sigma_a: NDArray[np.float64],
     sigma_h: NDArray[np.float64],
     top_m: float,
