@@ -252,8 +252,15 @@ class _Footprint:
 
 
 def _footprint(bag_xyz: NDArray[np.floating], grid: Grid, hmap: NDArray[np.float64]) -> _Footprint:
-    rows, cols = np.nonzero(np.isfinite(hmap))
-    centre, theta = _axis_frame(grid.centres(rows, cols))
+    # The rectangle rests on the footprint's hull, which only its rim cells can make: a cell whose
+    # eight neighbours are all filled lies inside the hull of theirs.
+    filled = np.isfinite(hmap).view(np.uint8)
+    inner = np.asarray(
+        cv2.erode(filled, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0), np.uint8
+    )
+    rim = filled > inner
+    rr, cc = np.nonzero(rim)
+    centre, theta = _axis_frame(grid.centres(rr, cc))
     ax = np.array([math.cos(theta), math.sin(theta)])
     ay = np.array([-math.sin(theta), math.cos(theta)])
     rel = bag_xyz[:, :2] - centre

@@ -43,5 +43,7 @@ def free_space(
         imagers = np.stack([left, right])
         imagers[:, 2] = plane.height_m(imagers)
         belt_sigma = noise.at_median_range(cloud.range_m[idx]) if noise is not None else 0.0
-        out.append(FreeSpace(rows(cloud.points[:, :2], idx), imagers, belt_sigma, height[idx]))
+        out.append(
+            FreeSpace(np.ascontiguousarray(rows(cloud.points, idx)[:, :2]), imagers, belt_sigma, height[idx])
+        )
     return out

@@ -349,7 +349,7 @@ def _measure_fused(
     min_height = max(vc.min_object_height_m, 3.5 * belt.sigma_m)
     grid = Grid(vc.station_half_length_m, vc.station_half_width_m, vc.grid_mm / 1000.0)
     with timer.stage("segment"):
-        above = rows(cloud.points[:, :2], belt.height > min_height)
+        above = rows(cloud.points, belt.height > min_height)[:, :2]
         seg_grid = segmentation_grid(grid, point_spacing_m(above))
         seg = segment_bag(cloud.points, belt.height, seg_grid, min_height, belt_band_m=belt.band_m)
     if seg.reason == ReasonCode.NO_BAG and seg.others:

@@ -206,7 +206,7 @@ def _object_labels(
     n, labels_raw = cv2.connectedComponents(opened, connectivity=8)
     labels: NDArray[np.int32] = np.asarray(labels_raw, np.int32)
     return join_fragments(
-        labels, n, belt_seen, cell_max_height(rows(points[:, :2], sel), height_m[sel], grid),
+        labels, n, belt_seen, cell_max_height(rows(points, sel)[:, :2], height_m[sel], grid),
         max(1, round(max_gap_m / grid.cell_m)), _min_cells(grid),
     )  # fmt: skip
 

@@ -79,7 +79,7 @@ class FaceBand:
     spans: bool = True  # its points cover the strip, not only one end of it
 
 
-def _robust_spread(x: NDArray[np.float64]) -> float:
+def _robust_spread(x: NDArray[np.floating]) -> float:
     return float(1.4826 * np.median(np.abs(x - np.median(x)))) if x.size > 1 else 0.0
 
 
@@ -118,18 +118,21 @@ def face_bands(
     n_bands = int(np.sum(face_top + 1e-9 >= BAND_STARTS + BAND_REL))
     rel = h / top_m
     sel = (a > inner_m) & (rel >= BAND_STARTS[0]) & (rel < BAND_STARTS[0] + n_bands * BAND_REL)
-    a_s, s_s = a[sel], sigma_a[sel]
     band = np.floor((rel[sel] - BAND_STARTS[0]) / BAND_REL).astype(np.int64)
-    across_s = across[sel] if across is not None else None
-    raw: list[tuple[float, NDArray[np.float64], NDArray[np.float64], bool]] = []
+    # Grouped by band, each band's points in their own order (a stable sort): one slice per band.
+    order = np.flatnonzero(sel)[np.argsort(band, kind="stable")]
+    a_s, s_s = a[order], sigma_a[order]
+    across_s = across[order] if across is not None else None
+    edges = np.searchsorted(np.sort(band), np.arange(n_bands + 1))
+    raw: list[tuple[float, NDArray[np.floating], NDArray[np.floating], bool]] = []
     for k in range(n_bands):
-        m = band == k
+        part = slice(int(edges[k]), int(edges[k + 1]))
         spans = True
-        if across_s is not None and m.any():
-            left = float(np.mean(across_s[m] < -SPAN_HALF))
-            right = float(np.mean(across_s[m] > SPAN_HALF))
+        if across_s is not None and part.stop > part.start:
+            left = float(np.mean(across_s[part] < -SPAN_HALF))
+            right = float(np.mean(across_s[part] > SPAN_HALF))
             spans = min(left, right) >= SPAN_SHARE
-        raw.append((float(BAND_STARTS[k]), a_s[m], s_s[m], spans))
+        raw.append((float(BAND_STARTS[k]), a_s[part], s_s[part], spans))
     fullest = max((x.size for _, x, _, _ in raw), default=0)
     need = max(4, math.ceil(0.1 * fullest))
     bands = []

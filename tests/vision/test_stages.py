@@ -447,3 +447,27 @@ def test_a_grid_window_puts_every_point_in_the_same_cell_as_the_station_grid() -
     # The margin: eight empty cells on every side that is not the station's edge.
     assert np.isnan(part[:8]).all() and np.isnan(part[-8:]).all()
     assert np.isnan(part[:, :8]).all() and np.isnan(part[:, -8:]).all()
+
+
+def test_footprint_rectangle_from_the_rim_cells_is_the_one_from_every_cell() -> None:
+    from edge.vision.dimensions import _axis_frame, _footprint
+
+    rng = np.random.default_rng(5)
+    grid = Grid(0.4, 0.3, 0.002)
+    rows_n, cols_n = grid.shape
+    rr, cc = np.mgrid[0:rows_n, 0:cols_n]
+    for k in range(6):
+        angle = rng.uniform(0, np.pi)
+        du, dv = (
+            (cc - 200) * np.cos(angle) + (rr - 150) * np.sin(angle),
+            -(cc - 200) * np.sin(angle) + (rr - 150) * np.cos(angle),
+        )
+        shape = (np.abs(du) < rng.uniform(40, 120)) & (np.abs(dv) < rng.uniform(30, 90))
+        if k % 2:  # a soft bag's rounded outline, with holes where the print gave no depth
+            shape = (du / 110) ** 2 + (dv / 70) ** 2 < 1.0
+        shape &= rng.random(shape.shape) > 0.05
+        hmap = np.where(shape, 0.1, np.nan)
+        r_all, c_all = np.nonzero(shape)
+        centre, theta = _axis_frame(grid.centres(r_all, c_all))
+        fp = _footprint(np.zeros((1, 3)), grid, hmap)
+        assert np.array_equal(fp.centre, centre) and fp.theta == theta
