@@ -82,22 +82,23 @@ def free_space_bound_m(
     for fs in free:
         if fs.belt_xy_m.size == 0:
             continue
-        rel = fs.belt_xy_m - centre
-        u, v = rel @ axis, rel @ across
-        beyond = (u > edge_m) & (u < edge_m + 0.15)
-        if int(beyond.sum()) < 10:
+        # Each belt point's place along the axis; across it only for the points just beyond the edge.
+        u_all = fs.belt_xy_m @ axis - float(centre @ axis)
+        beyond = (u_all > edge_m) & (u_all < edge_m + 0.15)
+        n_beyond = int(np.count_nonzero(beyond))
+        if n_beyond < 10:
             continue
+        xy = rows(fs.belt_xy_m, beyond)
+        u, v = u_all[beyond], xy @ across - float(centre @ across)
         origin = fs.imagers_m[0]
-        ray = np.concatenate(
-            [rows(fs.belt_xy_m, beyond) - origin[:2], np.full((int(beyond.sum()), 1), -origin[2])], axis=1
-        )
+        ray = np.concatenate([xy - origin[:2], np.full((n_beyond, 1), -origin[2])], axis=1)
         along = np.abs(ray[:, :2] @ axis) / np.maximum(np.linalg.norm(ray, axis=1), 1e-9)
         noise_out = 2.0 * fs.belt_sigma_m * along
         for cam in fs.imagers_m:
             f = bulge_m / float(cam[2])
             c_rel = cam[:2] - centre
-            uq = u[beyond] + noise_out + (float(c_rel @ axis) - u[beyond]) * f
-            vq = v[beyond] + (float(c_rel @ across) - v[beyond]) * f
+            uq = u + noise_out + (float(c_rel @ axis) - u) * f
+            vq = v + (float(c_rel @ across) - v) * f
             ok = np.abs(vq) < half_band_m
             if int(ok.sum()) >= 5:
                 bounds.append(uq[ok])
