@@ -65,7 +65,7 @@ def validate_frame(frame: CaptureFrame, intr: Intrinsics, min_valid_fraction: fl
         raise CaptureError(f"{where}: depth contains NaN or infinity")
     if float(d.min()) < 0.0:
         raise CaptureError(f"{where}: depth contains negative values")
-    frac = float(np.count_nonzero(d)) / d.size
+    frac = float(np.count_nonzero(d != 0)) / d.size  # a bool count: several times faster than floats
     if frac < min_valid_fraction:
         raise CaptureError(
             f"{where}: only {100 * frac:.1f} % of pixels have depth (need {100 * min_valid_fraction:g} %)"
@@ -235,15 +235,16 @@ def drop_flying_pixels(depth_m: NDArray[np.float32], step_m: float = 0.02) -> ND
     # Valid pixels per 3×3 neighbourhood, 0..9, counted exactly in bytes.
     count = cv2.boxFilter(valid.view(np.uint8), -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
     med = cv2.medianBlur(d, 3)
-    out[(count == 9) & (np.abs(d - med) > step_m)] = 0.0
+    out[(count == 9) & (cv2.absdiff(d, med) > step_m)] = 0.0
     # Where a neighbour is empty, the median of the valid ones decides (3 or more of them).  That
     # median lies between the neighbourhood's lowest and highest valid depth, so a pixel whose
     # neighbourhood spans no more than the step is kept without sorting it (most of a hole's rim).
-    spread = cv2.dilate(d, _K3) - cv2.erode(np.where(valid, d, np.float32(np.inf)), _K3)
+    no_data_high = d + cv2.threshold(d, 0.0, np.inf, cv2.THRESH_BINARY_INV)[1]  # +inf where no data
+    spread = cv2.dilate(d, _K3) - cv2.erode(no_data_high, _K3)
     flat = np.flatnonzero(valid & (count < 9) & (count > 2) & (spread > step_m))
     if flat.size:
         w = d.shape[1]
-        pad = np.pad(d, 1).ravel()  # outside the image is no data, not a repeated edge
+        pad = cv2.copyMakeBorder(d, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0).ravel()  # beyond: no data
         centre = flat + (flat // w) * 2 + (w + 2) + 1  # the same pixels in the padded image
         cols = [pad.take(centre + dy * (w + 2) + dx) for dy, dx in _NEIGHBOURS]
         for c in cols:
