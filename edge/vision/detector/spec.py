@@ -6,11 +6,11 @@ that aspect ratio, centred, before the plain resize to the square input, so a ba
 had in training.  A view of the training aspect ratio is not padded at all.  `Letterbox` says where
 the view sits in the padded frame, and maps boxes between the view's pixels and the input's.
 
-The resize is the model's (its metadata says which, `Resize`).  Models from 2026-12-24 on take the
-nearest pixel (``"nearest"``): picking pixels commutes with colouring them, so the depth image is
-resized first and only the input's 352×352 pixels are coloured, which is value for value the
-resized render the model was trained on.  Earlier models averaged the render's colours over each
-input pixel (``"area"``), which needs the full-size render.
+The resize is the model's (its metadata says which, `Resize`; a model that does not say was
+trained on ``"area"``).  ``"area"`` averages the render's colours over each input pixel, which
+needs the full-size render.  ``"nearest"`` picks pixels, and picking pixels commutes with colouring
+them, so the depth image is resized first and only the input's 352×352 pixels are coloured: value
+for value the resized render such a model was trained on, at a third of the cost.
 """
 
 from __future__ import annotations
@@ -34,7 +34,11 @@ TRAINING_ASPECT: tuple[int, int] = (IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX)
 ASPECT_TOLERANCE = 0.01  # relative width/height mismatch still taken as the training views' aspect
 Resize = Literal["area", "nearest"]
 RESIZES: tuple[Resize, ...] = ("area", "nearest")
-INPUT_RESIZE: Resize = "nearest"  # what models trained now take (a model's metadata says its own)
+# What `edge train detector` trains on (a model's metadata says its own).  "nearest" would cut the
+# input's preparation from ~3.5 to ~1.3 ms, but fine-tuned on it the model lost held-out mAP (0.9955
+# to 0.9903; 0.9944 to 0.9854 with artefacts: picking pixels of a sparse view keeps its holes, where
+# averaging filled them in), so models stay on "area" (docs/detector.md, "The input's resize").
+INPUT_RESIZE: Resize = "area"
 _INTERPOLATION = {"area": cv2.INTER_AREA, "nearest": cv2.INTER_NEAREST}
 # The render's near and far limits (`edge.vision.render`): red at 0.2 m, blue at 1.6 m.
 RENDER_NEAR_M = 0.2

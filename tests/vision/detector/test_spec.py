@@ -51,8 +51,8 @@ def test_a_float64_depth_and_one_with_no_data_take_the_render_s_colours() -> Non
         assert np.array_equal(depth_to_input(depth, resize=resize), trained)
 
 
-def test_models_are_trained_on_the_nearest_pixel_and_a_bad_resize_is_named() -> None:
-    assert INPUT_RESIZE == "nearest"
+def test_models_are_trained_on_area_resized_renders_and_a_bad_resize_is_named() -> None:
+    assert INPUT_RESIZE == "area"  # "nearest" was tried and lost held-out mAP (docs/detector.md)
     assert check_resize("area") == "area"
     with pytest.raises(ValueError, match=r"input resize 'cubic' is not one of area, nearest"):
         check_resize("cubic")
