@@ -181,7 +181,7 @@ def top_height(
         return TopHeight(h0, math.hypot(sigma_p, HEIGHT_FLOOR_M), 0)
     step = int(cand.sum()) // TOP_FIT_MAX_POINTS + 1
     cxy, ch = rows(xy, cand)[::step], h[cand][::step]
-    c = cxy.mean(axis=0)
+    c = np.array([cxy[:, 0].mean(), cxy[:, 1].mean()])
     terms = _surface_terms(cxy[:, 0] - c[0], cxy[:, 1] - c[1], quadratic)
     # Start from points near the top's level (its upper quartile: unbiased by noise, which the first
     # estimate h0, a quantile of few-point windows, is not), cut wide enough not to truncate the noise.

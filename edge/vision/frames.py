@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from edge.errors import CaptureError
 from edge.vision.capture import CaptureFrame, Intrinsics
-from edge.vision.pose import Mat4, transform_points
+from edge.vision.pose import Mat4, transform_points, transform_xyz
 
 
 @dataclass(frozen=True)
@@ -109,8 +109,9 @@ def deproject(
         mask &= _off_belt_or_on_lattice(d, intr, m, belt_step, belt_band_m)
     flat = np.flatnonzero(mask)  # as np.nonzero(mask) and d[mask], without numpy's 2-D indexing
     v, u = np.divmod(flat, d.shape[1])
-    cam = np.stack(_camera_xyz(u, v, np.ravel(d).take(flat), intr), axis=1)
-    world = transform_points(m, cam)
+    x, y, z = _camera_xyz(u, v, np.ravel(d).take(flat), intr)
+    cam = np.stack([x, y, z], axis=1)
+    world = transform_xyz(m, x, y, z)  # as transform_points(m, cam), from the contiguous columns
     return ViewPoints(
         angle_deg=frame.angle_deg,
         cam=cam,

@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 from edge.errors import PipelineError
 from edge.vision.frames import ViewPoints
 from edge.vision.plane import ransac_plane
-from edge.vision.pose import rotation_about_axis, transform_points
+from edge.vision.pose import rotate_about_x_in_place, rotation_about_axis
 from edge.vision.rows import rows
 
 
@@ -51,7 +51,7 @@ def level_view(
     fix = rotation_about_axis(roll, axis_height_m)
     on_belt = near.copy()
     on_belt[near] = np.abs(plane.height_m(belt)) < tolerance_m
-    view.world = transform_points(fix, view.world)
+    rotate_about_x_in_place(fix, view.world)  # transform_points(fix, view.world), in place
     view.camera_to_world = fix @ view.camera_to_world
     # After the roll, the belt's remaining height error is a lift along Z.
     on_belt_z = view.world[:, 2].compress(on_belt)

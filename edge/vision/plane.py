@@ -47,7 +47,8 @@ def fit_plane_lsq(pts: NDArray[np.floating], max_points: int = 20000) -> tuple[N
     """Least-squares plane (unit normal up, offset) through ``pts``, on a regular subsample if large."""
     if pts.shape[0] > max_points:
         pts = pts[:: pts.shape[0] // max_points + 1]
-    c = pts.mean(axis=0, dtype=np.float64)
+    # Column by column: numpy's axis-0 mean of an N×3 array is a slow strided reduction.
+    c = np.array([pts[:, i].mean(dtype=np.float64) for i in range(3)])
     q = pts - c  # float64 whatever the points' type: the scatter sums thousands of squares
     _, vecs = np.linalg.eigh(q.T @ q)  # 3×3 scatter matrix: its smallest eigenvector is the normal
     n = vecs[:, 0]

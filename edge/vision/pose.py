@@ -7,7 +7,7 @@ rotation axis, right-handed.  Camera frame: OpenCV (X right, Y down, Z forward).
 from __future__ import annotations
 
 import math
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -65,14 +65,38 @@ def rigid_problem(m: NDArray[np.floating], tol: float = 1e-4) -> str | None:
 Real = TypeVar("Real", np.float32, np.float64)
 
 
+def _as_real(pts: NDArray[np.floating]) -> NDArray[Any]:
+    p = np.asarray(pts)
+    return p if p.dtype == np.float32 else p.astype(np.float64, copy=False)
+
+
 def transform_points(m: NDArray[np.floating], pts: NDArray[Real]) -> NDArray[Real]:
     """Apply a 4×4 transform to N×3 points, in their precision: float32 stays float32 (the pipeline's
     points), anything else is float64."""
-    p = np.asarray(pts)
-    if p.dtype != np.float32:
-        p = p.astype(np.float64, copy=False)
-    a = np.asarray(m, dtype=p.dtype)
-    out = np.empty((p.shape[0], 3), p.dtype)
+    p = _as_real(pts)
+    return transform_xyz(m, p[:, 0], p[:, 1], p[:, 2])
+
+
+def transform_xyz(
+    m: NDArray[np.floating], x: NDArray[Real], y: NDArray[Real], z: NDArray[Real]
+) -> NDArray[Real]:
+    """`transform_points` of the points whose coordinates are ``x``, ``y``, ``z`` (three arrays, each
+    best contiguous): the same arithmetic, without reading a strided N×3 array column by column."""
+    a = np.asarray(m, dtype=x.dtype)
+    out = np.empty((x.shape[0], 3), x.dtype)
     for i in range(3):  # column by column: no BLAS threads for a 3×3 product
-        out[:, i] = p[:, 0] * a[i, 0] + p[:, 1] * a[i, 1] + p[:, 2] * a[i, 2] + a[i, 3]
+        out[:, i] = x * a[i, 0] + y * a[i, 1] + z * a[i, 2] + a[i, 3]
     return out
+
+
+def rotate_about_x_in_place(m: NDArray[np.floating], pts: NDArray[Real]) -> None:
+    """`transform_points` for a transform that leaves X alone (a turn about an axis along X, such as
+    `rotation_about_axis`), in place: Y and Z as `transform_points` computes them, X kept."""
+    a = np.asarray(m, dtype=np.float64)
+    if not np.array_equal(a[0], (1.0, 0.0, 0.0, 0.0)) or a[1, 0] != 0.0 or a[2, 0] != 0.0:
+        raise ValueError("rotate_about_x_in_place: the transform moves X")
+    a = a.astype(pts.dtype)
+    y, z = pts[:, 1], pts[:, 2]
+    y_new = y * a[1, 1] + z * a[1, 2] + a[1, 3]
+    pts[:, 2] = y * a[2, 1] + z * a[2, 2] + a[2, 3]
+    pts[:, 1] = y_new

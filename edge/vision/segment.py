@@ -96,7 +96,7 @@ def point_spacing_m(xy: NDArray[np.floating], probe_cell_m: float = 0.02) -> flo
     # On a regular subsample of a dense cloud, each count scaled back by the sampling step.
     step = xy.shape[0] // 20_000 + 1
     xy = xy[::step]
-    ij = np.floor((xy - xy.min(axis=0)) / probe_cell_m).astype(np.int64)
+    ij = np.floor((xy - np.array([xy[:, 0].min(), xy[:, 1].min()])) / probe_cell_m).astype(np.int64)
     width = int(ij[:, 1].max()) + 1
     counts = np.bincount(ij[:, 0] * width + ij[:, 1])
     counts = counts[counts > 0]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -56,3 +57,22 @@ def test_rigid_problem_names_each_defect() -> None:
     assert "orthonormal" in str(rigid_problem(bad))
     bad = np.diag([1.0, 1.0, -1.0, 1.0])
     assert "reflection" in str(rigid_problem(bad))
+
+
+def test_the_fast_transforms_compute_what_transform_points_computes() -> None:
+    from edge.vision.pose import rotate_about_x_in_place, rotation_about_axis, transform_xyz
+
+    rng = np.random.default_rng(2)
+    for dtype in (np.float32, np.float64):
+        pts = rng.normal(size=(1000, 3)).astype(dtype)
+        m = rig_camera_to_world(-60.0, 0.6, 0.05)
+        x, y, z = (np.ascontiguousarray(pts[:, i]) for i in range(3))
+        assert np.array_equal(transform_xyz(m, x, y, z), transform_points(m, pts))
+        fix = rotation_about_axis(1.3, 0.05)
+        moved = pts.copy()
+        rotate_about_x_in_place(fix, moved)
+        assert moved.dtype == dtype and np.array_equal(moved, transform_points(fix, pts))
+    turn_about_z = np.eye(4)
+    turn_about_z[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+    with pytest.raises(ValueError, match="moves X"):
+        rotate_about_x_in_place(turn_about_z, pts.copy())
