@@ -26,6 +26,7 @@ from edge.vision.sides import (
     dimension_sigma_m,
     estimate_side,
 )
+from edge.vision.stats import median
 
 
 @dataclass(frozen=True)
@@ -173,7 +174,7 @@ def top_height(
     smooth = cv2.blur(hm, (7, 7)) / np.maximum(cv2.blur(f, (7, 7)), 1e-6)
     h0 = float(np.percentile(smooth[filled], HEIGHT_QUANTILE))
     upper = h > 0.5 * h0
-    sigma_p = float(np.median(sigma_pt[upper])) if upper.any() else float(np.median(sigma_pt))
+    sigma_p = float(median(sigma_pt[upper])) if upper.any() else float(median(sigma_pt))
     # The top's candidates: within a fifth of the height of it, or 4 σ where the noise is larger (a cut
     # into the noise would keep only its upper half and read the top high).
     cand = h > h0 - max((1.0 - TOP_FRACTION) * h0, 4.0 * sigma_p)
@@ -229,8 +230,8 @@ def belt_offset_m(
     if int(ring.sum()) < 20:
         return 0.0, 0.0
     hr = belt_h[ring]
-    offset = float(np.median(hr))
-    spread = float(1.4826 * np.median(np.abs(hr - offset)))
+    offset = float(median(hr))
+    spread = float(1.4826 * median(np.abs(hr - offset)))
     return offset, math.hypot(spread / math.sqrt(hr.size), 0.5 * offset)
 
 

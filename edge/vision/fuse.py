@@ -12,6 +12,7 @@ from edge.vision.frames import ViewPoints
 from edge.vision.plane import ransac_plane
 from edge.vision.pose import rotate_about_x_in_place, rotation_about_axis
 from edge.vision.rows import rows
+from edge.vision.stats import median
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ def level_view(
     view.camera_to_world = fix @ view.camera_to_world
     # After the roll, the belt's remaining height error is a lift along Z.
     on_belt_z = view.world[:, 2].compress(on_belt)
-    lift = float(np.clip(-np.median(on_belt_z), -band_m, band_m)) if on_belt_z.size else 0.0
+    lift = float(np.clip(-median(on_belt_z), -band_m, band_m)) if on_belt_z.size else 0.0
     view.world[:, 2] += lift
     view.camera_to_world[2, 3] += lift
     return ViewCorrection(view.angle_deg, roll, lift * 1000.0, int(on_belt.sum()))

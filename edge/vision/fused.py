@@ -21,6 +21,7 @@ from edge.vision.noise import DepthNoise
 from edge.vision.plane import BeltPlane, ransac_plane
 from edge.vision.rows import rows
 from edge.vision.segment import Grid, Segmentation, point_spacing_m
+from edge.vision.stats import median
 
 DIMENSION_MAX_POINTS = 60_000  # bag points the dimension stage works on (a regular subsample beyond)
 REFERENCE_PIXELS = 640 * 480  # the view `vision.min_bag_points` is stated for
@@ -37,7 +38,7 @@ def robust_sigma(values: np.ndarray, max_samples: int = 20_000) -> float:
     if values.size < 10:
         return 0.0
     v = values[:: values.size // max_samples + 1]
-    return float(1.4826 * np.median(np.abs(v - np.median(v))))
+    return float(1.4826 * median(np.abs(v - median(v))))
 
 
 BAND_CUT_ROWS = 0.15  # of the bag's image rows: fewer touching the left no-data band is a hole, not a cut

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from edge.vision.stats import median
+
 #: capture.json key under which an imported capture carries its camera's own figure (mm at 1 m).
 CAPTURE_KEY = "depth_noise_mm_at_1m"
 
@@ -34,7 +36,7 @@ class DepthNoise:
         a regular subsample of 5000: a range to a millimetre is plenty here)."""
         if z_m.size == 0:
             return 0.0
-        return float(self.sigma_m(float(np.median(z_m[:: z_m.size // 5000 + 1]))))
+        return float(self.sigma_m(float(median(z_m[:: z_m.size // 5000 + 1]))))
 
 
 def depth_noise(vision_noise_mm_at_1m: float, capture_extra: dict[str, Any] | None = None) -> DepthNoise:

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from edge.results import ReasonCode
 from edge.vision.rows import rows
+from edge.vision.stats import median
 
 SPANNING = 0.95  # an object spanning this much of the station along the belt is a guard or frame
 STATION_RADIUS_M = 0.05  # an object covering a cell this close to the station centre is "at the station"
@@ -100,7 +101,7 @@ def point_spacing_m(xy: NDArray[np.floating], probe_cell_m: float = 0.02) -> flo
     width = int(ij[:, 1].max()) + 1
     counts = np.bincount(ij[:, 0] * width + ij[:, 1])
     counts = counts[counts > 0]
-    return float(probe_cell_m / np.sqrt(max(float(np.median(counts)) * step, 1.0)))
+    return float(probe_cell_m / np.sqrt(max(float(median(counts)) * step, 1.0)))
 
 
 def segmentation_grid(grid: Grid, spacing_m: float) -> Grid:
@@ -182,7 +183,7 @@ def join_fragments(
 def _finite_median(values: NDArray[np.floating]) -> float | None:
     """The median of the finite values, or None when there are none (no NaN-slice warning)."""
     finite = values[np.isfinite(values)]
-    return float(np.median(finite)) if finite.size else None
+    return float(median(finite)) if finite.size else None
 
 
 def _object_labels(

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.results import Evidence
+from edge.vision.stats import median
 
 BagShapeKind = Literal["soft", "rigid"]
 
@@ -80,7 +81,7 @@ class FaceBand:
 
 
 def _robust_spread(x: NDArray[np.floating]) -> float:
-    return float(1.4826 * np.median(np.abs(x - np.median(x)))) if x.size > 1 else 0.0
+    return float(1.4826 * median(np.abs(x - median(x)))) if x.size > 1 else 0.0
 
 
 def top_rim_m(
@@ -113,7 +114,7 @@ def face_bands(
     Only bands clearly below the top count: within 2.5 σ of the top's height a noisy point of the top
     near its rim is as likely as a point of the face.  A band counts when it holds at least 4 points and
     a tenth of the fullest band's, so a few stray grazing points do not make a face."""
-    noise_h = float(np.median(sigma_h[:: sigma_h.size // STATS_SAMPLE + 1])) if sigma_h.size else 0.0
+    noise_h = float(median(sigma_h[:: sigma_h.size // STATS_SAMPLE + 1])) if sigma_h.size else 0.0
     face_top = min(TOP_REL, 1.0 - 2.5 * noise_h / top_m) if top_m > 0 else TOP_REL
     n_bands = int(np.sum(face_top + 1e-9 >= BAND_STARTS + BAND_REL))
     rel = h / top_m
@@ -141,11 +142,11 @@ def face_bands(
             continue
         # Statistics on a regular subsample of a dense band: its median is as good to far below its noise.
         xs, ss = x[:: x.size // STATS_SAMPLE + 1], s[:: s.size // STATS_SAMPLE + 1]
-        noise = float(np.median(ss))
+        noise = float(median(ss))
         spread = max(_robust_spread(xs), noise)
         # White noise averages over the band's points; the spatially correlated part does not.
         sigma = math.hypot(spread / math.sqrt(x.size), CORRELATED_NOISE_FRACTION * noise)
-        bands.append(FaceBand(lo, float(np.median(xs)), sigma, int(x.size), spans))
+        bands.append(FaceBand(lo, float(median(xs)), sigma, int(x.size), spans))
     return bands
 
 
@@ -260,8 +261,8 @@ def estimate_side(
     ``shape`` says what an unseen side is like: ``soft`` (a grain bag, bulging past its top's rim) or
     ``rigid`` (a box: vertical sides, so its top's rim is its footprint); ``incidence_deg`` is how
     squarely the best camera faced the side's bulge (`best_incidence_deg`)."""
-    noise = float(np.median(sigma_a)) if sigma_a.size else 0.0
-    rim = top_rim_m(a, h, top_m, float(np.median(sigma_h)) if sigma_h.size else 0.0)
+    noise = float(median(sigma_a)) if sigma_a.size else 0.0
+    rim = top_rim_m(a, h, top_m, float(median(sigma_h)) if sigma_h.size else 0.0)
     if rim is None:
         rim = float(np.percentile(a, 99.5)) if a.size else 0.0
     # A face hangs at or outside the top's rim; points further in at face heights are the far side's.
