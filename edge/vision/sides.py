@@ -261,8 +261,10 @@ def estimate_side(
     ``shape`` says what an unseen side is like: ``soft`` (a grain bag, bulging past its top's rim) or
     ``rigid`` (a box: vertical sides, so its top's rim is its footprint); ``incidence_deg`` is how
     squarely the best camera faced the side's bulge (`best_incidence_deg`)."""
-    noise = float(median(sigma_a)) if sigma_a.size else 0.0
-    rim = top_rim_m(a, h, top_m, float(median(sigma_h)) if sigma_h.size else 0.0)
+    # The strip's typical noise, on a regular subsample as the bands' (it varies smoothly with range).
+    noise = float(median(sigma_a[:: sigma_a.size // STATS_SAMPLE + 1])) if sigma_a.size else 0.0
+    noise_h = float(median(sigma_h[:: sigma_h.size // STATS_SAMPLE + 1])) if sigma_h.size else 0.0
+    rim = top_rim_m(a, h, top_m, noise_h)
     if rim is None:
         rim = float(np.percentile(a, 99.5)) if a.size else 0.0
     # A face hangs at or outside the top's rim; points further in at face heights are the far side's.
