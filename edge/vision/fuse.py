@@ -70,7 +70,7 @@ class FusedCloud:
     view_index: NDArray[np.int16]
     u: NDArray[np.int32]
     v: NDArray[np.int32]
-    range_m: NDArray[np.float64]  # camera Z of each point: what its depth noise follows
+    range_m: NDArray[np.float32]  # camera Z of each point: what its depth noise follows
 
 
 def fuse(views: list[ViewPoints]) -> FusedCloud:
