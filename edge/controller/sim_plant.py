@@ -23,7 +23,7 @@ import numpy as np
 from edge.clock import Clock, hold_time
 from edge.config import StationConfig
 from edge.fieldbus.registers import BY_NAME
-from edge.fieldbus.sim import SimulatedPlc
+from edge.fieldbus.sim import SimulatedPlc, whole_request
 from edge.log import get_logger
 from edge.packml import Command, State, UnitMode
 from edge.safety.signals import SignalTable, SignalValue
@@ -151,7 +151,9 @@ class LinePlc(SimulatedPlc):
                 with hold_time(self.clock):
                     try:
                         await self.poll_once()
-                        rr = await self._client.read_holding_registers(0, count=4)
+                        # Whole, as every request of the scan: cancelled on the wire at the end of a run,
+                        # its reply would arrive unasked and pymodbus log it as an error.
+                        rr = await whole_request(self._client.read_holding_registers(0, count=4))
                         if not rr.isError():
                             self.state = State(rr.registers[BY_NAME["packml_state"].address])
                             self.unit_mode = UnitMode(rr.registers[BY_NAME["unit_mode"].address])

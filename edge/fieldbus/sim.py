@@ -228,7 +228,7 @@ class SimulatedPlc:
             self._client = None
 
     async def _write(self, name: str, value: int) -> None:
-        rr = await _whole(self._client.write_register(BY_NAME[name].address, value))
+        rr = await whole_request(self._client.write_register(BY_NAME[name].address, value))
         if rr.isError():
             raise FieldbusError(f"simulated PLC: writing {name} refused with exception {rr.exception_code}")
 
@@ -246,7 +246,7 @@ class SimulatedPlc:
         if tracking_id:
             words = words_from_32(check_tracking_id(tracking_id, "simulated PLC"), "uint32", self.word_order)
             # Not one FC16 over 100..105: that would rewrite the conveyor word and so refresh it.
-            rr = await _whole(self._client.write_registers(BY_NAME["plc_tracking_id"].address, words))
+            rr = await whole_request(self._client.write_registers(BY_NAME["plc_tracking_id"].address, words))
             if rr.isError():
                 raise FieldbusError(f"simulated PLC: writing plc_tracking_id refused ({rr.exception_code})")
         await self._write("command", TRIGGER_COMMAND)
@@ -258,7 +258,9 @@ class SimulatedPlc:
 
     async def _poll(self) -> None:
         t0 = time.perf_counter()
-        rr = await _whole(self._client.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT))
+        rr = await whole_request(
+            self._client.read_holding_registers(RESULT_BLOCK_START, count=RESULT_BLOCK_COUNT)
+        )
         if self.read_ms is not None:
             self.read_ms.append((time.time(), (time.perf_counter() - t0) * 1000.0))
         if rr.isError():
@@ -299,7 +301,7 @@ class SimulatedPlc:
             return
         # One FC16 for heartbeat and conveyor state, as the register map asks of a real PLC.
         words = [self.heartbeat, int(self.conveyor_running())]
-        rr = await _whole(self._client.write_registers(BY_NAME["plc_heartbeat"].address, words))
+        rr = await whole_request(self._client.write_registers(BY_NAME["plc_heartbeat"].address, words))
         if rr.isError():
             raise FieldbusError(
                 f"simulated PLC: writing plc_heartbeat/plc_conveyor_running refused with "
@@ -312,7 +314,7 @@ class SimulatedPlc:
                 await self._sleep(self.poll_interval_s)
 
 
-async def _whole(request: Awaitable[T]) -> T:
+async def whole_request(request: Awaitable[T]) -> T:
     """Await a Modbus request to its reply even when the caller is cancelled (the line's task, at the
     end of a run): a request cancelled on the wire leaves its reply to arrive unasked, which pymodbus
     logs as an error ("received pdu without a corresponding request").  The client's own timeout

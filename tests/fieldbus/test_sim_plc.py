@@ -123,3 +123,39 @@ async def test_a_command_cancelled_on_the_wire_still_waits_for_its_reply(
     assert not unasked, unasked[0].getMessage()
     # Some were cancelled before they were sent; those sent were answered, and the last one went through.
     assert 1 < sum(e == CommandReceived(Command.RESET, "modbus") for e in events) <= 21
+
+
+async def test_a_whole_request_gets_its_reply_before_the_cancellation_is_raised() -> None:
+    # A Modbus request cancelled on the wire leaves its reply to arrive unasked (pymodbus logs it as
+    # an error); whole_request lets it finish first.
+    from edge.fieldbus.sim import whole_request
+
+    replied = asyncio.Event()
+
+    async def request() -> str:
+        await asyncio.sleep(0.2)
+        replied.set()
+        return "reply"
+
+    task = asyncio.create_task(whole_request(request()))
+    await asyncio.sleep(0.05)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert replied.is_set()
+
+
+def test_every_request_of_the_simulated_plcs_is_a_whole_one() -> None:
+    # The line's state read once went out bare: cancelled at the end of a run, its reply came unasked
+    # and a normal run logged pymodbus's error (tests/controller/test_console.py).
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2] / "edge"
+    for path in (root / "fieldbus" / "sim.py", root / "controller" / "sim_plant.py",
+                 root / "controller" / "external_line.py"):  # fmt: skip
+        lines = path.read_text().splitlines()
+        for n, line in enumerate(lines, 1):
+            if re.search(r"\._client\.(read|write)_\w+\(", line):
+                here = lines[n - 2] + line  # the call may be wrapped onto the line after whole_request(
+                assert "whole_request(" in here, f"{path.name}:{n}: {line.strip()}"
