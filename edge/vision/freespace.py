@@ -13,10 +13,13 @@ from edge.vision.plane import BeltPlane
 from edge.vision.rows import rows
 
 
-def viewing_rays(cloud: FusedCloud, views: list[ViewPoints], sel: np.ndarray) -> np.ndarray:
-    """Unit rays from each selected point's camera to the point (world frame)."""
+def viewing_rays(
+    cloud: FusedCloud, views: list[ViewPoints], sel: np.ndarray, points: np.ndarray | None = None
+) -> np.ndarray:
+    """Unit rays from each selected point's camera to the point (world frame); ``points`` are the
+    selected points when the caller has already gathered them (``rows(cloud.points, sel)``)."""
     origins = np.take(np.stack([v.camera_to_world[:3, 3] for v in views]), cloud.view_index[sel], axis=0)
-    d = rows(cloud.points, sel) - origins
+    d = (rows(cloud.points, sel) if points is None else points) - origins
     out: np.ndarray = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
     return out
 

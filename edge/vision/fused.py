@@ -181,7 +181,7 @@ def bag_dimensions(
         vc.shoulder_model,
         free,
         sigma_pt=noise.sigma_m(cloud.range_m[idx]),
-        rays=viewing_rays(cloud, views, idx),
+        rays=viewing_rays(cloud, views, idx, bag_xyz),
         spacing_m=spacing,
         shape=vc.bag_shape,
     )

@@ -6,16 +6,19 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+RENDER_NEAR_M = 0.2  # red: the nearest depth the colours tell apart
+RENDER_FAR_M = 1.6  # blue: the farthest
+
 
 def colorize_depth(
-    depth_m: NDArray[np.floating], near_m: float = 0.2, far_m: float = 1.6
+    depth_m: NDArray[np.floating], near_m: float = RENDER_NEAR_M, far_m: float = RENDER_FAR_M
 ) -> NDArray[np.uint8]:
     """Map depth to a JET-like RGB image (near = red, far = blue); no data is black.  Returns H×W×3 RGB."""
     return np.ascontiguousarray(colorize_depth_bgr(depth_m, near_m, far_m)[:, :, ::-1])
 
 
 def colorize_depth_bgr(
-    depth_m: NDArray[np.floating], near_m: float = 0.2, far_m: float = 1.6
+    depth_m: NDArray[np.floating], near_m: float = RENDER_NEAR_M, far_m: float = RENDER_FAR_M
 ) -> NDArray[np.uint8]:
     """`colorize_depth` in OpenCV's BGR order, without the copy that reverses it (the detector
     reverses the channels on its small input instead: the same pixels, a twelfth of the work)."""

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from edge.vision.render import colorize_depth_bgr
+from edge.vision.render import RENDER_FAR_M, RENDER_NEAR_M, colorize_depth_bgr
 
 CLASSES: tuple[str, ...] = ("bag", "bag_partial")
 INPUT_SIZE_PX = 352
@@ -40,9 +40,6 @@ RESIZES: tuple[Resize, ...] = ("area", "nearest")
 # averaging filled them in), so models stay on "area" (docs/detector.md, "The input's resize").
 INPUT_RESIZE: Resize = "area"
 _INTERPOLATION = {"area": cv2.INTER_AREA, "nearest": cv2.INTER_NEAREST}
-# The render's near and far limits (`edge.vision.render`): red at 0.2 m, blue at 1.6 m.
-RENDER_NEAR_M = 0.2
-RENDER_FAR_M = 1.6
 
 
 @dataclass(frozen=True)
