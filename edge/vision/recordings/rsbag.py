@@ -3,7 +3,9 @@
 pyrealsense2 2.59 records a rosbag2 ``.db3``; older RealSense Viewers wrote a ROS1 ``.bag``, which the
 SDK still plays.  Either is opened by `edge.vision.camera.realsense` in playback mode, so the view is
 what the rig would have measured: the same per-pixel median of ``ReadOptions.frames`` frames, the
-recording's own intrinsics and depth units.
+recording's own intrinsics and depth units.  The SDK plays it in a child process: its known crashes
+and hangs on stopping a playback (see `edge.vision.recordings.isolated`) are then an error naming the
+file, not the end of the importer.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any
 from edge.vision.camera.base import CameraError, DepthImage
 from edge.vision.camera.realsense import RecordingEnded, import_pyrealsense2, open_realsense
 from edge.vision.recordings.base import ReadOptions, RecordedView, RecordingError
+from edge.vision.recordings.isolated import run_isolated
 
 KINDS = {".db3": "rosbag2 .db3", ".bag": "ROS1 .bag"}
 # Read as fast as the SDK decodes; these only bound a recording the SDK stops delivering.
@@ -27,6 +30,10 @@ GRAB_TIMEOUT_S = 120.0
 # one is played again.
 COUNT_PLAYS = 3
 MAX_PLAYS = 8
+# The SDK plays the recording in a child process (`isolated`): a crash there is an error, not ours.
+# A read takes seconds; this bounds one whose SDK hangs (a stop that never returns).
+READ_TIMEOUT_S = 300.0
+SDK = "RealSense SDK"
 
 
 def read_realsense_view(path: Path, options: ReadOptions) -> RecordedView:
@@ -39,14 +46,24 @@ def read_realsense_view(path: Path, options: ReadOptions) -> RecordedView:
         raise RecordingError(f"{path}: frames must be at least 1, got {options.frames}")
     if path.stat().st_size == 0:
         raise RecordingError(f"{path}: the file is empty (0 bytes)")
+    _sdk(path)  # a missing SDK is said here, before a child is started for nothing
+    return run_isolated(read_in_this_process, (path, options.frames), path, SDK, READ_TIMEOUT_S)
+
+
+def _sdk(path: Path) -> Any:
     try:
-        rs = import_pyrealsense2()
+        return import_pyrealsense2()
     except CameraError:
         raise RecordingError(
             f"{path}: reading a RealSense recording needs pyrealsense2: pip install 'edge-bagdim[realsense]'"
         ) from None
+
+
+def read_in_this_process(path: Path, frames: int) -> RecordedView:
+    """`read_realsense_view`'s work, in the calling process (it runs in the reader's child)."""
+    rs = _sdk(path)
     try:
-        return asyncio.run(_read(path, options.frames, rs))
+        return asyncio.run(_read(path, frames, rs))
     except RecordingError:
         raise
     except CameraError as exc:  # the driver's messages already begin with the file's name
