@@ -26,7 +26,7 @@ from edge.vision.sides import (
     dimension_sigma_m,
     estimate_side,
 )
-from edge.vision.stats import median
+from edge.vision.stats import median, percentile, percentiles
 
 
 @dataclass(frozen=True)
@@ -105,7 +105,7 @@ def free_space_bound_m(
                 bounds.append(uq[ok])
     if not bounds:
         return None
-    return float(np.percentile(np.concatenate(bounds), 1.0))
+    return float(percentile(np.concatenate(bounds), 1.0))
 
 
 def height_map_volume_l(hmap: NDArray[np.float64], cell_m: float) -> float:
@@ -164,15 +164,16 @@ def top_height(
     twice the noise.  A surface fitted to every point of the top averages that away.  A soft bag's top
     is a quadratic (a dome or a sag; its height is the 90th percentile of the fit over the top's
     points); a rigid box's is a plane parallel to the belt, and any tilt the camera shows in it is the
-    camera's distortion, so its height is the plane's middle.  ``hmap`` is the bag's height map (a
-    first estimate to start from).  The uncertainty is the fit's standard error."""
+    camera's distortion, so its height is the plane's middle.  ``xy`` holds the points' x, y in its
+    first two columns (any further columns are not read); ``hmap`` is the bag's height map (a first
+    estimate to start from).  The uncertainty is the fit's standard error."""
     quadratic = shape == "soft"
     quantile = TOP_FIT_QUANTILE if quadratic else 50.0
     filled = np.isfinite(hmap)
     hm = np.nan_to_num(hmap, nan=0.0).astype(np.float32)
     f = filled.astype(np.float32)
     smooth = cv2.blur(hm, (7, 7)) / np.maximum(cv2.blur(f, (7, 7)), 1e-6)
-    h0 = float(np.percentile(smooth[filled], HEIGHT_QUANTILE))
+    h0 = float(percentile(smooth[filled], HEIGHT_QUANTILE))
     upper = h > 0.5 * h0
     sigma_p = float(median(sigma_pt[upper])) if upper.any() else float(median(sigma_pt))
     # The top's candidates: within a fifth of the height of it, or 4 σ where the noise is larger (a cut
@@ -181,12 +182,12 @@ def top_height(
     if int(cand.sum()) < 12:
         return TopHeight(h0, math.hypot(sigma_p, HEIGHT_FLOOR_M), 0)
     step = int(cand.sum()) // TOP_FIT_MAX_POINTS + 1
-    cxy, ch = rows(xy, cand)[::step], h[cand][::step]
+    cxy, ch = rows(xy, cand)[::step, :2], h[cand][::step]
     c = np.array([cxy[:, 0].mean(), cxy[:, 1].mean()])
     terms = _surface_terms(cxy[:, 0] - c[0], cxy[:, 1] - c[1], quadratic)
     # Start from points near the top's level (its upper quartile: unbiased by noise, which the first
     # estimate h0, a quantile of few-point windows, is not), cut wide enough not to truncate the noise.
-    fit_h = float(np.percentile(ch, 75.0))
+    fit_h = float(percentile(ch, 75.0))
     sel = ch > fit_h - max(3.5 * sigma_p, 0.003)
     rms = sigma_p
     for _ in range(3):
@@ -195,7 +196,7 @@ def top_height(
         coef, *_ = np.linalg.lstsq(terms[sel], ch[sel], rcond=None)
         full = terms @ coef
         rms = float(np.sqrt(np.mean((ch[sel] - full[sel]) ** 2)))
-        fit_h = float(np.percentile(full[sel], quantile))
+        fit_h = float(percentile(full[sel], quantile))
         # Points of the top: within 3 noise of the fitted surface, and where that surface is near its top.
         sel = (np.abs(ch - full) < max(3.0 * max(rms, sigma_p), 0.002)) & (
             full > fit_h - max(0.004, 0.05 * fit_h)
@@ -268,7 +269,7 @@ def _footprint(bag_xyz: NDArray[np.floating], grid: Grid, hmap: NDArray[np.float
     rel = bag_xyz[:, :2] - centre
     pu, pv = rel @ ax, rel @ ay
     return _Footprint(
-        centre, theta, ax, ay, pu, pv, np.percentile(pu, [1.0, 99.0]), np.percentile(pv, [1.0, 99.0])
+        centre, theta, ax, ay, pu, pv, percentiles(pu, [1.0, 99.0]), percentiles(pv, [1.0, 99.0])
     )
 
 
@@ -345,13 +346,11 @@ def _side_estimate(st: _Strip, ctx: _SideContext) -> SideEstimate:
     c_side = ctx.centre + st.d_across * float(np.mean(st.q))
     bound = None
     if ctx.free:
-        rim = (
-            float(np.percentile(a[hh >= 0.9 * top_m], 99.0)) if np.any(hh >= 0.9 * top_m) else float(a.max())
-        )
+        rim = float(percentile(a[hh >= 0.9 * top_m], 99.0)) if np.any(hh >= 0.9 * top_m) else float(a.max())
         bound = free_space_bound_m(
             ctx.free, c_side, st.d_axis, st.d_across, rim, 0.12 * float(st.q[1] - st.q[0]), BULGE_REL * top_m
         )
-    at = c_side + st.d_axis * float(np.percentile(a, 99.0))
+    at = c_side + st.d_axis * float(percentile(a, 99.0))
     incidence = (
         best_incidence_deg(
             ctx.cameras, np.array([at[0], at[1], BULGE_REL * top_m]), np.array([*st.d_axis, 0.0])
@@ -448,7 +447,7 @@ def measure_dimensions(
     grid = grid.window(bag_xyz[:, :2], HEIGHT_MAP_MARGIN_CELLS)  # the bag's cells, not the station's
     hmap, _ = height_map(bag_xyz[:, :2], bag_h, grid)
     fp = _footprint(bag_xyz, grid, hmap)
-    top = top_height(bag_xyz[:, :2], bag_h, sigma_h_all, hmap, shape)
+    top = top_height(bag_xyz, bag_h, sigma_h_all, hmap, shape)  # whole rows: `rows` selects them fast
     free = _near_free_space(free, fp) if free else []
     noise = _PointNoise(
         along_u=sigma_pt * np.abs(rays[:, 0] * fp.ax[0] + rays[:, 1] * fp.ax[1]),

@@ -104,6 +104,7 @@ def ransac_plane(
     best = int(np.argmax(counts))
     # Polish on a regular subsample of all candidates: plenty for three parameters, and fast.
     polish = pts if pts.shape[0] <= 4 * max_sample else pts[:: pts.shape[0] // (4 * max_sample) + 1]
+    polish = np.ascontiguousarray(polish)  # selected from twice below: `rows` is fast on contiguous rows
     inl = rows(polish, np.abs(_dot(polish, n[best]) + d[best]) < tolerance_m)
     normal, off = fit_plane_lsq(inl)
     inl = rows(polish, np.abs(_dot(polish, normal) + off) < tolerance_m * 0.75)

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.results import Evidence
-from edge.vision.stats import median
+from edge.vision.stats import median, percentile, percentiles
 
 BagShapeKind = Literal["soft", "rigid"]
 
@@ -96,7 +96,7 @@ def top_rim_m(
     top = a[h >= top_m - max((1.0 - TOP_REL) * top_m, 2.0 * noise_m)]
     if top.size < 10:
         return None
-    p50, p99 = np.percentile(top, [50.0, 99.0])
+    p50, p99 = percentiles(top, [50.0, 99.0])
     return float(p99 + (p99 - p50) * (0.01 / 0.49))
 
 
@@ -119,7 +119,7 @@ def face_bands(
     n_bands = int(np.sum(face_top + 1e-9 >= BAND_STARTS + BAND_REL))
     rel = h / top_m
     sel = (a > inner_m) & (rel >= BAND_STARTS[0]) & (rel < BAND_STARTS[0] + n_bands * BAND_REL)
-    band = np.floor((rel[sel] - BAND_STARTS[0]) / BAND_REL).astype(np.int64)
+    band = np.floor((rel[sel] - BAND_STARTS[0]) / BAND_REL).astype(np.int16)  # < n_bands: radix-sorted
     # Grouped by band, each band's points in their own order (a stable sort): one slice per band.
     order = np.flatnonzero(sel)[np.argsort(band, kind="stable")]
     a_s, s_s = a[order], sigma_a[order]
@@ -194,7 +194,7 @@ def shoulder_extension_m(
         m = bins == b
         if int(m.sum()) >= 4:
             us.append(start + (b + 0.5) * step)
-            zs.append(float(np.percentile(hv[m], 90)))
+            zs.append(float(percentile(hv[m], 90.0)))
     if len(us) < 6:
         return 0.0
     u, z = np.asarray(us), np.asarray(zs)
@@ -266,7 +266,7 @@ def estimate_side(
     noise_h = float(median(sigma_h[:: sigma_h.size // STATS_SAMPLE + 1])) if sigma_h.size else 0.0
     rim = top_rim_m(a, h, top_m, noise_h)
     if rim is None:
-        rim = float(np.percentile(a, 99.5)) if a.size else 0.0
+        rim = float(percentile(a, 99.5)) if a.size else 0.0
     # A face hangs at or outside the top's rim; points further in at face heights are the far side's.
     inner = rim - max(0.005, 3.0 * noise, spacing_m)
     bands = face_bands(a, h, sigma_a, sigma_h, top_m, inner, across)

@@ -1,11 +1,12 @@
-"""`stats.median` is `np.median`, value for value and type for type, on the pipeline's 1-D arrays."""
+"""`stats.median` and `stats.percentile(s)` are numpy's, value for value and type for type, on the
+pipeline's 1-D arrays."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from edge.vision.stats import median
+from edge.vision.stats import median, percentile, percentiles
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int64])
@@ -28,3 +29,52 @@ def test_median_leaves_its_input_alone_and_refuses_an_empty_array() -> None:
     assert median(x) == 2.0 and x.tolist() == [3.0, 1.0, 2.0]
     with pytest.raises(ValueError, match="empty"):
         median(np.zeros(0))
+
+
+QUANTILES = (0.0, 0.5, 1.0, 25.0, 50.0, 75.0, 90.0, 98.0, 99.0, 99.5, 100.0)
+
+
+def _samples(dtype: type, rng: np.random.Generator) -> list[np.ndarray]:
+    out = []
+    for n in (1, 2, 3, 7, 100, 101, 305, 2000, 41_029):
+        x = (rng.normal(size=n) * rng.uniform(0.001, 300)).astype(dtype)
+        if n > 3:
+            x[: n // 3] = x[n // 3]  # ties
+            rng.shuffle(x)
+        out.append(x)
+    return out
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int64])
+def test_percentile_is_numpy_s_bit_for_bit_at_every_quantile(dtype: type) -> None:
+    rng = np.random.default_rng(2)
+    for x in _samples(dtype, rng):
+        for q in (*QUANTILES, *rng.uniform(0.0, 100.0, 5)):
+            got, want = percentile(x, float(q)), np.percentile(x, float(q))
+            assert type(got) is type(want) and np.asarray(got).tobytes() == np.asarray(want).tobytes(), (
+                x.size,
+                q,
+                got,
+                want,
+            )
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int64])
+def test_percentiles_are_numpy_s_bit_for_bit_for_lists_of_quantiles(dtype: type) -> None:
+    rng = np.random.default_rng(3)
+    for x in _samples(dtype, rng):
+        for qs in ([1.0, 99.0], [50.0, 99.0], [0.0, 100.0], [99.0, 1.0], [10.0, 10.0, 90.0]):
+            got, want = percentiles(x, qs), np.percentile(x, qs)
+            assert got.dtype == want.dtype and got.tobytes() == want.tobytes(), (x.size, qs, got, want)
+
+
+def test_percentiles_leave_their_input_alone_and_an_empty_array_is_numpy_s_case() -> None:
+    x = np.array([3.0, 1.0, 2.0, 5.0], np.float32)
+    assert percentile(x, 50.0) == 2.5 and percentiles(x, [0.0, 100.0]).tolist() == [1.0, 5.0]
+    assert x.tolist() == [3.0, 1.0, 2.0, 5.0]
+    with pytest.raises(IndexError):
+        np.percentile(np.zeros(0), 50.0)  # numpy's own answer, which these give as well
+    with pytest.raises(IndexError):
+        percentile(np.zeros(0), 50.0)
+    with pytest.raises(IndexError):
+        percentiles(np.zeros(0), [1.0, 99.0])
