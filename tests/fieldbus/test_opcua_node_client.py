@@ -1,10 +1,8 @@
 """A node-opcua client (another stack than the server's) subscribes, receives an alarm, acknowledges
-it and reads history.  Needs ``node`` and node-opcua-client, installed outside the repository::
-
-    mkdir -p /tmp/edge-node-opcua && cd /tmp/edge-node-opcua && npm install node-opcua-client@2
-
-(or set EDGE_NODE_OPCUA to the folder holding its ``node_modules``); skipped otherwise.  The same
-path with asyncua as the client always runs (tests/fieldbus/test_opcua_alarms.py, test_opcua_history.py).
+it and reads history.  Needs Node.js and npm: node-opcua-client is installed from the npm registry
+into a temporary folder for the run (or set EDGE_NODE_OPCUA to a folder whose ``node_modules`` holds
+it already); skipped where neither is at hand.  The same path with asyncua as the client always runs
+(tests/fieldbus/test_opcua_alarms.py, test_opcua_history.py).
 """
 
 from __future__ import annotations
@@ -13,6 +11,7 @@ import asyncio
 import json
 import os
 import shutil
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -24,10 +23,10 @@ from edge.fieldbus.opcua_model import MODEL_URI
 from edge.results import BagResult, ReasonCode, ResultStatus
 from tests.fieldbus.opcua_helpers import running_server
 
-pytestmark = [pytest.mark.anyio, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.anyio, pytest.mark.timeout(240)]
 
 SCRIPT = Path(__file__).with_name("node_opcua") / "alarm_client.js"
-MODULES = Path(os.environ.get("EDGE_NODE_OPCUA", "/tmp/edge-node-opcua")) / "node_modules"
+CLIENT = "node-opcua-client@2.182.2"  # pinned: the run does not change with the registry
 
 
 @pytest.fixture
@@ -35,12 +34,29 @@ def anyio_backend() -> str:
     return "asyncio"
 
 
-def _why_skip() -> str | None:
+@pytest.fixture(scope="module")
+def node_modules(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The ``node_modules`` folder holding node-opcua-client: EDGE_NODE_OPCUA's, or one npm installs."""
     if shutil.which("node") is None:
-        return "node is not installed (the asyncua client tests cover the same path)"
-    if not (MODULES / "node-opcua-client").is_dir():
-        return f"node-opcua-client is not installed in {MODULES} (npm install node-opcua-client@2 there)"
-    return None
+        pytest.skip("node is not installed (the asyncua client tests cover the same path)")
+    given = os.environ.get("EDGE_NODE_OPCUA")
+    if given:
+        modules = Path(given) / "node_modules"
+        if not (modules / "node-opcua-client").is_dir():
+            pytest.fail(f"EDGE_NODE_OPCUA={given}: no node_modules/node-opcua-client there")
+        return modules
+    npm = shutil.which("npm")
+    if npm is None:
+        pytest.skip("npm is not installed, so node-opcua-client cannot be (set EDGE_NODE_OPCUA)")
+    where = tmp_path_factory.mktemp("node-opcua")
+    try:
+        subprocess.run(
+            [npm, "install", "--no-audit", "--no-fund", "--silent", "--prefix", str(where), CLIENT],
+            check=True, capture_output=True, timeout=180,
+        )  # fmt: skip
+    except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as exc:
+        pytest.skip(f"npm could not install {CLIENT}: {exc}")
+    return where / "node_modules"
 
 
 async def _line(proc: asyncio.subprocess.Process) -> dict[str, Any]:
@@ -55,10 +71,7 @@ async def _line(proc: asyncio.subprocess.Process) -> dict[str, Any]:
     return msg
 
 
-async def test_node_opcua_subscribes_acknowledges_and_reads_history(tmp_path: Path) -> None:
-    why = _why_skip()
-    if why:
-        pytest.skip(why)
+async def test_node_opcua_subscribes_acknowledges_and_reads_history(tmp_path: Path, node_modules: Path) -> None:
     journal = tmp_path / "journal.sqlite3"
     db = JournalDb(journal)
     ok = BagResult(ResultStatus.OK, length_mm=600.0, width_mm=400.0, height_mm=150.0)
@@ -71,7 +84,7 @@ async def test_node_opcua_subscribes_acknowledges_and_reads_history(tmp_path: Pa
         proc = await asyncio.create_subprocess_exec(
             "node", str(SCRIPT), server.endpoint_url, MODEL_URI,
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-            env={**os.environ, "NODE_PATH": str(MODULES)},
+            env={**os.environ, "NODE_PATH": str(node_modules)},
         )  # fmt: skip
         try:
             assert await _line(proc) == {"ready": True}
