@@ -71,7 +71,9 @@ async def _line(proc: asyncio.subprocess.Process) -> dict[str, Any]:
     return msg
 
 
-async def test_node_opcua_subscribes_acknowledges_and_reads_history(tmp_path: Path, node_modules: Path) -> None:
+async def test_node_opcua_subscribes_acknowledges_and_reads_history(
+    tmp_path: Path, node_modules: Path
+) -> None:
     journal = tmp_path / "journal.sqlite3"
     db = JournalDb(journal)
     ok = BagResult(ResultStatus.OK, length_mm=600.0, width_mm=400.0, height_mm=150.0)
