@@ -84,16 +84,19 @@ def free_space_bound_m(
         if fs.belt_xy_m.size == 0:
             continue
         # Each belt point's place along the axis; across it only for the points just beyond the edge.
-        u_all = fs.belt_xy_m @ axis - float(centre @ axis)
+        bx, by = fs.belt_xy_m[:, 0], fs.belt_xy_m[:, 1]
+        u_all = bx * axis[0] + by * axis[1] - float(centre @ axis)  # no float64 copy, as `@` makes
         beyond = (u_all > edge_m) & (u_all < edge_m + 0.15)
         n_beyond = int(np.count_nonzero(beyond))
         if n_beyond < 10:
             continue
         xy = rows(fs.belt_xy_m, beyond)
-        u, v = u_all[beyond], xy @ across - float(centre @ across)
+        u, v = u_all[beyond], xy[:, 0] * across[0] + xy[:, 1] * across[1] - float(centre @ across)
+        # Each point's ray from the depth imager, column by column: its share along the axis.
         origin = fs.imagers_m[0]
-        ray = np.concatenate([xy - origin[:2], np.full((n_beyond, 1), -origin[2])], axis=1)
-        along = np.abs(ray[:, :2] @ axis) / np.maximum(np.linalg.norm(ray, axis=1), 1e-9)
+        dx, dy = xy[:, 0] - origin[0], xy[:, 1] - origin[1]
+        length = np.sqrt(dx * dx + dy * dy + origin[2] * origin[2])
+        along = np.abs(dx * axis[0] + dy * axis[1]) / np.maximum(length, 1e-9)
         noise_out = 2.0 * fs.belt_sigma_m * along
         for cam in fs.imagers_m:
             f = bulge_m / float(cam[2])
@@ -148,6 +151,21 @@ def _surface_terms(x: NDArray[np.float64], y: NDArray[np.float64], quadratic: bo
 
 
 TOP_FIT_MAX_POINTS = 8_000  # a regular subsample beyond this: plenty for six coefficients
+NORMAL_EQUATIONS_MAX_COND = 1e10  # beyond this the normal equations lose digits: lstsq's SVD instead
+
+
+def _least_squares(a: NDArray[np.floating], b: NDArray[np.floating]) -> NDArray[np.floating]:
+    """``np.linalg.lstsq(a, b)``'s solution for a tall ``a`` of a few well-scaled columns (the top's
+    surface terms, in centred metres), through the normal equations in float64: a fifth of the SVD's
+    time, and the same fit to ~1e-15 m on the top (cond(aᵀa) ~ 1e4).  Returned in the inputs' type,
+    as lstsq returns it; an ill-conditioned ``a`` goes to lstsq itself."""
+    a64 = a.astype(np.float64, copy=False)
+    ata = a64.T @ a64
+    if np.linalg.cond(ata) < NORMAL_EQUATIONS_MAX_COND:
+        coef = np.linalg.solve(ata, a64.T @ b.astype(np.float64, copy=False))
+    else:
+        coef = np.linalg.lstsq(a, b, rcond=None)[0]
+    return coef.astype(np.result_type(a, b), copy=False)
 
 
 def top_height(
@@ -193,7 +211,7 @@ def top_height(
     for _ in range(3):
         if int(sel.sum()) < 12:
             return TopHeight(h0, math.hypot(sigma_p, HEIGHT_FLOOR_M), 0)
-        coef, *_ = np.linalg.lstsq(terms[sel], ch[sel], rcond=None)
+        coef = _least_squares(rows(terms, sel), ch[sel])
         full = terms @ coef
         rms = float(np.sqrt(np.mean((ch[sel] - full[sel]) ** 2)))
         fit_h = float(percentile(full[sel], quantile))
@@ -266,8 +284,8 @@ def _footprint(bag_xyz: NDArray[np.floating], grid: Grid, hmap: NDArray[np.float
     centre, theta = _axis_frame(grid.centres(rr, cc))
     ax = np.array([math.cos(theta), math.sin(theta)])
     ay = np.array([-math.sin(theta), math.cos(theta)])
-    rel = bag_xyz[:, :2] - centre
-    pu, pv = rel @ ax, rel @ ay
+    x, y = bag_xyz[:, 0] - centre[0], bag_xyz[:, 1] - centre[1]  # columns: no N×2 float64 copy
+    pu, pv = x * ax[0] + y * ax[1], x * ay[0] + y * ay[1]
     return _Footprint(
         centre, theta, ax, ay, pu, pv, percentiles(pu, [1.0, 99.0]), percentiles(pv, [1.0, 99.0])
     )

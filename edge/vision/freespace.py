@@ -20,7 +20,10 @@ def viewing_rays(
     selected points when the caller has already gathered them (``rows(cloud.points, sel)``)."""
     origins = np.take(np.stack([v.camera_to_world[:3, 3] for v in views]), cloud.view_index[sel], axis=0)
     d = (rows(cloud.points, sel) if points is None else points) - origins
-    out: np.ndarray = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    # The norm column by column: np.linalg.norm's sum of the three squares, in its order, ~4× faster.
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    length = np.sqrt(dx * dx + dy * dy + dz * dz)
+    out: np.ndarray = d / np.maximum(length, 1e-9)[:, None]
     return out
 
 

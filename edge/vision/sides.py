@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -80,8 +80,11 @@ class FaceBand:
     spans: bool = True  # its points cover the strip, not only one end of it
 
 
-def _robust_spread(x: NDArray[np.floating]) -> float:
-    return float(1.4826 * median(np.abs(x - median(x)))) if x.size > 1 else 0.0
+def _robust_spread(x: NDArray[np.floating], mid: Any = None) -> float:
+    """1.4826 × the median absolute deviation of ``x`` (about ``mid``, its median, when given)."""
+    if x.size <= 1:
+        return 0.0
+    return float(1.4826 * median(np.abs(x - (median(x) if mid is None else mid))))
 
 
 def top_rim_m(
@@ -130,8 +133,9 @@ def face_bands(
         part = slice(int(edges[k]), int(edges[k + 1]))
         spans = True
         if across_s is not None and part.stop > part.start:
-            left = float(np.mean(across_s[part] < -SPAN_HALF))
-            right = float(np.mean(across_s[part] > SPAN_HALF))
+            n_part = part.stop - part.start  # shares by count: the same value as np.mean of the bools
+            left = int(np.count_nonzero(across_s[part] < -SPAN_HALF)) / n_part
+            right = int(np.count_nonzero(across_s[part] > SPAN_HALF)) / n_part
             spans = min(left, right) >= SPAN_SHARE
         raw.append((float(BAND_STARTS[k]), a_s[part], s_s[part], spans))
     fullest = max((x.size for _, x, _, _ in raw), default=0)
@@ -143,10 +147,11 @@ def face_bands(
         # Statistics on a regular subsample of a dense band: its median is as good to far below its noise.
         xs, ss = x[:: x.size // STATS_SAMPLE + 1], s[:: s.size // STATS_SAMPLE + 1]
         noise = float(median(ss))
-        spread = max(_robust_spread(xs), noise)
+        mid = median(xs)
+        spread = max(_robust_spread(xs, mid), noise)
         # White noise averages over the band's points; the spatially correlated part does not.
         sigma = math.hypot(spread / math.sqrt(x.size), CORRELATED_NOISE_FRACTION * noise)
-        bands.append(FaceBand(lo, float(median(xs)), sigma, int(x.size), spans))
+        bands.append(FaceBand(lo, float(mid), sigma, int(x.size), spans))
     return bands
 
 

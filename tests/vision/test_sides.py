@@ -170,3 +170,21 @@ def test_the_height_of_a_noisy_flat_top_does_not_read_high() -> None:
         assert top.height_m == pytest.approx(0.10, abs=0.0025), shape
         assert 0.0005 < top.sigma_m < 0.003
     assert float(np.percentile(h, 98)) > 0.12
+
+
+def test_the_top_fits_least_squares_are_lstsq_s_and_an_ill_conditioned_fit_goes_to_lstsq() -> None:
+    from edge.vision.dimensions import _least_squares, _surface_terms
+
+    rng = np.random.default_rng(4)
+    x, y = rng.uniform(-0.3, 0.3, 5000), rng.uniform(-0.2, 0.2, 5000)
+    h = 0.15 + 0.01 * x - 0.03 * x * y - 0.05 * y * y + rng.normal(0.0, 0.002, 5000)
+    for dtype in (np.float32, np.float64):
+        terms, b = _surface_terms(x, y, True).astype(dtype), h.astype(dtype)
+        got = _least_squares(terms, b)
+        want = np.linalg.lstsq(terms, b, rcond=None)[0]
+        assert got.dtype == want.dtype
+        assert np.allclose(terms @ got, terms @ want, rtol=0.0, atol=1e-6 if dtype == np.float32 else 1e-12)
+    # Two equal columns: the normal equations are singular; lstsq's minimum-norm answer is given.
+    twin = np.stack([np.ones(50), x[:50], x[:50]], axis=1)
+    got = _least_squares(twin, h[:50])
+    assert np.allclose(got, np.linalg.lstsq(twin, h[:50], rcond=None)[0])
