@@ -124,7 +124,7 @@ def misplaced(
             | np.any(np.abs(xy[:, 1]) > grid.half_width_m - edge_band)
         )
         if off_region or cut_by_image_edge(
-            top, obj[cloud.view_index == top_index], intr.width, intr.height, vc.edge_margin_px
+            top, obj[cloud.of_view(top_index)], intr.width, intr.height, vc.edge_margin_px
         ):
             return Rejection(
                 ReasonCode.BAG_PARTIAL,
@@ -139,7 +139,7 @@ def bag_refused(
 ) -> Rejection | None:
     """The isolated bag cut by the top view's edge, or with too few points to measure."""
     n_bag = int(bag.sum())
-    if cut_by_image_edge(top, bag[cloud.view_index == top_index], intr.width, intr.height, vc.edge_margin_px):
+    if cut_by_image_edge(top, bag[cloud.of_view(top_index)], intr.width, intr.height, vc.edge_margin_px):
         return Rejection(
             ReasonCode.BAG_PARTIAL,
             f"the bag is cut off at the edge of the {top.angle_deg:g} deg view",

@@ -10,7 +10,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.results import ReasonCode
-from edge.vision.rows import rows
 from edge.vision.stats import median
 
 SPANNING = 0.95  # an object spanning this much of the station along the belt is a guard or frame
@@ -115,10 +114,13 @@ def segmentation_grid(grid: Grid, spacing_m: float) -> Grid:
 
 
 def _occupancy(
-    row: NDArray[np.int64], col: NDArray[np.int64], sel: NDArray[np.bool_], grid: Grid
+    row: NDArray[np.int64], col: NDArray[np.int64], sel: NDArray[np.bool_] | None, grid: Grid
 ) -> NDArray[np.uint8]:
+    """Cells holding a point of ``sel`` (every point given, when None: all of them inside the grid)."""
     rows, cols = grid.shape
-    counts = np.bincount(row[sel] * cols + col[sel], minlength=rows * cols)
+    if sel is not None:
+        row, col = row[sel], col[sel]
+    counts = np.bincount(row * cols + col, minlength=rows * cols)
     return (counts.reshape(rows, cols) > 0).astype(np.uint8)
 
 
@@ -187,17 +189,18 @@ def _finite_median(values: NDArray[np.floating]) -> float | None:
 
 
 def _object_labels(
-    points: NDArray[np.floating],
     height_m: NDArray[np.floating],
     grid: Grid,
     cells: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]],
     sel: NDArray[np.bool_],
+    sel_cells: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]],
     belt_band: float,
     max_gap_m: float,
 ) -> NDArray[np.int32]:
-    """Connected components of the occupied cells (0: empty), fragments of one object joined."""
+    """Connected components of the occupied cells (0: empty), fragments of one object joined.
+    ``sel`` marks the points above the belt, inside the grid; ``sel_cells`` are their cells."""
     row, col, inside = cells
-    occupied = _occupancy(row, col, sel, grid)
+    occupied = _occupancy(sel_cells[0], sel_cells[1], None, grid)
     belt_seen = _occupancy(row, col, inside & (np.abs(height_m) < belt_band), grid).astype(bool)
     # Close pinholes, then open away thin strings (flying pixels, noise) that would bridge objects:
     # strings up to ~10 mm, or a cell on a coarse (sparse-data) grid.
@@ -207,7 +210,7 @@ def _object_labels(
     n, labels_raw = cv2.connectedComponents(opened, connectivity=8)
     labels: NDArray[np.int32] = np.asarray(labels_raw, np.int32)
     return join_fragments(
-        labels, n, belt_seen, cell_max_height(rows(points, sel)[:, :2], height_m[sel], grid),
+        labels, n, belt_seen, cell_max_height(None, height_m[sel], grid, sel_cells),
         max(1, round(max_gap_m / grid.cell_m)), _min_cells(grid),
     )  # fmt: skip
 
@@ -264,8 +267,9 @@ def segment_bag(
     """
     row, col, inside = grid.cells(points[:, :2])
     sel = (height_m > min_height_m) & inside
+    sel_cells = (row[sel], col[sel], inside[sel])  # the objects' points' cells, taken once
     belt_band = 0.5 * min_height_m if belt_band_m is None else belt_band_m
-    labels = _object_labels(points, height_m, grid, (row, col, inside), sel, belt_band, max_gap_m)
+    labels = _object_labels(height_m, grid, (row, col, inside), sel, sel_cells, belt_band, max_gap_m)
     kept, at_station = _objects(labels, grid)
     objects = len(kept)
     if not at_station:
@@ -275,9 +279,10 @@ def segment_bag(
             else (f"{objects} object(s) on the belt, none at the station centre")
         )
         others = []
+        sel_labels = labels[sel_cells[0], sel_cells[1]]
         for lab in kept:
             m = np.zeros(points.shape[0], bool)
-            m[sel] = labels[row[sel], col[sel]] == lab
+            m[sel] = sel_labels == lab
             others.append(m)
         return Segmentation(None, None, objects, ReasonCode.NO_BAG, msg, others)
     if len(at_station) > 1:
@@ -298,13 +303,22 @@ def segment_bag(
         )
     grown = cv2.dilate(footprint.astype(np.uint8), _K3).astype(bool)
     bag = np.zeros(points.shape[0], bool)
-    bag[sel] = grown[row[sel], col[sel]]
+    bag[sel] = grown[sel_cells[0], sel_cells[1]]
     return Segmentation(bag, footprint, objects)
 
 
-def cell_max_height(xy: NDArray[np.floating], h: NDArray[np.floating], grid: Grid) -> NDArray[np.floating]:
-    """Highest point per grid cell (NaN where empty)."""
-    row, col, inside = grid.cells(xy)
+def cell_max_height(
+    xy: NDArray[np.floating] | None,
+    h: NDArray[np.floating],
+    grid: Grid,
+    cells: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]] | None = None,
+) -> NDArray[np.floating]:
+    """Highest point per grid cell (NaN where empty); ``cells`` are the points' `Grid.cells` when the
+    caller has them (``xy`` is then not read)."""
+    if cells is None:
+        assert xy is not None, "cell_max_height needs the points or their cells"
+        cells = grid.cells(xy)
+    row, col, inside = cells
     rows, cols = grid.shape
     out = np.full(rows * cols, -np.inf, h.dtype)  # h's own type: `ufunc.at` is slow when it casts
     np.maximum.at(out, row[inside] * cols + col[inside], h[inside])

@@ -69,3 +69,20 @@ def test_a_few_rows_reaching_the_left_band_are_a_hole_not_a_cut() -> None:
     # reaches the bag in 4 rows (a hole), or in 40 rows (the band itself runs into the bag).
     assert not cut_by_image_edge(view(4), bag, 640, 480, 4)
     assert cut_by_image_edge(view(40), bag, 640, 480, 4)
+
+
+def test_each_views_points_are_its_slice_of_the_fused_cloud() -> None:
+    from edge.vision.fuse import fuse
+
+    rng = np.random.default_rng(0)
+    views = []
+    for angle, n in ((-60.0, 7), (0.0, 0), (60.0, 12)):
+        pts = rng.normal(size=(n, 3)).astype(np.float32)
+        px = np.arange(n, dtype=np.int32)
+        views.append(ViewPoints(angle, pts, pts.copy(), px, px, np.zeros(480, np.int32), [], np.eye(4)))
+    cloud = fuse(views)
+    assert cloud.starts == (0, 7, 7, 19)
+    for i, view in enumerate(views):
+        sl = cloud.of_view(i)
+        assert np.array_equal(np.flatnonzero(cloud.view_index == i), np.arange(cloud.points.shape[0])[sl])
+        assert np.array_equal(cloud.points[sl], view.world)
