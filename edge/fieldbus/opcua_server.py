@@ -56,6 +56,9 @@ from edge.safety.interlock import Permissive
 
 log = get_logger("fieldbus.opcua")
 
+# The Statistics counter each result status adds to (NONE, "nothing shown", is never a bag's status).
+STATISTICS = {ResultStatus.OK: "measured", ResultStatus.REJECTED: "rejected", ResultStatus.FAILED: "failed"}
+
 _ACCEPTED = ua.Argument(
     Name="Accepted",
     DataType=nid(ua.ObjectIds.Boolean),
@@ -321,15 +324,34 @@ class OpcUaServer:
         # (not known, for a result journalled by an older release: shown as not synced).
         await self._write("Measurement.TrackingId", result.tracking_id, ua.VariantType.UInt32, at)
         await self._write("Measurement.ClockSynced", bool(result.clock_synced), ua.VariantType.Boolean, at)
-        key = {ResultStatus.OK: "measured", ResultStatus.REJECTED: "rejected", ResultStatus.FAILED: "failed"}
-        if result.status in key:
-            self._counts[key[result.status]] += 1
+        if result.status in STATISTICS:
+            self._counts[STATISTICS[result.status]] += 1
+        await self._write_counts(at)
+        await self._write("Statistics.LastCycleTime", float(result.cycle_time_ms), d, at)
+        await self._write("Measurement.Sequence", result.sequence, ua.VariantType.UInt32, at)
+
+    async def restore_counts(self, by_status: dict[ResultStatus, int]) -> None:
+        """Set the Statistics counters to the station's own counts of the results it has shown, by
+        status (a server in a process of its own that was replaced: its successor goes on counting
+        from the station's figures, not from zero)."""
+        counts = {key: 0 for key in self._counts}
+        for status, n in by_status.items():
+            if status not in STATISTICS:
+                continue
+            if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+                raise FieldbusError(
+                    f"opcua: a count of {status.name} results must be a whole number >= 0, got {n!r}"
+                )
+            counts[STATISTICS[status]] = n
+        self._counts = counts
+        if self._server is not None:
+            await self._write_counts(None)
+
+    async def _write_counts(self, at: datetime | None) -> None:
         u32 = ua.VariantType.UInt32
         await self._write("Statistics.BagsMeasured", self._counts["measured"], u32, at)
         await self._write("Statistics.BagsRejected", self._counts["rejected"], u32, at)
         await self._write("Statistics.BagsFailed", self._counts["failed"], u32, at)
-        await self._write("Statistics.LastCycleTime", float(result.cycle_time_ms), d, at)
-        await self._write("Measurement.Sequence", result.sequence, u32, at)
 
     async def show_status(self, status: StationStatus) -> None:
         """Write the status nodes whose value changed: while the rail moves, every refresh

@@ -12,7 +12,9 @@ Events the endpoint reports (SCADA's commands and triggers) come back on the sam
 
 When the child dies or stops answering after a good start, the station goes on without it: the
 endpoint logs it once, keeps the newest status and result, starts a new child with backoff, and
-shows it those two first.  A child that will not start at all fails the station's start, naming why.
+shows it those two first, then the station's count of results by status (the OPC UA server's
+Statistics go on from there, not from zero).  A child that will not start at all fails the station's
+start, naming why.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import asyncio
 import contextlib
 import os
 import sys
+from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -36,6 +39,7 @@ from edge.fieldbus.process_child import (
     read_frame,
 )
 from edge.log import get_logger, logging_settings
+from edge.results import ResultStatus
 
 log = get_logger("fieldbus.process")
 
@@ -119,6 +123,9 @@ class ProcessEndpoint:
         self._restarting: asyncio.Task[None] | None = None
         self._last_status: StationStatus | None = None
         self._last_result: Result | None = None
+        # Every result shown, by status: a replaced child is told them (`restore_counts`), so that
+        # the counters it serves go on from the station's figures rather than from zero.
+        self._counts: Counter[ResultStatus] = Counter()
 
     def __repr__(self) -> str:
         where = f" in process {self._child.pid}" if self._child is not None else " (no process)"
@@ -152,6 +159,7 @@ class ProcessEndpoint:
 
     async def show_result(self, result: Result) -> None:
         self._last_result = result
+        self._counts[result.status] += 1  # before the call: a child replaced meanwhile is told it
         await self._call("show_result", result)
 
     async def show_status(self, status: StationStatus) -> None:
@@ -293,10 +301,19 @@ class ProcessEndpoint:
                 "fieldbus_process_restarted", endpoint=self.name, pid=child.pid, restarts=self.restarts
             )
             # Read at the time of sending: a newer one the hub sends meanwhile goes after it, or is it.
-            for method, last in (("show_status", "_last_status"), ("show_result", "_last_result")):
+            # The counts go last, read as they are sent: they overwrite what the replayed result
+            # added, and a result shown meanwhile is either in them or reaches the child after them.
+            replay = (
+                ("show_status", "_last_status"),
+                ("show_result", "_last_result"),
+                ("restore_counts", "_counts"),
+            )
+            for method, last in replay:
                 value = getattr(self, last)
-                if value is None:
+                if value is None or (method == "restore_counts" and not value):
                     continue
+                if method == "restore_counts":
+                    value = dict(value)
                 try:
                     await self._ask(child, method, (value,), self._call_timeout_s)
                 except FieldbusError as exc:

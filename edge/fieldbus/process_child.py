@@ -54,7 +54,7 @@ class Init:
 @dataclass(frozen=True)
 class Call:
     number: int
-    method: str  # start, show_result, show_status, aclose
+    method: str  # one of METHODS
     args: tuple[Any, ...] = ()
 
 
@@ -70,7 +70,9 @@ class Event:
     event: Any  # a `FieldbusEvent`
 
 
-METHODS = ("start", "show_result", "show_status", "aclose")
+# restore_counts: an endpoint that counts results (the OPC UA server's Statistics) is told the
+# station's counts after it replaced one that ended; an endpoint without it answers an error, logged.
+METHODS = ("start", "show_result", "show_status", "restore_counts", "aclose")
 
 
 def encode(message: object) -> bytes:
@@ -139,6 +141,9 @@ class _Child:
         if self.endpoint is None and call.method != "start":
             self.send(Reply(call.number, f"{call.method} before start"))
             return call.method != "aclose"
+        if self.endpoint is not None and not hasattr(self.endpoint, call.method):  # an optional call
+            self.send(Reply(call.number, f"{self.init.name} does not take {call.method}", self.info()))
+            return True
         args = (self._sink,) if call.method == "start" else call.args
         try:
             if self.endpoint is None:

@@ -68,12 +68,30 @@ class Recording:
         assert self.sink is not None
         self.sink(BagArrived(f"after-{result.sequence}"))
 
+    async def restore_counts(self, by_status: dict[Any, int]) -> None:
+        self._note("restore_counts", counts={str(k): n for k, n in sorted(by_status.items())})
+
     async def show_status(self, status: StationStatus) -> None:
         self._note("show_status", state=status.state.name)
         time.sleep(self.slow_s)
 
     async def aclose(self) -> None:
         self._note("aclose")
+
+
+class Uncounting:
+    """A `Recording` without the optional `restore_counts` (an endpoint that counts nothing)."""
+
+    name = "recording"
+
+    def __init__(self, record: str, **kwargs: Any) -> None:
+        self._inner = Recording(record, **kwargs)
+        self.start, self.show_result, self.show_status, self.aclose = (
+            self._inner.start, self._inner.show_result, self._inner.show_status, self._inner.aclose,
+        )  # fmt: skip
+
+    def child_info(self) -> dict[str, Any]:
+        return self._inner.child_info()
 
 
 def calls(record: Path) -> list[dict[str, Any]]:

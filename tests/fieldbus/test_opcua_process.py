@@ -21,11 +21,13 @@ from edge.fieldbus.base import (
     FieldbusError,
     FieldbusEvent,
     FieldbusHub,
+    Result,
     StationStatus,
 )
 from edge.fieldbus.factory import build_endpoints
 from edge.fieldbus.process import ProcessEndpoint
 from edge.packml import Command, State
+from edge.results import ReasonCode, ResultStatus
 from tests.fieldbus.helpers import result
 from tests.fieldbus.opcua_helpers import USERS, client, free_port, station
 
@@ -101,7 +103,11 @@ async def test_a_server_that_dies_comes_back_showing_the_newest_status_and_resul
         url = ep.endpoint_url
         assert url is not None
         await ep.show_status(StationStatus(state=State.EXECUTE))
+        stalled = Result.of(sequence=40, status=ResultStatus.FAILED, reason=ReasonCode.MOTION_FAULT,
+                            length_mm=0.0, width_mm=0.0, height_mm=0.0, cycle_time_ms=900)  # fmt: skip
+        await ep.show_result(stalled)
         await ep.show_result(result(41, length_mm=700.0))
+        assert await _read(url, ["Statistics", "BagsMeasured"]) == 1
         first = ep.pid
         assert first is not None
         os.kill(first, signal.SIGKILL)
@@ -112,6 +118,12 @@ async def test_a_server_that_dies_comes_back_showing_the_newest_status_and_resul
         assert await _read(url, ["State", "StateCurrent"]) == int(State.HELD)
         assert await _read(url, ["Measurement", "Sequence"]) == 41
         assert await _read(url, ["Measurement", "Length"]) == 700.0
+        # The counters go on from the station's figures, not from zero (nor from the replay's one).
+        await _until(lambda: len(ep._counts) == 2)
+        for name, want in (("BagsMeasured", 1), ("BagsFailed", 1), ("BagsRejected", 0)):
+            assert await _read(url, ["Statistics", name]) == want, name
+        await ep.show_result(result(42))
+        assert await _read(url, ["Statistics", "BagsMeasured"]) == 2
     finally:
         await ep.aclose()
 

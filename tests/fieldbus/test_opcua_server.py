@@ -407,3 +407,35 @@ async def test_the_server_key_is_made_off_the_event_loop_thread(
         assert threads and threading.get_ident() not in threads, "the RSA key was made on the loop"
     finally:
         await server.aclose()
+
+
+async def _statistics(url: str) -> dict[str, int]:
+    async with _client(url, "viewer", "view-pw") as c:
+        ns, station = await _station(c)
+        stats = await station.get_child([f"{ns}:Statistics"])
+        return {
+            name: await (await stats.get_child([f"{ns}:{name}"])).read_value()
+            for name in ("BagsMeasured", "BagsRejected", "BagsFailed")
+        }
+
+
+async def test_the_statistics_are_restored_to_the_stations_counts_and_a_bad_count_is_refused(
+    running: Running,
+) -> None:
+    from edge.results import ResultStatus
+
+    counts = {ResultStatus.OK: 7, ResultStatus.REJECTED: 2, ResultStatus.FAILED: 1}
+    await running.server.restore_counts(counts)
+    assert await _statistics(running.url) == {"BagsMeasured": 7, "BagsRejected": 2, "BagsFailed": 1}
+    await running.server.show_result(result(50))  # and counting goes on from there
+    assert await _statistics(running.url) == {"BagsMeasured": 8, "BagsRejected": 2, "BagsFailed": 1}
+    for bad in (-1, 2.5, True):
+        with pytest.raises(
+            FieldbusError, match=f"^opcua: a count of OK results must be a whole number >= 0, got {bad!r}$"
+        ):
+            await running.server.restore_counts({ResultStatus.OK: bad, ResultStatus.FAILED: 0})  # type: ignore[dict-item]
+    assert await _statistics(running.url) == {
+        "BagsMeasured": 8,
+        "BagsRejected": 2,
+        "BagsFailed": 1,
+    }  # unchanged

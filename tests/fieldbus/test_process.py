@@ -128,27 +128,58 @@ async def test_a_child_that_dies_is_named_replaced_and_shown_the_newest_status_a
     await ep.start(events.append)
     try:
         await ep.show_status(IDLE)
+        await ep.show_result(result(2))
         await ep.show_result(result(3))
         first = ep.pid
         assert first is not None
         os.kill(first, signal.SIGKILL)  # a crash, or the OOM killer
         await _until(lambda: ep.pid is None)  # between children
         await ep.show_status(StationStatus(state=State.EXECUTE))  # no error: kept for the next child
-        await _until(lambda: ep.restarts == 1 and len(calls(tmp_path / "calls.jsonl")) >= 6)
+        await _until(lambda: ep.restarts == 1 and len(calls(tmp_path / "calls.jsonl")) >= 8)
         second = ep.pid
         assert second not in (None, first)
         after = [c for c in calls(tmp_path / "calls.jsonl") if c["pid"] == second]
-        assert [(c["call"], c.get("state"), c.get("sequence")) for c in after] == [
-            ("start", None, None), ("show_status", "EXECUTE", None), ("show_result", None, 3),
-        ]  # fmt: skip
-        await _until(lambda: len(events) == 2)
-        assert events == [BagArrived("after-3")] * 2  # the result shown again gives its event again
+        assert [(c["call"], c.get("state"), c.get("sequence"), c.get("counts")) for c in after] == [
+            ("start", None, None, None),
+            ("show_status", "EXECUTE", None, None),
+            ("show_result", None, 3, None),
+            ("restore_counts", None, None, {"ok": 2}),  # the station's count, over what the replay added
+        ]
+        await _until(lambda: len(events) == 3)
+        assert events == [BagArrived("after-2")] + [BagArrived("after-3")] * 2  # shown again: its event again
     finally:
         await ep.aclose()
     err = capfd.readouterr().err
     assert '"event": "fieldbus_process_ended"' in err and "killed by signal 9" in err
     assert '"event": "fieldbus_process_restarted"' in err
     assert '"event": "recording_started"' in err, "the child logs in the station's format, on its stderr"
+
+
+async def test_an_endpoint_without_counts_is_replaced_and_shown_the_rest_with_a_warning(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    configure_logging("info", "json")
+    ep = ProcessEndpoint(
+        "tests.fieldbus.process_helpers:Uncounting", {"record": str(tmp_path / "calls.jsonl")},
+        name="recording", restart_backoff_s=(0.05, 0.2),
+    )  # fmt: skip
+    await ep.start(lambda e: None)
+    try:
+        await ep.show_status(IDLE)
+        await ep.show_result(result(5))
+        first = ep.pid
+        assert first is not None
+        os.kill(first, signal.SIGKILL)
+        await _until(lambda: ep.restarts == 1 and len(calls(tmp_path / "calls.jsonl")) >= 6)
+        await ep.show_result(result(6))  # the new child takes calls as before
+        await _until(lambda: len(calls(tmp_path / "calls.jsonl")) >= 7)
+        after = [c["call"] for c in calls(tmp_path / "calls.jsonl") if c["pid"] == ep.pid]
+        assert after == ["start", "show_status", "show_result", "show_result"]
+    finally:
+        await ep.aclose()
+    err = capfd.readouterr().err
+    assert '"event": "fieldbus_process_not_shown"' in err and "recording does not take restore_counts" in err
+    assert "fieldbus_child_call_failed" not in err  # an optional call, not the endpoint's bug
 
 
 async def test_a_child_that_hangs_is_named_killed_and_replaced(
