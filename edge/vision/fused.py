@@ -23,7 +23,11 @@ from edge.vision.rows import rows
 from edge.vision.segment import Grid, Segmentation, point_spacing_m
 from edge.vision.stats import median
 
-DIMENSION_MAX_POINTS = 60_000  # bag points the dimension stage works on (a regular subsample beyond)
+# Bag points the dimension stage works on (a regular subsample beyond).  60 000 until 2026-12-24;
+# 30 000 measured alike (`edge bench accuracy`: L/W/H accuracy within 0.01 %, RMSE within 0.05 mm,
+# 120 ok instead of 119, the real clouds unchanged) in 4 ms less; 20 000 let the length's RMSE
+# grow by 0.13 mm (docs/benchmarks.md).
+DIMENSION_MAX_POINTS = 30_000
 REFERENCE_PIXELS = 640 * 480  # the view `vision.min_bag_points` is stated for
 
 
