@@ -132,6 +132,10 @@ class LinePlc(SimulatedPlc):
         self.status_bits = 0
         self._last_command: tuple[State, float] | None = None
         self._closing = False
+        # Held through each scan: going offline waits for the scan's requests to be answered, so a
+        # planned outage never leaves one of ours unanswered (pymodbus logs that as an error, with a
+        # dump of its frames); the station sees the same dropped connection either way.
+        self._scan = asyncio.Lock()
 
     async def aclose(self) -> None:
         # pymodbus can swallow a cancellation that lands inside a request, so the loop also has a
@@ -148,24 +152,31 @@ class LinePlc(SimulatedPlc):
         while not self._closing:
             if self.online:
                 failed: str | None = None
-                with hold_time(self.clock):
-                    try:
-                        await self.poll_once()
-                        # Whole, as every request of the scan: cancelled on the wire at the end of a run,
-                        # its reply would arrive unasked and pymodbus log it as an error.
-                        rr = await whole_request(self._client.read_holding_registers(0, count=4))
-                        if not rr.isError():
-                            self.state = State(rr.registers[BY_NAME["packml_state"].address])
-                            self.unit_mode = UnitMode(rr.registers[BY_NAME["unit_mode"].address])
-                            self.status_bits = rr.registers[BY_NAME["status_bits"].address]
-                        await self._operate()
-                    except Exception as exc:  # pymodbus raises its own types for a dropped link
-                        failed = f"{type(exc).__name__}: {exc}"
+                async with self._scan:
+                    failed = await self._scan_once() if self.online else None
                 if failed is not None:
                     # Dropped (idle timeout, restart): reconnect with back-off, not a full-speed loop.
                     await self.reconnect(failed)
                     continue
             await self._sleep(self.poll_interval_s)
+
+    async def _scan_once(self) -> str | None:
+        """One scan: the result block, the state, the operator; what failed, or None."""
+        failed: str | None = None
+        with hold_time(self.clock):
+            try:
+                await self.poll_once()
+                # Whole, as every request of the scan: cancelled on the wire at the end of a run,
+                # its reply would arrive unasked and pymodbus log it as an error.
+                rr = await whole_request(self._client.read_holding_registers(0, count=4))
+                if not rr.isError():
+                    self.state = State(rr.registers[BY_NAME["packml_state"].address])
+                    self.unit_mode = UnitMode(rr.registers[BY_NAME["unit_mode"].address])
+                    self.status_bits = rr.registers[BY_NAME["status_bits"].address]
+                await self._operate()
+            except Exception as exc:  # pymodbus raises its own types for a dropped link
+                failed = f"{type(exc).__name__}: {exc}"
+        return failed
 
     def bit(self, bit: int) -> bool:
         return bool(self.status_bits >> bit & 1)
@@ -222,9 +233,10 @@ class LinePlc(SimulatedPlc):
     async def go_offline(self, seconds: float) -> None:
         """The PLC drops off the network (cable, switch, PLC in STOP) and comes back."""
         log.warning("sim_plc_offline", seconds=seconds)
-        self.online = False
-        if self._client is not None:
-            self._client.close()
+        self.online = False  # no new scan starts; the one under way finishes first
+        async with self._scan:
+            if self._client is not None:
+                self._client.close()
         await self.clock.sleep(seconds)
         from pymodbus.client import AsyncModbusTcpClient
 

@@ -88,3 +88,47 @@ async def test_a_sim_plc_dropped_for_idleness_comes_back_at_once() -> None:
     finally:
         await plc.aclose()
         await server.aclose()
+
+
+async def test_going_offline_waits_for_the_scan_under_way_then_drops_the_link() -> None:
+    """A planned outage (`--faults plc-disconnect`) closes the PLC's link between scans: a request
+    of ours cut off mid-way would be logged by pymodbus as an error, with a dump of its frames."""
+    port = _free_port()
+    cfg = StationConfig.model_validate({"sim": {"plc_poll_s": 0.02}})
+    server = await _serve(port)
+    plc = _plc(port, cfg)
+    order: list[str] = []
+    in_scan, release = asyncio.Event(), asyncio.Event()
+    original = plc.poll_once
+
+    async def slow_scan() -> None:  # a scan whose requests take their time
+        in_scan.set()
+        await release.wait()
+        await original()
+        order.append("scan done")
+
+    plc.poll_once = slow_scan  # type: ignore[method-assign]
+    await plc.start()
+    try:
+        await asyncio.wait_for(in_scan.wait(), 5)
+        client = plc._client
+        real_close = client.close
+
+        def close() -> None:
+            order.append("closed")
+            real_close()
+
+        client.close = close
+        offline = asyncio.ensure_future(plc.go_offline(0.1))
+        await asyncio.sleep(0.2)
+        assert order == [] and not offline.done()  # the scan under way keeps the link
+        release.set()
+        await asyncio.wait_for(offline, 10)
+        assert order[:2] == ["scan done", "closed"]
+        assert plc.online and plc._client is not client  # back, on a new connection
+        before = plc.heartbeat
+        await asyncio.sleep(0.3)
+        assert plc.heartbeat > before  # and scanning
+    finally:
+        await plc.aclose()
+        await server.aclose()
