@@ -9,19 +9,21 @@ published figure and a count measured here; nothing in this file is a Pi measure
 import json
 import sys
 
-# x86 medians of `edge bench pipeline --json` (2 x86 cores, shared machine, +-20 %), from issue 16.
+# x86 medians of `edge bench pipeline --json --runs 30` (2 x86 cores, the worker's one library
+# thread), the two quiet runs of 2026-12-24 23:19 UTC (docs/benchmarks.md, tree 0e04ccd); the
+# network's is the detect stage less its measured 4.7 ms of pre- and post-processing.
 X86_MS = {
-    "validate": (12.5, 12.5),
-    "roi": (0.7, 0.7),
-    "detect": (12.0, 12.0),
-    "deproject": (23.0, 33.0),
-    "refine": (31.0, 37.0),
-    "fuse": (1.3, 1.3),
-    "plane": (14.0, 14.0),
-    "segment": (16.0, 22.0),
-    "dimensions": (45.0, 55.0),
-    "total": (185.0, 195.0),
-    "ort_run": (2.0, 2.0),
+    "validate": (7.8, 8.0),
+    "roi": (0.45, 0.47),
+    "detect": (9.3, 9.6),
+    "deproject": (6.4, 6.5),
+    "refine": (13.5, 14.0),
+    "fuse": (0.8, 0.9),
+    "plane": (5.2, 5.6),
+    "segment": (6.0, 6.5),
+    "dimensions": (17.3, 17.5),
+    "total": (69.3, 70.3),
+    "ort_run": (4.6, 4.9),
 }
 PER_VIEW = ["validate", "roi", "detect", "deproject", "refine"]
 FUSED = ["fuse", "plane", "segment", "dimensions"]
