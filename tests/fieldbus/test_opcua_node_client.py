@@ -11,7 +11,6 @@ import asyncio
 import json
 import os
 import shutil
-import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +21,7 @@ from edge.fieldbus.base import StationStatus
 from edge.fieldbus.opcua_model import MODEL_URI
 from edge.results import BagResult, ReasonCode, ResultStatus
 from tests.fieldbus.opcua_helpers import running_server
+from tests.npm import npm_install
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(240)]
 
@@ -45,17 +45,7 @@ def node_modules(tmp_path_factory: pytest.TempPathFactory) -> Path:
         if not (modules / "node-opcua-client").is_dir():
             pytest.fail(f"EDGE_NODE_OPCUA={given}: no node_modules/node-opcua-client there")
         return modules
-    npm = shutil.which("npm")
-    if npm is None:
-        pytest.skip("npm is not installed, so node-opcua-client cannot be (set EDGE_NODE_OPCUA)")
-    where = tmp_path_factory.mktemp("node-opcua")
-    try:
-        subprocess.run(
-            [npm, "install", "--no-audit", "--no-fund", "--silent", "--prefix", str(where), CLIENT],
-            check=True, capture_output=True, timeout=180,
-        )  # fmt: skip
-    except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as exc:
-        pytest.skip(f"npm could not install {CLIENT}: {exc}")
+    where = npm_install(tmp_path_factory, CLIENT, "node-opcua")
     return where / "node_modules"
 
 

@@ -5,7 +5,6 @@ NCMD Rebirth.  Skipped where Node.js or the npm registry is not at hand."""
 from __future__ import annotations
 
 import json
-import shutil
 import subprocess
 from datetime import UTC, datetime
 from pathlib import Path
@@ -16,6 +15,7 @@ from edge.fleet import metrics as mx
 from edge.fleet.config import SparkplugSection, sparkplug_settings
 from edge.fleet.node import EdgeNode, Out
 from edge.results import BagResult, DimensionQuality, Evidence, Quality, ResultStatus
+from tests.npm import npm_install
 
 TAHU = "sparkplug-payload@1.0.3"
 
@@ -38,18 +38,7 @@ process.stdout.write(Buffer.from(buf).toString('hex'));
 
 @pytest.fixture(scope="module")
 def tahu(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    node, npm = shutil.which("node"), shutil.which("npm")
-    if node is None or npm is None:
-        pytest.skip("Node.js and npm are not installed")
-    where = tmp_path_factory.mktemp("tahu-js")
-    try:
-        subprocess.run(
-            [npm, "install", "--no-audit", "--no-fund", "--silent", "--prefix", str(where), TAHU],
-            check=True, capture_output=True, timeout=180,
-        )  # fmt: skip
-    except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as exc:
-        pytest.skip(f"npm could not install {TAHU}: {exc}")
-    return where
+    return npm_install(tmp_path_factory, TAHU, "tahu-js")
 
 
 def _node(tahu: Path, script: str, *args: str) -> str:
