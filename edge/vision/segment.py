@@ -210,7 +210,7 @@ def _object_labels(
     n, labels_raw = cv2.connectedComponents(opened, connectivity=8)
     labels: NDArray[np.int32] = np.asarray(labels_raw, np.int32)
     return join_fragments(
-        labels, n, belt_seen, cell_max_height(None, height_m[sel], grid, sel_cells),
+        labels, n, belt_seen, cells_max_height(sel_cells, height_m[sel], grid),
         max(1, round(max_gap_m / grid.cell_m)), _min_cells(grid),
     )  # fmt: skip
 
@@ -307,17 +307,17 @@ def segment_bag(
     return Segmentation(bag, footprint, objects)
 
 
-def cell_max_height(
-    xy: NDArray[np.floating] | None,
+def cell_max_height(xy: NDArray[np.floating], h: NDArray[np.floating], grid: Grid) -> NDArray[np.floating]:
+    """Highest point per grid cell (NaN where empty)."""
+    return cells_max_height(grid.cells(xy), h, grid)
+
+
+def cells_max_height(
+    cells: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]],
     h: NDArray[np.floating],
     grid: Grid,
-    cells: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]] | None = None,
 ) -> NDArray[np.floating]:
-    """Highest point per grid cell (NaN where empty); ``cells`` are the points' `Grid.cells` when the
-    caller has them (``xy`` is then not read)."""
-    if cells is None:
-        assert xy is not None, "cell_max_height needs the points or their cells"
-        cells = grid.cells(xy)
+    """`cell_max_height` from the points' cells (`Grid.cells`), for a caller that has them already."""
     row, col, inside = cells
     rows, cols = grid.shape
     out = np.full(rows * cols, -np.inf, h.dtype)  # h's own type: `ufunc.at` is slow when it casts

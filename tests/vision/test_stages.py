@@ -27,6 +27,7 @@ from edge.vision.render import colorize_depth
 from edge.vision.segment import (
     Grid,
     cell_max_height,
+    cells_max_height,
     height_map,
     join_fragments,
     point_spacing_m,
@@ -414,7 +415,7 @@ def test_cell_max_height_is_the_highest_point_per_cell_and_nan_where_empty() -> 
     assert out[0, 0] == 0.05 and out[0, 1] == 0.01
     assert np.isnan(out[1, 0]) and np.isnan(out[1, 1])
     # The same from the points' cells, when the caller has them (the points are then not read).
-    assert np.array_equal(cell_max_height(None, h, grid, grid.cells(xy)), out, equal_nan=True)
+    assert np.array_equal(cells_max_height(grid.cells(xy), h, grid), out, equal_nan=True)
 
 
 def test_segment_finds_the_object_at_the_centre_beside_one_off_it() -> None:
