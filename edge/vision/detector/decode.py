@@ -132,8 +132,7 @@ def _decode_level(
     obj = out[:, :, 4 * a : 5 * a]
     cls = out[:, :, 5 * a : 5 * a + num_classes]
     class_id = np.argmax(cls, axis=-1)
-    class_prob = np.take_along_axis(cls, class_id[..., None], axis=-1)
-    scores = obj * class_prob  # (h, w, a)
+    scores = obj * cls.max(axis=-1, keepdims=True)  # (h, w, a): the best class's probability
     if score_threshold is None:
         gy, gx, k = (g.ravel() for g in np.indices((h, w, a)))
     else:
@@ -191,22 +190,40 @@ def box_iou(box: NDArray[np.floating], boxes: NDArray[np.floating]) -> NDArray[n
     return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0).astype(np.float64)
 
 
+def _iou_matrix(boxes: NDArray[np.floating]) -> NDArray[np.floating]:
+    """(N, N) IoU of every pair of x0,y0,x1,y1 boxes: row i is `box_iou` (boxes[i], boxes), element for
+    element the same arithmetic (in the boxes' dtype), in one pass instead of N."""
+    b = boxes[:, None, :]
+    ix0 = np.maximum(b[..., 0], boxes[:, 0])
+    iy0 = np.maximum(b[..., 1], boxes[:, 1])
+    ix1 = np.minimum(b[..., 2], boxes[:, 2])
+    iy1 = np.minimum(b[..., 3], boxes[:, 3])
+    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
+    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    union = areas[:, None] + areas - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
 def nms(
     boxes: NDArray[np.floating],
     scores: NDArray[np.floating],
     class_ids: NDArray[np.integer],
     iou_threshold: float,
 ) -> NDArray[np.int64]:
-    """Class-aware greedy non-maximum suppression; indices of the kept boxes, best score first."""
+    """Class-aware greedy non-maximum suppression; indices of the kept boxes, best score first.
+
+    Every box's overlaps are computed at once (`_iou_matrix`); the greedy pass then only reads them:
+    a box is kept unless a kept box of its class, scoring higher, overlaps it by more than the
+    threshold."""
     order = np.argsort(-np.asarray(scores), kind="stable")
+    suppresses = (_iou_matrix(boxes) > iou_threshold) & (class_ids[:, None] == class_ids[None, :])
+    suppressed = np.zeros(len(order), dtype=np.bool_)
     keep: list[int] = []
-    while order.size:
-        i = int(order[0])
+    for i in order.tolist():
+        if suppressed[i]:
+            continue
         keep.append(i)
-        rest = order[1:]
-        same = class_ids[rest] == class_ids[i]
-        overlap = box_iou(boxes[i], boxes[rest]) > iou_threshold
-        order = rest[~(same & overlap)]
+        suppressed |= suppresses[i]
     return np.asarray(keep, dtype=np.int64)
 
 

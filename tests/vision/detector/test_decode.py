@@ -5,6 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from edge.vision.detector.decode import (
     DetectorModelError,
@@ -82,6 +83,33 @@ def test_nms_is_class_aware() -> None:
     # Box 1 overlaps box 0 (IoU 0.82) in the same class: suppressed.  Box 2 is the other class: kept.
     np.testing.assert_array_equal(nms(boxes, scores, ids, 0.5), [0, 2, 3])
     np.testing.assert_array_equal(nms(boxes, scores, ids, 0.9), [0, 1, 2, 3])
+
+
+def _greedy_nms(
+    boxes: NDArray[np.float32], scores: NDArray[np.float32], ids: NDArray[np.int64], iou: float
+) -> list[int]:
+    """NMS as the textbook writes it: take the best, drop what it overlaps in its class, repeat."""
+    order = list(np.argsort(-scores, kind="stable"))
+    keep: list[int] = []
+    while order:
+        i = int(order.pop(0))
+        keep.append(i)
+        order = [j for j in order if ids[j] != ids[i] or box_iou(boxes[i], boxes[j : j + 1])[0] <= iou]
+    return keep
+
+
+def test_nms_keeps_what_the_textbook_greedy_keeps_on_random_crowds() -> None:
+    rng = np.random.default_rng(3)
+    for trial in range(300):
+        n = int(rng.integers(0, 40))
+        xy = rng.uniform(0, 100, (n, 2)).astype(np.float32)
+        wh = rng.uniform(0, 40, (n, 2)).astype(np.float32)
+        wh[: n // 5] = 0.0  # empty boxes overlap nothing
+        boxes = np.concatenate([xy, xy + wh], axis=1)
+        scores = np.round(rng.random(n), 1).astype(np.float32)  # ties: the first index first
+        ids = rng.integers(0, 2, n)
+        iou = float(rng.choice([0.3, 0.45, 0.9]))
+        assert nms(boxes, scores, ids, iou).tolist() == _greedy_nms(boxes, scores, ids, iou), trial
 
 
 def test_postprocess_maps_the_square_input_back_to_640x480() -> None:
@@ -188,7 +216,7 @@ def test_a_4_3_view_is_not_padded_and_maps_as_a_plain_resize(size: tuple[int, in
 
 def test_letterboxed_input_pads_with_the_no_data_colour() -> None:
     rgb = np.full((177, 314, 3), 200, np.uint8)  # a re-gridded real cloud's size
-    x = rgb_to_input(rgb)[0]
+    x = rgb_to_input(rgb, resize="area")[0]  # a grey the render never draws, resized as it is
     lb = letterbox_for(314, 177)
     top_rows = int(lb.pad_top_px * 352 / lb.frame_height_px) - 1
     assert np.all(x[:, :top_rows] == 0.0) and np.all(x[:, -top_rows:] == 0.0)
