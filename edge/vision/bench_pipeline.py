@@ -10,7 +10,18 @@ from typing import Any
 import numpy as np
 
 from edge.config import StationConfig, measure_settings
-from edge.vision.pipeline import measure_capture
+from edge.vision.capture import Capture
+from edge.vision.config import MeasureSettings
+from edge.vision.frames import RoiStage
+from edge.vision.measurement import Measurement
+from edge.vision.noise import depth_noise
+from edge.vision.pipeline import (
+    capture_axis_height_m,
+    finish_measurement,
+    measure_capture,
+    prepare_view,
+    top_view_angle_deg,
+)
 from edge.vision.sim import random_scene, simulate_capture
 
 
@@ -47,9 +58,35 @@ def _pipeline_in_worker(runs: int, seed: int, cfg: StationConfig) -> dict[str, A
     return out
 
 
+def _measure_as_station(
+    capture: Capture, settings: MeasureSettings, roi: RoiStage
+) -> tuple[Measurement, list[float], float]:
+    """`measure_capture` the way the station's worker runs it (`edge.controller.measure_worker`): each
+    view prepared on its own as it arrives (the detector on the top view only), then `finish`.  Also
+    each view's wall time and the finish's, in ms."""
+    axis_h = capture_axis_height_m(capture.frames, settings.rig)
+    noise = depth_noise(settings.vision.depth_noise_mm_at_1m, capture.extra)
+    top = top_view_angle_deg([f.angle_deg for f in capture.frames])
+    prepared, view_ms = [], []
+    for i, frame in enumerate(capture.frames):
+        t0 = time.perf_counter()
+        view = prepare_view(
+            frame, i, capture.intrinsics, settings, roi, axis_h, noise, detect=frame.angle_deg == top
+        )
+        view_ms.append((time.perf_counter() - t0) * 1000.0)
+        prepared.append(view)
+    t0 = time.perf_counter()
+    m = finish_measurement(capture.capture_id, capture.intrinsics, prepared, settings, roi)
+    return m, view_ms, (time.perf_counter() - t0) * 1000.0
+
+
 def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = None) -> dict[str, Any]:
-    """Median wall time per stage and in total, measuring one three-view capture ``runs`` times, and
-    the process's CPU time per capture (every thread's)."""
+    """Median wall time per stage and in total, measuring one three-view capture ``runs`` times as the
+    station does (`_measure_as_station`), and the process's CPU time per capture (every thread's).
+
+    ``median_ms_after_last_view`` is what the station waits for once the last view is in: that view's
+    own stages and everything after them, each timed (the earlier views are prepared while the rail
+    moves on)."""
     cfg = cfg or StationConfig()
     rng = np.random.default_rng(seed)
     spec = random_scene(rng, cut=False)
@@ -58,28 +95,31 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
     from edge.vision.roi import make_roi
 
     roi = make_roi(settings.vision)  # loaded once, as the worker holds it
-    measure_capture(capture, settings, roi)  # warm-up: imports, allocator, caches
+    reference = measure_capture(capture, settings, roi)  # warm-up: imports, allocator, caches
     per_stage: dict[str, list[float]] = {}
+    after_last: list[float] = []
     for _ in range(runs):
         t0, c0 = time.perf_counter(), time.process_time()
-        m = measure_capture(capture, settings, roi)
+        m, view_ms, finish_ms = _measure_as_station(capture, settings, roi)
         wall = (time.perf_counter() - t0) * 1000.0
+        if m.dims != reference.dims or m.status != reference.status:
+            raise RuntimeError("the station's view-by-view path measured otherwise than measure_capture")
         per_stage.setdefault("cpu", []).append((time.process_time() - c0) * 1000.0)
         for k, v in m.timings_ms.items():
             per_stage.setdefault(k, []).append(v)
         per_stage.setdefault("wall", []).append(wall)
+        per_stage.setdefault("last_view", []).append(view_ms[-1])
+        per_stage.setdefault("finish", []).append(finish_ms)
+        after_last.append(view_ms[-1] + finish_ms)
     out: dict[str, Any] = {"runs": runs, "frames": len(capture.frames), "status": m.status}
     for stage, samples in per_stage.items():
         out[f"median_ms_{stage}"] = round(statistics.median(samples), 2)
     out["p90_ms_total"] = round(float(np.percentile(per_stage["total"], 90)), 2)
-    # The station runs the per-view stages while the rail moves on; what is left after the last view:
     per_view = [k for k in PER_VIEW_STAGES if k in per_stage]
     n = len(per_stage["total"])
     pv = [sum(per_stage[k][i] for k in per_view) for i in range(n)]
     out["median_ms_per_view_stages"] = round(statistics.median(pv), 2)
-    out["median_ms_after_last_view"] = round(
-        statistics.median([per_stage["total"][i] - pv[i] * (1 - 1 / out["frames"]) for i in range(n)]), 2
-    )
+    out["median_ms_after_last_view"] = round(statistics.median(after_last), 2)
     return out
 
 

@@ -166,6 +166,12 @@ def test_bench_pipeline_json_splits_per_view_stages_from_what_follows_the_last_v
     assert all(f"median_ms_{k}" in s for k in stages)
     assert s["median_ms_per_view_stages"] == pytest.approx(sum(s[f"median_ms_{k}"] for k in stages), abs=0.05)
     assert 0 < s["median_ms_after_last_view"] < s["median_ms_total"]
+    # Measured as the station waits: the last view's own stages, then the finish (one run: one sum).
+    assert s["median_ms_after_last_view"] == pytest.approx(
+        s["median_ms_last_view"] + s["median_ms_finish"], abs=0.02
+    )
+    finish_stages = ("fuse", "plane", "segment", "dimensions")
+    assert s["median_ms_finish"] >= sum(s[f"median_ms_{k}"] for k in finish_stages) - 0.05
 
 
 def test_measure_json_stdout_is_only_json_with_the_detector_loading() -> None:
