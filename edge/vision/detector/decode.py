@@ -4,6 +4,7 @@ it decodes to, NMS, and the map back from the letterboxed input to the image.  N
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 
@@ -114,66 +115,65 @@ class ModelSpec:
         return spec
 
 
-def _decode_level(
-    out: NDArray[np.float32],
-    anchors_px: NDArray[np.float32],
-    stride: int,
-    num_classes: int,
-    score_threshold: float | None = None,
-) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
-    """Boxes (x0, y0, x1, y1 in input px), scores and class ids of every anchor of one level (those
-    scoring ``score_threshold`` or more, when given: the others' boxes are never computed).
-
-    ``out`` is one activated NHWC map (H, W, 4·A + A + C): per anchor tx, ty, tw, th in 0..1, then
-    A objectness values, then C class probabilities shared by the cell's anchors.
-    """
-    h, w, _ = out.shape
-    a = anchors_px.shape[0]
-    obj = out[:, :, 4 * a : 5 * a]
-    cls = out[:, :, 5 * a : 5 * a + num_classes]
-    class_id = np.argmax(cls, axis=-1)
-    scores = obj * cls.max(axis=-1, keepdims=True)  # (h, w, a): the best class's probability
-    if score_threshold is None:
-        gy, gx, k = (g.ravel() for g in np.indices((h, w, a)))
-    else:
-        gy, gx, k = np.nonzero(scores >= score_threshold)
-    reg = out[gy[:, None], gx[:, None], 4 * k[:, None] + np.arange(4)]  # (n, 4): tx, ty, tw, th
-    cx = (reg[:, 0] * 2.0 - 0.5 + gx.astype(np.float32)) * stride
-    cy = (reg[:, 1] * 2.0 - 0.5 + gy.astype(np.float32)) * stride
-    bw = (reg[:, 2] * 2.0) ** 2 * anchors_px[k, 0]
-    bh = (reg[:, 3] * 2.0) ** 2 * anchors_px[k, 1]
-    boxes = np.stack((cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2), axis=-1)
-    return (
-        boxes.astype(np.float32),
-        scores[gy, gx, k].astype(np.float32),
-        class_id[gy, gx].astype(np.int64),
-    )
+@functools.lru_cache(maxsize=8)
+def _cell_tables(
+    input_size_px: int, strides: tuple[int, ...]
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
+    """Per cell of every level's grid, in the order `decode_outputs` stacks them (level by level,
+    row-major): its column and row in its grid, its level's stride, and its level."""
+    gx, gy, stride, level = [], [], [], []
+    for i, s in enumerate(strides):
+        g = input_size_px // s
+        rows, cols = np.divmod(np.arange(g * g), g)
+        gx.append(cols.astype(np.float32))
+        gy.append(rows.astype(np.float32))
+        stride.append(np.full(g * g, s, np.float32))
+        level.append(np.full(g * g, i, np.int64))
+    return np.concatenate(gx), np.concatenate(gy), np.concatenate(stride), np.concatenate(level)
 
 
 def decode_outputs(
     outputs: list[NDArray[np.float32]], spec: ModelSpec, score_threshold: float | None = None
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
     """Decode every level's map (batch 1, any order: matched to strides by grid size) into candidates:
-    every anchor's, or those scoring ``score_threshold`` or more."""
+    every anchor's, or those scoring ``score_threshold`` or more (the others' boxes are never
+    computed): boxes (x0, y0, x1, y1 in input px), scores and class ids, level by level.
+
+    Each map is one activated NHWC map (H, W, 4·A + A + C): per anchor tx, ty, tw, th in 0..1, then
+    A objectness values, then C class probabilities shared by the cell's anchors.  The levels' cells
+    are decoded together, one row per cell.
+    """
     by_grid: dict[int, NDArray[np.float32]] = {}
     for out in outputs:
         arr = out[0] if out.ndim == 4 else out
         by_grid[int(arr.shape[0])] = arr
-    all_boxes, all_scores, all_ids = [], [], []
-    for level, stride in enumerate(spec.strides):
+    maps = []
+    for stride in spec.strides:
         grid = spec.input_size_px // stride
         if grid not in by_grid:
             raise DetectorModelError(f"no output with a {grid}×{grid} grid for stride {stride}")
-        b, s, i = _decode_level(
-            by_grid[grid], spec.anchors_px[level], stride, len(spec.classes), score_threshold
-        )
-        all_boxes.append(b)
-        all_scores.append(s)
-        all_ids.append(i)
+        maps.append(by_grid[grid].reshape(grid * grid, -1))
+    flat = np.concatenate(maps)
+    a, num_classes = spec.anchors_per_level, len(spec.classes)
+    cls = flat[:, 5 * a : 5 * a + num_classes]
+    class_id = np.argmax(cls, axis=1)
+    scores = flat[:, 4 * a : 5 * a] * cls.max(axis=1, keepdims=True)  # (cells, a): the best class's
+    if score_threshold is None:
+        cell, k = (g.ravel() for g in np.indices(scores.shape))
+    else:
+        cell, k = np.nonzero(scores >= score_threshold)
+    gx, gy, stride_of, level = _cell_tables(spec.input_size_px, tuple(spec.strides))
+    col, stride_k = 4 * k, stride_of[cell]
+    cx = (flat[cell, col] * 2.0 - 0.5 + gx[cell]) * stride_k
+    cy = (flat[cell, col + 1] * 2.0 - 0.5 + gy[cell]) * stride_k
+    anchors = spec.anchors_px[level[cell], k]  # (n, 2): w, h
+    bw = (flat[cell, col + 2] * 2.0) ** 2 * anchors[:, 0]
+    bh = (flat[cell, col + 3] * 2.0) ** 2 * anchors[:, 1]
+    boxes = np.stack((cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2), axis=-1)
     return (
-        np.concatenate(all_boxes).astype(np.float32),
-        np.concatenate(all_scores).astype(np.float32),
-        np.concatenate(all_ids),
+        boxes.astype(np.float32, copy=False),
+        scores[cell, k].astype(np.float32, copy=False),
+        class_id[cell].astype(np.int64),
     )
 
 
