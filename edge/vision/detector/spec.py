@@ -11,10 +11,19 @@ trained on ``"area"``).  ``"area"`` averages the render's colours over each inpu
 needs the full-size render.  ``"nearest"`` picks pixels, and picking pixels commutes with colouring
 them, so the depth image is resized first and only the input's 352×352 pixels are coloured: value
 for value the resized render such a model was trained on, at a third of the cost.
+
+``"depth_mean"`` averages depth instead of colour: the frame's depth and its validity are averaged
+over k×k blocks (k = the frame's width over the input's, rounded: 2 for 640×480, OpenCV's integer
+path), resized bilinearly to S×S, and each input pixel takes the colour of its mean valid depth,
+darkened by its valid share, as averaging colours with black holes darkens them.  Only the S×S
+input is coloured, so it costs a quarter of ``"area"``'s full-size render and area resize.  Training
+reads renders (PNG): `depth_from_render` takes a render back to depth, each colour to the middle of
+its depth bin, and the input is made from that (`render_to_input_u8`).
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -32,14 +41,27 @@ IMAGE_WIDTH_PX = 640
 IMAGE_HEIGHT_PX = 480
 TRAINING_ASPECT: tuple[int, int] = (IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX)
 ASPECT_TOLERANCE = 0.01  # relative width/height mismatch still taken as the training views' aspect
-Resize = Literal["area", "nearest"]
-RESIZES: tuple[Resize, ...] = ("area", "nearest")
-# What `edge train detector` trains on (a model's metadata says its own).  "nearest" would cut the
-# input's preparation from ~3.5 to ~1.3 ms, but fine-tuned on it the model lost held-out mAP (0.9955
-# to 0.9903; 0.9944 to 0.9854 with artefacts: picking pixels of a sparse view keeps its holes, where
-# averaging filled them in), so models stay on "area" (docs/detector.md, "The input's resize").
-INPUT_RESIZE: Resize = "area"
+Resize = Literal["area", "nearest", "depth_mean"]
+RESIZES: tuple[Resize, ...] = ("area", "nearest", "depth_mean")
+# What `edge train detector` trains on (a model's metadata says its own).  "nearest" cut the input's
+# preparation from ~3.5 to ~1.3 ms, but fine-tuned on it the model lost held-out mAP (0.9955 to
+# 0.9903; 0.9944 to 0.9854 with artefacts: picking pixels of a sparse view keeps its holes, where
+# averaging filled them in).  "depth_mean" averages too, in ~0.5 ms (docs/detector.md, "The input's
+# resize").
+INPUT_RESIZE: Resize = "depth_mean"
+INPUT_RESIZE_TEXT: dict[Resize, str] = {  # what a model card says its input is
+    "area": "the `colorize_depth` render letterboxed to 4:3 with black (a 640×480 view is not padded) "
+    "and resized (INTER_AREA)",
+    "nearest": "the `colorize_depth` render letterboxed to 4:3 with black (a 640×480 view is not "
+    "padded) and resized (INTER_NEAREST)",
+    "depth_mean": "the depth image letterboxed to 4:3 with no data (a 640×480 view is not padded), its "
+    "depth and validity averaged over k×k blocks (2×2 at 640×480) and resized bilinearly, each pixel "
+    "given the `colorize_depth` colour of its mean valid depth, darkened by its valid share (training "
+    "takes its renders back to depth, `depth_from_render`)",
+}
 _INTERPOLATION = {"area": cv2.INTER_AREA, "nearest": cv2.INTER_NEAREST}
+_INDEX_PER_M = 255.0 / (RENDER_FAR_M - RENDER_NEAR_M)  # colour indices per metre of depth
+_FAR_HELD_M = RENDER_FAR_M - 0.25 / _INDEX_PER_M
 
 
 @dataclass(frozen=True)
@@ -81,6 +103,7 @@ class Letterbox:
         return (shifted * scale).astype(np.float32)
 
 
+@functools.lru_cache(maxsize=64)  # a station's views all have one size: the frame is worked out once
 def letterbox_for(width_px: int, height_px: int, aspect: tuple[int, int] = TRAINING_ASPECT) -> Letterbox:
     """Where a ``width_px``×``height_px`` view sits, centred, in the smallest frame of the ``aspect``
     ratio (width, height) that holds it.  A view within `ASPECT_TOLERANCE` of that ratio (640×480,
@@ -110,13 +133,12 @@ def check_resize(resize: str) -> Resize:
     raise ValueError(f"input resize {resize!r} is not one of {', '.join(RESIZES)}")
 
 
-def _letterboxed(image: NDArray[Any], size_px: int, aspect: tuple[int, int], resize: Resize) -> NDArray[Any]:
-    """An image (H×W render or depth) padded with zeros (black, no data) to the ``aspect`` ratio and
-    plain-resized to S×S by ``resize``."""
-    lb = letterbox_for(image.shape[1], image.shape[0], aspect)
-    frame = image
-    if lb.padded:
-        frame = cv2.copyMakeBorder(
+def _pad_to_frame(image: NDArray[Any], lb: Letterbox) -> NDArray[Any]:
+    """An image padded with zeros (black, no data) to its letterbox frame (itself when not padded)."""
+    if not lb.padded:
+        return image
+    return np.asarray(
+        cv2.copyMakeBorder(
             image,
             lb.pad_top_px,
             lb.frame_height_px - lb.height_px - lb.pad_top_px,
@@ -125,6 +147,13 @@ def _letterboxed(image: NDArray[Any], size_px: int, aspect: tuple[int, int], res
             cv2.BORDER_CONSTANT,
             value=0,
         )
+    )
+
+
+def _letterboxed(image: NDArray[Any], size_px: int, aspect: tuple[int, int], resize: Resize) -> NDArray[Any]:
+    """An image (H×W render or depth) padded with zeros (black, no data) to the ``aspect`` ratio and
+    plain-resized to S×S by ``resize`` (``"area"`` or ``"nearest"``)."""
+    frame = _pad_to_frame(image, letterbox_for(image.shape[1], image.shape[0], aspect))
     return np.asarray(cv2.resize(frame, (size_px, size_px), interpolation=_INTERPOLATION[resize]))
 
 
@@ -134,8 +163,13 @@ def letterbox_rgb(
     aspect: tuple[int, int] = TRAINING_ASPECT,
     resize: Resize = INPUT_RESIZE,
 ) -> NDArray[np.uint8]:
-    """An H×W×3 render padded with black to the ``aspect`` ratio and plain-resized to S×S×3."""
-    return np.asarray(_letterboxed(rgb, size_px, aspect, check_resize(resize)), np.uint8)
+    """An H×W×3 render as the network's S×S×3 RGB input in bytes: for ``"area"`` and ``"nearest"``
+    padded with black to the ``aspect`` ratio and plain-resized; for ``"depth_mean"`` taken back to
+    depth and made as from a depth image (`depth_to_input`), each value rounded to a byte."""
+    if check_resize(resize) == "depth_mean":
+        x = depth_to_input(depth_from_render(rgb), size_px, aspect, "depth_mean")[0]
+        return np.asarray(np.rint(x.transpose(1, 2, 0) * np.float32(255.0)), np.uint8)
+    return np.asarray(_letterboxed(rgb, size_px, aspect, resize), np.uint8)
 
 
 def rgb_to_input(
@@ -144,8 +178,44 @@ def rgb_to_input(
     aspect: tuple[int, int] = TRAINING_ASPECT,
     resize: Resize = INPUT_RESIZE,
 ) -> NDArray[np.float32]:
-    """The square network input for an H×W×3 RGB render (`letterbox_rgb`), scaled to 0..1, as 1×3×S×S."""
+    """The square network input for an H×W×3 RGB render, as 1×3×S×S in 0..1: `letterbox_rgb` scaled,
+    or for ``"depth_mean"`` the input of the render's depth (`depth_from_render`, `depth_to_input`)."""
+    if check_resize(resize) == "depth_mean":
+        return depth_to_input(depth_from_render(rgb), size_px, aspect, "depth_mean")
     return _to_tensor(letterbox_rgb(rgb, size_px, aspect, resize), reverse_channels=False)
+
+
+def _jet_keys() -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The render's 256 colours as sorted 24-bit RGB keys, and each key's colour index."""
+    bgr = cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(1, 256), cv2.COLORMAP_JET)[0]
+    keys = (bgr[:, 2].astype(np.int64) << 16) | (bgr[:, 1].astype(np.int64) << 8) | bgr[:, 0]
+    order = np.argsort(keys)
+    return keys[order], order.astype(np.int64)
+
+
+def depth_from_render(rgb: NDArray[np.uint8]) -> NDArray[np.float32]:
+    """The depth an H×W×3 RGB render (`colorize_depth`) shows: each colour's index taken back to the
+    middle of the depth bin it stands for (near and far clipped as the render clips them), black as
+    no data (0).  A colour the render does not use (a drawing over it, a lossy file) takes the
+    nearest of its colours."""
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"render must be H×W×3 uint8, got {rgb.shape} {rgb.dtype}")
+    keys, index_of = _JET_KEYS
+    px = (rgb[..., 0].astype(np.int64) << 16) | (rgb[..., 1].astype(np.int64) << 8) | rgb[..., 2]
+    colours, inverse = np.unique(px, return_inverse=True)
+    at = np.clip(np.searchsorted(keys, colours), 0, len(keys) - 1)
+    index = index_of[at]
+    other = keys[at] != colours
+    if other.any():  # nearest render colour, in RGB
+        rgb_of = np.stack([(colours[other] >> s) & 255 for s in (16, 8, 0)], axis=1)[:, None, :]
+        jet = np.stack([(keys >> s) & 255 for s in (16, 8, 0)], axis=1)[None, :, :]
+        index[other] = index_of[np.argmin(((rgb_of - jet) ** 2).sum(axis=2), axis=1)]
+    depth_of = (RENDER_FAR_M - (index + 0.5) / _INDEX_PER_M).astype(np.float32)
+    depth_of[colours == 0] = 0.0  # black: no data
+    return depth_of[inverse.reshape(px.shape)]
+
+
+_JET_KEYS = _jet_keys()
 
 
 def _to_tensor(image: NDArray[np.uint8], *, reverse_channels: bool) -> NDArray[np.float32]:
@@ -184,20 +254,54 @@ def _coloured_input(depth: NDArray[np.floating]) -> NDArray[np.float32]:
     return out
 
 
+def _depth_mean_input(
+    depth_m: NDArray[np.floating], size_px: int, aspect: tuple[int, int]
+) -> NDArray[np.float32]:
+    """The ``"depth_mean"`` input (module docstring): depth and validity averaged over k×k blocks and
+    resized bilinearly, each pixel coloured by its mean valid depth and scaled by its valid share."""
+    depth = np.ascontiguousarray(depth_m, np.float32)
+    frame = _pad_to_frame(depth, letterbox_for(depth.shape[1], depth.shape[0], aspect))
+    _, valid = cv2.threshold(frame, 0.0, 1.0, cv2.THRESH_BINARY)
+    k = max(1, round(frame.shape[1] / size_px))
+    if k > 1:  # an exact division takes OpenCV's integer path
+        blocks = (max(1, round(frame.shape[1] / k)), max(1, round(frame.shape[0] / k)))
+        frame = cv2.resize(frame, blocks, interpolation=cv2.INTER_AREA)
+        valid = cv2.resize(valid, blocks, interpolation=cv2.INTER_AREA)
+    square = (size_px, size_px)
+    depth_sum = cv2.resize(frame, square, interpolation=cv2.INTER_LINEAR)
+    share = cv2.resize(valid, square, interpolation=cv2.INTER_LINEAR)
+    # The render's index, 255·clip((far - d) / (far - near), 0, 1) truncated, as x - 0.5 rounded and
+    # saturated; the depth is held a quarter index short of far, so that no -0.5 rounds up to 1.
+    mean = cv2.min(cv2.divide(depth_sum, cv2.max(share, 1e-6)), _FAR_HELD_M)  # no data: 0 / 1e-6
+    index = cv2.convertScaleAbs(mean, alpha=-_INDEX_PER_M, beta=RENDER_FAR_M * _INDEX_PER_M - 0.5)
+    out = np.empty((1, 3, size_px, size_px), np.float32)
+    for c in range(3):
+        cv2.LUT(index, _CHANNEL_LUTS[c], dst=out[0, c])
+        cv2.multiply(out[0, c], share, dst=out[0, c])
+    return out
+
+
+_CHANNEL_LUTS = tuple(np.ascontiguousarray(_LUT[c, :256].reshape(1, 256)) for c in range(3))
+
+
 def depth_to_input(
     depth_m: NDArray[np.floating],
     size_px: int = INPUT_SIZE_PX,
     aspect: tuple[int, int] = TRAINING_ASPECT,
     resize: Resize = INPUT_RESIZE,
 ) -> NDArray[np.float32]:
-    """The detector's input for a depth image: the station's colour render, letterboxed (rgb_to_input),
-    value for value `rgb_to_input(colorize_depth(d), resize=resize)`.
+    """The detector's input for a depth image, as 1×3×S×S float in 0..1.
 
-    ``"nearest"``: the depth is letterboxed and resized (picking pixels commutes with colouring them),
-    and only the S×S input is coloured.  ``"area"``: rendered in BGR and letterboxed and resized as it
-    is, the channels reversed on the small image (padding and area resizing treat each channel
-    alike), without a full-size copy."""
-    if check_resize(resize) == "nearest":
+    ``"area"`` and ``"nearest"``: value for value `rgb_to_input(colorize_depth(d), resize=resize)`,
+    the station's colour render letterboxed.  ``"nearest"``: the depth is letterboxed and resized
+    (picking pixels commutes with colouring them), and only the S×S input is coloured.  ``"area"``:
+    rendered in BGR and letterboxed and resized as it is, the channels reversed on the small image
+    (padding and area resizing treat each channel alike), without a full-size copy.
+    ``"depth_mean"``: averaged in depth (module docstring)."""
+    resize = check_resize(resize)
+    if resize == "depth_mean":
+        return _depth_mean_input(depth_m, size_px, aspect)
+    if resize == "nearest":
         depth = depth_m if depth_m.dtype in (np.float32, np.float64) else depth_m.astype(np.float32)
         return _coloured_input(_letterboxed(depth, size_px, aspect, "nearest"))
     rendered = colorize_depth_bgr(depth_m, RENDER_NEAR_M, RENDER_FAR_M)

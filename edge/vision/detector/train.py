@@ -40,6 +40,8 @@ from edge.vision.detector.spec import (
     CLASSES,
     IMAGE_HEIGHT_PX,
     IMAGE_WIDTH_PX,
+    INPUT_RESIZE,
+    INPUT_RESIZE_TEXT,
     INPUT_SIZE_PX,
     STRIDES,
     letterbox_for,
@@ -664,9 +666,8 @@ def _card_model(result: TrainResult, anchor_fit: float) -> list[str]:
         f"- Parameters: {result.params:,}",
         f"- Classes: {', '.join(CLASSES)} (`bag_partial`: a bag cut by an image edge or running into "
         "the stereo no-data band)",
-        f"- Input: 1×3×{INPUT_SIZE_PX}×{INPUT_SIZE_PX} RGB in 0..1, the `colorize_depth` render letterboxed "
-        "to 4:3 with black (a 640×480 view is not padded) and resized (INTER_AREA); outputs: one "
-        "activated NHWC map per stride "
+        f"- Input: 1×3×{INPUT_SIZE_PX}×{INPUT_SIZE_PX} RGB in 0..1, {INPUT_RESIZE_TEXT[INPUT_RESIZE]}; "
+        "outputs: one activated NHWC map per stride "
         f"{', '.join(str(s) for s in STRIDES)}",
         f"- Anchors (w, h in input px, k-means on the training boxes, mean best IoU {anchor_fit:.3f}): "
         f"{result.anchors_px}",

@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from edge.vision.config import DetectorSection
 from edge.vision.detector.decode import DetectorModelError, box_iou
@@ -199,19 +200,48 @@ def test_a_16_9_view_gives_its_boxes_in_its_own_pixels(detector: DetectorROI, se
         assert 0 <= d.x0 < d.x1 <= 640 and 0 <= d.y0 < d.y1 <= 360
 
 
+def _plain_input(depth: NDArray[np.float32], resize: str) -> NDArray[np.float32]:
+    """The model's input built without any letterbox step, as before letterboxing: the render
+    area-resized, or (``"depth_mean"``) depth and validity block-averaged in numpy, resized
+    bilinearly, and the render's colour of the mean valid depth scaled by the valid share."""
+    from edge.vision.render import colorize_depth
+
+    if resize == "area":
+        resized = cv2.resize(colorize_depth(depth), (352, 352), interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(resized.transpose(2, 0, 1).astype(np.float32)[None] * np.float32(1 / 255))
+    assert resize == "depth_mean"
+    h, w = depth.shape
+    k = max(1, round(w / 352))
+    blocks = (h // k, k, w // k, k)
+    d = depth.reshape(blocks).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
+    v = (depth > 0).reshape(blocks).mean(axis=(1, 3)).astype(np.float32)
+    d_sum = cv2.resize(d, (352, 352), interpolation=cv2.INTER_LINEAR)
+    share = cv2.resize(v, (352, 352), interpolation=cv2.INTER_LINEAR)
+    mean = np.where(share > 0, d_sum / np.maximum(share, 1e-6), 0.0).astype(np.float32)
+    colour = colorize_depth(mean).transpose(2, 0, 1).astype(np.float32) / np.float32(255)
+    return np.asarray((colour * share)[None], np.float32)
+
+
 def test_a_4_3_view_gives_what_it_gave_before_letterboxing(detector: DetectorROI) -> None:
     # Before letterboxing the input was a plain resize and the boxes a plain scale back.
     from edge.vision.detector.decode import postprocess
-    from edge.vision.render import colorize_depth
+    from edge.vision.detector.spec import Letterbox, depth_to_input, letterbox_for
 
     rng = np.random.default_rng(34)
     view = render_views(random_scene(rng, cut=False), rng, angles_deg=[0.0])[0]
     for depth in (view.depth_m, np.ascontiguousarray(view.depth_m[::2, ::2])):
-        resized = cv2.resize(colorize_depth(depth), (352, 352), interpolation=cv2.INTER_AREA)
-        x = np.ascontiguousarray(resized.transpose(2, 0, 1).astype(np.float32)[None] * np.float32(1 / 255))
-        outs = detector.run_raw(x)
         h, w = depth.shape
-        dets = postprocess(outs, detector.spec, (h, w), detector.score_threshold, detector.nms_iou)
+        assert not letterbox_for(w, h).padded
+        x = depth_to_input(depth, resize=detector.spec.resize)
+        # A colour index may differ by one where a mean depth sits on a bin's edge: JET moves a
+        # channel by 4/255 an index.
+        assert np.abs(x - _plain_input(depth, detector.spec.resize)).max() <= 4 / 255 + 1e-6
+        assert np.abs(x - _plain_input(depth, detector.spec.resize)).mean() < 1e-4
+        outs = detector.run_raw(x)
+        plain = Letterbox(w, h, 0, 0, w, h)
+        dets = postprocess(
+            outs, detector.spec, (h, w), detector.score_threshold, detector.nms_iou, letterbox=plain
+        )
         assert detector.detect(depth) == dets and dets
 
 
