@@ -106,7 +106,7 @@ def solve_plane(views: list[BeltView], vc: VisionSection, rng: np.random.Generat
     if near.shape[0] > MAX_FIT_POINTS:
         near = near[rng.choice(near.shape[0], MAX_FIT_POINTS, replace=False)]
     try:
-        plane = ransac_plane(near, vc.plane_tolerance_m, rng, iterations=250)
+        plane = ransac_plane(near, vc.plane_tolerance_m, rng, iterations=250, polish_points=24_000)
     except PipelineError as exc:
         raise CalibrationError(f"plane calibration: {exc}") from None
     for v in views:

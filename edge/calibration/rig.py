@@ -162,7 +162,7 @@ def observe_view(
             f"{BELT_BAND_M * 1000:.0f} mm of the rail as built"
         )
     try:
-        rough = ransac_plane(w[near], vision.plane_tolerance_m, rng, iterations=250)
+        rough = ransac_plane(w[near], vision.plane_tolerance_m, rng, iterations=250, polish_points=24_000)
     except PipelineError as exc:
         raise CalibrationError(f"{where}: {exc}") from None
     on_belt = near & (np.abs(rough.height_m(w)) < vision.plane_tolerance_m * 0.75)

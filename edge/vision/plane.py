@@ -43,6 +43,12 @@ class BeltPlane:
         return BeltPlane((a / n, b / n, c / n), d / n)
 
 
+# Points the least-squares polish runs on: thousands of belt points at 1–4 mm of noise fix a plane to a
+# few hundredths of a millimetre, so 12 000 do as well as 24 000 (issue 16: the accuracy bench moved by
+# under 0.1 mm RMSE, docs/benchmarks.md) at half the cost.
+POLISH_POINTS = 12_000
+
+
 def fit_plane_lsq(pts: NDArray[np.floating], max_points: int = 20000) -> tuple[NDArray[np.float64], float]:
     """Least-squares plane (unit normal up, offset) through ``pts``, on a regular subsample if large."""
     if pts.shape[0] > max_points:
@@ -84,8 +90,11 @@ def ransac_plane(
     iterations: int = 120,
     max_sample: int = 6000,
     max_tilt_deg: float = 20.0,
+    polish_points: int = POLISH_POINTS,
 ) -> BeltPlane:
-    """The dominant near-horizontal plane in ``pts``."""
+    """The dominant near-horizontal plane in ``pts``: the best of ``iterations`` candidates scored on a
+    sample of ``max_sample`` points, polished by least squares on a regular subsample of about
+    ``polish_points``."""
     if pts.shape[0] < 50:
         raise PipelineError(f"belt plane: only {pts.shape[0]} candidate points (need 50)")
     sample = _sample(pts, max_sample, rng)
@@ -103,7 +112,7 @@ def ransac_plane(
     counts = np.count_nonzero(dist < tolerance_m, axis=1)
     best = int(np.argmax(counts))
     # Polish on a regular subsample of all candidates: plenty for three parameters, and fast.
-    polish = pts if pts.shape[0] <= 4 * max_sample else pts[:: pts.shape[0] // (4 * max_sample) + 1]
+    polish = pts if pts.shape[0] <= polish_points else pts[:: pts.shape[0] // polish_points + 1]
     polish = np.ascontiguousarray(polish)  # selected from twice below: `rows` is fast on contiguous rows
     inl = rows(polish, np.abs(_dot(polish, n[best]) + d[best]) < tolerance_m)
     normal, off = fit_plane_lsq(inl)
