@@ -10,20 +10,20 @@ import json
 import sys
 
 # x86 medians of `edge bench pipeline --json --runs 30` (2 x86 cores, the worker's one library
-# thread), the two quiet runs of 2026-12-24 23:19 UTC (docs/benchmarks.md, tree 0e04ccd); the
-# network's is the detect stage less its measured 4.7 ms of pre- and post-processing.
+# thread), the four quiet runs of 2026-12-25 01:55–01:58 UTC (docs/benchmarks.md, tree f6b208a); the
+# network's is the detect stage less its pre- and post-processing, as measured on 2026-12-24.
 X86_MS = {
-    "validate": (7.8, 8.0),
-    "roi": (0.45, 0.47),
-    "detect": (9.3, 9.6),
-    "deproject": (6.4, 6.5),
-    "refine": (13.5, 14.0),
-    "fuse": (0.8, 0.9),
-    "plane": (5.2, 5.6),
-    "segment": (6.0, 6.5),
-    "dimensions": (17.3, 17.5),
-    "total": (69.3, 70.3),
-    "ort_run": (4.6, 4.9),
+    "validate": (7.45, 7.66),
+    "roi": (0.45, 0.5),
+    "detect": (6.17, 6.45),
+    "deproject": (6.12, 6.45),
+    "refine": (11.05, 11.48),
+    "fuse": (0.69, 0.75),
+    "plane": (4.36, 4.58),
+    "segment": (6.1, 6.31),
+    "dimensions": (17.18, 17.61),
+    "total": (61.9, 63.66),
+    "ort_run": (4.6, 4.9),  # unchanged: the same architecture and graph
 }
 PER_VIEW = ["validate", "roi", "detect", "deproject", "refine"]
 FUSED = ["fuse", "plane", "segment", "dimensions"]
