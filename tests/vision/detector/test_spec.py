@@ -23,19 +23,26 @@ from edge.vision.render import RENDER_FAR_M, RENDER_NEAR_M, colorize_depth, colo
 from tests.conftest import rendered
 
 
+def _views_at(shape: str) -> list[NDArray[np.float32]]:
+    """A rendered bag's three views at ``shape`` (W×H): cropped when narrower, resized (nearest) when
+    larger."""
+    _, capture, _ = rendered(600, 400, 200, 20.0)
+    w, h = (int(x) for x in shape.split("x"))
+    return [
+        np.asarray(
+            f.depth_m[:, :w]
+            if w < f.depth_m.shape[1]
+            else cv2.resize(f.depth_m, (w, h), interpolation=cv2.INTER_NEAREST),
+            np.float32,
+        )
+        for f in capture.frames
+    ]
+
+
 @pytest.mark.parametrize("resize", ["area", "nearest"])
 @pytest.mark.parametrize("shape", ["640x480", "1280x720", "400x480"])
 def test_the_fast_input_is_the_trained_input_bit_for_bit(shape: str, resize: Resize) -> None:
-    _, capture, _ = rendered(600, 400, 200, 20.0)
-    w, h = (int(x) for x in shape.split("x"))
-    for frame in capture.frames:
-        depth = frame.depth_m
-        depth = np.asarray(
-            depth[:, :w]
-            if w < depth.shape[1]
-            else cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST),
-            np.float32,
-        )
+    for depth in _views_at(shape):
         fast = depth_to_input(depth, resize=resize)
         trained = rgb_to_input(colorize_depth(depth), resize=resize)
         assert fast.shape == trained.shape == (1, 3, INPUT_SIZE_PX, INPUT_SIZE_PX)
@@ -105,16 +112,7 @@ def test_depth_mean_letterboxes_a_wide_view_with_black_and_takes_depth_outside_t
 def test_depth_mean_from_a_render_is_the_input_of_the_depth_it_shows(shape: str) -> None:
     """Training reads renders: taken back to depth (each colour to its bin's middle), a render gives
     bit for bit the input of that depth; of the simulator's own depth it differs by a colour step."""
-    _, capture, _ = rendered(600, 400, 200, 20.0)
-    w, h = (int(x) for x in shape.split("x"))
-    for frame in capture.frames:
-        depth = frame.depth_m
-        depth = np.asarray(
-            depth[:, :w]
-            if w < depth.shape[1]
-            else cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST),
-            np.float32,
-        )
+    for depth in _views_at(shape):
         shown = depth_from_render(colorize_depth(depth))
         assert np.array_equal(colorize_depth(shown), colorize_depth(depth))  # the same render
         assert np.array_equal(shown > 0, depth > 0)
