@@ -14,14 +14,7 @@ from edge.vision.capture import Capture
 from edge.vision.config import MeasureSettings
 from edge.vision.frames import RoiStage
 from edge.vision.measurement import Measurement
-from edge.vision.noise import depth_noise
-from edge.vision.pipeline import (
-    capture_axis_height_m,
-    finish_measurement,
-    measure_capture,
-    prepare_view,
-    top_view_angle_deg,
-)
+from edge.vision.pipeline import finish, measure_capture, prepare_views
 from edge.vision.sim import random_scene, simulate_capture
 
 
@@ -60,24 +53,16 @@ def _pipeline_in_worker(runs: int, seed: int, cfg: StationConfig) -> dict[str, A
 
 def _measure_as_station(
     capture: Capture, settings: MeasureSettings, roi: RoiStage
-) -> tuple[Measurement, list[float], float]:
-    """`measure_capture` the way the station's worker runs it (`edge.controller.measure_worker`): each
-    view prepared on its own as it arrives (the detector on the top view only), then `finish`.  Also
-    each view's wall time and the finish's, in ms."""
-    axis_h = capture_axis_height_m(capture.frames, settings.rig)
-    noise = depth_noise(settings.vision.depth_noise_mm_at_1m, capture.extra)
-    top = top_view_angle_deg([f.angle_deg for f in capture.frames])
-    prepared, view_ms = [], []
-    for i, frame in enumerate(capture.frames):
-        t0 = time.perf_counter()
-        view = prepare_view(
-            frame, i, capture.intrinsics, settings, roi, axis_h, noise, detect=frame.angle_deg == top
-        )
-        view_ms.append((time.perf_counter() - t0) * 1000.0)
-        prepared.append(view)
+) -> tuple[Measurement, float, float]:
+    """`measure_capture` as the station's worker runs it (`edge.controller.measure_worker`): each view
+    prepared on its own as it arrives (`prepare_views`), then `finish`; also the last view's time in
+    its stages and the finish's, in ms."""
+    prepared, noise = prepare_views(
+        capture.intrinsics, capture.frames, iter(capture.frames), capture.extra, settings, roi
+    )
     t0 = time.perf_counter()
-    m = finish_measurement(capture.capture_id, capture.intrinsics, prepared, settings, roi)
-    return m, view_ms, (time.perf_counter() - t0) * 1000.0
+    m = finish(capture.capture_id, capture.intrinsics, prepared, settings, roi, noise=noise)
+    return m, sum(prepared[-1].timings_ms.values()), (time.perf_counter() - t0) * 1000.0
 
 
 def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = None) -> dict[str, Any]:
@@ -100,7 +85,7 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
     after_last: list[float] = []
     for _ in range(runs):
         t0, c0 = time.perf_counter(), time.process_time()
-        m, view_ms, finish_ms = _measure_as_station(capture, settings, roi)
+        m, last_view_ms, finish_ms = _measure_as_station(capture, settings, roi)
         wall = (time.perf_counter() - t0) * 1000.0
         if m.dims != reference.dims or m.status != reference.status:
             raise RuntimeError("the station's view-by-view path measured otherwise than measure_capture")
@@ -108,9 +93,9 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
         for k, v in m.timings_ms.items():
             per_stage.setdefault(k, []).append(v)
         per_stage.setdefault("wall", []).append(wall)
-        per_stage.setdefault("last_view", []).append(view_ms[-1])
+        per_stage.setdefault("last_view", []).append(last_view_ms)
         per_stage.setdefault("finish", []).append(finish_ms)
-        after_last.append(view_ms[-1] + finish_ms)
+        after_last.append(last_view_ms + finish_ms)
     out: dict[str, Any] = {"runs": runs, "frames": len(capture.frames), "status": m.status}
     for stage, samples in per_stage.items():
         out[f"median_ms_{stage}"] = round(statistics.median(samples), 2)

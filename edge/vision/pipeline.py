@@ -248,6 +248,20 @@ def _measure_frames(
     """`measure_capture`'s core: ``heads`` are the frames' angles and poses, ``frames`` yields the
     frames themselves in the same order, each prepared (and let go) before the next is asked for."""
     t_all = time.perf_counter()
+    prepared, noise = prepare_views(intr, heads, frames, extra, settings, roi_stage)
+    return finish(cid, intr, prepared, settings, roi_stage, t_all=t_all, noise=noise)
+
+
+def prepare_views(
+    intr: Any,
+    heads: Sequence[FrameHead],
+    frames: Iterator[CaptureFrame],
+    extra: dict[str, Any],
+    settings: MeasureSettings,
+    roi_stage: RoiStage | None,
+) -> tuple[list[PreparedView], DepthNoise]:
+    """Every view through the per-view stages, one after the other as the station prepares them (the
+    detector on the top view only), and the capture's depth noise; `finish` takes both."""
     axis_h = capture_axis_height_m(heads, settings.rig)
     noise = depth_noise(settings.vision.depth_noise_mm_at_1m, extra)
     top_angle = top_view_angle_deg([h.angle_deg for h in heads])
@@ -255,7 +269,7 @@ def _measure_frames(
         prepare_view(fr, i, intr, settings, roi_stage, axis_h, noise, fr.angle_deg == top_angle)
         for i, fr in enumerate(frames)
     ]
-    return finish(cid, intr, prepared, settings, roi_stage, t_all=t_all, noise=noise)
+    return prepared, noise
 
 
 def measure_manifest(
