@@ -177,31 +177,23 @@ def decode_outputs(
     )
 
 
+def pairwise_iou(a: NDArray[np.floating], b: NDArray[np.floating]) -> NDArray[np.floating]:
+    """(M, N) IoU of every x0,y0,x1,y1 box of ``a`` (M, 4) with every one of ``b`` (N, 4), in the boxes'
+    dtype; 0 where the union is empty."""
+    ix0 = np.maximum(a[:, None, 0], b[:, 0])
+    iy0 = np.maximum(a[:, None, 1], b[:, 1])
+    ix1 = np.minimum(a[:, None, 2], b[:, 2])
+    iy1 = np.minimum(a[:, None, 3], b[:, 3])
+    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    union = area_a[:, None] + area_b - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+
+
 def box_iou(box: NDArray[np.floating], boxes: NDArray[np.floating]) -> NDArray[np.float64]:
     """IoU of one x0,y0,x1,y1 box against an (N, 4) array of them."""
-    ix0 = np.maximum(box[0], boxes[:, 0])
-    iy0 = np.maximum(box[1], boxes[:, 1])
-    ix1 = np.minimum(box[2], boxes[:, 2])
-    iy1 = np.minimum(box[3], boxes[:, 3])
-    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
-    area = (box[2] - box[0]) * (box[3] - box[1])
-    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    union = area + areas - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0).astype(np.float64)
-
-
-def _iou_matrix(boxes: NDArray[np.floating]) -> NDArray[np.floating]:
-    """(N, N) IoU of every pair of x0,y0,x1,y1 boxes: row i is `box_iou` (boxes[i], boxes), element for
-    element the same arithmetic (in the boxes' dtype), in one pass instead of N."""
-    b = boxes[:, None, :]
-    ix0 = np.maximum(b[..., 0], boxes[:, 0])
-    iy0 = np.maximum(b[..., 1], boxes[:, 1])
-    ix1 = np.minimum(b[..., 2], boxes[:, 2])
-    iy1 = np.minimum(b[..., 3], boxes[:, 3])
-    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
-    areas = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
-    union = areas[:, None] + areas - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
+    return np.asarray(pairwise_iou(np.asarray(box)[None, :], boxes)[0], np.float64)
 
 
 def nms(
@@ -212,11 +204,11 @@ def nms(
 ) -> NDArray[np.int64]:
     """Class-aware greedy non-maximum suppression; indices of the kept boxes, best score first.
 
-    Every box's overlaps are computed at once (`_iou_matrix`); the greedy pass then only reads them:
+    Every box's overlaps are computed at once (`pairwise_iou`); the greedy pass then only reads them:
     a box is kept unless a kept box of its class, scoring higher, overlaps it by more than the
     threshold."""
     order = np.argsort(-np.asarray(scores), kind="stable")
-    suppresses = (_iou_matrix(boxes) > iou_threshold) & (class_ids[:, None] == class_ids[None, :])
+    suppresses = (pairwise_iou(boxes, boxes) > iou_threshold) & (class_ids[:, None] == class_ids[None, :])
     suppressed = np.zeros(len(order), dtype=np.bool_)
     keep: list[int] = []
     for i in order.tolist():
