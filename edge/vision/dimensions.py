@@ -9,7 +9,8 @@ is below a third of a millimetre.  Every dimension carries what it rests on and 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -79,32 +80,51 @@ def free_space_bound_m(
     along the axis (a point's depth error moves it along its ray), or the innermost would be the one
     whose noise happened to pull it in furthest, and the bound would cut into the bag at long range.
     """
-    bounds: list[NDArray[np.float64]] = []
+    placed = []
     for fs in free:
-        if fs.belt_xy_m.size == 0:
-            continue
-        # Each belt point's place along the axis; across it only for the points just beyond the edge.
         bx, by = fs.belt_xy_m[:, 0], fs.belt_xy_m[:, 1]
-        u_all = bx * axis[0] + by * axis[1] - float(centre @ axis)  # no float64 copy, as `@` makes
+        # Each belt point's place along the axis and across it (no float64 N×2 copy, as `@` makes).
+        u_all, p_across = bx * axis[0] + by * axis[1] - float(centre @ axis), bx * across[0] + by * across[1]
+        placed.append((fs.imagers_m, fs.belt_sigma_m, u_all, p_across))
+    return _bound_m(placed, float(centre @ across), centre, axis, across, edge_m, half_band_m, bulge_m)
+
+
+#: One view's imagers and belt noise (`FreeSpace`), and its belt points' places along the side's axis
+#: and across it.
+_Placed = tuple[NDArray[np.float64], float, NDArray[np.floating], NDArray[np.floating]]
+
+
+def _bound_m(
+    placed: Sequence[_Placed],
+    across_at_m: float,
+    centre: NDArray[np.float64],
+    axis: NDArray[np.float64],
+    across: NDArray[np.float64],
+    edge_m: float,
+    half_band_m: float,
+    bulge_m: float,
+) -> float | None:
+    """`free_space_bound_m` from each view's belt points already placed: along ``axis`` from ``centre``,
+    and along ``across`` from any origin at which ``centre`` sits at ``across_at_m``."""
+    bounds: list[NDArray[np.float64]] = []
+    for imagers, belt_sigma_m, u_all, p_across in placed:
         beyond = (u_all > edge_m) & (u_all < edge_m + 0.15)
-        n_beyond = int(np.count_nonzero(beyond))
-        if n_beyond < 10:
+        if int(np.count_nonzero(beyond)) < 10:
             continue
-        xy = rows(fs.belt_xy_m, beyond)
-        u, v = u_all[beyond], xy[:, 0] * across[0] + xy[:, 1] * across[1] - float(centre @ across)
-        # Each point's ray from the depth imager, column by column: its share along the axis.
-        origin = fs.imagers_m[0]
-        dx, dy = xy[:, 0] - origin[0], xy[:, 1] - origin[1]
-        length = np.sqrt(dx * dx + dy * dy + origin[2] * origin[2])
-        along = np.abs(dx * axis[0] + dy * axis[1]) / np.maximum(length, 1e-9)
-        noise_out = 2.0 * fs.belt_sigma_m * along
-        for cam in fs.imagers_m:
+        u, v = u_all[beyond], p_across[beyond] - across_at_m
+        # Each point's ray from the depth imager: its share along the axis.
+        origin = imagers[0]
+        o_rel = origin[:2] - centre
+        du, dv = u - float(o_rel @ axis), v - float(o_rel @ across)
+        along = np.abs(du) / np.maximum(np.sqrt(du * du + dv * dv + origin[2] * origin[2]), 1e-9)
+        noise_out = 2.0 * belt_sigma_m * along
+        for cam in imagers:
             f = bulge_m / float(cam[2])
             c_rel = cam[:2] - centre
             uq = u + noise_out + (float(c_rel @ axis) - u) * f
             vq = v + (float(c_rel @ across) - v) * f
             ok = np.abs(vq) < half_band_m
-            if int(ok.sum()) >= 5:
+            if int(np.count_nonzero(ok)) >= 5:
                 bounds.append(uq[ok])
     if not bounds:
         return None
@@ -239,14 +259,24 @@ def belt_offset_m(
     The belt in a ring 2-15 cm outside the footprint: a floor that is not one plane (a stereo floor
     sags by centimetres far out) sits higher or lower under the bag than the plane fitted over the
     whole station.  Half the offset counts as uncertainty: the floor under the bag is not seen."""
-    if belt_xy is None or belt_h is None or belt_xy.shape[0] < 20:
+    if belt_xy is None or belt_h is None:
         return 0.0, 0.0
     rel = belt_xy - centre
-    du = np.abs(rel @ ax) - half_extents[0]
-    dv = np.abs(rel @ ay) - half_extents[1]
-    outside = np.maximum(du, dv)
+    return _ring_offset(rel @ ax, rel @ ay, belt_h, half_extents)
+
+
+def _ring_offset(
+    pu: NDArray[np.floating],
+    pv: NDArray[np.floating],
+    belt_h: NDArray[np.floating],
+    half: tuple[float, float],
+) -> tuple[float, float]:
+    """`belt_offset_m` from the belt points' places along the footprint's axes, from its centre."""
+    if belt_h.shape[0] < 20:
+        return 0.0, 0.0
+    outside = np.maximum(np.abs(pu) - half[0], np.abs(pv) - half[1])
     ring = (outside > 0.02) & (outside < 0.15)
-    if int(ring.sum()) < 20:
+    if int(np.count_nonzero(ring)) < 20:
         return 0.0, 0.0
     hr = belt_h[ring]
     offset = float(median(hr))
@@ -291,16 +321,30 @@ def _footprint(bag_xyz: NDArray[np.floating], grid: Grid, hmap: NDArray[np.float
     )
 
 
-def _near_free_space(free: list[FreeSpace], fp: _Footprint) -> list[FreeSpace]:
+@dataclass(frozen=True)
+class _NearBelt:
+    """One view's belt near the bag (`_near_free_space`) in the footprint's frame: each point's place
+    along its u and v axes (m from its centre), with the view's imagers, noise and the points' heights
+    (`FreeSpace`): what the sides' bounds and the belt's offset read."""
+
+    imagers_m: NDArray[np.float64]
+    belt_sigma_m: float
+    pu: NDArray[np.float64]
+    pv: NDArray[np.float64]
+    belt_h_m: NDArray[np.float64] | None
+
+
+def _near_free_space(free: list[FreeSpace], fp: _Footprint) -> list[_NearBelt]:
     """Each view's belt cropped to what the sides' bounds can reach (20 cm past the footprint)."""
     reach_u = max(abs(fp.q_u[0]), abs(fp.q_u[1])) + 0.2
     reach_v = max(abs(fp.q_v[0]), abs(fp.q_v[1])) + 0.2
     cropped = []
     for fs in free:
-        r = fs.belt_xy_m - fp.centre
-        near = (np.abs(r @ fp.ax) < reach_u) & (np.abs(r @ fp.ay) < reach_v)
+        x, y = fs.belt_xy_m[:, 0] - fp.centre[0], fs.belt_xy_m[:, 1] - fp.centre[1]  # columns: no N×2 copy
+        pu, pv = x * fp.ax[0] + y * fp.ax[1], x * fp.ay[0] + y * fp.ay[1]
+        near = np.flatnonzero((np.abs(pu) < reach_u) & (np.abs(pv) < reach_v))
         h_near = fs.belt_h_m[near] if fs.belt_h_m is not None else None
-        cropped.append(replace(fs, belt_xy_m=rows(fs.belt_xy_m, near), belt_h_m=h_near))
+        cropped.append(_NearBelt(fs.imagers_m, fs.belt_sigma_m, pu[near], pv[near], h_near))
     return cropped
 
 
@@ -316,7 +360,8 @@ class _PointNoise:
 class _Strip:
     """One side's core strip: the points' positions along the side's outward axis, which of them are
     in the strip and where across it (-1..1), the axis and the one across it, the percentiles across,
-    and the points' noise along the axis."""
+    the points' noise along the axis; and which footprint axis is the side's (0: u, 1: v) and whether
+    it points out along it (+1) or against it (-1)."""
 
     along: NDArray[np.float64]
     core: NDArray[np.bool_]
@@ -325,6 +370,8 @@ class _Strip:
     d_across: NDArray[np.float64]
     q: NDArray[np.float64]
     noise_axis: NDArray[np.float64]
+    footprint_axis: int
+    sign: float
 
 
 def _strips(fp: _Footprint, noise: _PointNoise) -> tuple[_Strip, ...]:
@@ -335,10 +382,10 @@ def _strips(fp: _Footprint, noise: _PointNoise) -> tuple[_Strip, ...]:
     core_v = np.abs(across_v) < 1.0
     core_u = np.abs(across_u) < 1.0
     return (
-        _Strip(-fp.pu, core_v, across_v, -fp.ax, fp.ay, fp.q_v, noise.along_u),
-        _Strip(fp.pu, core_v, across_v, fp.ax, fp.ay, fp.q_v, noise.along_u),
-        _Strip(-fp.pv, core_u, across_u, -fp.ay, fp.ax, fp.q_u, noise.along_v),
-        _Strip(fp.pv, core_u, across_u, fp.ay, fp.ax, fp.q_u, noise.along_v),
+        _Strip(-fp.pu, core_v, across_v, -fp.ax, fp.ay, fp.q_v, noise.along_u, 0, -1.0),
+        _Strip(fp.pu, core_v, across_v, fp.ax, fp.ay, fp.q_v, noise.along_u, 0, 1.0),
+        _Strip(-fp.pv, core_u, across_u, -fp.ay, fp.ax, fp.q_u, noise.along_v, 1, -1.0),
+        _Strip(fp.pv, core_u, across_u, fp.ay, fp.ax, fp.q_u, noise.along_v, 1, 1.0),
     )
 
 
@@ -350,7 +397,7 @@ class _SideContext:
     bag_h: NDArray[np.floating]
     noise_h: NDArray[np.float64]
     top_m: float
-    free: list[FreeSpace]
+    free: list[_NearBelt]
     cameras: NDArray[np.float64]
     spacing_m: float
     shape: BagShapeKind
@@ -365,9 +412,7 @@ def _side_estimate(st: _Strip, ctx: _SideContext) -> SideEstimate:
     bound = None
     if ctx.free:
         rim = float(percentile(a[hh >= 0.9 * top_m], 99.0)) if np.any(hh >= 0.9 * top_m) else float(a.max())
-        bound = free_space_bound_m(
-            ctx.free, c_side, st.d_axis, st.d_across, rim, 0.12 * float(st.q[1] - st.q[0]), BULGE_REL * top_m
-        )
+        bound = _side_bound_m(ctx.free, ctx.centre, st, rim, BULGE_REL * top_m)
     at = c_side + st.d_axis * float(percentile(a, 99.0))
     incidence = (
         best_incidence_deg(
@@ -382,12 +427,32 @@ def _side_estimate(st: _Strip, ctx: _SideContext) -> SideEstimate:
     )  # fmt: skip
 
 
-def _belt_offset(free: list[FreeSpace], fp: _Footprint, half: tuple[float, float]) -> tuple[float, float]:
+def _side_bound_m(
+    near: list[_NearBelt], centre: NDArray[np.float64], st: _Strip, rim_m: float, bulge_m: float
+) -> float | None:
+    """`free_space_bound_m` for one side of the footprint centred at ``centre``: its strip's axis from
+    the side's centre (the footprint's, moved to the middle of the strip across), its band 12 % of the
+    strip wide, its edge at ``rim_m``.  The belt points' places come from the projections
+    `_near_free_space` made, not from their coordinates again."""
+    shift = float(np.mean(st.q))  # the side's centre sits this far from the footprint's, across the axis
+    k = st.footprint_axis
+    placed = [
+        (nb.imagers_m, nb.belt_sigma_m, st.sign * (nb.pu, nb.pv)[k], (nb.pu, nb.pv)[1 - k]) for nb in near
+    ]
+    c_side = centre + st.d_across * shift
+    half_band = 0.12 * float(st.q[1] - st.q[0])
+    return _bound_m(placed, shift, c_side, st.d_axis, st.d_across, rim_m, half_band, bulge_m)
+
+
+def _belt_offset(near: list[_NearBelt], half: tuple[float, float]) -> tuple[float, float]:
     """The belt's level around the bag against the fitted plane, and its 1-σ (`belt_offset_m`)."""
-    levelled = [fs for fs in free if fs.belt_h_m is not None]
-    belt_xy = np.concatenate([fs.belt_xy_m for fs in levelled]) if levelled else None
-    belt_h = np.concatenate([fs.belt_h_m for fs in levelled if fs.belt_h_m is not None]) if levelled else None
-    return belt_offset_m(belt_xy, belt_h, fp.centre, fp.ax, fp.ay, half)
+    levelled = [nb for nb in near if nb.belt_h_m is not None]
+    if not levelled:
+        return 0.0, 0.0
+    pu = np.concatenate([nb.pu for nb in levelled])
+    pv = np.concatenate([nb.pv for nb in levelled])
+    belt_h = np.concatenate([nb.belt_h_m for nb in levelled if nb.belt_h_m is not None])
+    return _ring_offset(pu, pv, belt_h, half)
 
 
 def _rectangle(
@@ -466,7 +531,7 @@ def measure_dimensions(
     hmap, _ = height_map(bag_xyz[:, :2], bag_h, grid)
     fp = _footprint(bag_xyz, grid, hmap)
     top = top_height(bag_xyz, bag_h, sigma_h_all, hmap, shape)  # whole rows: `rows` selects them fast
-    free = _near_free_space(free, fp) if free else []
+    near = _near_free_space(free, fp) if free else []
     noise = _PointNoise(
         along_u=sigma_pt * np.abs(rays[:, 0] * fp.ax[0] + rays[:, 1] * fp.ax[1]),
         along_v=sigma_pt * np.abs(rays[:, 0] * fp.ay[0] + rays[:, 1] * fp.ay[1]),
@@ -476,8 +541,8 @@ def measure_dimensions(
         bag_h,
         sigma_h_all,
         top.height_m,
-        free,
-        np.concatenate([fs.imagers_m for fs in free]) if free else np.zeros((0, 3)),
+        near,
+        np.concatenate([nb.imagers_m for nb in near]) if near else np.zeros((0, 3)),
         spacing_m,
         shape,
         use_shoulder_model,
@@ -485,7 +550,7 @@ def measure_dimensions(
     sides = [_side_estimate(st, ctx) for st in _strips(fp, noise)]
     ext = _extents(fp, sides)
     exts = [max(0.0, (s.position_m - s.last_seen_m) * 1000.0) for s in ext.sides]
-    offset, offset_sigma = _belt_offset(free, fp, ext.half_m)
+    offset, offset_sigma = _belt_offset(near, ext.half_m)
     q_h = DimensionQuality(Evidence.SEEN_FACE, math.hypot(top.sigma_m, offset_sigma) * 1000.0)
     return BagDimensions(
         length_mm=float(ext.length_mm),

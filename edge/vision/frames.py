@@ -245,18 +245,17 @@ def drop_flying_pixels(depth_m: NDArray[np.float32], step_m: float = 0.02) -> ND
     flat = np.flatnonzero(valid & (count < 9) & (count > 2) & (spread > step_m))
     if flat.size:
         w = d.shape[1]
-        pad = cv2.copyMakeBorder(d, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0).ravel()  # beyond: no data
+        # No data sorts last: +inf where there is none, and beyond the image.
+        pad = cv2.copyMakeBorder(no_data_high, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=np.inf).ravel()
         centre = flat + (flat // w) * 2 + (w + 2) + 1  # the same pixels in the padded image
         cols = [pad.take(centre + dy * (w + 2) + dx) for dy, dx in _NEIGHBOURS]
-        for c in cols:
-            c[c <= 0] = np.inf  # no data sorts last
         _sort9(cols)
-        nb = np.stack(cols, axis=1)
-        # Median of the first `n_valid` sorted values (the valid ones), per row.
+        nb = np.stack(cols, axis=1).ravel()
+        # Median of the first `n_valid` sorted values (the valid ones), per row of nine.
         n_valid = count.ravel()[flat].astype(np.int64)
-        rows = np.arange(flat.size)
-        lo = nb[rows, (n_valid - 1) // 2]
-        hi = nb[rows, n_valid // 2]
+        base = np.arange(flat.size) * 9
+        lo = nb.take(base + (n_valid - 1) // 2)
+        hi = nb.take(base + n_valid // 2)
         m = np.where(n_valid % 2 == 1, lo, 0.5 * (lo + hi))
         bad = flat[np.abs(d.ravel()[flat] - m) > step_m]
         out.ravel()[bad] = 0.0

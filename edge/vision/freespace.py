@@ -49,7 +49,6 @@ def free_space(
         imagers = np.stack([left, right])
         imagers[:, 2] = plane.height_m(imagers)
         belt_sigma = noise.at_median_range(cloud.range_m[idx]) if noise is not None else 0.0
-        out.append(
-            FreeSpace(np.ascontiguousarray(rows(cloud.points, idx)[:, :2]), imagers, belt_sigma, height[idx])
-        )
+        # A view of the gathered rows' XY, not a copy: `_near_free_space` reads it column by column.
+        out.append(FreeSpace(rows(cloud.points, idx)[:, :2], imagers, belt_sigma, height[idx]))
     return out

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -105,12 +106,7 @@ def ransac_plane(
         raise PipelineError("belt plane: no near-horizontal plane among the candidate points")
     n, a = n[ok], a[ok]
     d = -np.sum(n * a, axis=1)
-    # One row of distances per candidate, in place: the inliers of each are then a contiguous count.
-    dist = n @ sample.T
-    dist += d[:, None]
-    np.abs(dist, out=dist)
-    counts = np.count_nonzero(dist < tolerance_m, axis=1)
-    best = int(np.argmax(counts))
+    best = int(np.argmax(_inlier_counts(sample, n, d, tolerance_m)))
     # Polish on a regular subsample of all candidates: plenty for three parameters, and fast.
     polish = pts if pts.shape[0] <= polish_points else pts[:: pts.shape[0] // polish_points + 1]
     polish = np.ascontiguousarray(polish)  # selected from twice below: `rows` is fast on contiguous rows
@@ -122,6 +118,21 @@ def ransac_plane(
     rms = float(np.sqrt(np.mean((_dot(inl, normal) + off) ** 2))) if inl.shape[0] else 0.0
     n_inliers = int(inl.shape[0] * pts.shape[0] / max(polish.shape[0], 1))
     return BeltPlane((float(normal[0]), float(normal[1]), float(normal[2])), off, n_inliers, rms)
+
+
+def _inlier_counts(
+    sample: NDArray[np.floating], n: NDArray[np.floating], d: NDArray[np.floating], tolerance_m: float
+) -> NDArray[np.int32]:
+    """How many of ``sample`` lie within ``tolerance_m`` of each candidate plane n·p + d = 0.
+
+    One row of distances per candidate, in place; OpenCV compares and sums the rows (255 per inlier):
+    the same counts as numpy's ``count_nonzero(dist < tol, axis=1)`` at under half the cost."""
+    dist = n @ sample.T
+    dist += d[:, None]
+    np.abs(dist, out=dist)
+    inlier = cv2.compare(dist, tolerance_m, cv2.CMP_LT)  # type: ignore[call-overload]  # a scalar: OpenCV takes it
+    counts: NDArray[np.int32] = cv2.reduce(inlier, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel() // 255
+    return counts
 
 
 def _dot(pts: NDArray[np.floating], n: NDArray[np.floating]) -> NDArray[np.floating]:

@@ -113,14 +113,10 @@ def segmentation_grid(grid: Grid, spacing_m: float) -> Grid:
     return Grid(grid.half_length_m, grid.half_width_m, cell) if cell > grid.cell_m else grid
 
 
-def _occupancy(
-    row: NDArray[np.int64], col: NDArray[np.int64], sel: NDArray[np.bool_] | None, grid: Grid
-) -> NDArray[np.uint8]:
-    """Cells holding a point of ``sel`` (every point given, when None: all of them inside the grid)."""
+def _occupancy(flat: NDArray[np.int64], grid: Grid) -> NDArray[np.uint8]:
+    """Cells holding a point, from the points' flat cell indices (row × cols + col, all inside)."""
     rows, cols = grid.shape
-    if sel is not None:
-        row, col = row[sel], col[sel]
-    counts = np.bincount(row * cols + col, minlength=rows * cols)
+    counts = np.bincount(flat, minlength=rows * cols)
     return (counts.reshape(rows, cols) > 0).astype(np.uint8)
 
 
@@ -191,17 +187,18 @@ def _finite_median(values: NDArray[np.floating]) -> float | None:
 def _object_labels(
     height_m: NDArray[np.floating],
     grid: Grid,
-    cells: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]],
+    flat: NDArray[np.int64],
+    inside: NDArray[np.bool_],
     sel: NDArray[np.bool_],
-    sel_cells: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]],
+    sel_flat: NDArray[np.int64],
     belt_band: float,
     max_gap_m: float,
 ) -> NDArray[np.int32]:
     """Connected components of the occupied cells (0: empty), fragments of one object joined.
-    ``sel`` marks the points above the belt, inside the grid; ``sel_cells`` are their cells."""
-    row, col, inside = cells
-    occupied = _occupancy(sel_cells[0], sel_cells[1], None, grid)
-    belt_seen = _occupancy(row, col, inside & (np.abs(height_m) < belt_band), grid).astype(bool)
+    ``flat`` is each point's flat cell index (valid where ``inside``); ``sel`` marks the points above the
+    belt, inside the grid, and ``sel_flat`` their cells."""
+    occupied = _occupancy(sel_flat, grid)
+    belt_seen = _occupancy(flat[inside & (np.abs(height_m) < belt_band)], grid).astype(bool)
     # Close pinholes, then open away thin strings (flying pixels, noise) that would bridge objects:
     # strings up to ~10 mm, or a cell on a coarse (sparse-data) grid.
     closed = cv2.morphologyEx(occupied, cv2.MORPH_CLOSE, _K3)
@@ -210,7 +207,7 @@ def _object_labels(
     n, labels_raw = cv2.connectedComponents(opened, connectivity=8)
     labels: NDArray[np.int32] = np.asarray(labels_raw, np.int32)
     return join_fragments(
-        labels, n, belt_seen, cells_max_height(sel_cells, height_m[sel], grid),
+        labels, n, belt_seen, _flat_max_height(sel_flat, height_m[sel], grid),
         max(1, round(max_gap_m / grid.cell_m)), _min_cells(grid),
     )  # fmt: skip
 
@@ -226,7 +223,8 @@ def _objects(labels: NDArray[np.int32], grid: Grid) -> tuple[list[int], list[int
     cols = grid.shape[1]
     min_cells = _min_cells(grid)
     sizes = np.bincount(labels.ravel())
-    at_centre = set(np.unique(labels[_near_centre(grid)]).tolist())
+    # The labels found at the centre cells: a count per label, not a sort of them (np.unique).
+    at_centre = np.bincount(labels.ravel().take(_near_centre(grid)), minlength=sizes.size) > 0
     kept: list[int] = []
     at_station: list[int] = []
     for lab in np.flatnonzero(sizes >= min_cells):
@@ -235,18 +233,19 @@ def _objects(labels: NDArray[np.int32], grid: Grid) -> tuple[list[int], list[int
         if int((labels == lab).any(axis=0).sum()) >= SPANNING * cols:
             continue
         kept.append(int(lab))
-        if int(lab) in at_centre:
+        if at_centre[lab]:
             at_station.append(int(lab))
     return kept, at_station
 
 
 @functools.lru_cache(maxsize=8)
-def _near_centre(grid: Grid) -> NDArray[np.bool_]:
-    """The cells whose centre is within `STATION_RADIUS_M` of the station centre (read-only)."""
+def _near_centre(grid: Grid) -> NDArray[np.intp]:
+    """The flat indices of the cells whose centre is within `STATION_RADIUS_M` of the station centre
+    (read-only)."""
     rows, cols = grid.shape
     rr, cc = np.mgrid[0:rows, 0:cols]
-    centre_xy = grid.centres(rr.reshape(-1), cc.reshape(-1)).reshape(rows, cols, 2)
-    near: NDArray[np.bool_] = np.hypot(centre_xy[..., 0], centre_xy[..., 1]) < STATION_RADIUS_M
+    centre_xy = grid.centres(rr.reshape(-1), cc.reshape(-1))
+    near: NDArray[np.intp] = np.flatnonzero(np.hypot(centre_xy[:, 0], centre_xy[:, 1]) < STATION_RADIUS_M)
     near.setflags(write=False)
     return near
 
@@ -266,10 +265,11 @@ def segment_bag(
     what keeps two objects apart when fragments of one are joined (`join_fragments`).
     """
     row, col, inside = grid.cells(points[:, :2])
+    flat = row * grid.shape[1] + col  # each point's cell, one index (meaningful where inside)
     sel = (height_m > min_height_m) & inside
-    sel_cells = (row[sel], col[sel], inside[sel])  # the objects' points' cells, taken once
+    sel_flat = flat[sel]  # the objects' points' cells, taken once
     belt_band = 0.5 * min_height_m if belt_band_m is None else belt_band_m
-    labels = _object_labels(height_m, grid, (row, col, inside), sel, sel_cells, belt_band, max_gap_m)
+    labels = _object_labels(height_m, grid, flat, inside, sel, sel_flat, belt_band, max_gap_m)
     kept, at_station = _objects(labels, grid)
     objects = len(kept)
     if not at_station:
@@ -279,7 +279,7 @@ def segment_bag(
             else (f"{objects} object(s) on the belt, none at the station centre")
         )
         others = []
-        sel_labels = labels[sel_cells[0], sel_cells[1]]
+        sel_labels = labels.ravel().take(sel_flat)
         for lab in kept:
             m = np.zeros(points.shape[0], bool)
             m[sel] = sel_labels == lab
@@ -303,7 +303,7 @@ def segment_bag(
         )
     grown = cv2.dilate(footprint.astype(np.uint8), _K3).astype(bool)
     bag = np.zeros(points.shape[0], bool)
-    bag[sel] = grown[sel_cells[0], sel_cells[1]]
+    bag[sel] = grown.ravel().take(sel_flat)
     return Segmentation(bag, footprint, objects)
 
 
@@ -319,9 +319,14 @@ def cells_max_height(
 ) -> NDArray[np.floating]:
     """`cell_max_height` from the points' cells (`Grid.cells`), for a caller that has them already."""
     row, col, inside = cells
+    return _flat_max_height(row[inside] * grid.shape[1] + col[inside], h[inside], grid)
+
+
+def _flat_max_height(flat: NDArray[np.int64], h: NDArray[np.floating], grid: Grid) -> NDArray[np.floating]:
+    """`cells_max_height` from the points' flat cell indices (row × cols + col, all inside)."""
     rows, cols = grid.shape
     out = np.full(rows * cols, -np.inf, h.dtype)  # h's own type: `ufunc.at` is slow when it casts
-    np.maximum.at(out, row[inside] * cols + col[inside], h[inside])
+    np.maximum.at(out, flat, h)
     out[out == -np.inf] = np.nan
     return out.reshape(rows, cols)
 

@@ -8,7 +8,18 @@ import numpy as np
 import pytest
 
 from edge.results import Evidence
-from edge.vision.dimensions import FreeSpace, free_space_bound_m, top_height
+from edge.vision.dimensions import (
+    FreeSpace,
+    _belt_offset,
+    _Footprint,
+    _near_free_space,
+    _PointNoise,
+    _side_bound_m,
+    _strips,
+    belt_offset_m,
+    free_space_bound_m,
+    top_height,
+)
 from edge.vision.segment import Grid, height_map
 from edge.vision.sides import (
     SOFT_FRACTION_TABLE,
@@ -20,6 +31,7 @@ from edge.vision.sides import (
     soft_fraction,
     top_rim_m,
 )
+from edge.vision.stats import percentiles
 
 TOP_M = 0.19
 
@@ -155,6 +167,43 @@ def test_the_free_space_bound_follows_the_belt_seen_beyond_and_its_noise() -> No
     noisy = free_space_bound_m([FreeSpace(belt, cams, belt_sigma_m=0.005)], *args)
     assert noisy is not None and bound is not None and noisy > bound  # moved out by twice the noise along X
     assert free_space_bound_m([FreeSpace(np.zeros((0, 2)), cams)], *args) is None
+
+
+def test_the_sides_bounds_from_the_footprint_frame_equal_the_bound_from_the_belt_coordinates() -> None:
+    # measure_dimensions places the belt points in the footprint's frame once (_near_free_space) and
+    # bounds each side from those projections: the same bounds, and the same belt offset, as the
+    # public functions give from the points' world coordinates.
+    rng = np.random.default_rng(3)
+    centre, theta = np.array([0.031, -0.017]), 0.6
+    ax, ay = np.array([math.cos(theta), math.sin(theta)]), np.array([-math.sin(theta), math.cos(theta)])
+    bag_u, bag_v = rng.uniform(-0.25, 0.25, 3000), rng.uniform(-0.18, 0.18, 3000)
+    fp = _Footprint(centre, theta, ax, ay, bag_u, bag_v, percentiles(bag_u, [1.0, 99.0]),
+                    percentiles(bag_v, [1.0, 99.0]))  # fmt: skip
+    free = []
+    for cam_xy in ([-0.3, 0.05], [0.35, -0.1]):
+        u, v = rng.uniform(-0.45, 0.45, 20000), rng.uniform(-0.4, 0.4, 20000)
+        out = (np.abs(u) > 0.26) | (np.abs(v) > 0.19)
+        xy = centre + np.outer(u[out], ax) + np.outer(v[out], ay)
+        cams = np.array([[*cam_xy, 0.9], [cam_xy[0] + 0.05, cam_xy[1], 0.9]])
+        free.append(FreeSpace(xy.astype(np.float32), cams, 0.002, rng.normal(0.001, 0.0005, xy.shape[0])))
+    near = _near_free_space(free, fp)
+    bounds = []
+    for st in _strips(fp, _PointNoise(np.zeros(3000), np.zeros(3000))):
+        c_side = centre + st.d_across * float(np.mean(st.q))
+        rim = float(np.percentile(st.along[st.core], 99.0))
+        band = 0.12 * float(st.q[1] - st.q[0])
+        expected = free_space_bound_m(free, c_side, st.d_axis, st.d_across, rim, band, 0.04)
+        got = _side_bound_m(near, centre, st, rim, 0.04)
+        assert expected is not None and got == pytest.approx(expected, abs=1e-12)
+        bounds.append(got)
+    # Each side bounded within a centimetre of the bag's side (its half-extents: 0.25 m, 0.18 m).
+    assert bounds == pytest.approx([0.25, 0.25, 0.18, 0.18], abs=0.01)
+    half = (0.25, 0.18)
+    belt_xy = np.concatenate([fs.belt_xy_m for fs in free])
+    belt_h = np.concatenate([fs.belt_h_m for fs in free if fs.belt_h_m is not None])
+    expected_offset = belt_offset_m(belt_xy, belt_h, centre, ax, ay, half)
+    assert _belt_offset(near, half) == pytest.approx(expected_offset, abs=1e-12)
+    assert expected_offset[0] == pytest.approx(0.001, abs=0.0002)
 
 
 def test_the_height_of_a_noisy_flat_top_does_not_read_high() -> None:
