@@ -303,14 +303,7 @@ class _Footprint:
 
 
 def _footprint(bag_xyz: NDArray[np.floating], grid: Grid, hmap: NDArray[np.float64]) -> _Footprint:
-    # The rectangle rests on the footprint's hull, which only its rim cells can make: a cell whose
-    # eight neighbours are all filled lies inside the hull of theirs.
-    filled = np.isfinite(hmap).view(np.uint8)
-    inner = np.asarray(
-        cv2.erode(filled, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0), np.uint8
-    )
-    rim = filled > inner
-    rr, cc = np.nonzero(rim)
+    rr, cc = np.nonzero(_hull_candidates(np.isfinite(hmap)))
     centre, theta = _axis_frame(grid.centres(rr, cc))
     ax = np.array([math.cos(theta), math.sin(theta)])
     ay = np.array([-math.sin(theta), math.cos(theta)])
@@ -332,6 +325,22 @@ class _NearBelt:
     pu: NDArray[np.float64]
     pv: NDArray[np.float64]
     belt_h_m: NDArray[np.float64] | None
+
+
+def _hull_candidates(filled: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """The filled cells that can lie on the boundary of the filled cells' convex hull: each row's
+    first and last, each column's top and bottom.  A cell on the hull's boundary is outermost in its
+    row (on an edge that is not along the rows) or in its column, so every one of them is here, and
+    the hull, and the minimum-area rectangle on it, are those of all the cells; a sparse footprint's
+    holes make thousands of rim cells, where this is a few hundred."""
+    h, w = filled.shape
+    out = np.zeros_like(filled)
+    r, c = np.flatnonzero(filled.any(axis=1)), np.flatnonzero(filled.any(axis=0))
+    out[r, np.argmax(filled[r], axis=1)] = True
+    out[r, w - 1 - np.argmax(filled[r, ::-1], axis=1)] = True
+    out[np.argmax(filled[:, c], axis=0), c] = True
+    out[h - 1 - np.argmax(filled[::-1, c], axis=0), c] = True
+    return out
 
 
 def _near_free_space(free: list[FreeSpace], fp: _Footprint) -> list[_NearBelt]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -61,9 +62,11 @@ def validate_frame(frame: CaptureFrame, intr: Intrinsics, min_valid_fraction: fl
         raise CaptureError(
             f"{where}: depth is {d.shape[1]}×{d.shape[0]}, intrinsics say {intr.width}×{intr.height}"
         )
-    if not np.all(np.isfinite(d)):
+    # NaN carries through min and max, and an infinity is one of them: two reductions, no mask.
+    lo, hi = float(d.min()), float(d.max())
+    if not (math.isfinite(lo) and math.isfinite(hi)):
         raise CaptureError(f"{where}: depth contains NaN or infinity")
-    if float(d.min()) < 0.0:
+    if lo < 0.0:
         raise CaptureError(f"{where}: depth contains negative values")
     frac = float(np.count_nonzero(d != 0)) / d.size  # a bool count: several times faster than floats
     if frac < min_valid_fraction:

@@ -32,13 +32,16 @@ def level_view(
     tolerance_m: float,
     max_roll_deg: float,
     rng: np.random.Generator,
+    near: NDArray[np.bool_] | None = None,
 ) -> ViewCorrection:
     """Rotate the view about the rail axis (and lift it) so its own belt is the plane z = 0.
 
     The rail turns about one axis, so its angle error shows as a roll of the belt about X in that
-    view alone; each view is corrected independently, the top view included.
+    view alone; each view is corrected independently, the top view included.  ``near``: the points
+    within ``band_m`` of z = 0, when the caller has them already.
     """
-    near = np.abs(view.world[:, 2]) < band_m
+    if near is None:
+        near = np.abs(view.world[:, 2]) < band_m
     if int(near.sum()) < 200:
         return ViewCorrection(view.angle_deg, 0.0, 0.0, int(near.sum()))
     belt = rows(view.world, near)

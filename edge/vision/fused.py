@@ -57,11 +57,13 @@ def cut_by_image_edge(view: ViewPoints, bag_sel: np.ndarray, width: int, height:
     u, v = view.u[bag_sel], view.v[bag_sel]
     if u.size == 0:
         return False
-    if bool(
-        np.any(u < margin) | np.any(u >= width - margin) | np.any(v < margin) | np.any(v >= height - margin)
+    if (
+        min(int(u.min()), int(v.min())) < margin
+        or int(u.max()) >= width - margin
+        or int(v.max()) >= height - margin
     ):
         return True
-    first_u = np.full(height, width, np.int64)
+    first_u = np.full(height, width, u.dtype)  # u's own type: `ufunc.at` is ~20× slower when it casts
     np.minimum.at(first_u, v, u)
     rows = np.nonzero(first_u < width)[0]
     touching = first_u[rows] < view.left_limit[rows] + margin
@@ -103,7 +105,7 @@ def belt_plane(cloud: FusedCloud, vc: VisionSection, noise: DepthNoise, rng: np.
     if vc.belt_plane == "calibrated" and vc.belt_plane_coeffs is not None:
         plane = BeltPlane.from_coeffs(vc.belt_plane_coeffs)
     else:
-        plane = ransac_plane(rows(cloud.points, near), tolerance, rng)
+        plane = ransac_plane(cloud.points, tolerance, rng, among=np.flatnonzero(near))
     height = plane.height_m(cloud.points)
     return Belt(plane, height, tolerance, robust_sigma(height[near & (np.abs(height) < 3.0 * tolerance)]))
 

@@ -44,7 +44,6 @@ from edge.vision.fused import (
 from edge.vision.measurement import Measurement, log_outcome, with_verdict
 from edge.vision.noise import DepthNoise, depth_noise
 from edge.vision.pose import Mat4, rig_camera_to_world, transform_points
-from edge.vision.rows import rows
 from edge.vision.segment import Grid, point_spacing_m, segment_bag, segmentation_grid
 
 log = structlog.get_logger(component="vision.pipeline")
@@ -224,7 +223,7 @@ def prepare_view(
                 vc.plane_tolerance_m, noise.at_median_range(view.cam[:, 2].compress(near))
             )
             correction = level_view(
-                view, axis_height_m, vc.belt_search_band_m, tolerance, vc.max_refine_deg, rng
+                view, axis_height_m, vc.belt_search_band_m, tolerance, vc.max_refine_deg, rng, near
             )
     return PreparedView(frame.angle_deg, view, detections, correction, timer.ms)
 
@@ -363,8 +362,8 @@ def _measure_fused(
     min_height = max(vc.min_object_height_m, 3.5 * belt.sigma_m)
     grid = Grid(vc.station_half_length_m, vc.station_half_width_m, vc.grid_mm / 1000.0)
     with timer.stage("segment"):
-        above = rows(cloud.points, belt.height > min_height)[:, :2]
-        seg_grid = segmentation_grid(grid, point_spacing_m(above))
+        above = np.flatnonzero(belt.height > min_height)
+        seg_grid = segmentation_grid(grid, point_spacing_m(cloud.points, among=above))
         seg = segment_bag(cloud.points, belt.height, seg_grid, min_height, belt_band_m=belt.band_m)
     if seg.reason == ReasonCode.NO_BAG and seg.others:
         off_centre = misplaced(seg, seg_grid.cell_m, grid, cloud, top, top_index, intr, vc)

@@ -64,10 +64,19 @@ def fit_plane_lsq(pts: NDArray[np.floating], max_points: int = 20000) -> tuple[N
     return n, float(-n @ c)
 
 
-def _sample(pts: NDArray[np.floating], max_sample: int, rng: np.random.Generator) -> NDArray[np.floating]:
-    if pts.shape[0] <= max_sample:
-        return pts
-    return rows(pts, rng.choice(pts.shape[0], max_sample, replace=False))
+def _sample(
+    pts: NDArray[np.floating],
+    max_sample: int,
+    rng: np.random.Generator,
+    among: NDArray[np.intp] | None = None,
+) -> NDArray[np.floating]:
+    """At most ``max_sample`` random rows of ``pts`` (of its rows ``among``, when given), without
+    replacement; all of them when there are no more."""
+    n = pts.shape[0] if among is None else among.shape[0]
+    if n <= max_sample:
+        return pts if among is None else rows(pts, among)
+    pick = rng.choice(n, max_sample, replace=False)
+    return rows(pts, pick if among is None else among[pick])
 
 
 def _candidates(
@@ -92,13 +101,16 @@ def ransac_plane(
     max_sample: int = 6000,
     max_tilt_deg: float = 20.0,
     polish_points: int = POLISH_POINTS,
+    among: NDArray[np.intp] | None = None,
 ) -> BeltPlane:
     """The dominant near-horizontal plane in ``pts``: the best of ``iterations`` candidates scored on a
     sample of ``max_sample`` points, polished by least squares on a regular subsample of about
-    ``polish_points``."""
-    if pts.shape[0] < 50:
-        raise PipelineError(f"belt plane: only {pts.shape[0]} candidate points (need 50)")
-    sample = _sample(pts, max_sample, rng)
+    ``polish_points``.  ``among``: the candidates are these rows of ``pts`` (the same plane as from
+    ``pts[among]``, without gathering every one of them)."""
+    n_pts = pts.shape[0] if among is None else among.shape[0]
+    if n_pts < 50:
+        raise PipelineError(f"belt plane: only {n_pts} candidate points (need 50)")
+    sample = _sample(pts, max_sample, rng, among)
     n, a, ok = _candidates(sample, iterations, rng)
     n[n[:, 2] < 0] *= -1
     ok &= n[:, 2] > math.cos(math.radians(max_tilt_deg))
@@ -108,15 +120,18 @@ def ransac_plane(
     d = -np.sum(n * a, axis=1)
     best = int(np.argmax(_inlier_counts(sample, n, d, tolerance_m)))
     # Polish on a regular subsample of all candidates: plenty for three parameters, and fast.
-    polish = pts if pts.shape[0] <= polish_points else pts[:: pts.shape[0] // polish_points + 1]
-    polish = np.ascontiguousarray(polish)  # selected from twice below: `rows` is fast on contiguous rows
+    if among is None:
+        polish = pts if n_pts <= polish_points else pts[:: n_pts // polish_points + 1]
+        polish = np.ascontiguousarray(polish)  # selected from twice below: `rows` is fast on contiguous rows
+    else:
+        polish = rows(pts, among if n_pts <= polish_points else among[:: n_pts // polish_points + 1])
     inl = rows(polish, np.abs(_dot(polish, n[best]) + d[best]) < tolerance_m)
     normal, off = fit_plane_lsq(inl)
     inl = rows(polish, np.abs(_dot(polish, normal) + off) < tolerance_m * 0.75)
     if inl.shape[0] >= 3:
         normal, off = fit_plane_lsq(inl)
     rms = float(np.sqrt(np.mean((_dot(inl, normal) + off) ** 2))) if inl.shape[0] else 0.0
-    n_inliers = int(inl.shape[0] * pts.shape[0] / max(polish.shape[0], 1))
+    n_inliers = int(inl.shape[0] * n_pts / max(polish.shape[0], 1))
     return BeltPlane((float(normal[0]), float(normal[1]), float(normal[2])), off, n_inliers, rms)
 
 

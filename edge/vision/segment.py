@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.results import ReasonCode
+from edge.vision.rows import rows
 from edge.vision.stats import median
 
 SPANNING = 0.95  # an object spanning this much of the station along the belt is a guard or frame
@@ -85,17 +86,22 @@ class Segmentation:
     others: list[NDArray[np.bool_]] | None = None  # per object off the centre: its points
 
 
-def point_spacing_m(xy: NDArray[np.floating], probe_cell_m: float = 0.02) -> float:
+def point_spacing_m(
+    xy: NDArray[np.floating], probe_cell_m: float = 0.02, among: NDArray[np.intp] | None = None
+) -> float:
     """Typical distance between neighbouring points of a surface seen from above (m).
 
     The median number of points in the occupied cells of a coarse grid gives the density where there is
     data; a dense station view is ~1-3 mm, a voxel-thinned or hole-riddled real cloud can be ~1 cm.
+    ``xy``: the points' x, y in its first two columns; ``among``: of its rows, only these (the same
+    spacing as of ``xy[among]``, gathering only the subsample it is measured on).
     """
-    if xy.shape[0] < 10:
+    n = xy.shape[0] if among is None else among.shape[0]
+    if n < 10:
         return probe_cell_m
     # On a regular subsample of a dense cloud, each count scaled back by the sampling step.
-    step = xy.shape[0] // 20_000 + 1
-    xy = xy[::step]
+    step = n // 20_000 + 1
+    xy = xy[::step, :2] if among is None else rows(xy, among[::step])[:, :2]
     ij = np.floor((xy - np.array([xy[:, 0].min(), xy[:, 1].min()])) / probe_cell_m).astype(np.int64)
     width = int(ij[:, 1].max()) + 1
     counts = np.bincount(ij[:, 0] * width + ij[:, 1])

@@ -54,6 +54,9 @@ def test_validate_accepts_a_normal_frame() -> None:
     [
         (np.full((48, 63), 0.5), "depth is 63×48, intrinsics say 64×48"),
         (np.where(np.eye(48, 64) > 0, np.nan, 0.5), "NaN or infinity"),
+        (np.where(np.eye(48, 64) > 0, np.inf, 0.5), "NaN or infinity"),
+        (np.where(np.eye(48, 64) > 0, -np.inf, 0.5), "NaN or infinity"),
+        (np.where(np.eye(48, 64) > 0, np.nan, -0.1), "NaN or infinity"),  # NaN named before the sign
         (np.full((48, 64), -0.1), "negative values"),
         (np.zeros((48, 64)), "only 0.0 % of pixels have depth"),
     ],
@@ -232,6 +235,19 @@ def test_ransac_finds_the_belt_among_outliers() -> None:
     assert plane.rms_m < 0.002
 
 
+def test_ransac_among_rows_is_the_plane_of_those_rows() -> None:
+    # The fused belt's plane is fitted among the near rows of the whole cloud, without gathering them.
+    rng = np.random.default_rng(4)
+    pts = np.vstack([belt(9000, rng, tilt_deg=0.5), rng.uniform(-0.4, 0.4, (3000, 3))]).astype(np.float32)
+    for n_near in (40_000, 9000, 4000):  # more, and fewer, candidates than the sample and the polish
+        big = np.vstack([pts] * 5)[: max(n_near, 12_000)]
+        among = np.flatnonzero(np.abs(big[:, 2]) < 0.05)[:n_near]
+        gathered = ransac_plane(big[among], 0.004, np.random.default_rng(1))
+        assert ransac_plane(big, 0.004, np.random.default_rng(1), among=among) == gathered
+    with pytest.raises(PipelineError, match="only 10 candidate points"):
+        ransac_plane(pts, 0.004, rng, among=np.arange(10))
+
+
 def test_ransac_refuses_too_few_points_and_vertical_planes() -> None:
     rng = np.random.default_rng(0)
     with pytest.raises(PipelineError, match="only 10 candidate points"):
@@ -364,6 +380,12 @@ def test_sparse_points_segment_on_a_coarser_grid() -> None:
     floor = belt_points([(-0.15, 0.15, -0.13, 0.13)], step=0.009)
     pts = np.vstack([box, floor])
     assert point_spacing_m(box[:, :2]) == pytest.approx(0.009, rel=0.15)
+    # Among the rows of a larger cloud, of its full rows: the spacing of those rows alone.
+    above = np.flatnonzero(pts[:, 2] > 0.012)
+    assert point_spacing_m(pts, among=above) == point_spacing_m(pts[above][:, :2])
+    dense = box_points(0.0, 0.0, 0.5, 0.4, 0.1, step=0.002)  # over 20 000 points: measured on a subsample
+    idx = np.arange(0, dense.shape[0], 2)
+    assert point_spacing_m(dense, among=idx) == point_spacing_m(dense[idx][:, :2])
     grid = segmentation_grid(GRID, point_spacing_m(box[:, :2]))
     assert grid.cell_m == pytest.approx(1.5 * point_spacing_m(box[:, :2]))
     seg = segment_bag(pts, pts[:, 2], grid, 0.012)
@@ -452,14 +474,16 @@ def test_a_grid_window_puts_every_point_in_the_same_cell_as_the_station_grid() -
     assert np.isnan(part[:, :8]).all() and np.isnan(part[:, -8:]).all()
 
 
-def test_footprint_rectangle_from_the_rim_cells_is_the_one_from_every_cell() -> None:
-    from edge.vision.dimensions import _axis_frame, _footprint
+def test_footprint_rectangle_from_the_hull_candidates_is_the_one_from_every_cell() -> None:
+    # The rectangle is fitted to each row's and column's outermost filled cells only
+    # (_hull_candidates): the same rectangle, to the bit, as from every filled cell, however sparse.
+    from edge.vision.dimensions import _axis_frame, _footprint, _hull_candidates
 
     rng = np.random.default_rng(5)
     grid = Grid(0.4, 0.3, 0.002)
     rows_n, cols_n = grid.shape
     rr, cc = np.mgrid[0:rows_n, 0:cols_n]
-    for k in range(6):
+    for k in range(24):
         angle = rng.uniform(0, np.pi)
         du, dv = (
             (cc - 200) * np.cos(angle) + (rr - 150) * np.sin(angle),
@@ -468,9 +492,11 @@ def test_footprint_rectangle_from_the_rim_cells_is_the_one_from_every_cell() -> 
         shape = (np.abs(du) < rng.uniform(40, 120)) & (np.abs(dv) < rng.uniform(30, 90))
         if k % 2:  # a soft bag's rounded outline, with holes where the print gave no depth
             shape = (du / 110) ** 2 + (dv / 70) ** 2 < 1.0
-        shape &= rng.random(shape.shape) > 0.05
+        shape &= rng.random(shape.shape) > rng.uniform(0.0, 0.6)  # holes, up to a voxel-thinned cloud's
         hmap = np.where(shape, 0.1, np.nan)
         r_all, c_all = np.nonzero(shape)
         centre, theta = _axis_frame(grid.centres(r_all, c_all))
         fp = _footprint(np.zeros((1, 3)), grid, hmap)
         assert np.array_equal(fp.centre, centre) and fp.theta == theta
+        candidates = _hull_candidates(shape)
+        assert not (candidates & ~shape).any() and candidates.sum() <= 2 * (rows_n + cols_n)
