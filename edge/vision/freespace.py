@@ -16,10 +16,14 @@ from edge.vision.rows import rows
 def viewing_rays(
     cloud: FusedCloud, views: list[ViewPoints], sel: np.ndarray, points: np.ndarray | None = None
 ) -> np.ndarray:
-    """Unit rays from each selected point's camera to the point (world frame); ``points`` are the
-    selected points when the caller has already gathered them (``rows(cloud.points, sel)``)."""
-    origins = np.take(np.stack([v.camera_to_world[:3, 3] for v in views]), cloud.view_index[sel], axis=0)
-    d = (rows(cloud.points, sel) if points is None else points) - origins
+    """Unit rays from each selected point's camera to the point (world frame).  ``sel``: the points'
+    indices in the cloud, ascending; ``points`` are those points when the caller has already gathered
+    them (``rows(cloud.points, sel)``)."""
+    d = np.array(rows(cloud.points, sel) if points is None else points, np.float64)  # a copy: changed below
+    # The views are stacked in order, so each view's points are one run of the ascending indices.
+    ends = np.searchsorted(sel, cloud.starts)
+    for i, view in enumerate(views):
+        d[ends[i] : ends[i + 1]] -= view.camera_to_world[:3, 3]
     # The norm column by column: np.linalg.norm's sum of the three squares, in its order, ~4× faster.
     dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
     length = np.sqrt(dx * dx + dy * dy + dz * dz)
@@ -40,9 +44,9 @@ def free_space(
     out = []
     # Every other belt point is plenty for a 1st-percentile bound, at half the cost.
     belt_idx = np.flatnonzero(np.abs(height) < max(0.006, belt_band_m))[::2]
-    belt_view = cloud.view_index[belt_idx]
+    ends = np.searchsorted(belt_idx, cloud.starts)  # the views are stacked in order: one run each
     for i, view in enumerate(views):
-        idx = belt_idx[belt_view == i]
+        idx = belt_idx[ends[i] : ends[i + 1]]
         pose = view.camera_to_world
         left = pose[:3, 3]
         right = left + pose[:3, 0] * baseline_m

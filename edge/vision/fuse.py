@@ -70,14 +70,13 @@ class FusedCloud:
     """All views' points in the world frame, with where each came from."""
 
     points: NDArray[np.float32]
-    view_index: NDArray[np.int16]
     u: NDArray[np.int32]
     v: NDArray[np.int32]
     range_m: NDArray[np.float32]  # camera Z of each point: what its depth noise follows
     starts: tuple[int, ...]  # where each view's points begin, then the end: view i is starts[i]:starts[i + 1]
 
     def of_view(self, i: int) -> slice:
-        """View ``i``'s points: the views are stacked in order, so ``view_index == i`` is this slice."""
+        """View ``i``'s points: the views are stacked in order, so they are this slice."""
         return slice(self.starts[i], self.starts[i + 1])
 
 
@@ -88,7 +87,6 @@ def fuse(views: list[ViewPoints]) -> FusedCloud:
     starts = tuple(int(x) for x in np.cumsum([0] + [v.world.shape[0] for v in views]))
     return FusedCloud(
         points=np.concatenate([v.world for v in views]),
-        view_index=np.concatenate([np.full(v.world.shape[0], i, np.int16) for i, v in enumerate(views)]),
         u=np.concatenate([v.u for v in views]),
         v=np.concatenate([v.v for v in views]),
         range_m=np.concatenate([v.cam[:, 2] for v in views]),

@@ -84,5 +84,4 @@ def test_each_views_points_are_its_slice_of_the_fused_cloud() -> None:
     assert cloud.starts == (0, 7, 7, 19)
     for i, view in enumerate(views):
         sl = cloud.of_view(i)
-        assert np.array_equal(np.flatnonzero(cloud.view_index == i), np.arange(cloud.points.shape[0])[sl])
-        assert np.array_equal(cloud.points[sl], view.world)
+        assert np.array_equal(cloud.points[sl], view.world) and np.array_equal(cloud.u[sl], view.u)

@@ -78,3 +78,32 @@ def test_percentiles_leave_their_input_alone_and_an_empty_array_is_numpy_s_case(
         percentile(np.zeros(0), 50.0)
     with pytest.raises(IndexError):
         percentiles(np.zeros(0), [1.0, 99.0])
+
+
+def _tail_cases(rng: np.random.Generator) -> list[np.ndarray]:
+    """Long arrays whose ends are selected from their tails alone: plain, heavy-tailed, tied at the
+    ends, clipped, and one whose every 16th value (the subsample) is small, which misleads the
+    subsample about the low end so that the whole array is partitioned."""
+    out = []
+    for n in (8192, 8193, 20_011, 41_029):
+        out.append(rng.normal(size=n))
+        out.append(rng.standard_cauchy(size=n))
+        out.append(np.clip(rng.normal(size=n), -1.0, 1.0))  # thousands of ties at each end
+        out.append(np.round(rng.normal(size=n) * 3.0))  # a few distinct values only
+        lures = np.where(np.arange(n) % 16 == 0, -5.0, 0.0) + rng.normal(size=n) * 1e-3
+        out.append(lures)
+    return out
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int64])
+def test_tail_quantiles_of_long_arrays_are_numpy_s_bit_for_bit(dtype: type) -> None:
+    rng = np.random.default_rng(4)
+    for x in (c.astype(dtype) for c in _tail_cases(rng)):
+        # The same values and types; among tied zeros, which of -0.0 and 0.0 a partition leaves at a
+        # rank is its own affair (numpy's percentile partitions at the ends as well), so values.
+        for q in (0.0, 0.01, 0.3, 1.0, 2.5, 6.0, 94.0, 97.5, 99.0, 99.7, 100.0):
+            got, want = percentile(x, q), np.percentile(x, q)
+            assert type(got) is type(want) and got == want, (x.size, q, got, want)
+        for qs in ([1.0, 99.0], [0.5, 5.0, 95.0, 99.5], [1.0, 50.0, 99.0]):
+            got_qs, want_qs = percentiles(x, qs), np.percentile(x, qs)
+            assert got_qs.dtype == want_qs.dtype and np.array_equal(got_qs, want_qs), (x.size, qs, got_qs)
