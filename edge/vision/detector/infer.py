@@ -229,7 +229,8 @@ class DetectorROI:
             raise DetectorInputError(
                 f"depth image has dtype {depth_m.dtype}; the detector expects float metres (0 = no data)"
             )
-        if not np.all(np.isfinite(depth_m)):
+        # NaN carries through min and max, and an infinity is one of them: two reductions, no mask.
+        if depth_m.size and not (math.isfinite(float(depth_m.min())) and math.isfinite(float(depth_m.max()))):
             raise DetectorInputError("depth image contains NaN or infinite values; use 0 for no data")
         return depth_m
 

@@ -266,6 +266,10 @@ def test_an_empty_belt_has_no_bag(detector: DetectorROI) -> None:
             np.full((480, 640), np.nan, np.float32),
             r"depth image contains NaN or infinite values; use 0 for no data",
         ),
+        *(
+            (np.where(np.eye(480, 640) > 0, bad, 0.7).astype(np.float32), r"contains NaN or infinite values")
+            for bad in (np.nan, np.inf, -np.inf)
+        ),
         ([[0.0] * 640] * 480, r"depth image must be a numpy array, got list"),
     ],
 )
