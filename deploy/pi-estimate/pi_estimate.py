@@ -10,19 +10,19 @@ import json
 import sys
 
 # x86 medians of `edge bench pipeline --json --runs 30` (2 x86 cores, the worker's one library
-# thread), the four quiet runs of 2026-12-25 01:55–01:58 UTC (docs/benchmarks.md, tree f6b208a); the
+# thread), the three quiet runs of 2026-12-25 03:38–03:41 UTC (docs/benchmarks.md, tree 2fa5e6c); the
 # network's is the detect stage less its pre- and post-processing, as measured on 2026-12-24.
 X86_MS = {
-    "validate": (7.45, 7.66),
-    "roi": (0.45, 0.5),
-    "detect": (6.17, 6.45),
-    "deproject": (6.12, 6.45),
-    "refine": (11.05, 11.48),
-    "fuse": (0.69, 0.75),
-    "plane": (4.36, 4.58),
-    "segment": (6.1, 6.31),
-    "dimensions": (17.18, 17.61),
-    "total": (61.9, 63.66),
+    "validate": (7.15, 7.24),
+    "roi": (0.45, 0.49),
+    "detect": (6.32, 6.41),
+    "deproject": (6.33, 6.46),
+    "refine": (10.64, 10.81),
+    "fuse": (0.7, 0.76),
+    "plane": (3.85, 3.95),
+    "segment": (5.01, 5.06),
+    "dimensions": (13.99, 14.48),
+    "total": (55.72, 56.44),
     "ort_run": (4.6, 4.9),  # unchanged: the same architecture and graph
 }
 PER_VIEW = ["validate", "roi", "detect", "deproject", "refine"]
