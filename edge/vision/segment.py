@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from edge.results import ReasonCode
-from edge.vision.rows import rows
+from edge.vision.rows import rows as take_rows  # `rows` is the grid's row count in this module
 from edge.vision.stats import median
 
 SPANNING = 0.95  # an object spanning this much of the station along the belt is a guard or frame
@@ -101,7 +101,7 @@ def point_spacing_m(
         return probe_cell_m
     # On a regular subsample of a dense cloud, each count scaled back by the sampling step.
     step = n // 20_000 + 1
-    xy = xy[::step, :2] if among is None else rows(xy, among[::step])[:, :2]
+    xy = xy[::step, :2] if among is None else take_rows(xy, among[::step])[:, :2]
     ij = np.floor((xy - np.array([xy[:, 0].min(), xy[:, 1].min()])) / probe_cell_m).astype(np.int64)
     width = int(ij[:, 1].max()) + 1
     counts = np.bincount(ij[:, 0] * width + ij[:, 1])
@@ -315,21 +315,12 @@ def segment_bag(
 
 def cell_max_height(xy: NDArray[np.floating], h: NDArray[np.floating], grid: Grid) -> NDArray[np.floating]:
     """Highest point per grid cell (NaN where empty)."""
-    return cells_max_height(grid.cells(xy), h, grid)
-
-
-def cells_max_height(
-    cells: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]],
-    h: NDArray[np.floating],
-    grid: Grid,
-) -> NDArray[np.floating]:
-    """`cell_max_height` from the points' cells (`Grid.cells`), for a caller that has them already."""
-    row, col, inside = cells
+    row, col, inside = grid.cells(xy)
     return _flat_max_height(row[inside] * grid.shape[1] + col[inside], h[inside], grid)
 
 
 def _flat_max_height(flat: NDArray[np.int64], h: NDArray[np.floating], grid: Grid) -> NDArray[np.floating]:
-    """`cells_max_height` from the points' flat cell indices (row × cols + col, all inside)."""
+    """`cell_max_height` from the points' flat cell indices (row × cols + col, all inside)."""
     rows, cols = grid.shape
     out = np.full(rows * cols, -np.inf, h.dtype)  # h's own type: `ufunc.at` is slow when it casts
     np.maximum.at(out, flat, h)

@@ -26,8 +26,8 @@ from edge.vision.pose import rig_camera_to_world, rotation_about_axis, transform
 from edge.vision.render import colorize_depth
 from edge.vision.segment import (
     Grid,
+    _flat_max_height,
     cell_max_height,
-    cells_max_height,
     height_map,
     join_fragments,
     point_spacing_m,
@@ -436,8 +436,10 @@ def test_cell_max_height_is_the_highest_point_per_cell_and_nan_where_empty() -> 
     out = cell_max_height(xy, h, grid)
     assert out[0, 0] == 0.05 and out[0, 1] == 0.01
     assert np.isnan(out[1, 0]) and np.isnan(out[1, 1])
-    # The same from the points' cells, when the caller has them (the points are then not read).
-    assert np.array_equal(cells_max_height(grid.cells(xy), h, grid), out, equal_nan=True)
+    # From the points' flat cell indices, as segmentation passes them: the same map.
+    row, col, inside = grid.cells(xy)
+    flat = row[inside] * grid.shape[1] + col[inside]
+    assert np.array_equal(_flat_max_height(flat, h[inside], grid), out, equal_nan=True)
 
 
 def test_segment_finds_the_object_at_the_centre_beside_one_off_it() -> None:
