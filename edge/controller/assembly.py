@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from edge.clock import Clock, ClockSync, system_clock_sync
+from edge.clock import Clock, ClockSync, hold_time, system_clock_sync
 from edge.config import StationConfig, apply_calibration, fieldbus_settings
 from edge.controller.cycle import StationObserver
 from edge.controller.fleet_link import build_fleet_node
@@ -204,7 +204,7 @@ async def assemble(cfg: StationConfig, plant: Plant) -> AsyncIterator[Assembly]:
             clock=clock,
         )
         stack.push_async_callback(hub.aclose)  # closes only the endpoints that started
-        journal = Journal(state_dir / cfg.journal.file, plant.clock_sync)
+        journal = Journal(state_dir / cfg.journal.file, plant.clock_sync, hold=lambda: hold_time(clock))
         stack.push_async_callback(journal.aclose)
         fleet = build_fleet_node(cfg, journal)
         station = Station(

@@ -357,9 +357,17 @@ def _quality_columns(quality: Quality | None) -> list[str | float | None]:
 class Journal:
     """The station's async handle: every call runs on the journal's own thread, one at a time."""
 
-    def __init__(self, path: str | Path, clock_sync: ClockSync | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        clock_sync: ClockSync | None = None,
+        hold: Callable[[], contextlib.AbstractContextManager[None]] | None = None,
+    ) -> None:
         self.path = Path(path)
         self._clock_sync = clock_sync
+        # Entered around each call on the journal's thread: on the simulated station,
+        # `edge.clock.hold_time` keeps virtual time still while the disk works, as for a measurement.
+        self._hold = hold or contextlib.nullcontext
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="journal")
         self._db: JournalDb | None = None
         self._id: str | None = None
@@ -367,7 +375,8 @@ class Journal:
 
     async def _run(self, fn: Callable[..., _T], *args: Any) -> _T:
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._pool, fn, *args)
+        with self._hold():
+            return await loop.run_in_executor(self._pool, fn, *args)
 
     @property
     def db(self) -> JournalDb:

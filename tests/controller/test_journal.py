@@ -533,3 +533,42 @@ async def test_a_listener_that_fails_does_not_undo_the_final_record(tmp_path: Pa
     rec = await journal.finalise(seq, OK_Q)
     assert rec.final and seen == [seq], "the next listener still hears of it"
     await journal.aclose()
+
+
+@pytest.mark.anyio
+async def test_virtual_time_stands_still_while_the_journal_works(tmp_path: Path) -> None:
+    # On the simulated station the journal holds the virtual clock around each call on its thread
+    # (as a measurement does): a timer elsewhere does not run on while the disk works, so a test or a
+    # handshake timeout in virtual seconds does not expire in a commit's real milliseconds.
+    import asyncio
+    import time
+
+    from edge.clock import VirtualClock
+
+    clock = VirtualClock()
+    ticks: list[float] = []
+
+    async def timer() -> None:
+        while True:
+            await clock.sleep(1.0)
+            ticks.append(clock.now())
+
+    def slow_commit() -> int:
+        time.sleep(0.2)  # a commit on a slow card
+        return 7
+
+    journal = Journal(tmp_path / "journal.sqlite3", hold=clock.hold)
+    running = asyncio.ensure_future(timer())
+    try:
+        await journal.open()
+        before = clock.now()
+        assert await journal._run(slow_commit) == 7
+        assert clock.now() == before  # no virtual second went by during the 0.2 s of real work
+        unheld = Journal(tmp_path / "other.sqlite3")
+        await unheld.open()
+        await unheld._run(slow_commit)
+        assert clock.now() > before + 10.0  # without the hold, virtual time races on meanwhile
+        await unheld.aclose()
+    finally:
+        running.cancel()
+        await journal.aclose()

@@ -106,7 +106,7 @@ async def rigged_station(cfg: StationConfig, **station_kwargs: Any) -> AsyncIter
         supervisor=supervisor,
         signals=signals,
         camera=camera,
-        journal=Journal(Path(cfg.station.state_dir) / cfg.journal.file),
+        journal=Journal(Path(cfg.station.state_dir) / cfg.journal.file, hold=clock.hold),  # as assembled
         measurer=MeasureWorker(cfg, "thread"),
         **station_kwargs,
     )
