@@ -353,7 +353,11 @@ class CycleRunner:
             self._report.timings_ms = dict(measured.timings_ms)
             self._report.measure_wall = (wall0, time.time())
         ok = measured.status is ResultStatus.OK
-        await self.views.retain(capture, self.state_dir, measured_ok=ok, result=measured)
+        # The captures' PNGs are written in a thread, awaited here: on the simulated station virtual
+        # time stands still meanwhile, as for the measurement and the journal's commits, so a timeout
+        # in virtual seconds does not expire in the disk's real milliseconds.
+        with hold_time(self.clock):
+            await self.views.retain(capture, self.state_dir, measured_ok=ok, result=measured)
         return sq.Measured(measured.status, measured.reason, measured.message)
 
     async def _journal_result(self, cmd: sq.JournalResult) -> sq.Event:

@@ -283,3 +283,37 @@ async def test_a_real_full_tmpfs_stops_keeping_then_refuses_bags_and_recovers(
         rows = sorted(st.journal.db.history(), key=lambda row: row.sequence)
         assert [row.sequence for row in rows] == list(range(1, 11))
         assert [row.status for row in rows].count("failed") == 1
+
+
+async def test_virtual_time_stands_still_while_a_kept_capture_is_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # On the simulated station the cycle awaits the captures' writes (a thread) with the virtual
+    # clock held, as it holds it for the measurement and the journal: the PLC's scan and a wait in
+    # virtual seconds do not run on during the disk's real milliseconds.
+    import time
+
+    from edge.controller import views
+
+    cfg = StationConfig.model_validate(
+        {**_cfg(tmp_path).model_dump(mode="json"), "cycle": {"measure_worker": "thread", "keep_captures": 5}}
+    )
+    seen: list[tuple[float, float]] = []
+    write = views._write_and_prune
+
+    async with _station(cfg, None) as r:
+
+        def slow_write(*args: Any) -> str | None:
+            before = r.clock.now()
+            time.sleep(0.3)  # a slow card
+            why = write(*args)
+            seen.append((before, r.clock.now()))
+            return why
+
+        monkeypatch.setattr(views, "_write_and_prune", slow_write)
+        await _to_execute(r)
+        assert (await _one_bag(r)).status is ResultStatus.OK
+    assert len(seen) == 1, "one capture kept"
+    (before, after) = seen[0]
+    assert after == before, f"virtual time ran {after - before:.1f} s during the write"
+    assert (tmp_path / "state" / "captures").is_dir()
