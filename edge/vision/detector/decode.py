@@ -118,18 +118,18 @@ class ModelSpec:
 @functools.lru_cache(maxsize=8)
 def _cell_tables(
     input_size_px: int, strides: tuple[int, ...]
-) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.int64]]:
     """Per cell of every level's grid, in the order `decode_outputs` stacks them (level by level,
-    row-major): its column and row in its grid, its level's stride, and its level."""
-    gx, gy, stride, level = [], [], [], []
+    row-major): its column and row in its grid (cells, 2), its level's stride (cells, 1), and its
+    level."""
+    gxy, stride, level = [], [], []
     for i, s in enumerate(strides):
         g = input_size_px // s
         rows, cols = np.divmod(np.arange(g * g), g)
-        gx.append(cols.astype(np.float32))
-        gy.append(rows.astype(np.float32))
-        stride.append(np.full(g * g, s, np.float32))
+        gxy.append(np.stack((cols, rows), axis=1).astype(np.float32))
+        stride.append(np.full((g * g, 1), s, np.float32))
         level.append(np.full(g * g, i, np.int64))
-    return np.concatenate(gx), np.concatenate(gy), np.concatenate(stride), np.concatenate(level)
+    return np.concatenate(gxy), np.concatenate(stride), np.concatenate(level)
 
 
 def decode_outputs(
@@ -141,7 +141,8 @@ def decode_outputs(
 
     Each map is one activated NHWC map (H, W, 4·A + A + C): per anchor tx, ty, tw, th in 0..1, then
     A objectness values, then C class probabilities shared by the cell's anchors.  The levels' cells
-    are decoded together, one row per cell.
+    are decoded together, one row per cell, and each candidate's four box values are gathered at
+    once: a few dozen candidates, so the calls, not the arithmetic, are the cost.
     """
     by_grid: dict[int, NDArray[np.float32]] = {}
     for out in outputs:
@@ -156,24 +157,23 @@ def decode_outputs(
     flat = np.concatenate(maps)
     a, num_classes = spec.anchors_per_level, len(spec.classes)
     cls = flat[:, 5 * a : 5 * a + num_classes]
-    class_id = np.argmax(cls, axis=1)
-    scores = flat[:, 4 * a : 5 * a] * cls.max(axis=1, keepdims=True)  # (cells, a): the best class's
+    best = cls[:, 0]
+    for c in range(1, num_classes):  # the best class's probability: a column maximum per class
+        best = np.maximum(best, cls[:, c])
+    scores = flat[:, 4 * a : 5 * a] * best[:, None]  # (cells, a)
     if score_threshold is None:
         cell, k = (g.ravel() for g in np.indices(scores.shape))
     else:
         cell, k = np.nonzero(scores >= score_threshold)
-    gx, gy, stride_of, level = _cell_tables(spec.input_size_px, tuple(spec.strides))
-    col, stride_k = 4 * k, stride_of[cell]
-    cx = (flat[cell, col] * 2.0 - 0.5 + gx[cell]) * stride_k
-    cy = (flat[cell, col + 1] * 2.0 - 0.5 + gy[cell]) * stride_k
-    anchors = spec.anchors_px[level[cell], k]  # (n, 2): w, h
-    bw = (flat[cell, col + 2] * 2.0) ** 2 * anchors[:, 0]
-    bh = (flat[cell, col + 3] * 2.0) ** 2 * anchors[:, 1]
-    boxes = np.stack((cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2), axis=-1)
+    gxy, stride_of, level = _cell_tables(spec.input_size_px, tuple(spec.strides))
+    t = flat[:, : 4 * a].reshape(len(flat), a, 4)[cell, k]  # (n, 4): tx, ty, tw, th
+    centre = (t[:, :2] * 2.0 - 0.5 + gxy[cell]) * stride_of[cell]
+    size = (t[:, 2:] * 2.0) ** 2 * spec.anchors_px[level[cell], k]  # anchors: (n, 2) w, h
+    boxes = np.concatenate((centre - size / 2, centre + size / 2), axis=1)
     return (
         boxes.astype(np.float32, copy=False),
         scores[cell, k].astype(np.float32, copy=False),
-        class_id[cell].astype(np.int64),
+        np.argmax(cls[cell], axis=1).astype(np.int64),
     )
 
 
@@ -184,7 +184,7 @@ def pairwise_iou(a: NDArray[np.floating], b: NDArray[np.floating]) -> NDArray[np
     iy0 = np.maximum(a[:, None, 1], b[:, 1])
     ix1 = np.minimum(a[:, None, 2], b[:, 2])
     iy1 = np.minimum(a[:, None, 3], b[:, 3])
-    inter = np.clip(ix1 - ix0, 0, None) * np.clip(iy1 - iy0, 0, None)
+    inter = np.maximum(ix1 - ix0, 0) * np.maximum(iy1 - iy0, 0)
     area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
     area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
     union = area_a[:, None] + area_b - inter

@@ -35,7 +35,7 @@ from edge.vision.detector.decode import (
     ModelSpec,
     postprocess,
 )
-from edge.vision.detector.spec import depth_to_input, letterbox_for, rgb_to_input
+from edge.vision.detector.spec import NonFiniteDepthError, depth_to_input, letterbox_for, rgb_to_input
 from edge.vision.frames import PixelBox
 from edge.vision.pose import Mat4
 
@@ -229,10 +229,7 @@ class DetectorROI:
             raise DetectorInputError(
                 f"depth image has dtype {depth_m.dtype}; the detector expects float metres (0 = no data)"
             )
-        # NaN carries through min and max, and an infinity is one of them: two reductions, no mask.
-        if depth_m.size and not (math.isfinite(float(depth_m.min())) and math.isfinite(float(depth_m.max()))):
-            raise DetectorInputError("depth image contains NaN or infinite values; use 0 for no data")
-        return depth_m
+        return depth_m  # NaN and infinities: `depth_to_input` refuses them as it reads the image
 
     def run_raw(self, tensor: NDArray[np.float32]) -> list[NDArray[np.float32]]:
         """The model's activated output maps for one prepared 1×3×S×S input."""
@@ -241,9 +238,12 @@ class DetectorROI:
     def detect(self, depth_m: NDArray[np.floating]) -> list[Detection]:
         """Every bag box in a depth image (metres, 0 = no data, any aspect ratio), best score first."""
         depth = self._check_depth(depth_m)
-        outputs = self.run_raw(
-            depth_to_input(depth, self.spec.input_size_px, self.spec.training_aspect, self.spec.resize)
-        )
+        spec = self.spec
+        try:
+            tensor = depth_to_input(depth, spec.input_size_px, spec.training_aspect, spec.resize)
+        except NonFiniteDepthError as exc:
+            raise DetectorInputError(str(exc)) from None
+        outputs = self.run_raw(tensor)
         return postprocess(outputs, self.spec, depth.shape[:2], self.score_threshold, self.nms_iou)
 
     def detect_rgb(self, rgb: NDArray[np.uint8]) -> list[Detection]:

@@ -24,6 +24,7 @@ to the middle of its depth bin, and the input is made from that (`letterbox_rgb`
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -254,25 +255,87 @@ def _coloured_input(depth: NDArray[np.floating]) -> NDArray[np.float32]:
     return out
 
 
+class NonFiniteDepthError(ValueError):
+    """A depth image given to `depth_to_input` holds NaN or an infinity."""
+
+
+def _finite(image: NDArray[np.floating]) -> bool:
+    # NaN carries through min and max, and an infinity is one of them: two reductions, no mask.
+    return not image.size or (math.isfinite(float(image.min())) and math.isfinite(float(image.max())))
+
+
+def _check_finite(depth: NDArray[np.floating]) -> None:
+    if not _finite(depth):
+        raise NonFiniteDepthError("depth image contains NaN or infinite values; use 0 for no data")
+
+
+@functools.lru_cache(maxsize=8)
+def _block_share_lut(k: int) -> NDArray[np.float32] | None:
+    """For k×k blocks: the valid share that the float path (1.0 per valid pixel, area-averaged) gives a
+    block, indexed by the byte the area average of the same block in bytes (255 per valid pixel)
+    gives; None if two counts share a byte (then the float path is taken).  Both come from OpenCV's
+    own area averages of one block with n valid pixels, n = 0..k²: the pixels' sum does not depend on
+    where they are."""
+    lut = np.zeros((1, 256), np.float32)
+    seen: set[int] = set()
+    for n in range(k * k + 1):
+        block = np.zeros((k, k), np.uint8)
+        block.flat[:n] = 255
+        byte = int(cv2.resize(block, (1, 1), interpolation=cv2.INTER_AREA)[0, 0])
+        if byte in seen:
+            return None
+        seen.add(byte)
+        ones = np.float32(1.0) * (block > 0).astype(np.float32)
+        lut[0, byte] = cv2.resize(ones, (1, 1), interpolation=cv2.INTER_AREA)[0, 0]
+    return lut
+
+
+def _block_means(frame: NDArray[np.float32], k: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The frame's depth and its valid share averaged over k×k blocks (OpenCV's area resize).
+
+    When k divides the frame, the share is averaged in bytes: the valid mask is made as bytes (a
+    quarter of the float mask's memory, over the full frame) and each block's byte is mapped back to
+    the float share the float mask gives it (`_block_share_lut`): the same values."""
+    h, w = frame.shape
+    blocks = (max(1, round(w / k)), max(1, round(h / k)))
+    depth = np.asarray(cv2.resize(frame, blocks, interpolation=cv2.INTER_AREA), np.float32)
+    lut = _block_share_lut(k) if w % k == 0 and h % k == 0 else None
+    if lut is not None:
+        valid = cv2.compare(frame, 0.0, cv2.CMP_GT)  # type: ignore[call-overload]  # 255 where data
+        share = cv2.LUT(cv2.resize(valid, blocks, interpolation=cv2.INTER_AREA), lut)
+    else:
+        _, valid_f = cv2.threshold(frame, 0.0, 1.0, cv2.THRESH_BINARY)
+        share = cv2.resize(valid_f, blocks, interpolation=cv2.INTER_AREA)
+    return depth, np.asarray(share, np.float32)
+
+
 def _depth_mean_input(
     depth_m: NDArray[np.floating], size_px: int, aspect: tuple[int, int]
 ) -> NDArray[np.float32]:
     """The ``"depth_mean"`` input (module docstring): depth and validity averaged over k×k blocks and
-    resized bilinearly, each pixel coloured by its mean valid depth and scaled by its valid share."""
+    resized bilinearly, each pixel coloured by its mean valid depth and scaled by its valid share.
+
+    A depth image with NaN or an infinity is refused (`NonFiniteDepthError`).  The blocks' averages
+    carry them, so the check reads the blocks, a k²-th of the frame, and the frame only when a
+    block is not finite (a sum of huge finite depths can overflow)."""
     depth = np.ascontiguousarray(depth_m, np.float32)
     frame = _pad_to_frame(depth, letterbox_for(depth.shape[1], depth.shape[0], aspect))
-    _, valid = cv2.threshold(frame, 0.0, 1.0, cv2.THRESH_BINARY)
     k = max(1, round(frame.shape[1] / size_px))
     if k > 1:  # an exact division takes OpenCV's integer path
-        blocks = (max(1, round(frame.shape[1] / k)), max(1, round(frame.shape[0] / k)))
-        frame = cv2.resize(frame, blocks, interpolation=cv2.INTER_AREA)
-        valid = cv2.resize(valid, blocks, interpolation=cv2.INTER_AREA)
+        frame, valid = _block_means(frame, k)
+        if not _finite(frame):
+            _check_finite(depth)
+    else:
+        _check_finite(frame)
+        valid = np.asarray(cv2.threshold(frame, 0.0, 1.0, cv2.THRESH_BINARY)[1], np.float32)
     square = (size_px, size_px)
     depth_sum = cv2.resize(frame, square, interpolation=cv2.INTER_LINEAR)
     share = cv2.resize(valid, square, interpolation=cv2.INTER_LINEAR)
     # The render's index, 255·clip((far - d) / (far - near), 0, 1) truncated, as x - 0.5 rounded and
     # saturated; the depth is held a quarter index short of far, so that no -0.5 rounds up to 1.
-    mean = cv2.min(cv2.divide(depth_sum, cv2.max(share, 1e-6)), _FAR_HELD_M)  # no data: 0 / 1e-6
+    # Where no pixel has data the share is 0: the division's 0 / 0 gives NaN there, and whatever
+    # byte that makes, the share scales its colour to black.
+    mean = cv2.min(cv2.divide(depth_sum, share), _FAR_HELD_M)
     index = cv2.convertScaleAbs(mean, alpha=-_INDEX_PER_M, beta=RENDER_FAR_M * _INDEX_PER_M - 0.5)
     out = np.empty((1, 3, size_px, size_px), np.float32)
     for c in range(3):
@@ -297,10 +360,13 @@ def depth_to_input(
     (picking pixels commutes with colouring them), and only the S×S input is coloured.  ``"area"``:
     rendered in BGR and letterboxed and resized as it is, the channels reversed on the small image
     (padding and area resizing treat each channel alike), without a full-size copy.
-    ``"depth_mean"``: averaged in depth (module docstring)."""
+    ``"depth_mean"``: averaged in depth (module docstring).
+
+    A depth image with NaN or an infinity is refused with `NonFiniteDepthError` (a ValueError)."""
     resize = check_resize(resize)
     if resize == "depth_mean":
         return _depth_mean_input(depth_m, size_px, aspect)
+    _check_finite(depth_m)
     if resize == "nearest":
         depth = depth_m if depth_m.dtype in (np.float32, np.float64) else depth_m.astype(np.float32)
         return _coloured_input(_letterboxed(depth, size_px, aspect, "nearest"))

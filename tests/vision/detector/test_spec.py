@@ -139,3 +139,44 @@ def test_a_render_with_a_drawing_on_it_takes_the_nearest_colour_and_a_bad_one_is
     np.testing.assert_allclose(depth[3, 3], 0.9, atol=(RENDER_FAR_M - RENDER_NEAR_M) / 255)
     with pytest.raises(ValueError, match=r"render must be H×W×3 uint8, got \(4, 4\) uint8"):
         depth_from_render(rgb[:, :, 0])
+
+
+@pytest.mark.parametrize("shape", [(480, 640), (636, 848), (960, 1280), (481, 640), (240, 321)])
+def test_the_valid_share_averaged_in_bytes_is_the_float_share(shape: tuple[int, int]) -> None:
+    # Where k divides the frame, the valid mask is averaged as bytes (255 per valid pixel) and each
+    # block's byte mapped back to the float mask's average: the same shares, on sparse and full frames.
+    from edge.vision.detector.spec import _block_means
+
+    rng = np.random.default_rng(shape[1])
+    for holes in (0.0, 0.3, 0.9, 1.0):
+        frame = rng.uniform(0.2, 3.0, shape).astype(np.float32)
+        frame[rng.random(shape) < holes] = 0.0
+        frame[: shape[0] // 4, : shape[1] // 3] = -1.0  # negative: no data, as 0
+        k = 4 if shape[1] == 1280 else 2
+        depth, share = _block_means(frame, k)
+        blocks = (round(shape[1] / k), round(shape[0] / k))
+        _, valid = cv2.threshold(frame, 0.0, 1.0, cv2.THRESH_BINARY)
+        assert share.dtype == np.float32 and share.shape == blocks[::-1]
+        np.testing.assert_array_equal(share, cv2.resize(valid, blocks, interpolation=cv2.INTER_AREA))
+        np.testing.assert_array_equal(depth, cv2.resize(frame, blocks, interpolation=cv2.INTER_AREA))
+
+
+@pytest.mark.parametrize("resize", ["depth_mean", "area", "nearest"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("shape", [(480, 640), (240, 320), (480, 848)])
+def test_an_input_is_not_made_from_nan_or_infinite_depth(
+    resize: Resize, bad: float, shape: tuple[int, int]
+) -> None:
+    from edge.vision.detector.spec import NonFiniteDepthError
+
+    depth = np.ones(shape, np.float32)
+    depth[shape[0] // 2, shape[1] // 3] = bad
+    with pytest.raises(NonFiniteDepthError, match="NaN or infinite values; use 0 for no data"):
+        depth_to_input(depth, resize=resize)
+
+
+def test_huge_finite_depths_that_overflow_a_block_sum_are_still_taken() -> None:
+    # The check reads the blocks' averages; a block past float32's range sends it to the frame itself.
+    depth = np.full((480, 640), 3e38, np.float32)
+    x = depth_to_input(depth, resize="depth_mean")
+    assert x.shape == (1, 3, INPUT_SIZE_PX, INPUT_SIZE_PX) and np.isfinite(x).all()
