@@ -332,15 +332,14 @@ def _depth_mean_input(
     depth_sum = cv2.resize(frame, square, interpolation=cv2.INTER_LINEAR)
     share = cv2.resize(valid, square, interpolation=cv2.INTER_LINEAR)
     # The render's index, 255·clip((far - d) / (far - near), 0, 1) truncated, as x - 0.5 rounded and
-    # saturated; the depth is held a quarter index short of far, so that no -0.5 rounds up to 1.
-    # Where no pixel has data the share is 0: the division's 0 / 0 gives NaN there, and whatever
-    # byte that makes, the share scales its colour to black.
-    mean = cv2.min(cv2.divide(depth_sum, share), _FAR_HELD_M)
+    # saturated; the depth is held a quarter index short of far, so that no -0.5 rounds up to 1.  The
+    # bilinear weights can leave a share far below a pixel's: the mean is taken over 1e-6 at least.
+    mean = cv2.min(cv2.divide(depth_sum, cv2.max(share, 1e-6)), _FAR_HELD_M)  # no data: 0 / 1e-6
     index = cv2.convertScaleAbs(mean, alpha=-_INDEX_PER_M, beta=RENDER_FAR_M * _INDEX_PER_M - 0.5)
     out = np.empty((1, 3, size_px, size_px), np.float32)
     for c in range(3):
         cv2.LUT(index, _CHANNEL_LUTS[c], dst=out[0, c])
-        cv2.multiply(out[0, c], share, dst=out[0, c])
+    np.multiply(out[0], share, out=out[0])  # each channel by the share: one call
     return out
 
 
