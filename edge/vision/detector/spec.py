@@ -83,16 +83,11 @@ class Letterbox:
 
     def boxes_from_input(self, boxes: NDArray[np.float32], size_px: int) -> NDArray[np.float32]:
         """(N, 4) x0, y0, x1, y1 boxes in input pixels as boxes in the view's pixels, clipped to it."""
-        scale = np.array(
-            [self.frame_width_px, self.frame_height_px, self.frame_width_px, self.frame_height_px],
-            dtype=np.float32,
-        ) / np.float32(size_px)
+        scale, shift, limit = _box_maps(self, size_px)
         out = boxes * scale
         if self.padded:
-            out = out - np.array([self.pad_left_px, self.pad_top_px] * 2, np.float32)
-        out[:, 0::2] = np.clip(out[:, 0::2], 0.0, float(self.width_px))
-        out[:, 1::2] = np.clip(out[:, 1::2], 0.0, float(self.height_px))
-        return out
+            out = out - shift
+        return np.asarray(np.clip(out, 0.0, limit, out=out), np.float32)
 
     def boxes_to_input(self, boxes: NDArray[np.float32], size_px: int) -> NDArray[np.float32]:
         """(N, 4) x0, y0, x1, y1 boxes in the view's pixels as boxes in input pixels."""
@@ -102,6 +97,21 @@ class Letterbox:
             dtype=np.float32,
         )
         return (shifted * scale).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=64)
+def _box_maps(
+    lb: Letterbox, size_px: int
+) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+    """`Letterbox.boxes_from_input`'s x0, y0, x1, y1 tables: input pixels to frame pixels, the padding
+    taken off, and the view's size to clip to (worked out once per letterbox)."""
+    fw, fh = lb.frame_width_px, lb.frame_height_px
+    scale = np.array([fw, fh, fw, fh], dtype=np.float32) / np.float32(size_px)
+    shift = np.array([lb.pad_left_px, lb.pad_top_px] * 2, np.float32)
+    limit = np.array([lb.width_px, lb.height_px] * 2, np.float32)
+    for table in (scale, shift, limit):
+        table.flags.writeable = False
+    return scale, shift, limit
 
 
 @functools.lru_cache(maxsize=64)  # a station's views all have one size: the frame is worked out once
