@@ -71,7 +71,9 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
 
     ``median_ms_after_last_view`` is what the station waits for once the last view is in: that view's
     own stages and everything after them, each timed (the earlier views are prepared while the rail
-    moves on)."""
+    moves on).  With the detector as ROI, ``median_ms_detect_network`` is its ONNX Runtime call and
+    ``median_ms_detect_beyond_network`` the rest of the detect stage, as the stage runs: the depth
+    check, the input, decoding and NMS, and the boxes."""
     cfg = cfg or StationConfig()
     rng = np.random.default_rng(seed)
     spec = random_scene(rng, cut=False)
@@ -95,6 +97,10 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
         per_stage.setdefault("wall", []).append(wall)
         per_stage.setdefault("last_view", []).append(last_view_ms)
         per_stage.setdefault("finish", []).append(finish_ms)
+        network_ms = getattr(roi, "last_network_ms", None)
+        if "detect" in m.timings_ms and network_ms is not None:
+            per_stage.setdefault("detect_network", []).append(network_ms)
+            per_stage.setdefault("detect_beyond_network", []).append(m.timings_ms["detect"] - network_ms)
         after_last.append(last_view_ms + finish_ms)
     out: dict[str, Any] = {"runs": runs, "frames": len(capture.frames), "status": m.status}
     for stage, samples in per_stage.items():

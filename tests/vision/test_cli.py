@@ -172,6 +172,11 @@ def test_bench_pipeline_json_splits_per_view_stages_from_what_follows_the_last_v
     )
     finish_stages = ("fuse", "plane", "segment", "dimensions")
     assert s["median_ms_finish"] >= sum(s[f"median_ms_{k}"] for k in finish_stages) - 0.05
+    # The detect stage split into the network's run and the stage's own work around it.
+    assert 0 < s["median_ms_detect_network"] < s["median_ms_detect"]
+    assert s["median_ms_detect_beyond_network"] == pytest.approx(
+        s["median_ms_detect"] - s["median_ms_detect_network"], abs=0.02
+    )
 
 
 def test_measure_json_stdout_is_only_json_with_the_detector_loading() -> None:

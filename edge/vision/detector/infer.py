@@ -17,6 +17,7 @@ import hashlib
 import math
 import platform
 import threading
+import time
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -149,6 +150,7 @@ class DetectorROI:
         self.score_threshold = score_threshold
         self.nms_iou = nms_iou
         self._session = _open_session(self.graph_path, threads)
+        self.last_network_ms: float | None = None  # the last `run_raw`'s ONNX Runtime call, in ms
         self.spec = self._read_spec()
         self._input_name = self._check_io()
         log.info(
@@ -232,8 +234,12 @@ class DetectorROI:
         return depth_m  # NaN and infinities: `depth_to_input` refuses them as it reads the image
 
     def run_raw(self, tensor: NDArray[np.float32]) -> list[NDArray[np.float32]]:
-        """The model's activated output maps for one prepared 1×3×S×S input."""
-        return [np.asarray(o) for o in self._session.run(None, {self._input_name: tensor})]
+        """The model's activated output maps for one prepared 1×3×S×S input.  ``last_network_ms``
+        says how long ONNX Runtime took (`edge bench pipeline` tells the stage's own work by it)."""
+        t0 = time.perf_counter()
+        outputs = self._session.run(None, {self._input_name: tensor})
+        self.last_network_ms = (time.perf_counter() - t0) * 1000.0
+        return [np.asarray(o) for o in outputs]
 
     def detect(self, depth_m: NDArray[np.floating]) -> list[Detection]:
         """Every bag box in a depth image (metres, 0 = no data, any aspect ratio), best score first."""
