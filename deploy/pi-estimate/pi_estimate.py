@@ -10,20 +10,20 @@ import json
 import sys
 
 # x86 medians of `edge bench pipeline --json --runs 30` (2 x86 cores, the worker's one library
-# thread), the three quiet runs of 2026-12-25 03:38–03:41 UTC (docs/benchmarks.md, tree 2fa5e6c); the
-# network's is the detect stage less its pre- and post-processing, as measured on 2026-12-24.
+# thread), the new tree's four runs of the pairs of 2026-12-25 07:27–07:31 UTC (docs/benchmarks.md);
+# the network's is the bench's own `median_ms_detect_network`.
 X86_MS = {
-    "validate": (7.15, 7.24),
-    "roi": (0.45, 0.49),
-    "detect": (6.32, 6.41),
-    "deproject": (6.33, 6.46),
-    "refine": (10.64, 10.81),
-    "fuse": (0.7, 0.76),
-    "plane": (3.85, 3.95),
-    "segment": (5.01, 5.06),
-    "dimensions": (13.99, 14.48),
-    "total": (55.72, 56.44),
-    "ort_run": (4.6, 4.9),  # unchanged: the same architecture and graph
+    "validate": (5.73, 6.48),
+    "roi": (0.36, 0.46),
+    "detect": (5.4, 6.11),
+    "deproject": (5.23, 5.99),
+    "refine": (8.89, 10.17),
+    "fuse": (0.5, 0.57),
+    "plane": (3.11, 3.57),
+    "segment": (4.27, 4.86),
+    "dimensions": (12.21, 14.2),
+    "total": (46.4, 53.14),
+    "ort_run": (4.34, 4.86),  # median_ms_detect_network
 }
 PER_VIEW = ["validate", "roi", "detect", "deproject", "refine"]
 FUSED = ["fuse", "plane", "segment", "dimensions"]
