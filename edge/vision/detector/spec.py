@@ -295,7 +295,7 @@ def _block_share_lut(k: int) -> NDArray[np.float32] | None:
         if byte in seen:
             return None
         seen.add(byte)
-        ones = np.float32(1.0) * (block > 0).astype(np.float32)
+        ones = (block > 0).astype(np.float32)
         lut[0, byte] = cv2.resize(ones, (1, 1), interpolation=cv2.INTER_AREA)[0, 0]
     return lut
 
