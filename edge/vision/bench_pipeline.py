@@ -73,7 +73,8 @@ def bench_pipeline(runs: int = 15, seed: int = 7, cfg: StationConfig | None = No
     own stages and everything after them, each timed (the earlier views are prepared while the rail
     moves on).  With the detector as ROI, ``median_ms_detect_network`` is its ONNX Runtime call and
     ``median_ms_detect_beyond_network`` the rest of the detect stage, as the stage runs: the depth
-    check, the input, decoding and NMS, and the boxes."""
+    check, the input, decoding and NMS, and the boxes (the detector runs on the top view only, so
+    one network run a capture)."""
     cfg = cfg or StationConfig()
     rng = np.random.default_rng(seed)
     spec = random_scene(rng, cut=False)

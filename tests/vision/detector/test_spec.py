@@ -161,6 +161,16 @@ def test_the_valid_share_averaged_in_bytes_is_the_float_share(shape: tuple[int, 
         np.testing.assert_array_equal(depth, cv2.resize(frame, blocks, interpolation=cv2.INTER_AREA))
 
 
+def test_the_block_share_table_maps_each_count_s_byte_to_its_share_and_gives_up_when_bytes_collide() -> None:
+    from edge.vision.detector.spec import _block_share_lut
+
+    quarters = _block_share_lut(2)
+    assert quarters is not None
+    np.testing.assert_array_equal(quarters[0, [0, 64, 128, 191, 255]], [0.0, 0.25, 0.5, 0.75, 1.0])
+    # 16×16 blocks have 257 counts for 256 bytes: two must share one, and the float path is taken.
+    assert _block_share_lut(16) is None
+
+
 @pytest.mark.parametrize("resize", ["depth_mean", "area", "nearest"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 @pytest.mark.parametrize("shape", [(480, 640), (240, 320), (480, 848)])
