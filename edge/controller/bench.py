@@ -60,6 +60,36 @@ def plc_reader(port: int, interval_s: float, stop: MpEvent, out: Any) -> None:
     out.put((samples, errors))
 
 
+#: Fewer reads than this and a p99 is not one: of n reads, round(0.01 (n − 1)) lie above the nearest-rank
+#: 99th percentile, so up to 51 reads it is their maximum and up to 150 their second largest.
+MIN_READS_FOR_P99 = 200
+
+
+def read_latency(samples: list[tuple[float, float]], windows: list[tuple[float, float]]) -> dict[str, Any]:
+    """The reads' latency figures, overall and restricted to the ``windows`` (wall-time spans) the
+    worker was measuring in.  ``samples`` are (wall time, latency ms) per read.  A p99 of fewer than
+    `MIN_READS_FOR_P99` reads is reported as null, with a note saying how many there were: it would be
+    one of the few largest reads, not a 99th percentile (``max_ms`` still says how large they were)."""
+    lat = [ms for _, ms in samples]
+    during = [ms for t, ms in samples if any(a <= t <= b for a, b in windows)]
+    out: dict[str, Any] = {}
+    notes = []
+    for suffix, values in (("", lat), ("_while_measuring", during)):
+        enough = len(values) >= MIN_READS_FOR_P99
+        out[f"reads{suffix}"] = len(values)
+        out[f"p50_ms{suffix}"] = percentile(values, 50)
+        out[f"p99_ms{suffix}"] = percentile(values, 99) if enough else None
+        out[f"max_ms{suffix}"] = round(max(values), 3) if values else None
+        if not enough:
+            notes.append(
+                f"{len(values)} reads{suffix.replace('_', ' ')}: too few for a p99 "
+                f"(need {MIN_READS_FOR_P99}); run more --bags or a shorter --interval-ms"
+            )
+    if notes:
+        out["p99_note"] = "; ".join(notes)
+    return out
+
+
 def bench_modbus(
     cfg: StationConfig,
     *,
@@ -122,8 +152,7 @@ def _bench_modbus(
     # steady state a PLC lives with: count from the first bag's arrival on.
     first = min((r.real_wall_start for r in sim.station.cycle.reports), default=0.0)
     samples = [(t, ms) for t, ms in samples if t >= first]
-    lat = [ms for _, ms in samples]
-    during = [ms for t, ms in samples if any(a <= t <= b for a, b in windows)]
+    latency = read_latency(samples, windows)
     fleet = sim.station.fleet.link_status() if sim.station.fleet is not None else None
     soft = [r.software_ms for r in summary.rows]
     meas = [r.measure_ms for r in summary.rows if r.measure_ms > 0]
@@ -131,15 +160,8 @@ def _bench_modbus(
     return {
         "bags": bags,
         "worker": worker,
-        "reads": len(lat),
         "read_errors": errors,
-        "p50_ms": percentile(lat, 50),
-        "p99_ms": percentile(lat, 99),
-        "max_ms": round(max(lat), 3) if lat else None,
-        "reads_while_measuring": len(during),
-        "p50_ms_while_measuring": percentile(during, 50),
-        "p99_ms_while_measuring": percentile(during, 99),
-        "max_ms_while_measuring": round(max(during), 3) if during else None,
+        **latency,
         "software_ms_per_bag_median": round(statistics.median(soft), 1) if soft else None,
         "software_ms_per_bag_max": round(max(soft), 1) if soft else None,
         "measure_ms_median": round(statistics.median(meas), 1) if meas else None,
