@@ -26,9 +26,12 @@ ROLES = ("worker", "opcua", "sim_camera")
 class Mem:
     rss_mb: float = 0.0
     pss_mb: float = 0.0
+    peak_rss_mb: float = 0.0  # ``VmHWM``: the most it was resident since it started (summed: a bound)
 
     def __add__(self, other: Mem) -> Mem:
-        return Mem(self.rss_mb + other.rss_mb, self.pss_mb + other.pss_mb)
+        return Mem(
+            self.rss_mb + other.rss_mb, self.pss_mb + other.pss_mb, self.peak_rss_mb + other.peak_rss_mb
+        )
 
 
 def _kb_field(path: str, name: str) -> float:
@@ -43,9 +46,14 @@ def _kb_field(path: str, name: str) -> float:
 
 
 def process_mem(pid: int | None = None) -> Mem:
-    """RSS and PSS of ``pid`` (default: this process), MB; NaN where /proc does not say."""
+    """RSS, PSS and peak RSS of ``pid`` (default: this process), MB; NaN where /proc does not say."""
     pid = pid or os.getpid()
-    return Mem(_kb_field(f"/proc/{pid}/status", "VmRSS:"), _kb_field(f"/proc/{pid}/smaps_rollup", "Pss:"))
+    status = f"/proc/{pid}/status"
+    return Mem(
+        _kb_field(status, "VmRSS:"),
+        _kb_field(f"/proc/{pid}/smaps_rollup", "Pss:"),
+        _kb_field(status, "VmHWM:"),
+    )
 
 
 def children(pid: int | None = None) -> list[int]:
@@ -133,6 +141,8 @@ class MemorySampler:
             "rss_growth_mb_after_warmup": mb(self.growth_mb),
             "worker_rss_mb_warm": mb(self._get("warm", "worker").rss_mb),
             "worker_rss_mb_end": mb(end["worker"].rss_mb),
+            # Its most resident, in a bag's stages (the heap warmed for them, `warm_heap`) or at start.
+            "worker_peak_rss_mb": mb(end["worker"].peak_rss_mb),
             "opcua_rss_mb_end": mb(end["opcua"].rss_mb),
             # The station's processes: its shell, its measurement worker and its OPC UA server.
             "station_and_worker_rss_mb_end": mb(station.rss_mb),

@@ -90,7 +90,37 @@ def limit_arenas(count: int = 2) -> bool:
 M_TRIM_THRESHOLD = -1  # glibc <malloc.h>
 
 
-def keep_freed_heap(mmap_threshold_mb: int = 32, trim_threshold_mb: int = 64) -> bool:
+#: Heap the measurement worker maps before a bag's first view, for the bag's stages to reuse (`warm_heap`):
+#: about what a bag's stages fault in after a trim (the worker's resident size without a trim after
+#: each bag is ~70 MB above its size with one, docs/benchmarks.md).
+WARM_HEAP_MB = 64
+# Small enough to fill the heap's free holes first: malloc takes the best-fitting free chunk, and
+# `trim_heap` unmapped the holes' pages but left them free, so the next bag's arrays land there first
+# (16 MB blocks came from the heap's top and warmed nothing the stages then used).
+_WARM_BLOCK_BYTES = 128 << 10
+
+
+def warm_heap(mb: int = WARM_HEAP_MB) -> None:
+    """Map ``mb`` MB of heap pages now and free them, for the next allocations to reuse (glibc, with
+    `keep_freed_heap`'s thresholds; elsewhere harmless).
+
+    `trim_heap` hands the worker's free heap back after each bag, so the next bag's stages fault every
+    page in again: 5-10 k faults in the finish alone, 15-35 ms of kernel time after the last view, when
+    the station waits (issue 16).  Warmed before a bag's first view, while the rail moves to its second,
+    those pages are the heap's free top when the stages allocate, and stay mapped through the bag
+    (nothing trims it before the bag's end).  The resident size the worker reaches during a bag is
+    about the same (its stages needed those pages anyway), and the trim after the bag returns them."""
+    import numpy as np
+
+    blocks = []
+    for _ in range(max(0, mb) * (1 << 20) // _WARM_BLOCK_BYTES):
+        block = np.empty(_WARM_BLOCK_BYTES, np.uint8)
+        block[::4096] = 0  # one write a page: the kernel maps each one now
+        blocks.append(block)
+    del blocks  # freed together, mapped: kept (under the trim threshold) for the stages to reuse
+
+
+def keep_freed_heap(mmap_threshold_mb: int = 32, trim_threshold_mb: int = 128) -> bool:
     """Reuse freed large blocks instead of mapping fresh pages for each (glibc only).
 
     For the measurement worker, which allocates and frees the same 1-7 MB arrays stage after stage
@@ -98,8 +128,9 @@ def keep_freed_heap(mmap_threshold_mb: int = 32, trim_threshold_mb: int = 64) ->
     mmap threshold (128 kB at first) on its own and unmaps it when freed, so each new array costs a
     page fault per 4 kB page: about 5 000 faults, 10-17 ms of kernel time a capture on the
     development machine.  Below ``mmap_threshold_mb`` (glibc's own ceiling, 32 MB) blocks come from
-    the heap and are reused; the heap is only given back past ``trim_threshold_mb`` free at its top,
-    or when `trim_heap` runs, which the worker does after each bag.
+    the heap and are reused; the heap is only given back past ``trim_threshold_mb`` free at its top
+    (above `WARM_HEAP_MB`, so that a warmed heap is not given back at once), or when `trim_heap` runs,
+    which the worker does after each bag.
     """
     import ctypes
     import ctypes.util

@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING
 
-from edge.controller.heap import keep_freed_heap, trim_heap
+from edge.controller.heap import keep_freed_heap, trim_heap, warm_heap
 from edge.errors import EdgeError
 from edge.results import BagResult
 from edge.vision.capture import Capture, CaptureFrame, Intrinsics
@@ -94,6 +94,7 @@ def init_worker(
 
     configure_logging("warning", "json")  # the station logs the outcome; the worker stays quiet
     keep_freed_heap()  # each stage's temporaries reuse the heap; it is handed back after each bag
+    # and warmed again before the next bag's first view (`add_view_in_worker`)
     _worker_settings, _worker_roi, _worker_error = settings, None, None
     try:
         _worker_roi = make_roi(settings.vision)
@@ -116,6 +117,7 @@ class _Bag:
     axis_height_m: float
     views: dict[int, object] = field(default_factory=dict)  # index -> PreparedView
     worker_ms: float = 0.0
+    heap_warmed: bool = False  # `warm_heap` ran for this bag
 
 
 _worker_bag: _Bag | None = None
@@ -131,13 +133,21 @@ def add_view_in_worker(
     key: str, index: int, frame: CaptureFrame, intrinsics: Intrinsics
 ) -> tuple[bool, float, float]:
     """Run one view's per-view stages: (done, wall-clock start, end).  Not done: the bag is then
-    measured whole."""
+    measured whole.
+
+    Before a bag's first view, the heap is warmed (`warm_heap`), while the rail moves to the next
+    view: the trim after the last bag gave its pages back, and the bag's stages, its finish above all,
+    would fault each one in again.  That is the worker's time (it is in the wall-clock span) but not
+    the measurement's (``worker_ms``), and the station does not wait for it (`MeasureWorker.add_view`)."""
     from edge.vision.pipeline import prepare_view, top_view_angle_deg
 
     wall0 = time.time()
     bag = _worker_bag
     if bag is None or bag.key != key or _worker_settings is None:
         return False, wall0, wall0
+    if not bag.heap_warmed:
+        bag.heap_warmed = True
+        warm_heap()
     t0 = time.perf_counter()
     try:
         top = frame.angle_deg == top_view_angle_deg(_worker_settings.rig.angles_deg)
@@ -155,6 +165,18 @@ def add_view_in_worker(
     finally:
         bag.worker_ms += (time.perf_counter() - t0) * 1000.0
     return True, wall0, time.time()
+
+
+def worker_roi() -> object | None:
+    """The ROI stage this worker measures with (`init_worker` loaded it), for `edge bench pipeline`."""
+    return _worker_roi
+
+
+def prepared_view_timings(index: int) -> dict[str, float]:
+    """The per-view stage times of view ``index`` of the bag being prepared (empty if it is not), for
+    `edge bench pipeline`."""
+    view = _worker_bag.views.get(index) if _worker_bag is not None else None
+    return dict(getattr(view, "timings_ms", {}))
 
 
 def finish_in_worker(key: str, count: int, capture_id: str, intrinsics: Intrinsics) -> WorkerResult | None:
@@ -212,5 +234,7 @@ __all__ = [
     "finish_in_worker",
     "init_worker",
     "measure_in_worker",
+    "prepared_view_timings",
     "warm",
+    "worker_roi",
 ]

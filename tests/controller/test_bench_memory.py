@@ -50,3 +50,14 @@ def test_the_opcua_servers_process_counts_as_the_stations_own() -> None:
         assert child.stdin is not None
         child.stdin.close()
         child.wait(timeout=10)
+
+
+def test_a_process_reports_its_peak_beside_its_resident_size() -> None:
+    import numpy as np
+
+    block = np.ones(8 << 20, np.uint8)  # 8 MB resident now: the peak holds it after it is freed
+    during = process_mem()
+    del block
+    after = process_mem()
+    assert 0 < during.rss_mb <= during.peak_rss_mb
+    assert after.peak_rss_mb >= during.rss_mb

@@ -87,3 +87,43 @@ def test_kept_heap_reuses_freed_blocks_where_the_default_faults_in_fresh_pages()
     default, kept = faults("default"), faults("keep")
     assert kept < 200  # the same heap reused
     assert default > 20 * 1000  # ~2 700 pages a round, faulted in afresh
+
+
+WARM_PROBE = """
+import resource, sys
+import numpy as np
+from edge.controller.heap import keep_freed_heap, trim_heap, warm_heap
+assert keep_freed_heap()
+rng = np.random.default_rng(0)
+
+
+def bag():  # a bag's stages: arrays of many sizes alive together, then all freed
+    kept = [np.ones(int(n), np.float32) for n in rng.integers(20_000, 400_000, size=60)]
+    del kept
+
+
+def faults_in_a_bag(warm):
+    trim_heap()  # as the worker does after each bag: the free heap's pages go back
+    if warm:
+        warm_heap()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    bag()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+
+bag()
+print(*(faults_in_a_bag(sys.argv[1] == "warm") for _ in range(3)))
+"""
+
+
+@pytest.mark.skipif(not GLIBC, reason="glibc on Linux")
+def test_a_warmed_heap_spares_the_next_bag_the_faults_a_trim_leaves() -> None:
+    def faults(mode: str) -> list[int]:
+        out = subprocess.run(
+            [sys.executable, "-c", WARM_PROBE, mode], capture_output=True, text=True, check=True
+        )
+        return [int(x) for x in out.stdout.split()]
+
+    cold, warm = faults("cold"), faults("warm")
+    assert min(cold) > 5_000  # ~50 MB of arrays a bag, their pages faulted in after each trim
+    assert max(warm) < min(cold) / 10  # the trimmed holes and the heap's top were mapped beforehand

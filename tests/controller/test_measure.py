@@ -295,6 +295,34 @@ def test_the_worker_trims_its_heap_after_the_bag_is_released(monkeypatch: pytest
     assert len(made) == 2 and live_at_trim == [False, False], "trimmed while the measurement was alive"
 
 
+def test_the_worker_warms_its_heap_once_a_bag_before_its_first_view(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The trim after a bag gave its pages back: the next bag's first view warms them again
+    (`warm_heap`), before its stages, once; the views after it and the finish do not."""
+    from edge.controller import measure_worker as measure
+    from edge.vision import pipeline
+    from edge.vision.pipeline import capture_axis_height_m
+
+    cfg, cap = _cfg(), read_capture(FIXTURE)
+    events: list[str] = []
+    real = pipeline.prepare_view  # the worker imports it where it is used: watched here
+
+    def prepare(*args: object, **kw: object) -> object:
+        events.append(f"view {args[1]}")
+        return real(*args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(pipeline, "prepare_view", prepare)
+    monkeypatch.setattr(measure, "warm_heap", lambda: events.append("warm"))
+    monkeypatch.setattr(measure, "trim_heap", lambda: events.append("trim"))
+    measure.init_worker(measure_settings(cfg))
+    for bag in ("bag-1", "bag-2"):
+        measure.begin_in_worker(bag, capture_axis_height_m(cap.frames, cfg.rig))
+        for i, frame in enumerate(cap.frames):
+            assert measure.add_view_in_worker(bag, i, frame, cap.intrinsics)[0]
+        assert measure.finish_in_worker(bag, len(cap.frames), cap.capture_id, cap.intrinsics) is not None
+    one_bag = ["warm", "view 0", "view 1", "view 2", "trim"]
+    assert events == one_bag + one_bag
+
+
 async def test_the_worker_process_imports_the_pipeline_not_the_stations_config() -> None:
     # The parent hands the worker its MeasureSettings: no edge.config, no other room (issue 16).
     import asyncio

@@ -200,6 +200,9 @@ def test_bench_pipeline_runs_as_the_worker_with_its_threads_bounded_and_counts_c
     assert s["worker_threads"] == 1 and s["status"] == "ok"  # the worker's libraries saw one thread
     assert s["median_ms_cpu"] > 0
     assert os.environ["OMP_NUM_THREADS"] == "7"  # the bench's own environment is restored
+    # Through the worker's own calls: its heap warmed before the first view, outside every stage.
+    assert s["median_ms_heap_warm"] > 0
+    assert s["median_ms_wall"] >= s["median_ms_total"] + s["median_ms_heap_warm"] * 0.9
 
 
 def test_bench_pipeline_json_on_stdout_is_only_json_though_its_worker_is_another_process() -> None:
