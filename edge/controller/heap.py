@@ -107,9 +107,10 @@ def warm_heap(mb: int = WARM_HEAP_MB) -> None:
     `trim_heap` hands the worker's free heap back after each bag, so the next bag's stages fault every
     page in again: 5-10 k faults in the finish alone, 15-35 ms of kernel time after the last view, when
     the station waits (issue 16).  Warmed before a bag's first view, while the rail moves to its second,
-    those pages are the heap's free top when the stages allocate, and stay mapped through the bag
-    (nothing trims it before the bag's end).  The resident size the worker reaches during a bag is
-    about the same (its stages needed those pages anyway), and the trim after the bag returns them."""
+    the heap's free chunks (the trimmed holes first, then its top) are mapped when the stages allocate,
+    and stay mapped through the bag (nothing trims them before the bag's end).  The resident size the
+    worker reaches during a bag is about the same (its stages needed those pages anyway), and the trim
+    after the bag returns them."""
     import numpy as np
 
     blocks = []

@@ -26,8 +26,9 @@ def bench_pipeline_as_worker(
     """`bench_pipeline` in a process set up as the station's measurement worker is: its OpenMP, BLAS
     and OpenCV threads bounded to `cycle.worker_threads` (default: the cores less one), at normal
     priority, measuring through the worker's own calls (its heap trimmed after each capture and warmed
-    during the next, `edge.controller.measure_worker`).  The figure is then what the station's worker
-    spends on a capture, and busy-waiting library threads do not count as pipeline time."""
+    before the next one's first view, `edge.controller.measure_worker`).  The figure is then what the
+    station's worker spends on a capture, and busy-waiting library threads do not count as pipeline
+    time."""
     import multiprocessing
 
     from edge.controller.measure import thread_limits
@@ -100,7 +101,7 @@ def bench_pipeline(
     station does (`_measure_as_station`), and the process's CPU time per capture (every thread's).
     ``as_worker``: in this process set up as the station's worker (`init_worker`), through the
     worker's own calls (`_measure_in_worker`), its heap trimmed after each capture and warmed again
-    during the next, as in the station.
+    before the next one's first view, as in the station.
 
     ``median_ms_after_last_view`` is what the station waits for once the last view is in: that view's
     own stages and everything after them, each timed (the earlier views are prepared while the rail
