@@ -11,7 +11,7 @@ import contextlib
 import os
 import time
 from dataclasses import dataclass, field, fields
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from edge.controller.heap import keep_freed_heap, trim_heap, warm_heap
 from edge.errors import EdgeError
@@ -32,6 +32,14 @@ class WorkerResult(BagResult):
     timings_ms: dict[str, float] = field(default_factory=dict, compare=False)
     worker_ms: float = 0.0  # all the worker's time on this bag, views prepared during motion included
     finish_ms: float = 0.0  # the part after the last view was captured
+
+    def bag_result(self) -> BagResult:
+        """The `BagResult` alone, without the worker's times."""
+        return BagResult(**_result_fields(self))
+
+
+def _result_fields(result: BagResult) -> dict[str, Any]:
+    return {f.name: getattr(result, f.name) for f in fields(BagResult)}
 
 
 _worker_settings: MeasureSettings | None = None
@@ -221,8 +229,7 @@ def _measure(capture: Capture) -> WorkerResult:
 
 def _outcome(m: Measurement, worker_ms: float, finish_ms: float) -> WorkerResult:
     """The measurement's `BagResult` with the worker's time on it."""
-    result = m.result
-    parts = {f.name: getattr(result, f.name) for f in fields(BagResult)}
+    parts = _result_fields(m.result)
     return WorkerResult(**parts, timings_ms=m.timings_ms, worker_ms=worker_ms, finish_ms=finish_ms)
 
 

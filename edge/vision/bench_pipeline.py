@@ -5,13 +5,11 @@ from __future__ import annotations
 
 import statistics
 import time
-from dataclasses import fields
 from typing import Any, cast
 
 import numpy as np
 
 from edge.config import StationConfig, measure_settings
-from edge.results import BagResult
 from edge.vision.capture import Capture
 from edge.vision.config import MeasureSettings
 from edge.vision.frames import RoiStage
@@ -56,9 +54,10 @@ def _pipeline_in_worker(runs: int, seed: int, cfg: StationConfig) -> dict[str, A
 def _measure_as_station(
     capture: Capture, settings: MeasureSettings, roi: RoiStage
 ) -> tuple[Measurement, float, float]:
-    """`measure_capture` as the station's worker runs it (`edge.controller.measure_worker`): each view
-    prepared on its own as it arrives (`prepare_views`), then `finish`; also the last view's time in
-    its stages and the finish's, in ms."""
+    """`measure_capture` in the order the station's worker runs it, in this process and not through
+    the worker's calls (no heap trim or warming: `_measure_in_worker` has them): each view prepared
+    on its own as it arrives (`prepare_views`), then `finish`; also the last view's time in its
+    stages and the finish's, in ms."""
     prepared, noise = prepare_views(
         capture.intrinsics, capture.frames, iter(capture.frames), capture.extra, settings, roi
     )
@@ -133,10 +132,7 @@ def bench_pipeline(
         if as_worker:
             got, last_view_ms, finish_ms, warm_ms = _measure_in_worker(capture, settings, f"bench-{run}")
             per_stage.setdefault("heap_warm", []).append(warm_ms)
-            result, timings = (
-                BagResult(**{f.name: getattr(got, f.name) for f in fields(BagResult)}),
-                got.timings_ms,
-            )
+            result, timings = got.bag_result(), got.timings_ms
         else:
             measured, last_view_ms, finish_ms = _measure_as_station(capture, settings, roi)
             result, timings = measured.result, measured.timings_ms

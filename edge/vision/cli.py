@@ -263,12 +263,15 @@ def bench_pipeline_cmd(
     in_process: Annotated[
         bool,
         typer.Option(
-            "--in-process", help="Measure in this process, its library threads unbounded, not as the worker."
+            "--in-process",
+            help="Measure in this process, its library threads unbounded, not as the worker "
+            "(nor through its calls: no heap trim or warming).",
         ),
     ] = False,
 ) -> None:
     """Median milliseconds per stage and in total for one three-view capture, measured in a process
-    set up as the station's measurement worker (its threads bounded by `cycle.worker_threads`)."""
+    set up as the station's measurement worker (its threads bounded by `cycle.worker_threads`),
+    through the worker's own calls (its heap trimmed after each capture and warmed before the next)."""
     from edge.config import load_config
     from edge.log import configure_logging
     from edge.vision.bench_pipeline import bench_pipeline, bench_pipeline_as_worker
