@@ -433,9 +433,11 @@ def bench_modbus(
     from edge.config import load_config
     from edge.controller.bench import bench_modbus as run_bench
     from edge.log import configure_logging
+    from edge.machine import machine_info
 
     if worker not in ("process", "thread"):
         raise _fail(f"--worker {worker!r}: must be process or thread")
+    machine = machine_info()  # before the run: its load average says whether the machine was quiet
     try:
         cfg = load_config(config)
         configure_logging("error", "json")
@@ -444,6 +446,7 @@ def bench_modbus(
         )
     except EdgeError as exc:
         raise _fail(str(exc)) from None
+    out["machine"] = machine
     typer.echo(json.dumps(out) if as_json else "\n".join(f"{k}: {v}" for k, v in out.items()))
 
 
@@ -478,13 +481,16 @@ def bench_soak(
     from edge.config import load_config
     from edge.controller.bench import bench_soak as run_soak
     from edge.log import configure_logging
+    from edge.machine import machine_info
 
+    machine = machine_info()
     try:
         cfg = load_config(config)
         configure_logging("error", "json")
         out = run_soak(cfg, bags=bags, fault_rate=fault_rate, seed=seed)
     except EdgeError as exc:
         raise _fail(str(exc)) from None
+    out["machine"] = machine
     typer.echo(json.dumps(out) if as_json else "\n".join(f"{k}: {v}" for k, v in out.items()))
     raise typer.Exit(0 if out["passed"] else 1)
 
@@ -492,13 +498,16 @@ def bench_soak(
 def _bench_storms(storms: str, bags: int, config: Path | None, as_json: bool) -> None:
     from edge.controller.bench_storms import PHASES, bench_storms
     from edge.log import configure_logging
+    from edge.machine import machine_info
 
     phases = PHASES if storms.strip() == "all" else tuple(p.strip() for p in storms.split(",") if p.strip())
+    machine = machine_info()
     try:
         configure_logging("error", "json")
         out = bench_storms(config, bags=bags, phases=phases)
     except EdgeError as exc:
         raise _fail(str(exc)) from None
+    out["machine"] = machine
     if as_json:
         typer.echo(json.dumps(out))
     else:

@@ -222,6 +222,7 @@ def bench_accuracy_cmd(
     and per evidence kind; how well the uncertainty is calibrated; and the real clouds."""
     from edge.config import load_config
     from edge.log import configure_logging
+    from edge.machine import describe_machine, machine_info
     from edge.vision.bench import bench_accuracy
     from edge.vision.bench_real import REALDATA_DIR, bench_real
     from edge.vision.bench_report import print_accuracy
@@ -232,6 +233,7 @@ def bench_accuracy_cmd(
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     configure_logging("error", "json")
+    machine = machine_info()
     summary = bench_accuracy(
         layout,
         count,
@@ -250,10 +252,13 @@ def bench_accuracy_cmd(
                 raise _fail(str(exc)) from None
         elif real is not None:
             raise _fail(f"--real {real}: no clouds.json in it")
+    summary["machine"] = machine
     if as_json:
         typer.echo(json.dumps(summary))
         return
-    print_accuracy(Console(), summary, layout)
+    console = Console()
+    print_accuracy(console, summary, layout)
+    console.print(f"machine: {describe_machine(machine)}")
 
 
 def bench_pipeline_cmd(
@@ -274,6 +279,7 @@ def bench_pipeline_cmd(
     through the worker's own calls (its heap trimmed after each capture and warmed before the next)."""
     from edge.config import load_config
     from edge.log import configure_logging
+    from edge.machine import describe_machine, machine_info
     from edge.vision.bench_pipeline import bench_pipeline, bench_pipeline_as_worker
 
     try:
@@ -281,11 +287,16 @@ def bench_pipeline_cmd(
     except EdgeError as exc:
         raise _fail(str(exc)) from None
     configure_logging("error", "json")
+    machine = machine_info()
     res = bench_pipeline(runs, cfg=cfg) if in_process else bench_pipeline_as_worker(runs, cfg=cfg)
+    res["machine"] = machine
     if as_json:
         typer.echo(json.dumps(res))
         return
-    table = Table(title=f"pipeline, {res['runs']} runs of a {res['frames']}-view capture")
+    table = Table(
+        title=f"pipeline, {res['runs']} runs of a {res['frames']}-view capture",
+        caption=describe_machine(machine),
+    )
     table.add_column("stage")
     table.add_column("median ms")
     for k, v in res.items():

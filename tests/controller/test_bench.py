@@ -73,6 +73,7 @@ def test_one_bag_through_the_station_while_a_second_process_polls(tmp_path: Path
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout)
     assert out["bags"] == 1 and out["read_errors"] == 0
+    assert out["machine"]["cores"] >= 1 and out["machine"]["arch"]
     assert out["reads"] > 0 and out["reads_while_measuring"] > 0
     assert out["reads_while_measuring"] <= out["reads"]
     assert 0 < out["p50_ms"] <= out["max_ms"]

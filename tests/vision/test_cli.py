@@ -107,6 +107,7 @@ def test_bench_accuracy_json_on_a_tiny_set() -> None:
     case = next(c for c in s["per_case"] if c["status"] == "ok")
     assert set(case["evidence"]) == set(case["uncertainty_mm"]) == {"length", "width", "height"}
     assert 0.0 <= s["yield"] <= 1.0 and s["measured_ok"] + len(s["low_confidence"]) <= s["measurable"]
+    assert s["machine"]["cores"] >= 1 and s["machine"]["vector"]  # the figures say where they were measured
 
 
 def test_capture_import_of_a_real_cloud_then_measure(tmp_path: Path) -> None:
@@ -162,6 +163,7 @@ def test_bench_pipeline_json_splits_per_view_stages_from_what_follows_the_last_v
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
     assert s["status"] == "ok" and s["frames"] == 3
+    assert {"arch", "cpu", "vector", "cores", "load_1min", "onnxruntime"} <= set(s["machine"])
     stages = ("validate", "roi", "detect", "deproject", "refine")  # detect: the default ROI is the detector
     assert all(f"median_ms_{k}" in s for k in stages)
     assert s["median_ms_per_view_stages"] == pytest.approx(sum(s[f"median_ms_{k}"] for k in stages), abs=0.05)

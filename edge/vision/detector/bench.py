@@ -7,8 +7,6 @@ seed + 1 000 003), so the figure is never measured on a training image.
 from __future__ import annotations
 
 import importlib.util
-import os
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -19,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from edge.machine import machine_info
 from edge.vision.detector.dataset import (
     HELDOUT_SEED,
     label_boxes_to_array,
@@ -156,6 +155,7 @@ def bench_detector(
     wide_fraction: float = 0.0,
 ) -> dict[str, Any]:
     """The figures `edge bench detector` reports (JSON-ready)."""
+    machine = machine_info()  # before the run: its load average says whether the machine was quiet
     views = render_heldout(n_images, seed, artefact_fraction=artefact_fraction, wide_fraction=wide_fraction)
     truths = [v.boxes for v in views]
     frame = views[0].depth_m
@@ -185,8 +185,7 @@ def bench_detector(
         "model_bytes": detector.model_path.stat().st_size,
         "graph_file": str(detector.graph_path),
         "graph_bytes": detector.graph_path.stat().st_size,
-        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
-        "cpu_count": os.cpu_count(),
+        "machine": machine,
         "onnxruntime": _version("onnxruntime"),
     }
     if with_torch and torch_available():

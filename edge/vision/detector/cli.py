@@ -292,6 +292,7 @@ def bench_detector(
     The headline figures are for the graph ``--graph`` selects (the station's); the other graph of
     the model, when its file is there, is measured too (``*_by_graph``)."""
     configure_logging("warning")  # stdout is the report
+    from edge.machine import describe_machine
     from edge.vision.detector.bench import bench_detector as run_bench
 
     detector = _load_detector(model, threads, graph=graph)
@@ -328,6 +329,7 @@ def bench_detector(
         )
     else:
         typer.echo("torch eager: not installed, not measured")
+    typer.echo(f"machine: {describe_machine(result['machine'])}")
 
 
 def register(app: typer.Typer, bench_app: typer.Typer | None = None) -> None:

@@ -72,6 +72,7 @@ def test_bench_detector_json_keys() -> None:
     assert doc["graph"] in ("plain", "nchwc")
     assert set(doc["map50_by_graph"]) == set(doc["ort_ms_median_by_graph"]) == {"plain", "nchwc"}
     assert doc["ort_ms_median"] == doc["ort_ms_median_by_graph"][doc["graph"]]
+    assert doc["machine"]["onnxruntime"] == doc["onnxruntime"] and doc["machine"]["cores"] >= 1
     try:
         import torch  # noqa: F401
     except ImportError:
