@@ -111,6 +111,13 @@ def _bound_m(
         beyond = (u_all > edge_m) & (u_all < edge_m + 0.15)
         if int(np.count_nonzero(beyond)) < 10:
             continue
+        # Each imager's ray to a point is in the side's band at the bulge height only for points in a
+        # window across the axis; the rest are never counted, so only the window's are placed.
+        cams = [(bulge_m / float(cam[2]), cam[:2] - centre) for cam in imagers]
+        window = _band_window(cams, across, half_band_m)
+        if window is not None:
+            lo, hi = window
+            beyond &= (p_across > lo + across_at_m) & (p_across < hi + across_at_m)
         u, v = u_all[beyond], p_across[beyond] - across_at_m
         # Each point's ray from the depth imager: its share along the axis.
         origin = imagers[0]
@@ -118,9 +125,7 @@ def _bound_m(
         du, dv = u - float(o_rel @ axis), v - float(o_rel @ across)
         along = np.abs(du) / np.maximum(np.sqrt(du * du + dv * dv + origin[2] * origin[2]), 1e-9)
         noise_out = 2.0 * belt_sigma_m * along
-        for cam in imagers:
-            f = bulge_m / float(cam[2])
-            c_rel = cam[:2] - centre
+        for f, c_rel in cams:
             uq = u + noise_out + (float(c_rel @ axis) - u) * f
             vq = v + (float(c_rel @ across) - v) * f
             ok = np.abs(vq) < half_band_m
@@ -129,6 +134,28 @@ def _bound_m(
     if not bounds:
         return None
     return float(percentile(np.concatenate(bounds), 1.0))
+
+
+#: How far the window `_band_window` gives is widened on each side (m): far beyond any rounding of the
+#: band test, so that no point the test would take is left out of the window.
+BAND_WINDOW_MARGIN_M = 1e-6
+
+
+def _band_window(
+    cams: list[tuple[float, NDArray[np.float64]]], across: NDArray[np.float64], half_band_m: float
+) -> tuple[float, float] | None:
+    """The points across the axis (v, from the side's centre) whose ray to any of the imagers can be in
+    the side's band at the bulge height: |v + (v_C − v)·f| < half band is v·(1 − f) within the band
+    less v_C·f, so v lies between the bounds this gives (widened by `BAND_WINDOW_MARGIN_M`).  None when
+    an imager is at or below the bulge height (f ≥ 1: no window)."""
+    lo, hi = math.inf, -math.inf
+    for f, c_rel in cams:
+        if not f < 1.0:
+            return None
+        c_v = float(c_rel @ across)
+        lo = min(lo, (-half_band_m - c_v * f) / (1.0 - f))
+        hi = max(hi, (half_band_m - c_v * f) / (1.0 - f))
+    return lo - BAND_WINDOW_MARGIN_M, hi + BAND_WINDOW_MARGIN_M
 
 
 def height_map_volume_l(hmap: NDArray[np.float64], cell_m: float) -> float:

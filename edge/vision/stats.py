@@ -30,6 +30,11 @@ def median(x: NDArray[Any]) -> Any:
         mid = np.partition(x, k)[k]
         return mid if np.issubdtype(x.dtype, np.floating) else np.float64(mid)  # as np.mean gives
     part = np.partition(x, (k - 1, k))
+    if x.dtype == np.float32 or x.dtype == np.float64:
+        # What np.mean of the two computes, without its ~8 µs of argument handling: their sum in the
+        # array's precision (its reduction starts from +0.0, so two -0.0 sum to +0.0), halved (exactly),
+        # as a scalar of that precision.
+        return (part[k - 1] + part[k] + 0.0) / 2
     return np.mean(part[k - 1 : k + 1])
 
 

@@ -169,6 +169,67 @@ def test_the_free_space_bound_follows_the_belt_seen_beyond_and_its_noise() -> No
     assert free_space_bound_m([FreeSpace(np.zeros((0, 2)), cams)], *args) is None
 
 
+def _bound_placing_every_point(
+    free: list[FreeSpace], centre: np.ndarray, axis: np.ndarray, across: np.ndarray,
+    edge_m: float, half_band_m: float, bulge_m: float,
+) -> float | None:  # fmt: skip
+    """`free_space_bound_m` as it was before the band window: every belt point past the edge placed
+    at the bulge height from each imager, the band tested on all of them."""
+    bounds = []
+    for fs in free:
+        u_all = fs.belt_xy_m[:, 0] * axis[0] + fs.belt_xy_m[:, 1] * axis[1] - float(centre @ axis)
+        p_across = fs.belt_xy_m[:, 0] * across[0] + fs.belt_xy_m[:, 1] * across[1]
+        beyond = (u_all > edge_m) & (u_all < edge_m + 0.15)
+        if int(np.count_nonzero(beyond)) < 10:
+            continue
+        u, v = u_all[beyond], p_across[beyond] - float(centre @ across)
+        origin = fs.imagers_m[0]
+        o_rel = origin[:2] - centre
+        du, dv = u - float(o_rel @ axis), v - float(o_rel @ across)
+        along = np.abs(du) / np.maximum(np.sqrt(du * du + dv * dv + origin[2] * origin[2]), 1e-9)
+        noise_out = 2.0 * fs.belt_sigma_m * along
+        for cam in fs.imagers_m:
+            f = bulge_m / float(cam[2])
+            c_rel = cam[:2] - centre
+            uq = u + noise_out + (float(c_rel @ axis) - u) * f
+            vq = v + (float(c_rel @ across) - v) * f
+            ok = np.abs(vq) < half_band_m
+            if int(np.count_nonzero(ok)) >= 5:
+                bounds.append(uq[ok])
+    return float(np.percentile(np.concatenate(bounds), 1.0)) if bounds else None
+
+
+def test_the_band_window_leaves_out_only_points_the_band_never_takes() -> None:
+    # Imagers beside the band, above it and far off it, high and low (one below the bulge: no window),
+    # belts dense and sparse around the band's edges: every bound the same, to the bit.
+    rng = np.random.default_rng(11)
+    axis, across = np.array([0.6, 0.8]), np.array([-0.8, 0.6])
+    checked = 0
+    for trial in range(60):
+        centre = rng.uniform(-0.1, 0.1, 2)
+        free = []
+        for _ in range(int(rng.integers(1, 4))):
+            n = int(rng.integers(5, 4000))
+            xy = (
+                centre
+                + np.outer(rng.uniform(0.1, 0.5, n), axis)
+                + np.outer(rng.uniform(-0.3, 0.3, n), across)
+            )
+            left = np.array([*rng.uniform(-0.6, 0.6, 2), rng.uniform(0.3, 1.4)])
+            right = left + np.array([0.05, 0.0, 0.0])
+            if trial % 15 == 0:
+                right[2] = 0.03  # at or below the bulge height: no window for this view
+            free.append(
+                FreeSpace(xy.astype(np.float32), np.stack([left, right]), float(rng.uniform(0, 0.004)))
+            )
+        edge, band, bulge = float(rng.uniform(0.1, 0.3)), float(rng.uniform(0.005, 0.05)), 0.04
+        want = _bound_placing_every_point(free, centre, axis, across, edge, band, bulge)
+        got = free_space_bound_m(free, centre, axis, across, edge, band, bulge)
+        assert got == want, (trial, got, want)
+        checked += want is not None
+    assert checked > 30  # most trials had a bound to compare
+
+
 def test_the_sides_bounds_from_the_footprint_frame_equal_the_bound_from_the_belt_coordinates() -> None:
     # measure_dimensions places the belt points in the footprint's frame once (_near_free_space) and
     # bounds each side from those projections: the same bounds, and the same belt offset, as the

@@ -24,6 +24,23 @@ def test_median_is_numpy_s_median_for_odd_even_and_tied_arrays(dtype: type) -> N
             assert 1.4826 * got == 1.4826 * want
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_an_even_median_is_numpy_s_to_the_bit_at_the_edges_of_the_float_range(dtype: type) -> None:
+    """The middle pair's mean without np.mean: signed zeros, sums that overflow, subnormals that lose
+    a bit when halved."""
+    fi = np.finfo(dtype)
+    tiny = fi.smallest_subnormal
+    above_one = np.nextafter(dtype(1.0), dtype(2.0))
+    pairs = [[-0.0, -0.0], [-0.0, 0.0], [0.0, -0.0], [fi.max, fi.max], [-fi.max, -fi.max / 2],
+             [tiny, 2 * tiny], [tiny, tiny], [-tiny, 4 * tiny], [1.0, above_one]]  # fmt: skip
+    for pair in pairs:
+        x = np.array(pair * 2, dtype)
+        with np.errstate(over="ignore"):
+            got, want = median(x), np.median(x)
+        assert np.asarray(got).dtype == np.asarray(want).dtype
+        assert np.asarray(got).tobytes() == np.asarray(want).tobytes(), (pair, got, want)
+
+
 def test_median_leaves_its_input_alone_and_refuses_an_empty_array() -> None:
     x = np.array([3.0, 1.0, 2.0], np.float32)
     assert median(x) == 2.0 and x.tolist() == [3.0, 1.0, 2.0]
