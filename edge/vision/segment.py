@@ -41,10 +41,11 @@ class Grid:
         self, xy: NDArray[np.floating]
     ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
         """(row, col, inside) for each XY point."""
-        col = np.floor((xy[:, 0] + self.half_length_m) / self.cell_m).astype(np.int64) - self.origin[1]
-        row = np.floor((xy[:, 1] + self.half_width_m) / self.cell_m).astype(np.int64) - self.origin[0]
+        col = _cell_index(xy[:, 0], self.half_length_m, self.cell_m, self.origin[1])
+        row = _cell_index(xy[:, 1], self.half_width_m, self.cell_m, self.origin[0])
         rows, cols = self.shape
-        inside = (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+        # 0 <= i < n as one test: a negative index seen as unsigned is beyond any grid.
+        inside = (col.view(np.uint64) < cols) & (row.view(np.uint64) < rows)
         return row, col, inside
 
     def centres(self, rows: NDArray[np.int64], cols: NDArray[np.int64]) -> NDArray[np.float64]:
@@ -72,6 +73,21 @@ class Grid:
             min(int(col[inside].max()) + margin_cells + 1, cols),
         )
         return replace(self, origin=(self.origin[0] + r0, self.origin[1] + c0), size=(r1 - r0, c1 - c0))
+
+
+def _cell_index(x: NDArray[np.floating], half_m: float, cell_m: float, origin: int) -> NDArray[np.int64]:
+    """``floor((x + half_m) / cell_m) - origin`` as integers, in ``x``'s precision as that expression
+    computes it, with one temporary rewritten in place rather than one array per step (the station's
+    ~250 k points: a third of the time)."""
+    t = x + half_m
+    if t.dtype.kind != "f":
+        return np.floor(t / cell_m).astype(np.int64) - origin
+    np.divide(t, cell_m, out=t)
+    np.floor(t, out=t)
+    idx = t.astype(np.int64)
+    if origin:
+        idx -= origin
+    return idx
 
 
 @dataclass
@@ -271,7 +287,9 @@ def segment_bag(
     what keeps two objects apart when fragments of one are joined (`join_fragments`).
     """
     row, col, inside = grid.cells(points[:, :2])
-    flat = row * grid.shape[1] + col  # each point's cell, one index (meaningful where inside)
+    flat = row  # each point's cell, one index (meaningful where inside), in the rows' array
+    flat *= grid.shape[1]
+    flat += col
     sel = (height_m > min_height_m) & inside
     sel_flat = flat[sel]  # the objects' points' cells, taken once
     belt_band = 0.5 * min_height_m if belt_band_m is None else belt_band_m

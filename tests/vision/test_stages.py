@@ -442,6 +442,25 @@ def test_cell_max_height_is_the_highest_point_per_cell_and_nan_where_empty() -> 
     assert np.array_equal(_flat_max_height(flat, h[inside], grid), out, equal_nan=True)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_cells_are_the_plain_expression_s_for_every_point_in_or_out(dtype: type) -> None:
+    # In-place arithmetic and a one-test bounds check: the same cells, and the same "inside", as
+    # floor((x + half) / cell) - origin on each axis, whatever the precision, window or point.
+    rng = np.random.default_rng(8)
+    xy = np.column_stack([rng.uniform(-0.5, 0.5, 50_000), rng.uniform(-0.4, 0.4, 50_000)]).astype(dtype)
+    xy[:10] = [[-0.3, -0.2], [0.3 - 1e-9, 0.2 - 1e-9], [0.3, 0.2], [-0.3 - 1e-7, 0.0]] + [[0.0, 0.0]] * 6
+    station = Grid(0.3, 0.2, 0.0023)
+    for grid in (station, station.window(xy[(np.abs(xy[:, 0]) < 0.1) & (np.abs(xy[:, 1]) < 0.1)], 8)):
+        row, col, inside = grid.cells(xy)
+        want_col = np.floor((xy[:, 0] + grid.half_length_m) / grid.cell_m).astype(np.int64) - grid.origin[1]
+        want_row = np.floor((xy[:, 1] + grid.half_width_m) / grid.cell_m).astype(np.int64) - grid.origin[0]
+        rows, cols = grid.shape
+        want_inside = (want_col >= 0) & (want_col < cols) & (want_row >= 0) & (want_row < rows)
+        assert np.array_equal(col, want_col) and np.array_equal(row, want_row)
+        assert np.array_equal(inside, want_inside) and 0 < int(inside.sum()) < xy.shape[0]
+        assert row.dtype == col.dtype == np.int64
+
+
 def test_segment_finds_the_object_at_the_centre_beside_one_off_it() -> None:
     grid = Grid(0.3, 0.2, 0.005)
     rng = np.random.default_rng(3)
