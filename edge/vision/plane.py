@@ -23,9 +23,16 @@ class BeltPlane:
     rms_m: float = 0.0
 
     def height_m(self, pts: NDArray[np.floating]) -> NDArray[np.floating]:
-        """Signed height of points above the plane."""
-        a, b, c = self.normal
-        return pts[:, 0] * a + pts[:, 1] * b + pts[:, 2] * c + self.d
+        """Signed height of points above the plane: x·a + y·b + z·c + d, summed in that order and in the
+        points' precision (the plane's coefficients are Python floats), with one temporary reused."""
+        a, b, c = (float(v) for v in self.normal)
+        h = pts[:, 0] * a
+        t = pts[:, 1] * b
+        h += t
+        np.multiply(pts[:, 2], c, out=t)
+        h += t
+        h += float(self.d)
+        return h
 
     @property
     def tilt_about_x_deg(self) -> float:

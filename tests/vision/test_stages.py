@@ -443,6 +443,19 @@ def test_cell_max_height_is_the_highest_point_per_cell_and_nan_where_empty() -> 
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_plane_s_heights_are_the_plain_expression_s_in_the_points_precision(dtype: type) -> None:
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(-0.6, 0.6, (30_000, 3)).astype(dtype)
+    plane = BeltPlane.from_coeffs([0.013, -0.021, 0.9997, 0.0042])
+    a, b, c = plane.normal
+    want = pts[:, 0] * a + pts[:, 1] * b + pts[:, 2] * c + plane.d
+    before = pts.copy()
+    got = plane.height_m(pts)
+    assert got.dtype == want.dtype == dtype and np.array_equal(got, want)
+    assert np.array_equal(pts, before)  # the points are only read
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_cells_are_the_plain_expression_s_for_every_point_in_or_out(dtype: type) -> None:
     # In-place arithmetic and a one-test bounds check: the same cells, and the same "inside", as
     # floor((x + half) / cell) - origin on each axis, whatever the precision, window or point.
