@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,10 +71,21 @@ class FusedCloud:
     """All views' points in the world frame, with where each came from."""
 
     points: NDArray[np.float32]
-    u: NDArray[np.int32]
-    v: NDArray[np.int32]
     range_m: NDArray[np.float32]  # camera Z of each point: what its depth noise follows
     starts: tuple[int, ...]  # where each view's points begin, then the end: view i is starts[i]:starts[i + 1]
+    # Each view's pixel columns and rows (its `ViewPoints.u`, `.v`): stacked only when asked for, as
+    # no stage after fusion reads them for the whole cloud (the views' own are read per view).
+    pixels: tuple[tuple[NDArray[np.int32], NDArray[np.int32]], ...] = ()
+
+    @functools.cached_property
+    def u(self) -> NDArray[np.int32]:
+        """Each point's pixel column in its view."""
+        return np.concatenate([u for u, _ in self.pixels]) if self.pixels else np.zeros(0, np.int32)
+
+    @functools.cached_property
+    def v(self) -> NDArray[np.int32]:
+        """Each point's pixel row in its view."""
+        return np.concatenate([v for _, v in self.pixels]) if self.pixels else np.zeros(0, np.int32)
 
     def of_view(self, i: int) -> slice:
         """View ``i``'s points: the views are stacked in order, so they are this slice."""
@@ -87,8 +99,7 @@ def fuse(views: list[ViewPoints]) -> FusedCloud:
     starts = tuple(int(x) for x in np.cumsum([0] + [v.world.shape[0] for v in views]))
     return FusedCloud(
         points=np.concatenate([v.world for v in views]),
-        u=np.concatenate([v.u for v in views]),
-        v=np.concatenate([v.v for v in views]),
         range_m=np.concatenate([v.cam[:, 2] for v in views]),
         starts=starts,
+        pixels=tuple((v.u, v.v) for v in views),
     )
