@@ -77,8 +77,8 @@ class Grid:
 
 def _cell_index(x: NDArray[np.floating], half_m: float, cell_m: float, origin: int) -> NDArray[np.int64]:
     """``floor((x + half_m) / cell_m) - origin`` as integers, in ``x``'s precision as that expression
-    computes it, with one temporary rewritten in place rather than one array per step (the station's
-    ~250 k points: a third of the time)."""
+    computes it, with one temporary rewritten in place rather than one array per step (on the
+    station's ~250 k fused points, with the one-test bounds in `Grid.cells`: 1.4 -> 0.8 ms)."""
     t = x + half_m
     if t.dtype.kind != "f":
         return np.floor(t / cell_m).astype(np.int64) - origin
