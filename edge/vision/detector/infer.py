@@ -6,13 +6,15 @@ shape or outputs that do not match it is refused at load with an error naming th
 
 A model comes as two graphs of the same weights: the plain file, and beside it ``NAME.nchwc.onnx``,
 rewritten for ONNX Runtime's blocked-channel (NCHWc) kernels (`edge.vision.detector.nchwc`).
-``graph = "auto"`` runs the NCHWc graph on x86-64, where ONNX Runtime has those kernels, and the
-plain one elsewhere (its aarch64 builds leave them out by default, and there the rewrite's extra
-multiply-adds on zeros make it the slower of the two).
+``graph = "auto"`` runs the NCHWc graph on x86-64 with AVX-512, where ONNX Runtime has those
+kernels and the graph was measured the faster, and the plain one elsewhere: on an AVX2-only x86-64
+it was measured the slower of the two, and ONNX Runtime's aarch64 builds leave the kernels out by
+default (there the rewrite's extra multiply-adds on zeros make it the slower).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import platform
@@ -93,6 +95,25 @@ def blocked_kernels_expected() -> bool:
     return platform.machine().lower() in BLOCKED_KERNEL_MACHINES
 
 
+#: The widest vector extensions on which the NCHWc graph was measured faster than the plain one: with
+#: AVX-512 2.1 against 2.6 ms (2 threads), where on an AVX2-only AMD EPYC it was the slower, 3.9
+#: against 2.3 ms (2 threads) and 4.8 against 3.6 ms (1 thread) (docs/detector.md, "graph").
+NCHWC_FASTER_WITH = frozenset({"avx512"})
+
+
+def nchwc_expected_faster() -> bool:
+    """Whether ``graph = "auto"`` runs the NCHWc graph: ONNX Runtime has its kernels here, and the
+    CPU has the vector extension on which that graph was measured the faster one."""
+    return blocked_kernels_expected() and _vector_extension() in NCHWC_FASTER_WITH
+
+
+@functools.cache
+def _vector_extension() -> str:
+    from edge.machine import cpu_description
+
+    return cpu_description()[1]
+
+
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -102,7 +123,7 @@ def resolve_graph(model_path: Path, graph: str) -> tuple[Path, Literal["plain", 
     if graph not in GRAPH_CHOICES:
         raise DetectorModelError(f"detector graph must be one of {', '.join(GRAPH_CHOICES)}, got {graph!r}")
     blocked = nchwc_path(model_path)
-    if graph == "plain" or (graph == "auto" and not (blocked_kernels_expected() and blocked.is_file())):
+    if graph == "plain" or (graph == "auto" and not (nchwc_expected_faster() and blocked.is_file())):
         return model_path, "plain"
     if not blocked.is_file():
         raise DetectorModelError(

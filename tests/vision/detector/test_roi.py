@@ -59,22 +59,26 @@ def test_the_shipped_graphs_find_the_same_boxes() -> None:
 
 
 @pytest.mark.parametrize(
-    ("machine", "graph", "expected"),
+    ("machine", "vector", "graph", "expected"),
     [
-        ("x86_64", "auto", "nchwc"),
-        ("AMD64", "auto", "nchwc"),
-        ("aarch64", "auto", "plain"),
-        ("armv7l", "auto", "plain"),
-        ("aarch64", "nchwc", "nchwc"),
-        ("x86_64", "plain", "plain"),
+        ("x86_64", "avx512", "auto", "nchwc"),
+        ("AMD64", "avx512", "auto", "nchwc"),
+        ("x86_64", "avx2", "auto", "plain"),  # measured the slower there (docs/detector.md)
+        ("x86_64", "unknown", "auto", "plain"),
+        ("aarch64", "neon", "auto", "plain"),
+        ("armv7l", "neon", "auto", "plain"),
+        ("aarch64", "neon", "nchwc", "nchwc"),
+        ("x86_64", "avx2", "nchwc", "nchwc"),
+        ("x86_64", "avx512", "plain", "plain"),
     ],
 )
 def test_graph_choice_by_platform(
-    monkeypatch: pytest.MonkeyPatch, machine: str, graph: str, expected: str
+    monkeypatch: pytest.MonkeyPatch, machine: str, vector: str, graph: str, expected: str
 ) -> None:
     import edge.vision.detector.infer as infer
 
     monkeypatch.setattr(infer.platform, "machine", lambda: machine)
+    monkeypatch.setattr(infer, "_vector_extension", lambda: vector)
     path, chosen = resolve_graph(default_model_path(), graph)
     assert chosen == expected
     assert path == (nchwc_path(default_model_path()) if expected == "nchwc" else default_model_path())
