@@ -38,7 +38,8 @@ class DetectorSection(Section):
         "auto",
         description=(
             "Which graph of the model to run: nchwc (NAME.nchwc.onnx, for ONNX Runtime's blocked "
-            "kernels on x86-64), plain, or auto (nchwc on x86-64 when the file is there, else plain)"
+            "kernels on x86-64), plain, or auto (nchwc on x86-64 with AVX-512 when the file is there, "
+            "where it is the faster; else plain)"
         ),
     )
 

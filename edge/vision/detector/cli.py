@@ -29,7 +29,7 @@ GraphOption = Annotated[
     str,
     typer.Option(
         "--graph",
-        help="Which graph of the model: auto (nchwc on x86-64 when present), plain or nchwc.",
+        help="Which graph of the model: auto (nchwc on x86-64 with AVX-512 when present), plain or nchwc.",
     ),
 ]
 
