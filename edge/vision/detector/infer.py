@@ -97,7 +97,7 @@ def blocked_kernels_expected() -> bool:
 
 #: The widest vector extensions on which the NCHWc graph was measured faster than the plain one: with
 #: AVX-512 2.1 against 2.6 ms (2 threads), where on an AVX2-only AMD EPYC it was the slower, 3.9
-#: against 2.3 ms (2 threads) and 4.8 against 3.6 ms (1 thread) (docs/detector.md, "graph").
+#: against 2.3 ms (2 threads) and 4.8 against 3.6 ms (1 thread) (docs/detector.md, "Two graphs of one model").
 NCHWC_FASTER_WITH = frozenset({"avx512"})
 
 
