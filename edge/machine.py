@@ -2,9 +2,10 @@
 numeric libraries' versions.
 
 A figure in milliseconds means little without the machine: the same code on two "2-core x86_64"
-machines of one cloud ran ONNX Runtime's detector network in 2.5 ms on one with AVX-512 and in
-6.7 ms on one with only AVX2 (docs/benchmarks.md, issue 16).  Every `edge bench` that reports time
-carries `machine_info()` in its JSON, so each figure says where it was measured.
+machines of one cloud ran ONNX Runtime's detector network in the pipeline in ~2.5 ms on one with
+AVX-512 and in 4.7-5.4 ms on one with only AVX2 (docs/benchmarks.md, issue 16).  Every
+`edge bench` that reports time carries `machine_info()` in its JSON, so each figure says where it
+was measured.
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ def cpu_description(cpuinfo_text: str | None = None) -> tuple[str, str]:
     return model, level
 
 
-def _version(module: str) -> str:
+def package_version(module: str) -> str:
+    """The installed version of the distribution ``module``, or ``"not installed"``."""
     try:
         return version(module)
     except PackageNotFoundError:
@@ -79,8 +81,8 @@ def machine_info() -> dict[str, Any]:
         "cores": os.cpu_count(),
         "load_1min": load,
         "python": platform.python_version(),
-        "numpy": _version("numpy"),
-        "onnxruntime": _version("onnxruntime"),
+        "numpy": package_version("numpy"),
+        "onnxruntime": package_version("onnxruntime"),
     }
 
 

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from edge.machine import machine_info
+from edge.machine import machine_info, package_version
 from edge.vision.detector.dataset import (
     HELDOUT_SEED,
     label_boxes_to_array,
@@ -186,21 +186,12 @@ def bench_detector(
         "graph_file": str(detector.graph_path),
         "graph_bytes": detector.graph_path.stat().st_size,
         "machine": machine,
-        "onnxruntime": _version("onnxruntime"),
+        "onnxruntime": package_version("onnxruntime"),
     }
     if with_torch and torch_available():
         torch_ms, weights = torch_eager_ms(tensor, detector.threads, runs, checkpoint)
         result["torch_ms_median"] = round(torch_ms, 3)
         result["torch_weights"] = weights
-        result["torch"] = _version("torch")
+        result["torch"] = package_version("torch")
         result["speedup_vs_torch"] = round(torch_ms / ort_ms, 2)
     return result
-
-
-def _version(module: str) -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(module)
-    except PackageNotFoundError:
-        return "unknown"
