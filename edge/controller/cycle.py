@@ -329,7 +329,8 @@ class CycleRunner:
         frame, intrinsics = got
         key = f"bag-{self._bag}"
         if not self._frames:
-            await self.measurer.begin(key, self.views.axis_height_m)
+            with hold_time(self.clock):
+                await self.measurer.begin(key, self.views.axis_height_m)
         self._frames.append(frame)
         # Its per-view stages run in the worker now, while the rail moves to the next angle.
         self.measurer.add_view(key, len(self._frames) - 1, frame, intrinsics)

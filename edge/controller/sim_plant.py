@@ -15,6 +15,7 @@ None of them is a driver: the station reaches the plant through its own rooms' `
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,8 +75,9 @@ class SimBag:
 class SimulatedConveyor:
     """Brings random bags to the station; the bag at the station is what the camera renders."""
 
-    def __init__(self, cfg: StationConfig, seed: int) -> None:
+    def __init__(self, cfg: StationConfig, seed: int, clock: Clock | None = None) -> None:
         self._cfg = cfg
+        self._clock = clock  # held still while a bag's truth is meshed (real time, not the line's)
         self._rng = np.random.default_rng(seed)
         self.at_station: SimBag | None = None
         self.delivered = 0
@@ -85,10 +87,19 @@ class SimulatedConveyor:
 
     async def next_bag(self) -> SimBag:
         """Place the next random bag at the station: its truth measured in a thread (meshing the bag
-        takes a few ms), its ray-casting scene built where the camera renders it."""
+        takes a few ms), its ray-casting scene built where the camera renders it.
+
+        On a virtual clock time stands still meanwhile: the meshing is the simulator's cost, and
+        without the hold the line's virtual timeline would depend on how fast this machine meshes
+        (and with it the bag's arrival, the encoder's readings and so every later capture)."""
         bag = self.place_next()
-        bag.truth.update(await asyncio.to_thread(scene_truth, bag.spec))
+        await self.measure_truth(bag)
         return bag
+
+    async def measure_truth(self, bag: SimBag) -> None:
+        """Fill ``bag``'s truth, meshed in a thread, time held still meanwhile (`next_bag`)."""
+        with hold_time(self._clock) if self._clock is not None else contextlib.nullcontext():
+            bag.truth.update(await asyncio.to_thread(scene_truth, bag.spec))
 
     def place_next(self) -> SimBag:
         """The next random bag at the station at once, its truth still empty (`next_bag` fills it;

@@ -47,7 +47,7 @@ from edge.controller.assembly import StopSignals
 from edge.controller.cycle import CycleReport
 from edge.controller.fault_plan import NO_FAULTS, FaultName, FaultPlan
 from edge.controller.journal import JournalDb, Record
-from edge.controller.sim_plant import LinePlc, PlantSignals, RigAngleError, SimBag, SimulatedConveyor
+from edge.controller.sim_plant import LinePlc, PlantSignals, RigAngleError, SimulatedConveyor
 from edge.controller.station import Station
 from edge.errors import EdgeError
 from edge.fieldbus.factory import sim_config
@@ -61,7 +61,6 @@ from edge.safety.config import HeartbeatSource, SignalSource
 from edge.safety.signals import SignalTable
 from edge.safety.sim import SimulatedPlantIO
 from edge.vision.camera.sim import ProcessRenderer, Renderer, ThreadRenderer, sim_camera
-from edge.vision.sim import scene_truth
 
 log = get_logger("sim")
 
@@ -87,14 +86,11 @@ class _Faults:
         if self.sim.external_plc:
             # The PLC's conveyor brought a bag: it is at the station before the first view.
             placed = self.sim.conveyor.place_next()
-            self._later(self._measure_truth(placed))
+            self._later(self.sim.conveyor.measure_truth(placed))
             log.info("sim_bag_delivered", bag=placed.number, sequence=sequence, by="external PLC")
         # Only the truth is kept: the bag's ray-casting scene goes when the bag leaves the station.
         if self.sim.conveyor.at_station is not None:
             self.truth_by_sequence[sequence] = self.sim.conveyor.at_station.truth
-
-    async def _measure_truth(self, bag: SimBag) -> None:
-        bag.truth.update(await asyncio.to_thread(scene_truth, bag.spec))
 
     async def on_step(self, sequence: int, bag: int, command: sq.Command) -> None:
         faults = self.plan.at(bag)
@@ -286,7 +282,7 @@ class SimulatedStation:
             if isinstance(src, HeartbeatSource | SignalSource) and src.signal.startswith("plc.")
         }
         self.plant = SimulatedPlantIO(self.cfg.safety, PlantSignals(self.signals, skip), clock=self.clock)  # type: ignore[arg-type]
-        self.conveyor = SimulatedConveyor(self.cfg, seed)
+        self.conveyor = SimulatedConveyor(self.cfg, seed, self.clock)
         self.angle_error = RigAngleError(np.random.default_rng(seed + 7), self.cfg.sim.max_angle_error_deg)
         self.observer = _Faults(self, faults)
         self._stop = StopSignals()
