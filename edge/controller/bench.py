@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from edge.config import StationConfig
-from edge.controller.bench_common import free_port, outcomes, percentile
+from edge.controller.bench_common import free_port, outcomes, percentile, results_digest
 from edge.controller.bench_memory import MemorySampler
 from edge.controller.fault_plan import random_faults
 from edge.controller.journal import JournalDb, wire_sequence
@@ -206,6 +206,7 @@ def bench_soak(cfg: StationConfig, *, bags: int, fault_rate: float, seed: int) -
         "unacknowledged": unacked,
         "plc_received_in_order": received == expected_wire,
         "outcomes": outcomes(records),
+        "results_digest": results_digest(records),  # the same for two runs of one seed
         **mem.figures(),
         "wall_s": round(wall, 1),
         "state_dir": str(state),

@@ -469,8 +469,9 @@ def bench_soak(
     as_json: Annotated[bool, typer.Option("--json")] = False,
     config: Annotated[Path | None, typer.Option("--config", "-c")] = None,
 ) -> None:
-    """Soak: many bags with random faults at time scale 0; lost, duplicated, unacknowledged, memory.
-    With --storms: kill -9, a full disk, trigger and login storms, each with its Modbus p99."""
+    """Soak: many bags with random faults at time scale 0; lost, duplicated, unacknowledged, memory;
+    one seed gives the same results (results_digest) however busy the machine.  With --storms:
+    kill -9, a full disk, trigger and login storms, each with its Modbus p99."""
     if storms is not None:
         _bench_storms(storms, 6 if bags is None else bags, config, as_json)
         return

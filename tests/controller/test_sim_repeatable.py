@@ -21,6 +21,7 @@ import pytest
 import edge.controller.measure as measure
 import edge.controller.sim_plant as sim_plant
 from edge.config import StationConfig
+from edge.controller.bench_common import results_digest
 from edge.controller.journal import JournalDb
 from edge.controller.sim_station import SimulatedStation
 
@@ -44,7 +45,7 @@ def _slowed(fn: Callable[..., Any]) -> Callable[..., Any]:
     return slow
 
 
-async def _results(state_dir: Path) -> list[tuple[Any, ...]]:
+async def _results(state_dir: Path) -> tuple[list[tuple[Any, ...]], str]:
     cfg = StationConfig.model_validate({"sim": {"render": "thread"}})
     sim = SimulatedStation(
         cfg, bags=BAGS, seed=3, time_scale=0.0, modbus_port=_free_port(), opcua_port=_free_port(),
@@ -66,18 +67,19 @@ async def _results(state_dir: Path) -> list[tuple[Any, ...]]:
         )
         out.append((r.sequence, res.status, res.reason, res.length_mm, res.width_mm, res.height_mm,
                     res.cycle_time_ms, sigma))  # fmt: skip
-    return out
+    return out, results_digest(records)  # as `edge bench soak` reports it
 
 
 async def test_a_slower_machine_gives_the_same_bags_and_results(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    fast = await _results(tmp_path / "fast")
+    fast, fast_digest = await _results(tmp_path / "fast")
     monkeypatch.setattr(sim_plant, "scene_truth", _slowed(sim_plant.scene_truth))
     monkeypatch.setattr(measure, "begin_in_worker", _slowed(measure.begin_in_worker))
-    slow = await _results(tmp_path / "slow")
+    slow, slow_digest = await _results(tmp_path / "slow")
     assert len(fast) == BAGS
     assert any(row[1].value == "ok" for row in fast)  # bags were measured, not only refused
     # Each bag's sizes, its 1-sigma figures (to a micrometre: numpy's sums may differ in their last
     # bits with the arrays' alignment) and its cycle time in virtual milliseconds.
     assert slow == fast
+    assert slow_digest == fast_digest
