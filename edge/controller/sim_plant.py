@@ -133,6 +133,7 @@ class LinePlc(SimulatedPlc):
             poll_interval_s=cfg.sim.plc_poll_s,
             sleep=clock.sleep,
             conveyor_running=lambda: plant.conveyor_running,
+            hold=lambda: hold_time(clock),
         )
         self.clock = clock
         self.plant = plant
@@ -147,6 +148,9 @@ class LinePlc(SimulatedPlc):
         # planned outage never leaves one of ours unanswered (pymodbus logs that as an error, with a
         # dump of its frames); the station sees the same dropped connection either way.
         self._scan = asyncio.Lock()
+        # Set at the end of each turn of the scan loop (a scan, or a turn offline): the line's logic
+        # runs after the scan, on what it read, as in the PLC's own program cycle (`next_scan`).
+        self._scanned = asyncio.Event()
 
     async def aclose(self) -> None:
         # pymodbus can swallow a cancellation that lands inside a request, so the loop also has a
@@ -167,9 +171,22 @@ class LinePlc(SimulatedPlc):
                     failed = await self._scan_once() if self.online else None
                 if failed is not None:
                     # Dropped (idle timeout, restart): reconnect with back-off, not a full-speed loop.
+                    self._scan_ended()
                     await self.reconnect(failed)
                     continue
+            self._scan_ended()
             await self._sleep(self.poll_interval_s)
+
+    def _scan_ended(self) -> None:
+        done, self._scanned = self._scanned, asyncio.Event()
+        done.set()
+
+    async def next_scan(self) -> None:
+        """Return after the scan loop's next turn.  The line waits on it rather than on a sleep of
+        its own: two tasks woken at one virtual instant run in an order the machine's speed can
+        change (a scan's requests are real round trips), and the line would then see the station's
+        state one scan earlier or later from one run to the next."""
+        await self._scanned.wait()
 
     async def _scan_once(self) -> str | None:
         """One scan: the result block, the state, the operator; what failed, or None."""

@@ -451,7 +451,7 @@ class SimulatedStation:
                     sim = self.cfg.sim
                     await self.plc.pass_bag(self.conveyor, sim.transport_s, sim.maintenance_gap_s)
                 else:
-                    await self.clock.sleep(0.1)
+                    await self.plc.next_scan()  # the line's logic runs on what the scan read
             self.plant.conveyor_running = True
             self.conveyor.at_station = None
             bag = await self.conveyor.next_bag()

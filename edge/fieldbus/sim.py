@@ -127,8 +127,12 @@ class SimulatedPlc:
         poll_interval_s: float = 0.1,
         sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
         conveyor_running: Callable[[], bool] | None = None,
+        hold: Callable[[], contextlib.AbstractContextManager[None]] | None = None,
     ) -> None:
         self.host, self.port = host, port
+        # Entered around each connect: on a virtual clock (`edge.clock.hold_time`) time stands still
+        # while the socket opens, as for every request of a scan.
+        self._hold = hold or contextlib.nullcontext
         # The line's conveyor state, written with the heartbeat each scan (None: heartbeat only).
         self.conveyor_running = conveyor_running
         self.word_order: WordOrder = word_order
@@ -164,13 +168,16 @@ class SimulatedPlc:
             self._client.close()
         self._client = self._new_client()
         try:
-            return bool(await self._client.connect())
+            with self._hold():
+                return bool(await self._client.connect())
         except Exception:  # pymodbus's own types for a refused connection
             return False
 
     async def start(self) -> None:
         self._client = self._new_client()
-        if not await self._client.connect():
+        with self._hold():
+            up = await self._client.connect()
+        if not up:
             raise FieldbusError(f"simulated PLC cannot reach the edge at {self.host}:{self.port}")
         self._task = asyncio.create_task(self._run(), name="simulated PLC")
 
@@ -194,7 +201,8 @@ class SimulatedPlc:
         await self._sleep(self._backoff_s)
         self._client = self._new_client()
         try:
-            ok = bool(await self._client.connect())
+            with self._hold():
+                ok = bool(await self._client.connect())
         except Exception:  # as above: pymodbus's own types
             ok = False
         if not ok:

@@ -5,11 +5,13 @@ Virtual time stands still while real work runs (`edge.clock.VirtualClock.hold`).
 real work was not held, the line's timeline took the machine's speed in: a bag arrived later in
 virtual seconds on a busy machine, the camera's frames fell at another phase of the rail's ringing,
 the encoder's noise was drawn at other reads, and a 500-bag soak ended with 326 to 332 bags ok from
-one run to the next.  Here one run is slowed where the station and the simulator wait on threads
-(the bag's truth meshed, the worker told a bag begins): its results must not move."""
+one run to the next.  Here one run is slowed where the station and the simulator wait on real work
+(the bag's truth meshed in a thread, the worker told a bag begins, the PLC's connects: at the start
+and after a planned disconnect), through an e-stop and the PLC's outage: its results must not move."""
 
 from __future__ import annotations
 
+import asyncio
 import socket
 import time
 from collections.abc import Callable
@@ -22,8 +24,10 @@ import edge.controller.measure as measure
 import edge.controller.sim_plant as sim_plant
 from edge.config import StationConfig
 from edge.controller.bench_common import results_digest
+from edge.controller.fault_plan import parse_faults
 from edge.controller.journal import JournalDb
 from edge.controller.sim_station import SimulatedStation
+from edge.fieldbus.sim import SimulatedPlc
 
 pytestmark = [pytest.mark.anyio, pytest.mark.timeout(240)]
 
@@ -45,11 +49,26 @@ def _slowed(fn: Callable[..., Any]) -> Callable[..., Any]:
     return slow
 
 
+def _slow_connects(new_client: Callable[[SimulatedPlc], Any]) -> Callable[[SimulatedPlc], Any]:
+    def make(plc: SimulatedPlc) -> Any:
+        client = new_client(plc)
+        connect = client.connect
+
+        async def slow_connect() -> bool:
+            await asyncio.sleep(SLOW_S)  # real seconds: a slow network, or a busy machine
+            return bool(await connect())
+
+        client.connect = slow_connect
+        return client
+
+    return make
+
+
 async def _results(state_dir: Path) -> tuple[list[tuple[Any, ...]], str]:
     cfg = StationConfig.model_validate({"sim": {"render": "thread"}})
     sim = SimulatedStation(
-        cfg, bags=BAGS, seed=3, time_scale=0.0, modbus_port=_free_port(), opcua_port=_free_port(),
-        state_dir=state_dir, measure_worker="thread",
+        cfg, bags=BAGS, faults=parse_faults("plc-disconnect@2,estop@3", BAGS), seed=3, time_scale=0.0,
+        modbus_port=_free_port(), opcua_port=_free_port(), state_dir=state_dir, measure_worker="thread",
     )  # fmt: skip
     await sim.run()
     db = JournalDb(state_dir / cfg.journal.file)
@@ -76,9 +95,11 @@ async def test_a_slower_machine_gives_the_same_bags_and_results(
     fast, fast_digest = await _results(tmp_path / "fast")
     monkeypatch.setattr(sim_plant, "scene_truth", _slowed(sim_plant.scene_truth))
     monkeypatch.setattr(measure, "begin_in_worker", _slowed(measure.begin_in_worker))
+    monkeypatch.setattr(SimulatedPlc, "_new_client", _slow_connects(SimulatedPlc._new_client))
     slow, slow_digest = await _results(tmp_path / "slow")
     assert len(fast) == BAGS
     assert any(row[1].value == "ok" for row in fast)  # bags were measured, not only refused
+    assert any(row[1].value == "failed" for row in fast)  # the e-stop's bag
     # Each bag's sizes, its 1-sigma figures (to a micrometre: numpy's sums may differ in their last
     # bits with the arrays' alignment) and its cycle time in virtual milliseconds.
     assert slow == fast
