@@ -15,7 +15,6 @@ None of them is a driver: the station reaches the plant through its own rooms' `
 from __future__ import annotations
 
 import asyncio
-import contextlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -75,7 +74,7 @@ class SimBag:
 class SimulatedConveyor:
     """Brings random bags to the station; the bag at the station is what the camera renders."""
 
-    def __init__(self, cfg: StationConfig, seed: int, clock: Clock | None = None) -> None:
+    def __init__(self, cfg: StationConfig, seed: int, clock: Clock) -> None:
         self._cfg = cfg
         self._clock = clock  # held still while a bag's truth is meshed (real time, not the line's)
         self._rng = np.random.default_rng(seed)
@@ -98,7 +97,7 @@ class SimulatedConveyor:
 
     async def measure_truth(self, bag: SimBag) -> None:
         """Fill ``bag``'s truth, meshed in a thread, time held still meanwhile (`next_bag`)."""
-        with hold_time(self._clock) if self._clock is not None else contextlib.nullcontext():
+        with hold_time(self._clock):
             bag.truth.update(await asyncio.to_thread(scene_truth, bag.spec))
 
     def place_next(self) -> SimBag:
