@@ -265,13 +265,7 @@ class LinePlc(SimulatedPlc):
             if self._client is not None:
                 self._client.close()
         await self.clock.sleep(seconds)
-        from pymodbus.client import AsyncModbusTcpClient
-
-        self._client = AsyncModbusTcpClient(
-            self.host, port=self.port, timeout=2, retries=0, reconnect_delay=0
-        )
-        with hold_time(self.clock):
-            ok = await self._client.connect()
+        ok = await self.connect()  # a new client, its connect holding virtual time (`hold`)
         log.info("sim_plc_online", connected=ok)
         self.online = True
 
